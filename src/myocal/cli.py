@@ -1,0 +1,109 @@
+"""The ``myocal`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .errors import ConvergenceError, InputError
+
+
+def _add_model_options(parser):
+    parser.add_argument("--force-length", choices=["gaussian", "parabola"], default="gaussian",
+                        help="CE force-length shape (default gaussian, as gait2d; parabola as the 1998 paper)")
+    parser.add_argument("--pee", choices=["on", "off"], default="on",
+                        help="parallel elastic element on or off (off reproduces the 1998 paper's Fig. 3a)")
+
+
+def _model_options(args):
+    from .leg import ModelOptions
+    from .muscle.force_length import ForceLengthShape
+
+    return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
+
+
+def _cmd_moments(args) -> int:
+    from .moments_report import run_moments
+
+    run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
+    print(f"wrote {args.out}/report.md")
+    return 0
+
+
+def _cmd_params(args) -> int:
+    from .muscle.hill import HILL_PARAMETER_UNITS
+    from .prediction import parameter_set
+
+    name, leg = parameter_set(args.params)
+    columns = ["max_isometric_force", "optimal_fiber_length", "fiber_width", "tendon_slack_length", "pee_slack_length"]
+    print(f"# parameter set {name}: {leg.source} (height {leg.height_m} m)")
+    print("muscle".ljust(18) + "".join(f"{c} ({HILL_PARAMETER_UNITS[c]})".rjust(34) for c in columns))
+    for m in leg.muscles:
+        print(m.name.ljust(18) + "".join(f"{getattr(m.parameters, c):34.4g}" for c in columns))
+    return 0
+
+
+def _parse_posture(text: str):
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected three numbers: hip,knee,ankle in degrees") from None
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError("expected three numbers: hip,knee,ankle in degrees")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="myocal",
+        description="Build, calibrate and check Hill-type models of human muscle (CasADi, exact derivatives).")
+    parser.add_argument("--version", action="version", version=f"myocal {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("moments", help="predict and plot maximal isometric moment-angle curves of the six tasks",
+                       description="Predict the maximal isometric moments of the six tasks (hip, knee, ankle; "
+                                   "flexion and extension) for one or more parameter sets, plot the moment-angle "
+                                   "curves with measured subject data overlaid, and a hip x knee map of the hip "
+                                   "extension moment (van den Bogert et al. 1998, Fig. 3).")
+    p.add_argument("--params", nargs="+", default=["published", "theoretical"], metavar="SET",
+                   help="parameter sets: 'published' (gait2dc), 'theoretical' (all widths 0.54) or leg TOML files "
+                        "(default: published theoretical)")
+    p.add_argument("--subjects", nargs="*", default=[], metavar="DIR",
+                   help="subject folders, or folders of subject folders, to overlay and score")
+    p.add_argument("--out", default="results/moments", help="output folder (default results/moments)")
+    p.add_argument("--posture", type=_parse_posture, default=[0.0, 0.0, 0.0], metavar="HIP,KNEE,ANKLE",
+                   help="posture of the untested joints for curves without subjects, deg (default 0,0,0)")
+    _add_model_options(p)
+    p.set_defaults(func=_cmd_moments)
+
+    p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
+                       description="Print the muscle parameters of a parameter set.")
+    p.add_argument("params", nargs="?", default="published", help="published, theoretical or a leg TOML file")
+    p.set_defaults(func=_cmd_params)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    start = time.perf_counter()
+    try:
+        code = args.func(args)
+    except InputError as exc:
+        print(f"myocal: error: {exc}", file=sys.stderr)
+        return 2
+    except ConvergenceError as exc:
+        print(f"myocal: NOT CONVERGED: {exc}", file=sys.stderr)
+        return 3
+    del start
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""Robust numerical solution of the isometric Hill-model equilibrium.
+
+For given active state ``a`` and muscle--tendon length ``Lm`` the isometric
+equilibrium is the CE length at which the force balance ``g(Lce) = F_SEE -
+cos(phi)(a F1 + F_PEE) = 0`` holds (``Vce = 0``).  ``g`` is continuous, tends to
+``+inf`` for short and ``-inf`` for long fibres (the small linear stiffness of
+the slack elements sees to that, also with a slack tendon and ``a = 0``), so a
+sign-changing bracket always exists for a parallel-fibred muscle.  The solver
+finds that bracket and then runs a vectorised, bracket-safeguarded Newton
+iteration (Newton steps that leave the bracket are replaced by bisection), so it
+converges from any start for every point of a batch.
+
+This module is numerics: it evaluates the ``hill_isometric`` Function of
+:mod:`myocal.muscle.hill` and never defines physics of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .muscle.hill import HILL_PARAMETERS
+
+_I_LCEOPT = HILL_PARAMETERS.index("optimal_fiber_length")
+_I_SLACK = HILL_PARAMETERS.index("tendon_slack_length")
+_I_PHI0 = HILL_PARAMETERS.index("optimal_pennation_angle")
+
+
+@dataclass
+class EquilibriumResult:
+    """Isometric equilibria of a batch of muscle states."""
+
+    fiber_length: np.ndarray  #: normalised CE length at equilibrium (nan where none exists)
+    force: np.ndarray  #: muscle force, N
+    residual: np.ndarray  #: force-balance residual at the solution, Fmax
+    converged: np.ndarray  #: bool per point
+    iterations: int  #: Newton/bisection iterations used for the whole batch
+
+    @property
+    def n_failed(self) -> int:
+        return int(np.count_nonzero(~self.converged))
+
+
+class _BatchEvaluator:
+    """Evaluate the mapped residual Function through CasADi's zero-copy buffer.
+
+    Converting numpy arrays to ``DM`` costs more than evaluating the residual
+    itself, so inputs and outputs are bound once as memoryviews and only the
+    fibre lengths are overwritten between calls.
+    """
+
+    def __init__(self, fn: ca.Function, a, lm, P):
+        n = lm.size
+        self._mapped = fn.map(n)
+        self._lce = np.zeros(n)
+        self._a = np.ascontiguousarray(a, dtype=float)
+        self._lm = np.ascontiguousarray(lm, dtype=float)
+        self._P = np.ascontiguousarray(P.T, dtype=float).ravel()  # column-major (n_p, N)
+        self._out = [np.zeros(n) for _ in range(3)]
+        self._buffer, self._eval = self._mapped.buffer()
+        for i, arg in enumerate((self._lce, self._a, self._lm, self._P)):
+            self._buffer.set_arg(i, memoryview(arg))
+        for i, res in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(res))
+
+    def __call__(self, lce):
+        np.copyto(self._lce, lce)
+        self._eval()
+        return tuple(out.copy() for out in self._out)
+
+
+def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameters,
+                    tol: float = 1e-12, max_iter: int = 200) -> EquilibriumResult:
+    """Solve ``g(Lce; a, Lm, p) = 0`` for every point of a batch.
+
+    Parameters
+    ----------
+    fn : the ``hill_isometric`` Function (:func:`myocal.muscle.hill.isometric_function`).
+    activation : (N,) active states.
+    muscle_tendon_length : (N,) muscle--tendon lengths, m.
+    parameters : (n_p,) or (n_p, N) Hill parameter vectors (columns = points).
+    tol : absolute residual tolerance in Fmax.
+    max_iter : iteration limit of the safeguarded Newton phase.
+    """
+    lm = np.atleast_1d(np.asarray(muscle_tendon_length, dtype=float))
+    a = np.broadcast_to(np.asarray(activation, dtype=float), lm.shape).copy()
+    P = np.asarray(parameters, dtype=float)
+    if P.ndim == 1:
+        P = np.repeat(P[:, None], lm.size, axis=1)
+    if P.shape != (len(HILL_PARAMETERS), lm.size):
+        raise ValueError(f"parameters must be ({len(HILL_PARAMETERS)}, {lm.size}), got {P.shape}")
+
+    lceopt, slack, phi0 = P[_I_LCEOPT], P[_I_SLACK], P[_I_PHI0]
+    sin_phi0 = np.sin(phi0)
+    # Fibre length at which the tendon is exactly slack: the natural place to start.
+    belly_at_slack = (lm - slack) / lceopt
+    start = np.sqrt(np.maximum(belly_at_slack, 0.0) ** 2 + sin_phi0**2)
+    start = np.where(sin_phi0 > 0, start, belly_at_slack)
+    lowest = np.where(sin_phi0 > 0, sin_phi0 * (1 + 1e-12), -np.inf)
+
+    evaluate = _BatchEvaluator(fn, a, lm, P)
+    lo = np.maximum(start - 0.5, lowest)
+    hi = start + 0.5
+    g_lo, _, _ = evaluate(lo)
+    g_hi, _, _ = evaluate(hi)
+    step = np.full(lm.shape, 0.5)
+    for _ in range(60):
+        need_lo = (g_lo <= 0) & (lo > lowest)
+        need_hi = g_hi >= 0
+        if not (need_lo.any() or need_hi.any()):
+            break
+        step = step * 2
+        lo = np.where(need_lo, np.maximum(start - step, lowest), lo)
+        hi = np.where(need_hi, start + step, hi)
+        g_lo, _, _ = evaluate(lo)
+        g_hi, _, _ = evaluate(hi)
+    bracketed = (g_lo > 0) & (g_hi < 0) & np.isfinite(g_lo) & np.isfinite(g_hi)
+
+    x = np.clip(start, lo, hi)
+    x = np.where(bracketed, x, np.nan)
+    lo = np.where(bracketed, lo, np.nan)
+    hi = np.where(bracketed, hi, np.nan)
+    done = ~bracketed
+    iterations = 0
+    previous_step = hi - lo
+    for iterations in range(1, max_iter + 1):
+        active = ~done
+        g, slope, _ = evaluate(np.where(active, x, 1.0))
+        hit = active & (np.abs(g) <= tol)
+        done |= hit
+        active = ~done
+        if not active.any():
+            break
+        lo = np.where(active & (g > 0), x, lo)
+        hi = np.where(active & (g < 0), x, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            newton = x - g / slope
+        # Newton-Raphson safeguarded by bisection (Numerical Recipes' rtsafe):
+        # bisect when Newton leaves the bracket or would not halve the step
+        # before last, e.g. on the nearly flat residual of a slack tendon.
+        slow = np.abs(2 * g) > np.abs(previous_step * slope)
+        use_newton = (newton > lo) & (newton < hi) & np.isfinite(newton) & ~slow
+        new_x = np.where(use_newton, newton, (lo + hi) / 2)
+        previous_step = np.where(active, np.abs(new_x - x), previous_step)
+        x = np.where(active, new_x, x)
+        collapsed = active & (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(x)))
+        done |= collapsed
+
+    residual, _, force = evaluate(np.where(bracketed, x, 1.0))
+    residual = np.where(bracketed, residual, np.nan)
+    force = np.where(bracketed, force, np.nan)
+    converged = bracketed & (np.abs(residual) <= max(tol, 1e-10))
+    return EquilibriumResult(np.where(bracketed, x, np.nan), force, residual, converged, iterations)

@@ -1,0 +1,29 @@
+"""Errors for a user's mistakes: they name the file, the place and what was expected."""
+
+from __future__ import annotations
+
+
+class InputError(Exception):
+    """Bad input from a user's file or command line.
+
+    Printed by the CLI as ``file:line:column: message`` without a traceback.
+    """
+
+    def __init__(self, path, message: str, line: int | None = None, column: int | None = None):
+        self.path = str(path)
+        self.message = message
+        self.line = line
+        self.column = column
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = self.path
+        if self.line is not None:
+            where += f":{self.line}"
+            if self.column is not None:
+                where += f":{self.column}"
+        return f"{where}: {self.message}"
+
+
+class ConvergenceError(RuntimeError):
+    """A solver did not converge; its output must not be presented as a result."""

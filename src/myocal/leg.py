@@ -1,0 +1,337 @@
+"""The eight-muscle lower-extremity model of gait2d (van den Bogert).
+
+Iliopsoas, glutei, hamstrings, rectus femoris, vasti, gastrocnemius, soleus and
+tibialis anterior of the right leg; three joints (hip, knee, ankle); constant
+moment arms.  Parameters come from a data file (``data/leg8_gait2dc.toml``).
+
+Joint convention of myocal (files, plots, everything inside): hip flexion +,
+knee flexion +, ankle dorsiflexion +, all zero in upright standing with the foot
+flat.  gait2d measures the knee positive in *extension*, so its knee angle is
+``-knee_flexion``; the loader turns gait2d moment arms ``d`` into myocal moment
+arms ``r`` (``r_hip = d_hip``, ``r_knee = -d_knee``, ``r_ankle = d_ankle``), after
+which, for joint angles ``q`` in rad,
+
+    Lm(q) = L0 - r . q        and        M_j = r_j F      (N m, + in the joint's + direction)
+
+(virtual work: ``M_j = -dLm/dq_j F``).  Source: gait2d reference manual (van den
+Bogert 2010); ``shared/reference/muscle-model.md`` section 3.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, replace
+from enum import Enum
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .errors import InputError
+from .equilibrium import EquilibriumResult, solve_isometric
+from .muscle import hill
+from .muscle.force_length import ForceLengthShape
+from .muscle.hill import HILL_PARAMETERS, N_HILL_PARAMETERS, HillParameters
+
+JOINTS = ("hip", "knee", "ankle")
+#: Column names of joint angles in myocal files (degrees at the edges only).
+ANGLE_COLUMNS = ("hip_flexion_deg", "knee_flexion_deg", "ankle_dorsiflexion_deg")
+#: Geometry entries appended to each muscle's Hill parameters in the leg's ``p``.
+PATH_PARAMETERS = ("muscle_tendon_length_neutral", "moment_arm_hip", "moment_arm_knee", "moment_arm_ankle")
+#: Layout of one muscle's block of the leg parameter vector.
+LEG_MUSCLE_PARAMETERS = HILL_PARAMETERS + PATH_PARAMETERS
+N_LEG_MUSCLE_PARAMETERS = len(LEG_MUSCLE_PARAMETERS)
+
+
+class Task(Enum):
+    """The six maximal isometric tasks; the value is the name used in files."""
+
+    HIP_FLEXION = "hip_flexion"
+    HIP_EXTENSION = "hip_extension"
+    KNEE_FLEXION = "knee_flexion"
+    KNEE_EXTENSION = "knee_extension"
+    ANKLE_DORSIFLEXION = "ankle_dorsiflexion"
+    ANKLE_PLANTARFLEXION = "ankle_plantarflexion"
+
+    @property
+    def joint_index(self) -> int:
+        return JOINTS.index(self.value.split("_")[0])
+
+    @property
+    def direction(self) -> int:
+        """+1 if the task's moment is positive in myocal's joint convention, else -1."""
+        return 1 if self.value.endswith(("hip_flexion", "knee_flexion", "dorsiflexion")) else -1
+
+    @property
+    def angle_column(self) -> str:
+        return ANGLE_COLUMNS[self.joint_index]
+
+
+TASKS = tuple(Task)
+
+
+@dataclass(frozen=True)
+class MusclePath:
+    """Constant-moment-arm muscle path in myocal's joint convention."""
+
+    muscle_tendon_length_neutral: float  #: L0, m: muscle--tendon length at q = 0
+    moment_arms: tuple[float, float, float]  #: r (hip flexion, knee flexion, ankle dorsiflexion), m
+
+    def to_vector(self) -> np.ndarray:
+        return np.array([self.muscle_tendon_length_neutral, *self.moment_arms], dtype=float)
+
+
+@dataclass(frozen=True)
+class Muscle:
+    name: str
+    parameters: HillParameters
+    path: MusclePath
+
+    def spans(self, joint_index: int) -> bool:
+        return self.path.moment_arms[joint_index] != 0.0
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """Structural choices of the leg model (variants, not parameters)."""
+
+    force_length: ForceLengthShape = ForceLengthShape.GAUSSIAN
+    parallel_elastic: bool = True
+
+
+@dataclass(frozen=True)
+class Leg:
+    """A parameterised eight-muscle leg for one body height."""
+
+    name: str
+    muscles: tuple[Muscle, ...]
+    reference_height_m: float
+    height_m: float
+    source: str
+
+    @property
+    def muscle_names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.muscles)
+
+    def index(self, muscle_name: str) -> int:
+        try:
+            return self.muscle_names.index(muscle_name)
+        except ValueError:
+            raise KeyError(f"unknown muscle {muscle_name!r}; the leg has {', '.join(self.muscle_names)}") from None
+
+    def agonists(self, task: Task) -> tuple[int, ...]:
+        """Indices of the muscles whose moment acts in the task's direction."""
+        j = task.joint_index
+        return tuple(i for i, m in enumerate(self.muscles) if task.direction * m.path.moment_arms[j] > 0)
+
+    def activations(self, task: Task) -> np.ndarray:
+        """Maximal effort: agonists fully active, every other muscle inactive."""
+        a = np.zeros(len(self.muscles))
+        a[list(self.agonists(task))] = 1.0
+        return a
+
+    def parameter_vector(self) -> np.ndarray:
+        """The leg's ``p``: per muscle, :data:`LEG_MUSCLE_PARAMETERS`, muscles in order."""
+        return np.concatenate([np.concatenate([m.parameters.to_vector(), m.path.to_vector()]) for m in self.muscles])
+
+    def with_muscle_parameters(self, **per_parameter: dict) -> "Leg":
+        """A copy with Hill parameters replaced, e.g. ``fiber_width={"soleus": 1.0}``."""
+        muscles = list(self.muscles)
+        for parameter, values in per_parameter.items():
+            if parameter not in HILL_PARAMETERS:
+                raise KeyError(f"unknown muscle parameter {parameter!r}")
+            for name, value in values.items():
+                i = self.index(name)
+                muscles[i] = replace(muscles[i], parameters=replace(muscles[i].parameters, **{parameter: float(value)}))
+        return replace(self, muscles=tuple(muscles))
+
+    def scaled_to_height(self, height_m: float) -> "Leg":
+        """Scale every length (Lceopt, SEE slack, L0, moment arms) by height / reference height.
+
+        Geometric similarity: the reference leg describes a subject of
+        ``reference_height_m``; normalised quantities (widths, PEE slack) and forces
+        are unchanged (strength is scaled separately, e.g. by the fit).
+        """
+        if not 0.5 <= height_m <= 2.5:
+            raise ValueError(f"height {height_m} m is outside 0.5..2.5 m")
+        factor = height_m / self.height_m
+        muscles = []
+        for m in self.muscles:
+            p = replace(m.parameters,
+                        optimal_fiber_length=m.parameters.optimal_fiber_length * factor,
+                        tendon_slack_length=m.parameters.tendon_slack_length * factor)
+            path = MusclePath(m.path.muscle_tendon_length_neutral * factor,
+                              tuple(r * factor for r in m.path.moment_arms))
+            muscles.append(replace(m, parameters=p, path=path))
+        return replace(self, muscles=tuple(muscles), height_m=height_m)
+
+    def muscle_tendon_lengths(self, postures_rad) -> np.ndarray:
+        """(N, 8) muscle--tendon lengths, m, at (N, 3) joint angles in rad."""
+        q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+        L0 = np.array([m.path.muscle_tendon_length_neutral for m in self.muscles])
+        R = np.array([m.path.moment_arms for m in self.muscles])
+        return L0[None, :] - q @ R.T
+
+
+def _default_leg_file():
+    return resources.files("myocal").joinpath("data/leg8_gait2dc.toml")
+
+
+def load_leg(path=None) -> Leg:
+    """Load a leg parameter file (default: the gait2dc published set).
+
+    The file's geometry may be in the ``gait2d`` convention (knee positive in
+    extension) or in ``myocal``'s; moment arms are converted on loading.
+    """
+    source = Path(path) if path is not None else _default_leg_file()
+    label = str(source)
+    try:
+        with source.open("rb") as fh:
+            doc = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(label, f"not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise InputError(label, f"cannot read: {exc.strerror}") from None
+    try:
+        model = doc["model"]
+        common = doc.get("common", {})
+        muscles_doc = doc["muscles"]
+    except KeyError as exc:
+        raise InputError(label, f"missing table [{exc.args[0]}]") from None
+    convention = model.get("geometry_convention", "myocal")
+    if convention not in ("gait2d", "myocal"):
+        raise InputError(label, f"geometry_convention must be 'gait2d' or 'myocal', got {convention!r}")
+    knee_sign = -1.0 if convention == "gait2d" else 1.0
+    muscles = []
+    for name, entry in muscles_doc.items():
+        values = dict(common)
+        values.update({k: v for k, v in entry.items() if k in HILL_PARAMETERS})
+        unknown = set(entry) - set(HILL_PARAMETERS) - set(PATH_PARAMETERS)
+        if unknown:
+            raise InputError(label, f"muscle {name!r}: unknown keys {sorted(unknown)}; expected some of "
+                                    f"{list(HILL_PARAMETERS + PATH_PARAMETERS)}")
+        try:
+            parameters = HillParameters(**{k: float(v) for k, v in values.items()})
+            path = MusclePath(float(entry["muscle_tendon_length_neutral"]),
+                              (float(entry["moment_arm_hip"]), knee_sign * float(entry["moment_arm_knee"]),
+                               float(entry["moment_arm_ankle"])))
+        except (KeyError, TypeError) as exc:
+            raise InputError(label, f"muscle {name!r}: missing or invalid entry ({exc})") from None
+        muscles.append(Muscle(name, parameters, path))
+    ref = float(model["reference_height_m"])
+    return Leg(model.get("name", source.stem), tuple(muscles), ref, ref, model.get("source", ""))
+
+
+# ---------------------------------------------------------------------------
+# CasADi functions of the whole leg
+# ---------------------------------------------------------------------------
+
+def _muscle_blocks(p, n_muscles):
+    return [p[i * N_LEG_MUSCLE_PARAMETERS:(i + 1) * N_LEG_MUSCLE_PARAMETERS] for i in range(n_muscles)]
+
+
+def _path(block, q):
+    L0 = block[N_HILL_PARAMETERS]
+    r = block[N_HILL_PARAMETERS + 1:N_HILL_PARAMETERS + 4]
+    return L0 - ca.dot(r, q), r
+
+
+@lru_cache(maxsize=None)
+def state_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -> ca.Function:
+    """Implicit state equation of the whole leg, ``f(x, xdot, u, p, q) = 0``.
+
+    ``x = [a_1..a_n, Lce_1..Lce_n]`` (normalised Lce), ``xdot`` its rate, ``u``
+    (n) excitations, ``p`` the leg parameter vector (:meth:`Leg.parameter_vector`),
+    ``q`` (3) joint angles in rad (myocal convention).  Outputs ``f`` (2n),
+    ``force`` (n, N) and ``moment`` (3, N m: hip flexion, knee flexion, ankle
+    dorsiflexion).
+    """
+    muscle = hill.state_function(options.force_length, options.parallel_elastic)
+    x = ca.SX.sym("x", 2 * n_muscles)
+    xdot = ca.SX.sym("xdot", 2 * n_muscles)
+    u = ca.SX.sym("u", n_muscles)
+    p = ca.SX.sym("p", N_LEG_MUSCLE_PARAMETERS * n_muscles)
+    q = ca.SX.sym("q", 3)
+    f_act, f_force, forces, moment = [], [], [], ca.SX.zeros(3)
+    for i, block in enumerate(_muscle_blocks(p, n_muscles)):
+        lm, r = _path(block, q)
+        f, force = muscle(ca.vertcat(x[i], x[n_muscles + i]), ca.vertcat(xdot[i], xdot[n_muscles + i]),
+                          u[i], block[:N_HILL_PARAMETERS], lm)
+        f_act.append(f[0])
+        f_force.append(f[1])
+        forces.append(force)
+        moment += r * force
+    return ca.Function("leg8_state", [x, xdot, u, p, q],
+                       [ca.vertcat(*f_act, *f_force), ca.vertcat(*forces), moment],
+                       ["x", "xdot", "u", "p", "q"], ["f", "force", "moment"])
+
+
+@lru_cache(maxsize=None)
+def isometric_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -> ca.Function:
+    """Isometric force balance of the whole leg at given fibre lengths.
+
+    Inputs ``lce`` (n, normalised), ``a`` (n), ``p`` (leg parameter vector), ``q``
+    (3, rad).  Outputs ``residual`` (n, Fmax; zero at equilibrium), ``force`` (n, N)
+    and ``moment`` (3, N m).  With the residuals as equality constraints and ``lce``
+    as decision variables this is how the maximal isometric moment enters an NLP;
+    ``.map(N)`` evaluates a whole data set in one call.
+    """
+    muscle = hill.isometric_function(options.force_length, options.parallel_elastic)
+    lce = ca.SX.sym("lce", n_muscles)
+    a = ca.SX.sym("a", n_muscles)
+    p = ca.SX.sym("p", N_LEG_MUSCLE_PARAMETERS * n_muscles)
+    q = ca.SX.sym("q", 3)
+    residuals, forces, moment = [], [], ca.SX.zeros(3)
+    for i, block in enumerate(_muscle_blocks(p, n_muscles)):
+        lm, r = _path(block, q)
+        out = muscle(lce=lce[i], a=a[i], lm=lm, p=block[:N_HILL_PARAMETERS])
+        residuals.append(out["residual"])
+        forces.append(out["force"])
+        moment += r * out["force"]
+    return ca.Function("leg8_isometric", [lce, a, p, q],
+                       [ca.vertcat(*residuals), ca.vertcat(*forces), moment],
+                       ["lce", "a", "p", "q"], ["residual", "force", "moment"])
+
+
+# ---------------------------------------------------------------------------
+# Forward prediction of maximal isometric moments (numerics)
+# ---------------------------------------------------------------------------
+
+@dataclass
+class MomentPrediction:
+    """Maximal isometric moments of one task at a batch of postures."""
+
+    task: Task
+    postures_rad: np.ndarray  #: (N, 3)
+    moment_Nm: np.ndarray  #: (N,), positive in the task's direction
+    fiber_length: np.ndarray  #: (N, n) normalised CE lengths at equilibrium
+    force_N: np.ndarray  #: (N, n) muscle forces
+    converged: np.ndarray  #: (N,) every muscle's equilibrium solved
+
+
+def equilibrium(leg: Leg, activations, postures_rad, options: ModelOptions = ModelOptions()) -> EquilibriumResult:
+    """Isometric equilibria of all muscles at (N, 3) postures; arrays are (N, n) flattened row-major."""
+    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+    n = len(leg.muscles)
+    lm = leg.muscle_tendon_lengths(q).ravel()
+    a = np.broadcast_to(np.asarray(activations, dtype=float), (q.shape[0], n)).ravel()
+    P = np.tile(np.stack([m.parameters.to_vector() for m in leg.muscles], axis=1), (1, q.shape[0]))
+    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
+    return solve_isometric(fn, a, lm, P)
+
+
+def isometric_moments(leg: Leg, task: Task, postures_rad, options: ModelOptions = ModelOptions()) -> MomentPrediction:
+    """Maximal isometric moment of ``task`` at each posture (agonists a = 1, others a = 0)."""
+    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+    n = len(leg.muscles)
+    a = leg.activations(task)
+    eq = equilibrium(leg, a, q, options)
+    lce = eq.fiber_length.reshape(q.shape[0], n)
+    fn = isometric_function(n, options)
+    out = fn(lce.T, np.repeat(a[:, None], q.shape[0], axis=1),
+             np.repeat(leg.parameter_vector()[:, None], q.shape[0], axis=1), q.T)
+    moment = task.direction * np.asarray(out[2])[task.joint_index, :]
+    converged = eq.converged.reshape(q.shape[0], n).all(axis=1)
+    return MomentPrediction(task, q, moment, lce, np.asarray(out[1]).T, converged)

@@ -1,0 +1,110 @@
+"""``myocal moments``: curves, hip x knee maps, predictions and a report for parameter sets."""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, plots
+from .fileio import atomic_write_json, atomic_write_text
+from .leg import TASKS, ModelOptions
+from .prediction import hip_extension_map, muscle_moment_at, parameter_set, predict_subject, task_curve
+from .subjects import load_subjects
+
+#: Posture where the 1998 paper's Fig. 3 claim is checked: neutral hip, straight knee.
+NEUTRAL_DEG = (0.0, 0.0, 0.0)
+
+
+def run_moments(param_sets, subject_paths, out: Path, options: ModelOptions, posture_deg=(0.0, 0.0, 0.0)) -> dict:
+    start = time.perf_counter()
+    subjects = load_subjects(subject_paths) if subject_paths else []
+    sets = [parameter_set(p) for p in param_sets]
+    summary = {
+        "myocal_version": __version__,
+        "command": " ".join(sys.argv),
+        "options": {"force_length": options.force_length.value, "parallel_elastic": options.parallel_elastic},
+        "parameter_sets": {name: leg.source for name, leg in sets},
+        "subjects": {s.id: {"folder": str(s.path), "source": s.source} for s in subjects},
+        "rms_Nm": {},
+        "hamstrings_hip_extension_at_neutral_Nm": {},
+        "figures": [],
+    }
+    rows = []
+    for k, (name, leg) in enumerate(sets):
+        curves = {t: [] for t in TASKS}
+        rms = {}
+        for j, subject in enumerate(subjects):
+            pred = predict_subject(leg, subject, options)
+            rms[subject.id] = {"all": pred.rms_Nm(), **{t.value: pred.rms_Nm(t) for t in subject.data.task_set}}
+            for task in subject.data.task_set:
+                idx = np.array([t is task for t in pred.tasks])
+                angle = pred.angles_deg[idx, task.joint_index]
+                curves[task].append(dict(angle_deg=angle, moment_Nm=pred.measured_Nm[idx], kind="measured",
+                                         label=f"{subject.id} measured", color=j))
+                curves[task].append(dict(angle_deg=angle, moment_Nm=pred.predicted_Nm[idx], kind="model",
+                                         label=f"{subject.id} {name}", color=j))
+            for i in range(len(pred.tasks)):
+                rows.append([name, subject.id, pred.tasks[i].value, *pred.angles_deg[i],
+                             pred.measured_Nm[i], pred.predicted_Nm[i]])
+        if not subjects:
+            for task in TASKS:
+                angle, moment = task_curve(leg, task, posture_deg, options)
+                curves[task].append(dict(angle_deg=angle, moment_Nm=moment, kind="model", label=name, color=k))
+        summary["rms_Nm"][name] = rms
+        fig = f"moments_{name}.png"
+        plots.moment_angle_curves(out / fig, curves, title=f"{name} parameters ({options.force_length.value}, "
+                                                              f"PEE {'on' if options.parallel_elastic else 'off'})")
+        H, K, M = hip_extension_map(leg, options)
+        mapfig = f"hip_extension_map_{name}.png"
+        plots.hip_knee_map(out / mapfig, H, K, M, title=f"hip extension moment, {name} (ankle 0 deg)")
+        H, K, M = hip_extension_map(leg, options, muscle="hamstrings")
+        hamfig = f"hamstrings_hip_extension_map_{name}.png"
+        plots.hip_knee_map(out / hamfig, H, K, M, title=f"hamstrings' hip extension moment, {name}",
+                           label="hamstrings hip extension moment (N m)")
+        summary["figures"] += [fig, mapfig, hamfig]
+        summary["hamstrings_hip_extension_at_neutral_Nm"][name] = muscle_moment_at(
+            leg, TASKS[1], "hamstrings", NEUTRAL_DEG, options)
+    if rows:
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        writer.writerow(["parameter_set", "subject", "task", "hip_flexion_deg", "knee_flexion_deg",
+                         "ankle_dorsiflexion_deg", "measured_moment_Nm", "predicted_moment_Nm"])
+        for r in rows:
+            writer.writerow(r[:3] + [f"{v:.6g}" for v in r[3:]])
+        atomic_write_text(out / "predictions.csv", buf.getvalue())
+    summary["wall_time_s"] = time.perf_counter() - start
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "report.md", _report(summary, subjects))
+    return summary
+
+
+def _report(summary: dict, subjects) -> str:
+    lines = ["# Maximal isometric moments", "",
+             f"myocal {summary['myocal_version']}; force-length {summary['options']['force_length']}, "
+             f"PEE {'on' if summary['options']['parallel_elastic'] else 'off'}.", "",
+             "Parameter sets:", ""]
+    lines += [f"- **{name}**: {src}" for name, src in summary["parameter_sets"].items()]
+    if subjects:
+        lines += ["", "Subjects (group-mean fits to measured data, see each subject.toml):", ""]
+        lines += [f"- `{s.id}`: {s.source}" for s in subjects]
+        lines += ["", "## RMS error, N m (model vs subject data)", ""]
+        tasks = [t.value for t in TASKS]
+        lines.append("| set | subject | all | " + " | ".join(tasks) + " |")
+        lines.append("|---|---|---|" + "---|" * len(tasks))
+        for name, per_subject in summary["rms_Nm"].items():
+            for sid, r in per_subject.items():
+                lines.append(f"| {name} | {sid} | {r['all']:.1f} | " +
+                             " | ".join(f"{r.get(t, float('nan')):.1f}" for t in tasks) + " |")
+    lines += ["", "## Hamstrings at the neutral posture", "",
+              "Hip extension moment of the hamstrings in a maximal hip extension effort at hip 0, knee 0, "
+              "ankle 0 deg (van den Bogert et al. 1998: with morphology-based widths the hamstrings produce "
+              "almost none near neutral):", ""]
+    lines += [f"- {name}: {v:.1f} N m" for name, v in summary["hamstrings_hip_extension_at_neutral_Nm"].items()]
+    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in summary["figures"]]
+    lines += ["", f"Wall time {summary['wall_time_s']:.1f} s."]
+    return "\n".join(lines) + "\n"

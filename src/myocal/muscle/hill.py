@@ -1,0 +1,186 @@
+"""The three-element Hill muscle model in implicit form ``f(x, xdot, u, p; Lm) = 0``.
+
+States ``x = [a, Lce]``: active state (0..1) and CE (fibre) length normalised by
+``Lceopt``.  ``xdot = [da/dt, Vce]`` with ``Vce`` in Lceopt/s (negative =
+shortening).  ``u`` is the neural excitation, ``Lm`` the muscle--tendon length (m)
+and ``p`` the parameter vector laid out as :data:`HILL_PARAMETERS`.
+
+Residuals::
+
+    f_0 = da/dt - (u - a)(c1 u + c2)                                   [1/s]
+    f_1 = F_SEE(Lm - Lce Lceopt cos(phi)) - cos(phi) (a F1(Lce) F2(Vce) + b Vce + F_PEE(Lce))   [Fmax]
+
+Muscle force (along the tendon) is ``Fmax F_SEE``.
+
+Sources: van den Bogert et al. (2011) Procedia IUTAM 2:297-316 (implicit
+formulation); gait2d reference manual (van den Bogert 2010); McLean et al. (2003).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from . import activation, elastic, force_length, force_velocity, pennation
+from .force_length import ForceLengthShape
+
+
+@dataclass(frozen=True)
+class HillParameters:
+    """Parameters of one Hill-type muscle, SI units unless stated.
+
+    Defaults are the gait2dc_par.xls common values (A 0.25, gmax 1.5, Vmax 12,
+    umax 0.05, kPEE 1, Tact 10 ms, Tdeact 30 ms; BioMAC-Sim-Toolbox) and the gait2d
+    damping b = 0.001.
+    """
+
+    max_isometric_force: float  #: Fmax, N
+    optimal_fiber_length: float  #: Lceopt, m
+    fiber_width: float  #: W, force--length width relative to Lceopt
+    tendon_slack_length: float  #: SEEslack, m
+    pee_slack_length: float = 1.2  #: PEEslack, in Lceopt
+    pee_stiffness: float = 1.0  #: kPEE, Fmax/Lceopt^2
+    tendon_strain_at_max_force: float = 0.05  #: umax, SEE strain at Fmax
+    max_contraction_velocity: float = 12.0  #: Vmax, Lceopt/s
+    force_velocity_curvature: float = 0.25  #: A, Hill's curvature constant
+    eccentric_force_max: float = 1.5  #: gmax, eccentric asymptote in isometric forces
+    damping: float = 0.001  #: b, Fmax per Lceopt/s
+    activation_time: float = 0.01  #: Tact, s
+    deactivation_time: float = 0.03  #: Tdeact, s
+    optimal_pennation_angle: float = 0.0  #: phi0, rad, pennation at Lce = 1
+
+    def to_vector(self) -> np.ndarray:
+        """Parameter vector in the order of :data:`HILL_PARAMETERS`."""
+        return np.array([getattr(self, name) for name in HILL_PARAMETERS], dtype=float)
+
+    @classmethod
+    def from_vector(cls, vector) -> "HillParameters":
+        values = np.asarray(vector, dtype=float).ravel()
+        if values.size != len(HILL_PARAMETERS):
+            raise ValueError(f"expected {len(HILL_PARAMETERS)} parameters, got {values.size}")
+        return cls(**dict(zip(HILL_PARAMETERS, map(float, values))))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+#: Names of the entries of a muscle's parameter vector ``p``, in order.
+HILL_PARAMETERS: tuple[str, ...] = tuple(f.name for f in fields(HillParameters))
+
+#: Unit of each parameter, for headers, reports and generated C documentation.
+HILL_PARAMETER_UNITS: dict[str, str] = {
+    "max_isometric_force": "N",
+    "optimal_fiber_length": "m",
+    "fiber_width": "1 (Lceopt)",
+    "tendon_slack_length": "m",
+    "pee_slack_length": "1 (Lceopt)",
+    "pee_stiffness": "Fmax/Lceopt^2",
+    "tendon_strain_at_max_force": "1",
+    "max_contraction_velocity": "Lceopt/s",
+    "force_velocity_curvature": "1",
+    "eccentric_force_max": "1 (isometric force)",
+    "damping": "Fmax s/Lceopt",
+    "activation_time": "s",
+    "deactivation_time": "s",
+    "optimal_pennation_angle": "rad",
+}
+
+N_HILL_PARAMETERS = len(HILL_PARAMETERS)
+
+
+def unpack(p) -> dict:
+    """Split a CasADi parameter vector into named entries of :data:`HILL_PARAMETERS`."""
+    return {name: p[i] for i, name in enumerate(HILL_PARAMETERS)}
+
+
+def contractile_force(fiber_length, fiber_velocity, active_state, p, shape: ForceLengthShape):
+    """Active CE force ``a F1(Lce) F2(Vce)`` in Fmax (``p`` unpacked)."""
+    f1 = force_length.force_length(fiber_length, p["fiber_width"], shape)
+    f2 = force_velocity.force_velocity_mclean2003(
+        fiber_velocity,
+        p["max_contraction_velocity"],
+        p["force_velocity_curvature"],
+        p["eccentric_force_max"],
+    )
+    return active_state * f1 * f2
+
+
+def fiber_force(fiber_length, fiber_velocity, active_state, p, shape, parallel_elastic=True,
+                linear_stiffness=elastic.SLACK_STIFFNESS):
+    """Total force along the fibre: CE + damping + PEE, in Fmax (``p`` unpacked)."""
+    total = contractile_force(fiber_length, fiber_velocity, active_state, p, shape)
+    total = total + force_velocity.damping_force(fiber_velocity, p["damping"])
+    if parallel_elastic:
+        total = total + elastic.parallel_elastic_force(
+            fiber_length, p["pee_slack_length"], p["pee_stiffness"], linear_stiffness
+        )
+    return total
+
+
+def tendon_force(muscle_tendon_length, fiber_length, p, linear_stiffness=elastic.SLACK_STIFFNESS):
+    """SEE force ``F_SEE`` in Fmax for the given Lm (m) and normalised Lce (``p`` unpacked)."""
+    cos_phi = pennation.pennation_cosine(fiber_length, p["optimal_pennation_angle"])
+    tendon_length = muscle_tendon_length - fiber_length * p["optimal_fiber_length"] * cos_phi
+    return elastic.series_elastic_force(
+        tendon_length, p["tendon_slack_length"], p["tendon_strain_at_max_force"], linear_stiffness
+    )
+
+
+def force_balance(muscle_tendon_length, fiber_length, fiber_velocity, active_state, p, shape,
+                  parallel_elastic=True, linear_stiffness=elastic.SLACK_STIFFNESS):
+    """Force-balance residual ``F_SEE - cos(phi) (a F1 F2 + b Vce + F_PEE)`` in Fmax."""
+    cos_phi = pennation.pennation_cosine(fiber_length, p["optimal_pennation_angle"])
+    along_fiber = fiber_force(fiber_length, fiber_velocity, active_state, p, shape,
+                              parallel_elastic, linear_stiffness)
+    return tendon_force(muscle_tendon_length, fiber_length, p, linear_stiffness) - cos_phi * along_fiber
+
+
+def state_equation(x, xdot, u, p, muscle_tendon_length, shape=ForceLengthShape.GAUSSIAN,
+                   parallel_elastic=True, linear_stiffness=elastic.SLACK_STIFFNESS):
+    """Implicit state equation residual ``f(x, xdot, u, p; Lm)`` (2 x 1) and muscle force (N)."""
+    a, lce = x[0], x[1]
+    adot, vce = xdot[0], xdot[1]
+    pn = unpack(p)
+    f_activation = adot - activation.activation_rate(u, a, pn["activation_time"], pn["deactivation_time"])
+    f_force = force_balance(muscle_tendon_length, lce, vce, a, pn, shape, parallel_elastic, linear_stiffness)
+    force = pn["max_isometric_force"] * tendon_force(muscle_tendon_length, lce, pn, linear_stiffness)
+    return ca.vertcat(f_activation, f_force), force
+
+
+def state_function(shape=ForceLengthShape.GAUSSIAN, parallel_elastic=True,
+                   linear_stiffness=elastic.SLACK_STIFFNESS, name="hill_muscle") -> ca.Function:
+    """The implicit state equation of one muscle as a named ``ca.Function``.
+
+    Inputs ``x`` (2: a, Lce/Lceopt), ``xdot`` (2: da/dt 1/s, Vce Lceopt/s), ``u``
+    (1: excitation), ``p`` (:data:`HILL_PARAMETERS`), ``lm`` (muscle--tendon
+    length, m).  Outputs ``f`` (2: residuals, 1/s and Fmax) and ``force`` (N).
+    """
+    x = ca.SX.sym("x", 2)
+    xdot = ca.SX.sym("xdot", 2)
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", N_HILL_PARAMETERS)
+    lm = ca.SX.sym("lm")
+    f, force = state_equation(x, xdot, u, p, lm, shape, parallel_elastic, linear_stiffness)
+    return ca.Function(name, [x, xdot, u, p, lm], [f, force],
+                       ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+
+
+def isometric_function(shape=ForceLengthShape.GAUSSIAN, parallel_elastic=True,
+                       linear_stiffness=elastic.SLACK_STIFFNESS, name="hill_isometric") -> ca.Function:
+    """Isometric force balance (``Vce = 0``) and its derivative with respect to Lce.
+
+    Inputs ``lce`` (normalised), ``a``, ``lm`` (m), ``p``; outputs ``residual``
+    (Fmax), ``dresidual_dlce`` (Fmax per Lceopt) and ``force`` (N).  This is what
+    the equilibrium solver and the identification NLP's constraints use.
+    """
+    lce = ca.SX.sym("lce")
+    a = ca.SX.sym("a")
+    lm = ca.SX.sym("lm")
+    p = ca.SX.sym("p", N_HILL_PARAMETERS)
+    pn = unpack(p)
+    residual = force_balance(lm, lce, 0, a, pn, shape, parallel_elastic, linear_stiffness)
+    force = pn["max_isometric_force"] * tendon_force(lm, lce, pn, linear_stiffness)
+    return ca.Function(name, [lce, a, lm, p], [residual, ca.jacobian(residual, lce), force],
+                       ["lce", "a", "lm", "p"], ["residual", "dresidual_dlce", "force"])

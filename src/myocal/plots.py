@@ -1,0 +1,64 @@
+"""Figures (matplotlib, no screen needed).  Functions of arrays, written atomically as PNG."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .fileio import atomic_path  # noqa: E402
+from .leg import TASKS  # noqa: E402
+
+_TASK_TITLES = {t: t.value.replace("_", " ") for t in TASKS}
+
+
+def _save(fig, path):
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def moment_angle_curves(path, curves: dict, title: str = "") -> None:
+    """Six panels, one per task.
+
+    ``curves[task]`` is a list of series ``dict(angle_deg, moment_Nm, label, kind)``
+    with ``kind`` ``"model"`` (line) or ``"measured"`` (markers).
+    """
+    fig, axes = plt.subplots(3, 2, figsize=(10, 11), constrained_layout=True)
+    for ax, task in zip(axes.ravel(), TASKS):
+        for k, series in enumerate(curves.get(task, [])):
+            order = np.argsort(series["angle_deg"])
+            x = np.asarray(series["angle_deg"])[order]
+            y = np.asarray(series["moment_Nm"])[order]
+            color = f"C{series.get('color', k) % 10}"
+            if series["kind"] == "measured":
+                ax.plot(x, y, "o", ms=3.5, color=color, mfc="none", label=series["label"])
+            else:
+                ax.plot(x, y, color=color, lw=1.6, ls=series.get("ls", "-"), label=series["label"])
+        ax.set_title(_TASK_TITLES[task])
+        ax.set_xlabel(f"{task.angle_column.replace('_deg', '').replace('_', ' ')} (deg)")
+        ax.set_ylabel("moment (N m)")
+        ax.axhline(0, color="0.7", lw=0.6)
+        ax.grid(alpha=0.3)
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=7)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+
+
+def hip_knee_map(path, hip_deg, knee_deg, moment_Nm, title: str = "", vmax: float | None = None,
+                 label: str = "hip extension moment (N m)") -> None:
+    """Contour map of a moment over the hip x knee plane (the 1998 paper's Fig. 3)."""
+    fig, ax = plt.subplots(figsize=(6, 5), constrained_layout=True)
+    levels = np.linspace(0, vmax if vmax else max(float(np.nanmax(moment_Nm)), 1.0), 13)
+    cs = ax.contourf(hip_deg, knee_deg, moment_Nm, levels=levels, cmap="viridis", extend="both")
+    ax.contour(hip_deg, knee_deg, moment_Nm, levels=levels, colors="k", linewidths=0.3)
+    fig.colorbar(cs, ax=ax, label=label)
+    ax.set_xlabel("hip flexion (deg)")
+    ax.set_ylabel("knee flexion (deg)")
+    ax.set_title(title)
+    _save(fig, path)

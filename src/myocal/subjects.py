@@ -1,0 +1,229 @@
+"""Subjects as data: ``subjects/<id>/subject.toml`` and ``subjects/<id>/isometric.csv``.
+
+Format (a contract other tools rely on):
+
+* ``subject.toml``: at least ``id`` (string, equal to the folder name),
+  ``body_mass_kg``, ``height_m``, ``source``; optional ``sex``, ``age_group``,
+  ``notes`` and an ``[assumptions]`` table (e.g. the posture of untested joints).
+* ``isometric.csv``: header exactly
+  ``task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm``, one
+  measured point per row; ``task`` is one of the six task names of
+  :class:`myocal.leg.Task`; ``moment_Nm`` is positive in the task's direction.
+
+Loading validates everything and raises :class:`myocal.errors.InputError` naming
+the file, line (and column) and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .leg import ANGLE_COLUMNS, TASKS, Task
+
+SUBJECT_FILE = "subject.toml"
+ISOMETRIC_FILE = "isometric.csv"
+ISOMETRIC_HEADER = ("task",) + ANGLE_COLUMNS + ("moment_Nm",)
+#: Physiological joint ranges accepted in data files, degrees (myocal convention).
+ANGLE_LIMITS_DEG = {
+    "hip_flexion_deg": (-40.0, 140.0),
+    "knee_flexion_deg": (-15.0, 160.0),
+    "ankle_dorsiflexion_deg": (-70.0, 50.0),
+}
+_TASK_NAMES = {t.value: t for t in TASKS}
+
+
+@dataclass
+class IsometricData:
+    """Maximal isometric joint moments of one subject."""
+
+    tasks: tuple[Task, ...]  #: task of each point
+    angles_deg: np.ndarray  #: (N, 3) hip flexion, knee flexion, ankle dorsiflexion
+    moment_Nm: np.ndarray  #: (N,) positive in the task's direction
+    lines: tuple[int, ...] = ()  #: line of each point in its file
+
+    @property
+    def postures_rad(self) -> np.ndarray:
+        return np.radians(self.angles_deg)
+
+    def select(self, task: Task) -> "IsometricData":
+        idx = [i for i, t in enumerate(self.tasks) if t is task]
+        return IsometricData(tuple(self.tasks[i] for i in idx), self.angles_deg[idx], self.moment_Nm[idx],
+                             tuple(self.lines[i] for i in idx) if self.lines else ())
+
+    @property
+    def task_set(self) -> tuple[Task, ...]:
+        return tuple(t for t in TASKS if t in self.tasks)
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+
+@dataclass
+class Subject:
+    id: str
+    body_mass_kg: float
+    height_m: float
+    source: str
+    data: IsometricData
+    path: Path
+    sex: str | None = None
+    age_group: str | None = None
+    assumptions: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+
+def read_isometric_csv(path) -> IsometricData:
+    """Read and validate an ``isometric.csv`` file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a UTF-8 text file") from None
+    rows = [(i + 1, row) for i, row in enumerate(csv.reader(text.splitlines()))]
+    rows = [(n, r) for n, r in rows if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise InputError(path, f"empty file; expected the header {','.join(ISOMETRIC_HEADER)} and data rows")
+    header_line, header = rows[0]
+    header = [h.strip() for h in header]
+    missing = [c for c in ISOMETRIC_HEADER if c not in header]
+    extra = [c for c in header if c not in ISOMETRIC_HEADER]
+    if missing or extra or len(header) != len(ISOMETRIC_HEADER):
+        parts = []
+        if missing:
+            parts.append(f"missing column(s) {', '.join(missing)}")
+        if extra:
+            parts.append(f"unexpected column(s) {', '.join(extra)}")
+        if not parts:
+            parts.append("duplicate column names")
+        raise InputError(path, f"{'; '.join(parts)}; expected the header {','.join(ISOMETRIC_HEADER)}",
+                         line=header_line)
+    if tuple(header) != ISOMETRIC_HEADER:
+        raise InputError(path, f"columns in the wrong order; expected {','.join(ISOMETRIC_HEADER)}", line=header_line)
+    if len(rows) == 1:
+        raise InputError(path, "no data rows after the header", line=header_line)
+
+    tasks, angles, moments, lines = [], [], [], []
+    seen: dict[tuple, int] = {}
+    for line, row in rows[1:]:
+        if len(row) != len(ISOMETRIC_HEADER):
+            raise InputError(path, f"expected {len(ISOMETRIC_HEADER)} fields, found {len(row)}", line=line)
+        name = row[0].strip()
+        if name not in _TASK_NAMES:
+            raise InputError(path, f"unknown task {name!r}; expected one of {', '.join(_TASK_NAMES)}",
+                             line=line, column=1)
+        values = []
+        for col, (column, cell) in enumerate(zip(ISOMETRIC_HEADER[1:], row[1:]), start=2):
+            try:
+                value = float(cell)
+            except ValueError:
+                raise InputError(path, f"column {column}: expected a number, found {cell.strip()!r}",
+                                 line=line, column=col) from None
+            if not math.isfinite(value):
+                raise InputError(path, f"column {column}: expected a finite number, found {cell.strip()!r}",
+                                 line=line, column=col)
+            if column in ANGLE_LIMITS_DEG:
+                lo, hi = ANGLE_LIMITS_DEG[column]
+                if not lo <= value <= hi:
+                    raise InputError(path, f"column {column}: {value:g} deg is outside the physiological range "
+                                           f"{lo:g}..{hi:g} deg", line=line, column=col)
+            values.append(value)
+        key = (name, *values[:3])
+        if key in seen:
+            raise InputError(path, f"duplicate point: task {name} at the same angles as line {seen[key]}", line=line)
+        seen[key] = line
+        tasks.append(_TASK_NAMES[name])
+        angles.append(values[:3])
+        moments.append(values[3])
+        lines.append(line)
+    return IsometricData(tuple(tasks), np.array(angles, dtype=float), np.array(moments, dtype=float), tuple(lines))
+
+
+def _toml_position(text: str, key: str) -> int | None:
+    for i, line in enumerate(text.splitlines(), start=1):
+        if line.strip().startswith(key):
+            return i
+    return None
+
+
+def load_subject(folder) -> Subject:
+    """Load and validate one subject folder."""
+    folder = Path(folder)
+    meta_path = folder / SUBJECT_FILE
+    if not folder.is_dir():
+        raise InputError(folder, "not a folder; expected a subject folder with subject.toml and isometric.csv")
+    if not meta_path.is_file():
+        raise InputError(meta_path, "missing; every subject folder needs subject.toml")
+    text = meta_path.read_text(encoding="utf-8")
+    try:
+        meta = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(meta_path, f"not valid TOML: {exc}") from None
+    for key, kind in (("id", str), ("body_mass_kg", (int, float)), ("height_m", (int, float)), ("source", str)):
+        if key not in meta:
+            raise InputError(meta_path, f"missing required key {key!r}")
+        if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            expected = "a string" if kind is str else "a number"
+            raise InputError(meta_path, f"{key} must be {expected}, found {meta[key]!r}", line=_toml_position(text, key))
+    if meta["id"] != folder.name:
+        raise InputError(meta_path, f"id {meta['id']!r} differs from the folder name {folder.name!r}",
+                         line=_toml_position(text, "id"))
+    if not 20 <= meta["body_mass_kg"] <= 250:
+        raise InputError(meta_path, f"body_mass_kg {meta['body_mass_kg']} is outside 20..250 kg",
+                         line=_toml_position(text, "body_mass_kg"))
+    if not 1.0 <= meta["height_m"] <= 2.3:
+        raise InputError(meta_path, f"height_m {meta['height_m']} is outside 1.0..2.3 m",
+                         line=_toml_position(text, "height_m"))
+    assumptions = meta.get("assumptions", {})
+    if not isinstance(assumptions, dict):
+        raise InputError(meta_path, "assumptions must be a table", line=_toml_position(text, "assumptions"))
+    data = read_isometric_csv(folder / ISOMETRIC_FILE)
+    known = {"id", "body_mass_kg", "height_m", "source", "sex", "age_group", "assumptions"}
+    return Subject(meta["id"], float(meta["body_mass_kg"]), float(meta["height_m"]), meta["source"], data, folder,
+                   meta.get("sex"), meta.get("age_group"), assumptions, {k: v for k, v in meta.items() if k not in known})
+
+
+def subject_folders(paths) -> list[Path]:
+    """Expand paths that are subject folders or folders of subject folders."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        if (p / SUBJECT_FILE).is_file():
+            found.append(p)
+        elif p.is_dir():
+            children = sorted(c for c in p.iterdir() if (c / SUBJECT_FILE).is_file())
+            if not children:
+                raise InputError(p, "no subject folders found (expected <id>/subject.toml inside)")
+            found.extend(children)
+        else:
+            raise InputError(p, "no such folder")
+    return found
+
+
+def load_subjects(paths) -> list[Subject]:
+    """Load every subject found under ``paths``; ids must be unique."""
+    subjects = [load_subject(f) for f in subject_folders(paths)]
+    ids: dict[str, Path] = {}
+    for s in subjects:
+        if s.id in ids:
+            raise InputError(s.path, f"subject id {s.id!r} also used by {ids[s.id]}")
+        ids[s.id] = s.path
+    return subjects
+
+
+def write_isometric_csv(path, tasks, angles_deg, moment_Nm) -> None:
+    """Write points in the ``isometric.csv`` format, atomically."""
+    from .fileio import atomic_write_text
+
+    lines = [",".join(ISOMETRIC_HEADER)]
+    for t, ang, m in zip(tasks, np.asarray(angles_deg), np.asarray(moment_Nm)):
+        name = t.value if isinstance(t, Task) else str(t)
+        lines.append(f"{name},{ang[0]:.6g},{ang[1]:.6g},{ang[2]:.6g},{m:.6f}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
