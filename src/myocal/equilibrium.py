@@ -26,6 +26,7 @@ from .muscle.hill import HILL_PARAMETERS
 _I_LCEOPT = HILL_PARAMETERS.index("optimal_fiber_length")
 _I_SLACK = HILL_PARAMETERS.index("tendon_slack_length")
 _I_PHI0 = HILL_PARAMETERS.index("optimal_pennation_angle")
+_I_UMAX = HILL_PARAMETERS.index("tendon_strain_at_max_force")
 
 
 @dataclass
@@ -53,6 +54,7 @@ class _BatchEvaluator:
 
     def __init__(self, fn: ca.Function, a, lm, P):
         n = lm.size
+        self._fn = fn
         self._mapped = fn.map(n)
         self._lce = np.zeros(n)
         self._a = np.ascontiguousarray(a, dtype=float)
@@ -69,6 +71,12 @@ class _BatchEvaluator:
         np.copyto(self._lce, lce)
         self._eval()
         return tuple(out.copy() for out in self._out)
+
+    def subset(self, index, lce):
+        """Evaluate only the points ``index`` (cheaper once most points have converged)."""
+        P = self._P.reshape(-1, len(HILL_PARAMETERS)).T[:, index]
+        out = self._fn(lce[None, :], self._a[index][None, :], self._lm[index][None, :], P)
+        return tuple(np.asarray(o).ravel() for o in out)
 
 
 def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameters,
@@ -92,20 +100,22 @@ def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameter
     if P.shape != (len(HILL_PARAMETERS), lm.size):
         raise ValueError(f"parameters must be ({len(HILL_PARAMETERS)}, {lm.size}), got {P.shape}")
 
-    lceopt, slack, phi0 = P[_I_LCEOPT], P[_I_SLACK], P[_I_PHI0]
+    lceopt, slack, phi0, umax = P[_I_LCEOPT], P[_I_SLACK], P[_I_PHI0], P[_I_UMAX]
     sin_phi0 = np.sin(phi0)
-    # Fibre length at which the tendon is exactly slack: the natural place to start.
-    belly_at_slack = (lm - slack) / lceopt
-    start = np.sqrt(np.maximum(belly_at_slack, 0.0) ** 2 + sin_phi0**2)
-    start = np.where(sin_phi0 > 0, start, belly_at_slack)
+    # Start where the tendon would carry about the activation's force (F_SEE = a at
+    # strain umax sqrt(a)): close to the root for a taut tendon, and the slack point
+    # for a = 0.  The bracket below makes the start's quality a matter of speed only.
+    belly = (lm - slack * (1 + umax * np.sqrt(np.clip(a, 0, 1)))) / lceopt
+    start = np.sqrt(np.maximum(belly, 0.0) ** 2 + sin_phi0**2)
+    start = np.where(sin_phi0 > 0, start, belly)
     lowest = np.where(sin_phi0 > 0, sin_phi0 * (1 + 1e-12), -np.inf)
 
     evaluate = _BatchEvaluator(fn, a, lm, P)
-    lo = np.maximum(start - 0.5, lowest)
-    hi = start + 0.5
+    lo = np.maximum(start - 0.25, lowest)
+    hi = start + 0.25
     g_lo, _, _ = evaluate(lo)
     g_hi, _, _ = evaluate(hi)
-    step = np.full(lm.shape, 0.5)
+    step = np.full(lm.shape, 0.25)
     for _ in range(60):
         need_lo = (g_lo <= 0) & (lo > lowest)
         need_hi = g_hi >= 0
@@ -127,7 +137,12 @@ def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameter
     previous_step = hi - lo
     for iterations in range(1, max_iter + 1):
         active = ~done
-        g, slope, _ = evaluate(np.where(active, x, 1.0))
+        index = np.flatnonzero(active)
+        if index.size < 0.2 * lm.size:
+            g, slope = np.full(lm.shape, np.nan), np.full(lm.shape, np.nan)
+            g[index], slope[index], _ = evaluate.subset(index, x[index])
+        else:
+            g, slope, _ = evaluate(np.where(active, x, 1.0))
         hit = active & (np.abs(g) <= tol)
         done |= hit
         active = ~done
