@@ -46,6 +46,40 @@ def _cmd_params(args) -> int:
     return 0
 
 
+def _parse_ipopt(text: str):
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError("expected KEY=VALUE, e.g. max_iter=50")
+    for kind in (int, float):
+        try:
+            return key, kind(value)
+        except ValueError:
+            pass
+    return key, value
+
+
+def _cmd_fit(args) -> int:
+    from .fit_report import write_failure, write_fit
+    from .identification import resolve, solve
+    from .problem import load_problem
+
+    spec = load_problem(args.problem)
+    out = Path(args.out) if args.out else Path("results") / spec.name
+    ident = resolve(spec, args.subjects)
+    print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
+          f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)
+    result = solve(ident, dict(args.ipopt or []), verbose=not args.quiet)
+    if not result.success:
+        path = write_failure(out, result)
+        print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "
+              f"no result written (see {path})", file=sys.stderr)
+        return 3
+    doc = write_fit(out, result)
+    print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
+          f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json and report.md")
+    return 0
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -78,6 +112,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="posture of the untested joints for curves without subjects, deg (default 0,0,0)")
     _add_model_options(p)
     p.set_defaults(func=_cmd_moments)
+
+    p = sub.add_parser("fit", help="identify muscle parameters from isometric joint moments (one Ipopt NLP)",
+                       description="Fit the free parameters of a problem file to the maximal isometric moments "
+                                   "of its subjects as one Ipopt NLP with equilibrium fibre lengths as decision "
+                                   "variables. Writes fit.json, report.md, figures and the resolved problem; a fit "
+                                   "that does not converge exits with status 3 and writes only failure.json.")
+    p.add_argument("problem", help="problem file (problems/*.toml)")
+    p.add_argument("--subjects", nargs="+", metavar="DIR",
+                   help="subject folders or folders of subject folders (overrides the problem's list)")
+    p.add_argument("--out", help="output folder (default results/<problem name>/)")
+    p.add_argument("--ipopt", action="append", type=_parse_ipopt, metavar="KEY=VALUE",
+                   help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
+    p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")

@@ -62,3 +62,16 @@ def hip_knee_map(path, hip_deg, knee_deg, moment_Nm, title: str = "", vmax: floa
     ax.set_ylabel("knee flexion (deg)")
     ax.set_title(title)
     _save(fig, path)
+
+
+def width_comparison(path, muscles, start, fitted, published) -> None:
+    """Bar chart of force--length widths: start, fitted and published."""
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    x = np.arange(len(muscles))
+    for k, (values, label) in enumerate(((start, "start"), (fitted, "fitted"), (published, "published"))):
+        ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label, color=f"C{[7, 3, 0][k]}")
+    ax.set_xticks(x, [m.replace("_", " ") for m in muscles], rotation=30, ha="right")
+    ax.set_ylabel("force-length width (Lceopt)")
+    ax.legend()
+    ax.grid(axis="y", alpha=0.3)
+    _save(fig, path)

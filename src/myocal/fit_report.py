@@ -1,0 +1,252 @@
+"""Outputs of ``myocal fit``: fit.json, report.md, figures, the resolved problem."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, plots
+from .fileio import atomic_write_json, atomic_write_text
+from .identification import FitResult
+from .leg import TASKS, load_leg
+from .muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
+from .prediction import hip_extension_map
+from .problem import STRENGTH_SCALE, resolved_toml
+
+#: JSON key of each muscle parameter (units in the name).
+JSON_KEYS = {
+    "fiber_width": "width",
+    "tendon_slack_length": "tendon_slack_length_m",
+    "optimal_fiber_length": "optimal_fiber_length_m",
+    "max_isometric_force": "max_isometric_force_N",
+    "max_contraction_velocity": "max_contraction_velocity_Lceopt_per_s",
+    "activation_time": "activation_time_s",
+    "deactivation_time": "deactivation_time_s",
+    "optimal_pennation_angle": "optimal_pennation_angle_rad",
+    "damping": "damping_Fmax_s_per_Lceopt",
+    "pee_stiffness": "pee_stiffness_Fmax_per_Lceopt2",
+}
+RESULT_FILES = ("fit.json", "report.md")
+
+
+def json_key(name: str) -> str:
+    return JSON_KEYS.get(name, name)
+
+
+def _num(v):
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def unit_of(name: str) -> str:
+    return "1" if name == STRENGTH_SCALE else HILL_PARAMETER_UNITS[name]
+
+
+def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
+    ident = result.ident
+    spec, leg = ident.spec, ident.leg
+    published = load_leg()
+    fitted_names = sorted({e.parameter.name for e in result.estimates if e.parameter.name != STRENGTH_SCALE})
+    muscles = {}
+    for m in leg.muscles:
+        entry = {}
+        for name in sorted(set(fitted_names) | {"fiber_width", "tendon_slack_length"}):
+            shared = [e for e in result.estimates if e.parameter.name == name and e.parameter.muscle == m.name
+                      and e.parameter.subject is None]
+            if shared or not any(e.parameter.name == name and e.parameter.muscle == m.name for e in result.estimates):
+                entry[json_key(name)] = result.value(name, m.name)
+        pub = published.muscles[published.index(m.name)].parameters if m.name in published.muscle_names else None
+        if pub is not None:
+            entry["published"] = {json_key(n): getattr(pub, n) for n in ("fiber_width", "tendon_slack_length")}
+        entry["fitted"] = [json_key(e.parameter.name) for e in result.estimates
+                           if e.parameter.muscle == m.name and e.parameter.subject is None]
+        muscles[m.name] = entry
+    subjects = {}
+    for s_index, subject in enumerate(ident.subjects):
+        per_task = {t.value: _num(result.rms_Nm(s_index, t)) for t in subject.data.task_set}
+        start_task = {t.value: _num(result.rms_Nm(s_index, t, start=True)) for t in subject.data.task_set}
+        peak = {}
+        for t in subject.data.task_set:
+            sel = subject.data.select(t)
+            peak[t.value] = float(np.abs(sel.moment_Nm).max())
+        entry = {
+            "strength_scale": result.value(STRENGTH_SCALE, None, subject.id),
+            "rms_Nm": {**per_task, "all": _num(result.rms_Nm(s_index))},
+            "rms_percent_of_peak": {t: _num(100 * v / peak[t]) if v is not None else None for t, v in per_task.items()},
+            "start_rms_Nm": {**start_task, "all": _num(result.rms_Nm(s_index, start=True))},
+            "height_m": subject.height_m,
+            "body_mass_kg": subject.body_mass_kg,
+            "folder": str(subject.path),
+            "data_file": str(subject.path / "isometric.csv"),
+        }
+        own = [e for e in result.estimates if e.parameter.subject == subject.id and e.parameter.muscle]
+        if own:
+            entry["muscles"] = {}
+            for e in own:
+                entry["muscles"].setdefault(e.parameter.muscle, {})[json_key(e.parameter.name)] = e.value
+        subjects[subject.id] = entry
+    parameters = [{
+        "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
+        "subject": e.parameter.subject, "unit": unit_of(e.parameter.name), "value": e.value,
+        "start": e.parameter.start, "lower": _num(e.parameter.lower), "upper": _num(e.parameter.upper),
+        "scale": e.parameter.scale, "standard_error": _num(e.standard_error), "at_bound": e.at_bound,
+    } for e in result.estimates]
+    return {
+        "myocal_version": __version__,
+        "command": " ".join(sys.argv),
+        "problem": spec.name,
+        "problem_file": str(spec.path),
+        "resolved_problem": resolved_name,
+        "success": bool(result.success),
+        "status": result.status,
+        "iterations": result.iterations,
+        "wall_time_s": result.wall_time_s,
+        "cost": result.cost,
+        "model": {"parameter_set": spec.parameter_set, "force_length": spec.options.force_length.value,
+                  "parallel_elastic": spec.options.parallel_elastic, "reference_height_m": leg.height_m,
+                  "source": leg.source},
+        "rms_Nm": _num(result.rms_Nm()),
+        "start_rms_Nm": _num(result.rms_Nm(start=True)),
+        "muscles": muscles,
+        "subjects": subjects,
+        "parameters": parameters,
+        "correlation": {"labels": result.correlation_labels,
+                        "matrix": [[_num(v) for v in row] for row in np.asarray(result.correlation)]},
+        "identifiability": {
+            "identifiable": result.identifiable,
+            "at_bound": [e.parameter.label for e in result.estimates if e.at_bound],
+            "method": "Gauss-Newton covariance s^2 (J^T J)^-1 of the interior parameters, J the total derivative "
+                      "of the weighted moment errors (equilibria eliminated by the implicit function theorem)",
+            "residual_sd_weighted": _num(result.noise_sd_weighted),
+        },
+        "equilibrium_mismatch_Nm": _num(result.equilibrium_mismatch_Nm),
+        "ipopt_options": result.ipopt_options,
+    }
+
+
+def write_failure(out: Path, result: FitResult) -> Path:
+    """A failed fit writes only ``failure.json`` and removes stale results."""
+    for name in RESULT_FILES:
+        if (out / name).exists():
+            (out / name).unlink()
+    path = out / "failure.json"
+    atomic_write_json(path, {"success": False, "status": result.status, "iterations": result.iterations,
+                             "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
+                             "message": "the identification did not converge; no parameters are reported"})
+    return path
+
+
+def write_fit(out: Path, result: FitResult) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "failure.json").exists():
+        (out / "failure.json").unlink()
+    ident = result.ident
+    atomic_write_text(out / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
+    figures = _figures(out, result)
+    doc = fit_dict(result)
+    doc["figures"] = figures
+    atomic_write_json(out / "fit.json", doc)
+    atomic_write_text(out / "report.md", report_markdown(doc, result))
+    return doc
+
+
+def _figures(out: Path, result: FitResult) -> list[str]:
+    ident = result.ident
+    names = []
+    for s_index, subject in enumerate(ident.subjects):
+        mask = result.point_subject == s_index
+        curves = {t: [] for t in TASKS}
+        for task in subject.data.task_set:
+            idx = np.array([t is task for t in subject.data.tasks])
+            angle = subject.data.angles_deg[idx, task.joint_index]
+            curves[task] += [
+                dict(angle_deg=angle, moment_Nm=result.measured_Nm[mask][idx], kind="measured", label="measured", color=0),
+                dict(angle_deg=angle, moment_Nm=result.start_predicted_Nm[mask][idx], kind="model", label="start",
+                     color=7, ls="--"),
+                dict(angle_deg=angle, moment_Nm=result.predicted_Nm[mask][idx], kind="model", label="fitted", color=3),
+            ]
+        name = f"moments_{subject.id}.png"
+        plots.moment_angle_curves(out / name, curves, title=f"{subject.id}: measured, start and fitted")
+        names.append(name)
+    residual_curves = {t: [] for t in TASKS}
+    for s_index, subject in enumerate(ident.subjects):
+        mask = result.point_subject == s_index
+        for task in subject.data.task_set:
+            idx = np.array([t is task for t in subject.data.tasks])
+            residual_curves[task].append(dict(
+                angle_deg=subject.data.angles_deg[idx, task.joint_index],
+                moment_Nm=(result.predicted_Nm[mask] - result.measured_Nm[mask])[idx], kind="model",
+                label=subject.id, color=s_index))
+    plots.moment_angle_curves(out / "residuals.png", residual_curves, title="residual (fitted - measured), N m")
+    names.append("residuals.png")
+    options = ident.spec.options
+    fitted = result.fitted_leg()
+    for label, leg in (("start", ident.leg), ("fitted", fitted)):
+        for muscle in (None, "hamstrings"):
+            H, K, M = hip_extension_map(leg, options, muscle=muscle)
+            name = f"hip_extension_map_{label}{'_hamstrings' if muscle else ''}.png"
+            plots.hip_knee_map(out / name, H, K, M, title=f"hip extension moment{' of the hamstrings' if muscle else ''}, "
+                                                          f"{label} (1.80 m, strength 1)")
+            names.append(name)
+    published = load_leg()
+    plots.width_comparison(out / "widths.png", fitted.muscle_names,
+                           [m.parameters.fiber_width for m in ident.leg.muscles],
+                           [m.parameters.fiber_width for m in fitted.muscles],
+                           [published.muscles[published.index(n)].parameters.fiber_width for n in fitted.muscle_names])
+    names.append("widths.png")
+    return names
+
+
+def report_markdown(doc: dict, result: FitResult) -> str:
+    L = [f"# Fit `{doc['problem']}`", ""]
+    L += [f"- problem file: `{doc['problem_file']}` (resolved copy: `{doc['resolved_problem']}`)",
+          f"- model: parameter set `{doc['model']['parameter_set']}`, force-length {doc['model']['force_length']}, "
+          f"PEE {'on' if doc['model']['parallel_elastic'] else 'off'}",
+          f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations, {doc['wall_time_s']:.2f} s; "
+          f"cost {doc['cost']:.6g}",
+          f"- RMS error {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)",
+          f"- NLP vs forward-solved moments at the optimum: {doc['equilibrium_mismatch_Nm']:.1e} N m", ""]
+    L += ["## Error per subject and task", "",
+          "RMS in N m, fitted (start), and as % of the task's peak measured moment.", ""]
+    tasks = [t.value for t in TASKS]
+    L.append("| subject | strength | " + " | ".join(tasks) + " | all |")
+    L.append("|---|---|" + "---|" * (len(tasks) + 1))
+    for sid, s in doc["subjects"].items():
+        cells = []
+        for t in tasks:
+            v, v0, pct = s["rms_Nm"].get(t), s["start_rms_Nm"].get(t), s["rms_percent_of_peak"].get(t)
+            cells.append("-" if v is None else f"{v:.1f} ({v0:.1f}) {pct:.0f}%")
+        L.append(f"| {sid} | {s['strength_scale']:.3f} | " + " | ".join(cells) + f" | {s['rms_Nm']['all']:.1f} |")
+    L += ["", "## Fitted muscle parameters", "",
+          "| muscle | width | published width | SEE slack (m) | published SEE slack (m) |", "|---|---|---|---|---|"]
+    for name, m in doc["muscles"].items():
+        pub = m.get("published", {})
+        L.append(f"| {name} | {m.get('width', float('nan')):.3f} | {pub.get('width', float('nan')):.3f} | "
+                 f"{m.get('tendon_slack_length_m', float('nan')):.4f} | {pub.get('tendon_slack_length_m', float('nan')):.4f} |")
+    L += ["", "## Estimates, standard errors and identifiability", "",
+          "Gauss-Newton standard errors at the optimum; parameters at a bound are not determined by the data "
+          "and have none.", "", "| parameter | unit | value | SE | start | bounds | at bound |",
+          "|---|---|---|---|---|---|---|"]
+    for p in doc["parameters"]:
+        se = "-" if p["standard_error"] is None else f"{p['standard_error']:.3g}"
+        lo = "-inf" if p["lower"] is None else f"{p['lower']:.4g}"
+        hi = "inf" if p["upper"] is None else f"{p['upper']:.4g}"
+        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {se} | {p['start']:.4g} | {lo}..{hi} | "
+                 f"{p['at_bound'] or ''} |")
+    labels = result.correlation_labels
+    strong = [(labels[i], labels[j], result.correlation[i, j]) for i in range(len(labels))
+              for j in range(i + 1, len(labels)) if abs(result.correlation[i, j]) > 0.9]
+    L += ["", f"Identifiable (Gauss-Newton matrix of full rank): **{doc['identifiability']['identifiable']}**."]
+    if strong:
+        L += ["", "Strongly correlated pairs (|r| > 0.9):", ""]
+        L += [f"- {a} / {b}: {r:+.3f}" for a, b, r in strong]
+    L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc.get("figures", [])]
+    return "\n".join(L) + "\n"
+
+
+__all__ = ["fit_dict", "write_fit", "write_failure", "HILL_PARAMETERS", "Path"]

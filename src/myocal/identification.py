@@ -1,0 +1,394 @@
+"""Parameter identification as one Ipopt NLP (simultaneous formulation).
+
+Decision variables are the free parameters (scaled: value = scale x z) and every
+equilibrium CE length (data point x muscle that carries force in that task); the
+isometric force balance of each such muscle is an equality constraint, so there is
+no nested root finding.  The objective is the weighted sum of squared moment
+errors.  CasADi supplies the exact Jacobian and Hessian.
+
+After the solve, the Gauss--Newton approximation ``cov = s^2 (J^T J)^-1`` of the
+parameter covariance uses the total derivative of the residuals with respect to the
+parameters, the equilibrium lengths eliminated by the implicit function theorem
+(``dLce/dtheta = -(dg/dLce)^-1 dg/dtheta``).  Parameters at a bound are left out
+of it and flagged: the data do not determine them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import casadi as ca
+import numpy as np
+from scipy import sparse
+
+from .equilibrium import solve_isometric
+from .errors import InputError
+from .leg import TASKS, Leg, Task
+from .muscle import hill
+from .muscle.hill import HILL_PARAMETERS
+from .prediction import parameter_set
+from .problem import _POSITIVE, STRENGTH_SCALE, ProblemSpec, validate_against_leg
+from .subjects import Subject, load_subjects
+
+#: Parameters with the dimension of length: scaled with the subject's height.
+LENGTH_PARAMETERS = ("optimal_fiber_length", "tendon_slack_length")
+#: Ipopt options unless the problem says otherwise.
+DEFAULT_IPOPT = {"tol": 1e-10, "max_iter": 1000, "print_level": 5, "sb": "yes", "print_frequency_iter": 1}
+
+
+@dataclass(frozen=True)
+class FreeParameter:
+    """One decision variable of the NLP (physical value = scale x z)."""
+
+    name: str  #: a Hill parameter or ``strength_scale``
+    muscle: str | None
+    subject: str | None  #: None: shared by all subjects
+    start: float
+    lower: float
+    upper: float
+    scale: float
+
+    @property
+    def label(self) -> str:
+        where = [w for w in (self.muscle, self.subject) if w]
+        return f"{self.name}[{', '.join(where)}]" if where else self.name
+
+
+@dataclass
+class Identification:
+    """A problem with its leg and subjects resolved, ready to be assembled and solved."""
+
+    spec: ProblemSpec
+    leg: Leg  #: the parameter set at the reference height: fixed values and start values
+    subjects: list[Subject]
+    free: list[FreeParameter]
+
+
+def _muscles_of(spec_muscles, leg):
+    return leg.muscle_names if spec_muscles == ("all",) else spec_muscles
+
+
+def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
+    """Load the parameter set and subjects of ``spec`` and expand its free parameters."""
+    _, leg = parameter_set(spec.parameter_set)
+    paths = subject_paths if subject_paths else spec.subject_folders
+    if not paths:
+        raise InputError(spec.path, "no subjects: give [subjects] folders or --subjects")
+    subjects = load_subjects(paths)
+    ids = [s.id for s in subjects]
+    validate_against_leg(spec, leg, ids)
+    text = spec.path.read_text(encoding="utf-8")
+    free: list[FreeParameter] = []
+    for p in spec.parameters:
+        owners = [None] if p.sharing == "shared" else [s for s in ids if s != p.reference_subject]
+        muscles = [None] if p.name == STRENGTH_SCALE else list(_muscles_of(p.muscles, leg))
+        for muscle in muscles:
+            nominal = 1.0 if muscle is None else getattr(leg.muscles[leg.index(muscle)].parameters, p.name)
+            start = p.start if p.start is not None else nominal
+            lower = p.lower if p.lower is not None else (
+                start * p.relative_lower if p.relative_lower is not None else
+                (1e-3 * start if p.name in _POSITIVE else -np.inf))
+            upper = p.upper if p.upper is not None else (
+                start * p.relative_upper if p.relative_upper is not None else np.inf)
+            if p.name in _POSITIVE and lower <= 0:
+                lower = 1e-6 * max(abs(start), 1e-6)
+            if not lower <= start <= upper:
+                from .problem import _line_of
+
+                raise InputError(spec.path, f"[parameters.{p.name}] bounds {lower:g}..{upper:g} exclude the start "
+                                            f"value {start:g}" + (f" of {muscle}" if muscle else ""),
+                                 line=_line_of(text, p.name))
+            scale = p.scale if p.scale is not None else (abs(start) if start != 0 else 1.0)
+            for owner in owners:
+                free.append(FreeParameter(p.name, muscle, owner, float(start), float(lower), float(upper),
+                                          float(scale)))
+    labels = [f.label for f in free]
+    if len(set(labels)) != len(labels):
+        raise InputError(spec.path, "a parameter is declared free twice")
+    return Identification(spec, leg, subjects, free)
+
+
+def task_weights(subject: Subject, weighting: str) -> np.ndarray:
+    """Per-point weights of the squared moment errors.
+
+    ``task_peak``: each (subject, task) contributes the mean of its squared errors
+    relative to its peak measured moment, so weak tasks count as much as strong ones.
+    ``none``: plain errors in N m.
+    """
+    data = subject.data
+    w = np.ones(len(data))
+    if weighting == "task_peak":
+        for task in data.task_set:
+            idx = np.array([t is task for t in data.tasks])
+            peak = max(np.abs(data.moment_Nm[idx]).max(), 1e-6)
+            w[idx] = 1.0 / (peak * np.sqrt(idx.sum()))
+    return w
+
+
+@dataclass
+class Assembly:
+    """The NLP of an identification and what is needed to interpret its solution."""
+
+    nlp: dict
+    n_free: int
+    n_lce: int
+    lbx: np.ndarray
+    ubx: np.ndarray
+    x0: np.ndarray
+    moment_fn: ca.Function  #: x -> predicted moments at every data point
+    error_fn: ca.Function  #: x -> weighted errors
+    constraint_fn: ca.Function  #: x -> equilibrium residuals
+    parameter_fn: ca.Function  #: z -> (n_p, K) parameter matrix of the pairs
+    point_subject: np.ndarray  #: subject index of each data point
+    measured: np.ndarray
+    weights: np.ndarray
+    pair_a: np.ndarray
+    pair_lm: np.ndarray
+    start_converged: bool
+
+
+def assemble(ident: Identification) -> Assembly:
+    spec, leg, subjects, free = ident.spec, ident.leg, ident.subjects, ident.free
+    options = spec.options
+    nz = len(free)
+    z = ca.SX.sym("z", nz)
+    theta = [free[j].scale * z[j] for j in range(nz)]
+    lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free)}
+
+    pair_cols, pair_a, pair_lm, rows, cols, coef = [], [], [], [], [], []
+    measured, weights, point_subject = [], [], []
+    n_points = 0
+    for s_index, subject in enumerate(subjects):
+        factor = subject.height_m / leg.height_m
+        j_strength = lookup.get((STRENGTH_SCALE, None, subject.id), lookup.get((STRENGTH_SCALE, None, None)))
+        strength = theta[j_strength] if j_strength is not None else 1.0
+        columns = []
+        for muscle in leg.muscles:
+            base = muscle.parameters.to_vector()
+            entries = []
+            for k, pname in enumerate(HILL_PARAMETERS):
+                j = lookup.get((pname, muscle.name, subject.id), lookup.get((pname, muscle.name, None)))
+                v = theta[j] if j is not None else base[k]
+                if pname in LENGTH_PARAMETERS:
+                    v = v * factor
+                if pname == "max_isometric_force":
+                    v = v * strength
+                entries.append(v)
+            columns.append(ca.vertcat(*entries))
+        scaled = leg.scaled_to_height(subject.height_m)
+        data = subject.data
+        lm_all = scaled.muscle_tendon_lengths(data.postures_rad)
+        w = task_weights(subject, spec.weighting)
+        for i, task in enumerate(data.tasks):
+            activations = scaled.activations(task)
+            j_axis = task.joint_index
+            for m, muscle in enumerate(scaled.muscles):
+                r = muscle.path.moment_arms[j_axis]
+                # Inactive muscles carry force only through the PEE; with the PEE off
+                # their equilibrium force is exactly zero and they are left out.
+                if r == 0.0 or (activations[m] == 0.0 and not options.parallel_elastic):
+                    continue
+                pair_cols.append(columns[m])
+                pair_a.append(activations[m])
+                pair_lm.append(lm_all[i, m])
+                rows.append(n_points + i)
+                cols.append(len(pair_cols) - 1)
+                coef.append(task.direction * r)
+        measured.extend(data.moment_Nm)
+        weights.extend(w)
+        point_subject.extend([s_index] * len(data))
+        n_points += len(data)
+
+    K = len(pair_cols)
+    lce = ca.SX.sym("lce", K)
+    P = ca.horzcat(*pair_cols)
+    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
+    a_row = ca.DM(np.array(pair_a)[None, :])
+    lm_row = ca.DM(np.array(pair_lm)[None, :])
+    residual, _, force = fn(lce.T, a_row, lm_row, P)
+    A = ca.DM(sparse.csc_matrix((coef, (rows, cols)), shape=(n_points, K)))
+    moment = ca.mtimes(A, force.T)
+    measured = np.array(measured)
+    weights = np.array(weights)
+    error = weights * (moment - measured)
+    x = ca.vertcat(z, lce)
+    f = 0.5 * ca.sumsqr(error)
+    g = residual.T
+
+    parameter_fn = ca.Function("pair_parameters", [z], [P])
+    z0 = np.array([fr.start / fr.scale for fr in free])
+    P0 = np.asarray(parameter_fn(z0))
+    eq = solve_isometric(fn, np.array(pair_a), np.array(pair_lm), P0)
+    lce0 = np.where(eq.converged, eq.fiber_length, 1.0)
+    lbx = np.concatenate([[fr.lower / fr.scale for fr in free], np.full(K, -np.inf)])
+    ubx = np.concatenate([[fr.upper / fr.scale for fr in free], np.full(K, np.inf)])
+    return Assembly(
+        nlp={"x": x, "f": f, "g": g}, n_free=nz, n_lce=K, lbx=lbx, ubx=ubx, x0=np.concatenate([z0, lce0]),
+        moment_fn=ca.Function("moments", [x], [moment]), error_fn=ca.Function("errors", [x], [error]),
+        constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=parameter_fn,
+        point_subject=np.array(point_subject), measured=measured, weights=weights,
+        pair_a=np.array(pair_a), pair_lm=np.array(pair_lm), start_converged=bool(eq.converged.all()))
+
+
+@dataclass
+class ParameterEstimate:
+    parameter: FreeParameter
+    value: float
+    standard_error: float | None  #: None when at a bound or not identifiable
+    at_bound: str | None  #: "lower", "upper" or None
+
+
+@dataclass
+class FitResult:
+    """Outcome of one identification: status, estimates, errors, provenance."""
+
+    ident: Identification
+    success: bool
+    status: str
+    iterations: int
+    wall_time_s: float
+    cost: float
+    estimates: list[ParameterEstimate]
+    correlation: np.ndarray  #: among the interior (not at bound) parameters, in ``correlation_labels`` order
+    correlation_labels: list[str]
+    predicted_Nm: np.ndarray  #: at every data point (subjects in order)
+    start_predicted_Nm: np.ndarray
+    measured_Nm: np.ndarray
+    point_subject: np.ndarray
+    equilibrium_mismatch_Nm: float  #: NLP moments vs forward-solved moments at the fitted parameters
+    noise_sd_weighted: float
+    identifiable: bool
+    ipopt_options: dict = field(default_factory=dict)
+
+    def value(self, name: str, muscle: str | None = None, subject: str | None = None) -> float:
+        """Fitted value (the parameter set's value where the parameter is not free)."""
+        for e in self.estimates:
+            p = e.parameter
+            if p.name == name and p.muscle == muscle and p.subject in (subject, None):
+                return e.value
+        if name == STRENGTH_SCALE:
+            return 1.0
+        leg = self.ident.leg
+        return getattr(leg.muscles[leg.index(muscle)].parameters, name)
+
+    def fitted_leg(self, subject: Subject | None = None) -> Leg:
+        """The leg with fitted parameters (of ``subject``, for per-subject ones) at the reference height."""
+        leg = self.ident.leg
+        sid = subject.id if subject is not None else None
+        strength = self.value(STRENGTH_SCALE, None, sid) if subject is not None else 1.0
+        muscles = []
+        for m in leg.muscles:
+            values = {n: self.value(n, m.name, sid) for n in HILL_PARAMETERS}
+            values["max_isometric_force"] *= strength
+            muscles.append(replace(m, parameters=replace(m.parameters, **values)))
+        return replace(leg, muscles=tuple(muscles))
+
+    def rms_Nm(self, subject_index: int | None = None, task: Task | None = None, start: bool = False) -> float:
+        pred = self.start_predicted_Nm if start else self.predicted_Nm
+        mask = np.ones(pred.size, bool)
+        if subject_index is not None:
+            mask &= self.point_subject == subject_index
+            if task is not None:
+                tasks = self.ident.subjects[subject_index].data.tasks
+                mask[mask] = np.array([t is task for t in tasks])
+        if not mask.any():
+            return float("nan")
+        return float(np.sqrt(np.mean((pred[mask] - self.measured_Nm[mask]) ** 2)))
+
+
+def forward_moments(subject_legs, options) -> np.ndarray:
+    """Moments at every data point, solved with the forward equilibrium solver.
+
+    ``subject_legs`` is a list of (subject, leg at the reference height) pairs.
+    """
+    from .leg import isometric_moments
+
+    out = []
+    for subject, subject_leg in subject_legs:
+        data = subject.data
+        pred = np.full(len(data), np.nan)
+        scaled = subject_leg.scaled_to_height(subject.height_m)
+        for task in data.task_set:
+            idx = np.array([t is task for t in data.tasks])
+            result = isometric_moments(scaled, task, data.postures_rad[idx], options)
+            pred[idx] = np.where(result.converged, result.moment_Nm, np.nan)
+        out.append(pred)
+    return np.concatenate(out)
+
+
+def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True) -> FitResult:
+    """Assemble and solve the identification NLP, then estimate the parameter uncertainty."""
+    start_time = time.perf_counter()
+    asm = assemble(ident)
+    options = dict(DEFAULT_IPOPT)
+    if not verbose:
+        options["print_level"] = 0
+    options.update(ident.spec.ipopt)
+    options.update(ipopt_options or {})
+    solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+    sol = solver(x0=asm.x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0)
+    stats = solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    success = status == "Solve_Succeeded"
+    x = np.asarray(sol["x"]).ravel()
+    z = x[:asm.n_free]
+    free = ident.free
+    values = z * np.array([f.scale for f in free])
+
+    predicted = np.asarray(asm.moment_fn(x)).ravel()
+    start_pred = np.asarray(asm.moment_fn(asm.x0)).ravel()
+
+    # Gauss-Newton covariance on the interior parameters.
+    at_bound = []
+    for f, v in zip(free, values):
+        span = (f.upper - f.lower) if np.isfinite(f.upper - f.lower) else max(abs(v), 1.0)
+        tol = 1e-6 * span
+        at_bound.append("lower" if v - f.lower <= tol else "upper" if f.upper - v <= tol else None)
+    xs = ca.SX.sym("x", x.size)
+    err_x = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])
+    g_x = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])
+    Je = err_x(x).full()
+    Jg = g_x(x).full()
+    Je_z, Je_l = Je[:, :asm.n_free], Je[:, asm.n_free:]
+    Jg_z, Jg_l = Jg[:, :asm.n_free], Jg[:, asm.n_free:]
+    dl_dz = -Jg_z / np.diag(Jg_l)[:, None]  # each equilibrium depends only on its own Lce
+    J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
+    errors = np.asarray(asm.error_fn(x)).ravel()
+    interior = [j for j, b in enumerate(at_bound) if b is None]
+    dof = errors.size - len(interior)
+    s2 = float(errors @ errors / dof) if dof > 0 else float("nan")
+    se = np.full(len(free), np.nan)
+    corr = np.zeros((len(interior), len(interior)))
+    identifiable = True
+    if interior:
+        JtJ = J[:, interior].T @ J[:, interior]
+        eig = np.linalg.eigvalsh(JtJ)
+        identifiable = bool(eig.min() > 1e-12 * max(eig.max(), 1e-300))
+        if identifiable:
+            cov = s2 * np.linalg.inv(JtJ)
+            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+            se[interior] = sd
+            with np.errstate(invalid="ignore", divide="ignore"):
+                corr = cov / np.outer(sd, sd)
+    estimates = [ParameterEstimate(f, float(v), None if not np.isfinite(s) else float(s), b)
+                 for f, v, s, b in zip(free, values, se, at_bound)]
+    result = FitResult(
+        ident=ident, success=success, status=status, iterations=int(stats.get("iter_count", -1)),
+        wall_time_s=0.0, cost=float(sol["f"]), estimates=estimates, correlation=corr,
+        correlation_labels=[free[j].label for j in interior], predicted_Nm=predicted,
+        start_predicted_Nm=start_pred, measured_Nm=asm.measured, point_subject=asm.point_subject,
+        equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
+        identifiable=identifiable, ipopt_options=options)
+    forward = forward_moments([(s, result.fitted_leg(s)) for s in ident.subjects], ident.spec.options)
+    result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
+        else float("inf")
+    if result.equilibrium_mismatch_Nm > 1e-6 * max(1.0, np.abs(asm.measured).max()):
+        # The NLP found a different equilibrium branch than the forward model: not a result.
+        result.success = False
+        result.status += " (equilibrium mismatch with the forward model)"
+    result.wall_time_s = time.perf_counter() - start_time
+    return result
+
+
+__all__ = ["TASKS", "FreeParameter", "Identification", "resolve", "assemble", "solve", "FitResult"]

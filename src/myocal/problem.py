@@ -1,0 +1,295 @@
+"""Problem files (``problems/*.toml``): everything a parameter identification needs.
+
+A problem declares the model (parameter set, force--length shape, PEE on/off), the
+subjects, which parameters are free (per muscle; shared by all subjects or per
+subject) with their start values, bounds and scaling, which are fixed from
+morphology (the hybrid approach), the objective weighting and Ipopt options::
+
+    [problem]
+    name = "width_slack"
+    description = "..."
+
+    [model]
+    parameters = "theoretical"      # published | theoretical | path to a leg TOML
+    force_length = "gaussian"       # gaussian | parabola
+    parallel_elastic = false
+
+    [subjects]
+    folders = ["../subjects"]       # relative to this file
+
+    [fixed]
+    from_morphology = ["optimal_fiber_length", "max_isometric_force"]
+
+    [parameters.fiber_width]
+    muscles = "all"                 # or a list of muscle names
+    sharing = "shared"              # shared | per_subject
+    lower = 0.2
+    upper = 3.0
+
+    [parameters.tendon_slack_length]
+    muscles = "all"
+    relative_lower = 0.7            # bounds relative to the start value
+    relative_upper = 1.3
+
+    [parameters.strength_scale]     # one factor on every Fmax of a subject
+    sharing = "per_subject"
+    lower = 0.1
+    upper = 5.0
+
+    [objective]
+    weighting = "task_peak"         # task_peak | none
+
+    [ipopt]
+    tol = 1e-10
+
+Values are in SI units at the parameter set's reference height (1.80 m for the
+gait2dc leg); lengths are scaled to each subject's height.  Everything not listed
+under ``[parameters]`` is fixed at the parameter set's value.  Errors name the
+file and the line of the offending key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InputError
+from .leg import Leg, ModelOptions
+from .muscle.force_length import ForceLengthShape
+from .muscle.hill import HILL_PARAMETERS
+
+STRENGTH_SCALE = "strength_scale"
+FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
+WEIGHTINGS = ("task_peak", "none")
+_SECTIONS = {
+    "problem": {"name", "description"},
+    "model": {"parameters", "force_length", "parallel_elastic"},
+    "subjects": {"folders"},
+    "fixed": {"from_morphology"},
+    "parameters": None,  # checked per parameter
+    "objective": {"weighting"},
+    "ipopt": None,  # passed to Ipopt
+}
+_PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
+                   "reference_subject"}
+#: Positivity: parameters that must stay positive whatever the bounds say.
+_POSITIVE = {"max_isometric_force", "optimal_fiber_length", "fiber_width", "tendon_slack_length",
+             "tendon_strain_at_max_force", "max_contraction_velocity", "activation_time", "deactivation_time",
+             STRENGTH_SCALE}
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """A free parameter kind as declared in the problem file."""
+
+    name: str
+    muscles: tuple[str, ...]  #: empty for strength_scale
+    sharing: str  #: "shared" or "per_subject"
+    start: float | None  #: None: the parameter set's value
+    lower: float | None
+    upper: float | None
+    relative_lower: float | None
+    relative_upper: float | None
+    scale: float | None  #: None: |start| (or 1 where start is 0)
+    reference_subject: str | None = None
+
+
+@dataclass
+class ProblemSpec:
+    """A validated problem file (subjects not yet loaded)."""
+
+    path: Path
+    name: str
+    description: str
+    parameter_set: str
+    options: ModelOptions
+    subject_folders: tuple[Path, ...]
+    parameters: tuple[ParameterSpec, ...]
+    from_morphology: tuple[str, ...]
+    weighting: str
+    ipopt: dict
+    document: dict = field(repr=False, default_factory=dict)
+
+
+def _line_of(text: str, key: str, section: str | None = None) -> int | None:
+    """First line that defines ``key`` (inside ``[section]`` when given)."""
+    in_section = section is None
+    for i, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if line.startswith("["):
+            header = line.strip("[] ")
+            in_section = section is None or header == section or header.startswith(section + ".")
+            if header == key or header.endswith("." + key):
+                return i
+            continue
+        if in_section and (line.startswith(key + " ") or line.startswith(key + "=")):
+            return i
+    return None
+
+
+def load_problem(path) -> ProblemSpec:
+    """Read and validate a problem file; raise :class:`InputError` naming file and line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(path, f"cannot read problem file: {exc.strerror}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, f"not valid TOML: {exc}") from None
+
+    def fail(message, key=None, section=None):
+        raise InputError(path, message, line=_line_of(text, key, section) if key else None)
+
+    for section, value in doc.items():
+        if section not in _SECTIONS:
+            fail(f"unknown section [{section}]; expected one of {', '.join('[' + s + ']' for s in _SECTIONS)}",
+                 section)
+        if not isinstance(value, dict):
+            fail(f"{section} must be a table", section)
+        allowed = _SECTIONS[section]
+        if allowed is not None:
+            for key in value:
+                if key not in allowed:
+                    fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(allowed))}",
+                         key, section)
+
+    problem = doc.get("problem", {})
+    name = problem.get("name", path.stem)
+    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
+        fail("problem name must be letters, digits, '_' or '-'", "name", "problem")
+
+    model = doc.get("model", {})
+    parameter_set = model.get("parameters", "theoretical")
+    if not isinstance(parameter_set, str):
+        fail("model.parameters must be 'published', 'theoretical' or a path", "parameters", "model")
+    if parameter_set not in ("published", "theoretical"):
+        candidate = (path.parent / parameter_set).resolve()
+        if not candidate.is_file():
+            fail(f"model.parameters: no such leg file {candidate}", "parameters", "model")
+        parameter_set = str(candidate)
+    try:
+        shape = ForceLengthShape(model.get("force_length", "gaussian"))
+    except ValueError:
+        fail(f"model.force_length must be one of {', '.join(s.value for s in ForceLengthShape)}",
+             "force_length", "model")
+    pee = model.get("parallel_elastic", False)
+    if not isinstance(pee, bool):
+        fail("model.parallel_elastic must be true or false", "parallel_elastic", "model")
+
+    folders = doc.get("subjects", {}).get("folders", [])
+    if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):
+        fail("subjects.folders must be a list of folder names", "folders", "subjects")
+    subject_folders = tuple((path.parent / f).resolve() for f in folders)
+
+    morphology = tuple(doc.get("fixed", {}).get("from_morphology", []))
+    for p in morphology:
+        if p not in HILL_PARAMETERS:
+            fail(f"fixed.from_morphology: unknown parameter {p!r}", "from_morphology", "fixed")
+
+    specs = []
+    for pname, entry in doc.get("parameters", {}).items():
+        section = f"parameters.{pname}"
+        if pname not in FREE_PARAMETER_NAMES:
+            fail(f"unknown parameter {pname!r}; expected one of {', '.join(FREE_PARAMETER_NAMES)}", pname)
+        if not isinstance(entry, dict):
+            fail(f"[{section}] must be a table", pname)
+        if pname in morphology:
+            fail(f"{pname} is both fixed from morphology and free", pname)
+        for key in entry:
+            if key not in _PARAMETER_KEYS:
+                fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(_PARAMETER_KEYS))}",
+                     key, section)
+        muscles = entry.get("muscles", "all" if pname != STRENGTH_SCALE else None)
+        if pname == STRENGTH_SCALE:
+            if muscles is not None:
+                fail("strength_scale applies to all muscles of a subject; remove 'muscles'", "muscles", section)
+            muscles = ()
+        elif muscles == "all":
+            muscles = ("all",)
+        elif isinstance(muscles, list) and muscles and all(isinstance(m, str) for m in muscles):
+            muscles = tuple(muscles)
+        else:
+            fail(f"[{section}] muscles must be \"all\" or a list of muscle names", "muscles", section)
+        sharing = entry.get("sharing", "per_subject" if pname == STRENGTH_SCALE else "shared")
+        if sharing not in ("shared", "per_subject"):
+            fail(f"[{section}] sharing must be 'shared' or 'per_subject'", "sharing", section)
+        numbers = {}
+        for key in ("start", "lower", "upper", "relative_lower", "relative_upper", "scale"):
+            value = entry.get(key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not math.isfinite(value)):
+                fail(f"[{section}] {key} must be a finite number", key, section)
+            numbers[key] = None if value is None else float(value)
+        if numbers["lower"] is not None and numbers["relative_lower"] is not None:
+            fail(f"[{section}] give lower or relative_lower, not both", "relative_lower", section)
+        if numbers["upper"] is not None and numbers["relative_upper"] is not None:
+            fail(f"[{section}] give upper or relative_upper, not both", "relative_upper", section)
+        if numbers["scale"] is not None and numbers["scale"] <= 0:
+            fail(f"[{section}] scale must be positive", "scale", section)
+        ref = entry.get("reference_subject")
+        if ref is not None and (pname != STRENGTH_SCALE or sharing != "per_subject"):
+            fail("reference_subject is only for a per-subject strength_scale", "reference_subject", section)
+        specs.append(ParameterSpec(pname, muscles, sharing, numbers["start"], numbers["lower"], numbers["upper"],
+                                   numbers["relative_lower"], numbers["relative_upper"], numbers["scale"], ref))
+
+    weighting = doc.get("objective", {}).get("weighting", "task_peak")
+    if weighting not in WEIGHTINGS:
+        fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
+    ipopt = dict(doc.get("ipopt", {}))
+    for key, value in ipopt.items():
+        if not isinstance(value, (int, float, str)) or isinstance(value, bool):
+            fail(f"ipopt option {key} must be a number or a string", key, "ipopt")
+    return ProblemSpec(path.resolve(), name, problem.get("description", ""), parameter_set, ModelOptions(shape, pee),
+                       subject_folders, tuple(specs), morphology, weighting, ipopt, doc)
+
+
+def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
+    """Checks that need the leg and the subjects: muscle names, reference subjects."""
+    text = spec.path.read_text(encoding="utf-8")
+    for p in spec.parameters:
+        for m in p.muscles:
+            if m != "all" and m not in leg.muscle_names:
+                raise InputError(spec.path, f"[parameters.{p.name}] unknown muscle {m!r}; the leg has "
+                                            f"{', '.join(leg.muscle_names)}",
+                                 line=_line_of(text, "muscles", f"parameters.{p.name}"))
+        if p.reference_subject is not None and p.reference_subject not in subject_ids:
+            raise InputError(spec.path, f"[parameters.{p.name}] reference_subject {p.reference_subject!r} is not "
+                                        f"among the subjects ({', '.join(subject_ids)})",
+                             line=_line_of(text, "reference_subject", f"parameters.{p.name}"))
+
+
+def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
+    """The problem as run: absolute subject folders, every default spelled out."""
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(float(v)) if isinstance(v, float) else str(v)
+
+    lines = [f"# Resolved from {spec.path}", "[problem]", f"name = {value(spec.name)}",
+             f"description = {value(spec.description)}", "", "[model]",
+             f"parameters = {value(spec.parameter_set)}", f"force_length = {value(spec.options.force_length.value)}",
+             f"parallel_elastic = {value(spec.options.parallel_elastic)}", "", "[subjects]",
+             f"folders = {value([str(f) for f in subject_folders])}", "", "[fixed]",
+             f"from_morphology = {value(list(spec.from_morphology))}", ""]
+    for p in spec.parameters:
+        lines.append(f"[parameters.{p.name}]")
+        if p.name != STRENGTH_SCALE:
+            lines.append(f"muscles = {value('all' if p.muscles == ('all',) else list(p.muscles))}")
+        lines.append(f"sharing = {value(p.sharing)}")
+        for key in ("start", "lower", "upper", "relative_lower", "relative_upper", "scale", "reference_subject"):
+            v = getattr(p, key)
+            if v is not None:
+                lines.append(f"{key} = {value(v)}")
+        lines.append("")
+    lines += ["[objective]", f"weighting = {value(spec.weighting)}", "", "[ipopt]"]
+    lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]
+    return "\n".join(lines) + "\n"
