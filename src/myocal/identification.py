@@ -383,7 +383,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     forward = forward_moments([(s, result.fitted_leg(s)) for s in ident.subjects], ident.spec.options)
     result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
         else float("inf")
-    if result.equilibrium_mismatch_Nm > 1e-6 * max(1.0, np.abs(asm.measured).max()):
+    if success and result.equilibrium_mismatch_Nm > 1e-6 * max(1.0, np.abs(asm.measured).max()):
         # The NLP found a different equilibrium branch than the forward model: not a result.
         result.success = False
         result.status += " (equilibrium mismatch with the forward model)"

@@ -1,0 +1,215 @@
+"""The identification NLP: recovery, scaling invariance, exact gradients, failure reporting."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from fitting import make_subjects, write_leg_file, write_problem
+from myocal.cli import main
+from myocal.equilibrium import solve_isometric
+from myocal.errors import InputError
+from myocal.identification import assemble, resolve, solve
+from myocal.leg import load_leg
+from myocal.muscle import hill
+from myocal.problem import load_problem
+
+PUBLISHED = load_leg()
+
+
+@pytest.fixture(scope="module")
+def noiseless(tmp_path_factory):
+    root = tmp_path_factory.mktemp("recovery")
+    subjects = make_subjects(root / "subjects", noise_sd=0.0)
+    start = write_leg_file(root / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    return root, subjects, start
+
+
+def truth(name, muscle):
+    return getattr(PUBLISHED.muscles[PUBLISHED.index(muscle)].parameters, name)
+
+
+@pytest.mark.slow
+def test_recovers_published_widths_and_slack_lengths_from_noiseless_data(noiseless):
+    root, subjects, start = noiseless
+    spec = load_problem(write_problem(root / "rec.toml", start, subjects))
+    result = solve(resolve(spec), verbose=False)
+    assert result.success, result.status
+    for e in result.estimates:
+        p = e.parameter
+        if p.name == "strength_scale":
+            expected = {"synth0": 1.0, "synth1": 0.8}[p.subject]
+        else:
+            expected = truth(p.name, p.muscle)
+        assert e.value == pytest.approx(expected, rel=1e-4), p.label
+    assert result.rms_Nm() < 1e-3
+
+
+@pytest.mark.slow
+def test_noisy_fit_lies_within_the_reported_standard_errors(tmp_path):
+    subjects = make_subjects(tmp_path / "subjects", noise_sd=3.0, seed=7, n_subjects=3)
+    start = write_leg_file(tmp_path / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    result = solve(resolve(load_problem(write_problem(tmp_path / "noisy.toml", start, subjects))), verbose=False)
+    assert result.success
+    z_scores = []
+    for e in result.estimates:
+        p = e.parameter
+        expected = {"synth0": 1.0, "synth1": 0.8, "synth2": 1.15}[p.subject] if p.subject else truth(p.name, p.muscle)
+        assert e.standard_error is not None and e.standard_error > 0, p.label
+        z_scores.append((e.value - expected) / e.standard_error)
+    z = np.abs(z_scores)
+    assert z.max() < 4.0
+    assert np.mean(z < 2.0) > 0.8  # about 95 % expected
+    # what remains is the planted noise (sd 3 N m), not model error
+    assert 2.5 < result.rms_Nm() < 3.5
+
+
+def test_cost_and_parameters_are_invariant_to_variable_scaling(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    base = solve(resolve(load_problem(write_problem(tmp_path / "a.toml", start, subjects, "max_iter = 200"))),
+                 verbose=False)
+    rescaled = solve(resolve(load_problem(write_problem(tmp_path / "b.toml", start, subjects, "max_iter = 200",
+                                                        scale_width=7.5, scale_slack=0.01))), verbose=False)
+    assert base.success and rescaled.success
+    assert rescaled.cost == pytest.approx(base.cost, abs=1e-12, rel=1e-6)
+    for a, b in zip(base.estimates, rescaled.estimates):
+        assert a.parameter.label == b.parameter.label
+        assert b.value == pytest.approx(a.value, rel=1e-6)
+    assert rescaled.ident.free[0].scale == 7.5 and base.ident.free[0].scale == pytest.approx(0.54)
+
+
+def test_objective_gradient_equals_finite_differences(noiseless, rng):
+    root, subjects, start = noiseless
+    asm = assemble(resolve(load_problem(write_problem(root / "g.toml", start, subjects))))
+    x = asm.x0 * (1 + 0.05 * rng.standard_normal(asm.x0.size))
+    f = ca.Function("f", [asm.nlp["x"]], [asm.nlp["f"]])
+    grad = ca.Function("g", [asm.nlp["x"]], [ca.gradient(asm.nlp["f"], asm.nlp["x"])])
+    exact = np.asarray(grad(x)).ravel()
+    for i in rng.choice(x.size, 12, replace=False):
+        h = 1e-6 * max(1.0, abs(x[i]))
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (float(f(xp)) - float(f(xm))) / (2 * h)
+        assert exact[i] == pytest.approx(fd, rel=1e-5, abs=1e-8)
+
+
+def test_reduced_gradient_through_the_equilibria_equals_finite_differences(noiseless, rng):
+    # d cost / d theta with the equilibria eliminated (what the standard errors use)
+    # against finite differences of the forward model (equilibria re-solved).
+    root, subjects, start = noiseless
+    ident = resolve(load_problem(write_problem(root / "r.toml", start, subjects)))
+    asm = assemble(ident)
+    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
+    f = ca.Function("f", [asm.nlp["x"]], [asm.nlp["f"]])
+
+    def cost(z):
+        eq = solve_isometric(fn, asm.pair_a, asm.pair_lm, np.asarray(asm.parameter_fn(z)))
+        assert eq.converged.all()
+        return float(f(np.concatenate([z, eq.fiber_length]))), eq.fiber_length
+
+    z = asm.x0[:asm.n_free] * (1 + 0.03 * rng.standard_normal(asm.n_free))
+    _, lce = cost(z)
+    x = np.concatenate([z, lce])
+    X = asm.nlp["x"]
+    gf = ca.Function("gf", [X], [ca.gradient(asm.nlp["f"], X)])(x).full().ravel()
+    Jg = ca.Function("jg", [X], [ca.jacobian(asm.nlp["g"], X)])(x).full()
+    dl_dz = -Jg[:, :asm.n_free] / np.diag(Jg[:, asm.n_free:])[:, None]
+    reduced = gf[:asm.n_free] + dl_dz.T @ gf[asm.n_free:]
+    for i in range(0, asm.n_free, 3):
+        h = 1e-6
+        zp, zm = z.copy(), z.copy()
+        zp[i] += h
+        zm[i] -= h
+        fd = (cost(zp)[0] - cost(zm)[0]) / (2 * h)
+        assert reduced[i] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_iteration_limit_is_reported_as_failure(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    problem = write_problem(tmp_path / "short.toml", start, subjects)
+    result = solve(resolve(load_problem(problem)), {"max_iter": 1}, verbose=False)
+    assert not result.success
+    assert result.status == "Maximum_Iterations_Exceeded"
+    out = tmp_path / "out"
+    code = main(["fit", str(problem), "--out", str(out), "--ipopt", "max_iter=1", "--quiet"])
+    assert code == 3
+    assert not (out / "fit.json").exists() and not (out / "report.md").exists()
+    assert json.loads((out / "failure.json").read_text())["success"] is False
+
+
+@pytest.mark.slow
+def test_cli_fit_writes_the_contracted_outputs(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    problem = write_problem(tmp_path / "cli.toml", start, subjects)
+    out = tmp_path / "out"
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    for key in ("success", "status", "iterations", "wall_time_s", "muscles", "subjects", "rms_Nm"):
+        assert key in doc
+    assert doc["success"] is True
+    assert set(doc["muscles"]) == set(PUBLISHED.muscle_names)
+    assert doc["muscles"]["soleus"]["width"] == pytest.approx(truth("fiber_width", "soleus"), rel=1e-4)
+    assert doc["muscles"]["soleus"]["tendon_slack_length_m"] == pytest.approx(
+        truth("tendon_slack_length", "soleus"), rel=1e-4)
+    assert doc["subjects"]["synth1"]["strength_scale"] == pytest.approx(0.8, rel=1e-4)
+    assert set(doc["subjects"]["synth0"]["rms_Nm"]) >= {"hip_flexion", "ankle_plantarflexion", "all"}
+    assert all(p["standard_error"] is not None for p in doc["parameters"])
+    # the resolved problem reruns to the same answer
+    again = tmp_path / "again"
+    assert main(["fit", str(out / "problem_resolved.toml"), "--out", str(again), "--quiet"]) == 0
+    doc2 = json.loads((again / "fit.json").read_text())
+    assert doc2["cost"] == pytest.approx(doc["cost"], rel=1e-6, abs=1e-12)
+    for name in ("report.md", "residuals.png", "widths.png", "hip_extension_map_fitted_hamstrings.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_subjects_override(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    spec = load_problem(write_problem(tmp_path / "o.toml", start, tmp_path / "nowhere"))
+    ident = resolve(spec, [subjects / "synth1"])
+    assert [s.id for s in ident.subjects] == ["synth1"]
+
+
+@pytest.mark.parametrize("body,fragment,line", [
+    ("[model]\ncolour = 1\n", "unknown key 'colour' in [model]", 2),
+    ("[modle]\n", "unknown section [modle]", 1),
+    ("[parameters.fibre_width]\nlower = 1\n", "unknown parameter 'fibre_width'", 1),
+    ("[parameters.fiber_width]\nmuscles = \"all\"\nlowr = 0.1\n", "unknown key 'lowr'", 3),
+    ("[parameters.fiber_width]\nlower = 1\nrelative_lower = 0.5\n", "not both", 3),
+    ("[parameters.fiber_width]\nscale = -1\n", "scale must be positive", 2),
+    ("[fixed]\nfrom_morphology = [\"fiber_width\"]\n[parameters.fiber_width]\nlower = 0.1\n",
+     "both fixed from morphology and free", 3),
+    ("[objective]\nweighting = \"random\"\n", "objective.weighting", 2),
+    ("[model]\nforce_length = \"cubic\"\n", "model.force_length", 2),
+])
+def test_bad_problem_files_fail_clearly(tmp_path, body, fragment, line):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(InputError) as info:
+        load_problem(path)
+    assert fragment in info.value.message
+    assert info.value.line == line
+    assert str(path) in str(info.value)
+
+
+def test_unknown_muscle_and_bounds_excluding_the_start(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    path = tmp_path / "m.toml"
+    path.write_text(f'[model]\nparameters = "published"\n[subjects]\nfolders = ["{subjects}"]\n'
+                    '[parameters.fiber_width]\nmuscles = ["soleus", "biceps"]\n')
+    with pytest.raises(InputError, match="unknown muscle 'biceps'") as info:
+        resolve(load_problem(path))
+    assert info.value.line == 6
+    path.write_text(f'[model]\nparameters = "published"\n[subjects]\nfolders = ["{subjects}"]\n'
+                    '[parameters.fiber_width]\nmuscles = ["soleus"]\nlower = 1.5\nupper = 3\n')
+    with pytest.raises(InputError, match="exclude the start value 1.039"):
+        resolve(load_problem(path))
+
+
+def test_no_subjects_fails_clearly(tmp_path):
+    path = tmp_path / "n.toml"
+    path.write_text('[parameters.fiber_width]\nmuscles = ["soleus"]\n')
+    with pytest.raises(InputError, match="no subjects"):
+        resolve(load_problem(path))
