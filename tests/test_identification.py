@@ -213,3 +213,25 @@ def test_no_subjects_fails_clearly(tmp_path):
     path.write_text('[parameters.fiber_width]\nmuscles = ["soleus"]\n')
     with pytest.raises(InputError, match="no subjects"):
         resolve(load_problem(path))
+
+
+def test_multistart_keeps_the_best_converged_start(noiseless, tmp_path):
+    root, subjects, start = noiseless
+    problem = write_problem(tmp_path / "ms.toml", start, subjects, "max_iter = 300")
+    problem.write_text(problem.read_text() + "\n[multistart]\nstarts = 3\nseed = 5\n")
+    result = solve(resolve(load_problem(problem)), verbose=False)
+    assert len(result.starts) == 3
+    converged = [s["cost"] for s in result.starts if s["status"] == "Solve_Succeeded"]
+    assert result.success and result.cost == pytest.approx(min(converged), rel=1e-12)
+    assert result.starts[result.best_start]["cost"] == pytest.approx(result.cost, rel=1e-12)
+    assert 1 <= result.n_starts_at_best <= 3
+
+
+@pytest.mark.parametrize("body,fragment", [("[multistart]\nstarts = 0\n", "multistart.starts"),
+                                           ("[multistart]\nseed = -1\n", "multistart.seed"),
+                                           ("[multistart]\ntries = 2\n", "unknown key 'tries'")])
+def test_bad_multistart(tmp_path, body, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(InputError, match=fragment):
+        load_problem(path)

@@ -80,6 +80,18 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import DEFAULT_PROBLEMS, run_compare
+
+    problems = args.problems or [str(Path("problems") / f"{n}.toml") for n in DEFAULT_PROBLEMS]
+    doc = run_compare(problems, args.subjects, Path(args.out), verbose=False)
+    for name, r in doc["problems"].items():
+        rms = f"RMS {r['rms_Nm']:.2f} N m" if r["success"] else "NOT CONVERGED"
+        print(f"{name:18s} {r['status']:28s} {rms}")
+    print(f"wrote {args.out}/comparison.md")
+    return 0 if all(r["success"] for r in doc["problems"].values()) else 3
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -126,6 +138,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
     p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser("compare", help="run several problem files in turn and tabulate error and parameters",
+                       description="Run problem files one after another (default: the four hybrid calibrations "
+                                   "theoretical, width_slack, lceopt_slack, phenomenological in problems/) and "
+                                   "write comparison.md/.json with the error per task and the fitted parameters.")
+    p.add_argument("problems", nargs="*", help="problem files (default: the four hybrid calibrations)")
+    p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problems' subjects")
+    p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")

@@ -125,6 +125,8 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
             "residual_sd_weighted": _num(result.noise_sd_weighted),
         },
         "equilibrium_mismatch_Nm": _num(result.equilibrium_mismatch_Nm),
+        "multistart": {"starts": result.starts, "best_start": result.best_start,
+                       "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
     }
 
@@ -210,7 +212,14 @@ def report_markdown(doc: dict, result: FitResult) -> str:
           f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations, {doc['wall_time_s']:.2f} s; "
           f"cost {doc['cost']:.6g}",
           f"- RMS error {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)",
-          f"- NLP vs forward-solved moments at the optimum: {doc['equilibrium_mismatch_Nm']:.1e} N m", ""]
+          f"- NLP vs forward-solved moments at the optimum: {doc['equilibrium_mismatch_Nm']:.1e} N m",
+          f"- starts: {len(doc['multistart']['starts'])}; best from start {doc['multistart']['best_start']}; "
+          f"{doc['multistart']['starts_at_best_cost']} converged start(s) reached the best cost "
+          "(the NLP is not convex: fewer means less certainty that this is the global optimum)", ""]
+    L += ["| start | status | cost | iterations |", "|---|---|---|---|"]
+    L += [f"| {s['start']} | {s['status']} | {'-' if s['cost'] is None else format(s['cost'], '.6g')} | "
+          f"{s['iterations']} |" for s in doc["multistart"]["starts"]]
+    L += [""]
     L += ["## Error per subject and task", "",
           "RMS in N m, fitted (start), and as % of the task's peak measured moment.", ""]
     tasks = [t.value for t in TASKS]

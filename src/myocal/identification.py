@@ -23,7 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from .equilibrium import solve_isometric
-from .errors import InputError
+from .errors import ConvergenceError, InputError
 from .leg import TASKS, Leg, Task
 from .muscle import hill
 from .muscle.hill import HILL_PARAMETERS
@@ -260,6 +260,14 @@ class FitResult:
     noise_sd_weighted: float
     identifiable: bool
     ipopt_options: dict = field(default_factory=dict)
+    starts: list = field(default_factory=list)  #: status, cost, iterations of every start
+    best_start: int = 0
+
+    @property
+    def n_starts_at_best(self) -> int:
+        """How many converged starts reached the best cost (to 1e-6 relative)."""
+        return sum(1 for s in self.starts if s["status"] == "Solve_Succeeded" and s["cost"] is not None
+                   and s["cost"] <= self.cost * (1 + 1e-6) + 1e-12)
 
     def value(self, name: str, muscle: str | None = None, subject: str | None = None) -> float:
         """Fitted value (the parameter set's value where the parameter is not free)."""
@@ -317,6 +325,29 @@ def forward_moments(subject_legs, options) -> np.ndarray:
     return np.concatenate(out)
 
 
+def start_points(ident: Identification, asm: Assembly):
+    """The declared start, then ``starts - 1`` seeded random starts inside the bounds.
+
+    Random parameters are uniform between finite bounds (log-normal around the start
+    where a bound is infinite); each start's equilibrium lengths come from the
+    forward solver, so every start is feasible.  ``None`` marks a start without an
+    equilibrium (skipped).
+    """
+    yield asm.x0 if asm.start_converged else None
+    rng = np.random.default_rng(ident.spec.seed)
+    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
+    for _ in range(ident.spec.starts - 1):
+        values = []
+        for f in ident.free:
+            if np.isfinite(f.lower) and np.isfinite(f.upper):
+                values.append(rng.uniform(f.lower, f.upper))
+            else:
+                values.append(np.clip(f.start * np.exp(0.3 * rng.standard_normal()), f.lower, f.upper))
+        z = np.array(values) / np.array([f.scale for f in ident.free])
+        eq = solve_isometric(fn, asm.pair_a, asm.pair_lm, np.asarray(asm.parameter_fn(z)))
+        yield np.concatenate([z, eq.fiber_length]) if eq.converged.all() else None
+
+
 def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True) -> FitResult:
     """Assemble and solve the identification NLP, then estimate the parameter uncertainty."""
     start_time = time.perf_counter()
@@ -327,11 +358,28 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     options.update(ident.spec.ipopt)
     options.update(ipopt_options or {})
     solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
-    sol = solver(x0=asm.x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0)
-    stats = solver.stats()
-    status = str(stats.get("return_status", "unknown"))
-    success = status == "Solve_Succeeded"
-    x = np.asarray(sol["x"]).ravel()
+    starts = []
+    best = None
+    for k, x0 in enumerate(start_points(ident, asm)):
+        if x0 is None:
+            starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
+            continue
+        if verbose and ident.spec.starts > 1:
+            print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
+        sol = solver(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0)
+        stats = solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        entry = {"start": k, "status": status, "cost": float(sol["f"]), "iterations": int(stats.get("iter_count", -1))}
+        starts.append(entry)
+        ok = status == "Solve_Succeeded"
+        # Prefer converged starts; among them the lowest cost (the NLP is not convex).
+        if best is None or (ok and (not best[0] or entry["cost"] < best[1]["cost"])):
+            best = (ok, entry, np.asarray(sol["x"]).ravel())
+    if best is None:
+        raise ConvergenceError("no start point had an isometric equilibrium")
+    success, best_entry, x = best
+    status = best_entry["status"]
+    stats = {"iter_count": sum(s["iterations"] for s in starts)}
     z = x[:asm.n_free]
     free = ident.free
     values = z * np.array([f.scale for f in free])
@@ -379,7 +427,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         correlation_labels=[free[j].label for j in interior], predicted_Nm=predicted,
         start_predicted_Nm=start_pred, measured_Nm=asm.measured, point_subject=asm.point_subject,
         equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
-        identifiable=identifiable, ipopt_options=options)
+        identifiable=identifiable, ipopt_options=options, starts=starts, best_start=best_entry["start"])
     forward = forward_moments([(s, result.fitted_leg(s)) for s in ident.subjects], ident.spec.options)
     result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
         else float("inf")

@@ -39,6 +39,10 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     [objective]
     weighting = "task_peak"         # task_peak | none
 
+    [multistart]                    # the NLP is not convex: solve from several starts
+    starts = 8                      # the declared start + 7 seeded random ones in the bounds
+    seed = 0
+
     [ipopt]
     tol = 1e-10
 
@@ -70,6 +74,7 @@ _SECTIONS = {
     "fixed": {"from_morphology"},
     "parameters": None,  # checked per parameter
     "objective": {"weighting"},
+    "multistart": {"starts", "seed"},
     "ipopt": None,  # passed to Ipopt
 }
 _PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
@@ -110,6 +115,8 @@ class ProblemSpec:
     from_morphology: tuple[str, ...]
     weighting: str
     ipopt: dict
+    starts: int = 1
+    seed: int = 0
     document: dict = field(repr=False, default_factory=dict)
 
 
@@ -239,12 +246,19 @@ def load_problem(path) -> ProblemSpec:
     weighting = doc.get("objective", {}).get("weighting", "task_peak")
     if weighting not in WEIGHTINGS:
         fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
+    multistart = doc.get("multistart", {})
+    starts = multistart.get("starts", 1)
+    seed = multistart.get("seed", 0)
+    if isinstance(starts, bool) or not isinstance(starts, int) or not 1 <= starts <= 1000:
+        fail("multistart.starts must be an integer from 1 to 1000", "starts", "multistart")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        fail("multistart.seed must be a non-negative integer", "seed", "multistart")
     ipopt = dict(doc.get("ipopt", {}))
     for key, value in ipopt.items():
         if not isinstance(value, (int, float, str)) or isinstance(value, bool):
             fail(f"ipopt option {key} must be a number or a string", key, "ipopt")
     return ProblemSpec(path.resolve(), name, problem.get("description", ""), parameter_set, ModelOptions(shape, pee),
-                       subject_folders, tuple(specs), morphology, weighting, ipopt, doc)
+                       subject_folders, tuple(specs), morphology, weighting, ipopt, starts, seed, doc)
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -290,6 +304,7 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
             if v is not None:
                 lines.append(f"{key} = {value(v)}")
         lines.append("")
-    lines += ["[objective]", f"weighting = {value(spec.weighting)}", "", "[ipopt]"]
+    lines += ["[objective]", f"weighting = {value(spec.weighting)}", "",
+              "[multistart]", f"starts = {spec.starts}", f"seed = {spec.seed}", "", "[ipopt]"]
     lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]
     return "\n".join(lines) + "\n"
