@@ -423,7 +423,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
                  for f, v, s, b in zip(free, values, se, at_bound)]
     result = FitResult(
         ident=ident, success=success, status=status, iterations=int(stats.get("iter_count", -1)),
-        wall_time_s=0.0, cost=float(sol["f"]), estimates=estimates, correlation=corr,
+        wall_time_s=0.0, cost=float(best_entry["cost"]), estimates=estimates, correlation=corr,
         correlation_labels=[free[j].label for j in interior], predicted_Nm=predicted,
         start_predicted_Nm=start_pred, measured_Nm=asm.measured, point_subject=asm.point_subject,
         equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
