@@ -34,41 +34,25 @@ IDX = {n: HILL_PARAMETERS.index(n) for n in HILL_PARAMETERS}
 def baseline(asm, max_nfev=None):
     """least_squares with nested brentq equilibria and a 2-point finite-difference Jacobian."""
     pair_a, pair_lm = asm.pair_a, asm.pair_lm
-    A = asm.moment_fn  # only to get the moment-assembly matrix: evaluate by hand below
-    del A
-    # moment assembly coefficients, recovered from the symbolic graph once
-    import casadi as ca
 
-    x = asm.nlp["x"]
-    lce_sym = x[asm.n_free:]
-    # d moment / d force is the sparse coefficient matrix: get it from the Jacobian at any point
-    force_sym = ca.SX.sym("force", asm.n_lce)
-    del lce_sym, force_sym
-    z0 = asm.x0[:asm.n_free]
-
-    def moments_from(z):
+    def equilibria(z):
         P = np.asarray(asm.parameter_fn(z))
-        forces = np.empty(pair_a.size)
         lce = np.empty(pair_a.size)
         for k in range(pair_a.size):
             p = P[:, k]
             args = (pair_a[k], pair_lm[k], p[IDX["max_isometric_force"]], p[IDX["optimal_fiber_length"]],
                     p[IDX["fiber_width"]], p[IDX["tendon_slack_length"]], p[IDX["pee_slack_length"]],
                     p[IDX["pee_stiffness"]], p[IDX["tendon_strain_at_max_force"]])
-            root = brentq(lambda L: isometric_residual(L, *args)[0], -10.0, 10.0, xtol=1e-12)
-            lce[k] = root
-            forces[k] = isometric_residual(root, *args)[1]
+            lce[k] = brentq(lambda L: isometric_residual(L, *args)[0], -10.0, 10.0, xtol=1e-12)
         return lce
 
     def residuals(z):
-        lce = moments_from(z)
-        return np.asarray(asm.error_fn(np.concatenate([z, lce]))).ravel()
+        return np.asarray(asm.error_fn(np.concatenate([z, equilibria(z)]))).ravel()
 
-    lb = asm.lbx[:asm.n_free]
-    ub = asm.ubx[:asm.n_free]
+    z0 = asm.x0[:asm.n_free]
     t0 = time.perf_counter()
-    sol = least_squares(residuals, z0, bounds=(lb, ub), jac="2-point", method="trf", x_scale=1.0,
-                        xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=max_nfev)
+    sol = least_squares(residuals, z0, bounds=(asm.lbx[:asm.n_free], asm.ubx[:asm.n_free]), jac="2-point",
+                        method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=max_nfev)
     return time.perf_counter() - t0, float(sol.cost), sol.nfev, sol.status
 
 
@@ -107,19 +91,29 @@ def growth(tmp: Path):
 
 
 def main():
+    from dataclasses import replace
+
     spec = load_problem(ROOT / "problems" / "width_slack.toml")
     ident = resolve(spec)
-    solve(ident, verbose=False)  # warm-up: imports, Ipopt plugin load
-    result = solve(ident, verbose=False)
+    single = replace(ident, spec=replace(spec, starts=1))
+    solve(single, verbose=False)  # warm-up: imports, Ipopt plugin load
+    one = solve(single, verbose=False)
+    multi = solve(ident, verbose=False)
     asm = assemble(ident)
-    t_base, cost_base, nfev, status = baseline(asm)
     print(f"width/SEE-slack fit, shipped problem: {len(ident.free)} parameters, "
           f"{sum(len(s.data) for s in ident.subjects)} points, {asm.n_lce} equilibria")
-    print(f"  myocal (one Ipopt NLP, exact derivatives): {result.wall_time_s:8.2f} s, cost {result.cost:.8g}, "
-          f"{result.status}, {result.iterations} iterations")
-    print(f"  baseline (least_squares + brentq + FD)   : {t_base:8.2f} s, cost {cost_base:.8g}, "
-          f"status {status}, {nfev} residual evaluations")
-    print(f"  speed-up: {t_base / result.wall_time_s:.1f}x; cost ratio myocal/baseline {result.cost / cost_base:.6f}")
+    print(f"  myocal, declared start only          : {one.wall_time_s:8.2f} s, cost {one.cost:.8g}, "
+          f"{one.status}, {one.iterations} iterations")
+    print(f"  myocal, {spec.starts} starts (as the problem says) : {multi.wall_time_s:8.2f} s, cost {multi.cost:.8g}, "
+          f"{multi.n_starts_at_best} of {spec.starts} starts at the best cost")
+    print("  baseline (least_squares + brentq + FD) from the declared start: running (several minutes)...", flush=True)
+    t_base, cost_base, nfev, status = baseline(asm)
+    print(f"  baseline                             : {t_base:8.2f} s, cost {cost_base:.8g}, "
+          f"least_squares status {status}, {nfev} residual evaluations")
+    print(f"  ratio baseline / myocal single start : {t_base / one.wall_time_s:.0f}x "
+          f"(cost myocal/baseline {one.cost / cost_base:.4f})")
+    print(f"  ratio baseline / myocal multistart   : {t_base / multi.wall_time_s:.0f}x "
+          f"(cost myocal/baseline {multi.cost / cost_base:.4f})")
     with tempfile.TemporaryDirectory() as tmp:
         growth(Path(tmp))
 

@@ -92,6 +92,33 @@ def _cmd_compare(args) -> int:
     return 0 if all(r["success"] for r in doc["problems"].values()) else 3
 
 
+def _cmd_codegen(args) -> int:
+    from .codegen import build, compiler, generate, leg_from_fit
+    from .prediction import parameter_set
+
+    if args.params.endswith(".json"):
+        leg = leg_from_fit(args.params)
+    else:
+        _, leg = parameter_set(args.params)
+    if args.muscles:
+        for name in args.muscles:
+            if name not in leg.muscle_names:
+                raise InputError("--muscles", f"unknown muscle {name!r}; expected some of {', '.join(leg.muscle_names)}")
+    out = Path(args.out)
+    generated = generate(out, leg, _model_options(args), args.muscles)
+    print(f"wrote {len(generated.functions)} generated functions to {out}/myocal_model.c (documented in myocal.h)")
+    if args.no_build:
+        return 0
+    if compiler() is None:
+        print("no C compiler found: sources written, library not built", file=sys.stderr)
+        return 0
+    result = build(out)
+    if "warning" in result.stderr:
+        print(result.stderr, file=sys.stderr)
+    print(f"built {out}/libmyocal_model.so and {out}/example")
+    return 0
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -147,6 +174,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problems' subjects")
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("codegen", help="export the state equation, Jacobians and equilibrium as C code",
+                       description="Generate C code (CasADi code generator) for the implicit state equation "
+                                   "f(x, xdot, u, p) = 0 of one muscle and of the eight-muscle leg, with Jacobians "
+                                   "with respect to x, xdot, u and p, parameters as inputs or baked in, plus the "
+                                   "isometric equilibrium; write a documented header, a Makefile and an example "
+                                   "program, and compile them. Nothing is written outside --out.")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--muscles", nargs="+", metavar="NAME",
+                       help="also generate single-muscle functions with these muscles' parameters baked in")
+    group.add_argument("--model", choices=["leg8"], default="leg8", help="the whole-leg model (default leg8)")
+    p.add_argument("--params", default="published",
+                   help="parameters to bake in: published, theoretical, a leg TOML or a fit.json (default published)")
+    p.add_argument("--out", default="build/c", help="output folder (default build/c)")
+    p.add_argument("--no-build", action="store_true", help="write the sources only")
+    _add_model_options(p)
+    p.set_defaults(func=_cmd_codegen)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")
