@@ -35,6 +35,7 @@ test-fast: $(BIN)/.installed
 
 bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_equilibrium.py
+	$(BIN)/python bench/bench_codegen.py
 	$(BIN)/python bench/bench_fit.py
 
 # Rebuild subjects/ from data/anderson2007/ (the shipped files are its output).

@@ -62,11 +62,13 @@ def _assert_equal(compiled, symbolic, args, names):
 def test_muscle_function_and_jacobians_equal_the_symbolic_ones(built, rng):
     _, _, _, model = built
     f = hill.state_function()
-    jac = f.factory("ref_jac", f.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u", "jac:f:p"])
-    cf, cj = model.function("myocal_muscle"), model.function("myocal_muscle_jac")
+    jac = f.factory("ref_jac", f.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
+    jac_p = f.factory("ref_jac_p", f.name_in(), ["jac:f:p", "jac:force:p"])
+    cf, cj, cjp = (model.function(n) for n in ("myocal_muscle", "myocal_muscle_jac", "myocal_muscle_jac_p"))
     for args in _random_muscle_points(rng):
         _assert_equal(cf, f, args, ["f", "force"])
-        _assert_equal(cj, jac, args, ["jac_f_x", "jac_f_xdot", "jac_f_u", "jac_f_p"])
+        _assert_equal(cj, jac, args, ["jac_f_x", "jac_f_xdot", "jac_f_u"])
+        _assert_equal(cjp, jac_p, args, ["jac_f_p", "jac_force_p"])
 
 
 def test_leg_function_and_jacobians_equal_the_symbolic_ones(built, rng):
@@ -74,15 +76,17 @@ def test_leg_function_and_jacobians_equal_the_symbolic_ones(built, rng):
 
     _, _, _, model = built
     f = state_function()
-    jac = f.factory("ref_leg_jac", f.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u", "jac:f:p"])
-    cf, cj = model.function("myocal_leg8"), model.function("myocal_leg8_jac")
+    jac = f.factory("ref_leg_jac", f.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
+    jac_p = f.factory("ref_leg_jac_p", f.name_in(), ["jac:f:p", "jac:moment:p"])
+    cf, cj, cjp = (model.function(n) for n in ("myocal_leg8", "myocal_leg8_jac", "myocal_leg8_jac_p"))
     baked, baked_jac = model.function("myocal_leg8_baked"), model.function("myocal_leg8_baked_jac")
     for k in range(15):
         a = np.zeros(8) if k == 0 else rng.uniform(0, 1, 8)
         args = dict(x=np.concatenate([a, rng.uniform(0.5, 1.5, 8)]), xdot=rng.uniform(-8, 8, 16),
                     u=rng.uniform(0, 1, 8), p=LEG.parameter_vector(), q=rng.uniform([-0.5, 0, -0.6], [1.3, 1.8, 0.5]))
         _assert_equal(cf, f, args, ["f", "force", "moment"])
-        _assert_equal(cj, jac, args, ["jac_f_x", "jac_f_xdot", "jac_f_u", "jac_f_p"])
+        _assert_equal(cj, jac, args, ["jac_f_x", "jac_f_xdot", "jac_f_u"])
+        _assert_equal(cjp, jac_p, args, ["jac_f_p", "jac_moment_p"])
         no_p = {k2: v for k2, v in args.items() if k2 != "p"}
         _assert_equal(baked, lambda **kw: f(p=LEG.parameter_vector(), **kw), no_p, ["f", "force", "moment"])
         ref = jac(**args)

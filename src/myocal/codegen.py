@@ -320,14 +320,17 @@ def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions()
     leg = leg or load_leg()
     muscle_fn = hill.state_function(options.force_length, options.parallel_elastic)
     muscle = _renamed(muscle_fn, "myocal_muscle")
-    muscle_jac = muscle.factory("myocal_muscle_jac", muscle.name_in(),
-                                ["jac:f:x", "jac:f:xdot", "jac:f:u", "jac:f:p"])
+    # Simulators need df/d(x, xdot, u) at every step; identification also df/dp.
+    # Two functions, so that a simulator does not pay for the parameter Jacobian.
+    muscle_jac = muscle.factory("myocal_muscle_jac", muscle.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
+    muscle_jac_p = muscle.factory("myocal_muscle_jac_p", muscle.name_in(), ["jac:f:p", "jac:force:p"])
     iso = hill.isometric_function(options.force_length, options.parallel_elastic)
     iso = _renamed(iso, "myocal_muscle_isometric")
     n = len(leg.muscles)
     legf = state_function(n, options)
     leg_fn = _renamed(legf, "myocal_leg8")
-    leg_jac = leg_fn.factory("myocal_leg8_jac", leg_fn.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u", "jac:f:p"])
+    leg_jac = leg_fn.factory("myocal_leg8_jac", leg_fn.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
+    leg_jac_p = leg_fn.factory("myocal_leg8_jac_p", leg_fn.name_in(), ["jac:f:p", "jac:moment:p"])
     # baked: the parameter vector is a constant of the generated code
     pvec = leg.parameter_vector()
     xs, xds, us, qs = (ca.MX.sym(nm, leg_fn.size1_in(nm)) for nm in ("x", "xdot", "u", "q"))
@@ -335,7 +338,7 @@ def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions()
     baked = ca.Function("myocal_leg8_baked", [xs, xds, us, qs], [baked_out["f"], baked_out["force"],
                         baked_out["moment"]], ["x", "xdot", "u", "q"], ["f", "force", "moment"]).expand()
     baked_jac = baked.factory("myocal_leg8_baked_jac", baked.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
-    functions = [muscle, muscle_jac, iso, leg_fn, leg_jac, baked, baked_jac]
+    functions = [muscle, muscle_jac, muscle_jac_p, iso, leg_fn, leg_jac, leg_jac_p, baked, baked_jac]
     for name in muscles or []:
         i = leg.index(name)
         pm = leg.muscles[i].parameters.to_vector()
