@@ -83,15 +83,16 @@ def test_objective_gradient_equals_finite_differences(noiseless, rng):
     root, subjects, start = noiseless
     asm = assemble(resolve(load_problem(write_problem(root / "g.toml", start, subjects))))
     x = asm.x0 * (1 + 0.05 * rng.standard_normal(asm.x0.size))
-    f = ca.Function("f", [asm.nlp["x"]], [asm.nlp["f"]])
-    grad = ca.Function("g", [asm.nlp["x"]], [ca.gradient(asm.nlp["f"], asm.nlp["x"])])
-    exact = np.asarray(grad(x)).ravel()
+    ones = np.ones(asm.measured.size)
+    f = ca.Function("f", [asm.nlp["x"], asm.nlp["p"]], [asm.nlp["f"]])
+    grad = ca.Function("g", [asm.nlp["x"], asm.nlp["p"]], [ca.gradient(asm.nlp["f"], asm.nlp["x"])])
+    exact = np.asarray(grad(x, ones)).ravel()
     for i in rng.choice(x.size, 12, replace=False):
         h = 1e-6 * max(1.0, abs(x[i]))
         xp, xm = x.copy(), x.copy()
         xp[i] += h
         xm[i] -= h
-        fd = (float(f(xp)) - float(f(xm))) / (2 * h)
+        fd = (float(f(xp, ones)) - float(f(xm, ones))) / (2 * h)
         assert exact[i] == pytest.approx(fd, rel=1e-5, abs=1e-8)
 
 
@@ -102,18 +103,19 @@ def test_reduced_gradient_through_the_equilibria_equals_finite_differences(noise
     ident = resolve(load_problem(write_problem(root / "r.toml", start, subjects)))
     asm = assemble(ident)
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
-    f = ca.Function("f", [asm.nlp["x"]], [asm.nlp["f"]])
+    ones = np.ones(asm.measured.size)
+    f = ca.Function("f", [asm.nlp["x"], asm.nlp["p"]], [asm.nlp["f"]])
 
     def cost(z):
         eq = solve_isometric(fn, asm.pair_a, asm.pair_lm, np.asarray(asm.parameter_fn(z)))
         assert eq.converged.all()
-        return float(f(np.concatenate([z, eq.fiber_length]))), eq.fiber_length
+        return float(f(np.concatenate([z, eq.fiber_length]), ones)), eq.fiber_length
 
     z = asm.x0[:asm.n_free] * (1 + 0.03 * rng.standard_normal(asm.n_free))
     _, lce = cost(z)
     x = np.concatenate([z, lce])
     X = asm.nlp["x"]
-    gf = ca.Function("gf", [X], [ca.gradient(asm.nlp["f"], X)])(x).full().ravel()
+    gf = ca.Function("gf", [X, asm.nlp["p"]], [ca.gradient(asm.nlp["f"], X)])(x, ones).full().ravel()
     Jg = ca.Function("jg", [X], [ca.jacobian(asm.nlp["g"], X)])(x).full()
     dl_dz = -Jg[:, :asm.n_free] / np.diag(Jg[:, asm.n_free:])[:, None]
     reduced = gf[:asm.n_free] + dl_dz.T @ gf[asm.n_free:]

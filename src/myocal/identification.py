@@ -48,9 +48,12 @@ class FreeParameter:
     lower: float
     upper: float
     scale: float
+    effect: str | None = None  #: the candidate effect this parameter belongs to
 
     @property
     def label(self) -> str:
+        if self.effect:
+            return f"{self.effect}.{self.name}"
         where = [w for w in (self.muscle, self.subject) if w]
         return f"{self.name}[{', '.join(where)}]" if where else self.name
 
@@ -63,6 +66,24 @@ class Identification:
     leg: Leg  #: the parameter set at the reference height: fixed values and start values
     subjects: list[Subject]
     free: list[FreeParameter]
+    effects: list = field(default_factory=list)  #: candidate effects added to the model
+
+    def with_effect(self, effect, start_values: dict | None = None) -> "Identification":
+        """A copy with ``effect`` added; its parameters start neutral; ``start_values`` by label."""
+        start_values = start_values or {}
+        free = []
+        for f in self.free:
+            v = start_values.get(f.label, f.start)
+            free.append(replace(f, start=float(np.clip(v, f.lower, f.upper))))
+        for ep in effect.parameters(self):
+            fp = FreeParameter(ep.name, None, None, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name)
+            free.append(replace(fp, start=float(start_values.get(fp.label, ep.neutral))))
+        return replace(self, free=free, effects=list(self.effects) + [effect])
+
+    def joint_ranges(self) -> dict:
+        """Per joint, the (min, max) joint angle over all data points, rad."""
+        q = np.vstack([s.data.postures_rad for s in self.subjects])
+        return {j: (float(q[:, i].min()), float(q[:, i].max())) for i, j in enumerate(("hip", "knee", "ankle"))}
 
 
 def _muscles_of(spec_muscles, leg):
@@ -146,19 +167,27 @@ class Assembly:
     pair_a: np.ndarray
     pair_lm: np.ndarray
     start_converged: bool
+    pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
 
 
 def assemble(ident: Identification) -> Assembly:
+    """Build the NLP: decision variables ``[z; lce]``, parameter ``mask`` (1 = fit this point)."""
+    from .effects import Context, Effect
+
     spec, leg, subjects, free = ident.spec, ident.leg, ident.subjects, ident.free
     options = spec.options
     nz = len(free)
     z = ca.SX.sym("z", nz)
     theta = [free[j].scale * z[j] for j in range(nz)]
-    lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free)}
+    lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free) if f.effect is None}
+    effect_theta = {e.name: {f.name: theta[j] for j, f in enumerate(free) if f.effect == e.name}
+                    for e in ident.effects}
+    effects = ident.effects
+    ranges = ident.joint_ranges()
+    antagonists_act = options.parallel_elastic or any(e.name == "coactivation" for e in effects)
 
-    pair_cols, pair_a, pair_lm, rows, cols, coef = [], [], [], [], [], []
+    pair_cols, pair_a, pair_lm, moments = [], [], [], []
     measured, weights, point_subject = [], [], []
-    n_points = 0
     for s_index, subject in enumerate(subjects):
         factor = subject.height_m / leg.height_m
         j_strength = lookup.get((STRENGTH_SCALE, None, subject.id), lookup.get((STRENGTH_SCALE, None, None)))
@@ -166,69 +195,101 @@ def assemble(ident: Identification) -> Assembly:
         columns = []
         for muscle in leg.muscles:
             base = muscle.parameters.to_vector()
-            entries = []
+            values = {}
             for k, pname in enumerate(HILL_PARAMETERS):
                 j = lookup.get((pname, muscle.name, subject.id), lookup.get((pname, muscle.name, None)))
-                v = theta[j] if j is not None else base[k]
-                if pname in LENGTH_PARAMETERS:
-                    v = v * factor
-                if pname == "max_isometric_force":
-                    v = v * strength
-                entries.append(v)
-            columns.append(ca.vertcat(*entries))
+                values[pname] = theta[j] if j is not None else base[k]
+            ctx = Context(subject=subject, muscle=muscle.name, joint_ranges=ranges)
+            for e in effects:
+                values = e.muscle_parameters(values, effect_theta[e.name], ctx)
+            for pname in LENGTH_PARAMETERS:
+                values[pname] = values[pname] * factor
+            values["max_isometric_force"] = values["max_isometric_force"] * strength
+            columns.append(ca.vertcat(*[values[n] for n in HILL_PARAMETERS]))
         scaled = leg.scaled_to_height(subject.height_m)
         data = subject.data
-        lm_all = scaled.muscle_tendon_lengths(data.postures_rad)
         w = task_weights(subject, spec.weighting)
         for i, task in enumerate(data.tasks):
             activations = scaled.activations(task)
             j_axis = task.joint_index
+            q = ca.DM(data.postures_rad[i])
+            ctx = Context(subject=subject, task=task, joint_ranges=ranges)
+            for e in effects:
+                q = e.true_posture(q, effect_theta[e.name], ctx)
             for m, muscle in enumerate(scaled.muscles):
-                r = muscle.path.moment_arms[j_axis]
-                # Inactive muscles carry force only through the PEE; with the PEE off
-                # their equilibrium force is exactly zero and they are left out.
-                if r == 0.0 or (activations[m] == 0.0 and not options.parallel_elastic):
+                r0 = ca.DM(muscle.path.moment_arms)
+                if muscle.path.moment_arms[j_axis] == 0.0:
                     continue
+                agonist = activations[m] > 0
+                # Inactive muscles carry force only through the PEE (or coactivation);
+                # otherwise their equilibrium force is exactly zero and they are left out.
+                if not agonist and not antagonists_act:
+                    continue
+                mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist,
+                               joint_ranges=ranges, q=q)
+                lm, r = muscle.path.muscle_tendon_length_neutral - ca.dot(r0, q), r0
+                a = activations[m]
+                for e in effects:
+                    if type(e).path is not Effect.path:  # only effects that change the path
+                        lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, effect_theta[e.name], mctx)
+                    a = e.activation(a, effect_theta[e.name], mctx)
                 pair_cols.append(columns[m])
-                pair_a.append(activations[m])
-                pair_lm.append(lm_all[i, m])
-                rows.append(n_points + i)
-                cols.append(len(pair_cols) - 1)
-                coef.append(task.direction * r)
+                pair_a.append(a)
+                pair_lm.append(lm)
+                k = len(pair_cols) - 1
+                moments.append((len(measured) + i, task.direction * r[j_axis], k))
+            extra = 0
+            for e in effects:
+                extra = extra + e.extra_moment(q, effect_theta[e.name], ctx)
+            moments.append((len(measured) + i, extra, None))
         measured.extend(data.moment_Nm)
         weights.extend(w)
         point_subject.extend([s_index] * len(data))
-        n_points += len(data)
 
+    n_points = len(measured)
     K = len(pair_cols)
     lce = ca.SX.sym("lce", K)
     P = ca.horzcat(*pair_cols)
+    a_row = ca.horzcat(*[ca.SX(v) if not isinstance(v, ca.SX) else v for v in pair_a])
+    lm_row = ca.horzcat(*[ca.SX(v) if not isinstance(v, ca.SX) else v for v in pair_lm])
     fn = hill.isometric_function(options.force_length, options.parallel_elastic)
-    a_row = ca.DM(np.array(pair_a)[None, :])
-    lm_row = ca.DM(np.array(pair_lm)[None, :])
     residual, _, force = fn(lce.T, a_row, lm_row, P)
-    A = ca.DM(sparse.csc_matrix((coef, (rows, cols)), shape=(n_points, K)))
-    moment = ca.mtimes(A, force.T)
+    moment = [0] * n_points
+    for i, c, k in moments:
+        moment[i] = moment[i] + (c * force[k] if k is not None else c)
+    moment = ca.vertcat(*[ca.SX(m) if not isinstance(m, ca.SX) else m for m in moment])
     measured = np.array(measured)
     weights = np.array(weights)
     error = weights * (moment - measured)
+    mask = ca.SX.sym("mask", n_points)
     x = ca.vertcat(z, lce)
-    f = 0.5 * ca.sumsqr(error)
+    f = 0.5 * ca.sumsqr(mask * error)
     g = residual.T
 
     parameter_fn = ca.Function("pair_parameters", [z], [P])
+    pair_inputs_fn = ca.Function("pair_inputs", [z], [a_row, lm_row, P])
     z0 = np.array([fr.start / fr.scale for fr in free])
-    P0 = np.asarray(parameter_fn(z0))
-    eq = solve_isometric(fn, np.array(pair_a), np.array(pair_lm), P0)
+    a0, lm0, P0 = (np.asarray(v) for v in pair_inputs_fn(z0))
+    eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
     lce0 = np.where(eq.converged, eq.fiber_length, 1.0)
     lbx = np.concatenate([[fr.lower / fr.scale for fr in free], np.full(K, -np.inf)])
     ubx = np.concatenate([[fr.upper / fr.scale for fr in free], np.full(K, np.inf)])
     return Assembly(
-        nlp={"x": x, "f": f, "g": g}, n_free=nz, n_lce=K, lbx=lbx, ubx=ubx, x0=np.concatenate([z0, lce0]),
+        nlp={"x": x, "f": f, "g": g, "p": mask}, n_free=nz, n_lce=K, lbx=lbx, ubx=ubx,
+        x0=np.concatenate([z0, lce0]),
         moment_fn=ca.Function("moments", [x], [moment]), error_fn=ca.Function("errors", [x], [error]),
         constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=parameter_fn,
         point_subject=np.array(point_subject), measured=measured, weights=weights,
-        pair_a=np.array(pair_a), pair_lm=np.array(pair_lm), start_converged=bool(eq.converged.all()))
+        pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
+        pair_inputs_fn=pair_inputs_fn)
+
+
+def equilibrium_start(ident: Identification, asm: Assembly, z) -> np.ndarray | None:
+    """``[z; lce]`` with every equilibrium solved by the forward solver, or None if one fails."""
+    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
+    a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z))
+    eq = solve_isometric(fn, a.ravel(), lm.ravel(), P)
+    return np.concatenate([z, eq.fiber_length]) if eq.converged.all() else None
 
 
 @dataclass
@@ -262,6 +323,9 @@ class FitResult:
     ipopt_options: dict = field(default_factory=dict)
     starts: list = field(default_factory=list)  #: status, cost, iterations of every start
     best_start: int = 0
+    x: np.ndarray | None = field(default=None, repr=False)  #: the solution [z; lce]
+    assembly: Assembly | None = field(default=None, repr=False)
+    mask: np.ndarray | None = field(default=None, repr=False)  #: points fitted (1) or held out (0)
 
     @property
     def n_starts_at_best(self) -> int:
@@ -335,7 +399,6 @@ def start_points(ident: Identification, asm: Assembly):
     """
     yield asm.x0 if asm.start_converged else None
     rng = np.random.default_rng(ident.spec.seed)
-    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
     for _ in range(ident.spec.starts - 1):
         values = []
         for f in ident.free:
@@ -344,14 +407,19 @@ def start_points(ident: Identification, asm: Assembly):
             else:
                 values.append(np.clip(f.start * np.exp(0.3 * rng.standard_normal()), f.lower, f.upper))
         z = np.array(values) / np.array([f.scale for f in ident.free])
-        eq = solve_isometric(fn, asm.pair_a, asm.pair_lm, np.asarray(asm.parameter_fn(z)))
-        yield np.concatenate([z, eq.fiber_length]) if eq.converged.all() else None
+        yield equilibrium_start(ident, asm, z)
 
 
-def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True) -> FitResult:
-    """Assemble and solve the identification NLP, then estimate the parameter uncertainty."""
+def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
+          x0: np.ndarray | None = None, mask: np.ndarray | None = None) -> FitResult:
+    """Assemble and solve the identification NLP, then estimate the parameter uncertainty.
+
+    ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
+    point) fits only some points, for cross-validation.
+    """
     start_time = time.perf_counter()
     asm = assemble(ident)
+    mask = np.ones(asm.measured.size) if mask is None else np.asarray(mask, dtype=float)
     options = dict(DEFAULT_IPOPT)
     if not verbose:
         options["print_level"] = 0
@@ -360,13 +428,14 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
     starts = []
     best = None
-    for k, x0 in enumerate(start_points(ident, asm)):
+    points = [x0] if x0 is not None else start_points(ident, asm)
+    for k, x0 in enumerate(points):
         if x0 is None:
             starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
             continue
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
-        sol = solver(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0)
+        sol = solver(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=mask)
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
         entry = {"start": k, "status": status, "cost": float(sol["f"]), "iterations": int(stats.get("iter_count", -1))}
@@ -402,9 +471,10 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     Jg_z, Jg_l = Jg[:, :asm.n_free], Jg[:, asm.n_free:]
     dl_dz = -Jg_z / np.diag(Jg_l)[:, None]  # each equilibrium depends only on its own Lce
     J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
-    errors = np.asarray(asm.error_fn(x)).ravel()
+    errors = np.asarray(asm.error_fn(x)).ravel() * mask
+    J = J * mask[:, None]
     interior = [j for j, b in enumerate(at_bound) if b is None]
-    dof = errors.size - len(interior)
+    dof = int(mask.sum()) - len(interior)
     s2 = float(errors @ errors / dof) if dof > 0 else float("nan")
     se = np.full(len(free), np.nan)
     corr = np.zeros((len(interior), len(interior)))
@@ -427,7 +497,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         correlation_labels=[free[j].label for j in interior], predicted_Nm=predicted,
         start_predicted_Nm=start_pred, measured_Nm=asm.measured, point_subject=asm.point_subject,
         equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
-        identifiable=identifiable, ipopt_options=options, starts=starts, best_start=best_entry["start"])
+        identifiable=identifiable, ipopt_options=options, starts=starts, best_start=best_entry["start"],
+        x=x, assembly=asm, mask=mask)
     forward = forward_moments([(s, result.fitted_leg(s)) for s in ident.subjects], ident.spec.options)
     result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
         else float("inf")

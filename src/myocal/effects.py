@@ -1,0 +1,228 @@
+"""Candidate effects: declared, parametrised extensions of the leg model.
+
+Each effect adds a few free parameters and changes the model through one or more
+hooks of the identification NLP (:func:`myocal.identification.assemble`): the
+true joint angles, the muscle--tendon path (length and moment arms), the
+activations, the muscle parameters, or an additive joint moment.  With its
+parameters at their neutral values every effect leaves the model unchanged, which
+is what the loop's score test (:mod:`myocal.loop`) needs.  There is no separate
+code path per effect: the same NLP, the same equilibrium constraints.
+
+Every hook receives CasADi expressions and returns CasADi expressions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .leg import JOINTS
+
+DEG = np.pi / 180.0
+
+
+@dataclass(frozen=True)
+class EffectParameter:
+    name: str
+    neutral: float
+    lower: float
+    upper: float
+    scale: float
+    unit: str
+    score: bool = True  #: tested by the score test (False: a shape parameter, fixed while testing)
+
+
+class Effect:
+    """Base class: every hook is the identity."""
+
+    name = "effect"
+    #: what the effect predicts in the residual (its sensitivity), for reports
+    predicts = ""
+
+    def parameters(self, ident) -> list[EffectParameter]:
+        raise NotImplementedError
+
+    def true_posture(self, q, theta, ctx):
+        return q
+
+    def path(self, L0, r0, q, theta, ctx):
+        """Muscle--tendon length and moment arms (3) at true joint angles ``q``."""
+        return L0 - ca.dot(r0, q), r0
+
+    def activation(self, a, theta, ctx):
+        return a
+
+    def muscle_parameters(self, p: dict, theta, ctx) -> dict:
+        return p
+
+    def extra_moment(self, q, theta, ctx):
+        return 0
+
+
+@dataclass
+class Context:
+    """Where a hook is evaluated: the subject, task, muscle and its role."""
+
+    subject: object = None
+    task: object = None
+    muscle: str | None = None
+    agonist: bool = False
+    joint_ranges: dict | None = None  #: per joint (lo, hi) of the data, rad
+    q: object = None  #: true joint angles of the point (CasADi, rad)
+
+
+class PassiveJointMoment(Effect):
+    """``passive_joint_moment``: passive elastic joint moments that grow at the ends of the range.
+
+    Physiology: stretched muscles (PEE), ligaments and joint capsules resist motion
+    near the ends of the range; dynamometers measure them with the active moment
+    (e.g. the passive terms ``B1 exp(k1 theta) + B2 exp(k2 theta)`` of Anderson et al.
+    2007; Riener & Edrich 1999, J Biomech 32:539-544).  Per joint, in the flexion
+    direction: ``M_p = b_lo exp(-k (q - q_lo)) - b_hi exp(k (q - q_hi))``, with
+    ``q_lo, q_hi`` the ends of the joint range seen in the data and ``k`` a shape
+    parameter (1/rad).  Added to the task moment with the task's sign.
+    """
+
+    name = "passive_joint_moment"
+    predicts = "residual growing exponentially towards the ends of a joint's range, of opposite sign at the two ends"
+
+    def parameters(self, ident):
+        out = []
+        for j in JOINTS:
+            out.append(EffectParameter(f"{j}_low_end_Nm", 0.0, -500.0, 500.0, 10.0, "N m"))
+            out.append(EffectParameter(f"{j}_high_end_Nm", 0.0, -500.0, 500.0, 10.0, "N m"))
+        out.append(EffectParameter("stiffness_per_rad", 5.0, 1.0, 25.0, 5.0, "1/rad", score=False))
+        return out
+
+    def extra_moment(self, q, theta, ctx):
+        j = ctx.task.joint_index
+        lo, hi = ctx.joint_ranges[JOINTS[j]]
+        k = theta["stiffness_per_rad"]
+        flexion = (theta[f"{JOINTS[j]}_low_end_Nm"] * ca.exp(-k * (q[j] - lo))
+                   - theta[f"{JOINTS[j]}_high_end_Nm"] * ca.exp(k * (q[j] - hi)))
+        return ctx.task.direction * flexion
+
+
+class AngleOffset(Effect):
+    """``angle_offset``: a constant offset between measured and true joint angle, per joint.
+
+    Physiology/measurement: the dynamometer axis is never exactly on the joint's
+    axis, and soft tissue lets the limb rotate against the attachment, so the true
+    angle differs from the recorded one (Arampatzis et al. 2004, J Biomech
+    37:1817-1822 report several degrees at the ankle).  ``q_true = q_measured + delta``.
+    """
+
+    name = "angle_offset"
+    predicts = "residual proportional to the slope of the moment-angle curve: of opposite sign on its two flanks"
+
+    def parameters(self, ident):
+        return [EffectParameter(f"{j}_offset_rad", 0.0, -25 * DEG, 25 * DEG, 0.1, "rad") for j in JOINTS]
+
+    def true_posture(self, q, theta, ctx):
+        return q + ca.vertcat(*[theta[f"{j}_offset_rad"] for j in JOINTS])
+
+
+class Coactivation(Effect):
+    """``coactivation``: antagonists partly active during a maximal effort.
+
+    Physiology: antagonist muscles are co-activated in maximal voluntary efforts,
+    typically 5-20 % of their maximum, more in older adults (Macaluso et al. 2002,
+    Muscle Nerve 25:858-863).  Per joint, antagonists spanning the task's joint get
+    activation ``c_joint`` instead of 0; bi-articular antagonists then carry the
+    posture of their other joint into the residual.
+    """
+
+    name = "coactivation"
+    predicts = "moments below the model where the antagonists are strong, depending also on the other joint"
+
+    def parameters(self, ident):
+        return [EffectParameter(f"{j}_antagonist_activation", 0.0, 0.0, 0.6, 0.1, "1") for j in JOINTS]
+
+    def activation(self, a, theta, ctx):
+        if ctx.agonist:
+            return a
+        return theta[f"{JOINTS[ctx.task.joint_index]}_antagonist_activation"]
+
+
+class OptimalLengthScale(Effect):
+    """``optimal_length_scale``: effective optimal CE length differing from morphology.
+
+    Physiology: fibres partly in series, non-uniform sarcomere lengths and
+    aponeurosis compliance make the muscle's effective optimal length differ from
+    2.76 um x sarcomere count; van den Bogert et al. (1998) proposed it for the
+    plantarflexors.  ``Lceopt = s_m Lceopt,morphology`` per muscle.
+    """
+
+    name = "optimal_length_scale"
+    predicts = "moment-angle curves wider or narrower than the model, shifted for the muscles concerned"
+
+    def parameters(self, ident):
+        return [EffectParameter(f"{m}_scale", 1.0, 0.5, 2.5, 1.0, "1") for m in ident.leg.muscle_names]
+
+    def muscle_parameters(self, p, theta, ctx):
+        p = dict(p)
+        p["optimal_fiber_length"] = p["optimal_fiber_length"] * theta[f"{ctx.muscle}_scale"]
+        return p
+
+
+class MomentArmVariation(Effect):
+    """``moment_arm_variation``: moment arms that change with joint angle.
+
+    Physiology: moment arms of real muscles vary over the range (e.g. the patellar
+    tendon's with knee angle; Spoor & van Leeuwen 1992; Maganaris 2004), whereas the
+    gait2d model's are constant.  Per joint ``r(q) = r0 (1 + c (q - q_mid))``, ``q_mid``
+    the middle of the data's range; the length is its integral,
+    ``Lm = L0 - sum_j r0_j [q_j + c_j ((q_j - q_mid)^2 - q_mid^2) / 2]``.
+    """
+
+    name = "moment_arm_variation"
+    predicts = "residual that grows linearly with the distance from mid-range, and curves shifted"
+
+    def parameters(self, ident):
+        return [EffectParameter(f"{j}_relative_slope_per_rad", 0.0, -1.2, 1.2, 0.2, "1/rad") for j in JOINTS]
+
+    def path(self, L0, r0, q, theta, ctx):
+        c = ca.vertcat(*[theta[f"{j}_relative_slope_per_rad"] for j in JOINTS])
+        mid = ca.DM([np.mean(ctx.joint_ranges[j]) for j in JOINTS])
+        length = L0 - ca.dot(r0, q + c * ((q - mid) ** 2 - mid**2) / 2)
+        return length, r0 * (1 + c * (q - mid))
+
+
+class ActivationDeficit(Effect):
+    """``activation_deficit``: incomplete voluntary activation, possibly depending on joint angle.
+
+    Physiology: interpolated-twitch studies show that maximal voluntary efforts
+    activate 80-100 % of the muscle, less at some joint angles (e.g. knee extensors
+    at short lengths; Becker & Awiszus 2001, Eur J Appl Physiol 85:404-410).  Per
+    joint ``a = 1 - d0 - d1 (q - q_mid)`` for the agonists.
+    """
+
+    name = "activation_deficit"
+    predicts = "moments below the model by a fraction that is constant or changes linearly along the range"
+
+    def parameters(self, ident):
+        out = []
+        for j in JOINTS:
+            out.append(EffectParameter(f"{j}_deficit", 0.0, 0.0, 0.6, 0.1, "1"))
+            out.append(EffectParameter(f"{j}_deficit_slope_per_rad", 0.0, -0.8, 0.8, 0.1, "1/rad"))
+        return out
+
+    def activation(self, a, theta, ctx):
+        if not ctx.agonist:
+            return a
+        j = JOINTS[ctx.task.joint_index]
+        mid = float(np.mean(ctx.joint_ranges[j]))
+        return a * (1 - theta[f"{j}_deficit"] - theta[f"{j}_deficit_slope_per_rad"] * (ctx.q[ctx.task.joint_index] - mid))
+
+
+EFFECTS: dict[str, type[Effect]] = {cls.name: cls for cls in (
+    PassiveJointMoment, AngleOffset, Coactivation, OptimalLengthScale, MomentArmVariation, ActivationDeficit)}
+
+
+def make_effect(name: str) -> Effect:
+    try:
+        return EFFECTS[name]()
+    except KeyError:
+        raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(EFFECTS)}") from None
