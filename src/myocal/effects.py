@@ -226,3 +226,31 @@ def make_effect(name: str) -> Effect:
         return EFFECTS[name]()
     except KeyError:
         raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(EFFECTS)}") from None
+
+
+#: Magnitudes an effect typically has in human data, for planting it in generated data
+#: (``myocal synth --effect NAME --magnitude M`` multiplies these by M).
+TYPICAL = {
+    "passive_joint_moment": {"hip_low_end_Nm": 25.0, "hip_high_end_Nm": 25.0, "knee_low_end_Nm": 8.0,
+                             "knee_high_end_Nm": 15.0, "ankle_low_end_Nm": 10.0, "ankle_high_end_Nm": 15.0,
+                             "stiffness_per_rad": 6.0},
+    "angle_offset": {"hip_offset_rad": 6 * DEG, "knee_offset_rad": -6 * DEG, "ankle_offset_rad": 5 * DEG},
+    "coactivation": {"hip_antagonist_activation": 0.12, "knee_antagonist_activation": 0.15,
+                     "ankle_antagonist_activation": 0.12},
+    "optimal_length_scale": {"soleus_scale": 1.5, "gastrocnemius_scale": 1.4, "vasti_scale": 0.85},
+    "moment_arm_variation": {"hip_relative_slope_per_rad": -0.3, "knee_relative_slope_per_rad": 0.35,
+                             "ankle_relative_slope_per_rad": 0.3},
+    "activation_deficit": {"hip_deficit": 0.08, "knee_deficit": 0.12, "ankle_deficit": 0.06,
+                           "knee_deficit_slope_per_rad": -0.1},
+}
+
+
+def planted_values(name: str, magnitude: float, ident) -> dict:
+    """Parameter values of effect ``name`` at ``magnitude`` x its typical size (shape parameters unscaled)."""
+    effect = make_effect(name)
+    values = {}
+    for p in effect.parameters(ident):
+        typical = TYPICAL[name].get(p.name, p.neutral)
+        v = typical if not p.score else p.neutral + magnitude * (typical - p.neutral)
+        values[p.name] = float(np.clip(v, p.lower, p.upper))
+    return values

@@ -389,6 +389,23 @@ def forward_moments(subject_legs, options) -> np.ndarray:
     return np.concatenate(out)
 
 
+def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted errors and their total derivative with respect to the physical parameters.
+
+    The equilibrium lengths are eliminated by the implicit function theorem:
+    ``dLce/dz = -(dg/dLce)^-1 dg/dz`` with ``dg/dLce`` diagonal (each equilibrium
+    depends only on its own CE length).
+    """
+    xs = ca.SX.sym("x", x.size)
+    Je = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])(x).full()
+    Jg = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])(x).full()
+    Je_z, Je_l = Je[:, :asm.n_free], Je[:, asm.n_free:]
+    Jg_z, Jg_l = Jg[:, :asm.n_free], Jg[:, asm.n_free:]
+    dl_dz = -Jg_z / np.diag(Jg_l)[:, None]
+    J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
+    return J, np.asarray(asm.error_fn(x)).ravel()
+
+
 def start_points(ident: Identification, asm: Assembly):
     """The declared start, then ``starts - 1`` seeded random starts inside the bounds.
 
@@ -411,11 +428,12 @@ def start_points(ident: Identification, asm: Assembly):
 
 
 def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
-          x0: np.ndarray | None = None, mask: np.ndarray | None = None) -> FitResult:
+          x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True) -> FitResult:
     """Assemble and solve the identification NLP, then estimate the parameter uncertainty.
 
     ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
-    point) fits only some points, for cross-validation.
+    point) fits only some points, for cross-validation; ``analyse=False`` skips the
+    standard errors and the forward-model check (for the many refits of the loop).
     """
     start_time = time.perf_counter()
     asm = assemble(ident)
@@ -462,16 +480,17 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         span = (f.upper - f.lower) if np.isfinite(f.upper - f.lower) else max(abs(v), 1.0)
         tol = 1e-6 * span
         at_bound.append("lower" if v - f.lower <= tol else "upper" if f.upper - v <= tol else None)
-    xs = ca.SX.sym("x", x.size)
-    err_x = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])
-    g_x = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])
-    Je = err_x(x).full()
-    Jg = g_x(x).full()
-    Je_z, Je_l = Je[:, :asm.n_free], Je[:, asm.n_free:]
-    Jg_z, Jg_l = Jg[:, :asm.n_free], Jg[:, asm.n_free:]
-    dl_dz = -Jg_z / np.diag(Jg_l)[:, None]  # each equilibrium depends only on its own Lce
-    J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
-    errors = np.asarray(asm.error_fn(x)).ravel() * mask
+    if not analyse:
+        return FitResult(
+            ident=ident, success=success, status=status, iterations=int(stats.get("iter_count", -1)),
+            wall_time_s=time.perf_counter() - start_time, cost=float(best_entry["cost"]), estimates=[
+                ParameterEstimate(f, float(v), None, b) for f, v, b in zip(free, values, at_bound)],
+            correlation=np.zeros((0, 0)), correlation_labels=[], predicted_Nm=predicted, start_predicted_Nm=start_pred,
+            measured_Nm=asm.measured, point_subject=asm.point_subject, equilibrium_mismatch_Nm=float("nan"),
+            noise_sd_weighted=float("nan"), identifiable=True, ipopt_options=options, starts=starts,
+            best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+    J, errors = total_jacobian(asm, x, free)
+    errors = errors * mask
     J = J * mask[:, None]
     interior = [j for j, b in enumerate(at_bound) if b is None]
     dof = int(mask.sum()) - len(interior)
@@ -499,7 +518,10 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
         identifiable=identifiable, ipopt_options=options, starts=starts, best_start=best_entry["start"],
         x=x, assembly=asm, mask=mask)
-    forward = forward_moments([(s, result.fitted_leg(s)) for s in ident.subjects], ident.spec.options)
+    # Re-solve every equilibrium at the fitted parameters with the forward solver: a
+    # different branch than the NLP's would show here (the model need not be unique).
+    x_forward = equilibrium_start(ident, asm, z)
+    forward = np.asarray(asm.moment_fn(x_forward)).ravel() if x_forward is not None else np.full(predicted.size, np.nan)
     result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
         else float("inf")
     if success and result.equilibrium_mismatch_Nm > 1e-6 * max(1.0, np.abs(asm.measured).max()):

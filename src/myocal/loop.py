@@ -1,0 +1,332 @@
+"""Closing the loop: residual -> missing effect -> extended model -> error before and after.
+
+``myocal loop`` fits the declared model, analyses what remains (structure or noise),
+ranks the candidate effects of :mod:`myocal.effects` by a score (Lagrange
+multiplier) test computed from the NLP's sensitivities at the current optimum,
+refits the best few with the effect added, and accepts an effect only when it lowers
+the error on data not used to fit it (leave-one-posture-out cross-validation: every
+fourth point of each subject's task sweep held out in turn) by more than noise would
+(one-sided paired test on the held-out squared errors).  It repeats until no
+candidate helps.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from .effects import EFFECTS, make_effect
+from .errors import InputError
+from .identification import FitResult, Identification, equilibrium_start, resolve, solve, total_jacobian
+from .leg import TASKS
+
+#: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
+SCORE_ALPHA = 1e-3
+#: One-sided significance of the held-out improvement that accepts an effect.
+HELDOUT_ALPHA = 0.005
+FOLDS = 4
+REFIT_TOP = 3
+
+
+# ---------------------------------------------------------------------------
+# residual analysis
+# ---------------------------------------------------------------------------
+
+def _sweeps(subject, task):
+    """Indices of the points of each sweep of ``task`` (other joints fixed), sorted by the task's angle."""
+    data = subject.data
+    idx = np.array([i for i, t in enumerate(data.tasks) if t is task])
+    if idx.size == 0:
+        return []
+    j = task.joint_index
+    others = [c for c in range(3) if c != j]
+    keys = {}
+    for i in idx:
+        keys.setdefault(tuple(np.round(data.angles_deg[i, others], 6)), []).append(i)
+    return [np.array(sorted(v, key=lambda i: data.angles_deg[i, j])) for v in keys.values()]
+
+
+def residual_analysis(result: FitResult) -> dict:
+    """Structure or noise?  Runs, lag-1 autocorrelation and a difference-based noise level per task.
+
+    Along each sweep (the task's joint varied, the others fixed) the residual of a
+    correct model is noise: signs alternate at random (Wald--Wolfowitz runs test)
+    and its RMS equals the noise level estimated from second differences of
+    neighbouring points (which remove smooth structure).  Also reported: the
+    correlation of the residual with the angles of the *other* joints, where
+    bi-articular effects show.
+    """
+    out = {"subjects": {}, "pooled": {}}
+    all_runs_z, all_ratio = [], []
+    residual = result.predicted_Nm - result.measured_Nm
+    for s_index, subject in enumerate(result.ident.subjects):
+        offset = int(np.flatnonzero(result.point_subject == s_index)[0])
+        per_task = {}
+        for task in subject.data.task_set:
+            sweeps = _sweeps(subject, task)
+            signs, d2, n_runs, n_pos, n_neg, lag = [], [], 0, 0, 0, []
+            for sw in sweeps:
+                r = residual[offset + sw]
+                s = np.sign(r)
+                s = s[s != 0]
+                if s.size:
+                    n_runs += 1 + int(np.count_nonzero(s[1:] != s[:-1]))
+                    n_pos += int(np.count_nonzero(s > 0))
+                    n_neg += int(np.count_nonzero(s < 0))
+                if r.size >= 3:
+                    d2.extend(np.diff(r, 2))
+                if r.size >= 3 and np.std(r) > 0:
+                    lag.append(float(np.corrcoef(r[:-1], r[1:])[0, 1]))
+                signs.extend(s)
+            n = n_pos + n_neg
+            z = None
+            if n_pos and n_neg and n > 2:
+                mu = 2 * n_pos * n_neg / n + len(sweeps)
+                var = 2 * n_pos * n_neg * (2 * n_pos * n_neg - n) / (n**2 * (n - 1))
+                z = float((n_runs - mu) / np.sqrt(var)) if var > 0 else None
+            idx = np.concatenate(sweeps) + offset if sweeps else np.array([], int)
+            rms = float(np.sqrt(np.mean(residual[idx] ** 2))) if idx.size else None
+            noise = float(np.sqrt(np.mean(np.square(d2)) / 6)) if d2 else None
+            ratio = rms / noise if (rms is not None and noise) else None
+            other = {}
+            for c, name in enumerate(("hip_flexion_deg", "knee_flexion_deg", "ankle_dorsiflexion_deg")):
+                if c == task.joint_index:
+                    continue
+                ang = subject.data.angles_deg[idx - offset, c]
+                if np.ptp(ang) > 0 and np.std(residual[idx]) > 0:
+                    other[name] = float(np.corrcoef(ang, residual[idx])[0, 1])
+            per_task[task.value] = {"n": int(idx.size), "rms_Nm": rms, "runs_z": z,
+                                    "lag1_autocorrelation": float(np.mean(lag)) if lag else None,
+                                    "noise_sd_from_differences_Nm": noise, "rms_over_noise": ratio,
+                                    "correlation_with_other_joints": other}
+            if z is not None:
+                all_runs_z.append(z)
+            if ratio is not None:
+                all_ratio.append(ratio)
+        out["subjects"][subject.id] = per_task
+    pooled_z = float(np.sum(all_runs_z) / np.sqrt(len(all_runs_z))) if all_runs_z else None
+    out["pooled"] = {"runs_z": pooled_z, "median_rms_over_noise": float(np.median(all_ratio)) if all_ratio else None,
+                     "structure": bool((pooled_z is not None and pooled_z < -3) or
+                                       (all_ratio and np.median(all_ratio) > 2))}
+    return out
+
+
+# ---------------------------------------------------------------------------
+# score test, refit, cross-validation
+# ---------------------------------------------------------------------------
+
+def _current_values(result: FitResult) -> dict:
+    return {e.parameter.label: e.value for e in result.estimates}
+
+
+def score_test(result: FitResult, effect) -> dict:
+    """Lagrange-multiplier test of adding ``effect`` at its neutral values.
+
+    ``LM = e^T J (J^T J)^-1 J^T e / s^2`` with ``J`` the total derivative of the
+    weighted errors ``e`` with respect to the current interior parameters and the
+    effect's score parameters (a parameter whose neutral value sits on a bound
+    enters only if the cost decreases into the feasible side), ``s^2`` the residual
+    variance of the current fit; ``LM ~ chi^2(df)`` if the effect is absent.
+    """
+    ident = result.ident.with_effect(effect, _current_values(result))
+    from .identification import assemble
+
+    asm = assemble(ident)
+    z = np.array([f.start / f.scale for f in ident.free])
+    x = equilibrium_start(ident, asm, z)
+    if x is None:
+        return {"effect": effect.name, "statistic": 0.0, "df": 0, "p_value": 1.0, "note": "no equilibrium"}
+    J, e = total_jacobian(asm, x, ident.free)
+    mask = result.mask if result.mask is not None else np.ones(e.size)
+    J, e = J * mask[:, None], e * mask
+    n_old = len(result.estimates)
+    interior = [j for j, est in enumerate(result.estimates) if est.at_bound is None]
+    score_params = {p.name: p for p in effect.parameters(result.ident)}
+    grad = J.T @ e
+    chosen = []
+    for j in range(n_old, len(ident.free)):
+        f = ident.free[j]
+        if not score_params[f.name].score:
+            continue
+        at_lower = f.start <= f.lower + 1e-12
+        at_upper = f.start >= f.upper - 1e-12
+        if (at_lower and grad[j] >= 0) or (at_upper and grad[j] <= 0):
+            continue  # the cost would fall only outside the feasible side
+        chosen.append(j)
+    if not chosen:
+        return {"effect": effect.name, "statistic": 0.0, "df": 0, "p_value": 1.0,
+                "note": "no feasible descent direction"}
+    cols = interior + chosen
+    Jc = J[:, cols]
+    dof = max(int(mask.sum()) - len(interior), 1)
+    s2 = float(e @ e) / dof
+    g = Jc.T @ e
+    try:
+        statistic = float(g @ np.linalg.lstsq(Jc.T @ Jc, g, rcond=1e-12)[0] / s2)
+    except np.linalg.LinAlgError:
+        statistic = 0.0
+    df = len(chosen)
+    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(stats.chi2.sf(statistic, df))}
+
+
+def refit_with(result: FitResult, effect) -> FitResult:
+    """The current model plus ``effect``, warm-started from the current optimum."""
+    ident = result.ident.with_effect(effect, _current_values(result))
+    from .identification import assemble
+
+    asm = assemble(ident)
+    x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
+    return solve(ident, verbose=False, x0=x0)
+
+
+def folds_of(ident: Identification, k: int = FOLDS) -> np.ndarray:
+    """Fold of every data point: within each sweep, every ``k``-th point by angle (leave-one-posture-out)."""
+    fold = np.zeros(sum(len(s.data) for s in ident.subjects), dtype=int)
+    offset = 0
+    for subject in ident.subjects:
+        for task in subject.data.task_set:
+            for sw in _sweeps(subject, task):
+                fold[offset + sw] = (np.arange(sw.size) + zlib.crc32(f"{subject.id}/{task.value}".encode()) % k) % k
+        offset += len(subject.data)
+    return fold
+
+
+def cross_validate(result: FitResult, k: int = FOLDS) -> dict:
+    """Held-out errors of every point: refit without its fold (warm start), predict it."""
+    fold = folds_of(result.ident, k)
+    heldout = np.full(fold.size, np.nan)
+    statuses = []
+    for f in range(k):
+        mask = (fold != f).astype(float)
+        r = solve(result.ident, verbose=False, x0=result.x, mask=mask, analyse=False)
+        statuses.append(r.status)
+        heldout[fold == f] = (r.predicted_Nm - r.measured_Nm)[fold == f]
+    weights = result.assembly.weights
+    return {"errors_Nm": heldout, "weighted_errors": heldout * weights, "statuses": statuses,
+            "converged": all(s == "Solve_Succeeded" for s in statuses),
+            "rms_Nm": float(np.sqrt(np.nanmean(heldout**2)))}
+
+
+def paired_improvement(before: dict, after: dict) -> dict:
+    """One-sided paired t-test on the held-out weighted squared errors (before - after)."""
+    d = before["weighted_errors"] ** 2 - after["weighted_errors"] ** 2
+    d = d[np.isfinite(d)]
+    mean, sd = float(np.mean(d)), float(np.std(d, ddof=1))
+    t = mean / (sd / np.sqrt(d.size)) if sd > 0 else (np.inf if mean > 0 else 0.0)
+    return {"mean_weighted_improvement": mean, "t": float(t), "n": int(d.size),
+            "p_value": float(stats.t.sf(t, d.size - 1)) if np.isfinite(t) else 0.0}
+
+
+# ---------------------------------------------------------------------------
+# the loop
+# ---------------------------------------------------------------------------
+
+@dataclass
+class LoopResult:
+    baseline: FitResult
+    final: FitResult
+    baseline_cv: dict
+    final_cv: dict
+    baseline_analysis: dict
+    final_analysis: dict
+    steps: list = field(default_factory=list)
+    rankings: list = field(default_factory=list)
+    effects_added: list = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+
+def check_subjects(ident: Identification) -> None:
+    """The loop needs at least two tasks per subject and enough points per task to hold some out."""
+    for s in ident.subjects:
+        tasks = s.data.task_set
+        if len(tasks) < 2:
+            raise InputError(s.path / "isometric.csv", f"subject {s.id} has only the task "
+                             f"{tasks[0].value if tasks else '(none)'}; the loop needs at least two tasks per subject "
+                             "(strength and effects cannot be told apart otherwise)")
+        for t in tasks:
+            n = sum(1 for x in s.data.tasks if x is t)
+            if n < FOLDS:
+                raise InputError(s.path / "isometric.csv", f"subject {s.id}, task {t.value}: {n} points; the loop "
+                                 f"needs at least {FOLDS} per task to hold points out")
+
+
+def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=print) -> LoopResult:
+    start = time.perf_counter()
+    ident = resolve(spec, subject_paths)
+    check_subjects(ident)
+    names = list(candidates or EFFECTS)
+    log(f"loop: fitting the declared model ({len(ident.free)} parameters, {len(ident.subjects)} subjects)")
+    current = solve(ident, verbose=False)
+    if not current.success:
+        from .errors import ConvergenceError
+
+        raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
+    baseline = current
+    current_cv = cross_validate(current)
+    baseline_cv = current_cv
+    baseline_analysis = residual_analysis(current)
+    steps, rankings, added = [], [], []
+    for _ in range(max_steps):
+        remaining = [n for n in names if n not in added]
+        if not remaining:
+            break
+        ranked = sorted((score_test(current, make_effect(n)) for n in remaining), key=lambda r: r["p_value"])
+        rankings.append(ranked)
+        log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
+        trials = []
+        for r in [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]:
+            effect = make_effect(r["effect"])
+            cand = refit_with(current, effect)
+            entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
+                     "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
+                     "heldout_rms_after_Nm": None,
+                     "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
+                                  "refit_status": cand.status, "predicts": effect.predicts}}
+            if cand.success and cand.cost < current.cost:
+                cv = cross_validate(cand)
+                test = paired_improvement(current_cv, cv)
+                entry["heldout_rms_after_Nm"] = cv["rms_Nm"]
+                entry["evidence"].update({"heldout_paired_t": test["t"], "heldout_p_value": test["p_value"],
+                                          "heldout_points": test["n"], "folds_converged": cv["converged"],
+                                          "effect_parameters": {e.parameter.name: e.value for e in cand.estimates
+                                                                if e.parameter.effect == effect.name}})
+                ok = cv["converged"] and test["p_value"] < HELDOUT_ALPHA and cv["rms_Nm"] < current_cv["rms_Nm"]
+                trials.append((ok, test["t"], entry, cand, cv))
+            else:
+                entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
+                entry["evidence"]["note"] = "refit did not converge to a lower cost"
+                trials.append((False, -np.inf, entry, cand, None))
+            log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
+                f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
+        best = max((t for t in trials if t[0]), key=lambda t: t[1], default=None)
+        for ok, _, entry, _, _ in trials:
+            entry["accepted"] = best is not None and entry is best[2]
+            steps.append(entry)
+        if best is None:
+            break
+        _, _, entry, current, current_cv = best
+        added.append(entry["effect"])
+        log(f"  accepted {entry['effect']}")
+    if added:
+        # the final model gets the uncertainty analysis of a full fit
+        current = solve(current.ident, verbose=False, x0=current.x)
+    return LoopResult(baseline, current, baseline_cv, current_cv, baseline_analysis, residual_analysis(current),
+                      steps, rankings, added, time.perf_counter() - start)
+
+
+def task_rms(result: FitResult, errors=None) -> dict:
+    err = result.predicted_Nm - result.measured_Nm if errors is None else errors
+    out = {}
+    for task in TASKS:
+        parts = []
+        for s_index, subject in enumerate(result.ident.subjects):
+            idx = np.flatnonzero(result.point_subject == s_index)
+            sel = [i for i, t in zip(idx, subject.data.tasks) if t is task]
+            parts.extend(err[sel])
+        if parts:
+            out[task.value] = float(np.sqrt(np.nanmean(np.square(parts))))
+    return out
