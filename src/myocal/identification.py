@@ -442,6 +442,10 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     if not verbose:
         options["print_level"] = 0
     options.update(ident.spec.ipopt)
+    if x0 is not None:
+        # A warm start near an optimum: do not push it away from active bounds (Ipopt's
+        # default bound_push 1e-2 can move it into another basin of this non-convex NLP).
+        options.update({"bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": 1e-5})
     options.update(ipopt_options or {})
     solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
     starts = []

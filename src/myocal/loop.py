@@ -173,14 +173,40 @@ def score_test(result: FitResult, effect) -> dict:
     return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(stats.chi2.sf(statistic, df))}
 
 
-def refit_with(result: FitResult, effect) -> FitResult:
-    """The current model plus ``effect``, warm-started from the current optimum."""
+#: Extra starts of a refit: the effect's parameters drawn inside their bounds (the rest warm).
+EXTRA_STARTS = 4
+
+
+def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
+    """The current model plus ``effect``, warm-started from the current optimum.
+
+    The effect's parameters start at their neutral values and, because an effect
+    may trade off against fitted muscle parameters (a non-convex landscape), also
+    at :data:`EXTRA_STARTS` seeded random values inside their bounds; the best
+    converged refit is kept.
+    """
     ident = result.ident.with_effect(effect, _current_values(result))
     from .identification import assemble
 
     asm = assemble(ident)
-    x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
-    return solve(ident, verbose=False, x0=x0)
+    z0 = np.array([f.start / f.scale for f in ident.free])
+    rng = np.random.default_rng(seed)
+    candidates = [z0]
+    for _ in range(EXTRA_STARTS):
+        z = z0.copy()
+        for j, f in enumerate(ident.free):
+            if f.effect == effect.name:
+                z[j] = rng.uniform(f.lower, f.upper) / f.scale
+        candidates.append(z)
+    best = None
+    for z in candidates:
+        x0 = equilibrium_start(ident, asm, z)
+        if x0 is None:
+            continue
+        r = solve(ident, verbose=False, x0=x0)
+        if best is None or (r.success and (not best.success or r.cost < best.cost)):
+            best = r
+    return best
 
 
 def folds_of(ident: Identification, k: int = FOLDS) -> np.ndarray:
