@@ -119,6 +119,49 @@ def _cmd_codegen(args) -> int:
     return 0
 
 
+def _cmd_loop(args) -> int:
+    from .loop import run_loop
+    from .loop_report import write_loop
+    from .problem import load_problem
+
+    spec = load_problem(args.problem)
+    out = Path(args.out) if args.out else Path("results") / f"{spec.name}_loop"
+    result = run_loop(spec, args.subjects, args.candidates)
+    doc = write_loop(out, result)
+    print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
+          f"{doc['final']['rms_Nm']:.2f} N m, held-out {doc['baseline']['heldout_rms_Nm']:.2f} -> "
+          f"{doc['final']['heldout_rms_Nm']:.2f} N m; wrote {out}/loop.json and report.md")
+    return 0
+
+
+def _cmd_synth(args) -> int:
+    import numpy as np
+
+    from .effects import EFFECTS, planted_values
+    from .leg import TASKS
+    from .prediction import parameter_set
+    from .synth import SyntheticSubject, posture_grid, write_with_effects
+
+    name, leg = parameter_set(args.params)
+    effects = {}
+    for item in args.effect or []:
+        effect, _, mag = item.partition("=")
+        if effect not in EFFECTS:
+            raise InputError("--effect", f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
+        effects[effect] = planted_values(effect, float(mag) if mag else 1.0, type("I", (), {"leg": leg})())
+    rng = np.random.default_rng(args.seed)
+    subjects = []
+    for k in range(args.n_subjects):
+        height = float(rng.uniform(1.6, 1.9))
+        subjects.append(SyntheticSubject(f"synth{k:02d}", round(height, 3), round(25 * height**2, 1),
+                                         round(float(rng.uniform(0.6, 1.1)), 3), args.noise_sd))
+    postures = {t: posture_grid(t, args.points) for t in TASKS}
+    written = write_with_effects(args.out, leg, subjects, _model_options(args), postures, effects, rng,
+                                 provenance=f"seed {args.seed}")
+    print(f"wrote {len(written)} subjects to {args.out} (planted: {', '.join(effects) or 'nothing'})")
+    return 0
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -191,6 +234,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-build", action="store_true", help="write the sources only")
     _add_model_options(p)
     p.set_defaults(func=_cmd_codegen)
+
+    p = sub.add_parser("loop", help="fit, analyse the residual, add the missing effect, refit; report before/after",
+                       description="Close the loop: fit the declared model, test whether the residual is structure "
+                                   "or noise, rank the candidate effects (score test from the NLP's sensitivities), "
+                                   "refit the best few and accept an effect only if it lowers the held-out error "
+                                   "(leave-one-posture-out) by more than noise would; repeat until nothing helps. "
+                                   "Writes loop.json and report.md.")
+    p.add_argument("problem", help="problem file (problems/*.toml)")
+    p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problem's subjects")
+    p.add_argument("--out", help="output folder (default results/<problem name>_loop/)")
+    p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects")
+    p.set_defaults(func=_cmd_loop)
+
+    p = sub.add_parser("synth", help="generate subject folders from a parameter set, planted effects and noise",
+                       description="Write synthetic subjects in the subject format from a known parameter set plus "
+                                   "planted effects (--effect NAME[=MAGNITUDE], magnitude 1 = typical) and noise.")
+    p.add_argument("--out", required=True, help="folder to write subject folders into")
+    p.add_argument("--params", default="published", help="true parameter set (default published)")
+    p.add_argument("--effect", action="append", metavar="NAME[=MAGNITUDE]", help="plant an effect (repeatable)")
+    p.add_argument("--noise-sd", type=float, default=2.0, help="noise standard deviation, N m (default 2)")
+    p.add_argument("--n-subjects", type=int, default=3, help="number of subjects (default 3)")
+    p.add_argument("--points", type=int, default=7, help="points per sweep (default 7)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_model_options(p)
+    p.set_defaults(func=_cmd_synth, pee="off")
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")

@@ -43,15 +43,18 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
-def unit_of(name: str) -> str:
-    return "1" if name == STRENGTH_SCALE else HILL_PARAMETER_UNITS[name]
+def unit_of(parameter) -> str:
+    if parameter.effect:
+        return parameter.unit
+    return "1" if parameter.name == STRENGTH_SCALE else HILL_PARAMETER_UNITS[parameter.name]
 
 
 def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
     ident = result.ident
     spec, leg = ident.spec, ident.leg
     published = load_leg()
-    fitted_names = sorted({e.parameter.name for e in result.estimates if e.parameter.name != STRENGTH_SCALE})
+    fitted_names = sorted({e.parameter.name for e in result.estimates
+                           if e.parameter.name != STRENGTH_SCALE and e.parameter.effect is None})
     muscles = {}
     for m in leg.muscles:
         entry = {}
@@ -64,7 +67,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         if pub is not None:
             entry["published"] = {json_key(n): getattr(pub, n) for n in ("fiber_width", "tendon_slack_length")}
         entry["fitted"] = [json_key(e.parameter.name) for e in result.estimates
-                           if e.parameter.muscle == m.name and e.parameter.subject is None]
+                           if e.parameter.muscle == m.name and e.parameter.subject is None and e.parameter.effect is None]
         muscles[m.name] = entry
     subjects = {}
     for s_index, subject in enumerate(ident.subjects):
@@ -84,7 +87,8 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
             "folder": str(subject.path),
             "data_file": str(subject.path / "isometric.csv"),
         }
-        own = [e for e in result.estimates if e.parameter.subject == subject.id and e.parameter.muscle]
+        own = [e for e in result.estimates if e.parameter.subject == subject.id and e.parameter.muscle
+               and e.parameter.effect is None]
         if own:
             entry["muscles"] = {}
             for e in own:
@@ -92,7 +96,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         subjects[subject.id] = entry
     parameters = [{
         "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
-        "subject": e.parameter.subject, "unit": unit_of(e.parameter.name), "value": e.value,
+        "subject": e.parameter.subject, "effect": e.parameter.effect, "unit": unit_of(e.parameter), "value": e.value,
         "start": e.parameter.start, "lower": _num(e.parameter.lower), "upper": _num(e.parameter.upper),
         "scale": e.parameter.scale, "standard_error": _num(e.standard_error), "at_bound": e.at_bound,
     } for e in result.estimates]

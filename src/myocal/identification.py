@@ -49,6 +49,7 @@ class FreeParameter:
     upper: float
     scale: float
     effect: str | None = None  #: the candidate effect this parameter belongs to
+    unit: str = ""  #: unit of an effect parameter (muscle parameters: HILL_PARAMETER_UNITS)
 
     @property
     def label(self) -> str:
@@ -76,7 +77,7 @@ class Identification:
             v = start_values.get(f.label, f.start)
             free.append(replace(f, start=float(np.clip(v, f.lower, f.upper))))
         for ep in effect.parameters(self):
-            fp = FreeParameter(ep.name, None, None, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name)
+            fp = FreeParameter(ep.name, None, None, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name, ep.unit)
             free.append(replace(fp, start=float(start_values.get(fp.label, ep.neutral))))
         return replace(self, free=free, effects=list(self.effects) + [effect])
 

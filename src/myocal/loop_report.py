@@ -1,0 +1,141 @@
+"""Outputs of ``myocal loop``: loop.json and report.md with figures."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, plots
+from .fileio import atomic_write_json, atomic_write_text
+from .fit_report import fit_dict
+from .leg import TASKS
+from .loop import LoopResult, task_rms
+
+
+def _num(v):
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return _num(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def loop_dict(result: LoopResult) -> dict:
+    base, final = result.baseline, result.final
+    final_fit = fit_dict(final)
+    return _clean({
+        "myocal_version": __version__,
+        "command": " ".join(sys.argv),
+        "problem_file": str(base.ident.spec.path),
+        "subjects": {s.id: str(s.path) for s in base.ident.subjects},
+        "baseline": {"rms_Nm": base.rms_Nm(), "heldout_rms_Nm": result.baseline_cv["rms_Nm"],
+                     "rms_per_task_Nm": task_rms(base), "heldout_rms_per_task_Nm": task_rms(base, result.baseline_cv["errors_Nm"]),
+                     "status": base.status, "residual_analysis": result.baseline_analysis},
+        "steps": result.steps,
+        "score_tests": result.rankings,
+        "effects_added": result.effects_added,
+        "final": {"rms_Nm": final.rms_Nm(), "heldout_rms_Nm": result.final_cv["rms_Nm"],
+                  "rms_per_task_Nm": task_rms(final),
+                  "heldout_rms_per_task_Nm": task_rms(final, result.final_cv["errors_Nm"]),
+                  "status": final.status, "success": final.success,
+                  "parameters": final_fit["parameters"], "muscles": final_fit["muscles"],
+                  "strength_scale": {sid: s["strength_scale"] for sid, s in final_fit["subjects"].items()},
+                  "residual_analysis": result.final_analysis},
+        "method": {"score_alpha": 1e-3, "heldout_alpha": 0.005, "folds": 4,
+                   "heldout": "leave-one-posture-out: every 4th point of each sweep held out in turn, model refitted",
+                   "acceptance": "score test p < alpha, refit converges to a lower cost, and held-out weighted "
+                                 "squared errors fall (one-sided paired t-test p < heldout_alpha)"},
+        "wall_time_s": result.wall_time_s,
+    })
+
+
+def _residual_curves(fit, errors=None):
+    err = fit.predicted_Nm - fit.measured_Nm if errors is None else errors
+    curves = {t: [] for t in TASKS}
+    for s_index, subject in enumerate(fit.ident.subjects):
+        idx = np.flatnonzero(fit.point_subject == s_index)
+        for task in subject.data.task_set:
+            sel = np.array([t is task for t in subject.data.tasks])
+            curves[task].append(dict(angle_deg=subject.data.angles_deg[sel, task.joint_index],
+                                     moment_Nm=err[idx][sel], kind="measured", label=subject.id, color=s_index))
+    return curves
+
+
+def write_loop(out: Path, result: LoopResult) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    doc = loop_dict(result)
+    plots.moment_angle_curves(out / "residual_before.png", _residual_curves(result.baseline),
+                              title="residual of the declared model (model - measured), N m")
+    plots.moment_angle_curves(out / "residual_after.png", _residual_curves(result.final),
+                              title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
+    doc["figures"] = ["residual_before.png", "residual_after.png"]
+    atomic_write_json(out / "loop.json", doc)
+    atomic_write_text(out / "report.md", report(doc))
+    return doc
+
+
+def report(doc: dict) -> str:
+    L = ["# Residual loop", "", f"Problem `{doc['problem_file']}`; subjects: {', '.join(doc['subjects'])}.", "",
+         "## The residual before", ""]
+    pooled = doc["baseline"]["residual_analysis"]["pooled"]
+    L.append(f"Declared model: RMS {doc['baseline']['rms_Nm']:.2f} N m, held-out {doc['baseline']['heldout_rms_Nm']:.2f} N m. "
+             f"Pooled runs-test z = {pooled['runs_z'] if pooled['runs_z'] is None else round(pooled['runs_z'], 2)} "
+             "(strongly negative: residual signs cluster along the sweeps), median RMS / difference-based noise "
+             f"= {pooled['median_rms_over_noise'] if pooled['median_rms_over_noise'] is None else round(pooled['median_rms_over_noise'], 2)}"
+             f" -> {'structure' if pooled['structure'] else 'consistent with noise'}.")
+    L += ["", "![residual before](residual_before.png)", "", "## Candidates and decisions", ""]
+    for k, ranking in enumerate(doc["score_tests"]):
+        L.append(f"Round {k + 1}, score tests (Lagrange multiplier, from the NLP sensitivities at the current optimum): "
+                 + ", ".join(f"`{r['effect']}` p = {r['p_value']:.2g}" for r in ranking))
+        L.append("")
+    if doc["steps"]:
+        L += ["| effect | accepted | RMS before | RMS after | held-out before | held-out after | score p | held-out p |",
+              "|---|---|---|---|---|---|---|---|"]
+        for s in doc["steps"]:
+            ev = s["evidence"]
+            hp = ev.get("heldout_p_value")
+            L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {s['rms_before_Nm']:.2f} | "
+                     f"{s['rms_after_Nm']:.2f} | {s['heldout_rms_before_Nm']:.2f} | {s['heldout_rms_after_Nm']:.2f} | "
+                     f"{ev['score_p_value']:.2g} | {'-' if hp is None else format(hp, '.2g')} |")
+    else:
+        L.append("No candidate passed the score test: nothing to add.")
+    L += ["", "## Which effect explained it, and why", ""]
+    if doc["effects_added"]:
+        for s in doc["steps"]:
+            if s["accepted"]:
+                ev = s["evidence"]
+                L.append(f"- **{s['effect']}** ({ev['predicts']}): held-out RMS {s['heldout_rms_before_Nm']:.2f} -> "
+                         f"{s['heldout_rms_after_Nm']:.2f} N m (paired t = {ev['heldout_paired_t']:.1f}); parameters "
+                         + ", ".join(f"{k} = {v:.4g}" for k, v in ev.get("effect_parameters", {}).items()))
+    else:
+        L.append("Nothing: the residual is explained by none of the candidates better than noise would.")
+    L += ["", "## Error per task before and after (N m)", "", "| task | RMS before | RMS after | held-out before | held-out after |",
+          "|---|---|---|---|---|"]
+    b, f = doc["baseline"], doc["final"]
+    for t in TASKS:
+        n = t.value
+        if n in b["rms_per_task_Nm"]:
+            L.append(f"| {n} | {b['rms_per_task_Nm'][n]:.2f} | {f['rms_per_task_Nm'][n]:.2f} | "
+                     f"{b['heldout_rms_per_task_Nm'][n]:.2f} | {f['heldout_rms_per_task_Nm'][n]:.2f} |")
+    L += [f"| all | {b['rms_Nm']:.2f} | {f['rms_Nm']:.2f} | {b['heldout_rms_Nm']:.2f} | {f['heldout_rms_Nm']:.2f} |",
+          "", "![residual after](residual_after.png)", "",
+          "What remains: " + ("structure (see the residual analysis in loop.json)" if f["residual_analysis"]["pooled"]["structure"]
+                              else "consistent with noise") + ".", "",
+          f"Wall time {doc['wall_time_s']:.1f} s."]
+    return "\n".join(L) + "\n"
