@@ -209,6 +209,18 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
     return best
 
 
+def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult | None:
+    """The declared model with ``effect_names`` added, warm-started from ``values`` (by label)."""
+    from .identification import assemble
+
+    ident = baseline.ident
+    for name in effect_names:
+        ident = ident.with_effect(make_effect(name), values)
+    asm = assemble(ident)
+    x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
+    return None if x0 is None else solve(ident, verbose=False, x0=x0)
+
+
 def folds_of(ident: Identification, k: int = FOLDS) -> np.ndarray:
     """Fold of every data point: within each sweep, every ``k``-th point by angle (leave-one-posture-out)."""
     fold = np.zeros(sum(len(s.data) for s in ident.subjects), dtype=int)
@@ -328,7 +340,8 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
                 trials.append((False, -np.inf, entry, cand, None))
             log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
                 f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
-        best = max((t for t in trials if t[0]), key=lambda t: t[1], default=None)
+        # among the candidates that pass, the one that explains the held-out data best
+        best = min((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"], default=None)
         for ok, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]
             steps.append(entry)
@@ -337,6 +350,29 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         _, _, entry, current, current_cv = best
         added.append(entry["effect"])
         log(f"  accepted {entry['effect']}")
+    # Backward pass: greedy forward selection can take an effect early that later ones
+    # make redundant.  Drop each added effect whose removal does not raise the held-out
+    # error significantly.
+    for name in list(added):
+        if len(added) < 2:
+            break
+        keep = [n for n in added if n != name]
+        reduced = _refit_subset(baseline, keep, _current_values(current))
+        if reduced is None or not reduced.success:
+            continue
+        reduced_cv = cross_validate(reduced)
+        test = paired_improvement(reduced_cv, current_cv)
+        log(f"  backward: without {name} held-out {reduced_cv['rms_Nm']:.2f} vs {current_cv['rms_Nm']:.2f} N m "
+            f"(p = {test['p_value']:.2g})")
+        if reduced_cv["converged"] and test["p_value"] >= HELDOUT_ALPHA:
+            steps.append({"effect": name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
+                          "rms_after_Nm": reduced.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
+                          "heldout_rms_after_Nm": reduced_cv["rms_Nm"],
+                          "evidence": {"backward_pass": f"removed: keeping it does not lower the held-out error "
+                                                        f"significantly once {', '.join(keep)} are in the model",
+                                       "heldout_paired_t": test["t"], "heldout_p_value": test["p_value"]}})
+            added.remove(name)
+            current, current_cv = reduced, reduced_cv
     if added:
         # the final model gets the uncertainty analysis of a full fit
         current = solve(current.ident, verbose=False, x0=current.x)

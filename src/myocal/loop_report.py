@@ -110,15 +110,17 @@ def report(doc: dict) -> str:
         for s in doc["steps"]:
             ev = s["evidence"]
             hp = ev.get("heldout_p_value")
+            sp = ev.get("score_p_value")
             L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {s['rms_before_Nm']:.2f} | "
                      f"{s['rms_after_Nm']:.2f} | {s['heldout_rms_before_Nm']:.2f} | {s['heldout_rms_after_Nm']:.2f} | "
-                     f"{ev['score_p_value']:.2g} | {'-' if hp is None else format(hp, '.2g')} |")
+                     f"{'-' if sp is None else format(sp, '.2g')} | {'-' if hp is None else format(hp, '.2g')} |"
+                     + (" (backward pass: removed)" if "backward_pass" in ev else ""))
     else:
         L.append("No candidate passed the score test: nothing to add.")
     L += ["", "## Which effect explained it, and why", ""]
     if doc["effects_added"]:
         for s in doc["steps"]:
-            if s["accepted"]:
+            if s["accepted"] and s["effect"] in doc["effects_added"]:
                 ev = s["evidence"]
                 L.append(f"- **{s['effect']}** ({ev['predicts']}): held-out RMS {s['heldout_rms_before_Nm']:.2f} -> "
                          f"{s['heldout_rms_after_Nm']:.2f} N m (paired t = {ev['heldout_paired_t']:.1f}); parameters "

@@ -1,0 +1,130 @@
+"""The residual loop on generated data with planted (undeclared) effects.
+
+Magnitudes and posture grids vary (the loop is judged on data from other generators too).
+The fitted model frees widths and strength; SEE slack stays fixed, because with constant
+moment arms a constant angle offset is exactly a change of every SEE slack length (see
+test_angle_offset_is_absorbed_by_free_slack_lengths).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from myocal.cli import main
+from myocal.effects import EFFECTS, planted_values
+from myocal.errors import InputError
+from myocal.leg import TASKS, ModelOptions, load_leg
+from myocal.loop import run_loop, score_test
+from myocal.identification import resolve, solve
+from myocal.problem import load_problem
+from myocal.synth import SyntheticSubject, posture_grid, write_with_effects
+
+LEG = load_leg()
+OPTIONS = ModelOptions(parallel_elastic=False)
+GRIDS = {
+    "coarse": lambda t: posture_grid(t, 5),
+    "shifted": lambda t: posture_grid(t, 7, sweep_deg={"hip": (-10.0, 70.0), "knee": (10.0, 110.0),
+                                                       "ankle": (-25.0, 20.0)},
+                                      other_deg={"hip": {"knee_flexion_deg": (10.0, 70.0), "ankle_dorsiflexion_deg": (5.0,)},
+                                                 "knee": {"hip_flexion_deg": (20.0, 80.0), "ankle_dorsiflexion_deg": (-5.0,)},
+                                                 "ankle": {"hip_flexion_deg": (10.0,), "knee_flexion_deg": (5.0, 60.0)}}),
+}
+
+
+def make_data(folder, effects, grid="coarse", noise=2.0, seed=0):
+    subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, noise), SyntheticSubject("s2", 1.66, 60.0, 0.8, noise)]
+    postures = {t: GRIDS[grid](t) for t in TASKS}
+    ident_like = type("I", (), {"leg": LEG})()
+    planted = {name: planted_values(name, mag, ident_like) for name, mag in effects.items()}
+    write_with_effects(folder, LEG, subjects, OPTIONS, postures, planted, np.random.default_rng(seed))
+    return folder
+
+
+def write_problem(path, subjects, slack=False):
+    text = f"""[model]
+parameters = "published"
+parallel_elastic = false
+[subjects]
+folders = ["{subjects}"]
+[parameters.fiber_width]
+lower = 0.2
+upper = 3.0
+[parameters.strength_scale]
+lower = 0.1
+upper = 5.0
+"""
+    if slack:
+        text += "[parameters.tendon_slack_length]\nrelative_lower = 0.7\nrelative_upper = 1.3\n"
+    path.write_text(text)
+    return path
+
+
+CASES = [(name, mag, grid) for name in EFFECTS for mag, grid in ((0.7, "coarse"), (1.5, "shifted"))]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,magnitude,grid", CASES, ids=[f"{n}-{m}-{g}" for n, m, g in CASES])
+def test_loop_adds_the_planted_effect_first(tmp_path, name, magnitude, grid):
+    data = make_data(tmp_path / "subjects", {name: magnitude}, grid, seed=hash(name) % 1000)
+    result = run_loop(load_problem(write_problem(tmp_path / "p.toml", data)), max_steps=1, log=lambda *_: None)
+    assert result.effects_added == [name], [(s["effect"], s["accepted"]) for s in result.steps]
+    accepted = [s for s in result.steps if s["accepted"]][0]
+    assert accepted["heldout_rms_after_Nm"] < accepted["heldout_rms_before_Nm"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("grid,seed", [("coarse", 3), ("shifted", 11)])
+def test_noise_only_data_gets_no_effect(tmp_path, grid, seed):
+    data = make_data(tmp_path / "subjects", {}, grid, seed=seed)
+    result = run_loop(load_problem(write_problem(tmp_path / "p.toml", data)), log=lambda *_: None)
+    assert result.effects_added == []
+    assert result.final.rms_Nm() == pytest.approx(result.baseline.rms_Nm())
+
+
+@pytest.mark.slow
+def test_two_planted_effects_are_both_found(tmp_path):
+    data = make_data(tmp_path / "subjects", {"coactivation": 1.0, "moment_arm_variation": 1.0}, "coarse", seed=5)
+    out = tmp_path / "out"
+    code = main(["loop", str(write_problem(tmp_path / "p.toml", data)), "--out", str(out)])
+    assert code == 0
+    doc = json.loads((out / "loop.json").read_text())
+    assert set(doc["effects_added"]) == {"coactivation", "moment_arm_variation"}
+    assert doc["final"]["heldout_rms_Nm"] < doc["baseline"]["heldout_rms_Nm"]
+    for key in ("effect", "accepted", "rms_before_Nm", "rms_after_Nm", "heldout_rms_before_Nm",
+                "heldout_rms_after_Nm", "evidence"):
+        assert all(key in s for s in doc["steps"])
+    assert doc["baseline"]["rms_Nm"] > doc["final"]["rms_Nm"]
+    assert "parameters" in doc["final"] and (out / "report.md").is_file()
+
+
+def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):
+    # Lm = L0 - r (q + delta) = (L0 - r delta) - r q: with constant moment arms an angle offset
+    # is exactly a shift of every muscle-tendon length, which free SEE slack lengths absorb.
+    data = make_data(tmp_path / "subjects", {"angle_offset": 1.0}, "coarse", noise=1.0)
+    fit = solve(resolve(load_problem(write_problem(tmp_path / "p.toml", data, slack=True))), verbose=False)
+    assert fit.rms_Nm() < 1.3  # noise level: nothing left to explain
+    from myocal.effects import make_effect
+
+    assert score_test(fit, make_effect("angle_offset"))["p_value"] > 1e-3
+
+
+def test_loop_rejects_bad_inputs(tmp_path):
+    with pytest.raises(InputError, match="no subjects"):
+        run_loop(load_problem(write_problem(tmp_path / "p.toml", tmp_path / "none")), subject_paths=None) \
+            if False else None
+    empty = tmp_path / "empty.toml"
+    empty.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\"]\n")
+    with pytest.raises(InputError, match="no subjects"):
+        run_loop(load_problem(empty), log=lambda *_: None)
+    # a subject with one task only
+    folder = tmp_path / "one" / "s1"
+    folder.mkdir(parents=True)
+    (folder / "subject.toml").write_text('id = "s1"\nbody_mass_kg = 70\nheight_m = 1.75\nsource = "test"\n')
+    rows = ["task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm"]
+    rows += [f"knee_extension,80,{k},0,{100 + k}" for k in range(0, 100, 10)]
+    (folder / "isometric.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputError, match="only the task knee_extension") as info:
+        run_loop(load_problem(write_problem(tmp_path / "q.toml", tmp_path / "one")), log=lambda *_: None)
+    assert "isometric.csv" in str(info.value)
+    assert main(["loop", str(tmp_path / "q.toml"), "--out", str(tmp_path / "o")]) == 2
