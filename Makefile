@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations test test-fast bench subjects clean
+.PHONY: demo moments calibrations loop test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,10 @@ moments: $(BIN)/.installed
 # The four hybrid calibrations in turn, tabulated (results/compare/comparison.md).
 calibrations: $(BIN)/.installed
 	$(BIN)/myocal compare --out results/compare
+
+# The residual loop on the shipped subjects (results/width_slack_loop/report.md).
+loop: $(BIN)/.installed
+	$(BIN)/myocal loop problems/width_slack.toml
 
 # The whole suite, slow tests included.
 test: $(BIN)/.installed
