@@ -32,3 +32,16 @@ def atomic_write_text(path, text: str) -> None:
 
 def atomic_write_json(path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def read_user_text(path, what: str = "file") -> str:
+    """Text of a user's file, or an :class:`~myocal.errors.InputError` naming it."""
+    from .errors import InputError
+
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(path, f"cannot read {what}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, f"{what} is not UTF-8 text") from None

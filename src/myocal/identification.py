@@ -398,11 +398,13 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     depends only on its own CE length).
     """
     xs = ca.SX.sym("x", x.size)
-    Je = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])(x).full()
-    Jg = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])(x).full()
-    Je_z, Je_l = Je[:, :asm.n_free], Je[:, asm.n_free:]
-    Jg_z, Jg_l = Jg[:, :asm.n_free], Jg[:, asm.n_free:]
-    dl_dz = -Jg_z / np.diag(Jg_l)[:, None]
+    # sparse: each error depends on the few equilibria of its data point
+    Je = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])(x).tocsc()
+    Jg = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])(x).tocsc()
+    nz = asm.n_free
+    Je_z, Je_l = Je[:, :nz].toarray(), Je[:, nz:]
+    Jg_z, diag = Jg[:, :nz].toarray(), Jg[:, nz:].diagonal()
+    dl_dz = -Jg_z / diag[:, None]
     J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
     return J, np.asarray(asm.error_fn(x)).ravel()
 

@@ -60,6 +60,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
+from .fileio import read_user_text
 from .leg import Leg, ModelOptions
 from .muscle.force_length import ForceLengthShape
 from .muscle.hill import HILL_PARAMETERS
@@ -139,10 +140,7 @@ def _line_of(text: str, key: str, section: str | None = None) -> int | None:
 def load_problem(path) -> ProblemSpec:
     """Read and validate a problem file; raise :class:`InputError` naming file and line."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(path, f"cannot read problem file: {exc.strerror}") from None
+    text = read_user_text(path, "problem file")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

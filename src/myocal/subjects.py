@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .fileio import read_user_text
 from .leg import ANGLE_COLUMNS, TASKS, Task
 
 SUBJECT_FILE = "subject.toml"
@@ -82,12 +83,7 @@ class Subject:
 def read_isometric_csv(path) -> IsometricData:
     """Read and validate an ``isometric.csv`` file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "not a UTF-8 text file") from None
+    text = read_user_text(path, "isometric data file")
     rows = [(i + 1, row) for i, row in enumerate(csv.reader(text.splitlines()))]
     rows = [(n, r) for n, r in rows if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
     if not rows:
@@ -162,7 +158,7 @@ def load_subject(folder) -> Subject:
         raise InputError(folder, "not a folder; expected a subject folder with subject.toml and isometric.csv")
     if not meta_path.is_file():
         raise InputError(meta_path, "missing; every subject folder needs subject.toml")
-    text = meta_path.read_text(encoding="utf-8")
+    text = read_user_text(meta_path, "subject file")
     try:
         meta = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
