@@ -110,9 +110,8 @@ def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):
 
 
 def test_loop_rejects_bad_inputs(tmp_path):
-    with pytest.raises(InputError, match="no subjects"):
-        run_loop(load_problem(write_problem(tmp_path / "p.toml", tmp_path / "none")), subject_paths=None) \
-            if False else None
+    with pytest.raises(InputError, match="no such folder"):
+        run_loop(load_problem(write_problem(tmp_path / "p.toml", tmp_path / "none")), log=lambda *_: None)
     empty = tmp_path / "empty.toml"
     empty.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\"]\n")
     with pytest.raises(InputError, match="no subjects"):

@@ -74,7 +74,13 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
             raise InputError(path, "no stimulation found: the force rises only slowly or with the length change "
                                    "(a passive stretch?); give the stimulation times explicitly if it was stimulated")
     on_i = int(np.argmax(f > rest + 0.1 * local_rise))
-    after = slice(peak_i, f.size - 2)
+    end = f.size - 2
+    if length_m is not None:
+        jumps = np.flatnonzero(np.abs(np.diff(length_m)) > 2e-3)  # a recording restarted in the file
+        jumps = jumps[jumps > peak_i]
+        if jumps.size:
+            end = int(jumps[0]) - 2
+    after = slice(peak_i, max(end, peak_i + 1))
     off_i = peak_i + int(np.argmin(slope[after]))
     # back up to where the fall starts
     while off_i > peak_i and slope[off_i - 1] < 0.25 * slope[off_i]:
@@ -117,6 +123,11 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     if len(values) < 10:
         raise InputError(path, f"only {len(values)} samples; expected a recording")
     data = np.array(values)
+    # Some files continue with further recordings after the first (the length jumps back):
+    # keep the first recording only.
+    jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > 2.0)
+    if jumps.size:
+        data = data[:jumps[0] + 1]
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
     on, off = detect_stimulation(t, force, path, dl) if stim_on_s is None or stim_off_s is None else (stim_on_s, stim_off_s)
     return Trial(path.stem, path, t, dl, force, float(on if stim_on_s is None else stim_on_s),
