@@ -110,3 +110,56 @@ def test_bad_trial_files(tmp_path, text, fragment):
     with pytest.raises(InputError, match="trial.csv") as info:
         load_trial(path)
     assert fragment in str(info.value)
+
+
+def synthetic_trial(model, stretch_mm=3.0, speed_mm_s=10.0, name="synthetic"):
+    t = np.arange(0, 3.0, 0.01)
+    dl = np.clip((t - 1.0) * speed_mm_s, 0, stretch_mm) * 1e-3
+    trial = Trial(name, Path(f"{name}.csv"), t, dl, np.zeros(t.size), 0.2, 2.2)
+    trial.force_N = model.simulate(trial, step=0.005)
+    return trial
+
+
+@pytest.mark.slow
+def test_hill_calibration_on_generated_trials_recovers_known_parameters():
+    from dataclasses import replace as dc_replace
+
+    from myocal.stretch_fit import StretchModel, fit
+
+    truth_params = HillParameters(24.0, 0.036, 0.7, 0.07, pee_slack_length=1.05, pee_stiffness=3.0,
+                                  max_contraction_velocity=6.0, eccentric_force_max=1.6, activation_time=0.04,
+                                  deactivation_time=0.08)
+    truth = StretchModel("hill", truth_params.as_dict(), 0.07 * 1.03 + 0.036)
+    trials = [synthetic_trial(truth), synthetic_trial(truth, 6.0, 30.0, "fast")]
+    start_params = dc_replace(truth_params, max_isometric_force=21.0, tendon_slack_length=0.075, fiber_width=0.6)
+    start = StretchModel("hill", start_params.as_dict(), truth.short_length_m * 1.02)
+    model, info = fit("hill", trials, start=start, max_iter=150)
+    # Known limitation (see the issue notes): with L-BFGS the multiple-shooting NLP creeps and
+    # Ipopt often stops at its iteration limit near the optimum; the CLI then refuses to write
+    # parameters.  Here the estimates themselves are checked against the truth.
+    assert info["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
+    assert info["cost"] < 1e-4
+    assert model.parameters["max_isometric_force"] == pytest.approx(24.0, rel=0.01)
+    assert model.short_length_m == pytest.approx(truth.short_length_m, rel=0.01)
+    for trial in trials:
+        err = model.simulate(trial, step=0.005) - trial.force_N
+        assert np.sqrt(np.mean(err**2)) < 0.01 * trial.force_N.max()
+
+
+def test_stretch_cli_predict_writes_time_and_force(tmp_path):
+    import json
+
+    from myocal.cli import main
+
+    params = tmp_path / "params.json"
+    hp = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1)
+    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": hp.as_dict()}))
+    out = tmp_path / "pred.csv"
+    assert main(["stretch", "predict", "--params", str(params), "--trial",
+                 str(DATA / "trial43_isometric_short_3mmps.csv"), "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "time_s,force_N"
+    assert len(lines) == 1 + 1500
+    params.write_text("{}")
+    assert main(["stretch", "predict", "--params", str(params), "--trial",
+                 str(DATA / "trial43_isometric_short_3mmps.csv"), "--out", str(out)]) == 2

@@ -162,6 +162,46 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_stretch_fit(args) -> int:
+    from .stretch import load_trial
+    from .stretch_fit import fit, write_fit
+
+    trials = [load_trial(f) for f in args.trials]
+    model, info = fit(args.model, trials, max_iter=args.max_iter, verbose=not args.quiet, step=args.step)
+    out = Path(args.out)
+    if not info["success"]:
+        out.mkdir(parents=True, exist_ok=True)
+        from .fileio import atomic_write_json
+
+        for name in ("params.json", "report.md"):
+            if (out / name).exists():
+                (out / name).unlink()
+        atomic_write_json(out / "failure.json", {"success": False, **info})
+        print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
+              f"no parameters written (see {out}/failure.json)", file=sys.stderr)
+        return 3
+    doc = write_fit(out, model, info, trials)
+    for name, e in doc["errors"].items():
+        print(f"{name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak)")
+    print(f"wrote {out}/params.json and report.md")
+    return 0
+
+
+def _cmd_stretch_predict(args) -> int:
+    from .fileio import atomic_write_text
+    from .stretch import load_trial
+    from .stretch_fit import StretchModel, errors
+
+    model = StretchModel.from_json(args.params)
+    trial = load_trial(args.trial)
+    force = model.simulate(trial)
+    lines = ["time_s,force_N"] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
+    atomic_write_text(Path(args.out), "\n".join(lines) + "\n")
+    e = errors(trial, force)
+    print(f"{trial.name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak); wrote {args.out}")
+    return 0
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -259,6 +299,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
+
+    p = sub.add_parser("stretch", help="stretch experiments: calibrate Hill or DM models on trials, predict others",
+                       description="Constant-velocity stretch experiments (Herzog & Leonard 2002 format: "
+                                   "time_s,length_change_mm,force_N).")
+    ssub = p.add_subparsers(dest="stretch_command", metavar="ACTION", required=True)
+    q = ssub.add_parser("fit", help="calibrate a model through the simulation of trials (Ipopt, multiple shooting)")
+    q.add_argument("--model", choices=["hill", "dm"], required=True)
+    q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
+    q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
+    q.add_argument("--max-iter", type=int, default=200, help="Ipopt iteration limit (default 200)")
+    q.add_argument("--step", type=float, default=0.005, help="integration step, s (default 0.005)")
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=_cmd_stretch_fit)
+    q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")
+    q.add_argument("--params", required=True, help="params.json of a stretch fit")
+    q.add_argument("--trial", required=True, help="trial CSV")
+    q.add_argument("--out", required=True, help="output CSV with columns time_s,force_N")
+    q.set_defaults(func=_cmd_stretch_predict)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")

@@ -75,3 +75,19 @@ def width_comparison(path, muscles, start, fitted, published) -> None:
     ax.legend()
     ax.grid(axis="y", alpha=0.3)
     _save(fig, path)
+
+
+def stretch_trials(path, trials) -> None:
+    """Measured force and model forces per trial: ``trials`` = [(name, t, measured, {label: force})]."""
+    n = len(trials)
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.6 * n), constrained_layout=True, squeeze=False)
+    for ax, (name, t, measured, models) in zip(axes[:, 0], trials):
+        ax.plot(t, measured, color="0.3", lw=1.2, label="measured")
+        for k, (label, force) in enumerate(models.items()):
+            ax.plot(t, force, lw=1.2, color=f"C{k + 1}", label=label)
+        ax.set_title(name)
+        ax.set_ylabel("force (N)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("time (s)")
+    _save(fig, path)

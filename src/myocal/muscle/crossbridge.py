@@ -90,7 +90,8 @@ def huxley_isometric_force(f1, g1):
 
 def overlap_factor(muscle_length, optimal_length):
     """Force--length (overlap) factor ``alpha = exp(-(2.727 ln(lm/lm0))^2)`` (Zahalak & Ma form)."""
-    return ca.exp(-((2.727 * ca.log(muscle_length / optimal_length)) ** 2))
+    # guarded: an optimiser may try non-physical (non-positive) lengths
+    return ca.exp(-((2.727 * ca.log(ca.fmax(muscle_length / optimal_length, 1e-3))) ** 2))
 
 
 def activation_factor(c, mu):
