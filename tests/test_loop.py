@@ -7,6 +7,7 @@ test_angle_offset_is_absorbed_by_free_slack_lengths).
 """
 
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -66,7 +67,7 @@ CASES = [(name, mag, grid) for name in EFFECTS for mag, grid in ((0.7, "coarse")
 @pytest.mark.slow
 @pytest.mark.parametrize("name,magnitude,grid", CASES, ids=[f"{n}-{m}-{g}" for n, m, g in CASES])
 def test_loop_adds_the_planted_effect_first(tmp_path, name, magnitude, grid):
-    data = make_data(tmp_path / "subjects", {name: magnitude}, grid, seed=hash(name) % 1000)
+    data = make_data(tmp_path / "subjects", {name: magnitude}, grid, seed=zlib.crc32(name.encode()) % 1000)
     result = run_loop(load_problem(write_problem(tmp_path / "p.toml", data)), max_steps=1, log=lambda *_: None)
     assert result.effects_added == [name], [(s["effect"], s["accepted"]) for s in result.steps]
     accepted = [s for s in result.steps if s["accepted"]][0]

@@ -340,8 +340,18 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
                 trials.append((False, -np.inf, entry, cand, None))
             log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
                 f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
-        # among the candidates that pass, the one that explains the held-out data best
-        best = min((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"], default=None)
+        # Among the candidates that pass, the one that explains the held-out data best --
+        # unless one with fewer parameters is not significantly worse (parsimony: a flexible
+        # effect can mimic a simpler one, e.g. per-muscle optimal lengths an angle offset).
+        passing = sorted((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"])
+        best = passing[0] if passing else None
+        if best is not None:
+            n_best = len(make_effect(best[2]["effect"]).parameters(current.ident))
+            for t in passing[1:]:
+                n_t = len(make_effect(t[2]["effect"]).parameters(current.ident))
+                if n_t < n_best and paired_improvement(t[4], best[4])["p_value"] >= HELDOUT_ALPHA:
+                    t[2]["evidence"]["chosen_for_parsimony_over"] = best[2]["effect"]
+                    best, n_best = t, n_t
         for ok, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]
             steps.append(entry)
