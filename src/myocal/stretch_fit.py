@@ -138,10 +138,15 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
     order = HILL_PARAMETERS if kind == "hill" else DM_PARAMETERS
     nz = len(names) + 1
     z = ca.MX.sym("z", nz)
-    scale = np.array([abs(base[n]) for n in names] + [short0])
+    # The last variable is the length of the muscle (not tendon) part at the short position,
+    # short_length - tendon_slack_length: the absolute short length and the SEE slack length
+    # are otherwise almost perfectly correlated (only the tendon's stiffness tells them apart).
+    belly0 = short0 - base["tendon_slack_length"]
+    scale = np.array([abs(base[n]) for n in names] + [belly0])
     theta = z * scale
     pvec = ca.vertcat(*[theta[names.index(n)] if n in names else base[n] for n in order])
-    short = theta[-1]
+    slack_expr = theta[names.index("tendon_slack_length")]
+    short = theta[-1] + slack_expr
     stepper = hill_stepper(ForceLengthShape.GAUSSIAN, step) if kind == "hill" else dm_stepper(step)
     nx = 2 if kind == "hill" else 5
     seg = stepper.mapaccum(SEGMENT_STEPS)
@@ -151,8 +156,8 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
         lbw.append(free[n][1] / abs(base[n]))
         ubw.append(free[n][2] / abs(base[n]))
         w0.append(1.0)
-    lbw.append(SHORT_LENGTH[2] / short0)
-    ubw.append(SHORT_LENGTH[3] / short0)
+    lbw.append(0.2 * belly0 / belly0)
+    ubw.append(5.0)
     w0.append(1.0)
     lbw, ubw, w0 = list(lbw), list(ubw), list(w0)
     start_model = StretchModel(kind, {n: base[n] for n in order}, short0)
@@ -209,7 +214,7 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
     params = dict(start_model.parameters)
     for i, n in enumerate(names):
         params[n] = float(zsol[i])
-    model = StretchModel(kind, params, float(zsol[-1]))
+    model = StretchModel(kind, params, float(zsol[-1] + params["tendon_slack_length"]))
     info = {"status": stats["return_status"], "success": stats["return_status"] in ("Solve_Succeeded",
             "Solved_To_Acceptable_Level"), "iterations": stats["iter_count"], "cost": float(sol["f"]),
             "wall_time_s": time.perf_counter() - t0, "free": names + ["short_length_m"],
