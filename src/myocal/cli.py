@@ -167,7 +167,8 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch_fit import fit, write_fit
 
     trials = [load_trial(f) for f in args.trials]
-    model, info = fit(args.model, trials, max_iter=args.max_iter, verbose=not args.quiet, step=args.step)
+    model, info = fit(args.model, trials, max_iter=args.max_iter, verbose=not args.quiet, step=args.step,
+                      free_names=args.free)
     out = Path(args.out)
     if not info["success"]:
         out.mkdir(parents=True, exist_ok=True)
@@ -310,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
     q.add_argument("--max-iter", type=int, default=200, help="Ipopt iteration limit (default 200)")
     q.add_argument("--step", type=float, default=0.005, help="integration step, s (default 0.005)")
+    q.add_argument("--free", nargs="+", metavar="PARAM",
+                   help="free parameters (default all of the model's; SEE slack is always free)")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")

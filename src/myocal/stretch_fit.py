@@ -120,10 +120,20 @@ def errors(trial: Trial, force: np.ndarray) -> dict:
 
 
 def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_iter: int = 300,
-        verbose: bool = False, step: float = FIT_STEP) -> tuple[StretchModel, dict]:
-    """Calibrate ``kind`` ("hill" or "dm") on ``trials`` by multiple shooting; returns the model and stats."""
+        verbose: bool = False, step: float = FIT_STEP, free_names=None) -> tuple[StretchModel, dict]:
+    """Calibrate ``kind`` ("hill" or "dm") on ``trials`` by multiple shooting; returns the model and stats.
+
+    ``free_names`` restricts the free parameters (default: all of :data:`HILL_FREE` / :data:`DM_FREE`;
+    the tendon slack length is always free, the short position being expressed relative to it).
+    """
     t0 = time.perf_counter()
     free = HILL_FREE if kind == "hill" else DM_FREE
+    if free_names is not None:
+        unknown = [n for n in free_names if n not in free]
+        if unknown:
+            raise InputError("--free", f"unknown {kind} parameter(s) {', '.join(unknown)}; expected some of "
+                                       f"{', '.join(free)}")
+        free = {n: free[n] for n in free if n in set(free_names) | {"tendon_slack_length"}}
     names = list(free)
     defaults = (HillParameters(22.0, 0.038, 0.6, 0.06) if kind == "hill" else DMParameters()).as_dict()
     base = dict(defaults)
