@@ -33,8 +33,7 @@ def write_leg_file(path: Path, leg, widths=None, slack_factor=1.0) -> Path:
     return path
 
 
-def make_subjects(folder: Path, noise_sd=0.0, n_subjects=2, points=7, seed=0, leg=None, options=None,
-                  moment_offset=None):
+def make_subjects(folder: Path, noise_sd=0.0, n_subjects=2, points=7, seed=0, leg=None, options=None):
     leg = leg or load_leg()
     options = options or ModelOptions(parallel_elastic=False)
     rng = np.random.default_rng(seed)
@@ -43,7 +42,7 @@ def make_subjects(folder: Path, noise_sd=0.0, n_subjects=2, points=7, seed=0, le
     for k in range(n_subjects):
         h, m, s = sizes[k % len(sizes)]
         write_synthetic_subject(folder, leg, SyntheticSubject(f"synth{k}", h, m, s, noise_sd), options, postures,
-                                rng, moment_offset)
+                                rng)
     return folder
 
 

@@ -1,6 +1,5 @@
 """The Hill model's implicit state equation and its isometric equilibrium."""
 
-import casadi as ca
 import numpy as np
 import pytest
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from . import __version__
@@ -334,7 +333,6 @@ def main(argv=None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    start = time.perf_counter()
     try:
         code = args.func(args)
     except InputError as exc:
@@ -343,7 +341,6 @@ def main(argv=None) -> int:
     except ConvergenceError as exc:
         print(f"myocal: NOT CONVERGED: {exc}", file=sys.stderr)
         return 3
-    del start
     return code
 
 

@@ -16,7 +16,7 @@ import json
 import re
 import shutil
 import subprocess
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_write_text
-from .leg import LEG_MUSCLE_PARAMETERS, Leg, ModelOptions, isometric_function, load_leg, state_function
+from .leg import LEG_MUSCLE_PARAMETERS, Leg, ModelOptions, load_leg, state_function
 from .muscle import hill
 from .muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
 from .prediction import parameter_set
@@ -481,13 +481,4 @@ class CompiledModel:
         return lce, force, moment, failures
 
 
-def reference_functions(generated: Generated) -> dict:
-    """The symbolic Functions the generated ones must equal (for tests and users)."""
-    options, leg = generated.options, generated.leg
-    return {"myocal_muscle": hill.state_function(options.force_length, options.parallel_elastic),
-            "myocal_muscle_isometric": hill.isometric_function(options.force_length, options.parallel_elastic),
-            "myocal_leg8": state_function(len(leg.muscles), options),
-            "leg8_isometric": isometric_function(len(leg.muscles), options)}
-
-
-__all__ = ["generate", "build", "CompiledModel", "leg_from_fit", "compiler", "replace"]
+__all__ = ["generate", "build", "CompiledModel", "leg_from_fit", "compiler"]

@@ -12,7 +12,7 @@ from . import __version__, plots
 from .fileio import atomic_write_json, atomic_write_text
 from .identification import FitResult
 from .leg import TASKS, load_leg
-from .muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
+from .muscle.hill import HILL_PARAMETER_UNITS
 from .prediction import hip_extension_map
 from .problem import STRENGTH_SCALE, resolved_toml
 
@@ -262,4 +262,4 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     return "\n".join(L) + "\n"
 
 
-__all__ = ["fit_dict", "write_fit", "write_failure", "HILL_PARAMETERS", "Path"]
+__all__ = ["fit_dict", "write_fit", "write_failure"]

@@ -20,11 +20,10 @@ from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
-from scipy import sparse
 
 from .equilibrium import solve_isometric
 from .errors import ConvergenceError, InputError
-from .leg import TASKS, Leg, Task
+from .leg import Leg, Task
 from .muscle import hill
 from .muscle.hill import HILL_PARAMETERS
 from .prediction import parameter_set
@@ -370,26 +369,6 @@ class FitResult:
         return float(np.sqrt(np.mean((pred[mask] - self.measured_Nm[mask]) ** 2)))
 
 
-def forward_moments(subject_legs, options) -> np.ndarray:
-    """Moments at every data point, solved with the forward equilibrium solver.
-
-    ``subject_legs`` is a list of (subject, leg at the reference height) pairs.
-    """
-    from .leg import isometric_moments
-
-    out = []
-    for subject, subject_leg in subject_legs:
-        data = subject.data
-        pred = np.full(len(data), np.nan)
-        scaled = subject_leg.scaled_to_height(subject.height_m)
-        for task in data.task_set:
-            idx = np.array([t is task for t in data.tasks])
-            result = isometric_moments(scaled, task, data.postures_rad[idx], options)
-            pred[idx] = np.where(result.converged, result.moment_Nm, np.nan)
-        out.append(pred)
-    return np.concatenate(out)
-
-
 def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.ndarray]:
     """Weighted errors and their total derivative with respect to the physical parameters.
 
@@ -539,4 +518,4 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     return result
 
 
-__all__ = ["TASKS", "FreeParameter", "Identification", "resolve", "assemble", "solve", "FitResult"]
+__all__ = ["FreeParameter", "Identification", "resolve", "assemble", "solve", "FitResult"]

@@ -8,7 +8,7 @@ import numpy as np
 
 from .architecture import theoretical_leg
 from .errors import ConvergenceError, InputError
-from .leg import TASKS, Leg, ModelOptions, Task, isometric_moments, load_leg
+from .leg import Leg, ModelOptions, Task, isometric_moments, load_leg
 
 #: Range over which each joint's moment--angle curve is drawn, deg (myocal convention).
 CURVE_RANGE_DEG = {"hip": (-30.0, 120.0), "knee": (0.0, 120.0), "ankle": (-40.0, 30.0)}
@@ -105,4 +105,4 @@ def muscle_moment_at(leg: Leg, task: Task, muscle: str, posture_deg, options: Mo
     return float(task.direction * r * prediction.force_N[0, i])
 
 
-__all__ = ["TASKS", "parameter_set", "predict_subject", "task_curve", "hip_extension_map", "muscle_moment_at"]
+__all__ = ["parameter_set", "predict_subject", "task_curve", "hip_extension_map", "muscle_moment_at"]

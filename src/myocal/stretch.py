@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -210,14 +210,12 @@ def simulate_dm(trial: Trial, params: DMParameters, short_length_m: float, step=
     stim = trial.stimulation(t)
     p = params.to_vector()
     # resting state: no bridges; muscle length where the tendon balances the PEE
-    lm0 = params.optimal_fiber_length
     lm_rest = _dm_rest_length(params, lmt[0])
     x0 = np.array([0.0, 0.0, 0.0, 0.0, lm_rest])
     sim = dm_stepper(step).mapaccum(t.size - 1)
     xs, forces = sim(x0, stim[None, 1:], lmt[None, 1:], vmt[None, 1:], p)
     _, f0 = dm_rates(ca.DM(x0), 0.0, lmt[0], 0.0, ca.DM(p))
     force = np.concatenate([[float(f0)], np.asarray(forces).ravel()])
-    del lm0
     return np.interp(trial.time_s, t, force)
 
 
@@ -232,5 +230,4 @@ def _dm_rest_length(params: DMParameters, lmt: float) -> float:
     return brentq(balance, 1e-4, lmt - 1e-6)
 
 
-__all__ = ["Trial", "load_trial", "detect_stimulation", "simulate_hill", "simulate_dm", "HillParameters",
-           "DMParameters", "replace"]
+__all__ = ["Trial", "load_trial", "detect_stimulation", "simulate_hill", "simulate_dm"]

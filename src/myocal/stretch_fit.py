@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from .errors import ConvergenceError, InputError
+from .errors import InputError
 from .fileio import atomic_write_json, atomic_write_text
 from .muscle.crossbridge import DM_PARAMETERS, DMParameters, dm_rates
 from .muscle.force_length import ForceLengthShape
@@ -59,7 +59,6 @@ DM_FREE = {
     "activation_time": (0.03, 0.002, 0.2),
     "deactivation_time": (0.06, 0.005, 0.4),
 }
-SHORT_LENGTH = ("short_length_m", 0.1, 0.05, 0.2)
 
 
 @dataclass
@@ -139,12 +138,11 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
     base = dict(defaults)
     for n in names:
         base[n] = free[n][0]
-    short0 = SHORT_LENGTH[1]
     if start is not None:
         base.update(start.parameters)
         short0 = start.short_length_m
     else:
-        short0 = base["tendon_slack_length"] * 1.02 + (base["optimal_fiber_length"] if kind == "hill" else base["optimal_fiber_length"]) * 0.95
+        short0 = base["tendon_slack_length"] * 1.02 + base["optimal_fiber_length"] * 0.95
     order = HILL_PARAMETERS if kind == "hill" else DM_PARAMETERS
     nz = len(names) + 1
     z = ca.MX.sym("z", nz)
@@ -169,7 +167,6 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
     lbw.append(0.2 * belly0 / belly0)
     ubw.append(5.0)
     w0.append(1.0)
-    lbw, ubw, w0 = list(lbw), list(ubw), list(w0)
     start_model = StretchModel(kind, {n: base[n] for n in order}, short0)
     for trial in trials:
         tg = np.arange(trial.time_s[0], trial.time_s[-1] + 1e-12, step)
@@ -281,4 +278,4 @@ def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -
     return doc
 
 
-__all__ = ["fit", "StretchModel", "errors", "write_fit", "replace", "field", "ConvergenceError"]
+__all__ = ["fit", "StretchModel", "errors", "write_fit"]
