@@ -7,7 +7,8 @@ from scipy.integrate import quad
 from scipy.optimize import fsolve
 
 from myocal.errors import InputError
-from myocal.muscle.crossbridge import DMParameters, dm_function, huxley_isometric_force, phi_integrals
+from myocal.muscle.crossbridge import (DMParameters, dm_function, guarded_phi_integrals, huxley_isometric_force,
+                                       phi_integrals)
 from myocal.muscle.hill import HillParameters
 from myocal.stretch import Trial, load_trial, simulate_dm, simulate_hill
 from pathlib import Path
@@ -53,10 +54,24 @@ def test_isometric_steady_state_is_close_to_huxleys():
     assert Q[1] / exact == pytest.approx(1.050, abs=0.005)
 
 
-def test_closure_guard_keeps_the_rest_state_finite():
-    f = dm_function()
-    out = f(x=[0, 0, 0, 0, 0.038], stim=0, lmt=0.1 + 0.038, vmt=0, p=DMParameters().to_vector())
-    assert np.all(np.isfinite(np.asarray(out["xdot"])))
+def test_closure_guard_is_exact_at_rest_and_negligible_where_bridges_are_attached():
+    # at rest (no bridges) the guarded integrals vanish exactly and stay finite with derivatives
+    Q = ca.SX.sym("Q", 3)
+    phi = ca.vertcat(*guarded_phi_integrals(Q[0], Q[1], Q[2], 30, 8, 170, 30))
+    f = ca.Function("phi", [Q], [phi, ca.jacobian(phi, Q)])
+    for rest in ([0, 0, 0], [-1e-9, 1e-11, -1e-11], [1e-12, 1e-9, 1e-12]):
+        value, jac = (np.asarray(v) for v in f(rest))
+        assert np.all(np.isfinite(value)) and np.all(np.isfinite(jac))
+        assert np.max(np.abs(value)) < 1e-6
+    np.testing.assert_allclose(np.asarray(f([0, 0, 0])[0]).ravel(), 0.0, atol=1e-18)  # zero up to round-off
+    # where bridges are attached it is the unguarded closure to O(GHOST)
+    exact = [float(ca.evalf(v)) for v in phi_integrals(0.6, 0.35, 0.25, 30, 8, 170, 30)]
+    np.testing.assert_allclose(np.asarray(f([0.6, 0.35, 0.25])[0]).ravel(), exact, rtol=1e-5)
+    # the model's residual at the resting state is finite and zero
+    dm = dm_function()
+    out = dm(x=[0, 0, 0, 0, 0.038], xdot=np.zeros(5), u=0, p=DMParameters().to_vector(), lm=0.1 + 0.038)
+    assert np.all(np.isfinite(np.asarray(out["f"])))
+    np.testing.assert_allclose(np.asarray(out["f"]).ravel()[:4], 0.0, atol=1e-15)
 
 
 def isometric_trial(duration=2.0, on=0.2, off=1.5, length=0.0):

@@ -5,9 +5,12 @@ short position).  The muscle--tendon length is ``L_short + length_change``; ``L_
 absolute length at the short position) is unknown and is a model parameter.  The recorded
 force is used only to detect the stimulation's on/off times and to score a simulation.
 
-Both models are integrated with the implicit (backward) Euler method, each step solved by
-Newton's method inside CasADi (``rootfinder``) and the steps chained with ``mapaccum``: the
-Hill model's state equation is implicit (``f(x, xdot, u) = 0``) and both models are stiff.
+Every model is an implicit state equation ``f(x, xdot, u, p; L_mt) = 0`` (the Hill model,
+the Hill model with the titin-like element, the DM model; :class:`Dynamics`) and is
+integrated with the implicit (backward) Euler method: ``f(x_k, (x_k - x_{k-1})/h, u_k) = 0``,
+each step solved by Newton's method inside CasADi (``rootfinder``) and the steps chained
+with ``mapaccum``.  The calibration (:mod:`myocal.stretch_fit`) imposes the very same
+discrete equations as constraints, so a fitted model simulates exactly as it was fitted.
 """
 
 from __future__ import annotations
@@ -22,10 +25,9 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import read_user_text
-from .muscle import hill
-from .muscle.crossbridge import DMParameters, dm_rates
+from .errors import ConvergenceError
+from .muscle import crossbridge, hill, titin
 from .muscle.force_length import ForceLengthShape
-from .muscle.hill import HILL_PARAMETERS, HillParameters
 
 TRIAL_COLUMNS = ("time_s", "length_change_mm", "force_N")
 
@@ -135,99 +137,217 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
 
 
 # ---------------------------------------------------------------------------
-# simulation
+# models and simulation
 # ---------------------------------------------------------------------------
 
-#: Integration step, s (the recordings are at 100 Hz; the force transient lasts ~20 ms).
-STEP = 0.002
+#: Integration step, s: the recordings are at 100 Hz and the force transient at the start
+#: of a fast stretch lasts ~20 ms; the calibration uses the same step.
+STEP = 0.005
+
+#: history-dependent effects a stretch model can declare (``--effect``)
+EFFECTS = {"titin": "a titin-like parallel element that engages on activation (myocal.muscle.titin)"}
 
 
-def _grid(trial: Trial, step=STEP):
-    t = np.arange(trial.time_s[0], trial.time_s[-1] + 1e-12, step)
-    lengths = np.interp(t, trial.time_s, trial.length_change_m)
-    return t, lengths
+@dataclass(frozen=True)
+class Dynamics:
+    """One stretch model: its implicit state equation, parameters, state bounds and rest state."""
+
+    kind: str  #: "hill" or "dm"
+    effect: str | None
+    parameter_names: tuple
+    function: ca.Function  #: (x, xdot, u, p, lm) -> (f, force)
+    state_lower: tuple  #: bounds of the states in the calibration NLP: wide, never active at a
+    state_upper: tuple  #: solution (a state at rest sits at 0, which must not be a bound)
+    algebraic_rows: tuple  #: rows of ``f`` that are force balances (the others are ODEs)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_lower)
+
+    def rest_constraints(self, x, p, lm):
+        """Equations of the resting state (no stimulation, nothing moving) at length ``lm``."""
+        f = self.function(x, ca.DM.zeros(self.n_states), 0.0, p, lm)[0]
+        if self.kind == "dm":  # no attached bridges: the moments themselves vanish
+            return ca.vertcat(f[0], x[1:4], f[4])
+        return f
+
+    def rest_state(self, p, lm: float) -> np.ndarray:
+        """The resting state at muscle--tendon length ``lm`` (m), solved with a bracket."""
+        from scipy.optimize import brentq
+
+        p = np.asarray(p, dtype=float)
+        if self.kind == "dm":
+            fun = self.function
+
+            def residual(lmus):
+                return float(fun(ca.DM([0, 0, 0, 0, lmus]), ca.DM.zeros(5), 0.0, p, lm)[0][4])
+
+            return np.array([0.0, 0.0, 0.0, 0.0, brentq(residual, 1e-4, lm - 1e-6, xtol=1e-14)])
+        from .equilibrium import solve_isometric
+
+        eq = solve_isometric(hill.isometric_function(), [0.0], [lm], p[:hill.N_HILL_PARAMETERS])
+        lce = float(eq.fiber_length[0])
+        return np.array([0.0, lce] + [lce] * (self.n_states - 2))
+
+    def parameter_vector(self, parameters: dict) -> np.ndarray:
+        missing = [n for n in self.parameter_names if n not in parameters]
+        if missing:
+            raise InputError("parameters", f"{self.kind} model{' + ' + self.effect if self.effect else ''} "
+                                           f"lacks parameter(s) {', '.join(missing)}")
+        return np.array([float(parameters[n]) for n in self.parameter_names])
 
 
-def hill_stepper(shape=ForceLengthShape.GAUSSIAN, step=STEP) -> ca.Function:
-    """One backward-Euler step of the implicit Hill state equation, as a Function of (x, u, lm, p)."""
-    f = hill.state_function(shape, True)
-    x = ca.SX.sym("x", 2)
-    xdot = ca.SX.sym("xdot", 2)
-    u = ca.SX.sym("u")
-    lm = ca.SX.sym("lm")
-    p = ca.SX.sym("p", len(HILL_PARAMETERS))
-    residual = f(x + step * xdot, xdot, u, p, lm)[0]
-    G = ca.Function("G", [xdot, x, u, lm, p], [residual])
-    solve = ca.rootfinder("hill_step_solve", "newton", G, {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
-    X = ca.MX.sym("x", 2)
-    U, LM, PP = ca.MX.sym("u"), ca.MX.sym("lm"), ca.MX.sym("p", len(HILL_PARAMETERS))
-    XD = solve(ca.MX.zeros(2), X, U, LM, PP)
-    x_next = X + step * XD
-    force = f(x_next, XD, U, PP, LM)[1]
-    return ca.Function("hill_step", [X, U, LM, PP], [x_next, force], ["x", "u", "lm", "p"], ["x_next", "force"])
+def dynamics(kind: str, effect: str | None = None) -> Dynamics:
+    """The :class:`Dynamics` of ``kind`` ("hill" or "dm") with an optional declared ``effect``."""
+    if effect is not None and effect not in EFFECTS:
+        raise InputError("--effect", f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
+    if kind == "hill":
+        if effect == "titin":
+            return Dynamics("hill", "titin", hill.HILL_PARAMETERS + titin.TITIN_PARAMETERS,
+                            titin.hill_titin_function(), (-0.5, 0.2, 0.2), (1.5, 3.0, 3.0), (1,))
+        return Dynamics("hill", None, hill.HILL_PARAMETERS, hill.state_function(), (-0.5, 0.2), (1.5, 3.0), (1,))
+    if kind == "dm":
+        if effect is not None:
+            raise InputError("--effect", f"effect {effect!r} is defined for the Hill model only")
+        return Dynamics("dm", None, crossbridge.DM_PARAMETERS, crossbridge.dm_function(),
+                        (-0.5, -0.5, -2.0, -0.5, 0.002), (1.5, 3.0, 3.0, 5.0, 0.3), (4,))
+    raise InputError("--model", f"unknown model {kind!r}; expected hill or dm")
 
 
-def dm_stepper(step=STEP) -> ca.Function:
-    """One backward-Euler step of the DM model, as a Function of (x, stim, lmt, vmt, p)."""
-    n_p = len(DMParameters().to_vector())
-    x = ca.SX.sym("x", 5)
-    xdot = ca.SX.sym("xdot", 5)
-    stim, lmt, vmt = ca.SX.sym("stim"), ca.SX.sym("lmt"), ca.SX.sym("vmt")
-    p = ca.SX.sym("p", n_p)
-    rates, _ = dm_rates(x + step * xdot, stim, lmt, vmt, p)
-    G = ca.Function("G", [xdot, x, stim, lmt, vmt, p], [xdot - rates])
-    solve = ca.rootfinder("dm_step_solve", "newton", G, {"abstol": 1e-10, "max_iter": 50, "error_on_fail": False})
-    X = ca.MX.sym("x", 5)
-    S, L, V, P = ca.MX.sym("stim"), ca.MX.sym("lmt"), ca.MX.sym("vmt"), ca.MX.sym("p", n_p)
-    XD = solve(ca.MX.zeros(5), X, S, L, V, P)
-    x_next = X + step * XD
-    _, force = dm_rates(x_next, S, L, V, P)
-    return ca.Function("dm_step", [X, S, L, V, P], [x_next, force], ["x", "stim", "lmt", "vmt", "p"],
-                       ["x_next", "force"])
+def backward_euler_residual(model: Dynamics, step: float) -> ca.Function:
+    """``(x_next, x, u, lm, p) -> (residual, force)`` of one backward-Euler step."""
+    nx, n_p = model.n_states, len(model.parameter_names)
+    x_next, x = ca.SX.sym("x_next", nx), ca.SX.sym("x", nx)
+    u, lm, p = ca.SX.sym("u"), ca.SX.sym("lm"), ca.SX.sym("p", n_p)
+    f, force = model.function(x_next, (x_next - x) / step, u, p, lm)
+    return ca.Function("backward_euler", [x_next, x, u, lm, p], [f, force],
+                       ["x_next", "x", "u", "lm", "p"], ["residual", "force"])
 
 
-def simulate_hill(trial: Trial, params: HillParameters, short_length_m: float, step=STEP,
-                  shape=ForceLengthShape.GAUSSIAN):
-    """Force (N) of the Hill model at the trial's time points."""
-    from .equilibrium import solve_isometric
+def stepper(model: Dynamics, step: float = STEP, line_search: bool = False) -> ca.Function:
+    """One backward-Euler step ``(x, guess, u, lm, p) -> (x_next, force, residual)``.
 
-    t, dl = _grid(trial, step)
+    Newton's method from ``guess`` (with ``line_search``: SUNDIALS KINSOL's globalised
+    Newton, slower, for the steps plain Newton fails on); ``residual`` is what is left of the
+    step's equations, so a caller can tell a failed solve from a converged one.
+    """
+    step_residual = backward_euler_residual(model, step)
+    nx, n_p = model.n_states, len(model.parameter_names)
+    xn = ca.SX.sym("x_next", nx)
+    x, u, lm, p = ca.SX.sym("x", nx), ca.SX.sym("u"), ca.SX.sym("lm"), ca.SX.sym("p", n_p)
+    G = ca.Function("G", [xn, x, u, lm, p], [step_residual(xn, x, u, lm, p)[0]])
+    # LU: the default QR solve stalls on Jacobians with denormal entries (a calcium state
+    # decayed to 1e-160 after deactivation)
+    if line_search:
+        solve = ca.rootfinder("step_solve", "kinsol", G, {"abstol": 1e-12, "max_iter": 200, "strategy": "linesearch",
+                                                            "error_on_fail": False, "disable_internal_warnings": True})
+    else:
+        solve = ca.rootfinder("step_solve", "newton", G, {"abstol": 1e-12, "max_iter": 60, "error_on_fail": False,
+                                                          "linear_solver": "lapacklu"})
+    X, GUESS, U, LM, P = (ca.MX.sym(n, k) for n, k in (("x", nx), ("guess", nx), ("u", 1), ("lm", 1), ("p", n_p)))
+    X_next = solve(GUESS, X, U, LM, P)
+    residual, force = step_residual(X_next, X, U, LM, P)
+    return ca.Function("step", [X, GUESS, U, LM, P], [X_next, force, residual], ["x", "guess", "u", "lm", "p"],
+                       ["x_next", "force", "residual"])
+
+
+def simulation_grid(trial: Trial, step: float = STEP):
+    """Time grid of a simulation (from the trial's first sample, step ``step``), length change, stimulation."""
+    n = int(np.floor((trial.time_s[-1] - trial.time_s[0]) / step + 1e-9))
+    t = trial.time_s[0] + step * np.arange(n + 1)
+    return t, np.interp(t, trial.time_s, trial.length_change_m), trial.stimulation(t)
+
+
+def _chain(one: ca.Function, n: int) -> ca.Function:
+    """``n`` steps of ``one`` chained, each Newton solve starting from the previous state."""
+    X, U, LM, P = (ca.MX.sym(s, k) for s, k in (("x", one.size1_in(0)), ("u", 1), ("lm", 1), ("p", one.size1_in(4))))
+    return ca.Function("from_previous", [X, U, LM, P], one(X, X, U, LM, P)).mapaccum(n)
+
+
+def _careful_step(model, careful, x, u_next, lm_now, lm_next, p, step):
+    """A step plain Newton failed on: line-search Newton from ``x``, then from sub-stepped starts."""
+    def attempt(guess):
+        x_next, f_next, r_next = careful(x, guess, u_next, lm_next, p)
+        worst = float(np.max(np.abs(np.asarray(r_next))))
+        return (np.asarray(x_next).ravel(), float(f_next)) if np.isfinite(worst) and worst <= STEP_TOLERANCE else None
+
+    result = attempt(x)
+    for n_sub in (20, 200):
+        if result is not None:
+            break
+        fine = stepper(model, step / n_sub, line_search=True)
+        guess = np.asarray(x, dtype=float)
+        for j in range(n_sub):
+            guess = np.asarray(fine(guess, guess, u_next, lm_now + (lm_next - lm_now) * (j + 1) / n_sub, p)[0]).ravel()
+        if np.all(np.isfinite(guess)):
+            result = attempt(guess)
+    return (None, None) if result is None else result
+
+
+#: largest residual of a step's equations accepted as converged (1/s and Fmax units)
+STEP_TOLERANCE = 1e-8
+
+
+def simulate(model: Dynamics, p, trial: Trial, short_length_m: float, step: float = STEP,
+             states: bool = False):
+    """Force (N) of ``model`` with parameters ``p`` at the trial's time points.
+
+    With ``states=True`` returns ``(force, t_grid, states_grid, force_grid)``: also the
+    simulation grid, the states on it (n_states x grid) and the force on it.
+
+    Steps are chained with ``mapaccum``, each Newton solve starting from the previous state.
+    Where that fails (in the DM model, the first active step after rest: the stimulation
+    jumps and the bridges' stiffness couples to the tendon), the step is solved again with a
+    line-search Newton, and if that fails too, from a start integrated in 20 and then 200
+    sub-steps; in every case the equations solved are the backward-Euler equations of step
+    ``step``, so the discrete trajectory is the one the calibration constrains.  Raises
+    :class:`ConvergenceError` if nothing converges.
+    """
+    t, dl, u = simulation_grid(trial, step)
     lm = short_length_m + dl
-    u = trial.stimulation(t)
-    eq = solve_isometric(hill.isometric_function(shape, True), [0.0], [lm[0]], params.to_vector())
-    x0 = np.array([0.0, eq.fiber_length[0]])
-    sim = hill_stepper(shape, step).mapaccum(t.size - 1)
-    xs, forces = sim(x0, u[None, 1:], lm[None, 1:], params.to_vector())
-    force = np.concatenate([[eq.force[0]], np.asarray(forces).ravel()])
-    return np.interp(trial.time_s, t, force)
+    p = np.asarray(p, dtype=float)
+    x0 = model.rest_state(p, lm[0])
+    n = t.size - 1
+    one = stepper(model, step)
+    careful = stepper(model, step, line_search=True)
+    xs, forces = np.zeros((model.n_states, n)), np.zeros(n)
+    k, x = 0, x0
+    while k < n:
+        xk, fk, rk = _chain(one, n - k)(x, u[None, k + 1:], lm[None, k + 1:], p)
+        rk = np.abs(np.asarray(rk))
+        bad = np.flatnonzero(~np.isfinite(rk).all(axis=0) | (rk.max(axis=0) > STEP_TOLERANCE))
+        good = n - k if bad.size == 0 else int(bad[0])
+        xs[:, k:k + good] = np.asarray(xk)[:, :good]
+        forces[k:k + good] = np.asarray(fk).ravel()[:good]
+        k += good
+        if k == n:
+            break
+        x = x0 if k == 0 else xs[:, k - 1]
+        x_next, f_next = _careful_step(model, careful, x, u[k + 1], lm[k], lm[k + 1], p, step)
+        if x_next is None:
+            raise ConvergenceError(f"{model.kind} simulation of {trial.name}: the backward-Euler step at "
+                                   f"t = {t[k + 1]:.3f} s did not converge; the parameters may be outside "
+                                   f"the model's range")
+        xs[:, k], forces[k] = x_next, f_next
+        x = x_next
+        k += 1
+    f0 = float(model.function(x0, np.zeros(model.n_states), 0.0, p, lm[0])[1])
+    force = np.concatenate([[f0], forces])
+    out = np.interp(trial.time_s, t, force)
+    if states:
+        return out, t, np.hstack([x0[:, None], xs]), force
+    return out
 
 
-def simulate_dm(trial: Trial, params: DMParameters, short_length_m: float, step=STEP):
+def simulate_hill(trial: Trial, params: hill.HillParameters, short_length_m: float, step=STEP):
+    """Force (N) of the Hill model at the trial's time points."""
+    return simulate(dynamics("hill"), params.to_vector(), trial, short_length_m, step)
+
+
+def simulate_dm(trial: Trial, params: crossbridge.DMParameters, short_length_m: float, step=STEP):
     """Force (N) of the DM model at the trial's time points."""
-    t, dl = _grid(trial, step)
-    lmt = short_length_m + dl
-    vmt = np.gradient(lmt, t)
-    stim = trial.stimulation(t)
-    p = params.to_vector()
-    # resting state: no bridges; muscle length where the tendon balances the PEE
-    lm_rest = _dm_rest_length(params, lmt[0])
-    x0 = np.array([0.0, 0.0, 0.0, 0.0, lm_rest])
-    sim = dm_stepper(step).mapaccum(t.size - 1)
-    xs, forces = sim(x0, stim[None, 1:], lmt[None, 1:], vmt[None, 1:], p)
-    _, f0 = dm_rates(ca.DM(x0), 0.0, lmt[0], 0.0, ca.DM(p))
-    force = np.concatenate([[float(f0)], np.asarray(forces).ravel()])
-    return np.interp(trial.time_s, t, force)
+    return simulate(dynamics("dm"), params.to_vector(), trial, short_length_m, step)
 
 
-def _dm_rest_length(params: DMParameters, lmt: float) -> float:
-    from scipy.optimize import brentq
-
-    def balance(lm):
-        _, ft = dm_rates(ca.DM([0, 0, 0, 0, lm]), 0.0, lmt, 0.0, ca.DM(params.to_vector()))
-        y = max(lm / params.optimal_fiber_length - params.pee_slack_length, 0.0)
-        return float(ft) - params.max_isometric_force * params.pee_stiffness * y * y
-
-    return brentq(balance, 1e-4, lmt - 1e-6)
-
-
-__all__ = ["Trial", "load_trial", "detect_stimulation", "simulate_hill", "simulate_dm"]
+__all__ = ["Trial", "load_trial", "detect_stimulation", "Dynamics", "dynamics", "simulate", "simulate_hill",
+           "simulate_dm", "EFFECTS", "STEP"]

@@ -1,16 +1,20 @@
-"""Calibration of the Hill and DM models through the simulation of stretch trials (Ipopt).
+"""Calibration of the stretch models through the simulation of trials: one Ipopt NLP.
 
-Multiple shooting: each trial's time grid (step :data:`FIT_STEP`) is cut into segments;
-the state at the start of every segment is a decision variable, each segment is
-integrated by the backward-Euler stepper of :mod:`myocal.stretch` (chained with
-``mapaccum``), and continuity between segments is an equality constraint.  The
-first node of a trial must be at rest (no activation; equilibrium of the
-passive elements).  The objective is the mean squared force error of each trial
-relative to its peak force.  Derivatives are exact (CasADi differentiates through
-the Newton solves by the implicit function theorem); the Hessian is approximated by
-L-BFGS, since second derivatives through thousands of implicit steps cost more than
-they save here.  The absolute muscle--tendon length at the short position is a
-parameter of the fit.
+Direct collocation with the integrator's own equations: every trial's states on the
+simulation grid (step :data:`myocal.stretch.STEP`) are decision variables, and the
+backward-Euler equations ``f(x_k, (x_k - x_{k-1})/h, u_k, p; L_mt,k) = 0`` of
+:func:`myocal.stretch.backward_euler_residual` are equality constraints (the ODE rows
+scaled by ``h``), as is the resting state at the first node.  The objective is each
+trial's mean squared force error relative to its peak force, summed over trials.  The
+model parameters and the absolute length of the short position are the remaining
+variables (scaled by their start values).  Derivatives are exact, including the Hessian of
+the Lagrangian (CasADi).  Because the constraints are exactly the simulator's steps, the
+calibrated model simulates (:func:`myocal.stretch.simulate`) the trajectory that was fitted;
+:func:`fit` checks this and reports the largest difference.
+
+The short length is parametrised as its muscle part, ``L_short - SEE slack``: the absolute
+length and the tendon slack length are otherwise almost perfectly correlated (only the
+tendon's stiffness tells them apart).
 """
 
 from __future__ import annotations
@@ -23,18 +27,16 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
+from .errors import ConvergenceError, InputError
 from .fileio import atomic_write_json, atomic_write_text
-from .muscle.crossbridge import DM_PARAMETERS, DMParameters, dm_rates
-from .muscle.force_length import ForceLengthShape
-from .muscle.hill import HILL_PARAMETERS, HillParameters
-from .stretch import Trial, dm_stepper, hill_stepper, simulate_dm, simulate_hill
+from .muscle.crossbridge import DMParameters
+from .muscle.hill import HillParameters
+from .stretch import STEP, Trial, backward_euler_residual, dynamics, simulate, simulation_grid
 
-FIT_STEP = 0.005
-SEGMENT_STEPS = 100
-HESSIAN = "limited-memory"
-
-#: free parameters of each model: nominal, lower, upper (SI)
+#: Free parameters of each model: start value, lower and upper bound (SI; lengths of the
+#: PEE in Lceopt / lm0).  Start values: cat soleus Lceopt / lm0 38 mm (Scott & Loeb 1995),
+#: Fmax near the recorded isometric force (~22 N at the short length, Herzog & Leonard
+#: 2002), the Hill defaults of gait2dc (Vmax, gmax) and the DM rates of crossbridge.md.
 HILL_FREE = {
     "max_isometric_force": (22.0, 5.0, 100.0),
     "optimal_fiber_length": (0.038, 0.02, 0.07),
@@ -47,8 +49,14 @@ HILL_FREE = {
     "activation_time": (0.03, 0.005, 0.2),
     "deactivation_time": (0.06, 0.01, 0.4),
 }
+#: the titin-like element's parameters (myocal.muscle.titin)
+TITIN_FREE = {
+    "titin_stiffness": (5.0, 0.0, 500.0),
+    "titin_release_time": (2.0, 0.05, 50.0),
+}
 DM_FREE = {
     "max_isometric_force": (22.0, 5.0, 100.0),
+    "optimal_fiber_length": (0.038, 0.02, 0.07),
     "f1": (30.0, 2.0, 300.0),
     "g1": (8.0, 0.5, 100.0),
     "g2": (170.0, 5.0, 2000.0),
@@ -61,22 +69,46 @@ DM_FREE = {
 }
 
 
+def free_parameters(kind: str, effect: str | None = None) -> dict:
+    """Default free parameters of a model (with its effect): name -> (start, lower, upper)."""
+    if kind == "hill":
+        return {**HILL_FREE, **(TITIN_FREE if effect == "titin" else {})}
+    return dict(DM_FREE)
+
+
+def default_parameters(kind: str, effect: str | None = None) -> dict:
+    """All parameters of a model at their start values (free ones from :func:`free_parameters`)."""
+    if kind == "hill":
+        base = HillParameters(22.0, 0.038, 0.6, 0.06).as_dict()
+    else:
+        base = DMParameters().as_dict()
+    for name, (start, _, _) in free_parameters(kind, effect).items():
+        base[name] = start
+    return base
+
+
 @dataclass
 class StretchModel:
     kind: str  #: "hill" or "dm"
-    parameters: dict  #: all model parameters (physical)
-    short_length_m: float
-    effect: str | None = None
+    parameters: dict  #: all model parameters (physical, SI)
+    short_length_m: float  #: absolute muscle--tendon length at the short position
+    effect: str | None = None  #: declared history effect (e.g. "titin")
+    step_s: float = STEP  #: integration step the model was calibrated with
 
-    def simulate(self, trial: Trial, step=None) -> np.ndarray:
-        kw = {} if step is None else {"step": step}
-        if self.kind == "hill":
-            return simulate_hill(trial, HillParameters(**self.parameters), self.short_length_m, **kw)
-        return simulate_dm(trial, DMParameters(**self.parameters), self.short_length_m, **kw)
+    @property
+    def dynamics(self):
+        return dynamics(self.kind, self.effect)
+
+    def vector(self) -> np.ndarray:
+        return self.dynamics.parameter_vector(self.parameters)
+
+    def simulate(self, trial: Trial, states: bool = False):
+        """Force (N) at the trial's time points (see :func:`myocal.stretch.simulate`)."""
+        return simulate(self.dynamics, self.vector(), trial, self.short_length_m, self.step_s, states)
 
     def to_json(self) -> dict:
         return {"model": self.kind, "effect": self.effect, "short_length_m": self.short_length_m,
-                "parameters": self.parameters}
+                "step_s": self.step_s, "parameters": self.parameters}
 
     @classmethod
     def from_json(cls, path) -> "StretchModel":
@@ -85,9 +117,17 @@ class StretchModel:
             doc = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise InputError(path, f"cannot read parameters: {exc}") from None
-        if doc.get("model") not in ("hill", "dm") or "parameters" not in doc:
-            raise InputError(path, "not a myocal stretch params.json (expected 'model' hill|dm and 'parameters')")
-        return cls(doc["model"], doc["parameters"], float(doc["short_length_m"]), doc.get("effect"))
+        if not isinstance(doc, dict) or doc.get("model") not in ("hill", "dm") or "parameters" not in doc \
+                or "short_length_m" not in doc:
+            raise InputError(path, "not a myocal stretch params.json (expected 'model' hill|dm, 'parameters' "
+                                   "and 'short_length_m')")
+        model = cls(doc["model"], dict(doc["parameters"]), float(doc["short_length_m"]), doc.get("effect"),
+                    float(doc.get("step_s", STEP)))
+        try:
+            model.vector()
+        except InputError as exc:
+            raise InputError(path, exc.message) from None
+        return model
 
 
 def _phases(trial: Trial) -> dict:
@@ -118,15 +158,19 @@ def errors(trial: Trial, force: np.ndarray) -> dict:
     return out
 
 
-def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_iter: int = 300,
-        verbose: bool = False, step: float = FIT_STEP, free_names=None) -> tuple[StretchModel, dict]:
-    """Calibrate ``kind`` ("hill" or "dm") on ``trials`` by multiple shooting; returns the model and stats.
+def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
+        max_iter: int = 500, verbose: bool = False, step: float = STEP, free_names=None) -> tuple[StretchModel, dict]:
+    """Calibrate ``kind`` ("hill" or "dm", with an optional ``effect``) on ``trials``.
 
-    ``free_names`` restricts the free parameters (default: all of :data:`HILL_FREE` / :data:`DM_FREE`;
-    the tendon slack length is always free, the short position being expressed relative to it).
+    ``free_names`` restricts the free parameters (default all of :func:`free_parameters`; the
+    tendon slack length is always free, the short position being expressed relative to it).
+    Returns the model and a record (Ipopt status, iterations, cost, time, the check that the
+    simulator reproduces the fitted forces).  The caller must not use a model whose record
+    says ``success: False``.
     """
     t0 = time.perf_counter()
-    free = HILL_FREE if kind == "hill" else DM_FREE
+    model_dyn = dynamics(kind, effect)
+    free = free_parameters(kind, effect)
     if free_names is not None:
         unknown = [n for n in free_names if n not in free]
         if unknown:
@@ -134,120 +178,76 @@ def fit(kind: str, trials: list[Trial], start: StretchModel | None = None, max_i
                                        f"{', '.join(free)}")
         free = {n: free[n] for n in free if n in set(free_names) | {"tendon_slack_length"}}
     names = list(free)
-    defaults = (HillParameters(22.0, 0.038, 0.6, 0.06) if kind == "hill" else DMParameters()).as_dict()
-    base = dict(defaults)
-    for n in names:
-        base[n] = free[n][0]
+    base = default_parameters(kind, effect)
     if start is not None:
         base.update(start.parameters)
         short0 = start.short_length_m
     else:
         short0 = base["tendon_slack_length"] * 1.02 + base["optimal_fiber_length"] * 0.95
-    order = HILL_PARAMETERS if kind == "hill" else DM_PARAMETERS
-    nz = len(names) + 1
-    z = ca.MX.sym("z", nz)
-    # The last variable is the length of the muscle (not tendon) part at the short position,
-    # short_length - tendon_slack_length: the absolute short length and the SEE slack length
-    # are otherwise almost perfectly correlated (only the tendon's stiffness tells them apart).
+    order = model_dyn.parameter_names
     belly0 = short0 - base["tendon_slack_length"]
-    scale = np.array([abs(base[n]) for n in names] + [belly0])
+    scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [belly0])
+    z = ca.MX.sym("z", len(names) + 1)
     theta = z * scale
     pvec = ca.vertcat(*[theta[names.index(n)] if n in names else base[n] for n in order])
-    slack_expr = theta[names.index("tendon_slack_length")]
-    short = theta[-1] + slack_expr
-    stepper = hill_stepper(ForceLengthShape.GAUSSIAN, step) if kind == "hill" else dm_stepper(step)
-    nx = 2 if kind == "hill" else 5
-    seg = stepper.mapaccum(SEGMENT_STEPS)
-
-    w, lbw, ubw, w0, g, J = [z], [], [], [], [], 0
-    for n in names:
-        lbw.append(free[n][1] / abs(base[n]))
-        ubw.append(free[n][2] / abs(base[n]))
-        w0.append(1.0)
-    lbw.append(0.2 * belly0 / belly0)
-    ubw.append(5.0)
-    w0.append(1.0)
-    start_model = StretchModel(kind, {n: base[n] for n in order}, short0)
+    short = theta[-1] + theta[names.index("tendon_slack_length")]
+    w, lbw, ubw, w0 = [z], [free[n][1] / s for n, s in zip(names, scale)] + [0.2], \
+        [free[n][2] / s for n, s in zip(names, scale)] + [5.0], [base[n] / s for n, s in zip(names, scale)] + [1.0]
+    start_model = StretchModel(kind, {n: base[n] for n in order}, short0, effect, step)
+    nx = model_dyn.n_states
+    row_scale = ca.DM([1.0 if r in model_dyn.algebraic_rows else step for r in range(nx)])
+    step_residual = backward_euler_residual(model_dyn, step)
+    g, J = [], 0
+    fitted = []
     for trial in trials:
-        tg = np.arange(trial.time_s[0], trial.time_s[-1] + 1e-12, step)
-        n_seg = int(np.ceil((tg.size - 1) / SEGMENT_STEPS))
-        n_steps = n_seg * SEGMENT_STEPS
-        tg = trial.time_s[0] + step * np.arange(n_steps + 1)
-        dl = np.interp(tg, trial.time_s, trial.length_change_m)
-        stim = trial.stimulation(tg)
+        tg, dl, u = simulation_grid(trial, step)
+        n = tg.size - 1
         measured = np.interp(tg, trial.time_s, trial.force_N)
         peak = float(np.max(trial.force_N))
-        # initial guess of the nodes from a forward simulation at the start parameters
-        guess = _forward_states(kind, start_model, tg, dl, stim, step)
-        X = [ca.MX.sym(f"x_{trial.name}_{k}", nx) for k in range(n_seg + 1)]
-        for k in range(n_seg + 1):
-            w.append(X[k])
-            lo, hi = ([-0.1, 0.0], [1.2, 3.0]) if kind == "hill" else ([-0.1, -1, -1, -1, 0.001], [1.2, 2, 2, 2, 0.3])
-            lbw += lo
-            ubw += hi
-            w0 += list(guess[:, k * SEGMENT_STEPS])
-        # the first node at rest: activation zero, passive equilibrium
-        g.append(X[0][0])
-        if kind == "hill":
-            from .muscle import hill as hill_module
-
-            iso = hill_module.isometric_function(ForceLengthShape.GAUSSIAN, True)
-            g.append(iso(X[0][1], 0.0, short + dl[0], pvec)[0])
-        else:
-            g.append(X[0][1:4])
-            rates, _ = dm_rates(X[0], 0.0, short + dl[0], 0.0, pvec)
-            g.append(rates[4])
-        errs = []
-        for k in range(n_seg):
-            sl = slice(k * SEGMENT_STEPS + 1, (k + 1) * SEGMENT_STEPS + 1)
-            lm_in = (short + ca.DM(dl[sl]).T)
-            if kind == "hill":
-                xs, forces = seg(X[k], ca.DM(stim[sl]).T, lm_in, pvec)
-            else:
-                vmt = np.gradient(dl, tg)[sl]
-                xs, forces = seg(X[k], ca.DM(stim[sl]).T, lm_in, ca.DM(vmt).T, pvec)
-            g.append(xs[:, -1] - X[k + 1])
-            errs.append((forces - ca.DM(measured[sl]).T) / peak)
-        e = ca.horzcat(*errs)
-        J = J + ca.sumsqr(e) / e.numel()
+        try:
+            guess = start_model.simulate(trial, states=True)[2]
+        except ConvergenceError:
+            guess = np.tile(model_dyn.rest_state(start_model.vector(), short0 + dl[0])[:, None], (1, n + 1))
+        X = ca.MX.sym(f"x_{trial.name}", nx, n + 1)
+        w.append(ca.vec(X))
+        lbw += list(np.tile(model_dyn.state_lower, n + 1))
+        ubw += list(np.tile(model_dyn.state_upper, n + 1))
+        w0 += list(np.clip(guess, np.array(model_dyn.state_lower)[:, None],
+                           np.array(model_dyn.state_upper)[:, None]).T.ravel())
+        lm = short + ca.DM(dl).T
+        g.append(model_dyn.rest_constraints(X[:, 0], pvec, lm[0]))
+        residual, force = step_residual.map(n)(X[:, 1:], X[:, :-1], ca.DM(u[1:]).T, lm[1:], pvec)
+        g.append(ca.vec(residual * ca.repmat(row_scale, 1, n)))
+        f0 = model_dyn.function(X[:, 0], ca.DM.zeros(nx), 0.0, pvec, lm[0])[1]
+        e = (ca.horzcat(f0, force) - ca.DM(measured).T) / peak
+        J = J + ca.sumsqr(e) / (n + 1)
+        fitted.append((trial, ca.horzcat(f0, force)))
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
-    opts = {"ipopt": {"hessian_approximation": HESSIAN, "max_iter": max_iter, "tol": 1e-6,
-                      "acceptable_tol": 1e-4, "acceptable_iter": 5,
-                      "print_level": 5 if verbose else 0, "sb": "yes"}, "print_time": False}
+    opts = {"ipopt": {"max_iter": max_iter, "tol": 1e-8, "print_level": 5 if verbose else 0, "sb": "yes",
+                      "mu_strategy": "adaptive"}, "print_time": False}
     solver = ca.nlpsol("stretch_fit", "ipopt", nlp, opts)
     sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
-    zsol = np.asarray(sol["x"]).ravel()[:nz] * scale
+    zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = dict(start_model.parameters)
-    for i, n in enumerate(names):
-        params[n] = float(zsol[i])
-    model = StretchModel(kind, params, float(zsol[-1] + params["tendon_slack_length"]))
-    info = {"status": stats["return_status"], "success": stats["return_status"] in ("Solve_Succeeded",
-            "Solved_To_Acceptable_Level"), "iterations": stats["iter_count"], "cost": float(sol["f"]),
-            "wall_time_s": time.perf_counter() - t0, "free": names + ["short_length_m"],
-            "hessian": "limited-memory (L-BFGS); exact first derivatives"}
+    for i, name in enumerate(names):
+        params[name] = float(zsol[i])
+    model = StretchModel(kind, params, float(zsol[-1] + params["tendon_slack_length"]), effect, step)
+    success = stats["return_status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    info = {"status": stats["return_status"], "success": success, "iterations": stats["iter_count"],
+            "cost": float(sol["f"]), "wall_time_s": None, "free": names + ["short_length_m"],
+            "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
+            "n_variables": int(nlp["x"].numel()), "n_constraints": int(nlp["g"].numel()),
+            "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
+                         <= 1e-6 * max(1.0, abs(zsol[i]))]}
+    if success:
+        # the simulator must reproduce the forces the NLP fitted (same discrete equations)
+        fitted_force = ca.Function("fitted", [nlp["x"]], [ca.horzcat(*[f for _, f in fitted])])
+        nlp_forces = np.asarray(fitted_force(sol["x"])).ravel()
+        sim_forces = np.concatenate([model.simulate(trial, states=True)[3] for trial, _ in fitted])
+        info["simulation_minus_fit_max_N"] = float(np.max(np.abs(sim_forces - nlp_forces)))
+    info["wall_time_s"] = time.perf_counter() - t0
     return model, info
-
-
-def _forward_states(kind, model: StretchModel, tg, dl, stim, step):
-    """States along the grid from a forward simulation (initial guess of the shooting nodes)."""
-    from .equilibrium import solve_isometric
-    from .muscle import hill as hill_module
-    from .stretch import _dm_rest_length
-
-    if kind == "hill":
-        p = HillParameters(**model.parameters).to_vector()
-        eq = solve_isometric(hill_module.isometric_function(), [0.0], [model.short_length_m + dl[0]], p)
-        x0 = np.array([0.0, eq.fiber_length[0]])
-        xs, _ = hill_stepper(ForceLengthShape.GAUSSIAN, step).mapaccum(tg.size - 1)(
-            x0, stim[None, 1:], model.short_length_m + dl[None, 1:], p)
-    else:
-        params = DMParameters(**model.parameters)
-        x0 = np.array([0, 0, 0, 0, _dm_rest_length(params, model.short_length_m + dl[0])])
-        vmt = np.gradient(dl, tg)
-        xs, _ = dm_stepper(step).mapaccum(tg.size - 1)(x0, stim[None, 1:], model.short_length_m + dl[None, 1:],
-                                                       vmt[None, 1:], params.to_vector())
-    return np.hstack([x0[:, None], np.asarray(xs)])
 
 
 def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:

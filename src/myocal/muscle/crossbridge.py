@@ -32,9 +32,16 @@ from dataclasses import asdict, dataclass, fields
 import casadi as ca
 import numpy as np
 
-#: Smallest Q0 and q^2 the closure works with: guards against 0/0 without changing
-#: the physics where bridges are attached (Q0 >> 1e-9, q^2 >> 1e-8 in use).
-Q0_FLOOR = 1e-9
+#: Guard of the closure where (almost) no bridges are attached.  A vanishing population has
+#: no defined mean or spread (``p = Q1/Q0``, ``q^2 = Q2/Q0 - p^2`` become 0/0), and
+#: round-off makes the moments mutually inconsistent.  :func:`guarded_phi_integrals` therefore
+#: adds a "ghost" population of size ``GHOST`` with the moments of a uniform distribution
+#: on [0, 1] (:data:`GHOST_MOMENTS`) before closing, and subtracts the ghost's own rates after:
+#: exact zero at rest, smooth everywhere, and a relative change of O(1e-6) where bridges are
+#: attached (Q0 ~ 0.1-1 in use).
+GHOST = 1e-6
+GHOST_MOMENTS = (1.0, 2.0 / 3.0, 0.5)
+#: smallest q^2 the closure works with (smooth maximum), against inconsistent moments
 Q2_FLOOR = 1e-8
 
 
@@ -56,21 +63,31 @@ def gaussian_partial_moments(p, q, tau):
     return [J0, J1, J2, J3]
 
 
+def _smooth_max(value, floor):
+    """``max(value, floor)`` smoothed over a band of width ~``floor``: ``(v + sqrt(v^2 + 4 floor^2)) / 2``.
+
+    With ``A = (|v| + sqrt(v^2 + 4 floor^2)) / 2 >= floor`` this is ``A`` for ``v >= 0`` and
+    ``floor^2 / A`` for ``v < 0``: the same number without cancellation, and both branches
+    finite everywhere (CasADi's ``if_else`` evaluates both, and so do their derivatives).
+    """
+    big = 0.5 * (ca.fabs(value) + ca.sqrt(value * value + 4 * floor * floor))
+    return ca.if_else(value >= 0, big, floor * floor / big)
+
+
 def closure(Q0, Q1, Q2):
-    """Gaussian closure ``(Q0, p, q)`` with the numerical guards."""
-    Q0g = ca.fmax(Q0, Q0_FLOOR)
-    p = Q1 / Q0g
-    q = ca.sqrt(ca.fmax(Q2 / Q0g - p**2, Q2_FLOOR))
-    return Q0g, p, q
+    """Gaussian closure: mean ``p = Q1/Q0`` and spread ``q = sqrt(Q2/Q0 - p^2)`` (q^2 floored smoothly)."""
+    p = Q1 / Q0
+    return p, ca.sqrt(_smooth_max(Q2 / Q0 - p**2, Q2_FLOOR))
 
 
 def phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
     """``phi_lambda = int x^lambda (f + g) n dx`` for lambda = 0, 1, 2 under the Gaussian closure.
 
     ``phi_l = Q0 [ g2 J_l(a) + (f1 + g1)(J_{l+1}(b) - J_{l+1}(a)) + g1 (m_{l+1} - J_{l+1}(b))
-                   + g3 (m_{l+1} - J_{l+1}(b) - m_l + J_l(b)) ]``, ``a = -p/q``, ``b = (1 - p)/q``.
+                   + g3 (m_{l+1} - J_{l+1}(b) - m_l + J_l(b)) ]``, ``a = -p/q``, ``b = (1 - p)/q``
+    (crossbridge.md; Zahalak 1981).  Needs ``Q0 > 0``; the model uses :func:`guarded_phi_integrals`.
     """
-    Q0g, p, q = closure(Q0, Q1, Q2)
+    p, q = closure(Q0, Q1, Q2)
     a = -p / q
     b = (1 - p) / q
     Ja = gaussian_partial_moments(p, q, a)
@@ -78,9 +95,19 @@ def phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
     m = [1, p, p**2 + q**2, p**3 + 3 * p * q**2]
     out = []
     for lam in range(3):
-        out.append(Q0g * (g2 * Ja[lam] + (f1 + g1) * (Jb[lam + 1] - Ja[lam + 1]) + g1 * (m[lam + 1] - Jb[lam + 1])
-                          + g3 * (m[lam + 1] - Jb[lam + 1] - m[lam] + Jb[lam])))
+        out.append(Q0 * (g2 * Ja[lam] + (f1 + g1) * (Jb[lam + 1] - Ja[lam + 1]) + g1 * (m[lam + 1] - Jb[lam + 1])
+                         + g3 * (m[lam + 1] - Jb[lam + 1] - m[lam] + Jb[lam])))
     return out
+
+
+def guarded_phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
+    """:func:`phi_integrals` with the ghost-population guard (see :data:`GHOST`): finite and exactly
+    zero at ``Q = 0``, smooth for all moments an integrator or optimiser may try."""
+    ghost = [GHOST * m for m in GHOST_MOMENTS]
+    floor = 1e-3 * GHOST  # keeps Q0 + ghost positive even for (slightly) negative Q0
+    with_ghost = phi_integrals(_smooth_max(Q0 + ghost[0], floor), Q1 + ghost[1], Q2 + ghost[2], f1, g1, g2, g3)
+    ghost_alone = phi_integrals(_smooth_max(ghost[0], floor), ghost[1], ghost[2], f1, g1, g2, g3)
+    return [w - g for w, g in zip(with_ghost, ghost_alone)]
 
 
 def huxley_isometric_force(f1, g1):
@@ -138,13 +165,25 @@ class DMParameters:
 DM_PARAMETERS = tuple(f.name for f in fields(DMParameters))
 
 
-def dm_rates(x, stimulation, muscle_tendon_length, muscle_tendon_velocity, p, stabilisation=200.0):
-    """State derivative of a DM muscle in series with a tendon, and the force (N).
+def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
+    """Implicit state equation ``f(x, xdot, u, p; L_mt) = 0`` of a DM muscle in series with a tendon.
 
-    ``x = [c, Q0, Q1, Q2, lm]``.  The muscle length ``lm`` follows from the force balance
-    ``F_t(L_mt - lm) = F_m + F_PEE``; differentiating it gives the muscle velocity, with
-    a stabilisation term that pulls the balance back to zero (Baumgarte), so the model
-    is an ODE in the moments and ``lm``.
+    ``x = [c, Q0, Q1, Q2, lm]`` (calcium state, moments, muscle length in m) and ``xdot`` its
+    time derivative.  Residuals (the moment equations use the sliding velocity
+    ``u = -K dlm/dt``, ``K = s0 / (2 lm0 h)``, half-sarcomere sliding)::
+
+        f_0 = dc/dt - calcium_rate                       [1/s]
+        f_1 = dQ0/dt - (r alpha beta0 - phi0)
+        f_2 = dQ1/dt - (r alpha beta1 - phi1 - u Q0)
+        f_3 = dQ2/dt - (r alpha beta2 - phi2 - 2 u Q1)
+        f_4 = (F_t(L_mt - lm) - F_m - F_PEE) / Fmax      (force balance)
+
+    with ``F_m = Fmax Q1 / Q1,iso`` (``Q1,iso`` = Huxley's ``f1 / (2 (f1 + g1))``; the
+    Gaussian closure's own isometric Q1 lies ~5 % above it, so the isometric force at
+    optimal length is ~1.05 Fmax), the tendon ``F_t = Fmax (0.01 x + x^2 / (kappa lt0)^2)``
+    for ``x = lt - lt0 > 0`` and the PEE ``Fmax kPEE (lm/lm0 - PEEslack)^2``.  The force
+    balance is algebraic (a DAE of index 1), like the Hill model's.  Returns the residual
+    (5 x 1) and the muscle--tendon force (N).
     """
     c, Q0, Q1, Q2, lm = (x[i] for i in range(5))
     P = {n: p[i] for i, n in enumerate(DM_PARAMETERS)}
@@ -153,37 +192,32 @@ def dm_rates(x, stimulation, muscle_tendon_length, muscle_tendon_velocity, p, st
     r = activation_factor(ca.fmax(c, 0), P["mu"])
     alpha = overlap_factor(lm, lm0)
     beta = [P["f1"] / (lam + 2) for lam in range(3)]
-    phi = phi_integrals(Q0, Q1, Q2, P["f1"], P["g1"], P["g2"], P["g3"])
-    K = P["sarcomere_length"] / (2 * lm0 * P["attachment_range"])  # u = -K dlm/dt
-    lt = muscle_tendon_length - lm
+    phi = guarded_phi_integrals(Q0, Q1, Q2, P["f1"], P["g1"], P["g2"], P["g3"])
+    K = P["sarcomere_length"] / (2 * lm0 * P["attachment_range"])
+    u = -K * xdot[4]
     slack = P["tendon_slack_length"]
-    k_t = 1 / (P["tendon_strain_at_max_force"] * slack) ** 2
-    xt = lt - slack
-    Ft = fmax * (0.01 * xt + k_t * ca.fmax(xt, 0) ** 2)
-    dFt = fmax * (0.01 + 2 * k_t * ca.fmax(xt, 0))
-    y = lm / lm0 - P["pee_slack_length"]
-    Fpee = fmax * P["pee_stiffness"] * ca.fmax(y, 0) ** 2
-    dFpee = fmax * P["pee_stiffness"] * 2 * ca.fmax(y, 0) / lm0
+    xt = muscle_tendon_length - lm - slack
+    Ft = fmax * (0.01 * xt + ca.fmax(xt, 0) ** 2 / (P["tendon_strain_at_max_force"] * slack) ** 2)
+    Fpee = fmax * P["pee_stiffness"] * ca.fmax(lm / lm0 - P["pee_slack_length"], 0) ** 2
     Fm = fmax * Q1 / q1_iso
-    production1 = r * alpha * beta[1] - phi[1]
-    numerator = dFt * muscle_tendon_velocity - fmax / q1_iso * production1 + stabilisation * (Ft - Fm - Fpee)
-    v = numerator / (dFt + fmax / q1_iso * K * ca.fmax(Q0, 0) + dFpee)
-    u = -K * v
-    rates = ca.vertcat(calcium_rate(stimulation, c, P["activation_time"], P["deactivation_time"]),
-                       r * alpha * beta[0] - phi[0],
-                       production1 - u * Q0,
-                       r * alpha * beta[2] - phi[2] - 2 * u * Q1,
-                       v)
-    return rates, Ft
+    residual = ca.vertcat(xdot[0] - calcium_rate(stimulation, c, P["activation_time"], P["deactivation_time"]),
+                          xdot[1] - (r * alpha * beta[0] - phi[0]),
+                          xdot[2] - (r * alpha * beta[1] - phi[1] - u * Q0),
+                          xdot[3] - (r * alpha * beta[2] - phi[2] - 2 * u * Q1),
+                          (Ft - Fm - Fpee) / fmax)
+    return residual, Ft
 
 
 def dm_function(name="dm_muscle") -> ca.Function:
-    """``(x, stim, lmt, vmt, p) -> (xdot, force)`` as a named ``ca.Function``."""
+    """The implicit DM state equation as a named ``ca.Function`` with the Hill model's signature.
+
+    Inputs ``x`` (5: c, Q0, Q1, Q2, lm in m), ``xdot`` (5), ``u`` (stimulation 0..1), ``p``
+    (:data:`DM_PARAMETERS`), ``lm`` (muscle--tendon length, m); outputs ``f`` (5) and ``force`` (N).
+    """
     x = ca.SX.sym("x", 5)
-    stim = ca.SX.sym("stim")
-    lmt = ca.SX.sym("lmt")
-    vmt = ca.SX.sym("vmt")
+    xdot = ca.SX.sym("xdot", 5)
+    u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(DM_PARAMETERS))
-    rates, force = dm_rates(x, stim, lmt, vmt, p)
-    return ca.Function(name, [x, stim, lmt, vmt, p], [rates, force], ["x", "stim", "lmt", "vmt", "p"],
-                       ["xdot", "force"])
+    lm = ca.SX.sym("lm")
+    f, force = dm_state_equation(x, xdot, u, p, lm)
+    return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
