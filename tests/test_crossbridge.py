@@ -6,11 +6,9 @@ import pytest
 from scipy.integrate import quad
 from scipy.optimize import fsolve
 
-from myocal.errors import InputError
 from myocal.muscle.crossbridge import (DMParameters, dm_function, guarded_phi_integrals, huxley_isometric_force,
                                        phi_integrals)
-from myocal.muscle.hill import HillParameters
-from myocal.stretch import Trial, load_trial, simulate_dm, simulate_hill
+from myocal.stretch import Trial, dynamics, simulate, simulate_dm
 from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "herzog_leonard2002"
@@ -74,107 +72,51 @@ def test_closure_guard_is_exact_at_rest_and_negligible_where_bridges_are_attache
     np.testing.assert_allclose(np.asarray(out["f"]).ravel()[:4], 0.0, atol=1e-15)
 
 
-def isometric_trial(duration=2.0, on=0.2, off=1.5, length=0.0):
-    t = np.arange(0, duration, 0.01)
-    return Trial("iso", Path("iso.csv"), t, np.full(t.size, length), np.zeros(t.size), on, off)
-
-
-def test_hill_simulation_of_an_isometric_trial_equals_the_isometric_equilibrium():
-    from myocal.equilibrium import solve_isometric
-    from myocal.muscle import hill
-
-    params = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1, activation_time=0.03,
-                            deactivation_time=0.06, max_contraction_velocity=10)
-    short = 0.038 * 0.95 + 0.06 * 1.04
-    force = simulate_hill(isometric_trial(), params, short)
-    eq = solve_isometric(hill.isometric_function(), [1.0], [short], params.to_vector())
-    t = isometric_trial().time_s
-    assert force[np.searchsorted(t, 1.45)] == pytest.approx(eq.force[0], rel=1e-6)
-    rest = solve_isometric(hill.isometric_function(), [0.0], [short], params.to_vector())
-    assert force[-1] == pytest.approx(rest.force[0], rel=1e-3, abs=1e-3)
+def ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.6, start=1.0, sample=0.002):
+    t = np.arange(0, duration, sample)
+    dl = np.clip((t - start) * speed_mm_s, 0, stretch_mm) * 1e-3
+    return Trial("ramp", Path("ramp.csv"), t, dl, np.zeros(t.size), on, off)
 
 
 def test_dm_isometric_force_settles_at_its_steady_state():
     params = DMParameters(max_isometric_force=20.0, tendon_slack_length=0.06, pee_slack_length=1.2)
-    force = simulate_dm(isometric_trial(), params, 0.06 * 1.02 + 0.038)
-    t = isometric_trial().time_s
+    trial = ramp_trial(0.0, 0.0, duration=2.0, off=1.5)
+    force = simulate_dm(trial, params, 0.06 * 1.02 + 0.038)
+    t = trial.time_s
     plateau = force[(t > 1.2) & (t < 1.45)]
     assert np.ptp(plateau) < 1e-3 * plateau.mean()
     assert force[-1] < 0.05 * plateau.mean()  # relaxed after the stimulation
 
 
-def test_real_trials_load_with_stimulation_times():
-    for name in ("trial43_isometric_short_3mmps.csv", "trial45_active_stretch_3mmps.csv",
-                 "trial53_active_stretch_9mmps.csv"):
-        trial = load_trial(DATA / name)
-        assert 0.8 < trial.stim_on_s < 1.2
-        assert 8.0 < trial.stim_off_s < 10.5
-    with pytest.raises(InputError, match="no stimulation found"):
-        load_trial(DATA / "trial49_passive_stretch_3mmps.csv")
+def steady_state_q1(u, f1=30.0, g1=8.0, g2=170.0, g3=30.0):
+    """Q1 of the moment equations at constant sliding velocity u (h/s), r = alpha = 1 (unguarded closure)."""
+    def equations(Q):
+        phi = [float(ca.evalf(v)) for v in phi_integrals(*Q, f1, g1, g2, g3)]
+        return [f1 / 2 - phi[0], f1 / 3 - phi[1] - u * Q[0], f1 / 4 - phi[2] - 2 * u * Q[1]]
+    return fsolve(equations, [0.7, 0.35, 0.25], xtol=1e-12)[1]
 
 
-@pytest.mark.parametrize("text,fragment", [
-    ("time_s,force_N\n0,1\n", "missing column(s) length_change_mm"),
-    ("time_s,length_change_mm,force_N\n" + "".join(f"{t},0,1\n" for t in (0, 0.02, 0.01)) * 4, "time_s must increase"),
-    ("time_s,length_change_mm,force_N\n0,0,nan\n", "expected a finite number"),
-    ("time_s,length_change_mm,force_N\n" + "".join(f"{k / 100},0,1.0\n" for k in range(50)), "no stimulation found"),
-])
-def test_bad_trial_files(tmp_path, text, fragment):
-    path = tmp_path / "trial.csv"
-    path.write_text(text)
-    with pytest.raises(InputError, match="trial.csv") as info:
-        load_trial(path)
-    assert fragment in str(info.value)
-
-
-def synthetic_trial(model, stretch_mm=3.0, speed_mm_s=10.0, name="synthetic"):
-    t = np.arange(0, 3.0, 0.01)
-    dl = np.clip((t - 1.0) * speed_mm_s, 0, stretch_mm) * 1e-3
-    trial = Trial(name, Path(f"{name}.csv"), t, dl, np.zeros(t.size), 0.2, 2.2)
-    trial.force_N = model.simulate(trial, step=0.005)
-    return trial
-
-
-@pytest.mark.slow
-def test_hill_calibration_on_generated_trials_recovers_known_parameters():
-    from dataclasses import replace as dc_replace
-
-    from myocal.stretch_fit import StretchModel, fit
-
-    truth_params = HillParameters(24.0, 0.036, 0.7, 0.07, pee_slack_length=1.05, pee_stiffness=3.0,
-                                  max_contraction_velocity=6.0, eccentric_force_max=1.6, activation_time=0.04,
-                                  deactivation_time=0.08)
-    truth = StretchModel("hill", truth_params.as_dict(), 0.07 * 1.03 + 0.036)
-    trials = [synthetic_trial(truth), synthetic_trial(truth, 6.0, 30.0, "fast")]
-    start_params = dc_replace(truth_params, max_isometric_force=21.0, tendon_slack_length=0.075, fiber_width=0.6)
-    start = StretchModel("hill", start_params.as_dict(), truth.short_length_m * 1.02)
-    model, info = fit("hill", trials, start=start, max_iter=150)
-    # Known limitation (see the issue notes): with L-BFGS the multiple-shooting NLP creeps and
-    # Ipopt often stops at its iteration limit near the optimum; the CLI then refuses to write
-    # parameters.  Here the estimates themselves are checked against the truth.
-    assert info["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
-    assert info["cost"] < 1e-4
-    assert model.parameters["max_isometric_force"] == pytest.approx(24.0, rel=0.01)
-    assert model.short_length_m == pytest.approx(truth.short_length_m, rel=0.01)
-    for trial in trials:
-        err = model.simulate(trial, step=0.005) - trial.force_N
-        assert np.sqrt(np.mean(err**2)) < 0.01 * trial.force_N.max()
-
-
-def test_stretch_cli_predict_writes_time_and_force(tmp_path):
-    import json
-
-    from myocal.cli import main
-
-    params = tmp_path / "params.json"
-    hp = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1)
-    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": hp.as_dict()}))
-    out = tmp_path / "pred.csv"
-    assert main(["stretch", "predict", "--params", str(params), "--trial",
-                 str(DATA / "trial43_isometric_short_3mmps.csv"), "--out", str(out)]) == 0
-    lines = out.read_text().splitlines()
-    assert lines[0] == "time_s,force_N"
-    assert len(lines) == 1 + 1500
-    params.write_text("{}")
-    assert main(["stretch", "predict", "--params", str(params), "--trial",
-                 str(DATA / "trial43_isometric_short_3mmps.csv"), "--out", str(out)]) == 2
+def test_dm_force_under_a_slow_stretch_approaches_the_steady_state_force_velocity_relation():
+    # 4 mm at 2 mm/s: the bridges' relaxation (~1/(f1 + g1) = 26 ms) is fast compared with the stretch,
+    # so at every instant the force should be the steady state at the current velocity and length:
+    # F = Fmax alpha(lm) r Q1_ss(u) / Q1_iso + F_PEE(lm), steady-state moments scaling with r alpha.
+    params = DMParameters(max_isometric_force=20.0, tendon_slack_length=0.06, pee_slack_length=1.2)
+    trial = ramp_trial(4.0, 2.0, duration=4.0, off=3.8)
+    force, t, x, _ = simulate(dynamics("dm"), params.to_vector(), trial, 0.06 * 1.02 + 0.038, states=True)
+    lm = x[4]
+    velocity = np.gradient(lm, t)
+    K = params.sarcomere_length / (2 * params.optimal_fiber_length * params.attachment_range)
+    window = np.flatnonzero((t > 2.2) & (t < 2.9))  # late in the stretch (1.0 .. 3.0 s)
+    q1_iso = huxley_isometric_force(params.f1, params.g1)
+    u = -K * np.median(velocity[window])
+    assert u < -1.0  # lengthening, a few h per second
+    q1_ss = steady_state_q1(u)
+    alpha = np.exp(-(2.727 * np.log(lm[window] / params.optimal_fiber_length)) ** 2)
+    r = 1 / (1 + params.mu + params.mu**2)  # c = 1
+    pee = params.max_isometric_force * params.pee_stiffness * np.maximum(lm[window] / params.optimal_fiber_length
+                                                                          - params.pee_slack_length, 0) ** 2
+    expected = params.max_isometric_force * alpha * r * q1_ss / q1_iso + pee
+    grid_force = np.interp(t[window], trial.time_s, force)
+    np.testing.assert_allclose(grid_force, expected, rtol=0.01)
+    # and it is the eccentric branch: clearly above the isometric steady state
+    assert q1_ss > 1.1 * steady_state_q1(0.0)

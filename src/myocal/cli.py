@@ -166,8 +166,8 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch_fit import fit, write_fit
 
     trials = [load_trial(f) for f in args.trials]
-    model, info = fit(args.model, trials, max_iter=args.max_iter, verbose=not args.quiet, step=args.step,
-                      free_names=args.free)
+    model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
+                      step=args.step, free_names=args.free)
     out = Path(args.out)
     if not info["success"]:
         out.mkdir(parents=True, exist_ok=True)
@@ -185,6 +185,24 @@ def _cmd_stretch_fit(args) -> int:
         print(f"{name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak)")
     print(f"wrote {out}/params.json and report.md")
     return 0
+
+
+def _cmd_stretch_study(args) -> int:
+    from .stretch import load_trial
+    from .stretch_study import run_study
+
+    calibration = [load_trial(f) for f in args.calibration]
+    prediction = [load_trial(f) for f in args.prediction or []]
+    doc = run_study(calibration, prediction, Path(args.out), max_iter=args.max_iter, verbose=not args.quiet)
+    for label, m in doc["models"].items():
+        if not m["converged"]:
+            print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
+            continue
+        c, p = m["calibration_pooled"], m.get("prediction_pooled")
+        print(f"{label}: calibration RMS {c['rms_N']:.2f} N ({c['rms_percent_of_peak']:.1f} %)"
+              + (f", prediction RMS {p['rms_N']:.2f} N ({p['rms_percent_of_peak']:.1f} %)" if p else ""))
+    print(f"wrote {args.out}/study.json and report.md")
+    return 0 if all(m["converged"] for m in doc["models"].values()) else 3
 
 
 def _cmd_stretch_predict(args) -> int:
@@ -213,6 +231,8 @@ def _parse_posture(text: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .stretch import EFFECTS, STEP
+
     parser = argparse.ArgumentParser(
         prog="myocal",
         description="Build, calibrate and check Hill-type models of human muscle (CasADi, exact derivatives).")
@@ -304,16 +324,25 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Constant-velocity stretch experiments (Herzog & Leonard 2002 format: "
                                    "time_s,length_change_mm,force_N).")
     ssub = p.add_subparsers(dest="stretch_command", metavar="ACTION", required=True)
-    q = ssub.add_parser("fit", help="calibrate a model through the simulation of trials (Ipopt, multiple shooting)")
+    q = ssub.add_parser("fit", help="calibrate a model through the simulation of trials (Ipopt, direct collocation)")
     q.add_argument("--model", choices=["hill", "dm"], required=True)
+    q.add_argument("--effect", choices=sorted(EFFECTS), default=None,
+                   help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in EFFECTS.items()))
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
-    q.add_argument("--max-iter", type=int, default=200, help="Ipopt iteration limit (default 200)")
-    q.add_argument("--step", type=float, default=0.005, help="integration step, s (default 0.005)")
+    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit (default 1000)")
+    q.add_argument("--step", type=float, default=STEP, help=f"integration step, s (default {STEP})")
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_cmd_stretch_fit)
+    q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")
+    q.add_argument("--calibration", nargs="+", required=True, metavar="FILE", help="trials to calibrate on")
+    q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
+    q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
+    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=_cmd_stretch_study)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")
     q.add_argument("--params", required=True, help="params.json of a stretch fit")
     q.add_argument("--trial", required=True, help="trial CSV")

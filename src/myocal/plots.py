@@ -91,3 +91,22 @@ def stretch_trials(path, trials) -> None:
         ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel("time (s)")
     _save(fig, path)
+
+
+def stretch_transients(path, panels, title: str = "") -> None:
+    """Fig. 2-like panels around each stretch: ``panels`` = [(name, t, measured, {label: force}, (t0, t1))]."""
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.6), constrained_layout=True, squeeze=False)
+    for ax, (name, t, measured, models, (t0, t1)) in zip(axes[0], panels):
+        m = (t >= t0) & (t <= t1)
+        ax.plot(t[m], measured[m], color="0.2", lw=2.0, label="measured")
+        for k, (label, force) in enumerate(models.items()):
+            ax.plot(t[m], force[m], lw=1.3, color=f"C{k}", label=label)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("force (N)")
+    axes[0, -1].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _save(fig, path)

@@ -187,7 +187,7 @@ class Dynamics:
 
         eq = solve_isometric(hill.isometric_function(), [0.0], [lm], p[:hill.N_HILL_PARAMETERS])
         lce = float(eq.fiber_length[0])
-        return np.array([0.0, lce] + [lce] * (self.n_states - 2))
+        return np.array([0.0, lce] + [0.0] * (self.n_states - 2))  # titin: unloaded
 
     def parameter_vector(self, parameters: dict) -> np.ndarray:
         missing = [n for n in self.parameter_names if n not in parameters]
@@ -204,7 +204,7 @@ def dynamics(kind: str, effect: str | None = None) -> Dynamics:
     if kind == "hill":
         if effect == "titin":
             return Dynamics("hill", "titin", hill.HILL_PARAMETERS + titin.TITIN_PARAMETERS,
-                            titin.hill_titin_function(), (-0.5, 0.2, 0.2), (1.5, 3.0, 3.0), (1,))
+                            titin.hill_titin_function(), (-0.5, 0.2, -0.5), (1.5, 3.0, 3.0), (1,))
         return Dynamics("hill", None, hill.HILL_PARAMETERS, hill.state_function(), (-0.5, 0.2), (1.5, 3.0), (1,))
     if kind == "dm":
         if effect is not None:

@@ -5,7 +5,8 @@ simulation grid (step :data:`myocal.stretch.STEP`) are decision variables, and t
 backward-Euler equations ``f(x_k, (x_k - x_{k-1})/h, u_k, p; L_mt,k) = 0`` of
 :func:`myocal.stretch.backward_euler_residual` are equality constraints (the ODE rows
 scaled by ``h``), as is the resting state at the first node.  The objective is each
-trial's mean squared force error relative to its peak force, summed over trials.  The
+trial's mean squared force error at its recorded samples (the grid force interpolated
+linearly, as the simulator reports it) relative to its peak force, summed over trials.  The
 model parameters and the absolute length of the short position are the remaining
 variables (scaled by their start values).  Derivatives are exact, including the Hessian of
 the Lagrangian (CasADi).  Because the constraints are exactly the simulator's steps, the
@@ -51,7 +52,7 @@ HILL_FREE = {
 }
 #: the titin-like element's parameters (myocal.muscle.titin)
 TITIN_FREE = {
-    "titin_stiffness": (5.0, 0.0, 500.0),
+    "titin_stiffness": (0.5, 0.0, 20.0),
     "titin_release_time": (2.0, 0.05, 50.0),
 }
 DM_FREE = {
@@ -148,14 +149,42 @@ def _phases(trial: Trial) -> dict:
 
 
 def errors(trial: Trial, force: np.ndarray) -> dict:
+    """RMS error of a simulated force (N, at the trial's time points): overall, per phase, and the peaks.
+
+    ``stretch_peak``: the largest force from the start of the stretch to 0.5 s after its end
+    (the force transient of Fig. 2 in the seed paper), measured and model, with its time.
+    """
     err = force - trial.force_N
     peak = float(np.max(trial.force_N))
     out = {"rms_N": float(np.sqrt(np.mean(err**2))), "rms_percent_of_peak": float(100 * np.sqrt(np.mean(err**2)) / peak),
            "peak_measured_N": peak, "peak_model_N": float(np.max(force)), "phases": {}}
-    for name, mask in _phases(trial).items():
+    masks = _phases(trial)
+    for name, mask in masks.items():
         if mask.any():
             out["phases"][name] = float(np.sqrt(np.mean(err[mask] ** 2)))
+    if masks["during_stretch"].any():
+        t = trial.time_s
+        end = t[masks["during_stretch"]][-1]
+        window = np.flatnonzero(masks["during_stretch"] | (masks["after_stretch"] & (t <= end + 0.5)))
+        i_meas, i_model = window[np.argmax(trial.force_N[window])], window[np.argmax(force[window])]
+        out["stretch_peak"] = {"measured_N": float(trial.force_N[i_meas]), "measured_time_s": float(t[i_meas]),
+                               "model_N": float(force[i_model]), "model_time_s": float(t[i_model])}
     return out
+
+
+def pooled_errors(pairs) -> dict:
+    """RMS over all samples of several trials (``pairs`` = [(trial, force)]), in N and % of the mean peak."""
+    sq = np.concatenate([(force - trial.force_N) ** 2 for trial, force in pairs])
+    mean_peak = float(np.mean([np.max(trial.force_N) for trial, _ in pairs]))
+    rms = float(np.sqrt(np.mean(sq)))
+    return {"rms_N": rms, "rms_percent_of_peak": 100 * rms / mean_peak, "trials": len(pairs)}
+
+
+def _interpolation(grid, times):
+    """Indices ``j`` and weights ``w`` with ``value(t) = (1 - w) v[j] + w v[j + 1]`` (``np.interp``'s clamping)."""
+    j = np.clip(np.searchsorted(grid, times, side="right") - 1, 0, grid.size - 2)
+    weight = np.clip((times - grid[j]) / (grid[j + 1] - grid[j]), 0.0, 1.0)
+    return j, weight
 
 
 def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
@@ -202,7 +231,6 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     for trial in trials:
         tg, dl, u = simulation_grid(trial, step)
         n = tg.size - 1
-        measured = np.interp(tg, trial.time_s, trial.force_N)
         peak = float(np.max(trial.force_N))
         try:
             guess = start_model.simulate(trial, states=True)[2]
@@ -219,8 +247,12 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
         residual, force = step_residual.map(n)(X[:, 1:], X[:, :-1], ca.DM(u[1:]).T, lm[1:], pvec)
         g.append(ca.vec(residual * ca.repmat(row_scale, 1, n)))
         f0 = model_dyn.function(X[:, 0], ca.DM.zeros(nx), 0.0, pvec, lm[0])[1]
-        e = (ca.horzcat(f0, force) - ca.DM(measured).T) / peak
-        J = J + ca.sumsqr(e) / (n + 1)
+        # the model force at the recorded samples: linear interpolation on the grid, as in simulate()
+        j, weight = _interpolation(tg, trial.time_s)
+        grid_force = ca.horzcat(f0, force)
+        at_samples = grid_force[0, list(j)] * ca.DM(1 - weight).T + grid_force[0, list(j + 1)] * ca.DM(weight).T
+        e = (at_samples - ca.DM(trial.force_N).T) / peak
+        J = J + ca.sumsqr(e) / trial.time_s.size
         fitted.append((trial, ca.horzcat(f0, force)))
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
     opts = {"ipopt": {"max_iter": max_iter, "tol": 1e-8, "print_level": 5 if verbose else 0, "sb": "yes",
@@ -250,32 +282,54 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     return model, info
 
 
+def model_label(model: StretchModel) -> str:
+    return model.kind + (f"+{model.effect}" if model.effect else "")
+
+
 def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
+    """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``."""
     from . import plots
 
     out.mkdir(parents=True, exist_ok=True)
-    per_trial = {}
-    curves = []
+    per_trial, curves = {}, []
     for trial in trials:
         force = model.simulate(trial)
         per_trial[trial.name] = errors(trial, force)
         curves.append((trial, force))
-    doc = {**model.to_json(), "fit": info, "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial}
-    atomic_write_json(out / "params.json", doc)
-    plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {model.kind: f}) for t, f in curves])
-    lines = [f"# Stretch fit: {model.kind} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
-             f"{info['wall_time_s']:.1f} s ({info['hessian']}).", "", "| trial | RMS (N) | % of peak | before | during | "
-             "after stretch | after deactivation | peak measured | peak model |", "|---|---|---|---|---|---|---|---|---|"]
-    for name, e in per_trial.items():
-        ph = e["phases"]
-        lines.append(f"| {name} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
-                     + " | ".join(f"{ph.get(k, float('nan')):.2f}" for k in ("before_stretch", "during_stretch",
-                                                                            "after_stretch", "after_deactivation"))
-                     + f" | {e['peak_measured_N']:.2f} | {e['peak_model_N']:.2f} |")
-    lines += ["", "![trials](trials.png)", "", "Parameters: " + ", ".join(f"{k} = {v:.4g}" for k, v in model.parameters.items()),
-              f"short_length_m = {model.short_length_m:.4g}"]
+    label = model_label(model)
+    doc = {**model.to_json(), "fit": info, "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
+           "pooled_errors": pooled_errors(curves)}
+    plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
+    lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
+             f"{info['wall_time_s']:.1f} s; {info['method']}.", "",
+             f"Simulating the calibrated model reproduces the fitted forces to "
+             f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N.", ""]
+    if info.get("at_bound"):
+        lines += [f"At a bound (the data push beyond the allowed range): {', '.join(info['at_bound'])}.", ""]
+    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.5g} |" for k, v in model.parameters.items()] + [f"| short_length_m | {model.short_length_m:.5g} |"]
+    lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    atomic_write_json(out / "params.json", doc)
     return doc
 
 
-__all__ = ["fit", "StretchModel", "errors", "write_fit"]
+PHASES = ("before_stretch", "during_stretch", "after_stretch", "after_deactivation")
+
+
+def error_table(per_model: dict) -> list[str]:
+    """Markdown rows: per model and trial, RMS (N, % of peak), RMS per phase (N), peaks (N)."""
+    lines = ["| model | trial | RMS (N) | % of peak | before stretch | during | after stretch | after deactivation "
+             "| stretch peak measured | model |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, per_trial in per_model.items():
+        for name, e in per_trial.items():
+            ph, sp = e["phases"], e.get("stretch_peak")
+            cells = [f"{ph[k]:.2f}" if k in ph else "-" for k in PHASES]
+            peaks = [f"{sp['measured_N']:.2f}", f"{sp['model_N']:.2f}"] if sp else ["-", "-"]
+            lines.append(f"| {label} | {name} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
+                         + " | ".join(cells + peaks) + " |")
+    return lines
+
+
+__all__ = ["fit", "StretchModel", "errors", "pooled_errors", "write_fit", "error_table", "free_parameters",
+           "default_parameters", "model_label"]

@@ -1,0 +1,196 @@
+"""Stretch trials: loading, simulation of the Hill, Hill + titin and DM models, calibration, CLI."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from myocal.errors import InputError
+from myocal.muscle.crossbridge import DMParameters
+from myocal.muscle.hill import HillParameters
+from myocal.stretch import Trial, dynamics, load_trial, simulate, simulate_dm, simulate_hill
+from myocal.stretch_fit import StretchModel, errors, fit
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "herzog_leonard2002"
+HILL = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1, activation_time=0.03,
+                      deactivation_time=0.06, max_contraction_velocity=10)
+SHORT = 0.038 * 0.95 + 0.06 * 1.04
+
+
+def ramp_trial(stretch_mm=0.0, speed_mm_s=1.0, duration=2.0, on=0.2, off=1.5, start=0.8, sample=0.01, name="ramp"):
+    t = np.arange(0, duration, sample)
+    dl = np.clip((t - start) * speed_mm_s, 0, stretch_mm) * 1e-3
+    return Trial(name, Path(f"{name}.csv"), t, dl, np.zeros(t.size), on, off)
+
+
+def test_hill_simulation_of_an_isometric_trial_equals_the_isometric_equilibrium():
+    from myocal.equilibrium import solve_isometric
+    from myocal.muscle import hill
+
+    trial = ramp_trial()
+    force = simulate_hill(trial, HILL, SHORT)
+    eq = solve_isometric(hill.isometric_function(), [1.0], [SHORT], HILL.to_vector())
+    assert force[np.searchsorted(trial.time_s, 1.45)] == pytest.approx(eq.force[0], rel=1e-6)
+    rest = solve_isometric(hill.isometric_function(), [0.0], [SHORT], HILL.to_vector())
+    assert force[0] == pytest.approx(rest.force[0], rel=1e-9)
+    assert force[-1] == pytest.approx(rest.force[0], rel=1e-3, abs=1e-3)
+
+
+def titin_vector(stiffness=1.0, release_time=2.0):
+    return np.concatenate([HILL.to_vector(), [stiffness, release_time]])
+
+
+def test_titin_element_is_unloaded_in_isometric_contractions_and_raises_force_after_a_stretch():
+    hill_model, titin_model = dynamics("hill"), dynamics("hill", "titin")
+    iso = ramp_trial(duration=3.0)
+    f_titin = simulate(titin_model, titin_vector(), iso, SHORT)
+    f_hill = simulate(hill_model, HILL.to_vector(), iso, SHORT)
+    active = (iso.time_s > 0.3) & (iso.time_s < 1.5)  # the fibre shortens against the tendon: unloaded
+    # (up to the smoothing of the velocity split, which lets S creep by ~VELOCITY_WIDTH/2 per second)
+    np.testing.assert_allclose(f_titin[active], f_hill[active], rtol=1e-4)
+    # while it deactivates the fibre lengthens back with a decaying activation: a trace of force
+    np.testing.assert_allclose(f_titin, f_hill, atol=0.02 * HILL.max_isometric_force)
+    # a 6 mm active stretch, then hold and deactivate at the long length
+    stretch = ramp_trial(6.0, 6.0, duration=5.0, on=0.2, off=3.0, start=0.8)
+    long_iso = Trial("long", Path("long.csv"), stretch.time_s, np.full(stretch.time_s.size, 6e-3),
+                     np.zeros(stretch.time_s.size), 0.2, 3.0)
+    t = stretch.time_s
+    with_titin = simulate(titin_model, titin_vector(), stretch, SHORT)
+    without = simulate(hill_model, HILL.to_vector(), stretch, SHORT)
+    reference = simulate(hill_model, HILL.to_vector(), long_iso, SHORT)
+    held = (t > 2.5) & (t < 2.95)  # active, after the stretch
+    assert np.all(with_titin[held] > without[held] + 0.5)  # residual force enhancement, N
+    np.testing.assert_allclose(without[held], reference[held], rtol=1e-3)  # Hill alone: no history
+    passive = (t > 3.5) & (t < 4.0)  # after deactivation
+    assert np.all(with_titin[passive] > reference[passive] + 0.2)
+    # the element lets go with its release time: the extra passive force decays
+    extra = with_titin - reference
+    assert extra[np.searchsorted(t, 4.9)] < extra[np.searchsorted(t, 3.5)]
+
+
+def overshoot(force, t, start, end):
+    """Peak force during a stretch minus the force at its end, as a fraction of the force at its start."""
+    during = (t >= start) & (t <= end)
+    f_end = np.interp(end, t, force)
+    return (np.max(force[during]) - f_end) / np.interp(start, t, force)
+
+
+def test_dm_overshoots_a_fast_stretch_more_than_the_hill_model():
+    # The seed paper's finding, as a number: in a fast stretch the DM force rises to a transient
+    # peak (the bridges are stretched faster than they detach) and falls back while the stretch
+    # continues at the same velocity; the Hill force is a function of the current velocity and
+    # length (it falls a little only as the fibre passes onto the descending limb).
+    # 6 mm at 30 mm/s (200 ms), then a slow one, 3 mm at 3 mm/s.  Measured: DM 0.69, Hill 0.021.
+    dm = DMParameters(max_isometric_force=22.0, tendon_slack_length=0.06, pee_slack_length=1.1)
+    fast = ramp_trial(6.0, 30.0, duration=1.6, on=0.2, off=1.5, start=1.0, sample=0.001)
+    t = fast.time_s
+    f_hill = simulate_hill(fast, HILL, SHORT, step=0.001)
+    f_dm = simulate_dm(fast, dm, SHORT, step=0.001)
+    o_hill, o_dm = overshoot(f_hill, t, 1.0, 1.2), overshoot(f_dm, t, 1.0, 1.2)
+    assert o_hill < 0.05
+    assert o_dm > 0.3 and o_dm > 10 * o_hill
+    slow = ramp_trial(3.0, 3.0, duration=2.4, on=0.2, off=2.3, start=1.0, sample=0.005)
+    assert overshoot(simulate_dm(slow, dm, SHORT), slow.time_s, 1.0, 2.0) < 0.01
+
+
+def test_real_trials_load_with_stimulation_times():
+    for name in ("trial43_isometric_short_3mmps.csv", "trial45_active_stretch_3mmps.csv",
+                 "trial53_active_stretch_9mmps.csv"):
+        trial = load_trial(DATA / name)
+        assert 0.8 < trial.stim_on_s < 1.2
+        assert 8.0 < trial.stim_off_s < 10.5
+    with pytest.raises(InputError, match="no stimulation found"):
+        load_trial(DATA / "trial49_passive_stretch_3mmps.csv")
+    # trial 50's file holds further recordings after the first: only the first is kept
+    assert load_trial(DATA / "trial50_active_stretch_3mmps.csv").time_s[-1] < 15.5
+
+
+@pytest.mark.parametrize("text,fragment", [
+    ("time_s,force_N\n0,1\n", "missing column(s) length_change_mm"),
+    ("time_s,length_change_mm,force_N\n" + "".join(f"{t},0,1\n" for t in (0, 0.02, 0.01)) * 4, "time_s must increase"),
+    ("time_s,length_change_mm,force_N\n0,0,nan\n", "expected a finite number"),
+    ("time_s,length_change_mm,force_N\n" + "".join(f"{k / 100},0,1.0\n" for k in range(50)), "no stimulation found"),
+])
+def test_bad_trial_files(tmp_path, text, fragment):
+    path = tmp_path / "trial.csv"
+    path.write_text(text)
+    with pytest.raises(InputError, match="trial.csv") as info:
+        load_trial(path)
+    assert fragment in str(info.value)
+
+
+def synthetic_trial(model: StretchModel, stretch_mm=3.0, speed_mm_s=10.0, name="synthetic"):
+    trial = ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.2, start=1.0, name=name)
+    trial.force_N = model.simulate(trial)
+    return trial
+
+
+@pytest.mark.slow
+def test_hill_calibration_on_generated_trials_recovers_known_parameters():
+    truth_params = HillParameters(24.0, 0.036, 0.7, 0.07, pee_slack_length=1.05, pee_stiffness=3.0,
+                                  max_contraction_velocity=6.0, eccentric_force_max=1.6, activation_time=0.04,
+                                  deactivation_time=0.08)
+    truth = StretchModel("hill", truth_params.as_dict(), 0.07 * 1.03 + 0.036)
+    trials = [synthetic_trial(truth), synthetic_trial(truth, 6.0, 30.0, "fast")]
+    start_params = replace(truth_params, max_isometric_force=21.0, tendon_slack_length=0.075, fiber_width=0.6,
+                           max_contraction_velocity=9.0, activation_time=0.03)
+    start = StretchModel("hill", start_params.as_dict(), truth.short_length_m * 1.02)
+    model, info = fit("hill", trials, start=start, free_names=["max_isometric_force", "fiber_width",
+                                                               "max_contraction_velocity", "activation_time",
+                                                               "deactivation_time"])
+    assert info["status"] == "Solve_Succeeded"
+    assert info["simulation_minus_fit_max_N"] < 1e-6  # the simulator reproduces what was fitted
+    assert info["cost"] < 1e-10  # noise-free data from the same discrete model
+    for name in ("max_isometric_force", "fiber_width", "tendon_slack_length", "max_contraction_velocity",
+                 "activation_time", "deactivation_time"):
+        assert model.parameters[name] == pytest.approx(truth.parameters[name], rel=1e-3), name
+    assert model.short_length_m == pytest.approx(truth.short_length_m, rel=1e-4)
+
+
+@pytest.mark.slow
+def test_titin_calibration_on_generated_trials_recovers_the_element():
+    params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
+    truth = StretchModel("hill", params, SHORT, effect="titin")
+    trials = [synthetic_trial(truth, 6.0, 6.0), synthetic_trial(truth, 0.0, 1.0, "iso")]
+    start = StretchModel("hill", {**params, "titin_stiffness": 0.3, "titin_release_time": 3.0,
+                                  "max_isometric_force": 20.0}, SHORT, effect="titin")
+    model, info = fit("hill", trials, effect="titin", start=start,
+                      free_names=["max_isometric_force", "titin_stiffness", "titin_release_time"])
+    assert info["status"] == "Solve_Succeeded"
+    for name in ("max_isometric_force", "titin_stiffness", "titin_release_time"):
+        assert model.parameters[name] == pytest.approx(params[name], rel=1e-3), name
+
+
+def test_errors_per_phase_and_stretch_peak():
+    trial = ramp_trial(3.0, 3.0, duration=4.0, on=0.2, off=3.0, start=1.0)
+    trial.force_N = np.where(trial.stimulation(trial.time_s) > 0, 20.0, 1.0) + 1e3 * trial.length_change_m
+    model = trial.force_N + np.where(trial.time_s > 3.1, 0.5, 0.0)  # wrong only after deactivation
+    e = errors(trial, model)
+    assert e["phases"]["before_stretch"] == pytest.approx(0.0, abs=1e-12)
+    assert e["phases"]["during_stretch"] == pytest.approx(0.0, abs=1e-12)
+    assert e["phases"]["after_deactivation"] == pytest.approx(0.5)
+    assert e["stretch_peak"]["measured_N"] == pytest.approx(23.0)
+
+
+def test_stretch_cli_predict_writes_time_and_force(tmp_path):
+    from myocal.cli import main
+
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": HILL.as_dict()}))
+    out = tmp_path / "pred.csv"
+    trial_file = str(DATA / "trial43_isometric_short_3mmps.csv")
+    assert main(["stretch", "predict", "--params", str(params), "--trial", trial_file, "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "time_s,force_N"
+    assert len(lines) == 1 + 1500
+    assert float(lines[1].split(",")[0]) == 0.0
+    expected = simulate_hill(load_trial(trial_file), HILL, 0.0975)
+    np.testing.assert_allclose([float(line.split(",")[1]) for line in lines[1:]], expected, rtol=1e-5, atol=1e-5)
+    for bad in ("{}", json.dumps({"model": "hill", "short_length_m": 0.1, "parameters": {"fiber_width": 1}}),
+                json.dumps({"model": "hill", "effect": "titin", "short_length_m": 0.1, "parameters": HILL.as_dict()})):
+        params.write_text(bad)
+        assert main(["stretch", "predict", "--params", str(params), "--trial", trial_file, "--out",
+                     str(tmp_path / "other.csv")]) == 2
+    assert not (tmp_path / "other.csv").exists()
