@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations loop test test-fast bench subjects clean
+.PHONY: demo moments calibrations loop stretch test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,16 @@ calibrations: $(BIN)/.installed
 # The residual loop on the shipped subjects (results/width_slack_loop/report.md).
 loop: $(BIN)/.installed
 	$(BIN)/myocal loop problems/width_slack.toml
+
+# The stretch study (issue 6): Hill, DM and Hill + titin calibrated on the 3 mm/s trials of
+# Herzog & Leonard (2002), predicting the 9 mm/s ones (results/stretch/report.md; ~30 min).
+# Passive trials (49, 58) have no stimulation to model; trial 51 is left out because its
+# length column reads +9 mm while its passive force says it is the short-length trial.
+HL = data/herzog_leonard2002
+stretch: $(BIN)/.installed
+	$(BIN)/myocal stretch study --out results/stretch --quiet \
+	  --calibration $(HL)/trial43_*.csv $(HL)/trial44_*.csv $(HL)/trial45_*.csv $(HL)/trial47_*.csv $(HL)/trial50_*.csv \
+	  --prediction $(HL)/trial52_*.csv $(HL)/trial53_*.csv $(HL)/trial55_*.csv $(HL)/trial57_*.csv
 
 # The whole suite, slow tests included.
 test: $(BIN)/.installed

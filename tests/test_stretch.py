@@ -107,6 +107,14 @@ def test_real_trials_load_with_stimulation_times():
     assert load_trial(DATA / "trial50_active_stretch_3mmps.csv").time_s[-1] < 15.5
 
 
+def test_stimulation_detection_on_a_simulated_trial_is_within_a_few_samples(tmp_path):
+    truth = StretchModel("hill", HILL.as_dict(), SHORT)
+    trial = load_trial(write_trial_csv(tmp_path / "sim.csv", synthetic_trial(truth, 3.0, 3.0)))
+    # the force rises slowly at first (activation dynamics): the threshold finds it late, by < 60 ms
+    assert 0.2 <= trial.stim_on_s <= 0.26
+    assert trial.stim_off_s == pytest.approx(2.2, abs=0.025)
+
+
 @pytest.mark.parametrize("text,fragment", [
     ("time_s,force_N\n0,1\n", "missing column(s) length_change_mm"),
     ("time_s,length_change_mm,force_N\n" + "".join(f"{t},0,1\n" for t in (0, 0.02, 0.01)) * 4, "time_s must increase"),
@@ -122,7 +130,7 @@ def test_bad_trial_files(tmp_path, text, fragment):
 
 
 def synthetic_trial(model: StretchModel, stretch_mm=3.0, speed_mm_s=10.0, name="synthetic"):
-    trial = ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.2, start=1.0, name=name)
+    trial = ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.2, start=0.7, name=name)
     trial.force_N = model.simulate(trial)
     return trial
 
@@ -194,3 +202,47 @@ def test_stretch_cli_predict_writes_time_and_force(tmp_path):
         assert main(["stretch", "predict", "--params", str(params), "--trial", trial_file, "--out",
                      str(tmp_path / "other.csv")]) == 2
     assert not (tmp_path / "other.csv").exists()
+
+
+def write_trial_csv(path, trial):
+    lines = ["time_s,length_change_mm,force_N"] + [f"{t:.4f},{d * 1e3:.6f},{f:.6f}" for t, d, f in
+                                                   zip(trial.time_s, trial.length_change_m, trial.force_N)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.slow
+def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
+    from myocal.cli import main
+    from myocal.stretch_study import run_study
+
+    params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
+    truth = StretchModel("hill", params, SHORT, effect="titin")
+    files = [write_trial_csv(tmp_path / "slow.csv", synthetic_trial(truth, 3.0, 3.0)),
+             write_trial_csv(tmp_path / "iso.csv", synthetic_trial(truth, 0.0, 1.0, "iso"))]
+    fast = write_trial_csv(tmp_path / "fast.csv", synthetic_trial(truth, 3.0, 9.0, "fast"))
+    # detected from the noise-free force, the onset would be ~50 ms late (threshold): give the times
+    trials = [load_trial(f, 0.2, 2.2) for f in files]
+    doc = run_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study",
+                    models=(("hill", None), ("hill", "titin")))
+    assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"]
+    effect = doc["history_effect"]
+    # the data contain the element: adding it must help on both sets, and nearly remove the error
+    assert effect["calibration"]["with_N"] < 0.5 * effect["calibration"]["without_N"]
+    assert effect["prediction"]["with_N"] < 0.5 * effect["prediction"]["without_N"]
+    assert effect["calibration"]["with_N"] < 0.05
+    for name in ("study.json", "report.md", "calibration_stretches.png", "prediction_trials.png",
+                 "hill/params.json", "hill_titin/params.json"):
+        assert (tmp_path / "study" / name).is_file(), name
+    saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
+    assert saved["effect"] == "titin" and saved["fit"]["status"] == "Solve_Succeeded"
+    # the contract CLI: stretch fit --effect, then predict with the written params.json
+    out = tmp_path / "cli"
+    assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
+                 "--trials", *map(str, files),
+                 "--out", str(out), "--free", "max_isometric_force", "titin_stiffness", "titin_release_time"]) == 0
+    assert (out / "params.json").is_file() and (out / "report.md").is_file() and (out / "trials.png").is_file()
+    assert main(["stretch", "predict", "--params", str(out / "params.json"), "--trial", str(fast),
+                 "--stimulation", "0.2", "2.2", "--out", str(tmp_path / "fast_pred.csv")]) == 0
+    predicted = np.loadtxt(tmp_path / "fast_pred.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(predicted[:, 1], load_trial(fast, 0.2, 2.2).force_N, atol=0.01)

@@ -161,11 +161,21 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _stimulation(args):
+    """Stimulation on/off times from ``--stimulation ON OFF`` (s), or (None, None): detect from the force."""
+    if args.stimulation is None:
+        return None, None
+    on, off = args.stimulation
+    if not off > on:
+        raise InputError("--stimulation", f"expected ON < OFF (s), got {on} {off}")
+    return on, off
+
+
 def _cmd_stretch_fit(args) -> int:
     from .stretch import load_trial
     from .stretch_fit import fit, write_fit
 
-    trials = [load_trial(f) for f in args.trials]
+    trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
                       step=args.step, free_names=args.free)
     out = Path(args.out)
@@ -191,8 +201,8 @@ def _cmd_stretch_study(args) -> int:
     from .stretch import load_trial
     from .stretch_study import run_study
 
-    calibration = [load_trial(f) for f in args.calibration]
-    prediction = [load_trial(f) for f in args.prediction or []]
+    calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
+    prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
     doc = run_study(calibration, prediction, Path(args.out), max_iter=args.max_iter, verbose=not args.quiet)
     for label, m in doc["models"].items():
         if not m["converged"]:
@@ -211,7 +221,7 @@ def _cmd_stretch_predict(args) -> int:
     from .stretch_fit import StretchModel, errors
 
     model = StretchModel.from_json(args.params)
-    trial = load_trial(args.trial)
+    trial = load_trial(args.trial, *_stimulation(args))
     force = model.simulate(trial)
     lines = ["time_s,force_N"] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
     atomic_write_text(Path(args.out), "\n".join(lines) + "\n")
@@ -335,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
     q.add_argument("--quiet", action="store_true")
+    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
+                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")
     q.add_argument("--calibration", nargs="+", required=True, metavar="FILE", help="trials to calibrate on")
@@ -342,11 +354,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
     q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
     q.add_argument("--quiet", action="store_true")
+    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
+                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
     q.set_defaults(func=_cmd_stretch_study)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")
     q.add_argument("--params", required=True, help="params.json of a stretch fit")
     q.add_argument("--trial", required=True, help="trial CSV")
     q.add_argument("--out", required=True, help="output CSV with columns time_s,force_N")
+    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
+                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
     q.set_defaults(func=_cmd_stretch_predict)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",

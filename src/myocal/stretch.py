@@ -49,9 +49,11 @@ class Trial:
 def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[float, float]:
     """On/off times of the stimulation from the recorded force.
 
-    On: the first sample 10 % of the way from the resting force to the peak (minus
-    one sample). Off: the start of the steepest fall of the (5-sample smoothed)
-    force after the peak.  A trial whose force never rises clearly above rest, or
+    On: the sample before the force first rises above rest by a threshold (4 standard
+    deviations of the resting noise, at least 1 % of the contraction's rise).  Off: the
+    sample before the force first falls by the same threshold below the level it held
+    0.5 .. 0.2 s before its steepest fall.  (The models' activation dynamics supply the
+    delays; a simulated trial's times are recovered to a sample or two, a test.)  A trial whose force never rises clearly above rest, or
     rises only slowly while the muscle is being stretched (a passive stretch), has
     no stimulation and is rejected.
     """
@@ -75,7 +77,10 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
         if abs(lw[-1] - lw[0]) > 3e-4 or slope[i_up] * 0.5 < 0.5 * local_rise or local_rise < 0.3 * rise:
             raise InputError(path, "no stimulation found: the force rises only slowly or with the length change "
                                    "(a passive stretch?); give the stimulation times explicitly if it was stimulated")
-    on_i = int(np.argmax(f > rest + 0.1 * local_rise))
+    # thresholds above the noise: 4 sd of the resting force's sample-to-sample noise, at least 1 % of the rise
+    noise = float(np.std(np.diff(force_N[:n0])) / np.sqrt(2))
+    threshold = max(4 * noise, 0.01 * local_rise)
+    on_i = int(np.argmax(force_N > rest + threshold))
     end = f.size - 2
     if length_m is not None:
         jumps = np.flatnonzero(np.abs(np.diff(length_m)) > 2e-3)  # a recording restarted in the file
@@ -83,13 +88,16 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
         if jumps.size:
             end = int(jumps[0]) - 2
     after = slice(peak_i, max(end, peak_i + 1))
-    off_i = peak_i + int(np.argmin(slope[after]))
-    # back up to where the fall starts
-    while off_i > peak_i and slope[off_i - 1] < 0.25 * slope[off_i]:
-        off_i -= 1
+    fall_i = peak_i + int(np.argmin(slope[after]))
+    dt = float(np.median(np.diff(time_s)))
+    lo = max(on_i + 1, fall_i - int(round(0.5 / dt)))
+    hi = max(lo + 1, fall_i - int(round(0.2 / dt)))
+    level = float(np.median(force_N[lo:hi]))  # the force held before the fall
+    below = np.flatnonzero(force_N[hi:fall_i + 1] < level - threshold)
+    off_i = hi + int(below[0]) if below.size else fall_i
     if off_i <= on_i:
         raise InputError(path, "no stimulation found: could not locate the end of the contraction")
-    return float(time_s[max(on_i - 1, 0)]), float(time_s[off_i])
+    return float(time_s[max(on_i - 1, 0)]), float(time_s[off_i - 1])
 
 
 def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
@@ -156,8 +164,11 @@ class Dynamics:
     effect: str | None
     parameter_names: tuple
     function: ca.Function  #: (x, xdot, u, p, lm) -> (f, force)
-    state_lower: tuple  #: bounds of the states in the calibration NLP: wide, never active at a
-    state_upper: tuple  #: solution (a state at rest sits at 0, which must not be a bound)
+    #: Bounds of the states in the calibration NLP: wide where the equations decide (a state
+    #: at rest sits at 0, and Ipopt would push it off a bound there), physical where the
+    #: equations need them (the DM moments Q0 and Q2 of a population are not negative).
+    state_lower: tuple
+    state_upper: tuple
     algebraic_rows: tuple  #: rows of ``f`` that are force balances (the others are ODEs)
 
     @property
@@ -210,7 +221,8 @@ def dynamics(kind: str, effect: str | None = None) -> Dynamics:
         if effect is not None:
             raise InputError("--effect", f"effect {effect!r} is defined for the Hill model only")
         return Dynamics("dm", None, crossbridge.DM_PARAMETERS, crossbridge.dm_function(),
-                        (-0.5, -0.5, -2.0, -0.5, 0.002), (1.5, 3.0, 3.0, 5.0, 0.3), (4,))
+                        (-0.5, -0.1 * crossbridge.GHOST, -2.0, -0.1 * crossbridge.GHOST, 0.002),
+                        (1.5, 3.0, 3.0, 5.0, 0.3), (4,))
     raise InputError("--model", f"unknown model {kind!r}; expected hill or dm")
 
 

@@ -255,8 +255,8 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
         J = J + ca.sumsqr(e) / trial.time_s.size
         fitted.append((trial, ca.horzcat(f0, force)))
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
-    opts = {"ipopt": {"max_iter": max_iter, "tol": 1e-8, "print_level": 5 if verbose else 0, "sb": "yes",
-                      "mu_strategy": "adaptive"}, "print_time": False}
+    opts = {"expand": True, "ipopt": {"max_iter": max_iter, "tol": 1e-8, "print_level": 5 if verbose else 0, "sb": "yes",
+                      "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6}, "print_time": False}
     solver = ca.nlpsol("stretch_fit", "ipopt", nlp, opts)
     sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
@@ -271,7 +271,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
             "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
             "n_variables": int(nlp["x"].numel()), "n_constraints": int(nlp["g"].numel()),
             "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
-                         <= 1e-6 * max(1.0, abs(zsol[i]))]}
+                         <= 1e-4 * (free[n][2] - free[n][1])]}
     if success:
         # the simulator must reproduce the forces the NLP fitted (same discrete equations)
         fitted_force = ca.Function("fitted", [nlp["x"]], [ca.horzcat(*[f for _, f in fitted])])

@@ -17,7 +17,8 @@ import numpy as np
 
 from .fileio import atomic_write_json, atomic_write_text
 from .stretch import Trial
-from .stretch_fit import (_phases, error_table, errors, fit, model_label, pooled_errors, write_fit)
+from .stretch_fit import (StretchModel, _phases, error_table, errors, fit, free_parameters, model_label, pooled_errors,
+                          write_fit)
 
 #: the models of the study: (kind, effect)
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
@@ -42,14 +43,30 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
     doc = {"calibration_trials": {t.name: str(t.path) for t in calibration},
            "prediction_trials": {t.name: str(t.path) for t in prediction}, "models": {}}
     forces = {}  # label -> trial name -> force
+    fitted = {}
     for kind, effect in models:
-        model, info = fit(kind, calibration, effect=effect, max_iter=max_iter, verbose=verbose)
+        starts = [None]
+        if effect is not None and (kind, None) in fitted:
+            # also start from the calibrated model without the effect: the two fits then differ
+            # only by what the effect adds (the default start can reach a better optimum: the
+            # model without the effect may have bent its force-velocity parameters to mimic it)
+            base = fitted[(kind, None)]
+            starts.append(StretchModel(kind, {**base.parameters, **{
+                n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}},
+                base.short_length_m, effect))
+        results = [fit(kind, calibration, effect=effect, start=start, max_iter=max_iter, verbose=verbose)
+                   for start in starts]
+        converged = [r for r in results if r[1]["success"]]
+        model, info = min(converged or results, key=lambda r: r[1]["cost"])
+        info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
+                                    "status": r[1]["status"], "cost": r[1]["cost"]} for i, r in enumerate(results)]}
         label = model_label(model)
         entry = {"fit": info}
         if not info["success"]:
             entry["converged"] = False
             doc["models"][label] = entry
             continue
+        fitted[(kind, effect)] = model
         folder = label.replace("+", "_")
         write_fit(out / folder, model, info, calibration)
         entry.update({"converged": True, "params": f"{folder}/params.json", "short_length_m": model.short_length_m,

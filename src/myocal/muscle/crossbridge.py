@@ -36,11 +36,17 @@ import numpy as np
 #: no defined mean or spread (``p = Q1/Q0``, ``q^2 = Q2/Q0 - p^2`` become 0/0), and
 #: round-off makes the moments mutually inconsistent.  :func:`guarded_phi_integrals` therefore
 #: adds a "ghost" population of size ``GHOST`` with the moments of a uniform distribution
-#: on [0, 1] (:data:`GHOST_MOMENTS`) before closing, and subtracts the ghost's own rates after:
-#: exact zero at rest, smooth everywhere, and a relative change of O(1e-6) where bridges are
-#: attached (Q0 ~ 0.1-1 in use).
-GHOST = 1e-6
+#: with the moments of the attachment distribution ``f1 x`` on [0, 1] (:data:`GHOST_MOMENTS`:
+#: newly attached bridges have that shape, so the first steps after rest stay near it) before
+#: closing, and subtracts the ghost's own rates after: exact zero at rest, smooth everywhere,
+#: and a relative change of at most ~1e-4 in phi where bridges are attached (measured at
+#: Q = (0.6, 0.35, 0.25), (0.3, 0.05, 0.09), (0.05, 0.04, 0.035): 1e-5, 1.2e-4, 3e-6).  A
+#: smaller ghost is as exact but makes the closure's curvature near rest ~1/GHOST, which the
+#: calibration NLP does not survive.
+GHOST = 1e-4
 GHOST_MOMENTS = (1.0, 2.0 / 3.0, 0.5)
+#: fibre damping, Fmax per lm0/s (the Hill model's b, gait2d)
+DAMPING = 0.001
 #: smallest q^2 the closure works with (smooth maximum), against inconsistent moments
 Q2_FLOOR = 1e-8
 
@@ -176,7 +182,7 @@ def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
         f_1 = dQ0/dt - (r alpha beta0 - phi0)
         f_2 = dQ1/dt - (r alpha beta1 - phi1 - u Q0)
         f_3 = dQ2/dt - (r alpha beta2 - phi2 - 2 u Q1)
-        f_4 = (F_t(L_mt - lm) - F_m - F_PEE) / Fmax      (force balance)
+        f_4 = (F_t(L_mt - lm) - F_m - F_PEE - b Fmax (dlm/dt)/lm0) / Fmax      (force balance)
 
     with ``F_m = Fmax Q1 / Q1,iso`` (``Q1,iso`` = Huxley's ``f1 / (2 (f1 + g1))``; the
     Gaussian closure's own isometric Q1 lies ~5 % above it, so the isometric force at
@@ -200,11 +206,14 @@ def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
     Ft = fmax * (0.01 * xt + ca.fmax(xt, 0) ** 2 / (P["tendon_strain_at_max_force"] * slack) ** 2)
     Fpee = fmax * P["pee_stiffness"] * ca.fmax(lm / lm0 - P["pee_slack_length"], 0) ** 2
     Fm = fmax * Q1 / q1_iso
+    # the same small fibre damping as the Hill model's (b = 0.001 Fmax per lm0/s, gait2d):
+    # without it a resting muscle's length is pinned only by the slack tendon's 0.01 Fmax/m
+    Fdamp = fmax * DAMPING * xdot[4] / lm0
     residual = ca.vertcat(xdot[0] - calcium_rate(stimulation, c, P["activation_time"], P["deactivation_time"]),
                           xdot[1] - (r * alpha * beta[0] - phi[0]),
                           xdot[2] - (r * alpha * beta[1] - phi[1] - u * Q0),
                           xdot[3] - (r * alpha * beta[2] - phi[2] - 2 * u * Q1),
-                          (Ft - Fm - Fpee) / fmax)
+                          (Ft - Fm - Fpee - Fdamp) / fmax)
     return residual, Ft
 
 
