@@ -76,7 +76,7 @@ def test_closure_guard_is_exact_at_rest_and_negligible_where_bridges_are_attache
 def ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.6, start=1.0, sample=0.002):
     t = np.arange(0, duration, sample)
     dl = np.clip((t - start) * speed_mm_s, 0, stretch_mm) * 1e-3
-    return Trial("ramp", Path("ramp.csv"), t, dl, np.zeros(t.size), on, off)
+    return Trial("ramp", Path("ramp.csv"), t, dl, np.zeros(t.size), on, off, None)  # length used as given
 
 
 def test_dm_isometric_force_settles_at_its_steady_state():

@@ -19,10 +19,12 @@ HILL = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1, activation_t
 SHORT = 0.038 * 0.95 + 0.06 * 1.04
 
 
-def ramp_trial(stretch_mm=0.0, speed_mm_s=1.0, duration=2.0, on=0.2, off=1.5, start=0.8, sample=0.01, name="ramp"):
+def ramp_trial(stretch_mm=0.0, speed_mm_s=1.0, duration=2.0, on=0.2, off=1.5, start=0.8, sample=0.01, name="ramp",
+               exact=True):
+    """A hold-ramp-hold trial; ``exact``: the length drives the models as given (no low-pass filter)."""
     t = np.arange(0, duration, sample)
     dl = np.clip((t - start) * speed_mm_s, 0, stretch_mm) * 1e-3
-    return Trial(name, Path(f"{name}.csv"), t, dl, np.zeros(t.size), on, off)
+    return Trial(name, Path(f"{name}.csv"), t, dl, np.zeros(t.size), on, off, None if exact else 10.0)
 
 
 def test_hill_simulation_of_an_isometric_trial_equals_the_isometric_equilibrium():
@@ -107,6 +109,25 @@ def test_real_trials_load_with_stimulation_times():
     assert load_trial(DATA / "trial50_active_stretch_3mmps.csv").time_s[-1] < 15.5
 
 
+def test_length_filter_removes_sensor_noise_and_keeps_the_ramp():
+    from myocal.stretch import filtered_length
+
+    rng = np.random.default_rng(1)
+    trial = ramp_trial(9.0, 3.0, duration=8.0, start=2.0, exact=False)
+    clean = trial.length_change_m.copy()
+    trial.length_change_m = clean + rng.normal(0, 0.04e-3, clean.size)  # the recordings' noise level
+    smooth = filtered_length(trial)
+    t = trial.time_s
+    velocity = np.gradient(smooth, t)
+    mid = (t > 2.5) & (t < 4.5)
+    assert np.median(velocity[mid]) == pytest.approx(3e-3, rel=0.02)  # the stretch velocity survives
+    assert np.std(np.gradient(trial.length_change_m, t)[t < 1.8]) > 2e-3  # raw: velocity noise ~ mm/s
+    assert np.std(velocity[t < 1.8]) < 0.8e-3  # filtered
+    assert np.max(np.abs(smooth - clean)[(t > 0.5) & (t < 7.5)]) < 0.1e-3
+    trial.length_cutoff_hz = None
+    np.testing.assert_array_equal(filtered_length(trial), trial.length_change_m)
+
+
 def test_stimulation_detection_on_a_simulated_trial_is_within_a_few_samples(tmp_path):
     truth = StretchModel("hill", HILL.as_dict(), SHORT)
     trial = load_trial(write_trial_csv(tmp_path / "sim.csv", synthetic_trial(truth, 3.0, 3.0)))
@@ -130,7 +151,8 @@ def test_bad_trial_files(tmp_path, text, fragment):
 
 
 def synthetic_trial(model: StretchModel, stretch_mm=3.0, speed_mm_s=10.0, name="synthetic"):
-    trial = ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.2, start=0.7, name=name)
+    # filtered like a loaded trial, so that a CSV written from it simulates the same
+    trial = ramp_trial(stretch_mm, speed_mm_s, duration=3.0, on=0.2, off=2.2, start=0.7, name=name, exact=False)
     trial.force_N = model.simulate(trial)
     return trial
 

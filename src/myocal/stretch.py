@@ -31,6 +31,14 @@ from .muscle.force_length import ForceLengthShape
 
 TRIAL_COLUMNS = ("time_s", "length_change_mm", "force_N")
 
+#: Cut-off of the zero-phase low-pass filter applied to the recorded length before it drives
+#: a model, Hz.  The Herzog & Leonard length signals carry sample-to-sample noise of ~0.04 mm
+#: at 100 Hz, i.e. a velocity noise of ~5 mm/s, more than the 3 mm/s stretch itself; a model
+#: driven by it sees that noise through its force--velocity relation (and the DM model's
+#: sliding velocity).  At 10 Hz the velocity noise is ~0.5 mm/s and a ramp's corners are
+#: rounded over ~30 ms.
+LENGTH_CUTOFF_HZ = 10.0
+
 
 @dataclass
 class Trial:
@@ -41,6 +49,8 @@ class Trial:
     force_N: np.ndarray
     stim_on_s: float
     stim_off_s: float
+    #: low-pass cut-off applied to the length before it drives a model (None: use it as given)
+    length_cutoff_hz: float | None = LENGTH_CUTOFF_HZ
 
     def stimulation(self, t):
         return ((t >= self.stim_on_s) & (t < self.stim_off_s)).astype(float)
@@ -263,11 +273,29 @@ def stepper(model: Dynamics, step: float = STEP, line_search: bool = False) -> c
                        ["x_next", "force", "residual"])
 
 
+
+
+def filtered_length(trial: Trial) -> np.ndarray:
+    """The trial's length change (m), low-pass filtered forward and backward (2nd-order Butterworth
+    twice) at ``trial.length_cutoff_hz`` (unfiltered if that is None or above the Nyquist frequency)."""
+    from scipy.signal import butter, filtfilt
+
+    cutoff_hz = trial.length_cutoff_hz
+    fs = 1.0 / float(np.median(np.diff(trial.time_s)))
+    if cutoff_hz is None or cutoff_hz >= 0.5 * fs or trial.time_s.size < 16:
+        return trial.length_change_m
+    b, a = butter(2, cutoff_hz / (0.5 * fs))
+    return filtfilt(b, a, trial.length_change_m, method="gust")
+
+
 def simulation_grid(trial: Trial, step: float = STEP):
-    """Time grid of a simulation (from the trial's first sample, step ``step``), length change, stimulation."""
+    """Time grid of a simulation (from the trial's first sample, step ``step``), length change, stimulation.
+
+    The length change is the recorded one after :func:`filtered_length`.
+    """
     n = int(np.floor((trial.time_s[-1] - trial.time_s[0]) / step + 1e-9))
     t = trial.time_s[0] + step * np.arange(n + 1)
-    return t, np.interp(t, trial.time_s, trial.length_change_m), trial.stimulation(t)
+    return t, np.interp(t, trial.time_s, filtered_length(trial)), trial.stimulation(t)
 
 
 def _chain(one: ca.Function, n: int) -> ca.Function:
