@@ -62,8 +62,8 @@ def test_closure_guard_is_exact_at_rest_and_negligible_where_bridges_are_attache
         assert np.all(np.isfinite(value)) and np.all(np.isfinite(jac))
         assert np.max(np.abs(value)) < 1e-6
     np.testing.assert_allclose(np.asarray(f([0, 0, 0])[0]).ravel(), 0.0, atol=1e-18)  # zero up to round-off
-    # where bridges are attached it is the unguarded closure to ~GHOST (crossbridge.GHOST = 1e-4)
-    for Q, rtol in (((0.6, 0.35, 0.25), 2e-5), ((0.3, 0.05, 0.09), 2e-4), ((0.05, 0.04, 0.035), 1e-5)):
+    # where bridges are attached it is the unguarded closure to ~GHOST (crossbridge.GHOST = 1e-3)
+    for Q, rtol in (((0.6, 0.35, 0.25), 2e-4), ((0.3, 0.05, 0.09), 2e-3), ((0.05, 0.04, 0.035), 1e-4)):
         exact = [float(ca.evalf(v)) for v in phi_integrals(*Q, 30, 8, 170, 30)]
         np.testing.assert_allclose(np.asarray(f(Q)[0]).ravel(), exact, rtol=rtol)
     # the model's residual at the resting state is finite and zero

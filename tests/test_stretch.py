@@ -268,3 +268,18 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
                  "--stimulation", "0.2", "2.2", "--out", str(tmp_path / "fast_pred.csv")]) == 0
     predicted = np.loadtxt(tmp_path / "fast_pred.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(predicted[:, 1], load_trial(fast, 0.2, 2.2).force_N, atol=0.01)
+
+
+@pytest.mark.slow
+def test_dm_calibration_on_generated_trials_recovers_rate_constants():
+    truth_params = DMParameters(max_isometric_force=24.0, f1=40.0, g1=10.0, g2=150.0, g3=40.0,
+                                tendon_slack_length=0.06, pee_slack_length=1.1)
+    truth = StretchModel("dm", truth_params.as_dict(), 0.06 * 1.02 + 0.038)
+    trials = [synthetic_trial(truth, 3.0, 9.0), synthetic_trial(truth, 0.0, 1.0, "iso")]
+    start = StretchModel("dm", {**truth_params.as_dict(), "max_isometric_force": 20.0, "f1": 30.0, "g1": 8.0,
+                                "g3": 30.0}, truth.short_length_m)
+    model, info = fit("dm", trials, start=start, free_names=["max_isometric_force", "f1", "g1", "g3"])
+    assert info["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert info["simulation_minus_fit_max_N"] < 1e-6
+    for name in ("max_isometric_force", "f1", "g1", "g3", "tendon_slack_length"):
+        assert model.parameters[name] == pytest.approx(truth.parameters[name], rel=1e-3), name
