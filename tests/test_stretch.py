@@ -261,8 +261,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     # the contract CLI: stretch fit --effect, then predict with the written params.json
     out = tmp_path / "cli"
     assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
-                 "--trials", *map(str, files),
-                 "--out", str(out), "--free", "max_isometric_force", "titin_stiffness", "titin_release_time"]) == 0
+                 "--trials", *map(str, files), "--out", str(out)]) == 0
     assert (out / "params.json").is_file() and (out / "report.md").is_file() and (out / "trials.png").is_file()
     assert main(["stretch", "predict", "--params", str(out / "params.json"), "--trial", str(fast),
                  "--stimulation", "0.2", "2.2", "--out", str(tmp_path / "fast_pred.csv")]) == 0
