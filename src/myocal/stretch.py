@@ -27,7 +27,6 @@ from .errors import InputError
 from .fileio import read_user_text
 from .errors import ConvergenceError
 from .muscle import crossbridge, hill, titin
-from .muscle.force_length import ForceLengthShape
 
 TRIAL_COLUMNS = ("time_s", "length_change_mm", "force_N")
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 
 from .fileio import atomic_write_json, atomic_write_text
 from .stretch import Trial
