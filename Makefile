@@ -36,7 +36,7 @@ loop: $(BIN)/.installed
 # length column reads +9 mm while its passive force says it is the short-length trial.
 HL = data/herzog_leonard2002
 stretch: $(BIN)/.installed
-	$(BIN)/myocal stretch study --out results/stretch --quiet \
+	$(BIN)/myocal stretch study --out results/stretch --quiet --reuse \
 	  --calibration $(HL)/trial43_*.csv $(HL)/trial44_*.csv $(HL)/trial45_*.csv $(HL)/trial47_*.csv $(HL)/trial50_*.csv \
 	  --prediction $(HL)/trial52_*.csv $(HL)/trial53_*.csv $(HL)/trial55_*.csv $(HL)/trial57_*.csv
 

@@ -258,6 +258,14 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
         assert (tmp_path / "study" / name).is_file(), name
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
     assert saved["effect"] == "titin" and saved["fit"]["status"] == "Solve_Succeeded"
+    # a second study reuses the converged fits (same model, same calibration files) and reports the same
+    again = run_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study", reuse=True,
+                      models=(("hill", None), ("hill", "titin")))
+    assert all("reused_from" in m["fit"] for m in again["models"].values())
+    assert again["history_effect"] == doc["history_effect"]
+    # ... but not for other calibration trials
+    other = run_study(trials[:1], [], tmp_path / "study", reuse=True, models=(("hill", None),), max_iter=1)
+    assert "reused_from" not in other["models"]["hill"]["fit"]
     # the contract CLI: stretch fit --effect, then predict with the written params.json
     out = tmp_path / "cli"
     assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",

@@ -203,7 +203,8 @@ def _cmd_stretch_study(args) -> int:
 
     calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
     prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
-    doc = run_study(calibration, prediction, Path(args.out), max_iter=args.max_iter, verbose=not args.quiet)
+    doc = run_study(calibration, prediction, Path(args.out), max_iter=args.max_iter, verbose=not args.quiet,
+                    reuse=args.reuse)
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -353,6 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
     q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--reuse", action="store_true",
+                   help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     q.add_argument("--quiet", action="store_true")
     q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
                    help="stimulation on and off times (s) of every trial (default: detected from the force)")

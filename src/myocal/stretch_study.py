@@ -10,12 +10,14 @@ whose calibration does not converge is reported as such and predicts nothing.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 
+from .errors import InputError
 from .fileio import atomic_write_json, atomic_write_text
-from .stretch import Trial
+from .stretch import STEP, Trial
 from .stretch_fit import (StretchModel, _phases, error_table, errors, fit, free_parameters, model_label, pooled_errors,
                           write_fit)
 
@@ -31,9 +33,29 @@ def _stretch_window(trial: Trial):
     return float(during[0] - 0.4), float(during[-1] + 1.2)
 
 
+def _reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
+    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, or None."""
+    path = folder / "params.json"
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        model = StretchModel.from_json(path)
+    except (ValueError, InputError):
+        return None
+    same = (doc.get("model") == kind and doc.get("effect") == effect and doc.get("fit", {}).get("success")
+            and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)
+    return (model, doc["fit"]) if same else None
+
+
 def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, models=STUDY_MODELS,
-              max_iter: int = 1000, verbose: bool = False) -> dict:
-    """Fit every model on ``calibration``, predict ``prediction``; write ``out/study.json``, report and figures."""
+              max_iter: int = 1000, verbose: bool = False, reuse: bool = False) -> dict:
+    """Fit every model on ``calibration``, predict ``prediction``; write ``out/study.json``, report and figures.
+
+    ``reuse``: take a model's calibration from ``out/<model>/params.json`` when that file holds a
+    converged fit of the same model on the same calibration files (written by an earlier study
+    or by ``myocal stretch fit --out out/<model>``) instead of fitting again.
+    """
     from . import plots
 
     t0 = time.perf_counter()
@@ -53,12 +75,19 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
             starts.append(StretchModel(kind, {**base.parameters, **{
                 n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}},
                 base.short_length_m, effect))
-        results = [fit(kind, calibration, effect=effect, start=start, max_iter=max_iter, verbose=verbose)
-                   for start in starts]
-        converged = [r for r in results if r[1]["success"]]
-        model, info = min(converged or results, key=lambda r: r[1]["cost"])
-        info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
-                                    "status": r[1]["status"], "cost": r[1]["cost"]} for i, r in enumerate(results)]}
+        folder = kind + (f"_{effect}" if effect else "")
+        previous = _reusable(out / folder, kind, effect, calibration) if reuse else None
+        if previous is not None:
+            model, info = previous
+            info = {**info, "reused_from": str(out / folder / "params.json")}
+        else:
+            results = [fit(kind, calibration, effect=effect, start=start, max_iter=max_iter, verbose=verbose)
+                       for start in starts]
+            converged = [r for r in results if r[1]["success"]]
+            model, info = min(converged or results, key=lambda r: r[1]["cost"])
+            info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
+                                        "status": r[1]["status"], "cost": r[1]["cost"]}
+                                       for i, r in enumerate(results)]}
         label = model_label(model)
         entry = {"fit": info}
         if not info["success"]:
@@ -66,7 +95,6 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
             doc["models"][label] = entry
             continue
         fitted[(kind, effect)] = model
-        folder = label.replace("+", "_")
         write_fit(out / folder, model, info, calibration)
         entry.update({"converged": True, "params": f"{folder}/params.json", "short_length_m": model.short_length_m,
                       "parameters": model.parameters})
