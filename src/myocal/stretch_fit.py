@@ -255,8 +255,14 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
         J = J + ca.sumsqr(e) / trial.time_s.size
         fitted.append((trial, ca.horzcat(f0, force)))
     nlp = {"x": ca.vertcat(*w), "f": J, "g": ca.vertcat(*g)}
-    opts = {"expand": True, "ipopt": {"max_iter": max_iter, "tol": 1e-8, "print_level": 5 if verbose else 0, "sb": "yes",
-                      "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6}, "print_time": False}
+    # Convergence: Ipopt's tolerance 1e-8, or its "acceptable" level (KKT error 1e-5, objective
+    # changing by less than 1e-6 relative over 10 iterations): the objective is a mean squared
+    # error of ~1e-3 whose last digits the data cannot tell apart, and on the recorded trials
+    # the final approach to 1e-8 otherwise takes hundreds of iterations.
+    opts = {"expand": True, "ipopt": {"max_iter": max_iter, "tol": 1e-8, "acceptable_tol": 1e-5,
+                                      "acceptable_iter": 10, "acceptable_obj_change_tol": 1e-6,
+                                      "print_level": 5 if verbose else 0, "sb": "yes", "mu_strategy": "adaptive",
+                                      "bound_push": 1e-6, "bound_frac": 1e-6}, "print_time": False}
     solver = ca.nlpsol("stretch_fit", "ipopt", nlp, opts)
     sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()

@@ -64,13 +64,12 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
     doc = {"calibration_trials": {t.name: str(t.path) for t in calibration},
            "prediction_trials": {t.name: str(t.path) for t in prediction}, "models": {}}
     forces = {}  # label -> trial name -> force
-    fitted = {}
+    fitted, fitted_cost = {}, {}
     for kind, effect in models:
         starts = [None]
         if effect is not None and (kind, None) in fitted:
-            # also start from the calibrated model without the effect: the two fits then differ
-            # only by what the effect adds (the default start can reach a better optimum: the
-            # model without the effect may have bent its force-velocity parameters to mimic it)
+            # a second start, used if the default one ends worse than the model without the
+            # effect: the calibrated model without it (the fits then differ only by the effect)
             base = fitted[(kind, None)]
             starts.append(StretchModel(kind, {**base.parameters, **{
                 n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}},
@@ -81,8 +80,12 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
             model, info = previous
             info = {**info, "reused_from": str(out / folder / "params.json")}
         else:
-            results = [fit(kind, calibration, effect=effect, start=start, max_iter=max_iter, verbose=verbose)
-                       for start in starts]
+            results = [fit(kind, calibration, effect=effect, max_iter=max_iter, verbose=verbose)]
+            base_cost = fitted_cost.get((kind, None))
+            if len(starts) > 1 and (not results[0][1]["success"] or results[0][1]["cost"] > base_cost):
+                # the model with the effect contains the one without: it must not end worse
+                results.append(fit(kind, calibration, effect=effect, start=starts[1], max_iter=max_iter,
+                                   verbose=verbose))
             converged = [r for r in results if r[1]["success"]]
             model, info = min(converged or results, key=lambda r: r[1]["cost"])
             info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
@@ -95,6 +98,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], out: Path, mode
             doc["models"][label] = entry
             continue
         fitted[(kind, effect)] = model
+        fitted_cost[(kind, effect)] = info["cost"]
         write_fit(out / folder, model, info, calibration)
         entry.update({"converged": True, "params": f"{folder}/params.json", "short_length_m": model.short_length_m,
                       "parameters": model.parameters})
