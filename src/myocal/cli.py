@@ -203,8 +203,9 @@ def _cmd_stretch_study(args) -> int:
 
     calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
     prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
-    doc = run_study(calibration, prediction, Path(args.out), max_iter=args.max_iter, verbose=not args.quiet,
-                    reuse=args.reuse)
+    models = tuple((label.split("+")[0], label.split("+")[1] if "+" in label else None) for label in args.models)
+    doc = run_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
+                    verbose=not args.quiet, reuse=args.reuse)
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -354,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
     q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--models", nargs="+", choices=["hill", "dm", "hill+titin"], default=["hill", "dm", "hill+titin"],
+                   help="models of the study (default all three; hill+titin starts from hill's fit if both run)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     q.add_argument("--quiet", action="store_true")
