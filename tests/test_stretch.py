@@ -257,7 +257,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
                  "hill/params.json", "hill_titin/params.json"):
         assert (tmp_path / "study" / name).is_file(), name
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
-    assert saved["effect"] == "titin" and saved["fit"]["status"] == "Solve_Succeeded"
+    assert saved["effect"] == "titin" and saved["fit"]["success"]
     # a second study reuses the converged fits (same model, same calibration files) and reports the same
     again = run_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study", reuse=True,
                       models=(("hill", None), ("hill", "titin")))
