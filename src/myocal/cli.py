@@ -242,6 +242,18 @@ def _parse_posture(text: str):
     return values
 
 
+def _add_stimulation_option(q) -> None:
+    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
+                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
+
+
+def _add_stretch_fit_options(q) -> None:
+    """Options shared by ``stretch fit`` and ``stretch study``."""
+    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--quiet", action="store_true")
+    _add_stimulation_option(q)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .stretch import EFFECTS, STEP
 
@@ -342,33 +354,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in EFFECTS.items()))
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
-    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit (default 1000)")
     q.add_argument("--step", type=float, default=STEP, help=f"integration step, s (default {STEP})")
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
-    q.add_argument("--quiet", action="store_true")
-    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
-                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
+    _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")
     q.add_argument("--calibration", nargs="+", required=True, metavar="FILE", help="trials to calibrate on")
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
-    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
     q.add_argument("--models", nargs="+", choices=["hill", "dm", "hill+titin"], default=["hill", "dm", "hill+titin"],
-                   help="models of the study (default all three; hill+titin starts from hill's fit if both run)")
+                   help="models of the study (default all three; if hill+titin ends worse than hill, it is refitted "
+                        "from hill's optimum)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
-    q.add_argument("--quiet", action="store_true")
-    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
-                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
+    _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_study)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")
     q.add_argument("--params", required=True, help="params.json of a stretch fit")
     q.add_argument("--trial", required=True, help="trial CSV")
     q.add_argument("--out", required=True, help="output CSV with columns time_s,force_N")
-    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
-                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
+    _add_stimulation_option(q)
     q.set_defaults(func=_cmd_stretch_predict)
 
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
@@ -148,9 +149,9 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     if jumps.size:
         data = data[:jumps[0] + 1]
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
-    on, off = detect_stimulation(t, force, path, dl) if stim_on_s is None or stim_off_s is None else (stim_on_s, stim_off_s)
-    return Trial(path.stem, path, t, dl, force, float(on if stim_on_s is None else stim_on_s),
-                 float(off if stim_off_s is None else stim_off_s))
+    if stim_on_s is None or stim_off_s is None:
+        stim_on_s, stim_off_s = detect_stimulation(t, force, path, dl)
+    return Trial(path.stem, path, t, dl, force, float(stim_on_s), float(stim_off_s))
 
 
 # ---------------------------------------------------------------------------
@@ -217,8 +218,12 @@ class Dynamics:
         return np.array([float(parameters[n]) for n in self.parameter_names])
 
 
+@lru_cache(maxsize=None)
 def dynamics(kind: str, effect: str | None = None) -> Dynamics:
-    """The :class:`Dynamics` of ``kind`` ("hill" or "dm") with an optional declared ``effect``."""
+    """The :class:`Dynamics` of ``kind`` ("hill" or "dm") with an optional declared ``effect``.
+
+    Cached: every simulation and fit asks for it, and building the CasADi functions is not free.
+    """
     if effect is not None and effect not in EFFECTS:
         raise InputError("--effect", f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
     if kind == "hill":
@@ -257,12 +262,12 @@ def stepper(model: Dynamics, step: float = STEP, line_search: bool = False) -> c
     xn = ca.SX.sym("x_next", nx)
     x, u, lm, p = ca.SX.sym("x", nx), ca.SX.sym("u"), ca.SX.sym("lm"), ca.SX.sym("p", n_p)
     G = ca.Function("G", [xn, x, u, lm, p], [step_residual(xn, x, u, lm, p)[0]])
-    # LU: the default QR solve stalls on Jacobians with denormal entries (a calcium state
-    # decayed to 1e-160 after deactivation)
     if line_search:
         solve = ca.rootfinder("step_solve", "kinsol", G, {"abstol": 1e-12, "max_iter": 200, "strategy": "linesearch",
                                                             "error_on_fail": False, "disable_internal_warnings": True})
     else:
+        # LU: the default QR solve stalls on Jacobians with denormal entries (a calcium state
+        # decayed to 1e-160 after deactivation)
         solve = ca.rootfinder("step_solve", "newton", G, {"abstol": 1e-12, "max_iter": 60, "error_on_fail": False,
                                                           "linear_solver": "lapacklu"})
     X, GUESS, U, LM, P = (ca.MX.sym(n, k) for n, k in (("x", nx), ("guess", nx), ("u", 1), ("lm", 1), ("p", n_p)))
@@ -270,8 +275,6 @@ def stepper(model: Dynamics, step: float = STEP, line_search: bool = False) -> c
     residual, force = step_residual(X_next, X, U, LM, P)
     return ca.Function("step", [X, GUESS, U, LM, P], [X_next, force, residual], ["x", "guess", "u", "lm", "p"],
                        ["x_next", "force", "residual"])
-
-
 
 
 def filtered_length(trial: Trial) -> np.ndarray:

@@ -131,7 +131,7 @@ class StretchModel:
         return model
 
 
-def _phases(trial: Trial) -> dict:
+def trial_phases(trial: Trial) -> dict:
     """Masks of the trial's phases: before, during and after the stretch, after deactivation."""
     t = trial.time_s
     dl = np.convolve(trial.length_change_m, np.ones(9) / 9, mode="valid")
@@ -158,7 +158,7 @@ def errors(trial: Trial, force: np.ndarray) -> dict:
     peak = float(np.max(trial.force_N))
     out = {"rms_N": float(np.sqrt(np.mean(err**2))), "rms_percent_of_peak": float(100 * np.sqrt(np.mean(err**2)) / peak),
            "peak_measured_N": peak, "peak_model_N": float(np.max(force)), "phases": {}}
-    masks = _phases(trial)
+    masks = trial_phases(trial)
     for name, mask in masks.items():
         if mask.any():
             out["phases"][name] = float(np.sqrt(np.mean(err[mask] ** 2)))
@@ -337,5 +337,5 @@ def error_table(per_model: dict) -> list[str]:
     return lines
 
 
-__all__ = ["fit", "StretchModel", "errors", "pooled_errors", "write_fit", "error_table", "free_parameters",
-           "default_parameters", "model_label"]
+__all__ = ["fit", "StretchModel", "errors", "trial_phases", "pooled_errors", "write_fit", "error_table",
+           "free_parameters", "default_parameters", "model_label"]

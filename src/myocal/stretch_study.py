@@ -18,15 +18,15 @@ from pathlib import Path
 from .errors import InputError
 from .fileio import atomic_write_json, atomic_write_text
 from .stretch import STEP, Trial
-from .stretch_fit import (StretchModel, _phases, error_table, errors, fit, free_parameters, model_label, pooled_errors,
-                          write_fit)
+from .stretch_fit import (StretchModel, error_table, errors, fit, free_parameters, model_label, pooled_errors,
+                          trial_phases, write_fit)
 
 #: the models of the study: (kind, effect)
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
 
 
 def _stretch_window(trial: Trial):
-    phases = _phases(trial)
+    phases = trial_phases(trial)
     during = trial.time_s[phases["during_stretch"]]
     if during.size == 0:
         return None
