@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from myocal.leg import load_leg
+from myocal.body.leg import load_leg
 
 
 @pytest.fixture(scope="session")

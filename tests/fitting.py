@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from myocal.leg import TASKS, ModelOptions, load_leg
-from myocal.synth import SyntheticSubject, posture_grid, write_synthetic_subject
+from myocal.body.leg import TASKS, ModelOptions, load_leg
+from myocal.isometric.synth import SyntheticSubject, posture_grid, write_synthetic_subject
 
 LEG_KEYS = ("max_isometric_force", "optimal_fiber_length", "fiber_width", "pee_slack_length", "tendon_slack_length")
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from myocal import architecture
-from myocal.architecture import (
+from myocal.body import architecture
+from myocal.body.architecture import (
     THEORETICAL_WIDTH,
     max_isometric_force,
     muscle_level_width,
@@ -58,7 +58,8 @@ def test_theoretical_leg_has_all_widths_054_and_keeps_the_rest(leg):
 
 
 def test_tendon_slack_identity_puts_the_peak_at_the_posture(leg):
-    from myocal.leg import Task, isometric_moments
+    from myocal.body.leg import Task
+    from myocal.isometric.moments import isometric_moments
 
     posture = np.radians([30.0, 40.0, 0.0])
     slack = tendon_slack_for_peak_at(leg, posture)

@@ -7,8 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from myocal import codegen
-from myocal.leg import TASKS, isometric_moments, load_leg
+from myocal.body.leg import TASKS, load_leg
+from myocal.export import codegen
+from myocal.isometric.moments import isometric_moments
+from myocal.reports.fit import leg_from_fit
 from myocal.muscle import hill
 from myocal.muscle.hill import HILL_PARAMETERS
 
@@ -72,7 +74,7 @@ def test_muscle_function_and_jacobians_equal_the_symbolic_ones(built, rng):
 
 
 def test_leg_function_and_jacobians_equal_the_symbolic_ones(built, rng):
-    from myocal.leg import state_function
+    from myocal.body.leg import state_function
 
     _, _, _, model = built
     f = state_function()
@@ -106,7 +108,7 @@ def test_baked_single_muscle(built, rng):
 
 
 def test_c_equilibrium_equals_python_equilibrium(built, rng):
-    from myocal.equilibrium import solve_isometric
+    from myocal.numerics.equilibrium import solve_isometric
 
     _, _, _, model = built
     fn = hill.isometric_function()
@@ -133,7 +135,7 @@ def test_c_leg_isometric_moment_equals_python(built):
 
 
 def test_example_program_prints_pythons_numbers(built):
-    from myocal.leg import state_function
+    from myocal.body.leg import state_function
 
     out, _, _, _ = built
     text = subprocess.run([str(out / "example")], capture_output=True, text=True, check=True).stdout
@@ -149,7 +151,7 @@ def test_example_program_prints_pythons_numbers(built):
         assert values[f"f[{i}]"] == pytest.approx(float(ref["f"][i]), rel=1e-12, abs=1e-12)
     for i in range(3):
         assert values[f"moment[{i}]"] == pytest.approx(float(ref["moment"][i]), rel=1e-12, abs=1e-12)
-    from myocal.leg import equilibrium
+    from myocal.isometric.moments import equilibrium
 
     a = np.array([1.0 if i % 2 == 0 else 0.0 for i in range(8)])
     eq = equilibrium(LEG, a, q[None, :])
@@ -184,9 +186,9 @@ def test_params_from_a_fit_json(tmp_path):
            "muscles": {"soleus": {"width": 0.9, "tendon_slack_length_m": 0.25, "fitted": ["width"]}}}
     path = tmp_path / "fit.json"
     path.write_text(json.dumps(fit))
-    leg = codegen.leg_from_fit(path)
+    leg = leg_from_fit(path)
     assert leg.muscles[leg.index("soleus")].parameters.fiber_width == 0.9
     fit["success"] = False
     path.write_text(json.dumps(fit))
     with pytest.raises(Exception, match="did not converge"):
-        codegen.leg_from_fit(path)
+        leg_from_fit(path)

@@ -8,7 +8,8 @@ from scipy.optimize import fsolve
 
 from myocal.muscle.crossbridge import (DMParameters, dm_function, guarded_phi_integrals, huxley_isometric_force,
                                        phi_integrals)
-from myocal.stretch import Trial, dynamics, simulate, simulate_dm
+from myocal.muscle import crossbridge
+from myocal.stretch import Trial, simulate, simulate_dm
 from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "herzog_leonard2002"
@@ -103,7 +104,7 @@ def test_dm_force_under_a_slow_stretch_approaches_the_steady_state_force_velocit
     # F = Fmax alpha(lm) r Q1_ss(u) / Q1_iso + F_PEE(lm), steady-state moments scaling with r alpha.
     params = DMParameters(max_isometric_force=20.0, tendon_slack_length=0.06, pee_slack_length=1.2)
     trial = ramp_trial(4.0, 2.0, duration=4.0, off=3.8)
-    force, t, x, _ = simulate(dynamics("dm"), params.to_vector(), trial, 0.06 * 1.02 + 0.038, states=True)
+    force, t, x, _ = simulate(crossbridge.MODEL, params.to_vector(), trial, 0.06 * 1.02 + 0.038, states=True)
     lm = x[4]
     velocity = np.gradient(lm, t)
     K = params.sarcomere_length / (2 * params.optimal_fiber_length * params.attachment_range)

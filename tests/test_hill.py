@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from myocal.equilibrium import solve_isometric
+from myocal.numerics.equilibrium import solve_isometric
 from myocal.muscle import hill
 from myocal.muscle.force_length import ForceLengthShape
 from myocal.muscle.hill import HILL_PARAMETERS, HillParameters

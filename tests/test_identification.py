@@ -8,12 +8,12 @@ import pytest
 
 from fitting import make_subjects, write_leg_file, write_problem
 from myocal.cli import main
-from myocal.equilibrium import solve_isometric
+from myocal.body.leg import load_leg
 from myocal.errors import InputError
-from myocal.identification import assemble, resolve, solve
-from myocal.leg import load_leg
+from myocal.isometric.identification import assemble, resolve, solve
+from myocal.isometric.problem import load_problem
 from myocal.muscle import hill
-from myocal.problem import load_problem
+from myocal.numerics.equilibrium import solve_isometric
 
 PUBLISHED = load_leg()
 

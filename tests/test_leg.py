@@ -4,19 +4,18 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from myocal.architecture import theoretical_leg
-from myocal.leg import (
+from myocal.body.architecture import theoretical_leg
+from myocal.body.leg import (
     LEG_MUSCLE_PARAMETERS,
     TASKS,
     ModelOptions,
     Task,
     isometric_function,
-    isometric_moments,
     load_leg,
     state_function,
 )
+from myocal.isometric.moments import isometric_moments, muscle_moment_at
 from myocal.muscle.force_length import ForceLengthShape
-from myocal.prediction import muscle_moment_at
 
 
 def test_eight_muscles_from_the_data_file(leg):

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from myocal.cli import main
-from myocal.effects import EFFECTS, planted_values
+from myocal.body.leg import TASKS, ModelOptions, load_leg
 from myocal.errors import InputError
-from myocal.leg import TASKS, ModelOptions, load_leg
-from myocal.loop import run_loop, score_test
-from myocal.identification import resolve, solve
-from myocal.problem import load_problem
-from myocal.synth import SyntheticSubject, posture_grid, write_with_effects
+from myocal.isometric.effects import CANDIDATES, planted_values
+from myocal.isometric.identification import resolve, solve
+from myocal.isometric.loop import run_loop, score_test
+from myocal.isometric.problem import load_problem
+from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
 
 LEG = load_leg()
 OPTIONS = ModelOptions(parallel_elastic=False)
@@ -36,8 +36,7 @@ GRIDS = {
 def make_data(folder, effects, grid="coarse", noise=2.0, seed=0):
     subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, noise), SyntheticSubject("s2", 1.66, 60.0, 0.8, noise)]
     postures = {t: GRIDS[grid](t) for t in TASKS}
-    ident_like = type("I", (), {"leg": LEG})()
-    planted = {name: planted_values(name, mag, ident_like) for name, mag in effects.items()}
+    planted = {name: planted_values(name, mag, LEG) for name, mag in effects.items()}
     write_with_effects(folder, LEG, subjects, OPTIONS, postures, planted, np.random.default_rng(seed))
     return folder
 
@@ -61,7 +60,7 @@ upper = 5.0
     return path
 
 
-CASES = [(name, mag, grid) for name in EFFECTS for mag, grid in ((0.7, "coarse"), (1.5, "shifted"))]
+CASES = [(name, mag, grid) for name in CANDIDATES for mag, grid in ((0.7, "coarse"), (1.5, "shifted"))]
 
 
 @pytest.mark.slow
@@ -105,7 +104,7 @@ def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):
     data = make_data(tmp_path / "subjects", {"angle_offset": 1.0}, "coarse", noise=1.0)
     fit = solve(resolve(load_problem(write_problem(tmp_path / "p.toml", data, slack=True))), verbose=False)
     assert fit.rms_Nm() < 1.3  # noise level: nothing left to explain
-    from myocal.effects import make_effect
+    from myocal.isometric.effects import make_effect
 
     assert score_test(fit, make_effect("angle_offset"))["p_value"] > 1e-3
 

@@ -10,8 +10,11 @@ import pytest
 from myocal.errors import InputError
 from myocal.muscle.crossbridge import DMParameters
 from myocal.muscle.hill import HillParameters
-from myocal.stretch import Trial, dynamics, load_trial, simulate, simulate_dm, simulate_hill
-from myocal.stretch_fit import StretchModel, errors, fit
+from myocal.muscle import hill, titin
+from myocal.reports.stretch import read_params, write_study
+from myocal.stretch import StretchModel, Trial, load_trial, simulate, simulate_dm, simulate_hill
+from myocal.stretch.calibration import fit
+from myocal.stretch.metrics import trial_errors
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "herzog_leonard2002"
 HILL = HillParameters(22.0, 0.038, 0.6, 0.06, pee_slack_length=1.1, activation_time=0.03,
@@ -28,8 +31,7 @@ def ramp_trial(stretch_mm=0.0, speed_mm_s=1.0, duration=2.0, on=0.2, off=1.5, st
 
 
 def test_hill_simulation_of_an_isometric_trial_equals_the_isometric_equilibrium():
-    from myocal.equilibrium import solve_isometric
-    from myocal.muscle import hill
+    from myocal.numerics.equilibrium import solve_isometric
 
     trial = ramp_trial()
     force = simulate_hill(trial, HILL, SHORT)
@@ -45,7 +47,7 @@ def titin_vector(stiffness=1.0, release_time=2.0):
 
 
 def test_titin_element_is_unloaded_in_isometric_contractions_and_raises_force_after_a_stretch():
-    hill_model, titin_model = dynamics("hill"), dynamics("hill", "titin")
+    hill_model, titin_model = hill.MODEL, titin.MODEL
     iso = ramp_trial(duration=3.0)
     f_titin = simulate(titin_model, titin_vector(), iso, SHORT)
     f_hill = simulate(hill_model, HILL.to_vector(), iso, SHORT)
@@ -197,7 +199,7 @@ def test_errors_per_phase_and_stretch_peak():
     trial = ramp_trial(3.0, 3.0, duration=4.0, on=0.2, off=3.0, start=1.0)
     trial.force_N = np.where(trial.stimulation(trial.time_s) > 0, 20.0, 1.0) + 1e3 * trial.length_change_m
     model = trial.force_N + np.where(trial.time_s > 3.1, 0.5, 0.0)  # wrong only after deactivation
-    e = errors(trial, model)
+    e = trial_errors(trial, model)
     assert e["phases"]["before_stretch"] == pytest.approx(0.0, abs=1e-12)
     assert e["phases"]["during_stretch"] == pytest.approx(0.0, abs=1e-12)
     assert e["phases"]["after_deactivation"] == pytest.approx(0.5)
@@ -236,7 +238,6 @@ def write_trial_csv(path, trial):
 @pytest.mark.slow
 def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     from myocal.cli import main
-    from myocal.stretch_study import run_study
 
     params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
     truth = StretchModel("hill", params, SHORT, effect="titin")
@@ -245,7 +246,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     fast = write_trial_csv(tmp_path / "fast.csv", synthetic_trial(truth, 3.0, 9.0, "fast"))
     # detected from the noise-free force, the onset would be ~50 ms late (threshold): give the times
     trials = [load_trial(f, 0.2, 2.2) for f in files]
-    doc = run_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study",
+    doc = write_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study",
                     models=(("hill", None), ("hill", "titin")))
     assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"]
     effect = doc["history_effect"]
@@ -259,12 +260,12 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
     assert saved["effect"] == "titin" and saved["fit"]["success"]
     # a second study reuses the converged fits (same model, same calibration files) and reports the same
-    again = run_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study", reuse=True,
+    again = write_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study", reuse=True,
                       models=(("hill", None), ("hill", "titin")))
     assert all("reused_from" in m["fit"] for m in again["models"].values())
     assert again["history_effect"] == doc["history_effect"]
     # ... but not for other calibration trials
-    other = run_study(trials[:1], [], tmp_path / "study", reuse=True, models=(("hill", None),), max_iter=1)
+    other = write_study(trials[:1], [], tmp_path / "study", reuse=True, models=(("hill", None),), max_iter=1)
     assert "reused_from" not in other["models"]["hill"]["fit"]
     # the contract CLI: stretch fit --effect, then predict with the written params.json
     out = tmp_path / "cli"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from myocal.errors import InputError
-from myocal.leg import TASKS, Task
-from myocal.subjects import ISOMETRIC_HEADER, load_subject, load_subjects, read_isometric_csv, write_isometric_csv
+from myocal.body.leg import TASKS, Task
+from myocal.isometric.subjects import ISOMETRIC_HEADER, load_subject, load_subjects, read_isometric_csv, write_isometric_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBJECTS = ROOT / "subjects"

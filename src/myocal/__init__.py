@@ -1,8 +1,19 @@
 """myocal: build, calibrate and check models of human muscle.
 
-Physics lives in :mod:`myocal.muscle` (pure CasADi expressions, one module per
-element) and :mod:`myocal.architecture` (morphology scaling); the eight-muscle leg
-is :mod:`myocal.leg`; numerics (equilibrium solver), I/O and plots live apart.
+The folders are the architecture (README, "Architecture"); each layer imports only from
+the layers below it:
+
+* :mod:`myocal.muscle` -- physics: muscle elements and the muscle-model records;
+* :mod:`myocal.body` -- the eight-muscle leg: data, paths, parameter sets, morphology;
+* :mod:`myocal.numerics` -- equilibrium and time integration;
+* :mod:`myocal.isometric`, :mod:`myocal.stretch`, :mod:`myocal.export` -- the capabilities:
+  isometric identification and the residual loop, stretch experiments, C code;
+* :mod:`myocal.reports` -- one reader/writer per result file, markdown, figures;
+* :mod:`myocal.cli` -- the command line.
 """
 
 __version__ = "0.1.0"
+
+from . import _moved
+
+_moved.install()

@@ -18,14 +18,14 @@ def _add_model_options(parser):
 
 
 def _model_options(args):
-    from .leg import ModelOptions
+    from .body.leg import ModelOptions
     from .muscle.force_length import ForceLengthShape
 
     return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
 
 
 def _cmd_moments(args) -> int:
-    from .moments_report import run_moments
+    from .reports.moments import run_moments
 
     run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
     print(f"wrote {args.out}/report.md")
@@ -33,8 +33,8 @@ def _cmd_moments(args) -> int:
 
 
 def _cmd_params(args) -> int:
+    from .body.parameter_sets import parameter_set
     from .muscle.hill import HILL_PARAMETER_UNITS
-    from .prediction import parameter_set
 
     name, leg = parameter_set(args.params)
     columns = ["max_isometric_force", "optimal_fiber_length", "fiber_width", "tendon_slack_length", "pee_slack_length"]
@@ -58,9 +58,9 @@ def _parse_ipopt(text: str):
 
 
 def _cmd_fit(args) -> int:
-    from .fit_report import write_failure, write_fit
-    from .identification import resolve, solve
-    from .problem import load_problem
+    from .isometric.identification import resolve, solve
+    from .isometric.problem import load_problem
+    from .reports.fit import write_failure, write_fit
 
     spec = load_problem(args.problem)
     out = Path(args.out) if args.out else Path("results") / spec.name
@@ -80,7 +80,7 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import DEFAULT_PROBLEMS, run_compare
+    from .reports.compare import DEFAULT_PROBLEMS, run_compare
 
     problems = args.problems or [str(Path("problems") / f"{n}.toml") for n in DEFAULT_PROBLEMS]
     doc = run_compare(problems, args.subjects, Path(args.out), verbose=False)
@@ -92,36 +92,55 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_codegen(args) -> int:
-    from .codegen import build, compiler, generate, leg_from_fit
-    from .prediction import parameter_set
+    from .body.parameter_sets import parameter_set
+    from .export.codegen import build, compiler, generate
+    from .reports.fit import leg_from_fit
 
-    if args.params.endswith(".json"):
-        leg = leg_from_fit(args.params)
-    else:
-        _, leg = parameter_set(args.params)
-    if args.muscles:
-        for name in args.muscles:
-            if name not in leg.muscle_names:
-                raise InputError("--muscles", f"unknown muscle {name!r}; expected some of {', '.join(leg.muscle_names)}")
+    leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
+    for name in args.muscles or []:
+        if name not in leg.muscle_names:
+            raise InputError("--muscles", f"unknown muscle {name!r}; expected some of {', '.join(leg.muscle_names)}")
+    if args.verify and args.no_build:
+        raise InputError("--verify", "needs the library: drop --no-build")
     out = Path(args.out)
     generated = generate(out, leg, _model_options(args), args.muscles)
     print(f"wrote {len(generated.functions)} generated functions to {out}/myocal_model.c (documented in myocal.h)")
     if args.no_build:
         return 0
     if compiler() is None:
+        if args.verify:
+            raise InputError("--verify", "no C compiler found (tried cc, gcc, clang): cannot build the library to "
+                                         "verify; install one (e.g. apt-get install gcc make)")
         print("no C compiler found: sources written, library not built", file=sys.stderr)
         return 0
     result = build(out)
     if "warning" in result.stderr:
         print(result.stderr, file=sys.stderr)
     print(f"built {out}/libmyocal_model.so and {out}/example")
+    return _verify(out, leg, args) if args.verify else 0
+
+
+def _verify(out: Path, leg, args) -> int:
+    from .export.verify import verify
+    from .fileio import atomic_write_json
+
+    doc = verify(out, leg, _model_options(args))
+    atomic_write_json(out / "verify.json", doc)
+    print(f"verify: {doc['points']} points, pennation angles {doc['pennation_angles_rad']} rad; failures C "
+          f"{doc['failures_c']}, Python {doc['failures_python']}; max |lce_C - lce_Python| "
+          f"{doc['max_abs_diff_lce_norm']:.2g} Lceopt, max |f_C - f_Python| {doc['max_abs_diff_f']:.2g}; "
+          f"wrote {out}/verify.json")
+    if not doc["passed"]:
+        print("myocal: VERIFICATION FAILED: the compiled model does not agree with Python (see verify.json)",
+              file=sys.stderr)
+        return 3
     return 0
 
 
 def _cmd_loop(args) -> int:
-    from .loop import run_loop
-    from .loop_report import write_loop
-    from .problem import load_problem
+    from .isometric.loop import run_loop
+    from .isometric.problem import load_problem
+    from .reports.loop import write_loop
 
     spec = load_problem(args.problem)
     out = Path(args.out) if args.out else Path("results") / f"{spec.name}_loop"
@@ -136,18 +155,22 @@ def _cmd_loop(args) -> int:
 def _cmd_synth(args) -> int:
     import numpy as np
 
-    from .effects import EFFECTS, planted_values
-    from .leg import TASKS
-    from .prediction import parameter_set
-    from .synth import SyntheticSubject, posture_grid, write_with_effects
+    from .body.leg import TASKS
+    from .body.parameter_sets import parameter_set
+    from .isometric.effects import CANDIDATES, planted_values
+    from .isometric.synth import SyntheticSubject, posture_grid, write_with_effects
 
     name, leg = parameter_set(args.params)
     effects = {}
     for item in args.effect or []:
         effect, _, mag = item.partition("=")
-        if effect not in EFFECTS:
-            raise InputError("--effect", f"unknown effect {effect!r}; expected one of {', '.join(EFFECTS)}")
-        effects[effect] = planted_values(effect, float(mag) if mag else 1.0, type("I", (), {"leg": leg})())
+        if effect not in CANDIDATES:
+            raise InputError("--effect", f"unknown effect {effect!r}; expected one of {', '.join(CANDIDATES)}")
+        try:
+            magnitude = float(mag) if mag else 1.0
+        except ValueError:
+            raise InputError("--effect", f"{item}: expected NAME=MAGNITUDE with a number, e.g. {effect}=1.5") from None
+        effects[effect] = planted_values(effect, magnitude, leg)
     rng = np.random.default_rng(args.seed)
     subjects = []
     for k in range(args.n_subjects):
@@ -172,23 +195,18 @@ def _stimulation(args):
 
 
 def _cmd_stretch_fit(args) -> int:
-    from .stretch import load_trial
-    from .stretch_fit import fit, write_fit
+    from .reports.stretch import write_failure, write_fit
+    from .stretch.calibration import fit
+    from .stretch.trials import load_trial
 
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
                       step=args.step, free_names=args.free)
     out = Path(args.out)
     if not info["success"]:
-        out.mkdir(parents=True, exist_ok=True)
-        from .fileio import atomic_write_json
-
-        for name in ("params.json", "report.md"):
-            if (out / name).exists():
-                (out / name).unlink()
-        atomic_write_json(out / "failure.json", {"success": False, **info})
+        path = write_failure(out, info)
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
-              f"no parameters written (see {out}/failure.json)", file=sys.stderr)
+              f"no parameters written (see {path})", file=sys.stderr)
         return 3
     doc = write_fit(out, model, info, trials)
     for name, e in doc["errors"].items():
@@ -198,14 +216,15 @@ def _cmd_stretch_fit(args) -> int:
 
 
 def _cmd_stretch_study(args) -> int:
-    from .stretch import load_trial
-    from .stretch_study import run_study
+    from .muscle.model import registered
+    from .reports.stretch import write_study
+    from .stretch.trials import load_trial
 
     calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
     prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
-    models = tuple((label.split("+")[0], label.split("+")[1] if "+" in label else None) for label in args.models)
-    doc = run_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
-                    verbose=not args.quiet, reuse=args.reuse)
+    models = tuple((registered()[label].family, registered()[label].effect) for label in args.models)
+    doc = write_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
+                      verbose=not args.quiet, reuse=args.reuse)
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -219,15 +238,16 @@ def _cmd_stretch_study(args) -> int:
 
 def _cmd_stretch_predict(args) -> int:
     from .fileio import atomic_write_text
-    from .stretch import load_trial
-    from .stretch_fit import StretchModel, errors
+    from .reports.stretch import read_params
+    from .stretch.metrics import trial_errors
+    from .stretch.trials import load_trial
 
-    model = StretchModel.from_json(args.params)
+    model = read_params(args.params)
     trial = load_trial(args.trial, *_stimulation(args))
     force = model.simulate(trial)
     lines = ["time_s,force_N"] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
     atomic_write_text(Path(args.out), "\n".join(lines) + "\n")
-    e = errors(trial, force)
+    e = trial_errors(trial, force)
     print(f"{trial.name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak); wrote {args.out}")
     return 0
 
@@ -242,27 +262,7 @@ def _parse_posture(text: str):
     return values
 
 
-def _add_stimulation_option(q) -> None:
-    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
-                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
-
-
-def _add_stretch_fit_options(q) -> None:
-    """Options shared by ``stretch fit`` and ``stretch study``."""
-    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
-    q.add_argument("--quiet", action="store_true")
-    _add_stimulation_option(q)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from .stretch import EFFECTS, STEP
-
-    parser = argparse.ArgumentParser(
-        prog="myocal",
-        description="Build, calibrate and check Hill-type models of human muscle (CasADi, exact derivatives).")
-    parser.add_argument("--version", action="version", version=f"myocal {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
+def _add_moments(sub) -> None:
     p = sub.add_parser("moments", help="predict and plot maximal isometric moment-angle curves of the six tasks",
                        description="Predict the maximal isometric moments of the six tasks (hip, knee, ankle; "
                                    "flexion and extension) for one or more parameter sets, plot the moment-angle "
@@ -279,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     p.set_defaults(func=_cmd_moments)
 
+
+def _add_fit(sub) -> None:
     p = sub.add_parser("fit", help="identify muscle parameters from isometric joint moments (one Ipopt NLP)",
                        description="Fit the free parameters of a problem file to the maximal isometric moments "
                                    "of its subjects as one Ipopt NLP with equilibrium fibre lengths as decision "
@@ -293,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
     p.set_defaults(func=_cmd_fit)
 
+
+def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="run several problem files in turn and tabulate error and parameters",
                        description="Run problem files one after another (default: the four hybrid calibrations "
                                    "theoretical, width_slack, lceopt_slack, phenomenological in problems/) and "
@@ -302,12 +306,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
     p.set_defaults(func=_cmd_compare)
 
+
+def _add_codegen(sub) -> None:
     p = sub.add_parser("codegen", help="export the state equation, Jacobians and equilibrium as C code",
                        description="Generate C code (CasADi code generator) for the implicit state equation "
                                    "f(x, xdot, u, p) = 0 of one muscle and of the eight-muscle leg, with Jacobians "
                                    "with respect to x, xdot, u and p, parameters as inputs or baked in, plus the "
                                    "isometric equilibrium; write a documented header, a Makefile and an example "
-                                   "program, and compile them. Nothing is written outside --out.")
+                                   "program, and compile them. Nothing is written outside --out. With --verify, "
+                                   "compare the compiled equilibrium and state equation with Python on a wide grid "
+                                   "(verify.json; exit status 3 on any failure or disagreement).")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--muscles", nargs="+", metavar="NAME",
                        help="also generate single-muscle functions with these muscles' parameters baked in")
@@ -316,9 +324,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parameters to bake in: published, theoretical, a leg TOML or a fit.json (default published)")
     p.add_argument("--out", default="build/c", help="output folder (default build/c)")
     p.add_argument("--no-build", action="store_true", help="write the sources only")
+    p.add_argument("--verify", action="store_true",
+                   help="after building, compare C and Python on a wide grid; write verify.json")
     _add_model_options(p)
     p.set_defaults(func=_cmd_codegen)
 
+
+def _add_loop(sub) -> None:
     p = sub.add_parser("loop", help="fit, analyse the residual, add the missing effect, refit; report before/after",
                        description="Close the loop: fit the declared model, test whether the residual is structure "
                                    "or noise, rank the candidate effects (score test from the NLP's sensitivities), "
@@ -331,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects")
     p.set_defaults(func=_cmd_loop)
 
+
+def _add_synth(sub) -> None:
     p = sub.add_parser("synth", help="generate subject folders from a parameter set, planted effects and noise",
                        description="Write synthetic subjects in the subject format from a known parameter set plus "
                                    "planted effects (--effect NAME[=MAGNITUDE], magnitude 1 = typical) and noise.")
@@ -344,14 +358,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
 
+
+def _add_stimulation_option(q) -> None:
+    q.add_argument("--stimulation", nargs=2, type=float, metavar=("ON_S", "OFF_S"),
+                   help="stimulation on and off times (s) of every trial (default: detected from the force)")
+
+
+def _add_stretch_fit_options(q) -> None:
+    """Options shared by ``stretch fit`` and ``stretch study``."""
+    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--quiet", action="store_true")
+    _add_stimulation_option(q)
+
+
+def _add_stretch(sub) -> None:
+    from .muscle.model import registered
+    from .stretch.simulation import STEP
+
+    models = registered()
+    families = sorted({m.family for m in models.values()})
+    effects = {m.effect: m.description for m in models.values() if m.effect}
     p = sub.add_parser("stretch", help="stretch experiments: calibrate Hill or DM models on trials, predict others",
                        description="Constant-velocity stretch experiments (Herzog & Leonard 2002 format: "
                                    "time_s,length_change_mm,force_N).")
     ssub = p.add_subparsers(dest="stretch_command", metavar="ACTION", required=True)
     q = ssub.add_parser("fit", help="calibrate a model through the simulation of trials (Ipopt, direct collocation)")
-    q.add_argument("--model", choices=["hill", "dm"], required=True)
-    q.add_argument("--effect", choices=sorted(EFFECTS), default=None,
-                   help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in EFFECTS.items()))
+    q.add_argument("--model", choices=families, required=True)
+    q.add_argument("--effect", choices=sorted(effects), default=None,
+                   help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in effects.items()))
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
     q.add_argument("--step", type=float, default=STEP, help=f"integration step, s (default {STEP})")
@@ -363,9 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--calibration", nargs="+", required=True, metavar="FILE", help="trials to calibrate on")
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
-    q.add_argument("--models", nargs="+", choices=["hill", "dm", "hill+titin"], default=["hill", "dm", "hill+titin"],
-                   help="models of the study (default all three; if hill+titin ends worse than hill, it is refitted "
-                        "from hill's optimum)")
+    q.add_argument("--models", nargs="+", choices=list(models), default=["hill", "dm", "hill+titin"],
+                   help="models of the study (default hill dm hill+titin; a model with an effect that ends worse "
+                        "than the model without it is refitted from that model's optimum)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     _add_stretch_fit_options(q)
@@ -377,10 +411,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_stimulation_option(q)
     q.set_defaults(func=_cmd_stretch_predict)
 
+
+def _add_params(sub) -> None:
     p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set.")
     p.add_argument("params", nargs="?", default="published", help="published, theoretical or a leg TOML file")
     p.set_defaults(func=_cmd_params)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="myocal",
+        description="Build, calibrate and check Hill-type and cross-bridge models of muscle (CasADi, exact "
+                    "derivatives).")
+    parser.add_argument("--version", action="version", version=f"myocal {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for add in (_add_moments, _add_fit, _add_compare, _add_codegen, _add_loop, _add_synth, _add_stretch, _add_params):
+        add(sub)
     return parser
 
 

@@ -19,18 +19,19 @@ with ``beta_lambda = f1/(lambda + 2)`` and the analytic integrals
 functions (Zahalak form): ``f = f1 x`` on [0, 1]; ``g = g2`` for x < 0, ``g1 x``
 on [0, 1], ``g1 x + g3 (x - 1)`` beyond.
 
-Sources: Huxley 1957; Zahalak 1981 Math Biosci 55:89-114; Zahalak & Ma 1990 J Biomech
-Eng 112:52-62; ``shared/reference/crossbridge.md`` (equations, test values).  The
-parameter values are those of implementations (M. Pavol's modified Zahalak & Ma set),
-not of the primary papers, and are presented as such.
+Sources: Huxley 1957 Prog Biophys Biophys Chem 7:255-318; Zahalak 1981 Math Biosci
+55:89-114 (the moment equations and the Gaussian closure); Zahalak & Ma 1990 J Biomech
+Eng 112:52-62 (activation and overlap).  The parameter values are those of
+implementations (M. Pavol's modified Zahalak & Ma set), not of the primary papers, and
+are presented as such.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-
 import casadi as ca
 import numpy as np
+
+from .model import MuscleModel, Parameter, State, parameter_class, register
 
 #: Guard of the closure where (almost) no bridges are attached.  A vanishing population has
 #: no defined mean or spread (``p = Q1/Q0``, ``q^2 = Q2/Q0 - p^2`` become 0/0), and
@@ -92,7 +93,7 @@ def phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
 
     ``phi_l = Q0 [ g2 J_l(a) + (f1 + g1)(J_{l+1}(b) - J_{l+1}(a)) + g1 (m_{l+1} - J_{l+1}(b))
                    + g3 (m_{l+1} - J_{l+1}(b) - m_l + J_l(b)) ]``, ``a = -p/q``, ``b = (1 - p)/q``
-    (crossbridge.md; Zahalak 1981).  Needs ``Q0 > 0``; the model uses :func:`guarded_phi_integrals`.
+    (Zahalak 1981).  Needs ``Q0 > 0``; the model uses :func:`guarded_phi_integrals`.
     """
     p, q = closure(Q0, Q1, Q2)
     a = -p / q
@@ -138,38 +139,40 @@ def calcium_rate(stimulation, c, activation_time, deactivation_time):
     return ca.if_else(stimulation > c, (stimulation - c) / activation_time, (stimulation - c) / deactivation_time)
 
 
-@dataclass(frozen=True)
-class DMParameters:
-    """Parameters of a DM muscle in series with an elastic tendon (SI)."""
+#: Parameters of a DM muscle in series with an elastic tendon (SI), in the order of ``p``.
+#: Defaults: cat soleus lm0 (Scott & Loeb 1995), the rate constants of the modified Zahalak &
+#: Ma set, a stiff tendon (strain 3.3 % at Fmax).
+PARAMETERS = (
+    Parameter("max_isometric_force", "N", 25.0, True, None, "Fmax (force at Q1 = Q1,iso)"),
+    Parameter("optimal_fiber_length", "m", 0.038, True, None, "lm0"),
+    Parameter("sarcomere_length", "m", 2.4e-6, True, None, "s0 at lm0"),
+    Parameter("attachment_range", "m", 27e-9, True, None, "h"),
+    Parameter("f1", "1/s", 30.0, True, None, "attachment rate"),
+    Parameter("g1", "1/s", 8.0, True, None, "detachment rate"),
+    Parameter("g2", "1/s", 170.0, True, None, "detachment for x < 0"),
+    Parameter("g3", "1/s", 30.0, True, None, "extra detachment for x > 1"),
+    Parameter("activation_time", "s", 0.005, True, None, "tau_a"),
+    Parameter("deactivation_time", "s", 0.010, True, None, "tau_d"),
+    Parameter("mu", "1", 0.01, True, None, "calcium sensitivity of r(c)"),
+    Parameter("tendon_slack_length", "m", 0.10, True, None, "lt0"),
+    Parameter("tendon_strain_at_max_force", "1", 0.033, True, None, "kappa: tendon strain at Fmax"),
+    Parameter("pee_slack_length", "1 (lm0)", 1.0, False, None, "PEE slack, in lm0"),
+    Parameter("pee_stiffness", "Fmax/lm0^2", 1.0, False, None, "kPEE"),
+)
 
-    max_isometric_force: float = 25.0  #: Fmax, N (force at Q1 = Q1,iso)
-    optimal_fiber_length: float = 0.038  #: lm0, m (cat soleus, Scott & Loeb 1995)
-    sarcomere_length: float = 2.4e-6  #: s0 at lm0, m
-    attachment_range: float = 27e-9  #: h, m
-    f1: float = 30.0  #: attachment rate, 1/s
-    g1: float = 8.0  #: detachment rate, 1/s
-    g2: float = 170.0  #: detachment for x < 0, 1/s
-    g3: float = 30.0  #: extra detachment for x > 1, 1/s
-    activation_time: float = 0.005  #: tau_a, s
-    deactivation_time: float = 0.010  #: tau_d, s
-    mu: float = 0.01  #: calcium sensitivity of r(c)
-    tendon_slack_length: float = 0.10  #: lt0, m
-    tendon_strain_at_max_force: float = 0.033  #: kappa: tendon strain at Fmax
-    pee_slack_length: float = 1.0  #: in lm0
-    pee_stiffness: float = 1.0  #: Fmax per lm0^2
+DMParameters = parameter_class("DMParameters", PARAMETERS, __name__,
+                               "Parameters of a DM muscle in series with an elastic tendon (SI; see PARAMETERS).")
+DM_PARAMETERS = tuple(p.name for p in PARAMETERS)
 
-    def to_vector(self):
-        return np.array([getattr(self, n) for n in DM_PARAMETERS], dtype=float)
-
-    @classmethod
-    def from_vector(cls, v):
-        return cls(**dict(zip(DM_PARAMETERS, map(float, np.asarray(v).ravel()))))
-
-    def as_dict(self):
-        return asdict(self)
-
-
-DM_PARAMETERS = tuple(f.name for f in fields(DMParameters))
+#: States ``x = [c, Q0, Q1, Q2, lm]``.  The moments Q0 and Q2 of a population are not
+#: negative (bounded just below 0, the ghost guard keeps the closure defined there).
+STATES = (
+    State("calcium", "1", -0.5, 1.5, rest=0.0),
+    State("Q0", "1", -0.1 * GHOST, 3.0, rest=0.0),
+    State("Q1", "1 (h)", -2.0, 3.0, rest=0.0),
+    State("Q2", "1 (h^2)", -0.1 * GHOST, 5.0, rest=0.0),
+    State("fiber_length", "m", 0.002, 0.3, rest=None, algebraic=True),
+)
 
 
 def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
@@ -192,20 +195,20 @@ def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
     balance is algebraic (a DAE of index 1), like the Hill model's.  Returns the residual
     (5 x 1) and the muscle--tendon force (N).
     """
-    c, Q0, Q1, Q2, lm = (x[i] for i in range(5))
+    c, Q0, Q1, Q2, fiber_length = (x[i] for i in range(5))
     P = {n: p[i] for i, n in enumerate(DM_PARAMETERS)}
     fmax, lm0 = P["max_isometric_force"], P["optimal_fiber_length"]
     q1_iso = huxley_isometric_force(P["f1"], P["g1"])
     r = activation_factor(ca.fmax(c, 0), P["mu"])
-    alpha = overlap_factor(lm, lm0)
+    alpha = overlap_factor(fiber_length, lm0)
     beta = [P["f1"] / (lam + 2) for lam in range(3)]
     phi = guarded_phi_integrals(Q0, Q1, Q2, P["f1"], P["g1"], P["g2"], P["g3"])
     K = P["sarcomere_length"] / (2 * lm0 * P["attachment_range"])
     u = -K * xdot[4]
     slack = P["tendon_slack_length"]
-    xt = muscle_tendon_length - lm - slack
+    xt = muscle_tendon_length - fiber_length - slack
     Ft = fmax * (0.01 * xt + ca.fmax(xt, 0) ** 2 / (P["tendon_strain_at_max_force"] * slack) ** 2)
-    Fpee = fmax * P["pee_stiffness"] * ca.fmax(lm / lm0 - P["pee_slack_length"], 0) ** 2
+    Fpee = fmax * P["pee_stiffness"] * ca.fmax(fiber_length / lm0 - P["pee_slack_length"], 0) ** 2
     Fm = fmax * Q1 / q1_iso
     # the same small fibre damping as the Hill model's (b = 0.001 Fmax per lm0/s, gait2d):
     # without it a resting muscle's length is pinned only by the slack tendon's 0.01 Fmax/m
@@ -231,3 +234,9 @@ def dm_function(name="dm_muscle") -> ca.Function:
     lm = ca.SX.sym("lm")
     f, force = dm_state_equation(x, xdot, u, p, lm)
     return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+
+
+#: Zahalak's distribution-moment model in series with an elastic tendon, as a registered record.
+MODEL = register(MuscleModel(
+    "dm", "dm", None, "Zahalak's distribution-moment cross-bridge model with an elastic tendon",
+    PARAMETERS, STATES, dm_state_equation))

@@ -6,7 +6,7 @@ element is slack.  Forces are in units of ``Fmax``.
 
 Source: gait2d reference manual (van den Bogert 2010) and gait2d.c / gait2dc.c;
 the linear stiffness 0.01 is the code's value (the manual's text says 10 Fmax/m;
-the code is authoritative, see ``shared/reference/muscle-model.md`` section 2).
+the code is authoritative: it is what the published gait2d results were computed with).
 DAS3 variant of the PEE stiffness: das3mex.c (Chadwick et al.).
 """
 

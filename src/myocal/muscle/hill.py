@@ -18,76 +18,55 @@ formulation); gait2d reference manual (van den Bogert 2010); McLean et al. (2003
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-
 import casadi as ca
-import numpy as np
-
 from . import activation, elastic, force_length, force_velocity, pennation
 from .force_length import ForceLengthShape
+from .model import MuscleModel, Parameter, State, parameter_class, register
 
 
-@dataclass(frozen=True)
-class HillParameters:
-    """Parameters of one Hill-type muscle, SI units unless stated.
+_LCEOPT = "1 (Lceopt)"
 
-    Defaults are the gait2dc_par.xls common values (A 0.25, gmax 1.5, Vmax 12,
-    umax 0.05, kPEE 1, Tact 10 ms, Tdeact 30 ms; BioMAC-Sim-Toolbox) and the gait2d
-    damping b = 0.001.
-    """
+#: The Hill model's parameters, in the order of ``p``.  Defaults are the gait2dc_par.xls
+#: common values (A 0.25, gmax 1.5, Vmax 12, umax 0.05, kPEE 1, Tact 10 ms, Tdeact 30 ms;
+#: BioMAC-Sim-Toolbox) and the gait2d damping b = 0.001; Fmax, Lceopt, width and SEE slack
+#: differ between muscles and have none.
+PARAMETERS = (
+    Parameter("max_isometric_force", "N", None, True, "max_isometric_force_N", "Fmax"),
+    Parameter("optimal_fiber_length", "m", None, True, "optimal_fiber_length_m", "Lceopt"),
+    Parameter("fiber_width", _LCEOPT, None, True, "width", "W, force-length width relative to Lceopt"),
+    Parameter("tendon_slack_length", "m", None, True, "tendon_slack_length_m", "SEEslack"),
+    Parameter("pee_slack_length", _LCEOPT, 1.2, False, None, "PEEslack, in Lceopt"),
+    Parameter("pee_stiffness", "Fmax/Lceopt^2", 1.0, False, "pee_stiffness_Fmax_per_Lceopt2", "kPEE"),
+    Parameter("tendon_strain_at_max_force", "1", 0.05, True, None, "umax, SEE strain at Fmax"),
+    Parameter("max_contraction_velocity", "Lceopt/s", 12.0, True, "max_contraction_velocity_Lceopt_per_s", "Vmax"),
+    Parameter("force_velocity_curvature", "1", 0.25, False, None, "A, Hill's curvature constant"),
+    Parameter("eccentric_force_max", "1 (isometric force)", 1.5, False, None,
+              "gmax, eccentric asymptote in isometric forces"),
+    Parameter("damping", "Fmax s/Lceopt", 0.001, False, "damping_Fmax_s_per_Lceopt", "b, Fmax per Lceopt/s"),
+    Parameter("activation_time", "s", 0.01, True, "activation_time_s", "Tact"),
+    Parameter("deactivation_time", "s", 0.03, True, "deactivation_time_s", "Tdeact"),
+    Parameter("optimal_pennation_angle", "rad", 0.0, False, "optimal_pennation_angle_rad",
+              "phi0, pennation at Lce = 1"),
+)
 
-    max_isometric_force: float  #: Fmax, N
-    optimal_fiber_length: float  #: Lceopt, m
-    fiber_width: float  #: W, force--length width relative to Lceopt
-    tendon_slack_length: float  #: SEEslack, m
-    pee_slack_length: float = 1.2  #: PEEslack, in Lceopt
-    pee_stiffness: float = 1.0  #: kPEE, Fmax/Lceopt^2
-    tendon_strain_at_max_force: float = 0.05  #: umax, SEE strain at Fmax
-    max_contraction_velocity: float = 12.0  #: Vmax, Lceopt/s
-    force_velocity_curvature: float = 0.25  #: A, Hill's curvature constant
-    eccentric_force_max: float = 1.5  #: gmax, eccentric asymptote in isometric forces
-    damping: float = 0.001  #: b, Fmax per Lceopt/s
-    activation_time: float = 0.01  #: Tact, s
-    deactivation_time: float = 0.03  #: Tdeact, s
-    optimal_pennation_angle: float = 0.0  #: phi0, rad, pennation at Lce = 1
-
-    def to_vector(self) -> np.ndarray:
-        """Parameter vector in the order of :data:`HILL_PARAMETERS`."""
-        return np.array([getattr(self, name) for name in HILL_PARAMETERS], dtype=float)
-
-    @classmethod
-    def from_vector(cls, vector) -> "HillParameters":
-        values = np.asarray(vector, dtype=float).ravel()
-        if values.size != len(HILL_PARAMETERS):
-            raise ValueError(f"expected {len(HILL_PARAMETERS)} parameters, got {values.size}")
-        return cls(**dict(zip(HILL_PARAMETERS, map(float, values))))
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
+#: Parameters of one Hill-type muscle (a frozen dataclass generated from :data:`PARAMETERS`).
+HillParameters = parameter_class("HillParameters", PARAMETERS, __name__,
+                                 "Parameters of one Hill-type muscle, SI units unless stated (see PARAMETERS).")
 
 #: Names of the entries of a muscle's parameter vector ``p``, in order.
-HILL_PARAMETERS: tuple[str, ...] = tuple(f.name for f in fields(HillParameters))
+HILL_PARAMETERS: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 
 #: Unit of each parameter, for headers, reports and generated C documentation.
-HILL_PARAMETER_UNITS: dict[str, str] = {
-    "max_isometric_force": "N",
-    "optimal_fiber_length": "m",
-    "fiber_width": "1 (Lceopt)",
-    "tendon_slack_length": "m",
-    "pee_slack_length": "1 (Lceopt)",
-    "pee_stiffness": "Fmax/Lceopt^2",
-    "tendon_strain_at_max_force": "1",
-    "max_contraction_velocity": "Lceopt/s",
-    "force_velocity_curvature": "1",
-    "eccentric_force_max": "1 (isometric force)",
-    "damping": "Fmax s/Lceopt",
-    "activation_time": "s",
-    "deactivation_time": "s",
-    "optimal_pennation_angle": "rad",
-}
+HILL_PARAMETER_UNITS: dict[str, str] = {p.name: p.unit for p in PARAMETERS}
 
 N_HILL_PARAMETERS = len(HILL_PARAMETERS)
+
+#: The states ``x = [a, Lce]``: bounds for an optimiser are wide where the equations decide
+#: (a state at rest sits at 0, and Ipopt would push it off a bound there).
+STATES = (
+    State("active_state", "1", -0.5, 1.5, rest=0.0),
+    State("fiber_length", _LCEOPT, 0.2, 3.0, rest=None, algebraic=True),
+)
 
 
 def unpack(p) -> dict:
@@ -184,3 +163,9 @@ def isometric_function(shape=ForceLengthShape.GAUSSIAN, parallel_elastic=True,
     force = pn["max_isometric_force"] * tendon_force(lm, lce, pn, linear_stiffness)
     return ca.Function(name, [lce, a, lm, p], [residual, ca.jacobian(residual, lce), force],
                        ["lce", "a", "lm", "p"], ["residual", "dresidual_dlce", "force"])
+
+
+#: The three-element Hill model (Gaussian force-length, PEE on) as a registered record.
+MODEL = register(MuscleModel(
+    "hill", "hill", None, "three-element Hill model (gait2d; McLean et al. 2003 force-velocity)",
+    PARAMETERS, STATES, lambda x, xdot, u, p, lm: state_equation(x, xdot, u, p, lm)))

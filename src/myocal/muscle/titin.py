@@ -30,9 +30,14 @@ from __future__ import annotations
 import casadi as ca
 
 from . import hill, pennation
+from .model import MuscleModel, Parameter, State, register
 
-#: parameters appended to :data:`myocal.muscle.hill.HILL_PARAMETERS` by this element
-TITIN_PARAMETERS = ("titin_stiffness", "titin_release_time")
+#: parameters appended to the Hill model's by this element (no physical default: fitted)
+PARAMETERS = (
+    Parameter("titin_stiffness", "Fmax/Lceopt", None, False, None, "k_titin"),
+    Parameter("titin_release_time", "s", None, True, None, "T_release"),
+)
+TITIN_PARAMETERS = tuple(p.name for p in PARAMETERS)
 #: smoothing of the split of the fibre velocity into lengthening and shortening, Lceopt/s
 VELOCITY_WIDTH = 1e-4
 #: stretch below which active shortening stops unloading the element, Lceopt
@@ -79,3 +84,11 @@ def hill_titin_function(shape=hill.ForceLengthShape.GAUSSIAN, name="hill_titin_m
     lm = ca.SX.sym("lm")
     f, force = hill_titin_state_equation(x, xdot, u, p, lm, shape)
     return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+
+
+#: The Hill model with the titin-like element: a declared history effect of the Hill family.
+MODEL = register(MuscleModel(
+    "hill+titin", "hill", "titin", "a titin-like parallel element that engages on activation",
+    hill.PARAMETERS + PARAMETERS,
+    hill.STATES + (State("titin_stretch", "1 (Lceopt)", -0.5, 3.0, rest=0.0),),
+    lambda x, xdot, u, p, lm: hill_titin_state_equation(x, xdot, u, p, lm, hill.ForceLengthShape.GAUSSIAN)))

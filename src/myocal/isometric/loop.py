@@ -1,7 +1,7 @@
 """Closing the loop: residual -> missing effect -> extended model -> error before and after.
 
 ``myocal loop`` fits the declared model, analyses what remains (structure or noise),
-ranks the candidate effects of :mod:`myocal.effects` by a score (Lagrange
+ranks the candidate effects of :mod:`myocal.isometric.effects` by a score (Lagrange
 multiplier) test computed from the NLP's sensitivities at the current optimum,
 refits the best few with the effect added, and accepts an effect only when it lowers
 the error on data not used to fit it (leave-one-posture-out cross-validation: every
@@ -19,10 +19,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from .effects import EFFECTS, make_effect
-from .errors import InputError
-from .identification import FitResult, Identification, equilibrium_start, resolve, solve, total_jacobian
-from .leg import TASKS
+from ..body.leg import TASKS
+from ..errors import ConvergenceError, InputError
+from .effects import CANDIDATES, make_effect
+from .identification import (FitResult, Identification, assemble, equilibrium_start, resolve, solve,
+                             total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
 SCORE_ALPHA = 1e-3
@@ -133,8 +134,6 @@ def score_test(result: FitResult, effect) -> dict:
     variance of the current fit; ``LM ~ chi^2(df)`` if the effect is absent.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
-    from .identification import assemble
-
     asm = assemble(ident)
     z = np.array([f.start / f.scale for f in ident.free])
     x = equilibrium_start(ident, asm, z)
@@ -145,7 +144,7 @@ def score_test(result: FitResult, effect) -> dict:
     J, e = J * mask[:, None], e * mask
     n_old = len(result.estimates)
     interior = [j for j, est in enumerate(result.estimates) if est.at_bound is None]
-    score_params = {p.name: p for p in effect.parameters(result.ident)}
+    score_params = {p.name: p for p in effect.parameters(result.ident.leg)}
     grad = J.T @ e
     chosen = []
     for j in range(n_old, len(ident.free)):
@@ -186,8 +185,6 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
     converged refit is kept.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
-    from .identification import assemble
-
     asm = assemble(ident)
     z0 = np.array([f.start / f.scale for f in ident.free])
     rng = np.random.default_rng(seed)
@@ -211,8 +208,6 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
 
 def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult | None:
     """The declared model with ``effect_names`` added, warm-started from ``values`` (by label)."""
-    from .identification import assemble
-
     ident = baseline.ident
     for name in effect_names:
         ident = ident.with_effect(make_effect(name), values)
@@ -292,77 +287,53 @@ def check_subjects(ident: Identification) -> None:
                                  f"needs at least {FOLDS} per task to hold points out")
 
 
-def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=print) -> LoopResult:
-    start = time.perf_counter()
-    ident = resolve(spec, subject_paths)
-    check_subjects(ident)
-    names = list(candidates or EFFECTS)
-    log(f"loop: fitting the declared model ({len(ident.free)} parameters, {len(ident.subjects)} subjects)")
-    current = solve(ident, verbose=False)
-    if not current.success:
-        from .errors import ConvergenceError
+def _try_candidate(current: FitResult, current_cv: dict, r: dict, log):
+    """Refit with the candidate of score-test result ``r``: ``(passes, t, step entry, refit, its CV)``."""
+    effect = make_effect(r["effect"])
+    cand = refit_with(current, effect)
+    entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
+             "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
+             "heldout_rms_after_Nm": None,
+             "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
+                          "refit_status": cand.status, "predicts": effect.predicts}}
+    if cand.success and cand.cost < current.cost:
+        cv = cross_validate(cand)
+        test = paired_improvement(current_cv, cv)
+        entry["heldout_rms_after_Nm"] = cv["rms_Nm"]
+        entry["evidence"].update({"heldout_paired_t": test["t"], "heldout_p_value": test["p_value"],
+                                  "heldout_points": test["n"], "folds_converged": cv["converged"],
+                                  "effect_parameters": {e.parameter.name: e.value for e in cand.estimates
+                                                        if e.parameter.effect == effect.name}})
+        ok = cv["converged"] and test["p_value"] < HELDOUT_ALPHA and cv["rms_Nm"] < current_cv["rms_Nm"]
+        trial = (ok, test["t"], entry, cand, cv)
+    else:
+        entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
+        entry["evidence"]["note"] = "refit did not converge to a lower cost"
+        trial = (False, -np.inf, entry, cand, None)
+    log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
+        f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
+    return trial
 
-        raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
-    baseline = current
-    current_cv = cross_validate(current)
-    baseline_cv = current_cv
-    baseline_analysis = residual_analysis(current)
-    steps, rankings, added = [], [], []
-    for _ in range(max_steps):
-        remaining = [n for n in names if n not in added]
-        if not remaining:
-            break
-        ranked = sorted((score_test(current, make_effect(n)) for n in remaining), key=lambda r: r["p_value"])
-        rankings.append(ranked)
-        log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
-        trials = []
-        for r in [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]:
-            effect = make_effect(r["effect"])
-            cand = refit_with(current, effect)
-            entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
-                     "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
-                     "heldout_rms_after_Nm": None,
-                     "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
-                                  "refit_status": cand.status, "predicts": effect.predicts}}
-            if cand.success and cand.cost < current.cost:
-                cv = cross_validate(cand)
-                test = paired_improvement(current_cv, cv)
-                entry["heldout_rms_after_Nm"] = cv["rms_Nm"]
-                entry["evidence"].update({"heldout_paired_t": test["t"], "heldout_p_value": test["p_value"],
-                                          "heldout_points": test["n"], "folds_converged": cv["converged"],
-                                          "effect_parameters": {e.parameter.name: e.value for e in cand.estimates
-                                                                if e.parameter.effect == effect.name}})
-                ok = cv["converged"] and test["p_value"] < HELDOUT_ALPHA and cv["rms_Nm"] < current_cv["rms_Nm"]
-                trials.append((ok, test["t"], entry, cand, cv))
-            else:
-                entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
-                entry["evidence"]["note"] = "refit did not converge to a lower cost"
-                trials.append((False, -np.inf, entry, cand, None))
-            log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
-                f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
-        # Among the candidates that pass, the one that explains the held-out data best --
-        # unless one with fewer parameters is not significantly worse (parsimony: a flexible
-        # effect can mimic a simpler one, e.g. per-muscle optimal lengths an angle offset).
-        passing = sorted((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"])
-        best = passing[0] if passing else None
-        if best is not None:
-            n_best = len(make_effect(best[2]["effect"]).parameters(current.ident))
-            for t in passing[1:]:
-                n_t = len(make_effect(t[2]["effect"]).parameters(current.ident))
-                if n_t < n_best and paired_improvement(t[4], best[4])["p_value"] >= HELDOUT_ALPHA:
-                    t[2]["evidence"]["chosen_for_parsimony_over"] = best[2]["effect"]
-                    best, n_best = t, n_t
-        for ok, _, entry, _, _ in trials:
-            entry["accepted"] = best is not None and entry is best[2]
-            steps.append(entry)
-        if best is None:
-            break
-        _, _, entry, current, current_cv = best
-        added.append(entry["effect"])
-        log(f"  accepted {entry['effect']}")
-    # Backward pass: greedy forward selection can take an effect early that later ones
-    # make redundant.  Drop each added effect whose removal does not raise the held-out
-    # error significantly.
+
+def _choose(trials, leg):
+    """Among the candidates that pass, the one that explains the held-out data best -- unless one
+    with fewer parameters is not significantly worse (parsimony: a flexible effect can mimic a
+    simpler one, e.g. per-muscle optimal lengths an angle offset)."""
+    passing = sorted((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"])
+    best = passing[0] if passing else None
+    if best is not None:
+        n_best = len(make_effect(best[2]["effect"]).parameters(leg))
+        for t in passing[1:]:
+            n_t = len(make_effect(t[2]["effect"]).parameters(leg))
+            if n_t < n_best and paired_improvement(t[4], best[4])["p_value"] >= HELDOUT_ALPHA:
+                t[2]["evidence"]["chosen_for_parsimony_over"] = best[2]["effect"]
+                best, n_best = t, n_t
+    return best
+
+
+def _backward_pass(baseline, current, current_cv, added, steps, log):
+    """Greedy forward selection can take an effect early that later ones make redundant: drop each
+    added effect whose removal does not raise the held-out error significantly."""
     for name in list(added):
         if len(added) < 2:
             break
@@ -383,6 +354,41 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
                                        "heldout_paired_t": test["t"], "heldout_p_value": test["p_value"]}})
             added.remove(name)
             current, current_cv = reduced, reduced_cv
+    return current, current_cv
+
+
+def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=print) -> LoopResult:
+    """Fit, analyse, add the best candidate effect while it lowers the held-out error; see the module."""
+    start = time.perf_counter()
+    ident = resolve(spec, subject_paths)
+    check_subjects(ident)
+    names = list(candidates or CANDIDATES)
+    log(f"loop: fitting the declared model ({len(ident.free)} parameters, {len(ident.subjects)} subjects)")
+    current = solve(ident, verbose=False)
+    if not current.success:
+        raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
+    baseline, current_cv = current, cross_validate(current)
+    baseline_cv, baseline_analysis = current_cv, residual_analysis(current)
+    steps, rankings, added = [], [], []
+    for _ in range(max_steps):
+        remaining = [n for n in names if n not in added]
+        if not remaining:
+            break
+        ranked = sorted((score_test(current, make_effect(n)) for n in remaining), key=lambda r: r["p_value"])
+        rankings.append(ranked)
+        log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
+        trials = [_try_candidate(current, current_cv, r, log)
+                  for r in [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]]
+        best = _choose(trials, current.ident.leg)
+        for _, _, entry, _, _ in trials:
+            entry["accepted"] = best is not None and entry is best[2]
+            steps.append(entry)
+        if best is None:
+            break
+        _, _, entry, current, current_cv = best
+        added.append(entry["effect"])
+        log(f"  accepted {entry['effect']}")
+    current, current_cv = _backward_pass(baseline, current, current_cv, added, steps, log)
     if added:
         # the final model gets the uncertainty analysis of a full fit
         current = solve(current.ident, verbose=False, x0=current.x)

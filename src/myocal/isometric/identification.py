@@ -21,13 +21,14 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from .equilibrium import solve_isometric
-from .errors import ConvergenceError, InputError
-from .leg import Leg, Task
-from .muscle import hill
-from .muscle.hill import HILL_PARAMETERS
-from .prediction import parameter_set
-from .problem import _POSITIVE, STRENGTH_SCALE, ProblemSpec, validate_against_leg
+from ..body.leg import Leg, Task
+from ..body.parameter_sets import parameter_set
+from ..errors import ConvergenceError, InputError
+from ..muscle import hill
+from ..muscle.hill import HILL_PARAMETERS
+from ..numerics.equilibrium import solve_isometric
+from .effects import Context
+from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
 
 #: Parameters with the dimension of length: scaled with the subject's height.
@@ -75,7 +76,7 @@ class Identification:
         for f in self.free:
             v = start_values.get(f.label, f.start)
             free.append(replace(f, start=float(np.clip(v, f.lower, f.upper))))
-        for ep in effect.parameters(self):
+        for ep in effect.parameters(self.leg):
             fp = FreeParameter(ep.name, None, None, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name, ep.unit)
             free.append(replace(fp, start=float(start_values.get(fp.label, ep.neutral))))
         return replace(self, free=free, effects=list(self.effects) + [effect])
@@ -109,17 +110,15 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
             start = p.start if p.start is not None else nominal
             lower = p.lower if p.lower is not None else (
                 start * p.relative_lower if p.relative_lower is not None else
-                (1e-3 * start if p.name in _POSITIVE else -np.inf))
+                (1e-3 * start if is_positive(p.name) else -np.inf))
             upper = p.upper if p.upper is not None else (
                 start * p.relative_upper if p.relative_upper is not None else np.inf)
-            if p.name in _POSITIVE and lower <= 0:
+            if is_positive(p.name) and lower <= 0:
                 lower = 1e-6 * max(abs(start), 1e-6)
             if not lower <= start <= upper:
-                from .problem import _line_of
-
                 raise InputError(spec.path, f"[parameters.{p.name}] bounds {lower:g}..{upper:g} exclude the start "
                                             f"value {start:g}" + (f" of {muscle}" if muscle else ""),
-                                 line=_line_of(text, p.name))
+                                 line=line_of(text, p.name))
             scale = p.scale if p.scale is not None else (abs(start) if start != 0 else 1.0)
             for owner in owners:
                 free.append(FreeParameter(p.name, muscle, owner, float(start), float(lower), float(upper),
@@ -170,116 +169,134 @@ class Assembly:
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
 
 
+class _Symbols:
+    """The NLP's parameter symbols: free parameters by (name, muscle, subject), effects' by name."""
+
+    def __init__(self, ident: Identification):
+        free = ident.free
+        self.z = ca.SX.sym("z", len(free))
+        self.theta = [f.scale * self.z[j] for j, f in enumerate(free)]
+        self.lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free) if f.effect is None}
+        self.effect = {e.name: {f.name: self.theta[j] for j, f in enumerate(free) if f.effect == e.name}
+                       for e in ident.effects}
+
+    def value(self, name, muscle, subject, default):
+        """The symbol of a free parameter (per subject first, then shared), or ``default``."""
+        j = self.lookup.get((name, muscle, subject), self.lookup.get((name, muscle, None)))
+        return self.theta[j] if j is not None else default
+
+
+@dataclass
+class _Pairs:
+    """The (data point, muscle) pairs carrying force, and what each data point's moment is made of."""
+
+    columns: list = field(default_factory=list)  #: Hill parameter column of each pair
+    a: list = field(default_factory=list)  #: activation of each pair
+    lm: list = field(default_factory=list)  #: muscle-tendon length of each pair
+    terms: list = field(default_factory=list)  #: (point, coefficient, pair or None): moment += c * force
+    measured: list = field(default_factory=list)
+    weights: list = field(default_factory=list)
+    point_subject: list = field(default_factory=list)
+
+
+def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject) -> list:
+    """The Hill parameter column (CasADi) of every muscle for ``subject``: free values, effects,
+    lengths scaled to the subject's height, Fmax by its strength scale."""
+    factor = subject.height_m / ident.leg.height_m
+    strength = sym.value(STRENGTH_SCALE, None, subject.id, 1.0)
+    ranges = ident.joint_ranges()
+    columns = []
+    for muscle in ident.leg.muscles:
+        base = muscle.parameters.to_vector()
+        values = {n: sym.value(n, muscle.name, subject.id, base[k]) for k, n in enumerate(HILL_PARAMETERS)}
+        ctx = Context(subject=subject, muscle=muscle.name, joint_ranges=ranges)
+        for e in ident.effects:
+            values = e.muscle_parameters(values, sym.effect[e.name], ctx)
+        for name in LENGTH_PARAMETERS:
+            values[name] = values[name] * factor
+        values["max_isometric_force"] = values["max_isometric_force"] * strength
+        columns.append(ca.vertcat(*[values[n] for n in HILL_PARAMETERS]))
+    return columns
+
+
+def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: int, subject: Subject) -> None:
+    """Every data point of ``subject``: its force-carrying muscles as pairs, and its moment terms."""
+    effects, ranges = ident.effects, ident.joint_ranges()
+    # Inactive muscles carry force only through the PEE (or an effect that activates them);
+    # otherwise their equilibrium force is exactly zero and they are left out.
+    antagonists_act = ident.spec.options.parallel_elastic or any(e.activates_antagonists() for e in effects)
+    columns = _muscle_columns(ident, sym, subject)
+    scaled = ident.leg.scaled_to_height(subject.height_m)
+    data = subject.data
+    offset = len(pairs.measured)
+    for i, task in enumerate(data.tasks):
+        activations = scaled.activations(task)
+        j_axis = task.joint_index
+        q = ca.DM(data.postures_rad[i])
+        ctx = Context(subject=subject, task=task, joint_ranges=ranges)
+        for e in effects:
+            q = e.true_posture(q, sym.effect[e.name], ctx)
+        for m, muscle in enumerate(scaled.muscles):
+            agonist = activations[m] > 0
+            if muscle.path.moment_arms[j_axis] == 0.0 or not (agonist or antagonists_act):
+                continue
+            mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
+            r0 = ca.DM(muscle.path.moment_arms)
+            lm, r = muscle.path.muscle_tendon_length_neutral - ca.dot(r0, q), r0
+            a = activations[m]
+            for e in effects:
+                if e.changes_path():
+                    lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect[e.name], mctx)
+                a = e.activation(a, sym.effect[e.name], mctx)
+            pairs.columns.append(columns[m])
+            pairs.a.append(a)
+            pairs.lm.append(lm)
+            pairs.terms.append((offset + i, task.direction * r[j_axis], len(pairs.columns) - 1))
+        extra = 0
+        for e in effects:
+            extra = extra + e.extra_moment(q, sym.effect[e.name], ctx)
+        pairs.terms.append((offset + i, extra, None))
+    pairs.measured.extend(data.moment_Nm)
+    pairs.weights.extend(task_weights(subject, ident.spec.weighting))
+    pairs.point_subject.extend([s_index] * len(data))
+
+
+def _row(values) -> ca.SX:
+    return ca.horzcat(*[v if isinstance(v, ca.SX) else ca.SX(v) for v in values])
+
+
 def assemble(ident: Identification) -> Assembly:
     """Build the NLP: decision variables ``[z; lce]``, parameter ``mask`` (1 = fit this point)."""
-    from .effects import Context, Effect
-
-    spec, leg, subjects, free = ident.spec, ident.leg, ident.subjects, ident.free
-    options = spec.options
-    nz = len(free)
-    z = ca.SX.sym("z", nz)
-    theta = [free[j].scale * z[j] for j in range(nz)]
-    lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free) if f.effect is None}
-    effect_theta = {e.name: {f.name: theta[j] for j, f in enumerate(free) if f.effect == e.name}
-                    for e in ident.effects}
-    effects = ident.effects
-    ranges = ident.joint_ranges()
-    antagonists_act = options.parallel_elastic or any(e.name == "coactivation" for e in effects)
-
-    pair_cols, pair_a, pair_lm, moments = [], [], [], []
-    measured, weights, point_subject = [], [], []
-    for s_index, subject in enumerate(subjects):
-        factor = subject.height_m / leg.height_m
-        j_strength = lookup.get((STRENGTH_SCALE, None, subject.id), lookup.get((STRENGTH_SCALE, None, None)))
-        strength = theta[j_strength] if j_strength is not None else 1.0
-        columns = []
-        for muscle in leg.muscles:
-            base = muscle.parameters.to_vector()
-            values = {}
-            for k, pname in enumerate(HILL_PARAMETERS):
-                j = lookup.get((pname, muscle.name, subject.id), lookup.get((pname, muscle.name, None)))
-                values[pname] = theta[j] if j is not None else base[k]
-            ctx = Context(subject=subject, muscle=muscle.name, joint_ranges=ranges)
-            for e in effects:
-                values = e.muscle_parameters(values, effect_theta[e.name], ctx)
-            for pname in LENGTH_PARAMETERS:
-                values[pname] = values[pname] * factor
-            values["max_isometric_force"] = values["max_isometric_force"] * strength
-            columns.append(ca.vertcat(*[values[n] for n in HILL_PARAMETERS]))
-        scaled = leg.scaled_to_height(subject.height_m)
-        data = subject.data
-        w = task_weights(subject, spec.weighting)
-        for i, task in enumerate(data.tasks):
-            activations = scaled.activations(task)
-            j_axis = task.joint_index
-            q = ca.DM(data.postures_rad[i])
-            ctx = Context(subject=subject, task=task, joint_ranges=ranges)
-            for e in effects:
-                q = e.true_posture(q, effect_theta[e.name], ctx)
-            for m, muscle in enumerate(scaled.muscles):
-                r0 = ca.DM(muscle.path.moment_arms)
-                if muscle.path.moment_arms[j_axis] == 0.0:
-                    continue
-                agonist = activations[m] > 0
-                # Inactive muscles carry force only through the PEE (or coactivation);
-                # otherwise their equilibrium force is exactly zero and they are left out.
-                if not agonist and not antagonists_act:
-                    continue
-                mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist,
-                               joint_ranges=ranges, q=q)
-                lm, r = muscle.path.muscle_tendon_length_neutral - ca.dot(r0, q), r0
-                a = activations[m]
-                for e in effects:
-                    if type(e).path is not Effect.path:  # only effects that change the path
-                        lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, effect_theta[e.name], mctx)
-                    a = e.activation(a, effect_theta[e.name], mctx)
-                pair_cols.append(columns[m])
-                pair_a.append(a)
-                pair_lm.append(lm)
-                k = len(pair_cols) - 1
-                moments.append((len(measured) + i, task.direction * r[j_axis], k))
-            extra = 0
-            for e in effects:
-                extra = extra + e.extra_moment(q, effect_theta[e.name], ctx)
-            moments.append((len(measured) + i, extra, None))
-        measured.extend(data.moment_Nm)
-        weights.extend(w)
-        point_subject.extend([s_index] * len(data))
-
-    n_points = len(measured)
-    K = len(pair_cols)
+    sym = _Symbols(ident)
+    pairs = _Pairs()
+    for s_index, subject in enumerate(ident.subjects):
+        _add_subject(pairs, ident, sym, s_index, subject)
+    n_points, K = len(pairs.measured), len(pairs.columns)
     lce = ca.SX.sym("lce", K)
-    P = ca.horzcat(*pair_cols)
-    a_row = ca.horzcat(*[ca.SX(v) if not isinstance(v, ca.SX) else v for v in pair_a])
-    lm_row = ca.horzcat(*[ca.SX(v) if not isinstance(v, ca.SX) else v for v in pair_lm])
-    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
+    P, a_row, lm_row = ca.horzcat(*pairs.columns), _row(pairs.a), _row(pairs.lm)
+    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
     residual, _, force = fn(lce.T, a_row, lm_row, P)
     moment = [0] * n_points
-    for i, c, k in moments:
+    for i, c, k in pairs.terms:
         moment[i] = moment[i] + (c * force[k] if k is not None else c)
-    moment = ca.vertcat(*[ca.SX(m) if not isinstance(m, ca.SX) else m for m in moment])
-    measured = np.array(measured)
-    weights = np.array(weights)
+    moment = ca.vertcat(*[m if isinstance(m, ca.SX) else ca.SX(m) for m in moment])
+    measured, weights = np.array(pairs.measured), np.array(pairs.weights)
     error = weights * (moment - measured)
     mask = ca.SX.sym("mask", n_points)
-    x = ca.vertcat(z, lce)
-    f = 0.5 * ca.sumsqr(mask * error)
+    x = ca.vertcat(sym.z, lce)
     g = residual.T
-
-    parameter_fn = ca.Function("pair_parameters", [z], [P])
-    pair_inputs_fn = ca.Function("pair_inputs", [z], [a_row, lm_row, P])
-    z0 = np.array([fr.start / fr.scale for fr in free])
+    pair_inputs_fn = ca.Function("pair_inputs", [sym.z], [a_row, lm_row, P])
+    z0 = np.array([fr.start / fr.scale for fr in ident.free])
     a0, lm0, P0 = (np.asarray(v) for v in pair_inputs_fn(z0))
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
-    lce0 = np.where(eq.converged, eq.fiber_length, 1.0)
-    lbx = np.concatenate([[fr.lower / fr.scale for fr in free], np.full(K, -np.inf)])
-    ubx = np.concatenate([[fr.upper / fr.scale for fr in free], np.full(K, np.inf)])
     return Assembly(
-        nlp={"x": x, "f": f, "g": g, "p": mask}, n_free=nz, n_lce=K, lbx=lbx, ubx=ubx,
-        x0=np.concatenate([z0, lce0]),
+        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error), "g": g, "p": mask}, n_free=len(ident.free), n_lce=K,
+        lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
+        ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
+        x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
         moment_fn=ca.Function("moments", [x], [moment]), error_fn=ca.Function("errors", [x], [error]),
-        constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=parameter_fn,
-        point_subject=np.array(point_subject), measured=measured, weights=weights,
+        constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=ca.Function("pair_parameters", [sym.z], [P]),
+        point_subject=np.array(pairs.point_subject), measured=measured, weights=weights,
         pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
         pair_inputs_fn=pair_inputs_fn)
 
@@ -409,30 +426,22 @@ def start_points(ident: Identification, asm: Assembly):
         yield equilibrium_start(ident, asm, z)
 
 
-def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
-          x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True) -> FitResult:
-    """Assemble and solve the identification NLP, then estimate the parameter uncertainty.
-
-    ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
-    point) fits only some points, for cross-validation; ``analyse=False`` skips the
-    standard errors and the forward-model check (for the many refits of the loop).
-    """
-    start_time = time.perf_counter()
-    asm = assemble(ident)
-    mask = np.ones(asm.measured.size) if mask is None else np.asarray(mask, dtype=float)
+def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bool) -> dict:
     options = dict(DEFAULT_IPOPT)
     if not verbose:
         options["print_level"] = 0
     options.update(ident.spec.ipopt)
-    if x0 is not None:
+    if warm:
         # A warm start near an optimum: do not push it away from active bounds (Ipopt's
         # default bound_push 1e-2 can move it into another basin of this non-convex NLP).
         options.update({"bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": 1e-5})
     options.update(ipopt_options or {})
-    solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
-    starts = []
-    best = None
-    points = [x0] if x0 is not None else start_points(ident, asm)
+    return options
+
+
+def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool):
+    """Solve from every start; the record of each, and the best ``(converged, entry, x)``."""
+    starts, best = [], None
     for k, x0 in enumerate(points):
         if x0 is None:
             starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
@@ -450,31 +459,20 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
             best = (ok, entry, np.asarray(sol["x"]).ravel())
     if best is None:
         raise ConvergenceError("no start point had an isometric equilibrium")
-    success, best_entry, x = best
-    status = best_entry["status"]
-    stats = {"iter_count": sum(s["iterations"] for s in starts)}
-    z = x[:asm.n_free]
-    free = ident.free
-    values = z * np.array([f.scale for f in free])
+    return starts, best
 
-    predicted = np.asarray(asm.moment_fn(x)).ravel()
-    start_pred = np.asarray(asm.moment_fn(asm.x0)).ravel()
 
-    # Gauss-Newton covariance on the interior parameters.
-    at_bound = []
+def _at_bounds(free, values) -> list:
+    out = []
     for f, v in zip(free, values):
         span = (f.upper - f.lower) if np.isfinite(f.upper - f.lower) else max(abs(v), 1.0)
         tol = 1e-6 * span
-        at_bound.append("lower" if v - f.lower <= tol else "upper" if f.upper - v <= tol else None)
-    if not analyse:
-        return FitResult(
-            ident=ident, success=success, status=status, iterations=int(stats.get("iter_count", -1)),
-            wall_time_s=time.perf_counter() - start_time, cost=float(best_entry["cost"]), estimates=[
-                ParameterEstimate(f, float(v), None, b) for f, v, b in zip(free, values, at_bound)],
-            correlation=np.zeros((0, 0)), correlation_labels=[], predicted_Nm=predicted, start_predicted_Nm=start_pred,
-            measured_Nm=asm.measured, point_subject=asm.point_subject, equilibrium_mismatch_Nm=float("nan"),
-            noise_sd_weighted=float("nan"), identifiable=True, ipopt_options=options, starts=starts,
-            best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+        out.append("lower" if v - f.lower <= tol else "upper" if f.upper - v <= tol else None)
+    return out
+
+
+def _gauss_newton(asm: Assembly, x, free, mask, at_bound) -> dict:
+    """Standard errors and correlations of the interior parameters: ``cov = s^2 (J^T J)^-1``."""
     J, errors = total_jacobian(asm, x, free)
     errors = errors * mask
     J = J * mask[:, None]
@@ -494,28 +492,58 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
             se[interior] = sd
             with np.errstate(invalid="ignore", divide="ignore"):
                 corr = cov / np.outer(sd, sd)
-    estimates = [ParameterEstimate(f, float(v), None if not np.isfinite(s) else float(s), b)
-                 for f, v, s, b in zip(free, values, se, at_bound)]
-    result = FitResult(
-        ident=ident, success=success, status=status, iterations=int(stats.get("iter_count", -1)),
-        wall_time_s=0.0, cost=float(best_entry["cost"]), estimates=estimates, correlation=corr,
-        correlation_labels=[free[j].label for j in interior], predicted_Nm=predicted,
-        start_predicted_Nm=start_pred, measured_Nm=asm.measured, point_subject=asm.point_subject,
-        equilibrium_mismatch_Nm=float("nan"), noise_sd_weighted=float(np.sqrt(s2)) if np.isfinite(s2) else float("nan"),
-        identifiable=identifiable, ipopt_options=options, starts=starts, best_start=best_entry["start"],
-        x=x, assembly=asm, mask=mask)
-    # Re-solve every equilibrium at the fitted parameters with the forward solver: a
-    # different branch than the NLP's would show here (the model need not be unique).
+    return {"se": se, "correlation": corr, "labels": [free[j].label for j in interior], "identifiable": identifiable,
+            "noise_sd_weighted": float(np.sqrt(s2)) if np.isfinite(s2) else float("nan")}
+
+
+def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> float:
+    """Largest difference of the NLP's moments and the forward-solved ones at the fitted parameters:
+    a different equilibrium branch than the NLP's would show here (the model need not be unique)."""
     x_forward = equilibrium_start(ident, asm, z)
-    forward = np.asarray(asm.moment_fn(x_forward)).ravel() if x_forward is not None else np.full(predicted.size, np.nan)
-    result.equilibrium_mismatch_Nm = float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() \
-        else float("inf")
-    if success and result.equilibrium_mismatch_Nm > 1e-6 * max(1.0, np.abs(asm.measured).max()):
+    if x_forward is None:
+        return float("inf")
+    forward = np.asarray(asm.moment_fn(x_forward)).ravel()
+    return float(np.nanmax(np.abs(forward - predicted))) if np.isfinite(forward).all() else float("inf")
+
+
+def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
+          x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True) -> FitResult:
+    """Assemble and solve the identification NLP, then estimate the parameter uncertainty.
+
+    ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
+    point) fits only some points, for cross-validation; ``analyse=False`` skips the
+    standard errors and the forward-model check (for the many refits of the loop).
+    """
+    start_time = time.perf_counter()
+    asm = assemble(ident)
+    mask = np.ones(asm.measured.size) if mask is None else np.asarray(mask, dtype=float)
+    options = _ipopt_options(ident, ipopt_options, verbose, warm=x0 is not None)
+    solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+    points = [x0] if x0 is not None else start_points(ident, asm)
+    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose)
+    free = ident.free
+    z = x[:asm.n_free]
+    values = z * np.array([f.scale for f in free])
+    predicted = np.asarray(asm.moment_fn(x)).ravel()
+    at_bound = _at_bounds(free, values)
+    gn = _gauss_newton(asm, x, free, mask, at_bound) if analyse else {
+        "se": np.full(len(free), np.nan), "correlation": np.zeros((0, 0)), "labels": [], "identifiable": True,
+        "noise_sd_weighted": float("nan")}
+    status = best_entry["status"]
+    mismatch = _forward_mismatch(ident, asm, z, predicted) if analyse else float("nan")
+    if analyse and success and mismatch > 1e-6 * max(1.0, np.abs(asm.measured).max()):
         # The NLP found a different equilibrium branch than the forward model: not a result.
-        result.success = False
-        result.status += " (equilibrium mismatch with the forward model)"
-    result.wall_time_s = time.perf_counter() - start_time
-    return result
+        success, status = False, status + " (equilibrium mismatch with the forward model)"
+    return FitResult(
+        ident=ident, success=success, status=status, iterations=sum(s["iterations"] for s in starts),
+        wall_time_s=time.perf_counter() - start_time, cost=float(best_entry["cost"]),
+        estimates=[ParameterEstimate(f, float(v), None if not np.isfinite(s) else float(s), b)
+                   for f, v, s, b in zip(free, values, gn["se"], at_bound)],
+        correlation=gn["correlation"], correlation_labels=gn["labels"], predicted_Nm=predicted,
+        start_predicted_Nm=np.asarray(asm.moment_fn(asm.x0)).ravel(), measured_Nm=asm.measured,
+        point_subject=asm.point_subject, equilibrium_mismatch_Nm=mismatch, noise_sd_weighted=gn["noise_sd_weighted"],
+        identifiable=gn["identifiable"], ipopt_options=options, starts=starts, best_start=best_entry["start"],
+        x=x, assembly=asm, mask=mask)
 
 
 __all__ = ["FreeParameter", "Identification", "resolve", "assemble", "solve", "FitResult"]

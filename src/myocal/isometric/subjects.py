@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .fileio import read_user_text
-from .leg import ANGLE_COLUMNS, TASKS, Task
+from ..body.leg import ANGLE_COLUMNS, TASKS, Task
+from ..errors import InputError
+from ..fileio import atomic_write_text, read_user_text
 
 SUBJECT_FILE = "subject.toml"
 ISOMETRIC_FILE = "isometric.csv"
@@ -216,8 +216,6 @@ def load_subjects(paths) -> list[Subject]:
 
 def write_isometric_csv(path, tasks, angles_deg, moment_Nm) -> None:
     """Write points in the ``isometric.csv`` format, atomically."""
-    from .fileio import atomic_write_text
-
     lines = [",".join(ISOMETRIC_HEADER)]
     for t, ang, m in zip(tasks, np.asarray(angles_deg), np.asarray(moment_Nm)):
         name = t.value if isinstance(t, Task) else str(t)

@@ -2,33 +2,28 @@
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__, plots
-from .fileio import atomic_write_json, atomic_write_text
-from .identification import FitResult
-from .leg import TASKS, load_leg
-from .muscle.hill import HILL_PARAMETER_UNITS
-from .prediction import hip_extension_map
-from .problem import STRENGTH_SCALE, resolved_toml
+from .. import __version__
+from ..body.leg import TASKS, Leg, load_leg
+from ..body.parameter_sets import parameter_set
+from ..errors import InputError
+from ..fileio import atomic_write_json, atomic_write_text
+from ..isometric.identification import FitResult
+from ..isometric.moments import hip_extension_map
+from ..isometric.problem import STRENGTH_SCALE, resolved_toml
+from ..muscle import hill
+from ..muscle.hill import HILL_PARAMETER_UNITS
+from . import plots
 
-#: JSON key of each muscle parameter (units in the name).
-JSON_KEYS = {
-    "fiber_width": "width",
-    "tendon_slack_length": "tendon_slack_length_m",
-    "optimal_fiber_length": "optimal_fiber_length_m",
-    "max_isometric_force": "max_isometric_force_N",
-    "max_contraction_velocity": "max_contraction_velocity_Lceopt_per_s",
-    "activation_time": "activation_time_s",
-    "deactivation_time": "deactivation_time_s",
-    "optimal_pennation_angle": "optimal_pennation_angle_rad",
-    "damping": "damping_Fmax_s_per_Lceopt",
-    "pee_stiffness": "pee_stiffness_Fmax_per_Lceopt2",
-}
+#: fit.json key of each Hill parameter whose key differs from its name (units in the name),
+#: from the Hill model's record.
+JSON_KEYS = {p.name: p.json_key for p in hill.PARAMETERS if p.json_key != p.name}
 RESULT_FILES = ("fit.json", "report.md")
 
 
@@ -49,34 +44,36 @@ def unit_of(parameter) -> str:
     return "1" if parameter.name == STRENGTH_SCALE else HILL_PARAMETER_UNITS[parameter.name]
 
 
-def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
-    ident = result.ident
-    spec, leg = ident.spec, ident.leg
+def _muscles_dict(result: FitResult) -> dict:
+    """Per muscle: the shared fitted (or fixed) values, the published width and slack, what was fitted."""
     published = load_leg()
     fitted_names = sorted({e.parameter.name for e in result.estimates
                            if e.parameter.name != STRENGTH_SCALE and e.parameter.effect is None})
     muscles = {}
-    for m in leg.muscles:
+    for m in result.ident.leg.muscles:
         entry = {}
         for name in sorted(set(fitted_names) | {"fiber_width", "tendon_slack_length"}):
             shared = [e for e in result.estimates if e.parameter.name == name and e.parameter.muscle == m.name
                       and e.parameter.subject is None]
             if shared or not any(e.parameter.name == name and e.parameter.muscle == m.name for e in result.estimates):
                 entry[json_key(name)] = result.value(name, m.name)
-        pub = published.muscles[published.index(m.name)].parameters if m.name in published.muscle_names else None
-        if pub is not None:
+        if m.name in published.muscle_names:
+            pub = published.muscles[published.index(m.name)].parameters
             entry["published"] = {json_key(n): getattr(pub, n) for n in ("fiber_width", "tendon_slack_length")}
         entry["fitted"] = [json_key(e.parameter.name) for e in result.estimates
                            if e.parameter.muscle == m.name and e.parameter.subject is None and e.parameter.effect is None]
         muscles[m.name] = entry
+    return muscles
+
+
+def _subjects_dict(result: FitResult) -> dict:
+    """Per subject: strength scale, RMS per task (fitted, start, % of the task's peak), files, own parameters."""
     subjects = {}
-    for s_index, subject in enumerate(ident.subjects):
-        per_task = {t.value: _num(result.rms_Nm(s_index, t)) for t in subject.data.task_set}
-        start_task = {t.value: _num(result.rms_Nm(s_index, t, start=True)) for t in subject.data.task_set}
-        peak = {}
-        for t in subject.data.task_set:
-            sel = subject.data.select(t)
-            peak[t.value] = float(np.abs(sel.moment_Nm).max())
+    for s_index, subject in enumerate(result.ident.subjects):
+        tasks = subject.data.task_set
+        per_task = {t.value: _num(result.rms_Nm(s_index, t)) for t in tasks}
+        start_task = {t.value: _num(result.rms_Nm(s_index, t, start=True)) for t in tasks}
+        peak = {t.value: float(np.abs(subject.data.select(t).moment_Nm).max()) for t in tasks}
         entry = {
             "strength_scale": result.value(STRENGTH_SCALE, None, subject.id),
             "rms_Nm": {**per_task, "all": _num(result.rms_Nm(s_index))},
@@ -89,17 +86,24 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         }
         own = [e for e in result.estimates if e.parameter.subject == subject.id and e.parameter.muscle
                and e.parameter.effect is None]
-        if own:
-            entry["muscles"] = {}
-            for e in own:
-                entry["muscles"].setdefault(e.parameter.muscle, {})[json_key(e.parameter.name)] = e.value
+        for e in own:
+            entry.setdefault("muscles", {}).setdefault(e.parameter.muscle, {})[json_key(e.parameter.name)] = e.value
         subjects[subject.id] = entry
-    parameters = [{
+    return subjects
+
+
+def _parameters_list(result: FitResult) -> list[dict]:
+    return [{
         "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
         "subject": e.parameter.subject, "effect": e.parameter.effect, "unit": unit_of(e.parameter), "value": e.value,
         "start": e.parameter.start, "lower": _num(e.parameter.lower), "upper": _num(e.parameter.upper),
         "scale": e.parameter.scale, "standard_error": _num(e.standard_error), "at_bound": e.at_bound,
     } for e in result.estimates]
+
+
+def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
+    """The content of ``fit.json``."""
+    spec, leg = result.ident.spec, result.ident.leg
     return {
         "myocal_version": __version__,
         "command": " ".join(sys.argv),
@@ -116,9 +120,9 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
                   "source": leg.source},
         "rms_Nm": _num(result.rms_Nm()),
         "start_rms_Nm": _num(result.rms_Nm(start=True)),
-        "muscles": muscles,
-        "subjects": subjects,
-        "parameters": parameters,
+        "muscles": _muscles_dict(result),
+        "subjects": _subjects_dict(result),
+        "parameters": _parameters_list(result),
         "correlation": {"labels": result.correlation_labels,
                         "matrix": [[_num(v) for v in row] for row in np.asarray(result.correlation)]},
         "identifiability": {
@@ -133,6 +137,36 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
     }
+
+
+def leg_from_fit(path) -> Leg:
+    """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
+    if not isinstance(doc, dict) or "muscles" not in doc or "model" not in doc:
+        raise InputError(path, "not a myocal fit.json (expected keys 'model' and 'muscles')")
+    if doc.get("success") is not True:
+        raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
+    _, leg = parameter_set(doc["model"]["parameter_set"])
+    inverse = {v: k for k, v in JSON_KEYS.items()}
+    per_parameter: dict[str, dict] = {}
+    for muscle, entry in doc["muscles"].items():
+        for key, value in entry.items():
+            if key in ("published", "fitted"):
+                continue
+            name = inverse.get(key, key)
+            if name not in hill.HILL_PARAMETERS:
+                raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
+            per_parameter.setdefault(name, {})[muscle] = value
+    try:
+        return leg.with_muscle_parameters(**per_parameter)
+    except KeyError as exc:
+        raise InputError(path, str(exc.args[0])) from None
 
 
 def write_failure(out: Path, result: FitResult) -> Path:
@@ -262,4 +296,4 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     return "\n".join(L) + "\n"
 
 
-__all__ = ["fit_dict", "write_fit", "write_failure"]
+__all__ = ["fit_dict", "write_fit", "write_failure", "leg_from_fit", "JSON_KEYS", "json_key"]

@@ -1,4 +1,4 @@
-"""The eight-muscle lower-extremity model of gait2d (van den Bogert).
+"""The eight-muscle lower-extremity model of gait2d (van den Bogert): data, paths, CasADi functions.
 
 Iliopsoas, glutei, hamstrings, rectus femoris, vasti, gastrocnemius, soleus and
 tibialis anterior of the right leg; three joints (hip, knee, ankle); constant
@@ -14,7 +14,7 @@ which, for joint angles ``q`` in rad,
     Lm(q) = L0 - r . q        and        M_j = r_j F      (N m, + in the joint's + direction)
 
 (virtual work: ``M_j = -dLm/dq_j F``).  Source: gait2d reference manual (van den
-Bogert 2010); ``shared/reference/muscle-model.md`` section 3.
+Bogert 2010), section on the muscle paths.
 """
 
 from __future__ import annotations
@@ -29,11 +29,10 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
-from .equilibrium import EquilibriumResult, solve_isometric
-from .muscle import hill
-from .muscle.force_length import ForceLengthShape
-from .muscle.hill import HILL_PARAMETERS, N_HILL_PARAMETERS, HillParameters
+from ..errors import InputError
+from ..muscle import hill
+from ..muscle.force_length import ForceLengthShape
+from ..muscle.hill import HILL_PARAMETERS, N_HILL_PARAMETERS, HillParameters
 
 JOINTS = ("hip", "knee", "ankle")
 #: Column names of joint angles in myocal files (degrees at the edges only).
@@ -176,7 +175,7 @@ class Leg:
 
 
 def _default_leg_file():
-    return resources.files("myocal").joinpath("data/leg8_gait2dc.toml")
+    return resources.files("myocal.body").joinpath("data/leg8_gait2dc.toml")
 
 
 def load_leg(path=None) -> Leg:
@@ -293,45 +292,3 @@ def isometric_function(n_muscles: int = 8, options: ModelOptions = ModelOptions(
     return ca.Function("leg8_isometric", [lce, a, p, q],
                        [ca.vertcat(*residuals), ca.vertcat(*forces), moment],
                        ["lce", "a", "p", "q"], ["residual", "force", "moment"])
-
-
-# ---------------------------------------------------------------------------
-# Forward prediction of maximal isometric moments (numerics)
-# ---------------------------------------------------------------------------
-
-@dataclass
-class MomentPrediction:
-    """Maximal isometric moments of one task at a batch of postures."""
-
-    task: Task
-    postures_rad: np.ndarray  #: (N, 3)
-    moment_Nm: np.ndarray  #: (N,), positive in the task's direction
-    fiber_length: np.ndarray  #: (N, n) normalised CE lengths at equilibrium
-    force_N: np.ndarray  #: (N, n) muscle forces
-    converged: np.ndarray  #: (N,) every muscle's equilibrium solved
-
-
-def equilibrium(leg: Leg, activations, postures_rad, options: ModelOptions = ModelOptions()) -> EquilibriumResult:
-    """Isometric equilibria of all muscles at (N, 3) postures; arrays are (N, n) flattened row-major."""
-    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
-    n = len(leg.muscles)
-    lm = leg.muscle_tendon_lengths(q).ravel()
-    a = np.broadcast_to(np.asarray(activations, dtype=float), (q.shape[0], n)).ravel()
-    P = np.tile(np.stack([m.parameters.to_vector() for m in leg.muscles], axis=1), (1, q.shape[0]))
-    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
-    return solve_isometric(fn, a, lm, P)
-
-
-def isometric_moments(leg: Leg, task: Task, postures_rad, options: ModelOptions = ModelOptions()) -> MomentPrediction:
-    """Maximal isometric moment of ``task`` at each posture (agonists a = 1, others a = 0)."""
-    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
-    n = len(leg.muscles)
-    a = leg.activations(task)
-    eq = equilibrium(leg, a, q, options)
-    lce = eq.fiber_length.reshape(q.shape[0], n)
-    fn = isometric_function(n, options)
-    out = fn(lce.T, np.repeat(a[:, None], q.shape[0], axis=1),
-             np.repeat(leg.parameter_vector()[:, None], q.shape[0], axis=1), q.T)
-    moment = task.direction * np.asarray(out[2])[task.joint_index, :]
-    converged = eq.converged.reshape(q.shape[0], n).all(axis=1)
-    return MomentPrediction(task, q, moment, lce, np.asarray(out[1]).T, converged)

@@ -1,4 +1,9 @@
-"""Forward predictions of maximal isometric moments for parameter sets and subjects."""
+"""Forward model of maximal isometric joint moments: equilibria of the leg at given postures.
+
+Every muscle's isometric equilibrium is solved by :func:`myocal.numerics.equilibrium.solve_isometric`
+(bracketed, safeguarded Newton); the moments follow from the leg's isometric function.
+Subjects are predicted with the leg scaled to their height.
+"""
 
 from __future__ import annotations
 
@@ -6,27 +11,51 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .architecture import theoretical_leg
-from .errors import ConvergenceError, InputError
-from .leg import Leg, ModelOptions, Task, isometric_moments, load_leg
+from ..body.leg import Leg, ModelOptions, Task, isometric_function
+from ..errors import ConvergenceError
+from ..muscle import hill
+from ..numerics.equilibrium import EquilibriumResult, solve_isometric
 
 #: Range over which each joint's moment--angle curve is drawn, deg (myocal convention).
 CURVE_RANGE_DEG = {"hip": (-30.0, 120.0), "knee": (0.0, 120.0), "ankle": (-40.0, 30.0)}
-BUILTIN_PARAMETER_SETS = ("published", "theoretical")
 
 
-def parameter_set(name_or_path: str) -> tuple[str, Leg]:
-    """``published`` (gait2dc), ``theoretical`` (widths 0.54) or a leg TOML file."""
-    if name_or_path == "published":
-        return "published", load_leg()
-    if name_or_path == "theoretical":
-        return "theoretical", theoretical_leg(load_leg())
-    from pathlib import Path
+@dataclass
+class MomentPrediction:
+    """Maximal isometric moments of one task at a batch of postures."""
 
-    path = Path(name_or_path)
-    if not path.is_file():
-        raise InputError(path, f"no such parameter file; expected {' or '.join(BUILTIN_PARAMETER_SETS)} or a leg TOML file")
-    return path.stem, load_leg(path)
+    task: Task
+    postures_rad: np.ndarray  #: (N, 3)
+    moment_Nm: np.ndarray  #: (N,), positive in the task's direction
+    fiber_length: np.ndarray  #: (N, n) normalised CE lengths at equilibrium
+    force_N: np.ndarray  #: (N, n) muscle forces
+    converged: np.ndarray  #: (N,) every muscle's equilibrium solved
+
+
+def equilibrium(leg: Leg, activations, postures_rad, options: ModelOptions = ModelOptions()) -> EquilibriumResult:
+    """Isometric equilibria of all muscles at (N, 3) postures; arrays are (N, n) flattened row-major."""
+    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+    n = len(leg.muscles)
+    lm = leg.muscle_tendon_lengths(q).ravel()
+    a = np.broadcast_to(np.asarray(activations, dtype=float), (q.shape[0], n)).ravel()
+    P = np.tile(np.stack([m.parameters.to_vector() for m in leg.muscles], axis=1), (1, q.shape[0]))
+    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
+    return solve_isometric(fn, a, lm, P)
+
+
+def isometric_moments(leg: Leg, task: Task, postures_rad, options: ModelOptions = ModelOptions()) -> MomentPrediction:
+    """Maximal isometric moment of ``task`` at each posture (agonists a = 1, others a = 0)."""
+    q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+    n = len(leg.muscles)
+    a = leg.activations(task)
+    eq = equilibrium(leg, a, q, options)
+    lce = eq.fiber_length.reshape(q.shape[0], n)
+    fn = isometric_function(n, options)
+    out = fn(lce.T, np.repeat(a[:, None], q.shape[0], axis=1),
+             np.repeat(leg.parameter_vector()[:, None], q.shape[0], axis=1), q.T)
+    moment = task.direction * np.asarray(out[2])[task.joint_index, :]
+    converged = eq.converged.reshape(q.shape[0], n).all(axis=1)
+    return MomentPrediction(task, q, moment, lce, np.asarray(out[1]).T, converged)
 
 
 def checked_moments(leg: Leg, task: Task, postures_rad, options: ModelOptions) -> np.ndarray:
@@ -105,4 +134,5 @@ def muscle_moment_at(leg: Leg, task: Task, muscle: str, posture_deg, options: Mo
     return float(task.direction * r * prediction.force_N[0, i])
 
 
-__all__ = ["parameter_set", "predict_subject", "task_curve", "hip_extension_map", "muscle_moment_at"]
+__all__ = ["MomentPrediction", "equilibrium", "isometric_moments", "checked_moments", "predict_subject",
+           "task_curve", "hip_extension_map", "muscle_moment_at", "SubjectPrediction"]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import brentq
 
-from .muscle.force_length import SARCOMERE_OPTIMAL_LENGTH, sarcomere_width
+from ..muscle.force_length import SARCOMERE_OPTIMAL_LENGTH, sarcomere_width
 
 #: The 1998 paper's morphology-based width (0.538 from the sarcomere, rounded as published).
 THEORETICAL_WIDTH = 0.54

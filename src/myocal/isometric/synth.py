@@ -12,9 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_write_text
-from .leg import ANGLE_COLUMNS, TASKS, Leg, ModelOptions, Task
-from .subjects import write_isometric_csv
+from ..body.leg import ANGLE_COLUMNS, TASKS, Leg, ModelOptions, Task
+from ..fileio import atomic_write_text
+from .effects import make_effect
+from .identification import FreeParameter, Identification, assemble, equilibrium_start
+from .problem import ProblemSpec
+from .subjects import IsometricData, Subject, write_isometric_csv
 
 #: Default sweep of each joint, deg, and the postures of the other joints that make
 #: bi-articular muscles identifiable (hip tasks at several knee angles, etc.).
@@ -63,11 +66,6 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
     :func:`myocal.effects.planted_values`).  The moments are those of the same NLP
     model the loop fits (one code path), at the true parameters, plus noise.
     """
-    from .effects import make_effect
-    from .identification import Identification, assemble, equilibrium_start
-    from .problem import ProblemSpec
-    from .subjects import IsometricData, Subject
-
     rng = rng or np.random.default_rng(0)
     folder = Path(folder)
     in_memory = []
@@ -83,8 +81,6 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
                                  IsometricData(tuple(tasks), angles, np.zeros(len(tasks))), folder / s.id))
     spec = ProblemSpec(Path("synthetic.toml"), "synthetic", "", "published", options, (), (), (), "none", {})
     # strength scales as free parameters fixed at their true values (start = truth)
-    from .identification import FreeParameter
-
     free = [FreeParameter("strength_scale", None, s.id, s.strength_scale, 0.0, 10.0, 1.0) for s in subjects]
     ident = Identification(spec, leg, in_memory, free)
     for name, values in effects.items():

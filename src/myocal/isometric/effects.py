@@ -1,11 +1,11 @@
 """Candidate effects: declared, parametrised extensions of the leg model.
 
 Each effect adds a few free parameters and changes the model through one or more
-hooks of the identification NLP (:func:`myocal.identification.assemble`): the
+hooks of the identification NLP (:func:`myocal.isometric.identification.assemble`): the
 true joint angles, the muscle--tendon path (length and moment arms), the
 activations, the muscle parameters, or an additive joint moment.  With its
 parameters at their neutral values every effect leaves the model unchanged, which
-is what the loop's score test (:mod:`myocal.loop`) needs.  There is no separate
+is what the loop's score test (:mod:`myocal.isometric.loop`) needs.  There is no separate
 code path per effect: the same NLP, the same equilibrium constraints.
 
 Every hook receives CasADi expressions and returns CasADi expressions.
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .leg import JOINTS
+from ..body.leg import JOINTS
 
 DEG = np.pi / 180.0
 
@@ -41,8 +41,17 @@ class Effect:
     #: what the effect predicts in the residual (its sensitivity), for reports
     predicts = ""
 
-    def parameters(self, ident) -> list[EffectParameter]:
+    def parameters(self, leg) -> list[EffectParameter]:
+        """The effect's parameters for ``leg`` (:class:`myocal.body.leg.Leg`), neutral values included."""
         raise NotImplementedError
+
+    def activates_antagonists(self) -> bool:
+        """Does the effect give inactive (antagonist) muscles an activation?  Then the NLP must
+        keep their equilibria even without a PEE."""
+        return False
+
+    def changes_path(self) -> bool:
+        return type(self).path is not Effect.path
 
     def true_posture(self, q, theta, ctx):
         return q
@@ -88,7 +97,7 @@ class PassiveJointMoment(Effect):
     name = "passive_joint_moment"
     predicts = "residual growing exponentially towards the ends of a joint's range, of opposite sign at the two ends"
 
-    def parameters(self, ident):
+    def parameters(self, leg):
         out = []
         for j in JOINTS:
             out.append(EffectParameter(f"{j}_low_end_Nm", 0.0, -500.0, 500.0, 10.0, "N m"))
@@ -117,7 +126,7 @@ class AngleOffset(Effect):
     name = "angle_offset"
     predicts = "residual proportional to the slope of the moment-angle curve: of opposite sign on its two flanks"
 
-    def parameters(self, ident):
+    def parameters(self, leg):
         return [EffectParameter(f"{j}_offset_rad", 0.0, -25 * DEG, 25 * DEG, 0.1, "rad") for j in JOINTS]
 
     def true_posture(self, q, theta, ctx):
@@ -137,8 +146,11 @@ class Coactivation(Effect):
     name = "coactivation"
     predicts = "moments below the model where the antagonists are strong, depending also on the other joint"
 
-    def parameters(self, ident):
+    def parameters(self, leg):
         return [EffectParameter(f"{j}_antagonist_activation", 0.0, 0.0, 0.6, 0.1, "1") for j in JOINTS]
+
+    def activates_antagonists(self) -> bool:
+        return True
 
     def activation(self, a, theta, ctx):
         if ctx.agonist:
@@ -158,8 +170,8 @@ class OptimalLengthScale(Effect):
     name = "optimal_length_scale"
     predicts = "moment-angle curves wider or narrower than the model, shifted for the muscles concerned"
 
-    def parameters(self, ident):
-        return [EffectParameter(f"{m}_scale", 1.0, 0.5, 2.5, 1.0, "1") for m in ident.leg.muscle_names]
+    def parameters(self, leg):
+        return [EffectParameter(f"{m}_scale", 1.0, 0.5, 2.5, 1.0, "1") for m in leg.muscle_names]
 
     def muscle_parameters(self, p, theta, ctx):
         p = dict(p)
@@ -180,7 +192,7 @@ class MomentArmVariation(Effect):
     name = "moment_arm_variation"
     predicts = "residual that grows linearly with the distance from mid-range, and curves shifted"
 
-    def parameters(self, ident):
+    def parameters(self, leg):
         return [EffectParameter(f"{j}_relative_slope_per_rad", 0.0, -1.2, 1.2, 0.2, "1/rad") for j in JOINTS]
 
     def path(self, L0, r0, q, theta, ctx):
@@ -202,7 +214,7 @@ class ActivationDeficit(Effect):
     name = "activation_deficit"
     predicts = "moments below the model by a fraction that is constant or changes linearly along the range"
 
-    def parameters(self, ident):
+    def parameters(self, leg):
         out = []
         for j in JOINTS:
             out.append(EffectParameter(f"{j}_deficit", 0.0, 0.0, 0.6, 0.1, "1"))
@@ -217,15 +229,16 @@ class ActivationDeficit(Effect):
         return a * (1 - theta[f"{j}_deficit"] - theta[f"{j}_deficit_slope_per_rad"] * (ctx.q[ctx.task.joint_index] - mid))
 
 
-EFFECTS: dict[str, type[Effect]] = {cls.name: cls for cls in (
+#: The candidate effects of the residual loop, by name (add a class above and list it here).
+CANDIDATES: dict[str, type[Effect]] = {cls.name: cls for cls in (
     PassiveJointMoment, AngleOffset, Coactivation, OptimalLengthScale, MomentArmVariation, ActivationDeficit)}
 
 
 def make_effect(name: str) -> Effect:
     try:
-        return EFFECTS[name]()
+        return CANDIDATES[name]()
     except KeyError:
-        raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(EFFECTS)}") from None
+        raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(CANDIDATES)}") from None
 
 
 #: Magnitudes an effect typically has in human data, for planting it in generated data
@@ -245,11 +258,11 @@ TYPICAL = {
 }
 
 
-def planted_values(name: str, magnitude: float, ident) -> dict:
+def planted_values(name: str, magnitude: float, leg) -> dict:
     """Parameter values of effect ``name`` at ``magnitude`` x its typical size (shape parameters unscaled)."""
     effect = make_effect(name)
     values = {}
-    for p in effect.parameters(ident):
+    for p in effect.parameters(leg):
         typical = TYPICAL[name].get(p.name, p.neutral)
         v = typical if not p.score else p.neutral + magnitude * (typical - p.neutral)
         values[p.name] = float(np.clip(v, p.lower, p.upper))

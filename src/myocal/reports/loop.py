@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, plots
-from .fileio import atomic_write_json, atomic_write_text
-from .fit_report import fit_dict
-from .leg import TASKS
-from .loop import LoopResult, task_rms
+from .. import __version__
+from ..body.leg import TASKS
+from ..fileio import atomic_write_json, atomic_write_text
+from ..isometric import loop
+from ..isometric.loop import LoopResult, task_rms
+from . import plots
+from .fit import fit_dict
 
 
 def _num(v):
@@ -57,8 +59,9 @@ def loop_dict(result: LoopResult) -> dict:
                   "parameters": final_fit["parameters"], "muscles": final_fit["muscles"],
                   "strength_scale": {sid: s["strength_scale"] for sid, s in final_fit["subjects"].items()},
                   "residual_analysis": result.final_analysis},
-        "method": {"score_alpha": 1e-3, "heldout_alpha": 0.005, "folds": 4,
-                   "heldout": "leave-one-posture-out: every 4th point of each sweep held out in turn, model refitted",
+        "method": {"score_alpha": loop.SCORE_ALPHA, "heldout_alpha": loop.HELDOUT_ALPHA, "folds": loop.FOLDS,
+                   "heldout": f"leave-one-posture-out: every {loop.FOLDS}th point of each sweep held out in turn, "
+                              "model refitted",
                    "acceptance": "score test p < alpha, refit converges to a lower cost, and held-out weighted "
                                  "squared errors fall (one-sided paired t-test p < heldout_alpha)"},
         "wall_time_s": result.wall_time_s,

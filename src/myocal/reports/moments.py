@@ -10,11 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, plots
-from .fileio import atomic_write_json, atomic_write_text
-from .leg import TASKS, ModelOptions
-from .prediction import hip_extension_map, muscle_moment_at, parameter_set, predict_subject, task_curve
-from .subjects import load_subjects
+from .. import __version__
+from ..body.leg import TASKS, ModelOptions
+from ..body.parameter_sets import parameter_set
+from ..fileio import atomic_write_json, atomic_write_text
+from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
+from ..isometric.subjects import load_subjects
+from . import plots
 
 #: Posture where the 1998 paper's Fig. 3 claim is checked: neutral hip, straight knee.
 NEUTRAL_DEG = (0.0, 0.0, 0.0)

@@ -8,8 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .fileio import atomic_path  # noqa: E402
-from .leg import TASKS  # noqa: E402
+from ..body.leg import TASKS  # noqa: E402
+from ..fileio import atomic_path  # noqa: E402
 
 _TASK_TITLES = {t: t.value.replace("_", " ") for t in TASKS}
 

@@ -59,11 +59,12 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
-from .fileio import read_user_text
-from .leg import Leg, ModelOptions
-from .muscle.force_length import ForceLengthShape
-from .muscle.hill import HILL_PARAMETERS
+from ..body.leg import Leg, ModelOptions
+from ..errors import InputError
+from ..fileio import read_user_text
+from ..muscle import hill
+from ..muscle.force_length import ForceLengthShape
+from ..muscle.hill import HILL_PARAMETERS
 
 STRENGTH_SCALE = "strength_scale"
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
@@ -80,10 +81,11 @@ _SECTIONS = {
 }
 _PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
                    "reference_subject"}
-#: Positivity: parameters that must stay positive whatever the bounds say.
-_POSITIVE = {"max_isometric_force", "optimal_fiber_length", "fiber_width", "tendon_slack_length",
-             "tendon_strain_at_max_force", "max_contraction_velocity", "activation_time", "deactivation_time",
-             STRENGTH_SCALE}
+
+
+def is_positive(name: str) -> bool:
+    """Must the parameter stay positive whatever the bounds say (the Hill record's ``positive``)?"""
+    return name == STRENGTH_SCALE or hill.MODEL.parameter(name).positive
 
 
 @dataclass(frozen=True)
@@ -121,7 +123,7 @@ class ProblemSpec:
     document: dict = field(repr=False, default_factory=dict)
 
 
-def _line_of(text: str, key: str, section: str | None = None) -> int | None:
+def line_of(text: str, key: str, section: str | None = None) -> int | None:
     """First line that defines ``key`` (inside ``[section]`` when given)."""
     in_section = section is None
     for i, raw in enumerate(text.splitlines(), start=1):
@@ -137,126 +139,143 @@ def _line_of(text: str, key: str, section: str | None = None) -> int | None:
     return None
 
 
-def load_problem(path) -> ProblemSpec:
-    """Read and validate a problem file; raise :class:`InputError` naming file and line."""
-    path = Path(path)
-    text = read_user_text(path, "problem file")
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(path, f"not valid TOML: {exc}") from None
+class _Reader:
+    """One problem file being read: its text and document, and errors that name its lines."""
 
-    def fail(message, key=None, section=None):
-        raise InputError(path, message, line=_line_of(text, key, section) if key else None)
+    def __init__(self, path: Path):
+        self.path = path
+        self.text = read_user_text(path, "problem file")
+        try:
+            self.doc = tomllib.loads(self.text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(path, f"not valid TOML: {exc}") from None
 
-    for section, value in doc.items():
-        if section not in _SECTIONS:
-            fail(f"unknown section [{section}]; expected one of {', '.join('[' + s + ']' for s in _SECTIONS)}",
-                 section)
-        if not isinstance(value, dict):
-            fail(f"{section} must be a table", section)
-        allowed = _SECTIONS[section]
-        if allowed is not None:
-            for key in value:
+    def fail(self, message, key=None, section=None):
+        raise InputError(self.path, message, line=line_of(self.text, key, section) if key else None)
+
+    def check_sections(self) -> None:
+        for section, value in self.doc.items():
+            if section not in _SECTIONS:
+                self.fail(f"unknown section [{section}]; expected one of "
+                          f"{', '.join('[' + s + ']' for s in _SECTIONS)}", section)
+            if not isinstance(value, dict):
+                self.fail(f"{section} must be a table", section)
+            allowed = _SECTIONS[section]
+            for key in value if allowed is not None else ():
                 if key not in allowed:
-                    fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(allowed))}",
-                         key, section)
+                    self.fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(allowed))}",
+                              key, section)
 
-    problem = doc.get("problem", {})
-    name = problem.get("name", path.stem)
-    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
-        fail("problem name must be letters, digits, '_' or '-'", "name", "problem")
+    def model(self) -> tuple[str, ModelOptions]:
+        model = self.doc.get("model", {})
+        parameter_set = model.get("parameters", "theoretical")
+        if not isinstance(parameter_set, str):
+            self.fail("model.parameters must be 'published', 'theoretical' or a path", "parameters", "model")
+        if parameter_set not in ("published", "theoretical"):
+            candidate = (self.path.parent / parameter_set).resolve()
+            if not candidate.is_file():
+                self.fail(f"model.parameters: no such leg file {candidate}", "parameters", "model")
+            parameter_set = str(candidate)
+        try:
+            shape = ForceLengthShape(model.get("force_length", "gaussian"))
+        except ValueError:
+            self.fail(f"model.force_length must be one of {', '.join(s.value for s in ForceLengthShape)}",
+                      "force_length", "model")
+        pee = model.get("parallel_elastic", False)
+        if not isinstance(pee, bool):
+            self.fail("model.parallel_elastic must be true or false", "parallel_elastic", "model")
+        return parameter_set, ModelOptions(shape, pee)
 
-    model = doc.get("model", {})
-    parameter_set = model.get("parameters", "theoretical")
-    if not isinstance(parameter_set, str):
-        fail("model.parameters must be 'published', 'theoretical' or a path", "parameters", "model")
-    if parameter_set not in ("published", "theoretical"):
-        candidate = (path.parent / parameter_set).resolve()
-        if not candidate.is_file():
-            fail(f"model.parameters: no such leg file {candidate}", "parameters", "model")
-        parameter_set = str(candidate)
-    try:
-        shape = ForceLengthShape(model.get("force_length", "gaussian"))
-    except ValueError:
-        fail(f"model.force_length must be one of {', '.join(s.value for s in ForceLengthShape)}",
-             "force_length", "model")
-    pee = model.get("parallel_elastic", False)
-    if not isinstance(pee, bool):
-        fail("model.parallel_elastic must be true or false", "parallel_elastic", "model")
-
-    folders = doc.get("subjects", {}).get("folders", [])
-    if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):
-        fail("subjects.folders must be a list of folder names", "folders", "subjects")
-    subject_folders = tuple((path.parent / f).resolve() for f in folders)
-
-    morphology = tuple(doc.get("fixed", {}).get("from_morphology", []))
-    for p in morphology:
-        if p not in HILL_PARAMETERS:
-            fail(f"fixed.from_morphology: unknown parameter {p!r}", "from_morphology", "fixed")
-
-    specs = []
-    for pname, entry in doc.get("parameters", {}).items():
-        section = f"parameters.{pname}"
-        if pname not in FREE_PARAMETER_NAMES:
-            fail(f"unknown parameter {pname!r}; expected one of {', '.join(FREE_PARAMETER_NAMES)}", pname)
-        if not isinstance(entry, dict):
-            fail(f"[{section}] must be a table", pname)
-        if pname in morphology:
-            fail(f"{pname} is both fixed from morphology and free", pname)
-        for key in entry:
-            if key not in _PARAMETER_KEYS:
-                fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(_PARAMETER_KEYS))}",
-                     key, section)
+    def _muscles(self, pname, entry, section) -> tuple[str, ...]:
         muscles = entry.get("muscles", "all" if pname != STRENGTH_SCALE else None)
         if pname == STRENGTH_SCALE:
             if muscles is not None:
-                fail("strength_scale applies to all muscles of a subject; remove 'muscles'", "muscles", section)
-            muscles = ()
-        elif muscles == "all":
-            muscles = ("all",)
-        elif isinstance(muscles, list) and muscles and all(isinstance(m, str) for m in muscles):
-            muscles = tuple(muscles)
-        else:
-            fail(f"[{section}] muscles must be \"all\" or a list of muscle names", "muscles", section)
-        sharing = entry.get("sharing", "per_subject" if pname == STRENGTH_SCALE else "shared")
-        if sharing not in ("shared", "per_subject"):
-            fail(f"[{section}] sharing must be 'shared' or 'per_subject'", "sharing", section)
+                self.fail("strength_scale applies to all muscles of a subject; remove 'muscles'", "muscles", section)
+            return ()
+        if muscles == "all":
+            return ("all",)
+        if isinstance(muscles, list) and muscles and all(isinstance(m, str) for m in muscles):
+            return tuple(muscles)
+        self.fail(f"[{section}] muscles must be \"all\" or a list of muscle names", "muscles", section)
+
+    def _numbers(self, entry, section) -> dict:
         numbers = {}
         for key in ("start", "lower", "upper", "relative_lower", "relative_upper", "scale"):
             value = entry.get(key)
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not math.isfinite(value)):
-                fail(f"[{section}] {key} must be a finite number", key, section)
+                self.fail(f"[{section}] {key} must be a finite number", key, section)
             numbers[key] = None if value is None else float(value)
         if numbers["lower"] is not None and numbers["relative_lower"] is not None:
-            fail(f"[{section}] give lower or relative_lower, not both", "relative_lower", section)
+            self.fail(f"[{section}] give lower or relative_lower, not both", "relative_lower", section)
         if numbers["upper"] is not None and numbers["relative_upper"] is not None:
-            fail(f"[{section}] give upper or relative_upper, not both", "relative_upper", section)
+            self.fail(f"[{section}] give upper or relative_upper, not both", "relative_upper", section)
         if numbers["scale"] is not None and numbers["scale"] <= 0:
-            fail(f"[{section}] scale must be positive", "scale", section)
+            self.fail(f"[{section}] scale must be positive", "scale", section)
+        return numbers
+
+    def parameter(self, pname, entry, morphology) -> ParameterSpec:
+        section = f"parameters.{pname}"
+        if pname not in FREE_PARAMETER_NAMES:
+            self.fail(f"unknown parameter {pname!r}; expected one of {', '.join(FREE_PARAMETER_NAMES)}", pname)
+        if not isinstance(entry, dict):
+            self.fail(f"[{section}] must be a table", pname)
+        if pname in morphology:
+            self.fail(f"{pname} is both fixed from morphology and free", pname)
+        for key in entry:
+            if key not in _PARAMETER_KEYS:
+                self.fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(_PARAMETER_KEYS))}",
+                          key, section)
+        muscles = self._muscles(pname, entry, section)
+        sharing = entry.get("sharing", "per_subject" if pname == STRENGTH_SCALE else "shared")
+        if sharing not in ("shared", "per_subject"):
+            self.fail(f"[{section}] sharing must be 'shared' or 'per_subject'", "sharing", section)
+        n = self._numbers(entry, section)
         ref = entry.get("reference_subject")
         if ref is not None and (pname != STRENGTH_SCALE or sharing != "per_subject"):
-            fail("reference_subject is only for a per-subject strength_scale", "reference_subject", section)
-        specs.append(ParameterSpec(pname, muscles, sharing, numbers["start"], numbers["lower"], numbers["upper"],
-                                   numbers["relative_lower"], numbers["relative_upper"], numbers["scale"], ref))
+            self.fail("reference_subject is only for a per-subject strength_scale", "reference_subject", section)
+        return ParameterSpec(pname, muscles, sharing, n["start"], n["lower"], n["upper"], n["relative_lower"],
+                             n["relative_upper"], n["scale"], ref)
 
+    def multistart(self) -> tuple[int, int]:
+        multistart = self.doc.get("multistart", {})
+        starts, seed = multistart.get("starts", 1), multistart.get("seed", 0)
+        if isinstance(starts, bool) or not isinstance(starts, int) or not 1 <= starts <= 1000:
+            self.fail("multistart.starts must be an integer from 1 to 1000", "starts", "multistart")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            self.fail("multistart.seed must be a non-negative integer", "seed", "multistart")
+        return starts, seed
+
+
+def load_problem(path) -> ProblemSpec:
+    """Read and validate a problem file; raise :class:`InputError` naming file and line."""
+    path = Path(path)
+    r = _Reader(path)
+    r.check_sections()
+    doc = r.doc
+    name = doc.get("problem", {}).get("name", path.stem)
+    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
+        r.fail("problem name must be letters, digits, '_' or '-'", "name", "problem")
+    parameter_set, options = r.model()
+    folders = doc.get("subjects", {}).get("folders", [])
+    if not isinstance(folders, list) or not all(isinstance(f, str) for f in folders):
+        r.fail("subjects.folders must be a list of folder names", "folders", "subjects")
+    morphology = tuple(doc.get("fixed", {}).get("from_morphology", []))
+    for p in morphology:
+        if p not in HILL_PARAMETERS:
+            r.fail(f"fixed.from_morphology: unknown parameter {p!r}", "from_morphology", "fixed")
+    specs = tuple(r.parameter(pname, entry, morphology) for pname, entry in doc.get("parameters", {}).items())
     weighting = doc.get("objective", {}).get("weighting", "task_peak")
     if weighting not in WEIGHTINGS:
-        fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
-    multistart = doc.get("multistart", {})
-    starts = multistart.get("starts", 1)
-    seed = multistart.get("seed", 0)
-    if isinstance(starts, bool) or not isinstance(starts, int) or not 1 <= starts <= 1000:
-        fail("multistart.starts must be an integer from 1 to 1000", "starts", "multistart")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        fail("multistart.seed must be a non-negative integer", "seed", "multistart")
+        r.fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
+    starts, seed = r.multistart()
     ipopt = dict(doc.get("ipopt", {}))
     for key, value in ipopt.items():
         if not isinstance(value, (int, float, str)) or isinstance(value, bool):
-            fail(f"ipopt option {key} must be a number or a string", key, "ipopt")
-    return ProblemSpec(path.resolve(), name, problem.get("description", ""), parameter_set, ModelOptions(shape, pee),
-                       subject_folders, tuple(specs), morphology, weighting, ipopt, starts, seed, doc)
+            r.fail(f"ipopt option {key} must be a number or a string", key, "ipopt")
+    return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
+                       tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
+                       starts, seed, doc)
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -267,11 +286,11 @@ def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
             if m != "all" and m not in leg.muscle_names:
                 raise InputError(spec.path, f"[parameters.{p.name}] unknown muscle {m!r}; the leg has "
                                             f"{', '.join(leg.muscle_names)}",
-                                 line=_line_of(text, "muscles", f"parameters.{p.name}"))
+                                 line=line_of(text, "muscles", f"parameters.{p.name}"))
         if p.reference_subject is not None and p.reference_subject not in subject_ids:
             raise InputError(spec.path, f"[parameters.{p.name}] reference_subject {p.reference_subject!r} is not "
                                         f"among the subjects ({', '.join(subject_ids)})",
-                             line=_line_of(text, "reference_subject", f"parameters.{p.name}"))
+                             line=line_of(text, "reference_subject", f"parameters.{p.name}"))
 
 
 def resolved_toml(spec: ProblemSpec, subject_folders) -> str:

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_write_json, atomic_write_text
-from .fit_report import json_key, write_failure, write_fit
-from .identification import resolve, solve
-from .leg import TASKS
-from .problem import load_problem
+from ..body.leg import TASKS
+from ..fileio import atomic_write_json, atomic_write_text
+from ..isometric.identification import resolve, solve
+from ..isometric.problem import load_problem
+from .fit import json_key, write_failure, write_fit
 
 DEFAULT_PROBLEMS = ("theoretical", "width_slack", "lceopt_slack", "phenomenological")
 TABLE_PARAMETERS = ("fiber_width", "optimal_fiber_length", "tendon_slack_length", "max_isometric_force")

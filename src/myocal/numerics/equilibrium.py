@@ -1,4 +1,4 @@
-"""Robust numerical solution of the isometric Hill-model equilibrium.
+"""Robust numerical solution of the isometric Hill-model equilibrium: the one specification.
 
 For given active state ``a`` and muscle--tendon length ``Lm`` the isometric
 equilibrium is the CE length at which the force balance ``g(Lce) = F_SEE -
@@ -9,6 +9,21 @@ sign-changing bracket always exists for a parallel-fibred muscle.  The solver
 finds that bracket and then runs a vectorised, bracket-safeguarded Newton
 iteration (Newton steps that leave the bracket are replaced by bisection), so it
 converges from any start for every point of a batch.
+
+The specification, shared with the generated C driver (``myocal/export/c/myocal_equilibrium.c``,
+whose constants come from this module through the generated header):
+
+1. start where the tendon would carry the activation's force: belly length
+   ``(Lm - SEEslack (1 + umax sqrt(a))) / Lceopt``, turned into a fibre length
+   ``sqrt(belly+^2 + sin^2 phi0)`` for a pennated muscle;
+2. bracket ``[start - w, start + w]`` with ``w =`` :data:`BRACKET_HALF_WIDTH`, the lower end
+   never below :data:`LOWEST_FIBER_FACTOR` ``sin(phi0)`` (a fibre cannot be shorter than the
+   muscle's thickness: there ``cos(phi) = 0``); ``w`` doubles (at most :data:`BRACKET_DOUBLINGS`
+   times) at an end where the residual has the wrong sign;
+3. Newton--Raphson safeguarded by bisection (Numerical Recipes' rtsafe): bisect when Newton
+   leaves the bracket or would not halve the step before last; stop at ``|g| <=``
+   :data:`TOLERANCE` (Fmax) or when the bracket has collapsed to round-off, at most
+   :data:`MAX_ITERATIONS` iterations; converged if ``|g| <=`` :data:`ACCEPTED_RESIDUAL`.
 
 This module is numerics: it evaluates the ``hill_isometric`` Function of
 :mod:`myocal.muscle.hill` and never defines physics of its own.
@@ -21,7 +36,20 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .muscle.hill import HILL_PARAMETERS
+from ..muscle.hill import HILL_PARAMETERS
+
+#: half width of the first bracket around the start, Lceopt
+BRACKET_HALF_WIDTH = 0.25
+#: how often the bracket's half width may double before a point counts as unbracketed
+BRACKET_DOUBLINGS = 60
+#: shortest fibre tried, as a multiple of sin(phi0) (cos(phi) vanishes at sin(phi0))
+LOWEST_FIBER_FACTOR = 1.0 + 1e-12
+#: residual at which the iteration stops, Fmax
+TOLERANCE = 1e-12
+#: largest residual of a solution reported as converged, Fmax
+ACCEPTED_RESIDUAL = 1e-10
+#: iteration limit of the safeguarded Newton phase
+MAX_ITERATIONS = 200
 
 _I_LCEOPT = HILL_PARAMETERS.index("optimal_fiber_length")
 _I_SLACK = HILL_PARAMETERS.index("tendon_slack_length")
@@ -80,7 +108,7 @@ class _BatchEvaluator:
 
 
 def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameters,
-                    tol: float = 1e-12, max_iter: int = 200) -> EquilibriumResult:
+                    tol: float = TOLERANCE, max_iter: int = MAX_ITERATIONS) -> EquilibriumResult:
     """Solve ``g(Lce; a, Lm, p) = 0`` for every point of a batch.
 
     Parameters
@@ -108,15 +136,15 @@ def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameter
     belly = (lm - slack * (1 + umax * np.sqrt(np.clip(a, 0, 1)))) / lceopt
     start = np.sqrt(np.maximum(belly, 0.0) ** 2 + sin_phi0**2)
     start = np.where(sin_phi0 > 0, start, belly)
-    lowest = np.where(sin_phi0 > 0, sin_phi0 * (1 + 1e-12), -np.inf)
+    lowest = np.where(sin_phi0 > 0, sin_phi0 * LOWEST_FIBER_FACTOR, -np.inf)
 
     evaluate = _BatchEvaluator(fn, a, lm, P)
-    lo = np.maximum(start - 0.25, lowest)
-    hi = start + 0.25
+    lo = np.maximum(start - BRACKET_HALF_WIDTH, lowest)
+    hi = start + BRACKET_HALF_WIDTH
     g_lo, _, _ = evaluate(lo)
     g_hi, _, _ = evaluate(hi)
-    step = np.full(lm.shape, 0.25)
-    for _ in range(60):
+    step = np.full(lm.shape, BRACKET_HALF_WIDTH)
+    for _ in range(BRACKET_DOUBLINGS):
         need_lo = (g_lo <= 0) & (lo > lowest)
         need_hi = g_hi >= 0
         if not (need_lo.any() or need_hi.any()):
@@ -166,5 +194,5 @@ def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameter
     residual, _, force = evaluate(np.where(bracketed, x, 1.0))
     residual = np.where(bracketed, residual, np.nan)
     force = np.where(bracketed, force, np.nan)
-    converged = bracketed & (np.abs(residual) <= max(tol, 1e-10))
+    converged = bracketed & (np.abs(residual) <= max(tol, ACCEPTED_RESIDUAL))
     return EquilibriumResult(np.where(bracketed, x, np.nan), force, residual, converged, iterations)

@@ -3,10 +3,12 @@
 CasADi's code generator writes the implicit state equation ``f(x, xdot, u, p) = 0``
 of one muscle and of the eight-muscle leg, with Jacobians, from the very Functions
 the fit uses; parameters are inputs, or baked in from a parameter set or a fit
-result.  A small hand-written C driver (:data:`EQUILIBRIUM_C`) adds the isometric
-equilibrium ``(a, Lm) -> Lce, force`` as a bracketed, safeguarded Newton loop over
-the generated residual.  Everything is written inside the output folder: the C
-sources, a documented header, a Makefile, an example program.
+result.  A hand-written C driver (``myocal/export/c/myocal_equilibrium.c``, package data)
+adds the isometric equilibrium ``(a, Lm) -> Lce, force`` over the generated residual,
+following the specification of :mod:`myocal.numerics.equilibrium` (pennation-aware
+bracket, safeguarded Newton; its constants are written into the header).  Everything is
+written inside the output folder: the C sources, a documented header, a Makefile, an
+example program.  :mod:`myocal.export.verify` checks the compiled library against Python.
 """
 
 from __future__ import annotations
@@ -16,18 +18,19 @@ import json
 import re
 import shutil
 import subprocess
+import tempfile
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from .errors import InputError
-from .fileio import atomic_write_text
-from .leg import LEG_MUSCLE_PARAMETERS, Leg, ModelOptions, load_leg, state_function
-from .muscle import hill
-from .muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
-from .prediction import parameter_set
+from ..body.leg import LEG_MUSCLE_PARAMETERS, Leg, ModelOptions, load_leg, state_function
+from ..fileio import atomic_write_text
+from ..muscle import hill
+from ..muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
+from ..numerics import equilibrium
 
 MODEL_C = "myocal_model.c"
 LIBRARY = "libmyocal_model.so"
@@ -49,38 +52,6 @@ def _void_unused(source: str) -> str:
             names = [re.split(r"[\s\*]+", p.strip())[-1] for p in m.group(2).split(",")]
             out.append("  " + " ".join(f"(void){n};" for n in names if n))
     return "\n".join(out) + "\n"
-
-
-def leg_from_fit(path) -> Leg:
-    """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
-    from .fit_report import JSON_KEYS
-
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
-    if not isinstance(doc, dict) or "muscles" not in doc or "model" not in doc:
-        raise InputError(path, "not a myocal fit.json (expected keys 'model' and 'muscles')")
-    if doc.get("success") is not True:
-        raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
-    _, leg = parameter_set(doc["model"]["parameter_set"])
-    inverse = {v: k for k, v in JSON_KEYS.items()}
-    per_parameter: dict[str, dict] = {}
-    for muscle, entry in doc["muscles"].items():
-        for key, value in entry.items():
-            if key in ("published", "fitted"):
-                continue
-            name = inverse.get(key, key)
-            if name not in HILL_PARAMETERS:
-                raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
-            per_parameter.setdefault(name, {})[muscle] = value
-    try:
-        return leg.with_muscle_parameters(**per_parameter)
-    except KeyError as exc:
-        raise InputError(path, str(exc.args[0])) from None
 
 
 def _sparsity_doc(sp: ca.Sparsity) -> str:
@@ -152,155 +123,6 @@ def _function_doc(fn: ca.Function, muscle_names) -> str:
     return "\n".join(L)
 
 
-EQUILIBRIUM_C = r"""/* Isometric equilibrium of myocal Hill muscles: hand-written driver around the
- * CasADi-generated residual myocal_muscle_isometric (part of myocal, not generated).
- *
- * For activation a and muscle-tendon length Lm, find Lce with
- *   g(Lce) = F_SEE(Lm - Lce Lceopt) - (a F1(Lce) + F_PEE(Lce)) = 0   (Vce = 0).
- * Bracket (parallel-fibred muscle): at
- *   lo = min((Lm - SEEslack (1 + umax))/Lceopt, PEEslack) - 0.01  the SEE carries more than Fmax
- *        and the PEE is slack, so g(lo) > 0;
- *   hi = max((Lm - SEEslack)/Lceopt, PEEslack) + 0.01  the SEE is slack and the PEE and CE pull,
- *        so g(hi) < 0.
- * Inside it, Newton steps that leave the bracket or stall are replaced by bisection
- * (Numerical Recipes' rtsafe), so the loop converges for every input.
- */
-#include <math.h>
-#include "myocal_model.h"
-#include "myocal.h"
-
-static int isometric_eval(const double *p, double lce, double a, double lm, double *g, double *dg, double *force) {
-  const casadi_real *arg[MYOCAL_ISO_SZ_ARG];
-  casadi_real *res[MYOCAL_ISO_SZ_RES];
-  casadi_int iw[MYOCAL_ISO_SZ_IW + 1];
-  casadi_real w[MYOCAL_ISO_SZ_W + 1];
-  arg[0] = &lce; arg[1] = &a; arg[2] = &lm; arg[3] = p;
-  res[0] = g; res[1] = dg; res[2] = force;
-  return myocal_muscle_isometric(arg, res, iw, w, 0);
-}
-
-int myocal_isometric_equilibrium(const double *p, double a, double lm, double tol, int max_iter,
-                                 double *lce, double *force, double *residual) {
-  const double lceopt = p[MYOCAL_P_OPTIMAL_FIBER_LENGTH];
-  const double slack = p[MYOCAL_P_TENDON_SLACK_LENGTH];
-  const double umax = p[MYOCAL_P_TENDON_STRAIN_AT_MAX_FORCE];
-  const double pee_slack = p[MYOCAL_P_PEE_SLACK_LENGTH];
-  double lo = fmin((lm - slack * (1.0 + umax)) / lceopt, pee_slack) - 0.01;
-  double hi = fmax((lm - slack) / lceopt, pee_slack) + 0.01;
-  double x, g, dg, f, dx, dx_old;
-  int it;
-  if (a > 0.0) {  /* start where the tendon carries about force a */
-    x = (lm - slack * (1.0 + umax * sqrt(a > 1.0 ? 1.0 : a))) / lceopt;
-    if (!(x > lo && x < hi)) x = 0.5 * (lo + hi);
-  } else {
-    x = (lm - slack) / lceopt;
-    if (!(x > lo && x < hi)) x = 0.5 * (lo + hi);
-  }
-  dx_old = hi - lo;
-  dx = dx_old;
-  for (it = 1; it <= max_iter; ++it) {
-    if (isometric_eval(p, x, a, lm, &g, &dg, &f)) return -2;
-    if (fabs(g) <= tol) {
-      *lce = x; *force = f; *residual = g;
-      return it;
-    }
-    if (g > 0.0) lo = x; else hi = x;
-    if (!(dg < 0.0 || dg > 0.0) || fabs(2.0 * g) > fabs(dx_old * dg) ||
-        x - g / dg <= lo || x - g / dg >= hi) {
-      dx_old = dx;
-      dx = 0.5 * (hi - lo);
-      x = lo + dx;
-    } else {
-      dx_old = dx;
-      dx = g / dg;
-      x -= dx;
-    }
-    if (hi - lo <= 4.0 * 2.220446049250313e-16 * fmax(1.0, fabs(x))) break;
-  }
-  if (isometric_eval(p, x, a, lm, &g, &dg, &f)) return -2;
-  *lce = x; *force = f; *residual = g;
-  return fabs(g) <= 1e-10 ? it : -1;
-}
-
-int myocal_isometric_batch(int n, const double *p, int p_stride, const double *a, const double *lm,
-                           double *lce, double *force) {
-  int i, failures = 0;
-  double residual;
-  for (i = 0; i < n; ++i) {
-    if (myocal_isometric_equilibrium(p + (long)i * p_stride, a[i], lm[i], 1e-12, 200, lce + i, force + i,
-                                     &residual) < 0) ++failures;
-  }
-  return failures;
-}
-
-int myocal_leg8_isometric(const double *p, const double *q, const double *a,
-                          double *lce, double *force, double *moment) {
-  int m, failures = 0;
-  double residual;
-  moment[0] = moment[1] = moment[2] = 0.0;
-  for (m = 0; m < MYOCAL_N_MUSCLES; ++m) {
-    const double *pm = p + m * MYOCAL_N_LEG_MUSCLE_PARAMETERS;
-    const double *path = pm + MYOCAL_N_HILL_PARAMETERS;
-    const double lm = path[0] - path[1] * q[0] - path[2] * q[1] - path[3] * q[2];
-    if (myocal_isometric_equilibrium(pm, a[m], lm, 1e-12, 200, lce + m, force + m, &residual) < 0) ++failures;
-    moment[0] += path[1] * force[m];
-    moment[1] += path[2] * force[m];
-    moment[2] += path[3] * force[m];
-  }
-  return failures;
-}
-"""
-
-
-EXAMPLE_C = r"""/* Example: evaluate the eight-muscle leg's state equation and its Jacobian, and
- * solve the isometric equilibrium, from C.  Build with `make`, run with ./example. */
-#include <stdio.h>
-#include "myocal_model.h"
-#include "myocal.h"
-
-int main(void) {
-  double x[16], xdot[16], u[8], q[3] = {0.3, 0.5, -0.1};
-  double f[16], force[8], moment[3], lce[8], a[8];
-  const casadi_real *arg[MYOCAL_LEG_SZ_ARG];
-  casadi_real *res[MYOCAL_LEG_SZ_RES];
-  casadi_int iw[MYOCAL_LEG_SZ_IW + 1];
-  casadi_real w[MYOCAL_LEG_SZ_W + 1];
-  int i;
-  for (i = 0; i < 8; ++i) {
-    x[i] = 0.1 + 0.1 * i;       /* active states */
-    x[8 + i] = 0.8 + 0.05 * i;  /* normalised CE lengths */
-    xdot[i] = 0.0;
-    xdot[8 + i] = -0.5 + 0.15 * i; /* CE velocities, Lceopt/s */
-    u[i] = 0.5;
-    a[i] = (i % 2 == 0) ? 1.0 : 0.0;
-  }
-  arg[0] = x; arg[1] = xdot; arg[2] = u; arg[3] = MYOCAL_LEG8_PARAMETERS; arg[4] = q;
-  res[0] = f; res[1] = force; res[2] = moment;
-  if (myocal_leg8(arg, res, iw, w, 0)) return 1;
-  for (i = 0; i < 16; ++i) printf("f[%d] = %.17g\n", i, f[i]);
-  for (i = 0; i < 8; ++i) printf("force[%d] = %.17g\n", i, force[i]);
-  for (i = 0; i < 3; ++i) printf("moment[%d] = %.17g\n", i, moment[i]);
-  if (myocal_leg8_isometric(MYOCAL_LEG8_PARAMETERS, q, a, lce, force, moment) != 0) return 2;
-  for (i = 0; i < 8; ++i) printf("equilibrium lce[%d] = %.17g\n", i, lce[i]);
-  for (i = 0; i < 3; ++i) printf("equilibrium moment[%d] = %.17g\n", i, moment[i]);
-  return 0;
-}
-"""
-
-MAKEFILE = """# Build the generated myocal model: a shared library and the example program.
-CC ?= cc
-CFLAGS ?= -O2 -Wall -Wextra
-all: libmyocal_model.so example
-libmyocal_model.so: myocal_model.c myocal_equilibrium.c myocal_model.h myocal.h
-\t$(CC) $(CFLAGS) -fPIC -shared -o $@ myocal_model.c myocal_equilibrium.c -lm
-example: example.c libmyocal_model.so
-\t$(CC) $(CFLAGS) -o $@ example.c -L. -lmyocal_model -lm -Wl,-rpath,'$$ORIGIN'
-clean:
-\trm -f libmyocal_model.so example
-.PHONY: all clean
-"""
-
-
 @dataclass
 class Generated:
     out: Path
@@ -313,67 +135,58 @@ def _c_array(values) -> str:
     return "{" + ", ".join(repr(float(v)) for v in values) + "}"
 
 
-def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions(), muscles=None) -> Generated:
-    """Write C sources, header, Makefile and example into ``out`` (nothing outside it)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    leg = leg or load_leg()
-    muscle_fn = hill.state_function(options.force_length, options.parallel_elastic)
-    muscle = _renamed(muscle_fn, "myocal_muscle")
+def _functions(leg: Leg, options: ModelOptions, muscles) -> tuple[list[ca.Function], ca.Function, ca.Function]:
+    """The Functions to generate: muscle, isometric residual, leg, baked leg, baked single muscles."""
+    muscle = _renamed(hill.state_function(options.force_length, options.parallel_elastic), "myocal_muscle")
     # Simulators need df/d(x, xdot, u) at every step; identification also df/dp.
     # Two functions, so that a simulator does not pay for the parameter Jacobian.
     muscle_jac = muscle.factory("myocal_muscle_jac", muscle.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
     muscle_jac_p = muscle.factory("myocal_muscle_jac_p", muscle.name_in(), ["jac:f:p", "jac:force:p"])
-    iso = hill.isometric_function(options.force_length, options.parallel_elastic)
-    iso = _renamed(iso, "myocal_muscle_isometric")
-    n = len(leg.muscles)
-    legf = state_function(n, options)
-    leg_fn = _renamed(legf, "myocal_leg8")
+    iso = _renamed(hill.isometric_function(options.force_length, options.parallel_elastic), "myocal_muscle_isometric")
+    leg_fn = _renamed(state_function(len(leg.muscles), options), "myocal_leg8")
     leg_jac = leg_fn.factory("myocal_leg8_jac", leg_fn.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
     leg_jac_p = leg_fn.factory("myocal_leg8_jac_p", leg_fn.name_in(), ["jac:f:p", "jac:moment:p"])
-    # baked: the parameter vector is a constant of the generated code
-    pvec = leg.parameter_vector()
-    xs, xds, us, qs = (ca.MX.sym(nm, leg_fn.size1_in(nm)) for nm in ("x", "xdot", "u", "q"))
-    baked_out = leg_fn(x=xs, xdot=xds, u=us, p=ca.DM(pvec), q=qs)
-    baked = ca.Function("myocal_leg8_baked", [xs, xds, us, qs], [baked_out["f"], baked_out["force"],
-                        baked_out["moment"]], ["x", "xdot", "u", "q"], ["f", "force", "moment"]).expand()
+    baked = _baked(leg_fn, "myocal_leg8_baked", {"p": leg.parameter_vector()})
     baked_jac = baked.factory("myocal_leg8_baked_jac", baked.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])
     functions = [muscle, muscle_jac, muscle_jac_p, iso, leg_fn, leg_jac, leg_jac_p, baked, baked_jac]
     for name in muscles or []:
-        i = leg.index(name)
-        pm = leg.muscles[i].parameters.to_vector()
-        sx, sxd, su, slm = (ca.MX.sym(nm, muscle.size1_in(nm)) for nm in ("x", "xdot", "u", "lm"))
-        o = muscle(x=sx, xdot=sxd, u=su, p=ca.DM(pm), lm=slm)
-        fm = ca.Function(f"myocal_{name}", [sx, sxd, su, slm], [o["f"], o["force"]], ["x", "xdot", "u", "lm"],
-                         ["f", "force"]).expand()
+        pm = leg.muscles[leg.index(name)].parameters.to_vector()
+        fm = _baked(muscle, f"myocal_{name}", {"p": pm})
         functions += [fm, fm.factory(f"myocal_{name}_jac", fm.name_in(), ["jac:f:x", "jac:f:xdot", "jac:f:u"])]
+    return functions, iso, leg_fn
 
-    cg = ca.CodeGenerator(MODEL_C, {"with_header": True})
-    for fn in functions:
-        cg.add(fn)
-    tmp = out / ".codegen"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    cg.generate(str(tmp) + "/")
-    atomic_write_text(out / MODEL_C, _void_unused((tmp / MODEL_C).read_text()))
-    atomic_write_text(out / "myocal_model.h", (tmp / "myocal_model.h").read_text())
-    shutil.rmtree(tmp)
 
-    defines = [f"#define MYOCAL_P_{name.upper()} {i}" for i, name in enumerate(HILL_PARAMETERS)]
-    header = [
+def _baked(fn: ca.Function, name: str, constants: dict) -> ca.Function:
+    """``fn`` with some inputs replaced by constants (they become literals of the generated code)."""
+    inputs = [n for n in fn.name_in() if n not in constants]
+    symbols = {n: ca.MX.sym(n, fn.sparsity_in(n)) for n in inputs}
+    out = fn.call({**symbols, **{k: ca.DM(v) for k, v in constants.items()}})
+    return ca.Function(name, [symbols[n] for n in inputs], [out[n] for n in fn.name_out()], inputs,
+                       list(fn.name_out())).expand()
+
+
+def _equilibrium_defines() -> list[str]:
+    """The equilibrium specification's constants, from :mod:`myocal.numerics.equilibrium`."""
+    names = ("BRACKET_HALF_WIDTH", "BRACKET_DOUBLINGS", "LOWEST_FIBER_FACTOR", "TOLERANCE", "ACCEPTED_RESIDUAL",
+             "MAX_ITERATIONS")
+    return [f"#define MYOCAL_EQ_{n} {getattr(equilibrium, n)!r}" for n in names]
+
+
+def _header(leg: Leg, options: ModelOptions, functions, iso, leg_fn) -> str:
+    pvec = leg.parameter_vector()
+    lines = [
         "/* myocal generated model: documentation of every function, argument and Jacobian sparsity.",
         f" * Muscle model: three-element Hill (gait2d), force-length {options.force_length.value}, "
         f"PEE {'on' if options.parallel_elastic else 'off'}.",
         f" * Baked parameters: {leg.name} ({leg.source}), height {leg.height_m} m.",
         " * Units: SI; Lce in optimal CE lengths, forces in Fmax inside residuals, N outside. */",
         "#ifndef MYOCAL_H", "#define MYOCAL_H", '#include "myocal_model.h"',
-        f"#define MYOCAL_N_MUSCLES {n}", f"#define MYOCAL_N_HILL_PARAMETERS {len(HILL_PARAMETERS)}",
-        f"#define MYOCAL_N_LEG_MUSCLE_PARAMETERS {len(LEG_MUSCLE_PARAMETERS)}", *defines,
-        f"#define MYOCAL_ISO_SZ_ARG {iso.sz_arg()}", f"#define MYOCAL_ISO_SZ_RES {iso.sz_res()}",
-        f"#define MYOCAL_ISO_SZ_IW {iso.sz_iw()}", f"#define MYOCAL_ISO_SZ_W {iso.sz_w()}",
-        f"#define MYOCAL_LEG_SZ_ARG {leg_fn.sz_arg()}", f"#define MYOCAL_LEG_SZ_RES {leg_fn.sz_res()}",
-        f"#define MYOCAL_LEG_SZ_IW {leg_fn.sz_iw()}", f"#define MYOCAL_LEG_SZ_W {leg_fn.sz_w()}",
+        f"#define MYOCAL_N_MUSCLES {len(leg.muscles)}", f"#define MYOCAL_N_HILL_PARAMETERS {len(HILL_PARAMETERS)}",
+        f"#define MYOCAL_N_LEG_MUSCLE_PARAMETERS {len(LEG_MUSCLE_PARAMETERS)}",
+        *[f"#define MYOCAL_P_{name.upper()} {i}" for i, name in enumerate(HILL_PARAMETERS)],
+        "/* isometric equilibrium: the specification of myocal.numerics.equilibrium */", *_equilibrium_defines(),
+        *[f"#define MYOCAL_{tag}_SZ_{kind.upper()} {getattr(fn, 'sz_' + kind)()}"
+          for tag, fn in (("ISO", iso), ("LEG", leg_fn)) for kind in ("arg", "res", "iw", "w")],
         "",
         f"/* Muscles, in order: {', '.join(leg.muscle_names)}. */",
         f"/* The baked leg parameter vector ({pvec.size} entries, layout as the p input of myocal_leg8). */",
@@ -381,13 +194,13 @@ def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions()
         "",
     ]
     for fn in functions:
-        header.append(_function_doc(fn, leg.muscle_names))
-        header.append("")
-    header += [
+        lines += [_function_doc(fn, leg.muscle_names), ""]
+    lines += [
         "/* Isometric equilibrium of one muscle (Vce = 0): p is a myocal_muscle parameter vector (or a",
         " * muscle's block of the leg vector), a the active state, lm the muscle-tendon length (m).",
         " * On return lce (Lceopt), force (N) and the residual (Fmax). Returns the number of iterations,",
-        " * -1 if not converged to 1e-10 Fmax, -2 on an evaluation error. Parallel-fibred muscles. */",
+        " * -1 if no equilibrium was bracketed or the residual is above MYOCAL_EQ_ACCEPTED_RESIDUAL,",
+        " * -2 on an evaluation error. Pennated muscles included (constant-thickness model). */",
         "int myocal_isometric_equilibrium(const double *p, double a, double lm, double tol, int max_iter,",
         "                                 double *lce, double *force, double *residual);",
         "/* n equilibria; point i uses p + i*p_stride (p_stride 0: one parameter vector for all).",
@@ -400,13 +213,35 @@ def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions()
         "                          double *lce, double *force, double *moment);",
         "#endif",
     ]
-    atomic_write_text(out / "myocal.h", "\n".join(header) + "\n")
-    atomic_write_text(out / "myocal_equilibrium.c", EQUILIBRIUM_C)
-    atomic_write_text(out / "example.c", EXAMPLE_C)
-    atomic_write_text(out / "Makefile", MAKEFILE)
+    return "\n".join(lines) + "\n"
+
+
+def _c_source(name: str) -> str:
+    """A hand-written C file shipped with myocal (package data in ``myocal/export/c``)."""
+    return resources.files("myocal.export").joinpath("c", name).read_text(encoding="utf-8")
+
+
+def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions(), muscles=None) -> Generated:
+    """Write C sources, header, Makefile and example into ``out`` (nothing outside it)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    leg = leg or load_leg()
+    functions, iso, leg_fn = _functions(leg, options, muscles)
+    cg = ca.CodeGenerator(MODEL_C, {"with_header": True})
+    for fn in functions:
+        cg.add(fn)
+    with tempfile.TemporaryDirectory(dir=out, prefix=".codegen") as tmp:
+        cg.generate(str(tmp) + "/")
+        atomic_write_text(out / MODEL_C, _void_unused((Path(tmp) / MODEL_C).read_text()))
+        atomic_write_text(out / "myocal_model.h", (Path(tmp) / "myocal_model.h").read_text())
+    atomic_write_text(out / "myocal.h", _header(leg, options, functions, iso, leg_fn))
+    for name in ("myocal_equilibrium.c", "example.c", "Makefile"):
+        atomic_write_text(out / name, _c_source(name))
     meta = {"functions": [f.name() for f in functions], "parameter_set": leg.name, "height_m": leg.height_m,
             "force_length": options.force_length.value, "parallel_elastic": options.parallel_elastic,
-            "muscles": list(leg.muscle_names), "library": LIBRARY}
+            "muscles": list(leg.muscle_names), "library": LIBRARY,
+            "optimal_pennation_angles_rad": sorted({m.parameters.optimal_pennation_angle for m in leg.muscles}),
+            "parameter_vector": [float(v) for v in leg.parameter_vector()]}
     atomic_write_text(out / "myocal_codegen.json", json.dumps(meta, indent=2) + "\n")
     return Generated(out, meta["functions"], leg, options)
 
@@ -452,6 +287,9 @@ class CompiledModel:
         self._c.myocal_isometric_batch.restype = ctypes.c_int
         self._c.myocal_leg8_isometric.argtypes = [d, d, d, d, d, d]
         self._c.myocal_leg8_isometric.restype = ctypes.c_int
+        self._c.myocal_isometric_equilibrium.argtypes = [d, ctypes.c_double, ctypes.c_double, ctypes.c_double,
+                                                         ctypes.c_int, d, d, d]
+        self._c.myocal_isometric_equilibrium.restype = ctypes.c_int
 
     def function(self, name: str) -> ca.Function:
         if name not in self.meta["functions"]:
@@ -473,6 +311,23 @@ class CompiledModel:
                                                   self._ptr(lce), self._ptr(force))
         return lce, force, failures
 
+    def equilibria(self, parameters, activation, muscle_tendon_length):
+        """Point by point through ``myocal_isometric_equilibrium``: lce, force, residual and the C
+        return code of every point (iterations, or -1 not converged, -2 evaluation error)."""
+        from ..numerics.equilibrium import MAX_ITERATIONS, TOLERANCE
+
+        lm = np.atleast_1d(np.asarray(muscle_tendon_length, dtype=float))
+        a = np.broadcast_to(np.asarray(activation, dtype=float), lm.shape)
+        P = np.broadcast_to(np.asarray(parameters, dtype=float), (lm.size, len(HILL_PARAMETERS)))
+        out = np.zeros((4, lm.size))
+        cell = [ctypes.c_double() for _ in range(3)]
+        for i in range(lm.size):
+            p = np.ascontiguousarray(P[i])
+            out[3, i] = self._c.myocal_isometric_equilibrium(self._ptr(p), float(a[i]), float(lm[i]), TOLERANCE,
+                                                             MAX_ITERATIONS, *(ctypes.byref(c) for c in cell))
+            out[:3, i] = [c.value for c in cell]
+        return out[0], out[1], out[2], out[3].astype(int)
+
     def leg_isometric(self, parameters, q, a):
         p, q, a = (np.ascontiguousarray(v, dtype=float) for v in (parameters, q, a))
         lce, force, moment = np.zeros(8), np.zeros(8), np.zeros(3)
@@ -481,4 +336,4 @@ class CompiledModel:
         return lce, force, moment, failures
 
 
-__all__ = ["generate", "build", "CompiledModel", "leg_from_fit", "compiler"]
+__all__ = ["generate", "build", "CompiledModel", "compiler"]

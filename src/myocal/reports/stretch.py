@@ -1,0 +1,217 @@
+"""Result files of the stretch work: ``params.json`` (a calibrated model) and ``study.json``, with reports.
+
+``params.json`` (written by ``myocal stretch fit`` and the study, read by ``stretch predict`` and
+``study --reuse``)::
+
+    {"model": "hill" | "dm" | ..., "effect": null | "titin", "short_length_m": ..., "step_s": ...,
+     "parameters": {<record parameter name>: value, ...}, "fit": {...}, "trials": {...},
+     "errors": {...}, "pooled_errors": {...}}
+
+``model`` is the family of a registered muscle model (:mod:`myocal.muscle.model`) and the
+parameter keys are that record's names.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import InputError
+from ..fileio import atomic_write_json, atomic_write_text
+from ..muscle.model import model_for
+from ..stretch.metrics import PHASES, pooled_errors, trial_errors
+from ..stretch.simulation import STEP, StretchModel
+from ..stretch.study import STUDY_MODELS, run_study
+from ..stretch.trials import Trial, trial_phases
+from . import plots
+
+PARAMS_FILE = "params.json"
+
+
+def params_dict(model: StretchModel) -> dict:
+    return {"model": model.kind, "effect": model.effect, "short_length_m": model.short_length_m,
+            "step_s": model.step_s, "parameters": model.parameters}
+
+
+def read_params(path) -> StretchModel:
+    """The model of a ``params.json``; an :class:`InputError` naming the file if it is not one."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"cannot read parameters: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("model"), str) or not isinstance(doc.get("parameters"), dict) \
+            or "short_length_m" not in doc:
+        raise InputError(path, "not a myocal stretch params.json (expected 'model', 'parameters' and 'short_length_m')")
+    try:
+        model_for(doc["model"], doc.get("effect"))
+        model = StretchModel(doc["model"], dict(doc["parameters"]), float(doc["short_length_m"]), doc.get("effect"),
+                             float(doc.get("step_s", STEP)))
+        model.vector()
+    except KeyError as exc:
+        raise InputError(path, exc.args[0]) from None
+    except (TypeError, ValueError) as exc:
+        raise InputError(path, f"invalid value: {exc}") from None
+    except InputError as exc:
+        raise InputError(path, exc.message) from None
+    return model
+
+
+def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
+    """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``."""
+    out.mkdir(parents=True, exist_ok=True)
+    per_trial, curves = {}, []
+    for trial in trials:
+        force = model.simulate(trial)
+        per_trial[trial.name] = trial_errors(trial, force)
+        curves.append((trial, force))
+    label = model.label
+    doc = {**params_dict(model), "fit": info, "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
+           "pooled_errors": pooled_errors(curves)}
+    plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
+    lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
+             f"{info['wall_time_s']:.1f} s; {info['method']}.", "",
+             f"Simulating the calibrated model reproduces the fitted forces to "
+             f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N.", ""]
+    if info.get("at_bound"):
+        lines += [f"At a bound (the data push beyond the allowed range): {', '.join(info['at_bound'])}.", ""]
+    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.5g} |" for k, v in model.parameters.items()] + [f"| short_length_m | {model.short_length_m:.5g} |"]
+    lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    atomic_write_json(out / PARAMS_FILE, doc)
+    return doc
+
+
+def write_failure(out: Path, info: dict) -> Path:
+    """A calibration that did not converge: only ``failure.json``, stale results removed."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in (PARAMS_FILE, "report.md"):
+        if (out / name).exists():
+            (out / name).unlink()
+    atomic_write_json(out / "failure.json", {"success": False, **info})
+    return out / "failure.json"
+
+
+def error_table(per_model: dict) -> list[str]:
+    """Markdown rows: per model and trial, RMS (N, % of peak), RMS per phase (N), peaks (N)."""
+    lines = ["| model | trial | RMS (N) | % of peak | before stretch | during | after stretch | after deactivation "
+             "| stretch peak measured | model |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, per_trial in per_model.items():
+        for name, e in per_trial.items():
+            ph, sp = e["phases"], e.get("stretch_peak")
+            cells = [f"{ph[k]:.2f}" if k in ph else "-" for k in PHASES]
+            peaks = [f"{sp['measured_N']:.2f}", f"{sp['model_N']:.2f}"] if sp else ["-", "-"]
+            lines.append(f"| {label} | {name} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
+                         + " | ".join(cells + peaks) + " |")
+    return lines
+
+
+def _folder(kind: str, effect) -> str:
+    return model_for(kind, effect).name.replace("+", "_")
+
+
+def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
+    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, or None."""
+    path = folder / PARAMS_FILE
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        model = read_params(path)
+    except (ValueError, InputError):
+        return None
+    same = (doc.get("model") == kind and doc.get("effect") == effect and doc.get("fit", {}).get("success")
+            and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)
+    return (model, {**doc["fit"], "reused_from": str(path)}) if same else None
+
+
+def _stretch_window(trial: Trial):
+    phases = trial_phases(trial)
+    during = trial.time_s[phases["during_stretch"]]
+    if during.size == 0:
+        return None
+    return float(during[0] - 0.4), float(during[-1] + 1.2)
+
+
+def _study_figures(out: Path, calibration, prediction, forces) -> None:
+    """Measured vs every converged model: whole trials and the stretches (Fig. 2-like)."""
+    for role, trials in (("calibration", calibration), ("prediction", prediction)):
+        if not trials:
+            continue
+        plots.stretch_trials(out / f"{role}_trials.png", [(t.name, t.time_s, t.force_N,
+                                                            {lab: f[t.name] for lab, f in forces.items()})
+                                                           for t in trials])
+        panels = [(t.name, t.time_s, t.force_N, {lab: f[t.name] for lab, f in forces.items()}, _stretch_window(t))
+                  for t in trials if _stretch_window(t) is not None]
+        if panels:
+            plots.stretch_transients(out / f"{role}_stretches.png", panels,
+                                     f"{role}: measured and simulated force around the stretch")
+
+
+def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, models=STUDY_MODELS,
+                max_iter: int = 1000, verbose: bool = False, reuse: bool = False) -> dict:
+    """Run the study (:func:`myocal.stretch.study.run_study`); write ``out/study.json``, report and figures,
+    and each converged model's ``out/<model>/params.json`` as soon as it is calibrated.
+
+    ``reuse``: take a model's calibration from ``out/<model>/params.json`` when that file holds a
+    converged fit of the same model on the same calibration files (written by an earlier study
+    or by ``myocal stretch fit --out out/<model>``) instead of fitting again.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def previous(kind, effect):
+        return reusable(out / _folder(kind, effect), kind, effect, calibration) if reuse else None
+
+    def on_fitted(kind, effect, model, info):
+        write_fit(out / _folder(kind, effect), model, info, calibration)
+
+    doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted)
+    for label, entry in doc["models"].items():
+        if entry["converged"]:
+            entry["params"] = f"{label.replace('+', '_')}/{PARAMS_FILE}"
+    _study_figures(out, calibration, prediction, forces)
+    atomic_write_text(out / "report.md", study_markdown(doc))
+    atomic_write_json(out / "study.json", doc)
+    return doc
+
+
+def study_markdown(doc: dict) -> str:
+    lines = ["# Stretch study: Hill vs distribution-moment model, and a history effect", "",
+             "Calibration trials: " + ", ".join(doc["calibration_trials"]) + ".",
+             "Prediction trials (parameters fixed): " + (", ".join(doc["prediction_trials"]) or "none") + ".", "",
+             "## Calibration", "", "| model | Ipopt status | iterations | time (s) | cost | parameters at a bound |",
+             "|---|---|---|---|---|---|"]
+    for label, m in doc["models"].items():
+        f = m["fit"]
+        lines.append(f"| {label} | {f['status']} | {f['iterations']} | {f['wall_time_s']:.0f} | {f['cost']:.3g} | "
+                     f"{', '.join(f.get('at_bound', [])) or '-'} |")
+    failed = [label for label, m in doc["models"].items() if not m["converged"]]
+    if failed:
+        lines += ["", f"Not converged (no parameters, no predictions): {', '.join(failed)}."]
+    lines += ["", "## Errors (pooled over trials; % of the mean peak force)", "",
+              "| model | calibration RMS (N) | % | prediction RMS (N) | % |", "|---|---|---|---|---|"]
+    for label, m in doc["models"].items():
+        if not m["converged"]:
+            continue
+        c, p = m["calibration_pooled"], m.get("prediction_pooled")
+        lines.append(f"| {label} | {c['rms_N']:.2f} | {c['rms_percent_of_peak']:.1f} | "
+                     + (f"{p['rms_N']:.2f} | {p['rms_percent_of_peak']:.1f} |" if p else "- | - |"))
+    if "history_effect" in doc:
+        lines += ["", "## History effect before/after", ""]
+        for role, h in doc["history_effect"].items():
+            lines.append(f"- {role}: {h['without']} {h['without_N']:.2f} N ({h['without_percent_of_peak']:.1f} %) -> "
+                         f"{h['with']} {h['with_N']:.2f} N ({h['with_percent_of_peak']:.1f} %)")
+    for role in ("calibration", "prediction"):
+        per_model = {label: m[role] for label, m in doc["models"].items() if m["converged"] and m.get(role)}
+        if per_model:
+            lines += ["", f"## Per trial and phase: {role}", ""] + error_table(per_model)
+            lines += ["", f"![{role} stretches]({role}_stretches.png)", "", f"![{role} trials]({role}_trials.png)"]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["read_params", "write_fit", "write_failure", "write_study", "params_dict", "error_table",
+           "study_markdown", "reusable"]

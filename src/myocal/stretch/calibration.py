@@ -1,0 +1,213 @@
+"""Calibration of a stretch model through the simulation of trials: one Ipopt NLP.
+
+Direct collocation with the integrator's own equations: every trial's states on the
+simulation grid (step :data:`myocal.stretch.simulation.STEP`) are decision variables, and the
+backward-Euler equations ``f(x_k, (x_k - x_{k-1})/h, u_k, p; L_mt,k) = 0`` of
+:func:`myocal.numerics.integration.backward_euler_residual` are equality constraints (the ODE
+rows scaled by ``h``), as are the resting-state equations at the first node.  The objective is
+each trial's mean squared force error at its recorded samples (the grid force interpolated
+linearly, as the simulator reports it) relative to its peak force, summed over trials.  The
+model parameters and the absolute length of the short position are the remaining variables
+(scaled by their start values).  Derivatives are exact, including the Hessian of the
+Lagrangian (CasADi).  Because the constraints are exactly the simulator's steps, the
+calibrated model simulates (:func:`myocal.stretch.simulation.simulate`) the trajectory that
+was fitted; :func:`fit` checks this and reports the largest difference.
+
+The short length is parametrised as its muscle part, ``L_short - SEE slack``, where the model
+has a ``tendon_slack_length``: the absolute length and the tendon slack length are otherwise
+almost perfectly correlated (only the tendon's stiffness tells them apart).
+
+Which parameters are free, their starts and bounds, is data: a table per model
+(``myocal/stretch/data/cat_soleus.toml`` for the shipped models, or any mapping
+``name -> (start, lower, upper)`` passed as ``free``).
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+
+import casadi as ca
+import numpy as np
+
+from ..errors import ConvergenceError, InputError
+from ..muscle.model import MuscleModel, model_for
+from ..numerics.integration import backward_euler_residual, rest_state
+from .simulation import STEP, StretchModel, simulation_grid
+from .trials import Trial
+
+#: the table of starts and bounds of the shipped models (cat soleus, Herzog & Leonard 2002)
+CAT_SOLEUS = "data/cat_soleus.toml"
+SLACK = "tendon_slack_length"
+
+
+def free_table(model: MuscleModel) -> dict:
+    """Free parameters of ``model`` in the cat soleus calibration: name -> (start, lower, upper)."""
+    text = resources.files("myocal.stretch").joinpath(CAT_SOLEUS).read_text(encoding="utf-8")
+    table = tomllib.loads(text).get(model.name)
+    if table is None:
+        raise InputError(CAT_SOLEUS, f"no starts and bounds for the {model.name} model; pass free=... "
+                                     "(name -> (start, lower, upper))")
+    return {name: tuple(float(v) for v in values) for name, values in table.items()}
+
+
+def free_parameters(kind: str, effect: str | None = None) -> dict:
+    """Default free parameters of a model (with its effect): name -> (start, lower, upper)."""
+    return free_table(_model(kind, effect))
+
+
+def default_parameters(kind: str, effect: str | None = None) -> dict:
+    """All parameters of a model at their start values (physical defaults, then the table's starts)."""
+    model = _model(kind, effect)
+    return _start_values(model, free_table(model))
+
+
+def _model(kind: str, effect: str | None) -> MuscleModel:
+    try:
+        return model_for(kind, effect)
+    except KeyError as exc:
+        raise InputError("--model", exc.args[0]) from None
+
+
+def _start_values(model: MuscleModel, free: dict) -> dict:
+    unknown = [n for n in free if n not in model.parameter_names]
+    if unknown:
+        raise InputError("free parameters", f"the {model.name} model has no parameter(s) {', '.join(unknown)}")
+    values = {**model.defaults(), **{n: v[0] for n, v in free.items()}}
+    missing = [n for n in model.parameter_names if n not in values]
+    if missing:
+        raise InputError("free parameters", f"the {model.name} model's {', '.join(missing)} have no physical "
+                                            "default: give them a start")
+    return {n: values[n] for n in model.parameter_names}
+
+
+def _restricted(free: dict, names, model: MuscleModel) -> dict:
+    unknown = [n for n in names if n not in free]
+    if unknown:
+        raise InputError("--free", f"unknown {model.name} parameter(s) {', '.join(unknown)}; expected some of "
+                                   f"{', '.join(free)}")
+    keep = set(names) | ({SLACK} if SLACK in free else set())
+    return {n: free[n] for n in free if n in keep}
+
+
+def _interpolation(grid, times):
+    """Indices ``j`` and weights ``w`` with ``value(t) = (1 - w) v[j] + w v[j + 1]`` (``np.interp``'s clamping)."""
+    j = np.clip(np.searchsorted(grid, times, side="right") - 1, 0, grid.size - 2)
+    weight = np.clip((times - grid[j]) / (grid[j + 1] - grid[j]), 0.0, 1.0)
+    return j, weight
+
+
+@dataclass
+class _Problem:
+    """The NLP under construction: variables with bounds and start, constraints, objective."""
+
+    w: list
+    lbw: list
+    ubw: list
+    w0: list
+    g: list
+    cost: object = 0
+    fitted: list = None
+
+
+def _add_trial(nlp: _Problem, model: MuscleModel, trial: Trial, pvec, short, start: StretchModel, step: float):
+    """The trial's states on its grid, their step equations, and its share of the objective."""
+    tg, dl, u = simulation_grid(trial, step)
+    n, nx = tg.size - 1, model.n_states
+    try:
+        guess = start.simulate(trial, states=True)[2]
+    except ConvergenceError:
+        guess = np.tile(rest_state(model, start.vector(), start.short_length_m + dl[0])[:, None], (1, n + 1))
+    X = ca.MX.sym(f"x_{trial.name}", nx, n + 1)
+    nlp.w.append(ca.vec(X))
+    nlp.lbw += list(np.tile(model.state_lower, n + 1))
+    nlp.ubw += list(np.tile(model.state_upper, n + 1))
+    nlp.w0 += list(np.clip(guess, model.state_lower[:, None], model.state_upper[:, None]).T.ravel())
+    lm = short + ca.DM(dl).T
+    nlp.g.append(model.rest_equations(X[:, 0], pvec, lm[0]))
+    row_scale = ca.DM([1.0 if r in model.algebraic_rows else step for r in range(nx)])
+    residual, force = backward_euler_residual(model, step).map(n)(X[:, 1:], X[:, :-1], ca.DM(u[1:]).T, lm[1:], pvec)
+    nlp.g.append(ca.vec(residual * ca.repmat(row_scale, 1, n)))
+    f0 = model.function()(X[:, 0], ca.DM.zeros(nx), 0.0, pvec, lm[0])[1]
+    # the model force at the recorded samples: linear interpolation on the grid, as in simulate()
+    j, weight = _interpolation(tg, trial.time_s)
+    grid_force = ca.horzcat(f0, force)
+    at_samples = grid_force[0, list(j)] * ca.DM(1 - weight).T + grid_force[0, list(j + 1)] * ca.DM(weight).T
+    e = (at_samples - ca.DM(trial.force_N).T) / float(np.max(trial.force_N))
+    nlp.cost = nlp.cost + ca.sumsqr(e) / trial.time_s.size
+    nlp.fitted.append((trial, grid_force))
+
+
+#: Ipopt's tolerance 1e-8, or its "acceptable" level (KKT error 1e-5, objective changing by
+#: less than 1e-6 relative over 10 iterations): the objective is a mean squared error of
+#: ~1e-3 whose last digits the data cannot tell apart, and on the recorded trials the final
+#: approach to 1e-8 otherwise takes hundreds of iterations.
+IPOPT = {"tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10, "acceptable_obj_change_tol": 1e-6,
+         "sb": "yes", "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6}
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
+        max_iter: int = 500, verbose: bool = False, step: float = STEP, free_names=None,
+        free: dict | None = None) -> tuple[StretchModel, dict]:
+    """Calibrate the model ``kind`` (a family such as "hill" or "dm", with an optional ``effect``) on ``trials``.
+
+    ``free``: the free parameters, name -> (start, lower, upper) (default: the model's table in
+    :data:`CAT_SOLEUS`); ``free_names`` restricts them (the tendon slack length stays free, the
+    short position being expressed relative to it).  Returns the model and a record (Ipopt
+    status, iterations, cost, time, the check that the simulator reproduces the fitted forces).
+    The caller must not use a model whose record says ``success: False``.
+    """
+    t0 = time.perf_counter()
+    model = _model(kind, effect)
+    free = dict(free) if free is not None else free_table(model)
+    if free_names is not None:
+        free = _restricted(free, free_names, model)
+    names = list(free)
+    base = _start_values(model, free)
+    if start is not None:
+        base.update(start.parameters)
+    relative = SLACK in names
+    short0 = start.short_length_m if start is not None else (
+        base.get(SLACK, 0.0) * 1.02 + base.get("optimal_fiber_length", 0.0) * 0.95)
+    offset0 = short0 - (base[SLACK] if relative else 0.0)
+    scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [offset0])
+    z = ca.MX.sym("z", len(names) + 1)
+    theta = z * scale
+    pvec = ca.vertcat(*[theta[names.index(n)] if n in names else base[n] for n in model.parameter_names])
+    short = theta[-1] + (theta[names.index(SLACK)] if relative else 0.0)
+    start_model = StretchModel(model.family, base, short0, model.effect, step)
+    nlp = _Problem([z], [free[n][1] / s for n, s in zip(names, scale)] + [0.2],
+                   [free[n][2] / s for n, s in zip(names, scale)] + [5.0],
+                   [base[n] / s for n, s in zip(names, scale)] + [1.0], [], fitted=[])
+    for trial in trials:
+        _add_trial(nlp, model, trial, pvec, short, start_model, step)
+    problem = {"x": ca.vertcat(*nlp.w), "f": nlp.cost, "g": ca.vertcat(*nlp.g)}
+    solver = ca.nlpsol("stretch_fit", "ipopt", problem, {"expand": True, "print_time": False, "ipopt": {
+        **IPOPT, "max_iter": max_iter, "print_level": 5 if verbose else 0}})
+    sol = solver(x0=nlp.w0, lbx=nlp.lbw, ubx=nlp.ubw, lbg=0, ubg=0)
+    stats = solver.stats()
+    zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
+    params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
+    fitted = StretchModel(model.family, params, float(zsol[-1] + (params[SLACK] if relative else 0.0)),
+                          model.effect, step)
+    info = {"status": stats["return_status"], "success": stats["return_status"] in CONVERGED,
+            "iterations": stats["iter_count"], "cost": float(sol["f"]), "wall_time_s": None,
+            "free": names + ["short_length_m"],
+            "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
+            "n_variables": int(problem["x"].numel()), "n_constraints": int(problem["g"].numel()),
+            "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
+                         <= 1e-4 * (free[n][2] - free[n][1])]}
+    if info["success"]:
+        # the simulator must reproduce the forces the NLP fitted (same discrete equations)
+        nlp_forces = np.asarray(ca.Function("fitted", [problem["x"]], [ca.horzcat(*[f for _, f in nlp.fitted])])(
+            sol["x"])).ravel()
+        sim_forces = np.concatenate([fitted.simulate(trial, states=True)[3] for trial, _ in nlp.fitted])
+        info["simulation_minus_fit_max_N"] = float(np.max(np.abs(sim_forces - nlp_forces)))
+    info["wall_time_s"] = time.perf_counter() - t0
+    return fitted, info
+
+
+__all__ = ["fit", "free_table", "free_parameters", "default_parameters", "CAT_SOLEUS"]
