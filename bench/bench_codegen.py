@@ -19,8 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from myocal import codegen  # noqa: E402
-from myocal.leg import Task, equilibrium, load_leg, state_function  # noqa: E402
+from myocal.export import codegen  # noqa: E402
+from myocal.body.leg import Task, load_leg, state_function  # noqa: E402
+from myocal.isometric.moments import equilibrium  # noqa: E402
 
 BENCH_C = r"""
 #include <stdio.h>

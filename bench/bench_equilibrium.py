@@ -12,7 +12,8 @@ import time
 import numpy as np
 from scipy.optimize import brentq
 
-from myocal.leg import Task, equilibrium, load_leg
+from myocal.body.leg import Task, load_leg
+from myocal.isometric.moments import equilibrium
 from myocal.muscle import hill
 
 

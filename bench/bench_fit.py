@@ -22,11 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from numpy_hill import isometric_residual  # noqa: E402
 
-from myocal.identification import assemble, resolve, solve  # noqa: E402
-from myocal.leg import TASKS, ModelOptions, load_leg  # noqa: E402
+from myocal.body.leg import TASKS, ModelOptions, load_leg  # noqa: E402
+from myocal.isometric.identification import assemble, resolve, solve  # noqa: E402
 from myocal.muscle.hill import HILL_PARAMETERS  # noqa: E402
-from myocal.problem import load_problem  # noqa: E402
-from myocal.synth import SyntheticSubject, posture_grid, write_synthetic_subject  # noqa: E402
+from myocal.isometric.problem import load_problem  # noqa: E402
+from myocal.isometric.synth import SyntheticSubject, posture_grid, write_synthetic_subject  # noqa: E402
 
 IDX = {n: HILL_PARAMETERS.index(n) for n in HILL_PARAMETERS}
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from myocal.fileio import atomic_write_text
-from myocal.leg import ANGLE_COLUMNS, Task
-from myocal.subjects import write_isometric_csv
+from myocal.body.leg import ANGLE_COLUMNS, Task
+from myocal.isometric.subjects import write_isometric_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE = ROOT / "data" / "anderson2007" / "anderson2007_table3_mean.csv"

@@ -1,5 +1,6 @@
 """Generated C: compiles warning-free, equals the symbolic Functions, example agrees with Python."""
 
+import json
 import os
 import subprocess
 import sys
@@ -192,3 +193,61 @@ def test_params_from_a_fit_json(tmp_path):
     path.write_text(json.dumps(fit))
     with pytest.raises(Exception, match="did not converge"):
         leg_from_fit(path)
+
+
+def pennated_leg_file(tmp_path, phi, per_muscle=None):
+    """The shipped leg with ``optimal_pennation_angle`` (rad) in [common], or per muscle."""
+    from importlib import resources
+
+    text = resources.files("myocal.body").joinpath("data/leg8_gait2dc.toml").read_text()
+    text = text.replace("[common]  # gait2dc_par.xls, common to all muscles",
+                        f"[common]\noptimal_pennation_angle = {phi!r}")
+    for muscle, angle in (per_muscle or {}).items():
+        text = text.replace(f"[muscles.{muscle}]", f"[muscles.{muscle}]\noptimal_pennation_angle = {angle!r}")
+    path = tmp_path / f"leg_pennation_{phi}.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.2, 0.35, 0.5])
+def test_verify_c_and_python_equilibria_agree_at_every_pennation_angle(tmp_path, phi):
+    from myocal.cli import main
+
+    leg_file = pennated_leg_file(tmp_path, phi)
+    assert load_leg(leg_file).muscles[0].parameters.optimal_pennation_angle == phi
+    out = tmp_path / "c"
+    assert main(["codegen", "--params", str(leg_file), "--out", str(out), "--verify"]) == 0
+    doc = json.loads((out / "verify.json").read_text())
+    assert doc["pennation_angles_rad"] == [phi]
+    assert doc["points"] == 8 * 35 * 6
+    assert doc["failures_c"] == 0 and doc["failures_python"] == 0
+    # both stop at |g| <= 1e-12 Fmax; with a slack tendon and a = 0 the slope is ~0.01 Fmax/Lceopt
+    assert doc["max_abs_diff_lce_norm"] <= 1e-9
+    assert doc["max_abs_diff_f"] <= 1e-9
+    assert doc["passed"] is True
+
+
+def test_verify_covers_per_muscle_pennation_and_catches_a_library_that_disagrees(tmp_path):
+    from myocal.body.leg import ModelOptions
+    from myocal.export.verify import verify
+    from myocal.muscle.force_length import ForceLengthShape
+
+    leg = load_leg(pennated_leg_file(tmp_path, 0.0, {"soleus": 0.45, "vasti": 0.3}))
+    out = tmp_path / "c"
+    codegen.generate(out, leg)
+    codegen.build(out)
+    doc = verify(out, leg)
+    assert doc["passed"] and doc["pennation_angles_rad"] == [0.0, 0.3, 0.45]
+    assert doc["muscles"]["soleus"]["optimal_pennation_angle_rad"] == 0.45
+    # a library built for the Gaussian force-length curve does not solve the parabola's equilibria
+    other = verify(out, leg, ModelOptions(force_length=ForceLengthShape.PARABOLA))
+    assert not other["passed"] and other["max_abs_diff_lce_norm"] > 1e-3
+
+
+def test_verify_without_a_c_compiler_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    from myocal.cli import main
+
+    monkeypatch.setattr(codegen, "compiler", lambda: None)
+    assert main(["codegen", "--out", str(tmp_path / "c"), "--verify"]) == 2
+    assert "no C compiler found" in capsys.readouterr().err
+    assert not (tmp_path / "c" / "verify.json").exists()

@@ -8,7 +8,7 @@ Format (a contract other tools rely on):
 * ``isometric.csv``: header exactly
   ``task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm``, one
   measured point per row; ``task`` is one of the six task names of
-  :class:`myocal.leg.Task`; ``moment_Nm`` is positive in the task's direction.
+  :class:`myocal.body.leg.Task`; ``moment_Nm`` is positive in the task's direction.
 
 Loading validates everything and raises :class:`myocal.errors.InputError` naming
 the file, line (and column) and what was expected.

@@ -167,7 +167,7 @@ DM_PARAMETERS = tuple(p.name for p in PARAMETERS)
 #: States ``x = [c, Q0, Q1, Q2, lm]``.  The moments Q0 and Q2 of a population are not
 #: negative (bounded just below 0, the ghost guard keeps the closure defined there).
 STATES = (
-    State("calcium", "1", -0.5, 1.5, rest=0.0),
+    State("calcium", "1", -0.5, 1.5, rest=0.0, rest_by_equation=True),
     State("Q0", "1", -0.1 * GHOST, 3.0, rest=0.0),
     State("Q1", "1 (h)", -2.0, 3.0, rest=0.0),
     State("Q2", "1 (h^2)", -0.1 * GHOST, 5.0, rest=0.0),

@@ -64,7 +64,7 @@ N_HILL_PARAMETERS = len(HILL_PARAMETERS)
 #: The states ``x = [a, Lce]``: bounds for an optimiser are wide where the equations decide
 #: (a state at rest sits at 0, and Ipopt would push it off a bound there).
 STATES = (
-    State("active_state", "1", -0.5, 1.5, rest=0.0),
+    State("active_state", "1", -0.5, 1.5, rest=0.0, rest_by_equation=True),
     State("fiber_length", _LCEOPT, 0.2, 3.0, rest=None, algebraic=True),
 )
 

@@ -53,6 +53,10 @@ class State:
     upper: float
     rest: float | None  #: value at rest (no stimulation, nothing moving); None: set by the force balance
     algebraic: bool = False  #: its row of ``f`` is a force balance (algebraic), not an ODE
+    #: at rest, impose ``rest`` through the state's own row of ``f`` (which, with no excitation and
+    #: nothing moving, vanishes only there: e.g. activation decaying to 0) rather than ``x = rest``
+    #: directly (for states whose row is degenerate at rest, such as the DM moments)
+    rest_by_equation: bool = False
 
 
 @dataclass(frozen=True)
@@ -129,11 +133,12 @@ class MuscleModel:
         return _function(self)
 
     def rest_equations(self, x, p, lm):
-        """Equations of the resting state at muscle--tendon length ``lm``: fixed states at their
-        rest value, the remaining one by the force balance with nothing moving and no excitation."""
+        """Equations of the resting state at muscle--tendon length ``lm``: with nothing moving and no
+        excitation, the force balance for the state it decides, each other state at its rest value
+        (through its own row of ``f`` where :attr:`State.rest_by_equation`)."""
         f = self.function()(x, ca.DM.zeros(self.n_states), 0.0, p, lm)[0]
-        return ca.vertcat(*[f[self.balance_row] if s.rest is None else x[i] - s.rest
-                            for i, s in enumerate(self.states)])
+        return ca.vertcat(*[f[self.balance_row] if s.rest is None else f[i] if s.rest_by_equation
+                            else x[i] - s.rest for i, s in enumerate(self.states)])
 
     def parameter_vector(self, values: dict) -> np.ndarray:
         """``p`` from a name -> value mapping; parameters with a default may be left out."""

@@ -90,5 +90,5 @@ def hill_titin_function(shape=hill.ForceLengthShape.GAUSSIAN, name="hill_titin_m
 MODEL = register(MuscleModel(
     "hill+titin", "hill", "titin", "a titin-like parallel element that engages on activation",
     hill.PARAMETERS + PARAMETERS,
-    hill.STATES + (State("titin_stretch", "1 (Lceopt)", -0.5, 3.0, rest=0.0),),
+    hill.STATES + (State("titin_stretch", "1 (Lceopt)", -0.5, 3.0, rest=0.0, rest_by_equation=True),),
     lambda x, xdot, u, p, lm: hill_titin_state_equation(x, xdot, u, p, lm, hill.ForceLengthShape.GAUSSIAN)))

@@ -71,11 +71,12 @@ def _model(kind: str, effect: str | None) -> MuscleModel:
         raise InputError("--model", exc.args[0]) from None
 
 
-def _start_values(model: MuscleModel, free: dict) -> dict:
+def _start_values(model: MuscleModel, free: dict, start: dict | None = None) -> dict:
+    """Every parameter's start: the physical default, overridden by the table's start, then by ``start``."""
     unknown = [n for n in free if n not in model.parameter_names]
     if unknown:
         raise InputError("free parameters", f"the {model.name} model has no parameter(s) {', '.join(unknown)}")
-    values = {**model.defaults(), **{n: v[0] for n, v in free.items()}}
+    values = {**model.defaults(), **{n: v[0] for n, v in free.items()}, **(start or {})}
     missing = [n for n in model.parameter_names if n not in values]
     if missing:
         raise InputError("free parameters", f"the {model.name} model's {', '.join(missing)} have no physical "
@@ -163,15 +164,20 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     t0 = time.perf_counter()
     model = _model(kind, effect)
     free = dict(free) if free is not None else free_table(model)
+    # start values of every parameter from the whole table, even those that --free then fixes
+    base = _start_values(model, free, start.parameters if start is not None else None)
     if free_names is not None:
         free = _restricted(free, free_names, model)
     names = list(free)
-    base = _start_values(model, free)
-    if start is not None:
-        base.update(start.parameters)
     relative = SLACK in names
-    short0 = start.short_length_m if start is not None else (
-        base.get(SLACK, 0.0) * 1.02 + base.get("optimal_fiber_length", 0.0) * 0.95)
+    if start is not None:
+        short0 = start.short_length_m
+    elif SLACK in base and "optimal_fiber_length" in base:
+        # a slightly stretched tendon and a fibre a little below its optimum: the short position
+        short0 = base[SLACK] * 1.02 + base["optimal_fiber_length"] * 0.95
+    else:
+        raise InputError("start", f"the {model.name} model has no tendon_slack_length and optimal_fiber_length "
+                                  "to guess the short length from: give a start model (short_length_m)")
     offset0 = short0 - (base[SLACK] if relative else 0.0)
     scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [offset0])
     z = ca.MX.sym("z", len(names) + 1)
