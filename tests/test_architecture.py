@@ -21,7 +21,7 @@ def test_optimal_fiber_length_is_276_micrometres_per_sarcomere():
 
 
 def test_implied_sarcomere_counts_of_the_reference():
-    # muscle-model.md: iliopsoas 36 957, glutei 72 464, soleus 19 928 (n = Lceopt / 2.76 um)
+    # n = Lceopt / 2.76 um (van den Bogert et al. 1998) for the gait2dc_par.xls Lceopt: iliopsoas 36 957, glutei 72 464, soleus 19 928 (n = Lceopt / 2.76 um)
     assert round(sarcomeres_in_series(0.102)) == 36957
     assert round(sarcomeres_in_series(0.200)) == 72464
     assert round(sarcomeres_in_series(0.055)) == 19928

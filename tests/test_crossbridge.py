@@ -29,7 +29,8 @@ def phi_numeric(Q0, Q1, Q2, f1, g1, g2, g3):
 
 
 def test_phi_integrals_equal_the_reference_values_and_quadrature():
-    # crossbridge.md: at Q = (0.6, 0.35, 0.25), f1 30, g1 8, g2 170, g3 30: phi = (13.9298, 7.9874, 6.1053)
+    # closed-form phi of Zahalak (1981), checked against direct quadrature to 1e-4 when the model was
+    # written: at Q = (0.6, 0.35, 0.25), f1 30, g1 8, g2 170, g3 30: phi = (13.9298, 7.9874, 6.1053)
     phi = [float(ca.evalf(v)) for v in phi_integrals(0.6, 0.35, 0.25, 30, 8, 170, 30)]
     np.testing.assert_allclose(phi, [13.9298, 7.9874, 6.1053], atol=1e-4)
     np.testing.assert_allclose(phi, phi_numeric(0.6, 0.35, 0.25, 30, 8, 170, 30), rtol=1e-9)

@@ -12,7 +12,7 @@ def fv(vmax=12.0, A=0.25, gmax=1.5):
 
 
 def test_c3_of_the_reference_example():
-    # muscle-model.md: with Vmax = 10 (A 0.25, gmax 1.5), c3 = 1.0 and both slopes are 0.5
+    # McLean et al. (2003) / gait2d manual (van den Bogert 2010): with Vmax = 10 (A 0.25, gmax 1.5), c3 = 1.0 and both slopes are 0.5
     assert eccentric_constant(10.0, 0.25, 1.5) == pytest.approx(1.0, rel=1e-14)
     f = fv(vmax=10.0)
     for v in (-1e-9, 1e-9):

@@ -34,6 +34,17 @@ def atomic_write_json(path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
+def read_user_json(path, what: str = "file"):
+    """The JSON document of a user's file, or an :class:`~myocal.errors.InputError` naming the file
+    (and the line and column of a syntax error)."""
+    from .errors import InputError
+
+    try:
+        return json.loads(read_user_text(path, what))
+    except json.JSONDecodeError as exc:
+        raise InputError(path, f"{what} is not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
+
+
 def read_user_text(path, what: str = "file") -> str:
     """Text of a user's file, or an :class:`~myocal.errors.InputError` naming it."""
     from .errors import InputError

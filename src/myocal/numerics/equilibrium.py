@@ -107,9 +107,76 @@ class _BatchEvaluator:
         return tuple(np.asarray(o).ravel() for o in out)
 
 
+def start_and_lowest(a, lm, P) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of the specification: the start and the shortest fibre tried (``-inf`` if unpennated).
+
+    Start where the tendon would carry about the activation's force (F_SEE = a at strain
+    umax sqrt(a)): close to the root for a taut tendon, and the slack point for a = 0.  The
+    bracket makes the start's quality a matter of speed only.
+    """
+    lceopt, slack, phi0, umax = P[_I_LCEOPT], P[_I_SLACK], P[_I_PHI0], P[_I_UMAX]
+    sin_phi0 = np.sin(phi0)
+    belly = (lm - slack * (1 + umax * np.sqrt(np.clip(a, 0, 1)))) / lceopt
+    start = np.where(sin_phi0 > 0, np.sqrt(np.maximum(belly, 0.0) ** 2 + sin_phi0**2), belly)
+    lowest = np.where(sin_phi0 > 0, sin_phi0 * LOWEST_FIBER_FACTOR, -np.inf)
+    return start, lowest
+
+
+def _bracket(evaluate, start, lowest):
+    """Step 2: ``lo, hi`` with ``g(lo) > 0 > g(hi)``, and which points have one."""
+    lo = np.maximum(start - BRACKET_HALF_WIDTH, lowest)
+    hi = start + BRACKET_HALF_WIDTH
+    g_lo, _, _ = evaluate(lo)
+    g_hi, _, _ = evaluate(hi)
+    step = np.full(start.shape, BRACKET_HALF_WIDTH)
+    for _ in range(BRACKET_DOUBLINGS):
+        need_lo = (g_lo <= 0) & (lo > lowest)
+        need_hi = g_hi >= 0
+        if not (need_lo.any() or need_hi.any()):
+            break
+        step = step * 2
+        lo = np.where(need_lo, np.maximum(start - step, lowest), lo)
+        hi = np.where(need_hi, start + step, hi)
+        g_lo, _, _ = evaluate(lo)
+        g_hi, _, _ = evaluate(hi)
+    bracketed = (g_lo > 0) & (g_hi < 0) & np.isfinite(g_lo) & np.isfinite(g_hi)
+    return np.where(bracketed, lo, np.nan), np.where(bracketed, hi, np.nan), bracketed
+
+
+def _rtsafe(evaluate, x, lo, hi, done, tol, max_iter):
+    """Step 3: Newton-Raphson safeguarded by bisection (Numerical Recipes' rtsafe) on every point
+    not ``done``: bisect when Newton leaves the bracket or would not halve the step before last,
+    e.g. on the nearly flat residual of a slack tendon.  Returns the iterates and the count."""
+    iterations = 0
+    previous_step = hi - lo
+    for iterations in range(1, max_iter + 1):
+        active = ~done
+        index = np.flatnonzero(active)
+        if index.size < 0.2 * x.size:
+            g, slope = np.full(x.shape, np.nan), np.full(x.shape, np.nan)
+            g[index], slope[index], _ = evaluate.subset(index, x[index])
+        else:
+            g, slope, _ = evaluate(np.where(active, x, 1.0))
+        done = done | (active & (np.abs(g) <= tol))
+        active = ~done
+        if not active.any():
+            break
+        lo = np.where(active & (g > 0), x, lo)
+        hi = np.where(active & (g < 0), x, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            newton = x - g / slope
+        slow = np.abs(2 * g) > np.abs(previous_step * slope)
+        use_newton = (newton > lo) & (newton < hi) & np.isfinite(newton) & ~slow
+        new_x = np.where(use_newton, newton, (lo + hi) / 2)
+        previous_step = np.where(active, np.abs(new_x - x), previous_step)
+        x = np.where(active, new_x, x)
+        done = done | (active & (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(x))))
+    return x, iterations
+
+
 def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameters,
                     tol: float = TOLERANCE, max_iter: int = MAX_ITERATIONS) -> EquilibriumResult:
-    """Solve ``g(Lce; a, Lm, p) = 0`` for every point of a batch.
+    """Solve ``g(Lce; a, Lm, p) = 0`` for every point of a batch (the specification above).
 
     Parameters
     ----------
@@ -127,70 +194,11 @@ def solve_isometric(fn: ca.Function, activation, muscle_tendon_length, parameter
         P = np.repeat(P[:, None], lm.size, axis=1)
     if P.shape != (len(HILL_PARAMETERS), lm.size):
         raise ValueError(f"parameters must be ({len(HILL_PARAMETERS)}, {lm.size}), got {P.shape}")
-
-    lceopt, slack, phi0, umax = P[_I_LCEOPT], P[_I_SLACK], P[_I_PHI0], P[_I_UMAX]
-    sin_phi0 = np.sin(phi0)
-    # Start where the tendon would carry about the activation's force (F_SEE = a at
-    # strain umax sqrt(a)): close to the root for a taut tendon, and the slack point
-    # for a = 0.  The bracket below makes the start's quality a matter of speed only.
-    belly = (lm - slack * (1 + umax * np.sqrt(np.clip(a, 0, 1)))) / lceopt
-    start = np.sqrt(np.maximum(belly, 0.0) ** 2 + sin_phi0**2)
-    start = np.where(sin_phi0 > 0, start, belly)
-    lowest = np.where(sin_phi0 > 0, sin_phi0 * LOWEST_FIBER_FACTOR, -np.inf)
-
+    start, lowest = start_and_lowest(a, lm, P)
     evaluate = _BatchEvaluator(fn, a, lm, P)
-    lo = np.maximum(start - BRACKET_HALF_WIDTH, lowest)
-    hi = start + BRACKET_HALF_WIDTH
-    g_lo, _, _ = evaluate(lo)
-    g_hi, _, _ = evaluate(hi)
-    step = np.full(lm.shape, BRACKET_HALF_WIDTH)
-    for _ in range(BRACKET_DOUBLINGS):
-        need_lo = (g_lo <= 0) & (lo > lowest)
-        need_hi = g_hi >= 0
-        if not (need_lo.any() or need_hi.any()):
-            break
-        step = step * 2
-        lo = np.where(need_lo, np.maximum(start - step, lowest), lo)
-        hi = np.where(need_hi, start + step, hi)
-        g_lo, _, _ = evaluate(lo)
-        g_hi, _, _ = evaluate(hi)
-    bracketed = (g_lo > 0) & (g_hi < 0) & np.isfinite(g_lo) & np.isfinite(g_hi)
-
-    x = np.clip(start, lo, hi)
-    x = np.where(bracketed, x, np.nan)
-    lo = np.where(bracketed, lo, np.nan)
-    hi = np.where(bracketed, hi, np.nan)
-    done = ~bracketed
-    iterations = 0
-    previous_step = hi - lo
-    for iterations in range(1, max_iter + 1):
-        active = ~done
-        index = np.flatnonzero(active)
-        if index.size < 0.2 * lm.size:
-            g, slope = np.full(lm.shape, np.nan), np.full(lm.shape, np.nan)
-            g[index], slope[index], _ = evaluate.subset(index, x[index])
-        else:
-            g, slope, _ = evaluate(np.where(active, x, 1.0))
-        hit = active & (np.abs(g) <= tol)
-        done |= hit
-        active = ~done
-        if not active.any():
-            break
-        lo = np.where(active & (g > 0), x, lo)
-        hi = np.where(active & (g < 0), x, hi)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            newton = x - g / slope
-        # Newton-Raphson safeguarded by bisection (Numerical Recipes' rtsafe):
-        # bisect when Newton leaves the bracket or would not halve the step
-        # before last, e.g. on the nearly flat residual of a slack tendon.
-        slow = np.abs(2 * g) > np.abs(previous_step * slope)
-        use_newton = (newton > lo) & (newton < hi) & np.isfinite(newton) & ~slow
-        new_x = np.where(use_newton, newton, (lo + hi) / 2)
-        previous_step = np.where(active, np.abs(new_x - x), previous_step)
-        x = np.where(active, new_x, x)
-        collapsed = active & (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(x)))
-        done |= collapsed
-
+    lo, hi, bracketed = _bracket(evaluate, start, lowest)
+    x = np.where(bracketed, np.clip(start, lo, hi), np.nan)
+    x, iterations = _rtsafe(evaluate, x, lo, hi, ~bracketed, tol, max_iter)
     residual, _, force = evaluate(np.where(bracketed, x, 1.0))
     residual = np.where(bracketed, residual, np.nan)
     force = np.where(bracketed, force, np.nan)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -13,7 +12,7 @@ from .. import __version__
 from ..body.leg import TASKS, Leg, load_leg
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, read_user_json
 from ..isometric.identification import FitResult
 from ..isometric.moments import hip_extension_map
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
@@ -142,12 +141,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
 def leg_from_fit(path) -> Leg:
     """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read: {getattr(exc, 'strerror', None) or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
+    doc = read_user_json(path, "fit.json")
     if not isinstance(doc, dict) or "muscles" not in doc or "model" not in doc:
         raise InputError(path, "not a myocal fit.json (expected keys 'model' and 'muscles')")
     if doc.get("success") is not True:

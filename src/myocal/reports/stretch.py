@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, read_user_json
 from ..muscle.model import model_for
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
 from ..stretch.simulation import STEP, StretchModel
@@ -36,12 +36,7 @@ def params_dict(model: StretchModel) -> dict:
 def read_params(path) -> StretchModel:
     """The model of a ``params.json``; an :class:`InputError` naming the file if it is not one."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read parameters: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, f"not valid JSON: {exc.msg}", line=exc.lineno, column=exc.colno) from None
+    doc = read_user_json(path, "parameter file")
     if not isinstance(doc, dict) or not isinstance(doc.get("model"), str) or not isinstance(doc.get("parameters"), dict) \
             or "short_length_m" not in doc:
         raise InputError(path, "not a myocal stretch params.json (expected 'model', 'parameters' and 'short_length_m')")
