@@ -27,10 +27,10 @@ def test_parameter_vector_round_trip():
 
 
 def test_residual_is_zero_at_a_hand_computed_equilibrium():
-    # At Lce = 1, a = 1, Vce = 0 the CE force is 1 + F_PEE(1) (slack PEE: -0.2 * 0.01);
-    # put the tendon at the elongation where F_SEE equals that.
+    # At Lce = 1, a = 1, Vce = 0 the CE force is 1 + F_PEE(1) (slack PEE: -0.2 Lceopt * 0.01 Fmax/m,
+    # gait2dc.c); put the tendon at the elongation where F_SEE equals that.
     p = SOLEUS
-    target = 1 + 0.01 * (1 - 1.2)
+    target = 1 + 0.01 * p.optimal_fiber_length * (1 - 1.2)
     k = 1 / (p.tendon_strain_at_max_force * p.tendon_slack_length) ** 2
     x = (-0.01 + np.sqrt(0.01**2 + 4 * k * target)) / (2 * k)
     lm = p.optimal_fiber_length + p.tendon_slack_length + x

@@ -132,3 +132,17 @@ def test_load_leg_rejects_unknown_keys(tmp_path):
     bad.write_text('[model]\nreference_height_m = 1.8\n[muscles.soleus]\nmax_isometric_force = 1\nfibre_width = 1\n')
     with pytest.raises(InputError, match="unknown keys"):
         load_leg(bad)
+
+
+def test_pee_linear_term_is_gait2dc_s_hundredth_fmax_per_metre(leg):
+    """gait2dc.c (MuscleDynamics) uses ``k1 = 0.01 * Lceopt`` Fmax per Lceopt for the slack PEE, i.e.
+    0.01 Fmax per metre.  An independent evaluation of gait2dc's PEE gives 73.10 N m of maximal hip
+    extension at hip -30, knee 120, ankle -30 deg with PEE on (0.01 Fmax per Lceopt gave 68.31)."""
+    from myocal.muscle import hill
+
+    q = np.radians([[-30.0, 120.0, -30.0]])
+    assert isometric_moments(leg, Task.HIP_EXTENSION, q, ModelOptions()).moment_Nm[0] == pytest.approx(73.10, abs=0.01)
+    p = leg.muscles[leg.index("vasti")].parameters
+    pn = p.as_dict()
+    slack_pee = float(ca.evalf(hill.fiber_force(1.0, 0.0, 0.0, pn, ForceLengthShape.GAUSSIAN)))
+    assert slack_pee == pytest.approx(0.01 * p.optimal_fiber_length * (1.0 - p.pee_slack_length), rel=1e-12)

@@ -33,7 +33,9 @@ def ramp_trial(stretch_mm=0.0, speed_mm_s=1.0, duration=2.0, on=0.2, off=1.5, st
 def test_hill_simulation_of_an_isometric_trial_equals_the_isometric_equilibrium():
     from myocal.numerics.equilibrium import solve_isometric
 
-    trial = ramp_trial()
+    # 8 s: after deactivation a slack muscle relaxes to rest only through its damping against the
+    # slack elements' 0.01 Fmax/m (time constant ~1.3 s here)
+    trial = ramp_trial(duration=8.0)
     force = simulate_hill(trial, HILL, SHORT)
     eq = solve_isometric(hill.isometric_function(), [1.0], [SHORT], HILL.to_vector())
     assert force[np.searchsorted(trial.time_s, 1.45)] == pytest.approx(eq.force[0], rel=1e-6)

@@ -5,8 +5,11 @@ everywhere; the linear term keeps the implicit state equation solvable when an
 element is slack.  Forces are in units of ``Fmax``.
 
 Source: gait2d reference manual (van den Bogert 2010) and gait2d.c / gait2dc.c;
-the linear stiffness 0.01 is the code's value (the manual's text says 10 Fmax/m;
-the code is authoritative: it is what the published gait2d results were computed with).
+the linear stiffness 0.01 Fmax per metre is the code's value for both elements (the
+manual's text says 10 Fmax/m; the code is authoritative: it is what the published gait2d
+results were computed with).  For the PEE, whose elongation is in Lceopt, that is
+``0.01 Lceopt`` Fmax per Lceopt (gait2dc.c, MuscleDynamics: ``k1 = 0.01 * m->Lceopt``); the
+Hill model passes it so (:func:`myocal.muscle.hill.fiber_force`).
 DAS3 variant of the PEE stiffness: das3mex.c (Chadwick et al.).
 """
 
@@ -14,7 +17,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-#: Linear stiffness of both elastic elements (Fmax/m for the SEE, Fmax/Lceopt for the PEE).
+#: Linear stiffness of both elastic elements, Fmax per metre (times Lceopt for the PEE's
+#: normalised elongation).
 SLACK_STIFFNESS = 0.01
 
 
@@ -36,7 +40,7 @@ def parallel_elastic_force(
     fiber_length : normalised CE length.
     pee_slack_length : PEE slack length normalised by Lceopt (1.2--1.4 in gait2dc).
     pee_stiffness : kPEE, Fmax per Lceopt^2 (1 in gait2dc).
-    linear_stiffness : k1, Fmax per Lceopt.
+    linear_stiffness : k1, Fmax per Lceopt (0.01 Fmax/m times Lceopt in m for gait2dc's PEE).
     """
     return quadratic_spring(fiber_length - pee_slack_length, pee_stiffness, linear_stiffness)
 

@@ -88,12 +88,17 @@ def contractile_force(fiber_length, fiber_velocity, active_state, p, shape: Forc
 
 def fiber_force(fiber_length, fiber_velocity, active_state, p, shape, parallel_elastic=True,
                 linear_stiffness=elastic.SLACK_STIFFNESS):
-    """Total force along the fibre: CE + damping + PEE, in Fmax (``p`` unpacked)."""
+    """Total force along the fibre: CE + damping + PEE, in Fmax (``p`` unpacked).
+
+    ``linear_stiffness`` is in Fmax per metre, as for the SEE: in the PEE's normalised length
+    (Lceopt) it is ``linear_stiffness * Lceopt`` Fmax per Lceopt (gait2dc.c, MuscleDynamics:
+    ``k1 = 0.01 * m->Lceopt; // stiffness of the linear term is 0.01 Fmax/meter``).
+    """
     total = contractile_force(fiber_length, fiber_velocity, active_state, p, shape)
     total = total + force_velocity.damping_force(fiber_velocity, p["damping"])
     if parallel_elastic:
         total = total + elastic.parallel_elastic_force(
-            fiber_length, p["pee_slack_length"], p["pee_stiffness"], linear_stiffness
+            fiber_length, p["pee_slack_length"], p["pee_stiffness"], linear_stiffness * p["optimal_fiber_length"]
         )
     return total
 
