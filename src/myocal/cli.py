@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 from . import __version__
-from .errors import ConvergenceError, InputError
+from .errors import BuildError, ConvergenceError, InputError
+from .fileio import check_output_folder, result_folder
 
 
 def _add_model_options(parser):
@@ -63,7 +65,7 @@ def _cmd_fit(args) -> int:
     from .reports.fit import write_failure, write_fit
 
     spec = load_problem(args.problem)
-    out = Path(args.out) if args.out else Path("results") / spec.name
+    out = check_output_folder(Path(args.out) if args.out else Path("results") / spec.name)
     ident = resolve(spec, args.subjects)
     print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
           f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)
@@ -93,7 +95,7 @@ def _cmd_compare(args) -> int:
 
 def _cmd_codegen(args) -> int:
     from .body.parameter_sets import parameter_set
-    from .export.codegen import build, compiler, generate
+    from .export.codegen import compiler, generate
     from .reports.fit import leg_from_fit
 
     leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
@@ -102,21 +104,34 @@ def _cmd_codegen(args) -> int:
             raise InputError("--muscles", f"unknown muscle {name!r}; expected some of {', '.join(leg.muscle_names)}")
     if args.verify and args.no_build:
         raise InputError("--verify", "needs the library: drop --no-build")
+    if args.verify and compiler() is None:
+        raise InputError("--verify", "no C compiler found (tried cc, gcc, clang): cannot build the library to "
+                                     "verify; install one (e.g. apt-get install gcc make)")
     out = Path(args.out)
-    generated = generate(out, leg, _model_options(args), args.muscles)
+    inputs = [args.params] if Path(args.params).exists() else []
+    # sources, library and verification are built aside and renamed into place together
+    with result_folder(out, "codegen", inputs) as tmp:
+        generated = generate(tmp, leg, _model_options(args), args.muscles)
+        status = 0 if args.no_build else _build_and_verify(tmp, leg, args)
     print(f"wrote {len(generated.functions)} generated functions to {out}/myocal_model.c (documented in myocal.h)")
-    if args.no_build:
-        return 0
+    return status
+
+
+def _build_and_verify(out: Path, leg, args) -> int:
+    import subprocess
+
+    from .export.codegen import build, compiler
+
     if compiler() is None:
-        if args.verify:
-            raise InputError("--verify", "no C compiler found (tried cc, gcc, clang): cannot build the library to "
-                                         "verify; install one (e.g. apt-get install gcc make)")
         print("no C compiler found: sources written, library not built", file=sys.stderr)
         return 0
-    result = build(out)
+    try:
+        result = build(out)
+    except subprocess.CalledProcessError as exc:
+        raise BuildError(f"the C build failed (exit {exc.returncode}):\n{(exc.stderr or exc.stdout or '').strip()}")
     if "warning" in result.stderr:
         print(result.stderr, file=sys.stderr)
-    print(f"built {out}/libmyocal_model.so and {out}/example")
+    print(f"built {args.out}/libmyocal_model.so and {args.out}/example")
     return _verify(out, leg, args) if args.verify else 0
 
 
@@ -129,7 +144,7 @@ def _verify(out: Path, leg, args) -> int:
     print(f"verify: {doc['points']} points, pennation angles {doc['pennation_angles_rad']} rad; failures C "
           f"{doc['failures_c']}, Python {doc['failures_python']}; max |lce_C - lce_Python| "
           f"{doc['max_abs_diff_lce_norm']:.2g} Lceopt, max |f_C - f_Python| {doc['max_abs_diff_f']:.2g}; "
-          f"wrote {out}/verify.json")
+          f"wrote {args.out}/verify.json")
     if not doc["passed"]:
         print("myocal: VERIFICATION FAILED: the compiled model does not agree with Python (see verify.json)",
               file=sys.stderr)
@@ -143,7 +158,7 @@ def _cmd_loop(args) -> int:
     from .reports.loop import write_loop
 
     spec = load_problem(args.problem)
-    out = Path(args.out) if args.out else Path("results") / f"{spec.name}_loop"
+    out = check_output_folder(Path(args.out) if args.out else Path("results") / f"{spec.name}_loop")
     result = run_loop(spec, args.subjects, args.candidates)
     doc = write_loop(out, result)
     print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
@@ -178,8 +193,9 @@ def _cmd_synth(args) -> int:
         subjects.append(SyntheticSubject(f"synth{k:02d}", round(height, 3), round(25 * height**2, 1),
                                          round(float(rng.uniform(0.6, 1.1)), 3), args.noise_sd))
     postures = {t: posture_grid(t, args.points) for t in TASKS}
-    written = write_with_effects(args.out, leg, subjects, _model_options(args), postures, effects, rng,
-                                 provenance=f"seed {args.seed}")
+    with result_folder(args.out, "synth") as tmp:
+        written = write_with_effects(tmp, leg, subjects, _model_options(args), postures, effects, rng,
+                                     provenance=f"seed {args.seed}")
     print(f"wrote {len(written)} subjects to {args.out} (planted: {', '.join(effects) or 'nothing'})")
     return 0
 
@@ -199,10 +215,10 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch.calibration import fit
     from .stretch.trials import load_trial
 
+    out = check_output_folder(Path(args.out), args.trials)
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
                       step=args.step, free_names=args.free)
-    out = Path(args.out)
     if not info["success"]:
         path = write_failure(out, info)
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
@@ -236,16 +252,40 @@ def _cmd_stretch_study(args) -> int:
     return 0 if all(m["converged"] for m in doc["models"].values()) else 3
 
 
+PREDICTION_HEADER = "time_s,force_N"
+
+
+def _check_prediction_file(out: Path, inputs) -> None:
+    """``stretch predict --out``: never an input, never a file that is not an earlier prediction."""
+    for path in inputs:
+        if out.exists() and Path(path).exists() and out.resolve() == Path(path).resolve():
+            raise InputError(out, f"is an input ({path}); give another --out")
+    if out.is_dir():
+        raise InputError(out, "is a folder; expected the path of the prediction CSV")
+    if out.exists():
+        try:
+            first = out.read_text(encoding="utf-8").split("\n", 1)[0].strip()
+        except (OSError, UnicodeDecodeError):
+            first = ""
+        if first != PREDICTION_HEADER:
+            raise InputError(out, f"exists and is not a myocal prediction (its first line is not {PREDICTION_HEADER}); "
+                                  "choose another --out")
+    parent = out.parent if str(out.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise InputError(out, f"cannot be written: {parent} is not writable")
+
+
 def _cmd_stretch_predict(args) -> int:
     from .fileio import atomic_write_text
     from .reports.stretch import read_params
     from .stretch.metrics import trial_errors
     from .stretch.trials import load_trial
 
+    _check_prediction_file(Path(args.out), [args.params, args.trial])
     model = read_params(args.params)
     trial = load_trial(args.trial, *_stimulation(args))
     force = model.simulate(trial)
-    lines = ["time_s,force_N"] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
+    lines = [PREDICTION_HEADER] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
     atomic_write_text(Path(args.out), "\n".join(lines) + "\n")
     e = trial_errors(trial, force)
     print(f"{trial.name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak); wrote {args.out}")
@@ -445,6 +485,12 @@ def main(argv=None) -> int:
     except ConvergenceError as exc:
         print(f"myocal: NOT CONVERGED: {exc}", file=sys.stderr)
         return 3
+    except BuildError as exc:
+        print(f"myocal: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("myocal: interrupted; results of the unfinished step were not written", file=sys.stderr)
+        return 130
     return code
 
 

@@ -27,3 +27,7 @@ class InputError(Exception):
 
 class ConvergenceError(RuntimeError):
     """A solver did not converge; its output must not be presented as a result."""
+
+
+class BuildError(RuntimeError):
+    """An external build step (the C compiler) failed; the message carries its output."""

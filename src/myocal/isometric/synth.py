@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..body.leg import ANGLE_COLUMNS, TASKS, Leg, ModelOptions, Task
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, result_folder
 from .effects import make_effect
 from .identification import FreeParameter, Identification, assemble, equilibrium_start
 from .problem import ProblemSpec
@@ -98,7 +98,6 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
         m = moments[offset:offset + n] + s.noise_sd_Nm * rng.standard_normal(n)
         offset += n
         out = folder / s.id
-        out.mkdir(parents=True, exist_ok=True)
         planted = "; ".join(f"{k}: " + ", ".join(f"{p} = {v:.6g}" for p, v in vals.items())
                             for k, vals in effects.items()) or "none"
         toml = "\n".join([
@@ -110,7 +109,8 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
             f'{options.force_length.value}, PEE {"on" if options.parallel_elastic else "off"}"',
             f'planted_effects = "{planted}"',
         ]) + "\n"
-        atomic_write_text(out / "subject.toml", toml)
-        write_isometric_csv(out / "isometric.csv", subj.data.tasks, subj.data.angles_deg, m)
+        with result_folder(out, "synthetic-subject") as tmp:  # a subject folder is complete or absent
+            atomic_write_text(tmp / "subject.toml", toml)
+            write_isometric_csv(tmp / "isometric.csv", subj.data.tasks, subj.data.angles_deg, m)
         written.append(out)
     return written

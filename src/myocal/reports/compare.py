@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.identification import resolve, solve
 from ..isometric.problem import load_problem
 from .fit import json_key, write_failure, write_fit
@@ -32,6 +32,12 @@ def _task_rms(result, task):
 
 
 def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) -> dict:
+    """Every problem's fit in ``out/<problem>/`` and the comparison tables, written as one unit."""
+    with result_folder(out, "compare", list(problem_paths) + list(subject_paths or [])) as tmp:
+        return _write_compare(problem_paths, subject_paths, tmp, verbose)
+
+
+def _write_compare(problem_paths, subject_paths, out: Path, verbose: bool) -> dict:
     rows = {}
     for path in problem_paths:
         spec = load_problem(path)

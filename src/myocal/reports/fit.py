@@ -12,7 +12,7 @@ from .. import __version__
 from ..body.leg import TASKS, Leg, load_leg
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
-from ..fileio import atomic_write_json, atomic_write_text, read_user_json
+from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
 from ..isometric.identification import FitResult
 from ..isometric.moments import hip_extension_map
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
@@ -23,7 +23,6 @@ from . import plots
 #: fit.json key of each Hill parameter whose key differs from its name (units in the name),
 #: from the Hill model's record.
 JSON_KEYS = {p.name: p.json_key for p in hill.PARAMETERS if p.json_key != p.name}
-RESULT_FILES = ("fit.json", "report.md")
 
 
 def json_key(name: str) -> str:
@@ -163,29 +162,30 @@ def leg_from_fit(path) -> Leg:
         raise InputError(path, str(exc.args[0])) from None
 
 
+def _inputs(result: FitResult) -> list:
+    return [result.ident.spec.path] + [s.path for s in result.ident.subjects]
+
+
 def write_failure(out: Path, result: FitResult) -> Path:
-    """A failed fit writes only ``failure.json`` and removes stale results."""
-    for name in RESULT_FILES:
-        if (out / name).exists():
-            (out / name).unlink()
-    path = out / "failure.json"
-    atomic_write_json(path, {"success": False, "status": result.status, "iterations": result.iterations,
-                             "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
-                             "message": "the identification did not converge; no parameters are reported"})
-    return path
+    """A failed fit: the folder holds only ``failure.json`` (an earlier result set is replaced whole)."""
+    with result_folder(out, "fit", _inputs(result)) as tmp:
+        atomic_write_json(tmp / "failure.json", {
+            "success": False, "status": result.status, "iterations": result.iterations,
+            "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
+            "message": "the identification did not converge; no parameters are reported"})
+    return Path(out) / "failure.json"
 
 
 def write_fit(out: Path, result: FitResult) -> dict:
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / "failure.json").exists():
-        (out / "failure.json").unlink()
+    """``fit.json``, ``report.md``, figures and ``problem_resolved.toml``, written as one unit."""
     ident = result.ident
-    atomic_write_text(out / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
-    figures = _figures(out, result)
-    doc = fit_dict(result)
-    doc["figures"] = figures
-    atomic_write_json(out / "fit.json", doc)
-    atomic_write_text(out / "report.md", report_markdown(doc, result))
+    with result_folder(out, "fit", _inputs(result)) as tmp:
+        atomic_write_text(tmp / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
+        figures = _figures(tmp, result)
+        doc = fit_dict(result)
+        doc["figures"] = figures
+        atomic_write_json(tmp / "fit.json", doc)
+        atomic_write_text(tmp / "report.md", report_markdown(doc, result))
     return doc
 
 

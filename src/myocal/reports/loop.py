@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import __version__
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric import loop
 from ..isometric.loop import LoopResult, task_rms
 from . import plots
@@ -81,15 +81,17 @@ def _residual_curves(fit, errors=None):
 
 
 def write_loop(out: Path, result: LoopResult) -> dict:
-    out.mkdir(parents=True, exist_ok=True)
+    """``loop.json``, ``report.md`` and the residual figures, written as one unit."""
     doc = loop_dict(result)
-    plots.moment_angle_curves(out / "residual_before.png", _residual_curves(result.baseline),
-                              title="residual of the declared model (model - measured), N m")
-    plots.moment_angle_curves(out / "residual_after.png", _residual_curves(result.final),
-                              title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
-    doc["figures"] = ["residual_before.png", "residual_after.png"]
-    atomic_write_json(out / "loop.json", doc)
-    atomic_write_text(out / "report.md", report(doc))
+    inputs = [result.baseline.ident.spec.path] + [s.path for s in result.baseline.ident.subjects]
+    with result_folder(out, "loop", inputs) as tmp:
+        plots.moment_angle_curves(tmp / "residual_before.png", _residual_curves(result.baseline),
+                                  title="residual of the declared model (model - measured), N m")
+        plots.moment_angle_curves(tmp / "residual_after.png", _residual_curves(result.final),
+                                  title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
+        doc["figures"] = ["residual_before.png", "residual_after.png"]
+        atomic_write_json(tmp / "loop.json", doc)
+        atomic_write_text(tmp / "report.md", report(doc))
     return doc
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from .. import __version__
 from ..body.leg import TASKS, ModelOptions
 from ..body.parameter_sets import parameter_set
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
@@ -23,6 +23,12 @@ NEUTRAL_DEG = (0.0, 0.0, 0.0)
 
 
 def run_moments(param_sets, subject_paths, out: Path, options: ModelOptions, posture_deg=(0.0, 0.0, 0.0)) -> dict:
+    """Curves, maps, ``predictions.csv``, ``summary.json`` and ``report.md`` in ``out``, written as one unit."""
+    with result_folder(out, "moments", list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]) as tmp:
+        return _write_moments(param_sets, subject_paths, tmp, options, posture_deg)
+
+
+def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, posture_deg) -> dict:
     start = time.perf_counter()
     subjects = load_subjects(subject_paths) if subject_paths else []
     sets = [parameter_set(p) for p in param_sets]

@@ -17,7 +17,8 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from ..fileio import atomic_write_json, atomic_write_text, read_user_json
+from ..fileio import (atomic_write_json, atomic_write_text, commit_item, open_growing_folder, read_user_json,
+                      result_folder)
 from ..muscle.model import model_for
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
 from ..stretch.simulation import STEP, StretchModel
@@ -55,8 +56,13 @@ def read_params(path) -> StretchModel:
 
 
 def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
-    """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``
+    as one unit."""
+    with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
+        return _write_fit(tmp, model, info, trials)
+
+
+def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
     per_trial, curves = {}, []
     for trial in trials:
         force = model.simulate(trial)
@@ -81,13 +87,10 @@ def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -
 
 
 def write_failure(out: Path, info: dict) -> Path:
-    """A calibration that did not converge: only ``failure.json``, stale results removed."""
-    out.mkdir(parents=True, exist_ok=True)
-    for name in (PARAMS_FILE, "report.md"):
-        if (out / name).exists():
-            (out / name).unlink()
-    atomic_write_json(out / "failure.json", {"success": False, **info})
-    return out / "failure.json"
+    """A calibration that did not converge: the folder holds only ``failure.json`` (nothing stale)."""
+    with result_folder(out, "stretch-fit") as tmp:
+        atomic_write_json(tmp / "failure.json", {"success": False, **info})
+    return Path(out) / "failure.json"
 
 
 def error_table(per_model: dict) -> list[str]:
@@ -155,14 +158,15 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
     converged fit of the same model on the same calibration files (written by an earlier study
     or by ``myocal stretch fit --out out/<model>``) instead of fitting again.
     """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = open_growing_folder(out, "stretch-study", [t.path for t in calibration + prediction])
 
     def previous(kind, effect):
         return reusable(out / _folder(kind, effect), kind, effect, calibration) if reuse else None
 
     def on_fitted(kind, effect, model, info):
+        # each model's folder is complete or absent: built aside, renamed, then listed in the marker
         write_fit(out / _folder(kind, effect), model, info, calibration)
+        commit_item(out, _folder(kind, effect))
 
     doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted)
     for label, entry in doc["models"].items():
@@ -171,6 +175,7 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
     _study_figures(out, calibration, prediction, forces)
     atomic_write_text(out / "report.md", study_markdown(doc))
     atomic_write_json(out / "study.json", doc)
+    commit_item(out, "study.json")
     return doc
 
 
