@@ -64,8 +64,13 @@ def _cmd_fit(args) -> int:
     from .isometric.problem import load_problem
     from .reports.fit import write_failure, write_fit
 
+    from .numerics.ipopt import ipopt_option_error
+
     spec = load_problem(args.problem)
     out = check_output_folder(Path(args.out) if args.out else Path("results") / spec.name)
+    error = ipopt_option_error(dict(args.ipopt or []))
+    if error is not None:
+        raise InputError("--ipopt", error)
     ident = resolve(spec, args.subjects)
     print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
           f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)

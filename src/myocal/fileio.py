@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
+import tomllib
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -53,11 +55,49 @@ def read_user_text(path, what: str = "file") -> str:
 
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        # utf-8-sig: spreadsheet programs write "CSV UTF-8" with a byte-order mark
+        return path.read_text(encoding="utf-8-sig")
+    except IsADirectoryError:
+        raise InputError(path, f"is a folder; expected a {what}") from None
     except OSError as exc:
         raise InputError(path, f"cannot read {what}: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise InputError(path, f"{what} is not UTF-8 text") from None
+
+
+_TOML_WHERE = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
+
+
+def parse_user_toml(path, text: str, what: str = "file") -> dict:
+    """The TOML document ``text`` of a user's file; a syntax error names its line and column."""
+    from .errors import InputError
+
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        message = str(exc)
+        where = _TOML_WHERE.search(message)
+        if where:
+            raise InputError(path, f"{what} is not valid TOML: {message[:where.start()]}", line=int(where.group(1)),
+                             column=int(where.group(2))) from None
+        raise InputError(path, f"{what} is not valid TOML: {message}") from None
+
+
+def read_user_toml(path, what: str = "file") -> tuple[dict, str]:
+    """``(document, text)`` of a user's TOML file (errors as :func:`parse_user_toml`)."""
+    text = read_user_text(path, what)
+    return parse_user_toml(path, text, what), text
+
+
+_NUMBER = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+
+
+def parse_number(cell: str) -> float:
+    """A decimal number as written in a CSV cell; ValueError for anything else (Python's ``float``
+    would also take ``1_129.55``, ``nan``, ``inf`` and ``infinity``)."""
+    if not _NUMBER.match(cell):
+        raise ValueError(cell)
+    return float(cell)
 
 
 # ---------------------------------------------------------------------------

@@ -19,7 +19,7 @@ Bogert 2010), section on the muscle paths.
 
 from __future__ import annotations
 
-import tomllib
+import math
 from dataclasses import dataclass, replace
 from enum import Enum
 from functools import lru_cache
@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError
+from ..fileio import read_user_toml
 from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS, N_HILL_PARAMETERS, HillParameters
@@ -178,49 +179,73 @@ def _default_leg_file():
     return resources.files("myocal.body").joinpath("data/leg8_gait2dc.toml")
 
 
+def _number(label, where: str, key: str, value, positive: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(label, f"{where}: {key} must be a finite number, found {value!r}")
+    if positive and not value > 0:
+        raise InputError(label, f"{where}: {key} must be positive, found {value!r}")
+    return float(value)
+
+
+def _muscle(label, name: str, entry, common: dict, knee_sign: float) -> Muscle:
+    """One muscle of a leg file: its Hill parameters (over ``[common]``) and its path."""
+    if not isinstance(entry, dict):
+        raise InputError(label, f"[muscles.{name}] must be a table")
+    unknown = set(entry) - set(HILL_PARAMETERS) - set(PATH_PARAMETERS)
+    if unknown:
+        raise InputError(label, f"muscle {name!r}: unknown keys {sorted(unknown)}; expected some of "
+                                f"{list(HILL_PARAMETERS + PATH_PARAMETERS)}")
+    values = {**common, **{k: v for k, v in entry.items() if k in HILL_PARAMETERS}}
+    missing = [p.name for p in hill.PARAMETERS if p.default is None and p.name not in values]
+    missing += [k for k in PATH_PARAMETERS if k not in entry]
+    if missing:
+        raise InputError(label, f"muscle {name!r}: missing {', '.join(missing)}")
+    where = f"muscle {name!r}"
+    parameters = HillParameters(**{p.name: _number(label, where, p.name, values[p.name], p.positive)
+                                   for p in hill.PARAMETERS if p.name in values})
+    if not 0 <= parameters.optimal_pennation_angle < 1.2:
+        raise InputError(label, f"{where}: optimal_pennation_angle {parameters.optimal_pennation_angle} rad is "
+                                "outside 0..1.2 rad (it is in rad, not degrees)")
+    geometry = {k: _number(label, where, k, entry[k], k == "muscle_tendon_length_neutral") for k in PATH_PARAMETERS}
+    path = MusclePath(geometry["muscle_tendon_length_neutral"],
+                      (geometry["moment_arm_hip"], knee_sign * geometry["moment_arm_knee"], geometry["moment_arm_ankle"]))
+    return Muscle(name, parameters, path)
+
+
 def load_leg(path=None) -> Leg:
     """Load a leg parameter file (default: the gait2dc published set).
 
-    The file's geometry may be in the ``gait2d`` convention (knee positive in
-    extension) or in ``myocal``'s; moment arms are converted on loading.
+    Tables: ``[model]`` (``reference_height_m``, optional ``name``, ``source``,
+    ``geometry_convention``), ``[common]`` (Hill parameters shared by all muscles, e.g.
+    ``optimal_pennation_angle`` in rad) and ``[muscles.<name>]`` (Hill parameters and
+    ``muscle_tendon_length_neutral``, ``moment_arm_hip``, ``moment_arm_knee``,
+    ``moment_arm_ankle`` in m).  The geometry may be in the ``gait2d`` convention (knee
+    positive in extension) or in ``myocal``'s; moment arms are converted on loading.
     """
     source = Path(path) if path is not None else _default_leg_file()
     label = str(source)
-    try:
-        with source.open("rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(label, f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise InputError(label, f"cannot read: {exc.strerror}") from None
-    try:
-        model = doc["model"]
-        common = doc.get("common", {})
-        muscles_doc = doc["muscles"]
-    except KeyError as exc:
-        raise InputError(label, f"missing table [{exc.args[0]}]") from None
+    doc, _ = read_user_toml(source, "leg file")
+    for table in ("model", "muscles"):
+        if not isinstance(doc.get(table), dict):
+            raise InputError(label, f"missing table [{table}]")
+    model, common, muscles_doc = doc["model"], doc.get("common", {}), doc["muscles"]
+    unknown = set(common) - set(HILL_PARAMETERS)
+    if not isinstance(common, dict) or unknown:
+        raise InputError(label, f"[common]: unknown keys {sorted(unknown)}; expected Hill parameters "
+                                f"{list(HILL_PARAMETERS)}")
     convention = model.get("geometry_convention", "myocal")
     if convention not in ("gait2d", "myocal"):
         raise InputError(label, f"geometry_convention must be 'gait2d' or 'myocal', got {convention!r}")
+    if "reference_height_m" not in model:
+        raise InputError(label, "[model] needs reference_height_m (the body height the geometry describes, m)")
+    ref = _number(label, "[model]", "reference_height_m", model["reference_height_m"], True)
+    if not 0.5 <= ref <= 2.5:
+        raise InputError(label, f"[model] reference_height_m {ref} is outside 0.5..2.5 m")
     knee_sign = -1.0 if convention == "gait2d" else 1.0
-    muscles = []
-    for name, entry in muscles_doc.items():
-        values = dict(common)
-        values.update({k: v for k, v in entry.items() if k in HILL_PARAMETERS})
-        unknown = set(entry) - set(HILL_PARAMETERS) - set(PATH_PARAMETERS)
-        if unknown:
-            raise InputError(label, f"muscle {name!r}: unknown keys {sorted(unknown)}; expected some of "
-                                    f"{list(HILL_PARAMETERS + PATH_PARAMETERS)}")
-        try:
-            parameters = HillParameters(**{k: float(v) for k, v in values.items()})
-            path = MusclePath(float(entry["muscle_tendon_length_neutral"]),
-                              (float(entry["moment_arm_hip"]), knee_sign * float(entry["moment_arm_knee"]),
-                               float(entry["moment_arm_ankle"])))
-        except (KeyError, TypeError) as exc:
-            raise InputError(label, f"muscle {name!r}: missing or invalid entry ({exc})") from None
-        muscles.append(Muscle(name, parameters, path))
-    ref = float(model["reference_height_m"])
-    return Leg(model.get("name", source.stem), tuple(muscles), ref, ref, model.get("source", ""))
+    muscles = tuple(_muscle(label, name, entry, common, knee_sign) for name, entry in muscles_doc.items())
+    if not muscles:
+        raise InputError(label, "[muscles] is empty")
+    return Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")))
 
 
 # ---------------------------------------------------------------------------

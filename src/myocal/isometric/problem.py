@@ -65,6 +65,7 @@ from ..fileio import read_user_text
 from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS
+from ..numerics.ipopt import ipopt_option_error
 
 STRENGTH_SCALE = "strength_scale"
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
@@ -271,8 +272,9 @@ def load_problem(path) -> ProblemSpec:
     starts, seed = r.multistart()
     ipopt = dict(doc.get("ipopt", {}))
     for key, value in ipopt.items():
-        if not isinstance(value, (int, float, str)) or isinstance(value, bool):
-            r.fail(f"ipopt option {key} must be a number or a string", key, "ipopt")
+        error = ipopt_option_error({key: value})
+        if error is not None:
+            r.fail(f"[ipopt] {error}", key, "ipopt")
     return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
                        tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
                        starts, seed, doc)

@@ -141,8 +141,11 @@ def leg_from_fit(path) -> Leg:
     """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
     path = Path(path)
     doc = read_user_json(path, "fit.json")
-    if not isinstance(doc, dict) or "muscles" not in doc or "model" not in doc:
-        raise InputError(path, "not a myocal fit.json (expected keys 'model' and 'muscles')")
+    if not isinstance(doc, dict) or not isinstance(doc.get("muscles"), dict) or not isinstance(doc.get("model"), dict) \
+            or not isinstance(doc["model"].get("parameter_set"), str) \
+            or not all(isinstance(e, dict) for e in doc["muscles"].values()):
+        raise InputError(path, "not a myocal fit.json (expected 'model' with 'parameter_set', and 'muscles' with a "
+                               "table per muscle)")
     if doc.get("success") is not True:
         raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
     _, leg = parameter_set(doc["model"]["parameter_set"])
@@ -155,6 +158,11 @@ def leg_from_fit(path) -> Leg:
             name = inverse.get(key, key)
             if name not in hill.HILL_PARAMETERS:
                 raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
+            positive = hill.MODEL.parameter(name).positive
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or (positive and value <= 0):
+                raise InputError(path, f"muscles.{muscle}.{key}: expected a finite{' positive' if positive else ''} "
+                                       f"number, found {value!r}; refusing to bake it")
             per_parameter.setdefault(name, {})[muscle] = value
     try:
         return leg.with_muscle_parameters(**per_parameter)
