@@ -178,6 +178,8 @@ def test_header_documents_layout_units_and_sparsity(built):
     assert "tendon_slack_length (m)" in header
     assert "jac_f_x: df/dx, stored column-compressed" in header
     assert "structural nonzeros" in header
+    assert "int myocal_muscle(const casadi_real** arg" in header and "bound method" not in header
+    assert "#define MYOCAL_EQ_BRACKET_HALF_WIDTH 0.25" in header
 
 
 def test_params_from_a_fit_json(tmp_path):

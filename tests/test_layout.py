@@ -42,11 +42,12 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def imports(path: Path):
-    """Every myocal module ``path`` imports, at any depth (function-level imports included)."""
-    name = module_name(path)
+def imports(path: Path, source: str | None = None, name: str | None = None):
+    """Every myocal module ``path`` imports, at any depth (function-level imports included);
+    ``from . import x`` counts as importing the module ``x`` of that package."""
+    name = name or module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(ast.parse(source if source is not None else path.read_text())):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names if a.name.startswith("myocal"))
         elif isinstance(node, ast.ImportFrom):
@@ -56,7 +57,12 @@ def imports(path: Path):
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            if target.startswith("myocal"):
+            if not target.startswith("myocal"):
+                continue
+            if node.module is None or target == "myocal":
+                # from . import x / from myocal import x: x may be a module
+                yield from (f"{target}.{a.name}" if a.name != "__version__" else target for a in node.names)
+            else:
                 yield target
 
 
@@ -79,24 +85,36 @@ def test_the_tree_is_the_architecture():
     assert loose == {"__init__", "_moved", "errors", "fileio", "cli"}
 
 
-def test_the_layer_check_sees_relative_and_function_level_imports(tmp_path):
-    # the checker itself: a module of the physics importing a report must be seen
+def test_the_layer_check_sees_relative_and_function_level_imports():
     path = SRC / "muscle" / "hill.py"
     found = set(imports(path))
     assert {"myocal.muscle.model", "myocal.muscle.force_length"} <= found
     cli = set(imports(SRC / "cli.py"))
     assert "myocal.reports.fit" in cli and "myocal.export.codegen" in cli  # imported inside functions
+    # a physics module that imported a report, in each spelling, would be seen
+    for spelling in ("from .. import reports", "from ..reports import fit", "import myocal.reports.fit",
+                     "def f():\n    from myocal import reports"):
+        targets = set(imports(SRC / "muscle" / "bad.py", spelling, "myocal.muscle.bad"))
+        assert any(layer(t) == "reports" for t in targets), spelling
+        assert not all(layer(t) in ALLOWED["muscle"] | {"muscle"} for t in targets)
 
 
 def test_old_module_names_say_where_they_went():
-    for old in ("myocal.leg", "myocal.equilibrium"):
+    for old in ("myocal.leg", "myocal.equilibrium", "myocal.stretch_study", "myocal.stretch_fit"):
         sys.modules.pop(old, None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         import myocal.leg
         from myocal.equilibrium import solve_isometric
-    from myocal.body import leg
+        from myocal.stretch_fit import errors
+        from myocal.stretch_study import run_study
+    from myocal.isometric.moments import isometric_moments
     from myocal.numerics.equilibrium import solve_isometric as new
-    assert myocal.leg is leg and solve_isometric is new
-    messages = [str(w.message) for w in caught if issubclass(w.category, DeprecationWarning)]
+    from myocal.reports.stretch import write_study
+    from myocal.stretch.metrics import trial_errors
+    assert solve_isometric is new and errors is trial_errors and run_study is write_study
+    assert myocal.leg.isometric_moments is isometric_moments and myocal.leg.load_leg is not None
+    with pytest.raises(AttributeError, match="is gone; look in myocal.body.leg"):
+        myocal.leg.no_such_name
+    messages = [str(w.message) for w in caught if issubclass(w.category, FutureWarning)]
     assert any("myocal.leg moved to myocal.body.leg" in m for m in messages)

@@ -131,8 +131,46 @@ def test_subject_lists(tmp_path):
 
 def test_folder_without_subjects(tmp_path):
     (tmp_path / "empty").mkdir()
-    with pytest.raises(InputError, match="no subject folders"):
+    with pytest.raises(InputError, match="neither a subject folder"):
         load_subjects([tmp_path / "empty"])
+
+
+def test_a_subject_folder_without_subject_toml_is_an_error_not_skipped(tmp_path):
+    for sid in ("anderson2007_female_55_65", "anderson2007_male_18_25"):
+        shutil.copytree(SUBJECTS / sid, tmp_path / sid)
+    misnamed = tmp_path / "anderson2007_male_18_25"
+    (misnamed / "subject.toml").rename(misnamed / "Subject.toml")
+    with pytest.raises(InputError, match="found Subject.toml; the name is case-sensitive") as info:
+        load_subjects([tmp_path])
+    assert "anderson2007_male_18_25" in str(info.value)
+    (tmp_path / "notes").mkdir()
+    (misnamed / "Subject.toml").rename(misnamed / "subject.toml")
+    with pytest.raises(InputError, match="notes/subject.toml: missing"):
+        load_subjects([tmp_path])
+    (tmp_path / "notes").rmdir()
+    (tmp_path / ".cache").mkdir()  # hidden folders are not subjects
+    assert len(load_subjects([tmp_path])) == 2
+
+
+def test_excel_bom_underscored_numbers_and_toml_positions(tmp_path):
+    sid = "anderson2007_female_55_65"
+    shutil.copytree(SUBJECTS / sid, tmp_path / sid)
+    csv_path = tmp_path / sid / "isometric.csv"
+    csv_path.write_bytes(b"\xef\xbb\xbf" + csv_path.read_bytes())  # Excel's "CSV UTF-8"
+    assert len(load_subject(tmp_path / sid).data) > 0
+    lines = csv_path.read_text(encoding="utf-8-sig").splitlines()
+    fields = lines[1].split(",")
+    fields[4] = "1_129.55"
+    lines[1] = ",".join(fields)
+    csv_path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match="expected a number, found '1_129.55'") as info:
+        load_subject(tmp_path / sid)
+    assert (info.value.line, info.value.column) == (2, 5)
+    toml_path = tmp_path / sid / "subject.toml"
+    toml_path.write_text('id = "x"\nheight_m = = 1\n')
+    with pytest.raises(InputError) as info:
+        load_subject(tmp_path / sid)
+    assert info.value.line == 2 and info.value.column is not None and "(at line" not in info.value.message
 
 
 def test_copied_subject_loads(tmp_path):

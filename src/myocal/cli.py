@@ -123,17 +123,12 @@ def _cmd_codegen(args) -> int:
 
 
 def _build_and_verify(out: Path, leg, args) -> int:
-    import subprocess
-
     from .export.codegen import build, compiler
 
     if compiler() is None:
         print("no C compiler found: sources written, library not built", file=sys.stderr)
         return 0
-    try:
-        result = build(out)
-    except subprocess.CalledProcessError as exc:
-        raise BuildError(f"the C build failed (exit {exc.returncode}):\n{(exc.stderr or exc.stdout or '').strip()}")
+    result = build(out)
     if "warning" in result.stderr:
         print(result.stderr, file=sys.stderr)
     print(f"built {args.out}/libmyocal_model.so and {args.out}/example")
@@ -146,13 +141,17 @@ def _verify(out: Path, leg, args) -> int:
 
     doc = verify(out, leg, _model_options(args))
     atomic_write_json(out / "verify.json", doc)
+    def number(v):
+        return "n/a" if v is None else f"{v:.2g}"
+
     print(f"verify: {doc['points']} points, pennation angles {doc['pennation_angles_rad']} rad; failures C "
           f"{doc['failures_c']}, Python {doc['failures_python']}; max |lce_C - lce_Python| "
-          f"{doc['max_abs_diff_lce_norm']:.2g} Lceopt, max |f_C - f_Python| {doc['max_abs_diff_f']:.2g}; "
+          f"{number(doc['max_abs_diff_lce_norm'])} Lceopt, max |f_C - f_Python| {number(doc['max_abs_diff_f'])}; "
           f"wrote {args.out}/verify.json")
     if not doc["passed"]:
-        print("myocal: VERIFICATION FAILED: the compiled model does not agree with Python (see verify.json)",
-              file=sys.stderr)
+        why = ("the solvers fail on some points" if doc["failures_c"] or doc["failures_python"]
+               else "the compiled model does not agree with Python")
+        print(f"myocal: VERIFICATION FAILED: {why} (see verify.json)", file=sys.stderr)
         return 3
     return 0
 
@@ -297,6 +296,30 @@ def _cmd_stretch_predict(args) -> int:
     return 0
 
 
+def _positive(kind, upper=None):
+    """An argparse type: a positive number of ``kind`` (at most ``upper``)."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {'whole ' if kind is int else ''}number, got {text!r}") from None
+        if not value > 0 or (upper is not None and value > upper):
+            raise argparse.ArgumentTypeError(f"expected a number in (0, {upper}]" if upper else
+                                             f"expected a positive number, got {text}")
+        return value
+    return parse
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
 def _parse_posture(text: str):
     try:
         values = [float(v) for v in text.split(",")]
@@ -304,6 +327,12 @@ def _parse_posture(text: str):
         raise argparse.ArgumentTypeError("expected three numbers: hip,knee,ankle in degrees") from None
     if len(values) != 3:
         raise argparse.ArgumentTypeError("expected three numbers: hip,knee,ankle in degrees")
+    from .isometric.subjects import ANGLE_LIMITS_DEG
+
+    for value, (column, (lo, hi)) in zip(values, ANGLE_LIMITS_DEG.items()):
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{column.replace('_deg', '')} {value:g} deg is outside the "
+                                             f"physiological range {lo:g}..{hi:g} deg")
     return values
 
 
@@ -396,9 +425,9 @@ def _add_synth(sub) -> None:
     p.add_argument("--out", required=True, help="folder to write subject folders into")
     p.add_argument("--params", default="published", help="true parameter set (default published)")
     p.add_argument("--effect", action="append", metavar="NAME[=MAGNITUDE]", help="plant an effect (repeatable)")
-    p.add_argument("--noise-sd", type=float, default=2.0, help="noise standard deviation, N m (default 2)")
-    p.add_argument("--n-subjects", type=int, default=3, help="number of subjects (default 3)")
-    p.add_argument("--points", type=int, default=7, help="points per sweep (default 7)")
+    p.add_argument("--noise-sd", type=_non_negative, default=2.0, help="noise standard deviation, N m (default 2)")
+    p.add_argument("--n-subjects", type=_positive(int, 1000), default=3, help="number of subjects (default 3)")
+    p.add_argument("--points", type=_positive(int, 200), default=7, help="points per sweep (default 7)")
     p.add_argument("--seed", type=int, default=0)
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
@@ -433,7 +462,7 @@ def _add_stretch(sub) -> None:
                    help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in effects.items()))
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
-    q.add_argument("--step", type=float, default=STEP, help=f"integration step, s (default {STEP})")
+    q.add_argument("--step", type=_positive(float, 0.1), default=STEP, help=f"integration step, s (default {STEP})")
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
     _add_stretch_fit_options(q)

@@ -13,6 +13,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_path(path):
     """Yield a temporary path next to ``path``; rename it to ``path`` on success."""
@@ -20,6 +26,7 @@ def atomic_path(path):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; results are ordinary files
     try:
         yield Path(tmp)
         os.replace(tmp, path)
@@ -89,12 +96,12 @@ def read_user_toml(path, what: str = "file") -> tuple[dict, str]:
     return parse_user_toml(path, text, what), text
 
 
-_NUMBER = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+_NUMBER = re.compile(r"^\s*[+-]?((\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|nan|inf|infinity)\s*$", re.IGNORECASE)
 
 
 def parse_number(cell: str) -> float:
-    """A decimal number as written in a CSV cell; ValueError for anything else (Python's ``float``
-    would also take ``1_129.55``, ``nan``, ``inf`` and ``infinity``)."""
+    """A decimal number as written in a CSV cell (``nan`` and ``inf`` pass, for the caller's finiteness
+    check to name); ValueError for anything else, e.g. ``1_129.55``, which Python's ``float`` takes."""
     if not _NUMBER.match(cell):
         raise ValueError(cell)
     return float(cell)
@@ -191,6 +198,7 @@ def result_folder(out, kind: str, inputs=()):
     out = check_output_folder(out, inputs)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
     try:
         yield tmp
         (tmp / MARKER).write_text(_marker(kind), encoding="utf-8")

@@ -36,10 +36,10 @@ N_LENGTHS = 35
 ACTIVATIONS = np.linspace(0.0, 1.0, 6)
 
 
-def grid(leg: Leg) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def grid(leg: Leg, belly_range=BELLY_RANGE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Parameter rows (N, n_p), activations, muscle--tendon lengths and muscle index of every point."""
     rows, a, lm, which = [], [], [], []
-    belly = np.linspace(*BELLY_RANGE, N_LENGTHS)
+    belly = np.linspace(*belly_range, N_LENGTHS)
     for k, m in enumerate(leg.muscles):
         p = m.parameters
         for act in ACTIVATIONS:
@@ -51,10 +51,14 @@ def grid(leg: Leg) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return np.array(rows), np.array(a), np.array(lm), np.array(which)
 
 
-def verify(out, leg: Leg, options: ModelOptions = ModelOptions(), seed: int = 0) -> dict:
-    """Compare the library built in ``out`` with Python; the returned dict is ``verify.json``."""
+def verify(out, leg: Leg, options: ModelOptions = ModelOptions(), seed: int = 0, belly_range=BELLY_RANGE) -> dict:
+    """Compare the library built in ``out`` with Python; the returned dict is ``verify.json``.
+
+    ``belly_range`` (Lceopt beyond the SEE slack length) may reach below 0: with pennation some of
+    those points have no equilibrium at all; both solvers must then fail on the same points
+    (``failure_mismatch``)."""
     compiled = CompiledModel(out)
-    P, a, lm, which = grid(leg)
+    P, a, lm, which = grid(leg, belly_range)
     lce_c, _, _, code = compiled.equilibria(P, a, lm)
     python = solve_isometric(hill.isometric_function(options.force_length, options.parallel_elastic), a, lm, P.T)
     c_ok = code >= 0
@@ -64,20 +68,14 @@ def verify(out, leg: Leg, options: ModelOptions = ModelOptions(), seed: int = 0)
 
     rng = np.random.default_rng(seed)
     n = int(both.sum())
-    x = np.vstack([a[both], lce_c[both]])
-    xdot = np.vstack([rng.normal(size=n), rng.uniform(-10.0, 10.0, n)])
-    u = rng.uniform(size=(1, n))
-    args = dict(x=x, xdot=xdot, u=u, p=P[both].T, lm=lm[both][None, :])
-    symbolic = hill.state_function(options.force_length, options.parallel_elastic).map(n)
-    generated = compiled.function("myocal_muscle").map(n)
-    f_py, f_c = symbolic(**args), generated(**args)
-    diff_f = np.abs(np.asarray(f_c["f"]) - np.asarray(f_py["f"]))
-    diff_force = np.abs(np.asarray(f_c["force"]) - np.asarray(f_py["force"]))
-
+    diff_f, diff_force = _state_equation_differences(compiled, options, rng, a, lce_c, P, lm, both) if n else \
+        (np.array([]), np.array([]))
     doc = {
         "points": int(lm.size),
         "failures_c": int(failures_c),
         "failures_python": int(python.n_failed),
+        "failure_mismatch": int(np.count_nonzero(c_ok != python.converged)),
+
         "max_abs_diff_lce_norm": float(diff_lce.max()) if diff_lce.size else None,
         "max_abs_diff_f": float(diff_f.max()) if diff_f.size else None,
         "max_abs_diff_force_N": float(diff_force.max()) if diff_force.size else None,
@@ -87,14 +85,26 @@ def verify(out, leg: Leg, options: ModelOptions = ModelOptions(), seed: int = 0)
                              "failures_c": int(np.count_nonzero(~c_ok[which == k])),
                              "failures_python": int(np.count_nonzero(~python.converged[which == k]))}
                     for k, m in enumerate(leg.muscles)},
-        "grid": {"belly_range_Lceopt_beyond_slack": list(BELLY_RANGE), "lengths_per_muscle": N_LENGTHS,
+        "grid": {"belly_range_Lceopt_beyond_slack": list(belly_range), "lengths_per_muscle": N_LENGTHS,
                  "activations": [float(v) for v in ACTIVATIONS]},
-        "library": str(compiled.library),
+        "library": compiled.library.name,
     }
     doc["passed"] = bool(doc["failures_c"] == 0 and doc["failures_python"] == 0 and doc["max_abs_diff_lce_norm"]
                          is not None and doc["max_abs_diff_lce_norm"] <= LCE_TOLERANCE
                          and doc["max_abs_diff_f"] <= F_TOLERANCE)
     return doc
+
+
+def _state_equation_differences(compiled, options, rng, a, lce, P, lm, both):
+    """|f_C - f_Python| and |force_C - force_Python| at the equilibria with random rates and excitation."""
+    n = int(both.sum())
+    x = np.vstack([a[both], lce[both]])
+    xdot = np.vstack([rng.normal(size=n), rng.uniform(-10.0, 10.0, n)])
+    args = dict(x=x, xdot=xdot, u=rng.uniform(size=(1, n)), p=P[both].T, lm=lm[both][None, :])
+    f_py = hill.state_function(options.force_length, options.parallel_elastic).map(n)(**args)
+    f_c = compiled.function("myocal_muscle").map(n)(**args)
+    return (np.abs(np.asarray(f_c["f"]) - np.asarray(f_py["f"])),
+            np.abs(np.asarray(f_c["force"]) - np.asarray(f_py["force"])))
 
 
 __all__ = ["verify", "grid", "LCE_TOLERANCE", "F_TOLERANCE"]

@@ -91,6 +91,24 @@ def _muscles_of(spec_muscles, leg):
     return leg.muscle_names if spec_muscles == ("all",) else spec_muscles
 
 
+def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[float, float, float]:
+    """Start, lower and upper bound of one free parameter, checked against its physics."""
+    where = f"[parameters.{p.name}]" + (f" ({muscle})" if muscle else "")
+    start = p.start if p.start is not None else nominal
+    positive = is_positive(p.name)
+    lower = p.lower if p.lower is not None else (
+        start * p.relative_lower if p.relative_lower is not None else (1e-3 * start if positive else -np.inf))
+    upper = p.upper if p.upper is not None else (start * p.relative_upper if p.relative_upper is not None else np.inf)
+    if positive and (start <= 0 or lower <= 0):
+        raise InputError(spec.path, f"{where}: {p.name} must stay positive, but the start is {start:g} and the lower "
+                                    f"bound {lower:g}; give a positive lower bound (e.g. {abs(start) * 0.1:g})",
+                         line=line_of(text, p.name))
+    if not lower <= start <= upper:
+        raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} exclude the start value {start:g}",
+                         line=line_of(text, p.name))
+    return float(start), float(lower), float(upper)
+
+
 def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     """Load the parameter set and subjects of ``spec`` and expand its free parameters."""
     _, leg = parameter_set(spec.parameter_set)
@@ -100,32 +118,26 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     subjects = load_subjects(paths)
     ids = [s.id for s in subjects]
     validate_against_leg(spec, leg, ids)
-    text = spec.path.read_text(encoding="utf-8")
+    text = spec.path.read_text(encoding="utf-8-sig")
     free: list[FreeParameter] = []
     for p in spec.parameters:
         owners = [None] if p.sharing == "shared" else [s for s in ids if s != p.reference_subject]
         muscles = [None] if p.name == STRENGTH_SCALE else list(_muscles_of(p.muscles, leg))
         for muscle in muscles:
             nominal = 1.0 if muscle is None else getattr(leg.muscles[leg.index(muscle)].parameters, p.name)
-            start = p.start if p.start is not None else nominal
-            lower = p.lower if p.lower is not None else (
-                start * p.relative_lower if p.relative_lower is not None else
-                (1e-3 * start if is_positive(p.name) else -np.inf))
-            upper = p.upper if p.upper is not None else (
-                start * p.relative_upper if p.relative_upper is not None else np.inf)
-            if is_positive(p.name) and lower <= 0:
-                lower = 1e-6 * max(abs(start), 1e-6)
-            if not lower <= start <= upper:
-                raise InputError(spec.path, f"[parameters.{p.name}] bounds {lower:g}..{upper:g} exclude the start "
-                                            f"value {start:g}" + (f" of {muscle}" if muscle else ""),
-                                 line=line_of(text, p.name))
+            start, lower, upper = _bounds(spec, text, p, muscle, nominal)
             scale = p.scale if p.scale is not None else (abs(start) if start != 0 else 1.0)
-            for owner in owners:
-                free.append(FreeParameter(p.name, muscle, owner, float(start), float(lower), float(upper),
-                                          float(scale)))
+            free += [FreeParameter(p.name, muscle, owner, start, lower, upper, float(scale)) for owner in owners]
     labels = [f.label for f in free]
     if len(set(labels)) != len(labels):
         raise InputError(spec.path, "a parameter is declared free twice")
+    n_points = sum(len(s.data) for s in subjects)
+    if not free:
+        raise InputError(spec.path, "no free parameters: nothing to identify (declare [parameters.NAME] tables, or "
+                                    "use `myocal moments` to predict with fixed parameters)")
+    if n_points <= len(free):
+        raise InputError(spec.path, f"{len(free)} free parameters but only {n_points} data points: the fit would be "
+                                    "determined by its bounds, not by the data; free fewer parameters or add data")
     return Identification(spec, leg, subjects, free)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..body.leg import ANGLE_COLUMNS, TASKS, Task
 from ..errors import InputError
-from ..fileio import atomic_write_text, read_user_text
+from ..fileio import atomic_write_text, parse_number, parse_user_toml, read_user_text
 
 SUBJECT_FILE = "subject.toml"
 ISOMETRIC_FILE = "isometric.csv"
@@ -119,7 +119,7 @@ def read_isometric_csv(path) -> IsometricData:
         values = []
         for col, (column, cell) in enumerate(zip(ISOMETRIC_HEADER[1:], row[1:]), start=2):
             try:
-                value = float(cell)
+                value = parse_number(cell)
             except ValueError:
                 raise InputError(path, f"column {column}: expected a number, found {cell.strip()!r}",
                                  line=line, column=col) from None
@@ -157,12 +157,9 @@ def load_subject(folder) -> Subject:
     if not folder.is_dir():
         raise InputError(folder, "not a folder; expected a subject folder with subject.toml and isometric.csv")
     if not meta_path.is_file():
-        raise InputError(meta_path, "missing; every subject folder needs subject.toml")
+        raise InputError(meta_path, "missing; every subject folder needs subject.toml" + _misnamed(folder))
     text = read_user_text(meta_path, "subject file")
-    try:
-        meta = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(meta_path, f"not valid TOML: {exc}") from None
+    meta = parse_user_toml(meta_path, text, "subject file")
     for key, kind in (("id", str), ("body_mass_kg", (int, float)), ("height_m", (int, float)), ("source", str)):
         if key not in meta:
             raise InputError(meta_path, f"missing required key {key!r}")
@@ -187,16 +184,32 @@ def load_subject(folder) -> Subject:
                    meta.get("sex"), meta.get("age_group"), assumptions, {k: v for k, v in meta.items() if k not in known})
 
 
+def _misnamed(folder: Path) -> str:
+    """A hint when a subject file is there under another spelling (``Subject.toml``)."""
+    near = [c.name for c in folder.iterdir() if c.is_file() and c.name.lower() == SUBJECT_FILE and c.name != SUBJECT_FILE] \
+        if folder.is_dir() else []
+    return f" (found {near[0]}; the name is case-sensitive: {SUBJECT_FILE})" if near else ""
+
+
 def subject_folders(paths) -> list[Path]:
-    """Expand paths that are subject folders or folders of subject folders."""
+    """Expand paths that are subject folders or folders of subject folders.
+
+    In a folder of subject folders every sub-folder must be a subject (hidden ones, ``.name``,
+    excepted): one without ``subject.toml`` is an error, never silently left out.
+    """
     found: list[Path] = []
     for p in map(Path, paths):
         if (p / SUBJECT_FILE).is_file():
             found.append(p)
         elif p.is_dir():
-            children = sorted(c for c in p.iterdir() if (c / SUBJECT_FILE).is_file())
+            children = sorted(c for c in p.iterdir() if c.is_dir() and not c.name.startswith("."))
             if not children:
-                raise InputError(p, "no subject folders found (expected <id>/subject.toml inside)")
+                raise InputError(p, f"is neither a subject folder (no {SUBJECT_FILE}{_misnamed(p)}) nor a folder "
+                                    f"of subject folders (<id>/{SUBJECT_FILE} inside)")
+            for c in children:
+                if not (c / SUBJECT_FILE).is_file():
+                    raise InputError(c / SUBJECT_FILE, "missing: every folder in a folder of subject folders must "
+                                                       f"be a subject{_misnamed(c)}; move other folders elsewhere")
             found.extend(children)
         else:
             raise InputError(p, "no such folder")

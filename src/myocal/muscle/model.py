@@ -141,33 +141,47 @@ class MuscleModel:
                             else x[i] - s.rest for i, s in enumerate(self.states)])
 
     def parameter_vector(self, values: dict) -> np.ndarray:
-        """``p`` from a name -> value mapping; parameters with a default may be left out."""
+        """``p`` from a name -> value mapping; parameters with a default may be left out.  Every value
+        must be a finite number, and positive where the parameter is (KeyError naming it otherwise)."""
         unknown = sorted(set(values) - set(self.parameter_names))
         if unknown:
             raise KeyError(f"{self.name} model has no parameter(s) {', '.join(unknown)}")
         missing = [p.name for p in self.parameters if p.name not in values and p.default is None]
         if missing:
             raise KeyError(f"{self.name} model lacks parameter(s) {', '.join(missing)} (no physical default)")
-        return np.array([float(values.get(p.name, p.default)) for p in self.parameters])
+        vector = []
+        for p in self.parameters:
+            v = values.get(p.name, p.default)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
+                raise KeyError(f"{self.name} model: {p.name} must be a finite number ({p.unit}), found {v!r}")
+            if p.positive and not v > 0:
+                raise KeyError(f"{self.name} model: {p.name} must be positive ({p.unit}), found {v!r}")
+            vector.append(float(v))
+        return np.array(vector)
 
     def defaults(self) -> dict:
         """Parameters that have a physical default, name -> value."""
         return {p.name: p.default for p in self.parameters if p.default is not None}
 
 
-_FUNCTIONS: dict[str, ca.Function] = {}
+#: built once per record (by identity): every simulation and fit asks, and CasADi construction is not free
+_FUNCTIONS: dict[int, tuple[MuscleModel, ca.Function]] = {}
 
 
 def _function(model: MuscleModel) -> ca.Function:
-    # built once per model: every simulation and fit asks for it, and CasADi construction is not free
-    if model.name not in _FUNCTIONS:
+    cached = _FUNCTIONS.get(id(model))
+    if cached is None or cached[0] is not model:
         n, n_p = model.n_states, len(model.parameters)
         x, xdot = ca.SX.sym("x", n), ca.SX.sym("xdot", n)
         u, p, lm = ca.SX.sym("u"), ca.SX.sym("p", n_p), ca.SX.sym("lm")
         f, force = model.state_equation(x, xdot, u, p, lm)
-        _FUNCTIONS[model.name] = ca.Function(f"{model.name.replace('+', '_')}_muscle", [x, xdot, u, p, lm],
-                                             [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
-    return _FUNCTIONS[model.name]
+        if f.shape != (n, 1) or force.shape != (1, 1):
+            raise ValueError(f"{model.name}: the state equation must return f with one row per state ({n}) and a "
+                             f"scalar force; got {f.shape} and {force.shape}")
+        cached = (model, ca.Function(f"{model.name.replace('+', '_')}_muscle", [x, xdot, u, p, lm], [f, force],
+                                     ["x", "xdot", "u", "p", "lm"], ["f", "force"]))
+        _FUNCTIONS[id(model)] = cached
+    return cached[1]
 
 
 _REGISTRY: dict[str, MuscleModel] = {}
@@ -178,14 +192,20 @@ def register(model: MuscleModel) -> MuscleModel:
     existing = _REGISTRY.get(model.name)
     if existing is not None and existing is not model:
         raise ValueError(f"a muscle model named {model.name!r} is already registered")
+    for other in _REGISTRY.values():
+        if other is not model and (other.family, other.effect) == (model.family, model.effect):
+            raise ValueError(f"{other.name!r} is already the {model.family} model"
+                             + (f" with effect {model.effect!r}" if model.effect else "")
+                             + "; files name a model by family and effect, so each pair must be unique")
+    model.function()  # checks the state equation's shape now, not in a user's first simulation
     _REGISTRY[model.name] = model
-    _FUNCTIONS.pop(model.name, None)
     return model
 
 
 def unregister(name: str) -> None:
-    _REGISTRY.pop(name, None)
-    _FUNCTIONS.pop(name, None)
+    model = _REGISTRY.pop(name, None)
+    if model is not None:
+        _FUNCTIONS.pop(id(model), None)
 
 
 def registered() -> dict[str, MuscleModel]:

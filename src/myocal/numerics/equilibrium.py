@@ -19,7 +19,13 @@ whose constants come from this module through the generated header):
 2. bracket ``[start - w, start + w]`` with ``w =`` :data:`BRACKET_HALF_WIDTH`, the lower end
    never below :data:`LOWEST_FIBER_FACTOR` ``sin(phi0)`` (a fibre cannot be shorter than the
    muscle's thickness: there ``cos(phi) = 0``); ``w`` doubles (at most :data:`BRACKET_DOUBLINGS`
-   times) at an end where the residual has the wrong sign;
+   times) at an end where the residual has the wrong sign.  Where the lower end is at
+   ``sin(phi0)`` with ``g <= 0`` (a pennated muscle shorter than its SEE slack length) and the
+   upper end has ``g > 0``, the upper end becomes the lower one: the root sought is the
+   force-producing one with ``dg/dLce < 0`` (the other crossing, near ``sin(phi0)``, is a fibre
+   standing almost across the line of action); where both ends are negative, the first
+   crossing from ``g > 0`` to ``g < 0`` on :data:`SCAN_INTERVALS` equal intervals between them
+   is the bracket;
 3. Newton--Raphson safeguarded by bisection (Numerical Recipes' rtsafe): bisect when Newton
    leaves the bracket or would not halve the step before last; stop at ``|g| <=``
    :data:`TOLERANCE` (Fmax) or when the bracket has collapsed to round-off, at most
@@ -50,6 +56,9 @@ TOLERANCE = 1e-12
 ACCEPTED_RESIDUAL = 1e-10
 #: iteration limit of the safeguarded Newton phase
 MAX_ITERATIONS = 200
+#: intervals of the scan for the force-producing root where the bracket's lower end is stuck at
+#: sin(phi0) with g <= 0 and its upper end has g < 0 too
+SCAN_INTERVALS = 32
 
 _I_LCEOPT = HILL_PARAMETERS.index("optimal_fiber_length")
 _I_SLACK = HILL_PARAMETERS.index("tendon_slack_length")
@@ -130,6 +139,10 @@ def _bracket(evaluate, start, lowest):
     g_hi, _, _ = evaluate(hi)
     step = np.full(start.shape, BRACKET_HALF_WIDTH)
     for _ in range(BRACKET_DOUBLINGS):
+        # a pennated fibre at its shortest with g <= 0 (a muscle-tendon length below the SEE slack
+        # length): the force-producing root lies beyond a point where g > 0, so that point is ``lo``
+        stuck = (g_lo <= 0) & (lo <= lowest) & (g_hi > 0)
+        lo, g_lo = np.where(stuck, hi, lo), np.where(stuck, g_hi, g_lo)
         need_lo = (g_lo <= 0) & (lo > lowest)
         need_hi = g_hi >= 0
         if not (need_lo.any() or need_hi.any()):
@@ -140,7 +153,23 @@ def _bracket(evaluate, start, lowest):
         g_lo, _, _ = evaluate(lo)
         g_hi, _, _ = evaluate(hi)
     bracketed = (g_lo > 0) & (g_hi < 0) & np.isfinite(g_lo) & np.isfinite(g_hi)
+    for i in np.flatnonzero(~bracketed & (lo <= lowest) & (g_lo <= 0) & (g_hi < 0)):
+        found = _scan(evaluate, i, lowest[i], hi[i])
+        if found is not None:
+            lo[i], hi[i] = found
+            bracketed[i] = True
     return np.where(bracketed, lo, np.nan), np.where(bracketed, hi, np.nan), bracketed
+
+
+def _scan(evaluate, i: int, lowest: float, hi: float):
+    """Both ends negative, the lower one at sin(phi0): the first crossing from g > 0 to g < 0 on
+    :data:`SCAN_INTERVALS` equal intervals of ``[lowest, hi]``, or None (no equilibrium)."""
+    x = lowest + (hi - lowest) * np.arange(SCAN_INTERVALS + 1) / SCAN_INTERVALS
+    g = np.array([evaluate.subset(np.array([i]), np.array([v]))[0][0] for v in x])
+    for k in range(1, SCAN_INTERVALS):
+        if g[k] > 0 and g[k + 1] < 0:
+            return x[k], x[k + 1]
+    return None
 
 
 def _rtsafe(evaluate, x, lo, hi, done, tol, max_iter):

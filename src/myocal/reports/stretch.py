@@ -41,10 +41,15 @@ def read_params(path) -> StretchModel:
     if not isinstance(doc, dict) or not isinstance(doc.get("model"), str) or not isinstance(doc.get("parameters"), dict) \
             or "short_length_m" not in doc:
         raise InputError(path, "not a myocal stretch params.json (expected 'model', 'parameters' and 'short_length_m')")
+    effect, step, short = doc.get("effect"), doc.get("step_s", STEP), doc["short_length_m"]
+    if effect is not None and not isinstance(effect, str):
+        raise InputError(path, f"effect must be a name or null, found {effect!r}")
+    for key, value, upper in (("step_s", step, 0.1), ("short_length_m", short, 10.0)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= upper:
+            raise InputError(path, f"{key} must be a number in (0, {upper}], found {value!r}")
     try:
-        model_for(doc["model"], doc.get("effect"))
-        model = StretchModel(doc["model"], dict(doc["parameters"]), float(doc["short_length_m"]), doc.get("effect"),
-                             float(doc.get("step_s", STEP)))
+        model_for(doc["model"], effect)
+        model = StretchModel(doc["model"], dict(doc["parameters"]), float(short), effect, float(step))
         model.vector()
     except KeyError as exc:
         raise InputError(path, exc.args[0]) from None
@@ -120,6 +125,8 @@ def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
         doc = json.loads(path.read_text())
         model = read_params(path)
     except (ValueError, InputError):
+        return None
+    if not isinstance(doc.get("fit"), dict):
         return None
     same = (doc.get("model") == kind and doc.get("effect") == effect and doc.get("fit", {}).get("success")
             and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)

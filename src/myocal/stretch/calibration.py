@@ -76,6 +76,12 @@ def _start_values(model: MuscleModel, free: dict, start: dict | None = None) -> 
     unknown = [n for n in free if n not in model.parameter_names]
     if unknown:
         raise InputError("free parameters", f"the {model.name} model has no parameter(s) {', '.join(unknown)}")
+    for name, bounds in free.items():
+        if len(bounds) != 3 or not bounds[1] <= bounds[0] <= bounds[2]:
+            raise InputError("free parameters", f"{name}: expected (start, lower, upper) with lower <= start <= upper, "
+                                                f"got {bounds}")
+        if model.parameter(name).positive and not bounds[1] > 0:
+            raise InputError("free parameters", f"{name} must stay positive: its lower bound is {bounds[1]}")
     values = {**model.defaults(), **{n: v[0] for n, v in free.items()}, **(start or {})}
     missing = [n for n in model.parameter_names if n not in values]
     if missing:

@@ -14,7 +14,7 @@ def trial_errors(trial: Trial, force: np.ndarray) -> dict:
     """RMS error of a simulated force (N, at the trial's time points): overall, per phase, and the peaks.
 
     ``stretch_peak``: the largest force from the start of the stretch to 0.5 s after its end
-    (the force transient of Fig. 2 in the seed paper), measured and model, with its time.
+    (the force transient of Fig. 2 of van den Bogert, Gerritsen & Cole 1998), measured and model, with its time.
     """
     err = force - trial.force_N
     peak = float(np.max(trial.force_N))

@@ -1,6 +1,7 @@
 """The stretch study: calibrate several models on some trials, predict others with the parameters fixed.
 
-This repeats the seed paper's comparison on the Herzog & Leonard (2002) recordings: each
+This repeats the comparison of van den Bogert, Gerritsen & Cole (1998, J Electromyogr Kinesiol
+8:119-124; simulations of Cole et al. 1996, J Biomech) on the Herzog & Leonard (2002) recordings: each
 model is calibrated on the calibration trials (3 mm/s) with :func:`myocal.stretch.calibration.fit`,
 then predicts the prediction trials (9 mm/s) with its parameters fixed.  A model with a
 declared history effect (Hill + the titin-like element, :mod:`myocal.muscle.titin`) is the

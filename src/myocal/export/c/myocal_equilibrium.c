@@ -11,7 +11,9 @@
  *    for a pennated muscle;
  * 2. bracket [start - w, start + w], w = MYOCAL_EQ_BRACKET_HALF_WIDTH, the lower end never
  *    below MYOCAL_EQ_LOWEST_FIBER_FACTOR sin(phi0) (cos(phi) vanishes at sin(phi0)); w doubles
- *    (at most MYOCAL_EQ_BRACKET_DOUBLINGS times) while an end has the wrong sign;
+ *    (at most MYOCAL_EQ_BRACKET_DOUBLINGS times) while an end has the wrong sign; a lower end stuck at
+ *    sin(phi0) with g <= 0 (pennated muscle shorter than its SEE slack) is replaced by an upper end with g > 0,
+ *    or, if that is negative too, by the first crossing g > 0 -> g < 0 on MYOCAL_EQ_SCAN_INTERVALS intervals;
  * 3. Newton-Raphson safeguarded by bisection (Numerical Recipes' rtsafe): bisect when Newton
  *    leaves the bracket or would not halve the step before last; stop at |g| <= tol or when
  *    the bracket has collapsed to round-off; converged if |g| <= MYOCAL_EQ_ACCEPTED_RESIDUAL.
@@ -51,11 +53,28 @@ int myocal_isometric_equilibrium(const double *p, double a, double lm, double to
   double x, g, dg, f, newton, previous_step, new_x;
   int k, it;
   for (k = 0; k < MYOCAL_EQ_BRACKET_DOUBLINGS; ++k) {
-    const int need_lo = g_lo <= 0.0 && lo > lowest, need_hi = g_hi >= 0.0;
+    int need_lo, need_hi;
+    if (g_lo <= 0.0 && lo <= lowest && g_hi > 0.0) { lo = hi; g_lo = g_hi; }  /* pennated, Lm < slack */
+    need_lo = g_lo <= 0.0 && lo > lowest;
+    need_hi = g_hi >= 0.0;
     if (!need_lo && !need_hi) break;
     step *= 2.0;
     if (need_lo) { lo = fmax(start - step, lowest); g_lo = residual_at(p, lo, a, lm); }
     if (need_hi) { hi = start + step; g_hi = residual_at(p, hi, a, lm); }
+  }
+  if (g_lo <= 0.0 && lo <= lowest && g_hi < 0.0 && isfinite(g_hi)) {
+    /* both ends negative, the lower at sin(phi0): first crossing g > 0 -> g < 0 on equal intervals */
+    const double top = hi;
+    double g_k = 0.0, g_next = residual_at(p, lowest + (top - lowest) * 1.0 / MYOCAL_EQ_SCAN_INTERVALS, a, lm);
+    for (k = 1; k < MYOCAL_EQ_SCAN_INTERVALS; ++k) {
+      g_k = g_next;
+      g_next = residual_at(p, lowest + (top - lowest) * (double)(k + 1) / MYOCAL_EQ_SCAN_INTERVALS, a, lm);
+      if (g_k > 0.0 && g_next < 0.0) {
+        lo = lowest + (top - lowest) * (double)k / MYOCAL_EQ_SCAN_INTERVALS; g_lo = g_k;
+        hi = lowest + (top - lowest) * (double)(k + 1) / MYOCAL_EQ_SCAN_INTERVALS; g_hi = g_next;
+        break;
+      }
+    }
   }
   if (!(g_lo > 0.0 && g_hi < 0.0 && isfinite(g_lo) && isfinite(g_hi))) {
     *lce = NAN; *force = NAN; *residual = NAN;
