@@ -1,0 +1,147 @@
+"""Bad input gets ``myocal: error:`` and exit 2, never a traceback and never silently accepted numbers
+(issue 11, defects 5 and 6).  Each case failed before: a traceback, or exit 0 with numbers."""
+
+import json
+import shutil
+from importlib import resources
+from pathlib import Path
+
+import pytest
+from fitting import make_subjects, write_problem
+
+from myocal.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TRIAL = ROOT / "data" / "herzog_leonard2002" / "trial43_isometric_short_3mmps.csv"
+HILL = {"max_isometric_force": 22.0, "optimal_fiber_length": 0.038, "fiber_width": 0.6, "tendon_slack_length": 0.06}
+
+
+@pytest.fixture(scope="module")
+def subjects(tmp_path_factory):
+    return make_subjects(tmp_path_factory.mktemp("hostile") / "subjects", noise_sd=0.5, n_subjects=1, points=5)
+
+
+def fails_clearly(capsys, argv, fragment, code=2):
+    assert main(argv) == code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and fragment in err, err
+    return err
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ("[ipopt]\nmax_iter = \"abc\"\n", "max_iter = 'abc': wrong type"),
+    ("[ipopt]\nno_such_option = 1\n", "No such IPOPT option: no_such_option"),
+    ("[ipopt]\ntol = -1\n", "tol = -1"),
+])
+def test_bad_ipopt_options_in_a_problem_file(tmp_path, subjects, capsys, extra, fragment):
+    problem = write_problem(tmp_path / "p.toml", "published", subjects)
+    text = problem.read_text().replace("[ipopt]\ntol = 1e-12\n", "")
+    problem.write_text(text + extra)
+    err = fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"], fragment)
+    assert f"{problem}:" in err  # file and line
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_ipopt_option_on_the_command_line(tmp_path, subjects, capsys):
+    problem = write_problem(tmp_path / "p.toml", "published", subjects)
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "out"), "--ipopt", "max_iter=abc"],
+                  "--ipopt: max_iter = 'abc'")
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (('lower = 0.2\nupper = 3.0', 'lower = -1\nupper = 3.0'), "must stay positive"),
+    (("[parameters.fiber_width]", "[parameters.unused_table]"), "unknown parameter"),
+])
+def test_problem_bounds_that_would_be_silently_replaced(tmp_path, subjects, capsys, change, fragment):
+    problem = write_problem(tmp_path / "p.toml", "published", subjects)
+    problem.write_text(problem.read_text().replace(*change))
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"], fragment)
+
+
+def test_zero_free_parameters_and_fewer_points_than_parameters(tmp_path, subjects, capsys):
+    problem = tmp_path / "none.toml"
+    problem.write_text(f'[model]\nparameters = "published"\n[subjects]\nfolders = ["{subjects}"]\n')
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "out")], "no free parameters")
+    one = tmp_path / "one" / "s1"
+    one.mkdir(parents=True)
+    shutil.copy(next(subjects.iterdir()) / "subject.toml", one / "subject.toml")
+    (one / "subject.toml").write_text((one / "subject.toml").read_text().replace('id = "synth0"', 'id = "s1"'))
+    (one / "isometric.csv").write_text("task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm\n"
+                                       "hip_flexion,10,0,0,80\n")
+    problem = write_problem(tmp_path / "p.toml", "published", tmp_path / "one")
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"], "only 1 data points")
+
+
+def leg_file(tmp_path, old, new):
+    text = resources.files("myocal.body").joinpath("data/leg8_gait2dc.toml").read_text()
+    assert old in text
+    path = tmp_path / "leg.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("old, new, fragment", [
+    ("reference_height_m", "reference_height_cm", "needs reference_height_m"),
+    ("max_isometric_force = 1500", "max_isometric_force = \"1500\"", "must be a finite number"),
+    ("max_isometric_force = 1500", "max_isometric_force = -1500", "must be positive"),
+    ("[common]  # gait2dc_par.xls, common to all muscles", "[common]\noptimal_pennation_angle = -0.3",
+     "outside 0..1.2 rad"),
+])
+def test_bad_leg_files(tmp_path, capsys, old, new, fragment):
+    fails_clearly(capsys, ["params", str(leg_file(tmp_path, old, new))], fragment)
+
+
+@pytest.mark.parametrize("width, fragment", [(None, "finite positive number, found None"),
+                                             (-0.5, "found -0.5"), ("x", "found 'x'")])
+def test_fit_json_values_are_checked_before_they_are_baked_into_c(tmp_path, capsys, width, fragment):
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"success": True, "model": {"parameter_set": "published"},
+                               "muscles": {"soleus": {"width": width}}}))
+    fails_clearly(capsys, ["codegen", "--params", str(fit), "--out", str(tmp_path / "c"), "--no-build"], fragment)
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("doc, fragment", [
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "activation_time": 0}}, "must be positive"),
+    ({"model": "hill", "short_length_m": None, "parameters": HILL}, "short_length_m must be a number"),
+    ({"model": "hill", "short_length_m": 0.0975, "step_s": 0, "parameters": HILL}, "step_s must be a number"),
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "fiber_width": -1}}, "must be positive"),
+    ({"model": "hill", "effect": ["titin"], "short_length_m": 0.1, "parameters": HILL}, "effect must be a name"),
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "fibre_width": 1}}, "no parameter(s) fibre"),
+])
+def test_bad_params_json(tmp_path, capsys, doc, fragment):
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps(doc))
+    fails_clearly(capsys, ["stretch", "predict", "--params", str(params), "--trial", str(TRIAL), "--out",
+                           str(tmp_path / "pred.csv")], fragment)
+    assert not (tmp_path / "pred.csv").exists()
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["synth", "--effect", "coactivation=abc"], "expected NAME=MAGNITUDE with a number"),
+    (["synth", "--n-subjects", "0"], "--n-subjects"),
+    (["synth", "--points", "0"], "--points"),
+    (["synth", "--noise-sd", "-2"], "--noise-sd"),
+    (["moments", "--posture", "500,0,0"], "outside the physiological range"),
+    (["stretch", "fit", "--model", "hill", "--trials", str(TRIAL), "--step", "0"], "--step"),
+])
+def test_bad_command_line_values(tmp_path, capsys, argv, fragment):
+    argv = argv + ["--out", str(tmp_path / "out")]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's own errors: exit 2 and a usage line
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2 and fragment in err and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_failed_c_build_shows_the_compiler_s_message(tmp_path, capsys, monkeypatch):
+    from myocal.export import codegen
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed: the build cannot start")
+    monkeypatch.setattr(codegen, "compiler", lambda: "false")  # a "compiler" that always fails
+    err = fails_clearly(capsys, ["codegen", "--out", str(tmp_path / "c")], "the C build failed", code=1)
+    assert "make exited" in err
+    assert not (tmp_path / "c").exists()
