@@ -145,3 +145,128 @@ def test_a_failed_c_build_shows_the_compiler_s_message(tmp_path, capsys, monkeyp
     err = fails_clearly(capsys, ["codegen", "--out", str(tmp_path / "c")], "the C build failed", code=1)
     assert "make exited" in err
     assert not (tmp_path / "c").exists()
+
+
+HL = ROOT / "data" / "herzog_leonard2002"
+
+
+def edited_trial(tmp_path, edit, name="trial.csv", source=HL / "trial45_active_stretch_3mmps.csv"):
+    lines = source.read_text().splitlines()
+    for i, line in enumerate(lines):
+        lines[i] = edit(i + 1, line)
+    path = tmp_path / name
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def add_to(column, amount, at_line):
+    def edit(number, line):
+        if number != at_line:
+            return line
+        cells = line.split(",")
+        cells[column] = f"{float(cells[column]) + amount:.6f}"
+        return ",".join(cells)
+    return edit
+
+
+@pytest.mark.parametrize("line, stimulation", [(702, []), (6, ["--stimulation", "1", "10"])])
+def test_a_length_glitch_is_an_error_naming_its_line_not_a_cut_trial(tmp_path, capsys, line, stimulation):
+    trial = edited_trial(tmp_path, add_to(1, 3.0, line))
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": HILL}))
+    err = fails_clearly(capsys, ["stretch", "predict", "--params", str(params), "--trial", str(trial), "--out",
+                                 str(tmp_path / "pred.csv"), *stimulation], f"at line {line} and back at line {line + 1}")
+    assert f"{trial}:{line}:2:" in err
+    assert not (tmp_path / "pred.csv").exists()
+
+
+def test_a_recording_that_restarts_is_reported_with_the_part_used(tmp_path, capsys):
+    from myocal.stretch import load_trial
+
+    trial = load_trial(HL / "trial50_active_stretch_3mmps.csv")
+    assert trial.time_s.size == 1500
+    (w,) = trial.warnings
+    assert w["code"] == "recording_restarts" and "line 1502" in w["message"] and "lines 2-1501" in w["message"]
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": HILL}))
+    assert main(["stretch", "predict", "--params", str(params), "--trial", str(HL / "trial50_active_stretch_3mmps.csv"),
+                 "--out", str(tmp_path / "pred.csv")]) == 0
+    assert "myocal: warning:" in capsys.readouterr().err
+    # a restart after less than a second of recording is refused
+    lines = (HL / "trial45_active_stretch_3mmps.csv").read_text().splitlines()[:151]
+    lines = lines[:51] + [add_to(1, 5.0, n)(n, line) for n, line in enumerate(lines[51:], start=52)]
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines) + "\n")
+    with pytest.raises(Exception, match="restarts at line 52 .* after only 0.49 s"):
+        load_trial(short, 0.1, 0.4)
+
+
+def scale_column(column, factor):
+    def edit(number, line):
+        if number == 1:
+            return line
+        cells = line.split(",")
+        cells[column] = f"{float(cells[column]) * factor:.9g}"
+        return ",".join(cells)
+    return edit
+
+
+def test_time_in_milliseconds_length_in_metres_and_stimulation_outside(tmp_path, capsys):
+    from myocal.stretch import load_trial
+
+    with pytest.raises(Exception, match="milliseconds"):
+        load_trial(edited_trial(tmp_path, scale_column(0, 1000.0), "ms.csv"), 1, 10)
+    metres = load_trial(edited_trial(tmp_path, scale_column(1, 1e-3), "m.csv"), 1, 10)
+    assert [w["code"] for w in metres.warnings] == ["length_unit"]
+    with pytest.raises(Exception, match="not inside the recording"):
+        load_trial(HL / "trial45_active_stretch_3mmps.csv", 1.0, 40.0)
+    assert load_trial(HL / "trial45_active_stretch_3mmps.csv").warnings == []
+
+
+def edited_subject(tmp_path, edit):
+    sid = "anderson2007_male_18_25"
+    shutil.copytree(ROOT / "subjects" / sid, tmp_path / "subjects" / sid)
+    csv_path = tmp_path / "subjects" / sid / "isometric.csv"
+    lines = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join([lines[0]] + [edit(i + 2, line) for i, line in enumerate(lines[1:])]) + "\n")
+    return tmp_path / "subjects" / sid
+
+
+def scale_moment(factor, only=None):
+    def edit(number, line):
+        cells = line.split(",")
+        if only is None or cells[0] == only:
+            cells[4] = f"{float(cells[4]) * factor:.9g}"
+        return ",".join(cells)
+    return edit
+
+
+def test_implausible_isometric_data_are_refused_or_warned_about(tmp_path):
+    from myocal.errors import InputError
+    from myocal.isometric.subjects import load_subject
+
+    with pytest.raises(InputError, match="kN m"):
+        load_subject(edited_subject(tmp_path / "a", scale_moment(1e-3)))
+    with pytest.raises(InputError, match="a unit or a typo") as info:
+        load_subject(edited_subject(tmp_path / "b", lambda n, line: line if n != 7 else
+                                    ",".join(line.split(",")[:4] + ["1e12"])))
+    assert info.value.line == 7
+    radians = edited_subject(tmp_path / "c", lambda n, line: ",".join(
+        [line.split(",")[0]] + [f"{float(v) * 3.14159 / 180:.6g}" for v in line.split(",")[1:4]] + [line.split(",")[4]]))
+    with pytest.raises(InputError, match="look like radians"):
+        load_subject(radians)
+    flipped = load_subject(edited_subject(tmp_path / "d", scale_moment(-1.0, "knee_flexion")))
+    (w,) = flipped.warnings
+    assert w["code"] == "moment_sign" and "knee_flexion" in w["message"]
+    assert load_subject(ROOT / "subjects" / "anderson2007_male_18_25").warnings == []
+
+
+def test_warnings_reach_fit_json(tmp_path, capsys):
+    folder = edited_subject(tmp_path, scale_moment(-1.0, "ankle_dorsiflexion"))
+    problem = write_problem(tmp_path / "p.toml", "published", folder.parent)
+    assert main(["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert "moment_Nm of ankle_dorsiflexion is negative" in capsys.readouterr().err
+    (w,) = json.loads((tmp_path / "out" / "fit.json").read_text())["warnings"]
+    assert w["code"] == "moment_sign" and w["file"].endswith("isometric.csv")
+    assert main(["fit", str(problem), "--out", str(tmp_path / "failed"), "--quiet", "--ipopt", "max_iter=1"]) == 3
+    assert json.loads((tmp_path / "failed" / "failure.json").read_text())["warnings"] == [w]

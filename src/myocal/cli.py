@@ -26,6 +26,11 @@ def _model_options(args):
     return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
 
 
+def _print_warnings(warnings) -> None:
+    for w in warnings:
+        print(f"myocal: warning: {w['file']}: {w['message']}", file=sys.stderr)
+
+
 def _cmd_moments(args) -> int:
     from .reports.moments import run_moments
 
@@ -72,6 +77,7 @@ def _cmd_fit(args) -> int:
     if error is not None:
         raise InputError("--ipopt", error)
     ident = resolve(spec, args.subjects)
+    _print_warnings(w for s in ident.subjects for w in s.warnings)
     print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
           f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)
     result = solve(ident, dict(args.ipopt or []), verbose=not args.quiet)
@@ -221,6 +227,7 @@ def _cmd_stretch_fit(args) -> int:
 
     out = check_output_folder(Path(args.out), args.trials)
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
+    _print_warnings(w for t in trials for w in t.warnings)
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
                       step=args.step, free_names=args.free)
     if not info["success"]:
@@ -242,6 +249,7 @@ def _cmd_stretch_study(args) -> int:
 
     calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
     prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
+    _print_warnings(w for t in calibration + prediction for w in t.warnings)
     models = tuple((registered()[label].family, registered()[label].effect) for label in args.models)
     doc = write_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
                       verbose=not args.quiet, reuse=args.reuse)
@@ -288,6 +296,7 @@ def _cmd_stretch_predict(args) -> int:
     _check_prediction_file(Path(args.out), [args.params, args.trial])
     model = read_params(args.params)
     trial = load_trial(args.trial, *_stimulation(args))
+    _print_warnings(trial.warnings)
     force = model.simulate(trial)
     lines = [PREDICTION_HEADER] + [f"{t:.6g},{f:.6f}" for t, f in zip(trial.time_s, force)]
     atomic_write_text(Path(args.out), "\n".join(lines) + "\n")

@@ -362,6 +362,8 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     start = time.perf_counter()
     ident = resolve(spec, subject_paths)
     check_subjects(ident)
+    for w in (w for s in ident.subjects for w in s.warnings):
+        log(f"  warning: {w['file']}: {w['message']}")
     names = list(candidates or CANDIDATES)
     log(f"loop: fitting the declared model ({len(ident.free)} parameters, {len(ident.subjects)} subjects)")
     current = solve(ident, verbose=False)

@@ -17,8 +17,12 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     [subjects]
     folders = ["../subjects"]       # relative to this file
 
-    [fixed]
-    from_morphology = ["optimal_fiber_length", "max_isometric_force"]
+    [fixed]                         # a declaration, checked and recorded in fit.json (model.
+    from_morphology = ["optimal_fiber_length", "max_isometric_force"]   # fixed_from_morphology):
+                                    # these keep the parameter set's morphology-based values
+                                    # (Lceopt = 2.76 um x n, Fmax = sigma x PCSA) and may not be
+                                    # declared free; every parameter not listed under
+                                    # [parameters] is fixed at the parameter set's value anyway
 
     [parameters.fiber_width]
     muscles = "all"                 # or a list of muscle names
@@ -55,13 +59,12 @@ file and the line of the offending key.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..body.leg import Leg, ModelOptions
 from ..errors import InputError
-from ..fileio import read_user_text
+from ..fileio import read_user_toml
 from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS
@@ -145,11 +148,7 @@ class _Reader:
 
     def __init__(self, path: Path):
         self.path = path
-        self.text = read_user_text(path, "problem file")
-        try:
-            self.doc = tomllib.loads(self.text)
-        except tomllib.TOMLDecodeError as exc:
-            raise InputError(path, f"not valid TOML: {exc}") from None
+        self.doc, self.text = read_user_toml(path, "problem file")
 
     def fail(self, message, key=None, section=None):
         raise InputError(self.path, message, line=line_of(self.text, key, section) if key else None)

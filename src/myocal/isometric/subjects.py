@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,6 +77,52 @@ class Subject:
     age_group: str | None = None
     assumptions: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    #: suspicious but possible features of the data: ``{"code", "message", "file"}`` each
+    warnings: list = field(default_factory=list)
+
+
+#: Largest maximal isometric joint moment accepted, N m per kg of body mass.  Measured maximal
+#: moments of adults stay below ~5 N m/kg (knee extension of trained men ~3.5-4 N m/kg; Anderson,
+#: Madigan & Nussbaum 2007); twice that allows for the strongest subjects.
+MAX_MOMENT_PER_KG = 10.0
+#: Smallest peak moment of a subject accepted, N m per kg: below it the file is in another unit
+#: (kN m) or not maximal efforts (the weakest task of frail adults stays above ~0.1 N m/kg).
+MIN_PEAK_MOMENT_PER_KG = 0.05
+
+
+def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> list[dict]:
+    """Errors for numbers no human produces or that are in another unit; warnings for what is odd.
+
+    Errors: a moment above :data:`MAX_MOMENT_PER_KG`; a subject whose largest moment is below
+    :data:`MIN_PEAK_MOMENT_PER_KG` (kN m?); angles that all lie within +-3.2 while they vary
+    (radians under ``_deg``).  Warning: a task whose moments are negative at more than half of its
+    points (moments are positive in the task's direction: a sign convention?).
+    """
+    magnitude = np.abs(data.moment_Nm)
+    worst = int(np.argmax(magnitude))
+    if magnitude[worst] > MAX_MOMENT_PER_KG * body_mass_kg:
+        raise InputError(path, f"moment_Nm {data.moment_Nm[worst]:g} N m is {magnitude[worst] / body_mass_kg:.3g} N m "
+                               f"per kg of body mass ({body_mass_kg:g} kg); maximal joint moments stay below about "
+                               f"{MAX_MOMENT_PER_KG:g} N m/kg: a unit or a typo?", line=data.lines[worst] if data.lines
+                         else None, column=5)
+    if magnitude.max() < MIN_PEAK_MOMENT_PER_KG * body_mass_kg:
+        raise InputError(path, f"moment_Nm is at most {magnitude.max():.3g} N m ({magnitude.max() / body_mass_kg:.2g} "
+                               f"N m/kg for {body_mass_kg:g} kg); maximal joint moments are 0.3-5 N m/kg: are the "
+                               "moments in kN m? (the column must be N m)")
+    angles = data.angles_deg
+    varying = any(np.unique(angles[:, c]).size >= 3 for c in range(3))
+    if varying and np.abs(angles).max() <= 3.2:
+        raise InputError(path, f"all joint angles lie within {np.abs(angles).max():.3g} deg while they vary: the "
+                               "_deg columns look like radians (multiply by 180/pi)")
+    warnings = []
+    for task in data.task_set:
+        m = data.select(task).moment_Nm
+        negative = int(np.count_nonzero(m < 0))
+        if negative > m.size / 2:
+            warnings.append({"code": "moment_sign", "file": str(path), "message":
+                             f"moment_Nm of {task.value} is negative at {negative} of {m.size} points: sign "
+                             "convention? (moments are positive in the task's direction)"})
+    return warnings
 
 
 def read_isometric_csv(path) -> IsometricData:
@@ -179,9 +224,11 @@ def load_subject(folder) -> Subject:
     if not isinstance(assumptions, dict):
         raise InputError(meta_path, "assumptions must be a table", line=_toml_position(text, "assumptions"))
     data = read_isometric_csv(folder / ISOMETRIC_FILE)
+    warnings = check_plausibility(data, float(meta["body_mass_kg"]), folder / ISOMETRIC_FILE)
     known = {"id", "body_mass_kg", "height_m", "source", "sex", "age_group", "assumptions"}
     return Subject(meta["id"], float(meta["body_mass_kg"]), float(meta["height_m"]), meta["source"], data, folder,
-                   meta.get("sex"), meta.get("age_group"), assumptions, {k: v for k, v in meta.items() if k not in known})
+                   meta.get("sex"), meta.get("age_group"), assumptions, {k: v for k, v in meta.items() if k not in known},
+                   warnings)
 
 
 def _misnamed(folder: Path) -> str:

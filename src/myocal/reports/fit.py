@@ -115,7 +115,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "cost": result.cost,
         "model": {"parameter_set": spec.parameter_set, "force_length": spec.options.force_length.value,
                   "parallel_elastic": spec.options.parallel_elastic, "reference_height_m": leg.height_m,
-                  "source": leg.source},
+                  "source": leg.source, "fixed_from_morphology": list(spec.from_morphology)},
         "rms_Nm": _num(result.rms_Nm()),
         "start_rms_Nm": _num(result.rms_Nm(start=True)),
         "muscles": _muscles_dict(result),
@@ -134,6 +134,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
+        "warnings": [w for s in result.ident.subjects for w in s.warnings],
     }
 
 
@@ -180,7 +181,8 @@ def write_failure(out: Path, result: FitResult) -> Path:
         atomic_write_json(tmp / "failure.json", {
             "success": False, "status": result.status, "iterations": result.iterations,
             "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
-            "message": "the identification did not converge; no parameters are reported"})
+            "message": "the identification did not converge; no parameters are reported",
+            "warnings": [w for s in result.ident.subjects for w in s.warnings]})
     return Path(out) / "failure.json"
 
 

@@ -65,6 +65,7 @@ def loop_dict(result: LoopResult) -> dict:
                    "acceptance": "score test p < alpha, refit converges to a lower cost, and held-out weighted "
                                  "squared errors fall (one-sided paired t-test p < heldout_alpha)"},
         "wall_time_s": result.wall_time_s,
+        "warnings": [w for s in base.ident.subjects for w in s.warnings],
     })
 
 

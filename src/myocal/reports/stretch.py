@@ -75,7 +75,7 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
         curves.append((trial, force))
     label = model.label
     doc = {**params_dict(model), "fit": info, "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
-           "pooled_errors": pooled_errors(curves)}
+           "pooled_errors": pooled_errors(curves), "warnings": [w for t in trials for w in t.warnings]}
     plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
     lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
              f"{info['wall_time_s']:.1f} s; {info['method']}.", "",
@@ -176,6 +176,7 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         commit_item(out, _folder(kind, effect))
 
     doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted)
+    doc["warnings"] = [w for t in calibration + prediction for w in t.warnings]
     for label, entry in doc["models"].items():
         if entry["converged"]:
             entry["params"] = f"{label.replace('+', '_')}/{PARAMS_FILE}"

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from ..fileio import read_user_text
+from ..fileio import parse_number, read_user_text
 
 TRIAL_COLUMNS = ("time_s", "length_change_mm", "force_N")
 
@@ -40,6 +40,8 @@ class Trial:
     stim_off_s: float
     #: low-pass cut-off applied to the length before it drives a model (None: use it as given)
     length_cutoff_hz: float | None = LENGTH_CUTOFF_HZ
+    #: suspicious but possible features of the file: ``{"code", "message", "file"}`` each
+    warnings: list = field(default_factory=list)
 
     def stimulation(self, t):
         return ((t >= self.stim_on_s) & (t < self.stim_off_s)).astype(float)
@@ -63,7 +65,7 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
     rise = f[peak_i] - rest
     if rise < 0.5 * max(abs(rest), 1e-3) or rise < 1e-3:
         raise InputError(path, f"no stimulation found: the force never rises clearly above its resting value "
-                               f"({rest:.3g} N; peak {f[peak_i]:.3g} N)")
+                               f"({rest:.3g} N; peak {f[peak_i]:.3g} N); if it was stimulated, give --stimulation ON_S OFF_S")
     slope = np.gradient(f, time_s)
     slope[:5] = slope[-5:] = 0.0  # the smoothing window runs off the ends there
     # Stimulation shows as the steepest rise of the force, at constant length; a passive
@@ -95,14 +97,21 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
     below = np.flatnonzero(force_N[hi:fall_i + 1] < level - threshold)
     off_i = hi + int(below[0]) if below.size else fall_i
     if off_i <= on_i:
-        raise InputError(path, "no stimulation found: could not locate the end of the contraction")
+        raise InputError(path, "no stimulation found: could not locate the end of the contraction; give "
+                               "--stimulation ON_S OFF_S")
     return float(time_s[max(on_i - 1, 0)]), float(time_s[off_i - 1])
 
 
-def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
-    """Read and validate a trial CSV (errors name the file, line and column)."""
-    path = Path(path)
-    text = read_user_text(path, "trial file")
+#: a change of the length between two samples above this (mm) is not a movement of the servo
+JUMP_MM = 2.0
+#: a jump that comes back within this many samples (to within JUMP_MM / 4) is a glitch, not a restart
+GLITCH_SAMPLES = 5
+#: shortest first recording used, s
+MIN_RECORDING_S = 1.0
+
+
+def _read_rows(path: Path, text: str):
+    """The numeric rows of a trial CSV and the file line of each."""
     rows = list(csv.reader(text.splitlines()))
     if not rows:
         raise InputError(path, f"empty file; expected the header {','.join(TRIAL_COLUMNS)}")
@@ -111,7 +120,7 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(missing)}; expected {','.join(TRIAL_COLUMNS)}", line=1)
     index = [header.index(c) for c in TRIAL_COLUMNS]
-    values = []
+    values, lines = [], []
     for line, row in enumerate(rows[1:], start=2):
         if not row or not any(c.strip() for c in row):
             continue
@@ -120,7 +129,7 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
         vals = []
         for name, i in zip(TRIAL_COLUMNS, index):
             try:
-                v = float(row[i])
+                v = parse_number(row[i])
             except ValueError:
                 raise InputError(path, f"{name}: expected a number, found {row[i]!r}", line=line, column=i + 1) from None
             if not math.isfinite(v):
@@ -129,18 +138,68 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
         if values and vals[0] <= values[-1][0]:
             raise InputError(path, f"time_s must increase: {vals[0]} after {values[-1][0]}", line=line, column=index[0] + 1)
         values.append(vals)
-    if len(values) < 10:
-        raise InputError(path, f"only {len(values)} samples; expected a recording")
-    data = np.array(values)
-    # Some files continue with further recordings after the first (the length jumps back):
-    # keep the first recording only.
-    jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > 2.0)
-    if jumps.size:
-        data = data[:jumps[0] + 1]
+        lines.append(line)
+    return np.array(values).reshape(-1, 3), np.array(lines, dtype=int)
+
+
+def _first_recording(path: Path, data, lines, warnings: list):
+    """The samples of the first recording: a length jump that comes back is a glitch (an error naming its
+    line); one that stays is a restart of the recording, and only what comes before it is used (a warning)."""
+    jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > JUMP_MM)
+    if jumps.size == 0:
+        return data
+    j = int(jumps[0])
+    before = data[j, 1]
+    after = data[j + 1:j + 1 + GLITCH_SAMPLES, 1]
+    back = np.flatnonzero(np.abs(after - before) <= JUMP_MM / 4)
+    if back.size:
+        raise InputError(path, f"length_change_mm jumps by {data[j + 1, 1] - before:+.3g} mm at line {lines[j + 1]} and "
+                               f"back at line {lines[j + 1 + back[0]]}: a glitch in the recording; correct or remove "
+                               "those lines", line=int(lines[j + 1]), column=2)
+    kept = data[:j + 1]
+    if kept[-1, 0] - kept[0, 0] < MIN_RECORDING_S:
+        raise InputError(path, f"the recording restarts at line {lines[j + 1]} (length_change_mm jumps by "
+                               f"{data[j + 1, 1] - before:+.3g} mm) after only {kept[-1, 0] - kept[0, 0]:.3g} s; "
+                               "split the file into one recording per file", line=int(lines[j + 1]), column=2)
+    warnings.append({"code": "recording_restarts", "file": str(path), "message":
+                     f"the recording restarts at line {lines[j + 1]} (length_change_mm jumps by "
+                     f"{data[j + 1, 1] - before:+.3g} mm while time_s goes on); using lines {lines[0]}-{lines[j]}, "
+                     f"the first recording ({kept[-1, 0] - kept[0, 0]:.4g} s of {data[-1, 0] - data[0, 0]:.4g} s)"})
+    return kept
+
+
+def _check_units(path: Path, data, warnings: list) -> None:
+    dt = float(np.median(np.diff(data[:, 0])))
+    if dt > 0.5:
+        raise InputError(path, f"time_s advances by {dt:g} per sample (median): that is one sample every {dt:g} s; "
+                               "is the time in milliseconds? (the column must be in s)")
+    span = float(np.ptp(data[:, 1]))
+    if 0 < span < 0.05:
+        warnings.append({"code": "length_unit", "file": str(path), "message":
+                         f"length_change_mm varies by only {span:.3g} mm; were metres written in the _mm column?"})
+
+
+def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
+    """Read and validate a trial CSV (errors name the file, line and column).
+
+    A file that holds several recordings one after the other (the length jumps and time goes on)
+    gives its first recording, with a warning that names the line; a single-sample glitch is an
+    error.  Suspicious units are warned about (``Trial.warnings``) or refused.
+    """
+    path = Path(path)
+    data, lines = _read_rows(path, read_user_text(path, "trial file"))
+    if len(data) < 10:
+        raise InputError(path, f"only {len(data)} samples; expected a recording (at least 10)")
+    warnings: list = []
+    _check_units(path, data, warnings)
+    data = _first_recording(path, data, lines, warnings)
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
     if stim_on_s is None or stim_off_s is None:
         stim_on_s, stim_off_s = detect_stimulation(t, force, path, dl)
-    return Trial(path.stem, path, t, dl, force, float(stim_on_s), float(stim_off_s))
+    elif not (t[0] <= stim_on_s < stim_off_s <= t[-1]):
+        raise InputError(path, f"--stimulation {stim_on_s:g} {stim_off_s:g} s is not inside the recording "
+                               f"({t[0]:g} to {t[-1]:g} s)")
+    return Trial(path.stem, path, t, dl, force, float(stim_on_s), float(stim_off_s), warnings=warnings)
 
 
 def filtered_length(trial: Trial) -> np.ndarray:
