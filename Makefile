@@ -48,6 +48,7 @@ test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -m "not slow"
 
 bench: $(BIN)/.installed
+	MYOCAL_FUZZ_EXAMPLES=3000 $(BIN)/python -m pytest -q tests/test_fuzz.py
 	$(BIN)/python bench/bench_equilibrium.py
 	$(BIN)/python bench/bench_codegen.py
 	$(BIN)/python bench/bench_fit.py

@@ -140,3 +140,31 @@ def test_activation_residual_and_force_balance_units():
     out = f(x=[0.2, 1.0], xdot=[0.0, 0.0], u=1.0, p=SOLEUS.to_vector(), lm=0.31)
     # da/dt = 0 while u = 1 > a: the residual is -(u - a)(c1 u + c2) = -0.8/Tact
     assert float(out["f"][0]) == pytest.approx(-0.8 / SOLEUS.activation_time, rel=1e-12)
+
+
+def test_parabola_with_several_equilibria_gives_the_shortest_force_producing_one():
+    """With the parabolic force-length curve (zero force beyond 1 +- W) and a slack PEE, the isometric
+    force balance can have three roots: on the active curve, where it leaves it, and on the slack
+    part.  The solver's start (the tendon carrying the activation's force) and bracket give the
+    shortest root where g falls through zero (dg/dLce < 0), the one that carries force."""
+    from myocal.body.leg import load_leg
+
+    leg = load_leg()
+    fn = hill.isometric_function(ForceLengthShape.PARABOLA, False)
+    x = np.linspace(-1.0, 3.5, 1500)
+    several = 0
+    for m in leg.muscles:
+        p = m.parameters
+        for a in (0.3, 0.6, 1.0):
+            for belly in np.linspace(0.2, 2.0, 40):
+                lm = p.tendon_slack_length + belly * p.optimal_fiber_length
+                g = np.asarray(fn.map(x.size)(x, a, lm, p.to_vector())[0]).ravel()
+                crossings = np.flatnonzero(np.sign(g[:-1]) != np.sign(g[1:]))
+                if crossings.size < 2:
+                    continue
+                several += 1
+                falling = x[np.flatnonzero((g[:-1] > 0) & (g[1:] <= 0))]
+                eq = solve_isometric(fn, [a], [lm], p.to_vector())
+                assert eq.converged[0]
+                assert eq.fiber_length[0] == pytest.approx(falling[0], abs=4e-3), (m.name, a, belly)
+    assert several >= 3  # the case exists on the shipped leg

@@ -31,6 +31,12 @@ whose constants come from this module through the generated header):
    :data:`TOLERANCE` (Fmax) or when the bracket has collapsed to round-off, at most
    :data:`MAX_ITERATIONS` iterations; converged if ``|g| <=`` :data:`ACCEPTED_RESIDUAL`.
 
+Several equilibria: with the parabolic force-length curve (no active force beyond 1 +- W) the
+force balance can have three roots (on the active curve, where the fibre leaves it, on the slack
+part).  From the start above, the bracket and rtsafe give the shortest root at which ``g`` falls
+through zero (``dg/dLce < 0``), the force-producing one (``tests/test_hill.py`` checks every such
+case of the shipped leg).
+
 This module is numerics: it evaluates the ``hill_isometric`` Function of
 :mod:`myocal.muscle.hill` and never defines physics of its own.
 """
