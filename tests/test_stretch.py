@@ -135,9 +135,39 @@ def test_length_filter_removes_sensor_noise_and_keeps_the_ramp():
 def test_stimulation_detection_on_a_simulated_trial_is_within_a_few_samples(tmp_path):
     truth = StretchModel("hill", HILL.as_dict(), SHORT)
     trial = load_trial(write_trial_csv(tmp_path / "sim.csv", synthetic_trial(truth, 3.0, 3.0)))
-    # the force rises slowly at first (activation dynamics): the threshold finds it late, by < 60 ms
-    assert 0.2 <= trial.stim_on_s <= 0.26
-    assert trial.stim_off_s == pytest.approx(2.2, abs=0.025)
+    assert trial.stim_on_s == pytest.approx(0.2, abs=0.005)
+    assert trial.stim_off_s == pytest.approx(2.2, abs=0.0101)  # one 100 Hz sample
+
+
+def generated_trial(rng, model):
+    """A constant-velocity stretch trial over the range a lab records: 100-2000 Hz, 1-50 mm/s stretches of
+    2-12 mm starting during the plateau, stimulation from 0.5 to 3 s, 5-20 s long, the recordings' noise
+    (force 0.1 N sd, length 0.04 mm sd; Herzog & Leonard 2002), activation and deactivation times drawn."""
+    from myocal.stretch.trials import detect_stimulation
+
+    fs = float(rng.choice([100, 250, 500, 1000, 2000]))
+    on = rng.uniform(0.5, 3.0)
+    speed, amplitude = float(np.exp(rng.uniform(0.0, np.log(50.0)))), rng.uniform(2.0, 12.0)
+    start = on + rng.uniform(0.4, 1.5)
+    off = start + amplitude / speed + rng.uniform(0.5, 2.0)
+    t = np.arange(0.0, max(rng.uniform(5.0, 20.0), off + 1.5), 1 / fs)
+    dl = np.clip((t - start) * speed, 0, amplitude) * 1e-3
+    trial = Trial("generated", Path("generated.csv"), t, dl, np.zeros(t.size), on, off)
+    tact = rng.uniform(0.01, 0.05)
+    params = {**HILL.as_dict(), "activation_time": tact, "deactivation_time": rng.uniform(tact, 0.12)}
+    truth = (StretchModel("hill", {**params, "titin_stiffness": 0.8, "titin_release_time": 1.5}, SHORT, "titin")
+             if model == "hill+titin" else StretchModel("hill", params, SHORT))
+    force = truth.simulate(trial) + rng.normal(0, 0.1, t.size)
+    return detect_stimulation(t, force, "generated", dl + rng.normal(0, 0.04e-3, t.size)), (on, off)
+
+
+@pytest.mark.slow
+def test_stimulation_detection_generalises_over_the_range_a_lab_records():
+    rng = np.random.default_rng(20261214)
+    for k in range(60):
+        (on, off), (true_on, true_off) = generated_trial(rng, "hill+titin" if k % 3 == 0 else "hill")
+        assert on == pytest.approx(true_on, abs=0.010), k
+        assert off == pytest.approx(true_off, abs=0.010), k
 
 
 @pytest.mark.parametrize("text,fragment", [

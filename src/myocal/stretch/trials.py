@@ -47,59 +47,128 @@ class Trial:
         return ((t >= self.stim_on_s) & (t < self.stim_off_s)).astype(float)
 
 
+#: window of the moving average through which the onset is seen, s (shorter than the fastest rise)
+ONSET_SMOOTHING_S = 0.005
+#: smallest fraction of the rise at which the onset is fitted (raised above 6 noise sd if needed)
+ONSET_LEVEL = 0.03
+#: ratio of the three levels of the onset fit (l, 3 l, 9 l: wide apart, so that the fit is well posed
+#: also for the slow, quadratic start of a rise through a compliant tendon)
+ONSET_RATIO = 3.0
+
+
+def _moving_average(x, n: int) -> np.ndarray:
+    if n <= 1:
+        return np.asarray(x, dtype=float)
+    padded = np.concatenate([np.full(n, x[0]), x, np.full(n, x[-1])])
+    return np.convolve(padded, np.ones(n) / n, mode="same")[n:-n]
+
+
+def _crossing(t, f, level, start: int):
+    """First time at or after sample ``start`` where ``f`` reaches ``level`` (rising), interpolated."""
+    idx = np.flatnonzero(f[start:] >= level)
+    if idx.size == 0:
+        return None
+    i = start + int(idx[0])
+    if i == start:
+        return float(t[i])
+    a, b = f[i - 1] - level, f[i] - level
+    return float(t[i - 1] + a / (a - b) * (t[i] - t[i - 1]))
+
+
+def _power_law_origin(t1: float, t2: float, t4: float, dt: float) -> float:
+    """Where a change ``k (t - t0)^n`` starts, from the times it passes three levels in a geometric
+    ratio (1 : q : q^2): the times are then geometric too, ``(t2 - t0)^2 = (t4 - t0)(t1 - t0)``, for
+    every ``n`` (a linear rise, the quadratic one of activation through a compliant tendon, and
+    near-exponential ones alike)."""
+    if t4 - t1 < 4 * dt:
+        # a change over a few samples only: linear interpolation between them cannot show its shape
+        # (it would show kinks at the samples), so extrapolate the straight line through t1, t2
+        return float(t1 - (t2 - t1) / (ONSET_RATIO - 1))
+    den = 2 * t2 - t4 - t1
+    if not den < -1e-12:
+        return float(t1 - (t2 - t1) / (ONSET_RATIO - 1))
+    return float(min(t1, max((t2 * t2 - t4 * t1) / den, t1 - 4 * (t4 - t1) - dt)))
+
+
+def _onset(t, force, path, length_m):
+    """Stimulation onset and the resting level, noise and rise of the force."""
+    dt = float(np.median(np.diff(t)))
+    sf = _moving_average(force, max(1, int(round(ONSET_SMOOTHING_S / dt))))
+    early = t < t[0] + 0.1
+    first = float(np.median(force[early])) if early.sum() >= 3 else float(force[0])
+    peak = float(np.max(sf))
+    if peak - first < 0.5 * max(abs(first), 1e-3) or peak - first < 1e-3:
+        raise InputError(path, f"no stimulation found: the force never rises clearly above its resting value "
+                               f"({first:.3g} N; peak {peak:.3g} N); if it was stimulated, give --stimulation ON_S OFF_S")
+    t_half = _crossing(t, sf, first + 0.5 * (peak - first), 0)
+    # rest: up to the last sample before the half-way point that is still within the first 0.1 s's noise
+    early_noise = float(np.std(sf[early])) if early.sum() >= 3 else 0.0
+    i_half = int(np.searchsorted(t, t_half))
+    quiet = np.flatnonzero(sf[:i_half] < first + max(4 * early_noise, 0.02 * (peak - first)))
+    resting = t < (t[quiet[-1]] - 0.02 if quiet.size else t[0])
+    if resting.sum() < 5:
+        raise InputError(path, f"no stimulation found: the force rises {t_half - t[0]:.3g} s after the start, with "
+                               "too little rest before it to tell; give --stimulation ON_S OFF_S")
+    i0 = int(np.flatnonzero(resting)[-1])
+    if length_m is not None:
+        # stimulation raises the force at constant length; a passive stretch only while the length changes
+        length = _moving_average(np.asarray(length_m, dtype=float), max(1, int(round(0.02 / dt))))
+        if abs(length[i_half] - length[i0]) > 3e-4:
+            raise InputError(path, "no stimulation found: the force rises with the length change (a passive "
+                                   "stretch?); give the stimulation times explicitly if it was stimulated")
+    rest = float(np.median(force[resting]))
+    rise = peak - rest
+    noise = float(np.std(sf[resting]))
+    level = max(ONSET_LEVEL, 6 * noise / rise)
+    if level > 0.08:
+        raise InputError(path, f"no stimulation found: the force's noise ({noise:.3g} N sd at rest) is too large for "
+                               f"its rise ({rise:.3g} N) to be timed; give --stimulation ON_S OFF_S")
+    t1, t2, t4 = (_crossing(t, sf, rest + k * level * rise, i0) for k in (1, ONSET_RATIO, ONSET_RATIO**2))
+    on = _power_law_origin(t1, t2, t4, dt)
+    return on, rest, rise
+
+
+def _offset(t, force, path, on, rest, rise):
+    """End of the stimulation: the sample before the force first falls by a threshold (4 noise sd, at
+    least 1 % of the rise) below the level it held 0.5 .. 0.2 s before its steepest fall."""
+    f = np.convolve(force, np.ones(5) / 5, mode="same")
+    slope = np.gradient(f, t)
+    slope[:5] = slope[-5:] = 0.0  # the smoothing window runs off the ends there
+    resting = t < on - 0.05
+    noise = float(np.std(np.diff(force[resting])) / np.sqrt(2)) if resting.sum() > 3 else 0.0
+    threshold = max(4 * noise, 0.01 * rise)
+    peak_i = int(np.argmax(f))
+    fall_i = peak_i + int(np.argmin(slope[peak_i:max(f.size - 2, peak_i + 1)]))
+    dt = float(np.median(np.diff(t)))
+    on_i = int(np.searchsorted(t, on))
+    lo = max(on_i + 1, fall_i - int(round(0.5 / dt)))
+    hi = max(lo + 1, fall_i - int(round(0.2 / dt)))
+    level = float(np.median(force[lo:hi]))  # the force held before the fall
+    below = np.flatnonzero(force[hi:fall_i + 1] < level - threshold)
+    off_i = hi + int(below[0]) if below.size else fall_i
+    if off_i <= on_i or level - rest < 0.3 * rise:
+        raise InputError(path, "no stimulation found: could not locate the end of the contraction; give "
+                               "--stimulation ON_S OFF_S")
+    return float(t[off_i - 1])
+
+
 def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[float, float]:
     """On/off times of the stimulation from the recorded force.
 
-    On: the sample before the force first rises above rest by a threshold (4 standard
-    deviations of the resting noise, at least 1 % of the contraction's rise).  Off: the
-    sample before the force first falls by the same threshold below the level it held
-    0.5 .. 0.2 s before its steepest fall.  (The models' activation dynamics supply the
-    delays; a simulated trial's times are recovered to a sample or two, a test.)  A trial whose force never rises clearly above rest, or
-    rises only slowly while the muscle is being stretched (a passive stretch), has
-    no stimulation and is rejected.
+    On: where the force starts to rise, extrapolated back from the times it passes 1, 3 and 9
+    times a small fraction of its rise (:data:`ONSET_LEVEL`, or 6 noise sd) above rest, seen
+    through a 5 ms moving average (:func:`_power_law_origin`): the models' activation
+    dynamics start at the stimulation, so the onset, not a threshold crossing, is the
+    stimulation time.  Off: the sample before the force first falls below the level held before
+    its steepest fall (:func:`_offset`).  On trials simulated by the models over 100-2000 Hz,
+    1-50 mm/s stretches of 2-12 mm and stimulation from 0.5 to 3 s, both are recovered within
+    10 ms (a test).  A trial whose force never rises clearly above rest, rises too soon to see
+    rest, or rises only with a length change (a passive stretch) is refused, with the reason.
     """
-    f = np.convolve(force_N, np.ones(5) / 5, mode="same")
-    n0 = max(3, int(np.searchsorted(time_s, time_s[0] + 0.5)))  # the first half second: at rest
-    rest = float(np.median(force_N[:n0]))
-    peak_i = int(np.argmax(f))
-    rise = f[peak_i] - rest
-    if rise < 0.5 * max(abs(rest), 1e-3) or rise < 1e-3:
-        raise InputError(path, f"no stimulation found: the force never rises clearly above its resting value "
-                               f"({rest:.3g} N; peak {f[peak_i]:.3g} N); if it was stimulated, give --stimulation ON_S OFF_S")
-    slope = np.gradient(f, time_s)
-    slope[:5] = slope[-5:] = 0.0  # the smoothing window runs off the ends there
-    # Stimulation shows as the steepest rise of the force, at constant length; a passive
-    # stretch raises the force slowly and only while the length changes.
-    i_up = int(np.argmax(slope))
-    window = slice(i_up, min(f.size, i_up + int(0.3 / max(np.median(np.diff(time_s)), 1e-6)) + 1))
-    local_rise = float(np.max(f[window]) - rest)
-    if length_m is not None:
-        lw = np.convolve(length_m, np.ones(9) / 9, mode="same")[window]
-        if abs(lw[-1] - lw[0]) > 3e-4 or slope[i_up] * 0.5 < 0.5 * local_rise or local_rise < 0.3 * rise:
-            raise InputError(path, "no stimulation found: the force rises only slowly or with the length change "
-                                   "(a passive stretch?); give the stimulation times explicitly if it was stimulated")
-    # thresholds above the noise: 4 sd of the resting force's sample-to-sample noise, at least 1 % of the rise
-    noise = float(np.std(np.diff(force_N[:n0])) / np.sqrt(2))
-    threshold = max(4 * noise, 0.01 * local_rise)
-    on_i = int(np.argmax(force_N > rest + threshold))
-    end = f.size - 2
-    if length_m is not None:
-        jumps = np.flatnonzero(np.abs(np.diff(length_m)) > 2e-3)  # a recording restarted in the file
-        jumps = jumps[jumps > peak_i]
-        if jumps.size:
-            end = int(jumps[0]) - 2
-    after = slice(peak_i, max(end, peak_i + 1))
-    fall_i = peak_i + int(np.argmin(slope[after]))
-    dt = float(np.median(np.diff(time_s)))
-    lo = max(on_i + 1, fall_i - int(round(0.5 / dt)))
-    hi = max(lo + 1, fall_i - int(round(0.2 / dt)))
-    level = float(np.median(force_N[lo:hi]))  # the force held before the fall
-    below = np.flatnonzero(force_N[hi:fall_i + 1] < level - threshold)
-    off_i = hi + int(below[0]) if below.size else fall_i
-    if off_i <= on_i:
-        raise InputError(path, "no stimulation found: could not locate the end of the contraction; give "
-                               "--stimulation ON_S OFF_S")
-    return float(time_s[max(on_i - 1, 0)]), float(time_s[off_i - 1])
+    t = np.asarray(time_s, dtype=float)
+    force = np.asarray(force_N, dtype=float)
+    on, rest, rise = _onset(t, force, path, length_m)
+    return on, _offset(t, force, path, on, rest, rise)
 
 
 #: a change of the length between two samples above this (mm) is not a movement of the servo
