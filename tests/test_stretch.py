@@ -289,6 +289,8 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     for name in ("study.json", "report.md", "calibration_stretches.png", "prediction_trials.png",
                  "hill/params.json", "hill_titin/params.json"):
         assert (tmp_path / "study" / name).is_file(), name
+    marker = json.loads((tmp_path / "study" / ".myocal").read_text())
+    assert marker["kind"] == "stretch-study" and marker["complete"] == ["hill", "hill_titin", "study.json"]
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
     assert saved["effect"] == "titin" and saved["fit"]["success"]
     # a second study reuses the converged fits (same model, same calibration files) and reports the same

@@ -27,6 +27,9 @@ from ..stretch.trials import Trial, trial_phases
 from . import plots
 
 PARAMS_FILE = "params.json"
+#: the top-level keys of a params.json (the model's, then what a fit adds)
+PARAMS_KEYS = {"model", "effect", "short_length_m", "step_s", "parameters", "fit", "trials", "errors",
+               "pooled_errors", "warnings"}
 
 
 def params_dict(model: StretchModel) -> dict:
@@ -41,6 +44,9 @@ def read_params(path) -> StretchModel:
     if not isinstance(doc, dict) or not isinstance(doc.get("model"), str) or not isinstance(doc.get("parameters"), dict) \
             or "short_length_m" not in doc:
         raise InputError(path, "not a myocal stretch params.json (expected 'model', 'parameters' and 'short_length_m')")
+    unknown = sorted(set(doc) - PARAMS_KEYS)
+    if unknown:
+        raise InputError(path, f"unknown key(s) {', '.join(unknown)}; a params.json has {', '.join(sorted(PARAMS_KEYS))}")
     effect, step, short = doc.get("effect"), doc.get("step_s", STEP), doc["short_length_m"]
     if effect is not None and not isinstance(effect, str):
         raise InputError(path, f"effect must be a name or null, found {effect!r}")
