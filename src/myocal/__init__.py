@@ -12,7 +12,7 @@ the layers below it:
 * :mod:`myocal.cli` -- the command line.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from . import _moved
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from .. import __version__
 from ..errors import InputError
 from ..fileio import (atomic_write_json, atomic_write_text, commit_item, open_growing_folder, read_user_json,
                       result_folder)
@@ -28,8 +29,8 @@ from . import plots
 
 PARAMS_FILE = "params.json"
 #: the top-level keys of a params.json (the model's, then what a fit adds)
-PARAMS_KEYS = {"model", "effect", "short_length_m", "step_s", "parameters", "fit", "trials", "errors",
-               "pooled_errors", "warnings"}
+PARAMS_KEYS = {"model", "effect", "short_length_m", "step_s", "parameters", "myocal_version", "fit", "trials",
+               "errors", "pooled_errors", "warnings"}
 
 
 def params_dict(model: StretchModel) -> dict:
@@ -80,7 +81,8 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
         per_trial[trial.name] = trial_errors(trial, force)
         curves.append((trial, force))
     label = model.label
-    doc = {**params_dict(model), "fit": info, "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
+    doc = {**params_dict(model), "myocal_version": __version__, "fit": info,
+           "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
            "pooled_errors": pooled_errors(curves), "warnings": [w for t in trials for w in t.warnings]}
     plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
     lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
@@ -123,7 +125,8 @@ def _folder(kind: str, effect) -> str:
 
 
 def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
-    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, or None."""
+    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, written by
+    this myocal version (another version's physics may differ: 0.2 changed the PEE's linear term), or None."""
     path = folder / PARAMS_FILE
     if not path.is_file():
         return None
@@ -134,7 +137,8 @@ def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
         return None
     if not isinstance(doc.get("fit"), dict):
         return None
-    same = (doc.get("model") == kind and doc.get("effect") == effect and doc.get("fit", {}).get("success")
+    same = (doc.get("myocal_version") == __version__ and doc.get("model") == kind and doc.get("effect") == effect
+            and doc.get("fit", {}).get("success")
             and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)
     return (model, {**doc["fit"], "reused_from": str(path)}) if same else None
 
