@@ -253,3 +253,16 @@ def test_verify_without_a_c_compiler_is_a_clear_error(tmp_path, monkeypatch, cap
     assert main(["codegen", "--out", str(tmp_path / "c"), "--verify"]) == 2
     assert "no C compiler found" in capsys.readouterr().err
     assert not (tmp_path / "c" / "verify.json").exists()
+
+
+def test_below_the_slack_length_c_and_python_fail_on_the_same_points(tmp_path):
+    from myocal.export.verify import verify
+
+    leg = load_leg(pennated_leg_file(tmp_path, 0.35))
+    out = tmp_path / "c"
+    codegen.generate(out, leg)
+    codegen.build(out)
+    doc = verify(out, leg, belly_range=(-0.3, 0.2))
+    assert doc["failure_mismatch"] == 0
+    assert doc["failures_c"] == doc["failures_python"] > 0  # some of these points have no equilibrium
+    assert doc["max_abs_diff_lce_norm"] <= 1e-9 and not doc["passed"]

@@ -168,3 +168,32 @@ def test_parabola_with_several_equilibria_gives_the_shortest_force_producing_one
                 assert eq.converged[0]
                 assert eq.fiber_length[0] == pytest.approx(falling[0], abs=4e-3), (m.name, a, belly)
     assert several >= 3  # the case exists on the shipped leg
+
+
+def test_pennated_muscles_below_slack_length_find_every_equilibrium_that_exists():
+    """Where the muscle-tendon unit is shorter than the SEE slack length, a pennated fibre at its shortest
+    (sin phi0) has g <= 0; if g > 0 somewhere above, the force-producing root (g falling through zero)
+    must be found: the bracket's lower end moves up, or a scan finds the crossing."""
+    from dataclasses import replace
+
+    from myocal.body.leg import load_leg
+
+    fn = hill.isometric_function()
+    cases = 0
+    for m in load_leg().muscles:
+        for phi in (0.2, 0.35, 0.5):
+            p = replace(m.parameters, optimal_pennation_angle=phi)
+            x = np.linspace(np.sin(phi) * (1 + 1e-12), 3.0, 300)
+            for a in (0.0, 0.2, 1.0):
+                for below in np.linspace(-0.3, 0.0, 7):
+                    lm = p.tendon_slack_length + below * p.optimal_fiber_length
+                    g = np.asarray(fn.map(x.size)(x, a, lm, p.to_vector())[0]).ravel()
+                    if not (g[0] <= 0 and (g > 0).any() and (g < 0)[np.argmax(g > 0):].any()):
+                        continue
+                    cases += 1
+                    eq = solve_isometric(fn, [a], [lm], p.to_vector())
+                    assert eq.converged[0], (m.name, phi, a, below)
+                    i = int(np.argmax(g > 0))
+                    falling = x[i + np.flatnonzero((g[i:-1] > 0) & (g[i + 1:] <= 0))[0]]
+                    assert eq.fiber_length[0] == pytest.approx(falling, abs=0.02)
+    assert cases >= 20
