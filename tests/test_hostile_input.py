@@ -85,13 +85,13 @@ def leg_file(tmp_path, old, new):
     ("max_isometric_force = 1500", "max_isometric_force = \"1500\"", "must be a finite number"),
     ("max_isometric_force = 1500", "max_isometric_force = -1500", "must be positive"),
     ("[common]  # gait2dc_par.xls, common to all muscles", "[common]\noptimal_pennation_angle = -0.3",
-     "outside 0..1.2 rad"),
+     "outside its physical range 0..1.2"),
 ])
 def test_bad_leg_files(tmp_path, capsys, old, new, fragment):
     fails_clearly(capsys, ["params", str(leg_file(tmp_path, old, new))], fragment)
 
 
-@pytest.mark.parametrize("width, fragment", [(None, "finite positive number, found None"),
+@pytest.mark.parametrize("width, fragment", [(None, "must be a finite number (1 (Lceopt)), found None"),
                                              (-0.5, "found -0.5"), ("x", "found 'x'")])
 def test_fit_json_values_are_checked_before_they_are_baked_into_c(tmp_path, capsys, width, fragment):
     fit = tmp_path / "fit.json"

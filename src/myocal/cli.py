@@ -26,6 +26,21 @@ def _model_options(args):
     return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
 
 
+def _problem_inputs(spec, subjects) -> list:
+    """The files a problem reads: itself, its subject folders, a leg file."""
+    leg = [spec.parameter_set] if Path(spec.parameter_set).exists() else []
+    return [spec.path, *(subjects or spec.subject_folders), *leg]
+
+
+def _check_candidates(names) -> None:
+    from .isometric.effects import CANDIDATES
+
+    unknown = [n for n in names or [] if n not in CANDIDATES]
+    if unknown:
+        raise InputError("--candidates", f"unknown effect(s) {', '.join(unknown)}; expected some of "
+                                         f"{', '.join(CANDIDATES)}")
+
+
 def _print_warnings(warnings) -> None:
     for w in warnings:
         print(f"myocal: warning: {w['file']}: {w['message']}", file=sys.stderr)
@@ -72,7 +87,8 @@ def _cmd_fit(args) -> int:
     from .numerics.ipopt import ipopt_option_error
 
     spec = load_problem(args.problem)
-    out = check_output_folder(Path(args.out) if args.out else Path("results") / spec.name)
+    out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / spec.name,
+                              _problem_inputs(spec, args.subjects), "fit")
     error = ipopt_option_error(dict(args.ipopt or []))
     if error is not None:
         raise InputError("--ipopt", error)
@@ -168,7 +184,9 @@ def _cmd_loop(args) -> int:
     from .reports.loop import write_loop
 
     spec = load_problem(args.problem)
-    out = check_output_folder(Path(args.out) if args.out else Path("results") / f"{spec.name}_loop")
+    out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_loop",
+                              _problem_inputs(spec, args.subjects), "loop")
+    _check_candidates(args.candidates)
     result = run_loop(spec, args.subjects, args.candidates)
     doc = write_loop(out, result)
     print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
@@ -225,7 +243,9 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch.calibration import fit
     from .stretch.trials import load_trial
 
-    out = check_output_folder(Path(args.out), args.trials)
+    out = check_output_folder(Path(args.out), args.trials, "stretch-fit")
+    if len(set(map(str, args.trials))) != len(args.trials):
+        raise InputError("--trials", "a trial is given twice")
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,

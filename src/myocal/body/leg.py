@@ -201,12 +201,17 @@ def _muscle(label, name: str, entry, common: dict, knee_sign: float) -> Muscle:
     if missing:
         raise InputError(label, f"muscle {name!r}: missing {', '.join(missing)}")
     where = f"muscle {name!r}"
-    parameters = HillParameters(**{p.name: _number(label, where, p.name, values[p.name], p.positive)
-                                   for p in hill.PARAMETERS if p.name in values})
-    if not 0 <= parameters.optimal_pennation_angle < 1.2:
-        raise InputError(label, f"{where}: optimal_pennation_angle {parameters.optimal_pennation_angle} rad is "
-                                "outside 0..1.2 rad (it is in rad, not degrees)")
+    for p in hill.PARAMETERS:
+        error = p.problem(values[p.name]) if p.name in values else None
+        if error is not None:
+            raise InputError(label, f"{where}: {error}" + (" (it is in rad, not degrees)"
+                                                           if p.name == "optimal_pennation_angle" else ""))
+    parameters = HillParameters(**{p.name: float(values[p.name]) for p in hill.PARAMETERS if p.name in values})
     geometry = {k: _number(label, where, k, entry[k], k == "muscle_tendon_length_neutral") for k in PATH_PARAMETERS}
+    for k, limit in (("muscle_tendon_length_neutral", 3.0), ("moment_arm_hip", 0.3), ("moment_arm_knee", 0.3),
+                     ("moment_arm_ankle", 0.3)):
+        if abs(geometry[k]) > limit:
+            raise InputError(label, f"{where}: {k} = {geometry[k]:g} m is beyond {limit:g} m (human geometry, in m)")
     path = MusclePath(geometry["muscle_tendon_length_neutral"],
                       (geometry["moment_arm_hip"], knee_sign * geometry["moment_arm_knee"], geometry["moment_arm_ankle"]))
     return Muscle(name, parameters, path)
@@ -245,7 +250,11 @@ def load_leg(path=None) -> Leg:
     muscles = tuple(_muscle(label, name, entry, common, knee_sign) for name, entry in muscles_doc.items())
     if not muscles:
         raise InputError(label, "[muscles] is empty")
-    return Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")))
+    leg = Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")))
+    idle = [task.value for task in TASKS if not leg.agonists(task)]
+    if idle:
+        raise InputError(label, f"no muscle of the leg acts in {', '.join(idle)} (every task needs an agonist)")
+    return leg
 
 
 # ---------------------------------------------------------------------------

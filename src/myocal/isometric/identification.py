@@ -106,6 +106,10 @@ def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[fl
     if not lower <= start <= upper:
         raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} exclude the start value {start:g}",
                          line=line_of(text, p.name))
+    limits = (0.0, 100.0) if p.name == STRENGTH_SCALE else hill.MODEL.parameter(p.name).limits
+    if limits is not None and (lower < limits[0] or upper > limits[1]):
+        raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} reach outside the physical range "
+                                    f"{limits[0]:g}..{limits[1]:g} of {p.name}", line=line_of(text, p.name))
     return float(start), float(lower), float(upper)
 
 

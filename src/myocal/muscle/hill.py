@@ -31,22 +31,22 @@ _LCEOPT = "1 (Lceopt)"
 #: BioMAC-Sim-Toolbox) and the gait2d damping b = 0.001; Fmax, Lceopt, width and SEE slack
 #: differ between muscles and have none.
 PARAMETERS = (
-    Parameter("max_isometric_force", "N", None, True, "max_isometric_force_N", "Fmax"),
-    Parameter("optimal_fiber_length", "m", None, True, "optimal_fiber_length_m", "Lceopt"),
-    Parameter("fiber_width", _LCEOPT, None, True, "width", "W, force-length width relative to Lceopt"),
-    Parameter("tendon_slack_length", "m", None, True, "tendon_slack_length_m", "SEEslack"),
-    Parameter("pee_slack_length", _LCEOPT, 1.2, False, None, "PEEslack, in Lceopt"),
-    Parameter("pee_stiffness", "Fmax/Lceopt^2", 1.0, False, "pee_stiffness_Fmax_per_Lceopt2", "kPEE"),
-    Parameter("tendon_strain_at_max_force", "1", 0.05, True, None, "umax, SEE strain at Fmax"),
-    Parameter("max_contraction_velocity", "Lceopt/s", 12.0, True, "max_contraction_velocity_Lceopt_per_s", "Vmax"),
-    Parameter("force_velocity_curvature", "1", 0.25, False, None, "A, Hill's curvature constant"),
+    Parameter("max_isometric_force", "N", None, True, "max_isometric_force_N", "Fmax", limits=(0, 100000.0)),
+    Parameter("optimal_fiber_length", "m", None, True, "optimal_fiber_length_m", "Lceopt", limits=(0, 1.0)),
+    Parameter("fiber_width", _LCEOPT, None, True, "width", "W, force-length width relative to Lceopt", limits=(0, 5.0)),
+    Parameter("tendon_slack_length", "m", None, True, "tendon_slack_length_m", "SEEslack", limits=(0, 2.0)),
+    Parameter("pee_slack_length", _LCEOPT, 1.2, False, None, "PEEslack, in Lceopt", limits=(0.5, 3.0)),
+    Parameter("pee_stiffness", "Fmax/Lceopt^2", 1.0, False, "pee_stiffness_Fmax_per_Lceopt2", "kPEE", limits=(0, 1000.0)),
+    Parameter("tendon_strain_at_max_force", "1", 0.05, True, None, "umax, SEE strain at Fmax", limits=(0, 0.5)),
+    Parameter("max_contraction_velocity", "Lceopt/s", 12.0, True, "max_contraction_velocity_Lceopt_per_s", "Vmax", limits=(0, 100.0)),
+    Parameter("force_velocity_curvature", "1", 0.25, False, None, "A, Hill's curvature constant", limits=(0, 10.0)),
     Parameter("eccentric_force_max", "1 (isometric force)", 1.5, False, None,
-              "gmax, eccentric asymptote in isometric forces"),
-    Parameter("damping", "Fmax s/Lceopt", 0.001, False, "damping_Fmax_s_per_Lceopt", "b, Fmax per Lceopt/s"),
-    Parameter("activation_time", "s", 0.01, True, "activation_time_s", "Tact"),
-    Parameter("deactivation_time", "s", 0.03, True, "deactivation_time_s", "Tdeact"),
+              "gmax, eccentric asymptote in isometric forces", limits=(1.0, 10.0)),
+    Parameter("damping", "Fmax s/Lceopt", 0.001, False, "damping_Fmax_s_per_Lceopt", "b, Fmax per Lceopt/s", limits=(0, 1.0)),
+    Parameter("activation_time", "s", 0.01, True, "activation_time_s", "Tact", limits=(0, 1.0)),
+    Parameter("deactivation_time", "s", 0.03, True, "deactivation_time_s", "Tdeact", limits=(0, 2.0)),
     Parameter("optimal_pennation_angle", "rad", 0.0, False, "optimal_pennation_angle_rad",
-              "phi0, pennation at Lce = 1"),
+              "phi0, pennation at Lce = 1", limits=(0, 1.2)),
 )
 
 #: Parameters of one Hill-type muscle (a frozen dataclass generated from :data:`PARAMETERS`).

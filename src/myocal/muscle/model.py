@@ -37,6 +37,20 @@ class Parameter:
     positive: bool = False  #: must stay > 0 whatever bounds a user declares
     key: str | None = None  #: key in fit.json / loop.json (unit in the name); None: ``name``
     description: str = ""
+    #: physically meaningful values, inclusive (None: any); a value outside is refused wherever it enters
+    limits: tuple[float, float] | None = None
+
+    def problem(self, value) -> str | None:
+        """Why ``value`` is not a valid value of this parameter, or None."""
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(value):
+            return f"{self.name} must be a finite number ({self.unit}), found {value!r}"
+        if self.positive and not value > 0:
+            return f"{self.name} must be positive ({self.unit}), found {value!r}"
+        if self.limits is not None and not self.limits[0] <= value <= self.limits[1]:
+            return (f"{self.name} = {value!r} is outside its physical range {self.limits[0]:g}..{self.limits[1]:g} "
+                    f"({self.unit})")
+        return None
 
     @property
     def json_key(self) -> str:
@@ -152,10 +166,9 @@ class MuscleModel:
         vector = []
         for p in self.parameters:
             v = values.get(p.name, p.default)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
-                raise KeyError(f"{self.name} model: {p.name} must be a finite number ({p.unit}), found {v!r}")
-            if p.positive and not v > 0:
-                raise KeyError(f"{self.name} model: {p.name} must be positive ({p.unit}), found {v!r}")
+            error = p.problem(v)
+            if error is not None:
+                raise KeyError(f"{self.name} model: {error}")
             vector.append(float(v))
         return np.array(vector)
 

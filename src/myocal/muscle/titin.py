@@ -34,8 +34,8 @@ from .model import MuscleModel, Parameter, State, register
 
 #: parameters appended to the Hill model's by this element (no physical default: fitted)
 PARAMETERS = (
-    Parameter("titin_stiffness", "Fmax/Lceopt", None, False, None, "k_titin"),
-    Parameter("titin_release_time", "s", None, True, None, "T_release"),
+    Parameter("titin_stiffness", "Fmax/Lceopt", None, False, None, "k_titin", limits=(0.0, 1e3)),
+    Parameter("titin_release_time", "s", None, True, None, "T_release", limits=(0.0, 1e4)),
 )
 TITIN_PARAMETERS = tuple(p.name for p in PARAMETERS)
 #: smoothing of the split of the fibre velocity into lengthening and shortening, Lceopt/s

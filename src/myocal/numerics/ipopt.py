@@ -8,6 +8,7 @@ options, captures that output, and returns the explanation (or None if the optio
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import tempfile
@@ -32,17 +33,38 @@ def _captured_stdout(action):
         return result, capture.read().decode("utf-8", "replace")
 
 
+#: options that make Ipopt open files: refused (an option check or a fit would write or read there)
+FILE_OPTIONS = {"output_file", "option_file_name", "print_options_documentation"}
+#: integer options of Ipopt that users set (Ipopt would truncate 30.9 to 30 without a word)
+INTEGER_OPTIONS = {"max_iter", "print_level", "file_print_level", "acceptable_iter", "print_frequency_iter",
+                   "max_soc", "watchdog_shortened_iter_trigger", "limited_memory_max_history",
+                   "max_resto_iter", "max_refinement_steps", "min_refinement_steps"}
+
+
 def _one_error(key, value) -> str | None:
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         return f"{key} = {value!r}: expected a number or a string"
+    if key in FILE_OPTIONS:
+        return f"{key}: not supported (it makes Ipopt read or write files); the iteration log is printed " \
+               "unless --quiet"
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{key} = {value!r}: expected a finite number"
+    if key in INTEGER_OPTIONS and isinstance(value, float) and not value.is_integer():
+        return f"{key} = {value!r}: expected a whole number"
     x = ca.SX.sym("x")
 
     def create():
-        return ca.nlpsol("check", "ipopt", {"x": x, "f": x * x},
-                         {"ipopt": {key: value, "print_level": 0, "sb": "yes"}, "print_time": False})
+        solver = ca.nlpsol("check", "ipopt", {"x": x, "f": (x - 1) ** 2},
+                           {"ipopt": {key: value, "print_level": 0, "sb": "yes"}, "print_time": False})
+        solver(x0=0)  # some invalid settings (an absent linear solver) show only when solving
+        return solver
 
     result, printed = _captured_stdout(create)
     if not isinstance(result, RuntimeError):
+        status = result.stats().get("return_status")
+        if status == "Invalid_Option":
+            said = [line.strip() for line in printed.splitlines() if line.strip()]
+            return f"{key} = {value!r}: Ipopt cannot use it (an option for a solver or library not installed?)"
         return None
     said = [line.strip() for line in printed.splitlines() if line.strip().startswith("Setting:")]
     if said:

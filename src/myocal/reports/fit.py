@@ -149,7 +149,12 @@ def leg_from_fit(path) -> Leg:
                                "table per muscle)")
     if doc.get("success") is not True:
         raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
-    _, leg = parameter_set(doc["model"]["parameter_set"])
+    if not doc["muscles"]:
+        raise InputError(path, "no fitted muscles: 'muscles' is empty")
+    try:
+        _, leg = parameter_set(doc["model"]["parameter_set"])
+    except InputError as exc:
+        raise InputError(path, f"model.parameter_set: {exc}") from None
     inverse = {v: k for k, v in JSON_KEYS.items()}
     per_parameter: dict[str, dict] = {}
     for muscle, entry in doc["muscles"].items():
@@ -159,11 +164,9 @@ def leg_from_fit(path) -> Leg:
             name = inverse.get(key, key)
             if name not in hill.HILL_PARAMETERS:
                 raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
-            positive = hill.MODEL.parameter(name).positive
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or (positive and value <= 0):
-                raise InputError(path, f"muscles.{muscle}.{key}: expected a finite{' positive' if positive else ''} "
-                                       f"number, found {value!r}; refusing to bake it")
+            error = hill.MODEL.parameter(name).problem(value)
+            if error is not None:
+                raise InputError(path, f"muscles.{muscle}.{key}: {error}; refusing to bake it")
             per_parameter.setdefault(name, {})[muscle] = value
     try:
         return leg.with_muscle_parameters(**per_parameter)
@@ -172,7 +175,9 @@ def leg_from_fit(path) -> Leg:
 
 
 def _inputs(result: FitResult) -> list:
-    return [result.ident.spec.path] + [s.path for s in result.ident.subjects]
+    spec = result.ident.spec
+    leg = [spec.parameter_set] if Path(spec.parameter_set).exists() else []
+    return [spec.path, *spec.subject_folders, *leg] + [s.path for s in result.ident.subjects]
 
 
 def write_failure(out: Path, result: FitResult) -> Path:

@@ -80,8 +80,12 @@ def _start_values(model: MuscleModel, free: dict, start: dict | None = None) -> 
         if len(bounds) != 3 or not bounds[1] <= bounds[0] <= bounds[2]:
             raise InputError("free parameters", f"{name}: expected (start, lower, upper) with lower <= start <= upper, "
                                                 f"got {bounds}")
-        if model.parameter(name).positive and not bounds[1] > 0:
+        parameter = model.parameter(name)
+        if parameter.positive and not bounds[1] > 0:
             raise InputError("free parameters", f"{name} must stay positive: its lower bound is {bounds[1]}")
+        if parameter.limits is not None and (bounds[1] < parameter.limits[0] or bounds[2] > parameter.limits[1]):
+            raise InputError("free parameters", f"{name}: bounds {bounds[1]:g}..{bounds[2]:g} reach outside its "
+                                                f"physical range {parameter.limits[0]:g}..{parameter.limits[1]:g}")
     values = {**model.defaults(), **{n: v[0] for n, v in free.items()}, **(start or {})}
     missing = [n for n in model.parameter_names if n not in values]
     if missing:
