@@ -271,3 +271,122 @@ def test_warnings_reach_fit_json(tmp_path, capsys):
     assert w["code"] == "moment_sign" and w["file"].endswith("isometric.csv")
     assert main(["fit", str(problem), "--out", str(tmp_path / "failed"), "--quiet", "--ipopt", "max_iter=1"]) == 3
     assert json.loads((tmp_path / "failed" / "failure.json").read_text())["warnings"] == [w]
+
+
+# ---- a second hostile pass (every case reproduced one that ended in a traceback, a silent acceptance
+# ---- or a destroyed file)
+
+def test_ipopt_options_that_write_files_are_refused_and_nothing_is_truncated(tmp_path, subjects, capsys):
+    problem = write_problem(tmp_path / "p.toml", "published", subjects)
+    before = problem.read_bytes()
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "o"), "--ipopt", f"output_file={problem}"],
+                  "output_file: not supported")
+    assert problem.read_bytes() == before
+    for option, fragment in (("max_iter=30.9", "expected a whole number"), ("tol=nan", "expected a finite number"),
+                             ("linear_solver=ma57", "Ipopt cannot use it")):
+        fails_clearly(capsys, ["fit", str(problem), "--out", str(tmp_path / "o"), "--ipopt", option], fragment)
+
+
+def test_folders_holding_anything_myocal_did_not_write_are_never_replaced(tmp_path, subjects, capsys):
+    problem = write_problem(tmp_path / "p.toml", "published", subjects)
+    out = tmp_path / "out"
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+    (out / "mynotes.txt").write_text("mine")
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(out), "--quiet"], "mynotes.txt")
+    assert (out / "mynotes.txt").read_text() == "mine" and (out / "fit.json").exists()
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / "fit.json").write_text("{}")
+    (fake / "thesis.docx").write_text("years")
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(fake), "--quiet"], "thesis.docx")
+    # results of another kind are not replaced either, nor is an input folder written into
+    (out / "mynotes.txt").unlink()
+    fails_clearly(capsys, ["moments", "--out", str(out)], "another kind (fit)")
+    fails_clearly(capsys, ["fit", str(problem), "--out", str(subjects / "results"), "--quiet"],
+                  "lies inside the input folder")
+    fails_clearly(capsys, ["compare", str(problem), "--out", str(subjects)], "contains the input")
+    assert sorted(p.name for p in subjects.iterdir()) == ["synth0"]
+
+
+def test_synth_keeps_a_measured_subject_among_synthetic_ones(tmp_path, capsys):
+    mixed = tmp_path / "mixed"
+    assert main(["synth", "--out", str(mixed), "--n-subjects", "1", "--points", "3"]) == 0
+    shutil.copytree(ROOT / "subjects" / "anderson2007_male_18_25", mixed / "anderson2007_male_18_25")
+    fails_clearly(capsys, ["synth", "--out", str(mixed), "--n-subjects", "1", "--points", "3"], "not myocal results")
+    assert (mixed / "anderson2007_male_18_25" / "isometric.csv").exists()
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["synth", "--seed", "-1"], "--seed"),
+    (["synth", "--effect", "coactivation=nan"], "magnitude must be a number from 0 to 100"),
+    (["synth", "--effect", "coactivation=1000"], "magnitude must be a number from 0 to 100"),
+    (["synth", "--effect", "coactivation=5"], "outside its range"),
+    (["synth", "--effect", "coactivation", "--effect", "coactivation"], "given twice"),
+    (["synth", "--noise-sd", "1e6"], "--noise-sd"),
+    (["stretch", "fit", "--model", "hill", "--trials", str(TRIAL), "--max-iter", "-1"], "--max-iter"),
+    (["stretch", "fit", "--model", "hill", "--trials", str(TRIAL), "--step", "1e-9"], "--step"),
+    (["stretch", "fit", "--model", "hill", "--trials", str(TRIAL), str(TRIAL)], "given twice"),
+    (["codegen", "--muscles", "soleus", "soleus", "--no-build"], "named twice"),
+    (["loop", str(ROOT / "problems" / "width_slack.toml"), "--candidates", "nonsense"], "unknown effect(s) nonsense"),
+])
+def test_more_bad_command_line_values(tmp_path, capsys, argv, fragment):
+    test_bad_command_line_values(tmp_path, capsys, argv, fragment)
+
+
+def test_stretch_predict_out_under_a_file_and_unwritable_places(tmp_path, capsys):
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"model": "hill", "short_length_m": 0.0975, "parameters": HILL}))
+    (tmp_path / "afile.txt").write_text("x")
+    fails_clearly(capsys, ["stretch", "predict", "--params", str(params), "--trial", str(TRIAL), "--out",
+                           str(tmp_path / "afile.txt" / "x.csv")], "is a file, not a folder")
+    fails_clearly(capsys, ["moments", "--out", "/proc/myocal-test"], "cannot be written")
+
+
+@pytest.mark.parametrize("doc, fragment", [
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "max_isometric_force": 1e30}},
+     "outside its physical range"),
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "eccentric_force_max": 0.5}},
+     "outside its physical range"),
+    ({"model": "hill", "short_length_m": 0.0975, "step_s": 1e-7, "parameters": HILL}, "step_s must be a number"),
+    ({"model": "hill", "short_length_m": 0.0975, "parameters": HILL, "fit": {"success": False}}, "did not converge"),
+])
+def test_params_json_values_outside_physics(tmp_path, capsys, doc, fragment):
+    test_bad_params_json(tmp_path, capsys, doc, fragment)
+
+
+@pytest.mark.parametrize("old, new, fragment", [
+    ("max_isometric_force = 1500", "max_isometric_force = 1.5e30", "outside its physical range"),
+    ("moment_arm_hip = 0.05", "moment_arm_hip = 5.0", "beyond 0.3 m"),
+])
+def test_leg_files_outside_physics(tmp_path, capsys, old, new, fragment):
+    fails_clearly(capsys, ["params", str(leg_file(tmp_path, old, new))], fragment)
+
+
+def test_a_leg_without_an_agonist_for_a_task(tmp_path, capsys):
+    text = resources.files("myocal.body").joinpath("data/leg8_gait2dc.toml").read_text()
+    start = text.index("[muscles.tibialis_anterior]")
+    (tmp_path / "leg.toml").write_text(text[:start])
+    fails_clearly(capsys, ["params", str(tmp_path / "leg.toml")], "no muscle of the leg acts in ankle_dorsiflexion")
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (add_to(2, 1e6, 702), "a spike"),
+    (lambda n, line: line if not 600 <= n <= 640 else None, "samples are missing"),
+    (scale_column(1, 1e6), "micrometres"),
+])
+def test_trial_spikes_gaps_and_micrometres(tmp_path, edit, fragment):
+    from myocal.stretch import load_trial
+
+    lines = [edit(i + 1, line) for i, line in enumerate(TRIAL.read_text().splitlines())]
+    path = tmp_path / "t.csv"
+    path.write_text("\n".join(line for line in lines if line is not None) + "\n")
+    with pytest.raises(Exception, match=fragment):
+        load_trial(path, 1, 10)
+
+
+def test_a_task_whose_moments_are_all_zero_is_named(tmp_path):
+    from myocal.errors import InputError
+    from myocal.isometric.subjects import load_subject
+
+    with pytest.raises(InputError, match="every moment_Nm of ankle_dorsiflexion is"):
+        load_subject(edited_subject(tmp_path, scale_moment(0.0, "ankle_dorsiflexion")))

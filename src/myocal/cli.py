@@ -126,6 +126,8 @@ def _cmd_codegen(args) -> int:
     from .reports.fit import leg_from_fit
 
     leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
+    if args.muscles and len(set(args.muscles)) != len(args.muscles):
+        raise InputError("--muscles", "a muscle is named twice")
     for name in args.muscles or []:
         if name not in leg.muscle_names:
             raise InputError("--muscles", f"unknown muscle {name!r}; expected some of {', '.join(leg.muscle_names)}")
@@ -213,7 +215,14 @@ def _cmd_synth(args) -> int:
             magnitude = float(mag) if mag else 1.0
         except ValueError:
             raise InputError("--effect", f"{item}: expected NAME=MAGNITUDE with a number, e.g. {effect}=1.5") from None
-        effects[effect] = planted_values(effect, magnitude, leg)
+        if effect in effects:
+            raise InputError("--effect", f"{effect} is given twice")
+        if not 0 <= magnitude <= 100:
+            raise InputError("--effect", f"{item}: the magnitude must be a number from 0 to 100 (1 = typical)")
+        try:
+            effects[effect] = planted_values(effect, magnitude, leg, strict=True)
+        except ValueError as exc:
+            raise InputError("--effect", f"{item}: {exc}") from None
     rng = np.random.default_rng(args.seed)
     subjects = []
     for k in range(args.n_subjects):
@@ -246,12 +255,14 @@ def _cmd_stretch_fit(args) -> int:
     out = check_output_folder(Path(args.out), args.trials, "stretch-fit")
     if len(set(map(str, args.trials))) != len(args.trials):
         raise InputError("--trials", "a trial is given twice")
+    if args.free and len(set(args.free)) != len(args.free):
+        raise InputError("--free", "a parameter is named twice")
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
                       step=args.step, free_names=args.free)
     if not info["success"]:
-        path = write_failure(out, info)
+        path = write_failure(out, info, trials)
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
               f"no parameters written (see {path})", file=sys.stderr)
         return 3
@@ -289,6 +300,11 @@ PREDICTION_HEADER = "time_s,force_N"
 
 def _check_prediction_file(out: Path, inputs) -> None:
     """``stretch predict --out``: never an input, never a file that is not an earlier prediction."""
+    if not str(out).strip():
+        raise InputError("--out", "is empty; expected the path of the prediction CSV")
+    for parent in out.parents:
+        if parent.exists() and not parent.is_dir():
+            raise InputError(out, f"cannot be created: {parent} is a file, not a folder")
     for path in inputs:
         if out.exists() and Path(path).exists() and out.resolve() == Path(path).resolve():
             raise InputError(out, f"is an input ({path}); give another --out")
@@ -339,13 +355,30 @@ def _positive(kind, upper=None):
     return parse
 
 
-def _non_negative(text: str) -> float:
+def _non_negative(text: str, upper: float = 100.0) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    if not 0 <= value <= upper:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to {upper:g}, got {text}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text}")
+    return value
+
+
+def _step(text: str) -> float:
+    value = _positive(float, 0.1)(text)
+    if value < 1e-4:
+        raise argparse.ArgumentTypeError(f"expected a step from 0.0001 to 0.1 s, got {text}")
     return value
 
 
@@ -454,10 +487,11 @@ def _add_synth(sub) -> None:
     p.add_argument("--out", required=True, help="folder to write subject folders into")
     p.add_argument("--params", default="published", help="true parameter set (default published)")
     p.add_argument("--effect", action="append", metavar="NAME[=MAGNITUDE]", help="plant an effect (repeatable)")
-    p.add_argument("--noise-sd", type=_non_negative, default=2.0, help="noise standard deviation, N m (default 2)")
+    p.add_argument("--noise-sd", type=_non_negative, default=2.0,
+                   help="noise standard deviation, N m, 0 to 100 (default 2)")
     p.add_argument("--n-subjects", type=_positive(int, 1000), default=3, help="number of subjects (default 3)")
     p.add_argument("--points", type=_positive(int, 200), default=7, help="points per sweep (default 7)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_non_negative_int, default=0)
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
 
@@ -469,7 +503,8 @@ def _add_stimulation_option(q) -> None:
 
 def _add_stretch_fit_options(q) -> None:
     """Options shared by ``stretch fit`` and ``stretch study``."""
-    q.add_argument("--max-iter", type=int, default=1000, help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--max-iter", type=_positive(int, 100000), default=1000,
+                   help="Ipopt iteration limit per fit (default 1000)")
     q.add_argument("--quiet", action="store_true")
     _add_stimulation_option(q)
 
@@ -491,7 +526,7 @@ def _add_stretch(sub) -> None:
                    help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in effects.items()))
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
-    q.add_argument("--step", type=_positive(float, 0.1), default=STEP, help=f"integration step, s (default {STEP})")
+    q.add_argument("--step", type=_step, default=STEP, help=f"integration step, s, 0.0001 to 0.1 (default {STEP})")
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
     _add_stretch_fit_options(q)

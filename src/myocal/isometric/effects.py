@@ -258,12 +258,16 @@ TYPICAL = {
 }
 
 
-def planted_values(name: str, magnitude: float, leg) -> dict:
-    """Parameter values of effect ``name`` at ``magnitude`` x its typical size (shape parameters unscaled)."""
+def planted_values(name: str, magnitude: float, leg, strict: bool = False) -> dict:
+    """Parameter values of effect ``name`` at ``magnitude`` x its typical size (shape parameters unscaled).
+
+    Values beyond the effect's bounds are clipped to them, or, with ``strict``, refused (ValueError)."""
     effect = make_effect(name)
     values = {}
     for p in effect.parameters(leg):
         typical = TYPICAL[name].get(p.name, p.neutral)
         v = typical if not p.score else p.neutral + magnitude * (typical - p.neutral)
+        if strict and not p.lower <= v <= p.upper:
+            raise ValueError(f"puts {p.name} at {v:g}, outside its range {p.lower:g}..{p.upper:g} {p.unit}")
         values[p.name] = float(np.clip(v, p.lower, p.upper))
     return values

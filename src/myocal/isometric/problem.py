@@ -310,7 +310,7 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
              f"description = {value(spec.description)}", "", "[model]",
              f"parameters = {value(spec.parameter_set)}", f"force_length = {value(spec.options.force_length.value)}",
              f"parallel_elastic = {value(spec.options.parallel_elastic)}", "", "[subjects]",
-             f"folders = {value([str(f) for f in subject_folders])}", "", "[fixed]",
+             f"folders = {value([str(Path(f).resolve()) for f in subject_folders])}", "", "[fixed]",
              f"from_morphology = {value(list(spec.from_morphology))}", ""]
     for p in spec.parameters:
         lines.append(f"[parameters.{p.name}]")

@@ -114,6 +114,11 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
     if varying and np.abs(angles).max() <= 3.2:
         raise InputError(path, f"all joint angles lie within {np.abs(angles).max():.3g} deg while they vary: the "
                                "_deg columns look like radians (multiply by 180/pi)")
+    for task in data.task_set:
+        m = np.abs(data.select(task).moment_Nm)
+        if m.max() < 1e-3 * magnitude.max():
+            raise InputError(path, f"every moment_Nm of {task.value} is (nearly) zero ({m.max():.3g} N m at most, "
+                                   f"against {magnitude.max():.3g} N m elsewhere): missing data? leave the task out")
     warnings = []
     for task in data.task_set:
         m = data.select(task).moment_Nm
@@ -258,6 +263,9 @@ def subject_folders(paths) -> list[Path]:
                     raise InputError(c / SUBJECT_FILE, "missing: every folder in a folder of subject folders must "
                                                        f"be a subject{_misnamed(c)}; move other folders elsewhere")
             found.extend(children)
+        elif p.is_file():
+            raise InputError(p, "is a file; expected a subject folder (holding subject.toml and isometric.csv) or "
+                                "a folder of subject folders")
         else:
             raise InputError(p, "no such folder")
     return found

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..body.leg import TASKS
 from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..errors import InputError
 from ..isometric.identification import resolve, solve
 from ..isometric.problem import load_problem
 from .fit import json_key, write_failure, write_fit
@@ -33,15 +34,22 @@ def _task_rms(result, task):
 
 def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) -> dict:
     """Every problem's fit in ``out/<problem>/`` and the comparison tables, written as one unit."""
-    with result_folder(out, "compare", list(problem_paths) + list(subject_paths or [])) as tmp:
-        return _write_compare(problem_paths, subject_paths, tmp, verbose)
+    specs = [load_problem(path) for path in problem_paths]  # every file checked before the first fit
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise InputError(specs[0].path, f"two problems share a name ({', '.join(names)}); each gets a folder by name")
+    idents = [resolve(spec, subject_paths) for spec in specs]
+    inputs = [p for spec, ident in zip(specs, idents) for p in
+              [spec.path, *spec.subject_folders, *[s.path for s in ident.subjects]]]
+    inputs += [spec.parameter_set for spec in specs if Path(spec.parameter_set).exists()]
+    with result_folder(out, "compare", inputs + list(subject_paths or [])) as tmp:
+        return _write_compare(idents, tmp, verbose)
 
 
-def _write_compare(problem_paths, subject_paths, out: Path, verbose: bool) -> dict:
+def _write_compare(idents, out: Path, verbose: bool) -> dict:
     rows = {}
-    for path in problem_paths:
-        spec = load_problem(path)
-        ident = resolve(spec, subject_paths)
+    for ident in idents:
+        spec = ident.spec
         result = solve(ident, verbose=verbose)
         folder = out / spec.name
         entry = {"problem_file": str(spec.path), "description": spec.description, "success": result.success,

@@ -51,9 +51,12 @@ def read_params(path) -> StretchModel:
     effect, step, short = doc.get("effect"), doc.get("step_s", STEP), doc["short_length_m"]
     if effect is not None and not isinstance(effect, str):
         raise InputError(path, f"effect must be a name or null, found {effect!r}")
-    for key, value, upper in (("step_s", step, 0.1), ("short_length_m", short, 10.0)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= upper:
-            raise InputError(path, f"{key} must be a number in (0, {upper}], found {value!r}")
+    for key, value, lower, upper in (("step_s", step, 1e-4, 0.1), ("short_length_m", short, 1e-6, 10.0)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not lower <= value <= upper:
+            raise InputError(path, f"{key} must be a number from {lower:g} to {upper:g}, found {value!r}")
+    fit = doc.get("fit")
+    if isinstance(fit, dict) and fit.get("success") is False:
+        raise InputError(path, "the calibration did not converge (fit.success is false); refusing its parameters")
     try:
         model_for(doc["model"], effect)
         model = StretchModel(doc["model"], dict(doc["parameters"]), float(short), effect, float(step))
@@ -99,10 +102,11 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
     return doc
 
 
-def write_failure(out: Path, info: dict) -> Path:
+def write_failure(out: Path, info: dict, trials=()) -> Path:
     """A calibration that did not converge: the folder holds only ``failure.json`` (nothing stale)."""
-    with result_folder(out, "stretch-fit") as tmp:
-        atomic_write_json(tmp / "failure.json", {"success": False, **info})
+    with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
+        atomic_write_json(tmp / "failure.json", {"success": False, **info,
+                                                 "warnings": [w for t in trials for w in t.warnings]})
     return Path(out) / "failure.json"
 
 

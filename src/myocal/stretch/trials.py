@@ -188,6 +188,10 @@ def _read_rows(path: Path, text: str):
     missing = [c for c in TRIAL_COLUMNS if c not in header]
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(missing)}; expected {','.join(TRIAL_COLUMNS)}", line=1)
+    extra = [c for c in header if c not in TRIAL_COLUMNS]
+    if extra or len(header) != len(TRIAL_COLUMNS):
+        raise InputError(path, f"unexpected column(s) {', '.join(extra) or '(duplicates)'}; expected exactly "
+                               f"{','.join(TRIAL_COLUMNS)}", line=1)
     index = [header.index(c) for c in TRIAL_COLUMNS]
     values, lines = [], []
     for line, row in enumerate(rows[1:], start=2):
@@ -237,15 +241,37 @@ def _first_recording(path: Path, data, lines, warnings: list):
     return kept
 
 
-def _check_units(path: Path, data, warnings: list) -> None:
-    dt = float(np.median(np.diff(data[:, 0])))
+def _check_units(path: Path, data, lines, warnings: list) -> None:
+    """Time in s, length in mm, force in N, evenly sampled, without spikes (errors), or warnings."""
+    steps = np.diff(data[:, 0])
+    dt = float(np.median(steps))
     if dt > 0.5:
         raise InputError(path, f"time_s advances by {dt:g} per sample (median): that is one sample every {dt:g} s; "
                                "is the time in milliseconds? (the column must be in s)")
+    gap = int(np.argmax(steps))
+    if steps[gap] > 3 * dt:
+        raise InputError(path, f"time_s jumps from {data[gap, 0]:g} to {data[gap + 1, 0]:g} s at line {lines[gap + 1]} "
+                               f"(samples every {dt:g} s elsewhere): samples are missing", line=int(lines[gap + 1]),
+                         column=1)
+    if np.abs(data[:, 1]).max() > 500:
+        raise InputError(path, f"length_change_mm reaches {np.abs(data[:, 1]).max():g} mm: is the length in "
+                               "micrometres? (the column must be in mm)")
+    force = data[:, 2]
+    neighbours = np.median(np.stack([np.roll(force, k) for k in (-2, -1, 1, 2)]), axis=0)[2:-2]
+    jump = np.abs(force[2:-2] - neighbours)
+    spread = float(np.ptp(neighbours)) if neighbours.size else 0.0
+    if jump.size and jump.max() > max(0.5 * spread, 1e-9) and jump.max() > 20 * float(np.median(jump) + 1e-12):
+        i = int(np.argmax(jump)) + 2
+        raise InputError(path, f"force_N {force[i]:g} at line {lines[i]} differs from its neighbours ({neighbours[i - 2]:g}) "
+                               "by more than half the force's range: a spike; correct or remove that line",
+                         line=int(lines[i]), column=3)
     span = float(np.ptp(data[:, 1]))
     if 0 < span < 0.05:
         warnings.append({"code": "length_unit", "file": str(path), "message":
                          f"length_change_mm varies by only {span:.3g} mm; were metres written in the _mm column?"})
+    if 0 < float(np.ptp(force)) < 0.1:
+        warnings.append({"code": "force_unit", "file": str(path), "message":
+                         f"force_N varies by only {np.ptp(force):.3g} N; was it written in kN?"})
 
 
 def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
@@ -260,7 +286,10 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     if len(data) < 10:
         raise InputError(path, f"only {len(data)} samples; expected a recording (at least 10)")
     warnings: list = []
-    _check_units(path, data, warnings)
+    jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > JUMP_MM)
+    # units are checked on the first recording, the one used
+    end = int(jumps[0]) + 1 if jumps.size else len(data)
+    _check_units(path, data[:max(end, 10)], lines[:max(end, 10)], warnings)
     data = _first_recording(path, data, lines, warnings)
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
     if stim_on_s is None or stim_off_s is None:
