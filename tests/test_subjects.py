@@ -176,3 +176,14 @@ def test_excel_bom_underscored_numbers_and_toml_positions(tmp_path):
 def test_copied_subject_loads(tmp_path):
     shutil.copytree(SUBJECTS / "anderson2007_female_55_65", tmp_path / "anderson2007_female_55_65")
     assert load_subject(tmp_path / "anderson2007_female_55_65").height_m == pytest.approx(1.62)
+
+
+def test_a_misspelt_subject_key_is_warned_about(tmp_path):
+    sid = "anderson2007_female_55_65"
+    shutil.copytree(SUBJECTS / sid, tmp_path / sid)
+    meta = tmp_path / sid / "subject.toml"
+    meta.write_text(meta.read_text() + "\nhieght_cm = 162\n" if "[" not in meta.read_text() else
+                    "hieght_cm = 162\n" + meta.read_text())
+    (w,) = [w for w in load_subject(tmp_path / sid).warnings if w["code"] == "subject_key"]
+    assert "did you mean 'height_m'" in w["message"]
+    assert all(w["code"] != "subject_key" for w in load_subject(SUBJECTS / sid).warnings)

@@ -17,6 +17,7 @@ the file, line (and column) and what was expected.
 from __future__ import annotations
 
 import csv
+import difflib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,6 +232,11 @@ def load_subject(folder) -> Subject:
     data = read_isometric_csv(folder / ISOMETRIC_FILE)
     warnings = check_plausibility(data, float(meta["body_mass_kg"]), folder / ISOMETRIC_FILE)
     known = {"id", "body_mass_kg", "height_m", "source", "sex", "age_group", "assumptions"}
+    for key in set(meta) - known:
+        near = difflib.get_close_matches(key, sorted(known | {"notes"}), n=1, cutoff=0.75)
+        if near and near[0] != key:
+            warnings.append({"code": "subject_key", "file": str(meta_path), "message":
+                             f"unknown key {key!r} is kept as extra information; did you mean {near[0]!r}?"})
     return Subject(meta["id"], float(meta["body_mass_kg"]), float(meta["height_m"]), meta["source"], data, folder,
                    meta.get("sex"), meta.get("age_group"), assumptions, {k: v for k, v in meta.items() if k not in known},
                    warnings)
