@@ -26,12 +26,6 @@ def _model_options(args):
     return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
 
 
-def _problem_inputs(spec, subjects) -> list:
-    """The files a problem reads: itself, its subject folders, a leg file."""
-    leg = [spec.parameter_set] if Path(spec.parameter_set).exists() else []
-    return [spec.path, *(subjects or spec.subject_folders), *leg]
-
-
 def _check_candidates(names) -> None:
     from .isometric.effects import CANDIDATES
 
@@ -88,7 +82,7 @@ def _cmd_fit(args) -> int:
 
     spec = load_problem(args.problem)
     out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / spec.name,
-                              _problem_inputs(spec, args.subjects), "fit")
+                              spec.input_paths(args.subjects), "fit")
     error = ipopt_option_error(dict(args.ipopt or []))
     if error is not None:
         raise InputError("--ipopt", error)
@@ -187,7 +181,7 @@ def _cmd_loop(args) -> int:
 
     spec = load_problem(args.problem)
     out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_loop",
-                              _problem_inputs(spec, args.subjects), "loop")
+                              spec.input_paths(args.subjects), "loop")
     _check_candidates(args.candidates)
     result = run_loop(spec, args.subjects, args.candidates)
     doc = write_loop(out, result)

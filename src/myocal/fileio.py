@@ -197,9 +197,8 @@ def check_output_folder(out, inputs=(), kind: str | None = None) -> Path:
     if out.exists() and not out.is_dir():
         raise InputError(out, "is a file; expected an output folder (new, empty, or holding myocal results)")
     if out.is_dir() and any(out.iterdir()):
-        foreign = _foreign(out)
-        if foreign or not is_myocal_folder(out):
-            sample = foreign[:3] or sorted(p.name for p in out.iterdir())[:3]
+        if not is_myocal_folder(out):
+            sample = _foreign(out)[:3] or sorted(p.name for p in out.iterdir())[:3]
             raise InputError(out, f"holds files that are not myocal results ({', '.join(sample)}); myocal replaces "
                                   "only new or empty folders or folders of its own results: choose another --out "
                                   "or move those files")
@@ -271,11 +270,3 @@ def commit_item(folder: Path, name: str) -> None:
         doc = {"kind": "unknown", "complete": []}
     complete = [c for c in doc.get("complete", []) if c != name] + [name]
     atomic_write_text(folder / MARKER, _marker(doc.get("kind", "unknown"), complete))
-
-
-@contextmanager
-def result_item(folder: Path, name: str, kind: str):
-    """One item (subfolder) of a growing folder, built aside and renamed into place as a unit."""
-    with result_folder(folder / name, kind) as tmp:
-        yield tmp
-    commit_item(folder, name)

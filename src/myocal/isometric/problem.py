@@ -126,6 +126,12 @@ class ProblemSpec:
     seed: int = 0
     document: dict = field(repr=False, default_factory=dict)
 
+    def input_paths(self, subject_folders=None) -> list[Path]:
+        """The files a run of this problem reads: itself, its (or the given) subject folders, a leg file;
+        an output folder must not hold them nor lie inside them."""
+        leg = [Path(self.parameter_set)] if Path(self.parameter_set).exists() else []
+        return [self.path, *map(Path, subject_folders or self.subject_folders), *leg]
+
 
 def line_of(text: str, key: str, section: str | None = None) -> int | None:
     """First line that defines ``key`` (inside ``[section]`` when given)."""

@@ -132,10 +132,6 @@ class MuscleModel:
         """The algebraic row that decides :attr:`rest_index` at rest (the first force balance)."""
         return self.algebraic_rows[0]
 
-    @property
-    def label(self) -> str:
-        return self.name
-
     def parameter(self, name: str) -> Parameter:
         for p in self.parameters:
             if p.name == name:

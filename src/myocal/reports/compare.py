@@ -39,9 +39,7 @@ def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) 
     if len(set(names)) != len(names):
         raise InputError(specs[0].path, f"two problems share a name ({', '.join(names)}); each gets a folder by name")
     idents = [resolve(spec, subject_paths) for spec in specs]
-    inputs = [p for spec, ident in zip(specs, idents) for p in
-              [spec.path, *spec.subject_folders, *[s.path for s in ident.subjects]]]
-    inputs += [spec.parameter_set for spec in specs if Path(spec.parameter_set).exists()]
+    inputs = [p for spec, ident in zip(specs, idents) for p in spec.input_paths() + [s.path for s in ident.subjects]]
     with result_folder(out, "compare", inputs + list(subject_paths or [])) as tmp:
         return _write_compare(idents, tmp, verbose)
 

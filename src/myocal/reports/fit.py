@@ -175,9 +175,7 @@ def leg_from_fit(path) -> Leg:
 
 
 def _inputs(result: FitResult) -> list:
-    spec = result.ident.spec
-    leg = [spec.parameter_set] if Path(spec.parameter_set).exists() else []
-    return [spec.path, *spec.subject_folders, *leg] + [s.path for s in result.ident.subjects]
+    return result.ident.spec.input_paths() + [s.path for s in result.ident.subjects]
 
 
 def write_failure(out: Path, result: FitResult) -> Path:

@@ -84,9 +84,8 @@ def _residual_curves(fit, errors=None):
 def write_loop(out: Path, result: LoopResult) -> dict:
     """``loop.json``, ``report.md`` and the residual figures, written as one unit."""
     doc = loop_dict(result)
-    spec = result.baseline.ident.spec
-    leg = [spec.parameter_set] if Path(spec.parameter_set).exists() else []
-    inputs = [spec.path, *spec.subject_folders, *leg] + [s.path for s in result.baseline.ident.subjects]
+    ident = result.baseline.ident
+    inputs = ident.spec.input_paths() + [s.path for s in ident.subjects]
     with result_folder(out, "loop", inputs) as tmp:
         plots.moment_angle_curves(tmp / "residual_before.png", _residual_curves(result.baseline),
                                   title="residual of the declared model (model - measured), N m")

@@ -215,13 +215,18 @@ def _read_rows(path: Path, text: str):
     return np.array(values).reshape(-1, 3), np.array(lines, dtype=int)
 
 
-def _first_recording(path: Path, data, lines, warnings: list):
-    """The samples of the first recording: a length jump that comes back is a glitch (an error naming its
-    line); one that stays is a restart of the recording, and only what comes before it is used (a warning)."""
+def _first_jump(data) -> int | None:
+    """Index of the sample after which the length first jumps by more than :data:`JUMP_MM`, or None."""
     jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > JUMP_MM)
-    if jumps.size == 0:
+    return int(jumps[0]) if jumps.size else None
+
+
+def _first_recording(path: Path, data, lines, j: int | None, warnings: list):
+    """The samples of the first recording: a length jump (after sample ``j``) that comes back is a glitch
+    (an error naming its line); one that stays is a restart, and only what comes before it is used (a
+    warning)."""
+    if j is None:
         return data
-    j = int(jumps[0])
     before = data[j, 1]
     after = data[j + 1:j + 1 + GLITCH_SAMPLES, 1]
     back = np.flatnonzero(np.abs(after - before) <= JUMP_MM / 4)
@@ -241,7 +246,7 @@ def _first_recording(path: Path, data, lines, warnings: list):
     return kept
 
 
-def _check_units(path: Path, data, lines, warnings: list) -> None:
+def _check_recording(path: Path, data, lines, warnings: list) -> None:
     """Time in s, length in mm, force in N, evenly sampled, without spikes (errors), or warnings."""
     steps = np.diff(data[:, 0])
     dt = float(np.median(steps))
@@ -286,11 +291,11 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     if len(data) < 10:
         raise InputError(path, f"only {len(data)} samples; expected a recording (at least 10)")
     warnings: list = []
-    jumps = np.flatnonzero(np.abs(np.diff(data[:, 1])) > JUMP_MM)
-    # units are checked on the first recording, the one used
-    end = int(jumps[0]) + 1 if jumps.size else len(data)
-    _check_units(path, data[:max(end, 10)], lines[:max(end, 10)], warnings)
-    data = _first_recording(path, data, lines, warnings)
+    j = _first_jump(data)
+    # units first (a length in micrometres would look like a restart), on the first recording, the one used
+    end = max(10, len(data) if j is None else j + 1)
+    _check_recording(path, data[:end], lines[:end], warnings)
+    data = _first_recording(path, data, lines, j, warnings)
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
     if stim_on_s is None or stim_off_s is None:
         stim_on_s, stim_off_s = detect_stimulation(t, force, path, dl)
