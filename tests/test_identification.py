@@ -163,8 +163,17 @@ def test_cli_fit_writes_the_contracted_outputs(noiseless, tmp_path):
     assert main(["fit", str(out / "problem_resolved.toml"), "--out", str(again), "--quiet"]) == 0
     doc2 = json.loads((again / "fit.json").read_text())
     assert doc2["cost"] == pytest.approx(doc["cost"], rel=1e-6, abs=1e-12)
-    for name in ("report.md", "residuals.png", "widths.png", "hip_extension_map_fitted_hamstrings.png"):
-        assert (out / name).stat().st_size > 0
+    assert doc["figures"] == ["moments.png"]
+    assert (out / "report.md").stat().st_size > 0 and (out / "moments.png").stat().st_size > 0
+    assert not (out / "widths.png").exists()
+    # --figures all draws the rest too, and report.md links every one
+    every = tmp_path / "every"
+    assert main(["fit", str(out / "problem_resolved.toml"), "--out", str(every), "--quiet", "--figures", "all"]) == 0
+    doc3 = json.loads((every / "fit.json").read_text())
+    assert len(doc3["figures"]) == 2 + len(doc3["subjects"]) + 4 + 1
+    report = (every / "report.md").read_text()
+    for name in doc3["figures"]:
+        assert (every / name).stat().st_size > 0 and f"]({name})" in report
 
 
 def test_subjects_override(noiseless, tmp_path):

@@ -72,7 +72,7 @@ def test_synth_does_not_add_to_a_folder_of_measured_subjects(tmp_path):
 def test_a_failing_fit_leaves_only_failure_json_where_an_older_fit_was(problem, tmp_path):
     out = tmp_path / "out"
     assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
-    assert (out / "fit.json").is_file() and (out / "residuals.png").is_file()
+    assert (out / "fit.json").is_file() and (out / "moments.png").is_file()
     assert main(["fit", str(problem), "--out", str(out), "--quiet", "--ipopt", "max_iter=1"]) == 3
     assert sorted(os.listdir(out)) == sorted([MARKER, "failure.json"])
     assert siblings(out) == {"out"}

@@ -96,7 +96,7 @@ def _cmd_fit(args) -> int:
         print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "
               f"no result written (see {path})", file=sys.stderr)
         return 3
-    doc = write_fit(out, result)
+    doc = write_fit(out, result, figures=args.figures)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json and report.md")
     return 0
@@ -423,6 +423,9 @@ def _add_fit(sub) -> None:
     p.add_argument("--ipopt", action="append", type=_parse_ipopt, metavar="KEY=VALUE",
                    help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
+    p.add_argument("--figures", choices=("default", "all", "none"), default="default",
+                   help="default: one overview of measured and fitted moments (fast); all: also per-subject "
+                        "curves, residuals, hip-knee maps and widths; none: no figures")
     p.set_defaults(func=_cmd_fit)
 
 

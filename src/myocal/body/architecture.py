@@ -15,7 +15,6 @@ slack) are left to identification.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import brentq
 
 from ..muscle.force_length import SARCOMERE_OPTIMAL_LENGTH, sarcomere_width
 
@@ -63,6 +62,7 @@ def muscle_level_width(fiber_width: float, optimal_pennation_angle: float) -> fl
     Fibres cannot shorten below ``sin(phi0)`` (they would stand perpendicular to
     the line of action), which bounds the range from below.
     """
+    from scipy.optimize import brentq  # lazy: scipy.optimize costs 0.3 s to import
     s = np.sin(optimal_pennation_angle)
     if not 0 <= s < 1:
         raise ValueError("pennation angle must be in [0, pi/2)")

@@ -27,6 +27,7 @@ from ..errors import ConvergenceError, InputError
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.equilibrium import solve_isometric
+from ..numerics.parallel import parallel_map
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
@@ -68,6 +69,9 @@ class Identification:
     subjects: list[Subject]
     free: list[FreeParameter]
     effects: list = field(default_factory=list)  #: candidate effects added to the model
+    #: the assembled NLP and its solvers, built once and reused by every solve of this
+    #: identification (starts, folds, warm refits); a ``replace``d copy starts empty
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def with_effect(self, effect, start_values: dict | None = None) -> "Identification":
         """A copy with ``effect`` added; its parameters start neutral; ``start_values`` by label."""
@@ -183,6 +187,7 @@ class Assembly:
     pair_lm: np.ndarray
     start_converged: bool
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
+    jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx), built on first use
 
 
 class _Symbols:
@@ -317,6 +322,21 @@ def assemble(ident: Identification) -> Assembly:
         pair_inputs_fn=pair_inputs_fn)
 
 
+def compiled(ident: Identification) -> Assembly:
+    """The identification's NLP, assembled on first use and kept with it."""
+    if "assembly" not in ident._cache:
+        ident._cache["assembly"] = assemble(ident)
+    return ident._cache["assembly"]
+
+
+def _solver(ident: Identification, asm: Assembly, options: dict):
+    """An Ipopt solver of the NLP for these options, created once per identification."""
+    key = ("solver", tuple(sorted((k, repr(v)) for k, v in options.items())))
+    if key not in ident._cache:
+        ident._cache[key] = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+    return ident._cache[key]
+
+
 def equilibrium_start(ident: Identification, asm: Assembly, z) -> np.ndarray | None:
     """``[z; lce]`` with every equilibrium solved by the forward solver, or None if one fails."""
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
@@ -409,10 +429,12 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     ``dLce/dz = -(dg/dLce)^-1 dg/dz`` with ``dg/dLce`` diagonal (each equilibrium
     depends only on its own CE length).
     """
-    xs = ca.SX.sym("x", x.size)
-    # sparse: each error depends on the few equilibria of its data point
-    Je = ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)])(x).tocsc()
-    Jg = ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)])(x).tocsc()
+    if asm.jacobian_fns is None:
+        xs = ca.SX.sym("x", x.size)
+        # sparse: each error depends on the few equilibria of its data point
+        asm.jacobian_fns = (ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)]),
+                            ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)]))
+    Je, Jg = (fn(x).tocsc() for fn in asm.jacobian_fns)
     nz = asm.n_free
     Je_z, Je_l = Je[:, :nz].toarray(), Je[:, nz:]
     Jg_z, diag = Jg[:, :nz].toarray(), Jg[:, nz:].diagonal()
@@ -455,24 +477,34 @@ def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bo
     return options
 
 
-def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool):
-    """Solve from every start; the record of each, and the best ``(converged, entry, x)``."""
-    starts, best = [], None
-    for k, x0 in enumerate(points):
-        if x0 is None:
-            starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
-            continue
+def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool, workers=None):
+    """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
+    interleave); the record of each, and the best ``(converged, entry, x)``."""
+    points = list(points)
+    feasible = [k for k, x0 in enumerate(points) if x0 is not None]
+
+    def one(i):
+        k = feasible[i]
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
-        sol = solver(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=mask)
+        sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=mask)
         stats = solver.stats()
-        status = str(stats.get("return_status", "unknown"))
-        entry = {"start": k, "status": status, "cost": float(sol["f"]), "iterations": int(stats.get("iter_count", -1))}
+        return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
+                np.asarray(sol["x"]).ravel())
+
+    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers)))
+    starts, best = [], None
+    for k in range(len(points)):
+        if k not in solved:
+            starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
+            continue
+        status, cost, iterations, x = solved[k]
+        entry = {"start": k, "status": status, "cost": cost, "iterations": iterations}
         starts.append(entry)
         ok = status == "Solve_Succeeded"
         # Prefer converged starts; among them the lowest cost (the NLP is not convex).
         if best is None or (ok and (not best[0] or entry["cost"] < best[1]["cost"])):
-            best = (ok, entry, np.asarray(sol["x"]).ravel())
+            best = (ok, entry, x)
     if best is None:
         raise ConvergenceError("no start point had an isometric equilibrium")
     return starts, best
@@ -523,20 +555,23 @@ def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> flo
 
 
 def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
-          x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True) -> FitResult:
-    """Assemble and solve the identification NLP, then estimate the parameter uncertainty.
+          x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True,
+          workers: int | None = None) -> FitResult:
+    """Solve the identification NLP (assembled once per ``ident``), then estimate the parameter uncertainty.
 
     ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
     point) fits only some points, for cross-validation; ``analyse=False`` skips the
     standard errors and the forward-model check (for the many refits of the loop).
+    The starts run in up to ``workers`` processes (default: one per core); the result
+    does not depend on it.
     """
     start_time = time.perf_counter()
-    asm = assemble(ident)
+    asm = compiled(ident)
     mask = np.ones(asm.measured.size) if mask is None else np.asarray(mask, dtype=float)
     options = _ipopt_options(ident, ipopt_options, verbose, warm=x0 is not None)
-    solver = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+    solver = _solver(ident, asm, options)
     points = [x0] if x0 is not None else start_points(ident, asm)
-    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose)
+    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers)
     free = ident.free
     z = x[:asm.n_free]
     values = z * np.array([f.scale for f in free])
@@ -562,4 +597,4 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         x=x, assembly=asm, mask=mask)
 
 
-__all__ = ["FreeParameter", "Identification", "resolve", "assemble", "solve", "FitResult"]
+__all__ = ["FreeParameter", "Identification", "resolve", "assemble", "compiled", "solve", "FitResult"]

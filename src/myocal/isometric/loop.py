@@ -22,7 +22,7 @@ from scipy import stats
 from ..body.leg import TASKS
 from ..errors import ConvergenceError, InputError
 from .effects import CANDIDATES, make_effect
-from .identification import (FitResult, Identification, assemble, equilibrium_start, resolve, solve,
+from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve,
                              total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
@@ -134,7 +134,7 @@ def score_test(result: FitResult, effect) -> dict:
     variance of the current fit; ``LM ~ chi^2(df)`` if the effect is absent.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
-    asm = assemble(ident)
+    asm = compiled(ident)
     z = np.array([f.start / f.scale for f in ident.free])
     x = equilibrium_start(ident, asm, z)
     if x is None:
@@ -185,7 +185,7 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
     converged refit is kept.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
-    asm = assemble(ident)
+    asm = compiled(ident)
     z0 = np.array([f.start / f.scale for f in ident.free])
     rng = np.random.default_rng(seed)
     candidates = [z0]
@@ -211,7 +211,7 @@ def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult 
     ident = baseline.ident
     for name in effect_names:
         ident = ident.with_effect(make_effect(name), values)
-    asm = assemble(ident)
+    asm = compiled(ident)
     x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
     return None if x0 is None else solve(ident, verbose=False, x0=x0)
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import brentq
 
 from ..errors import ConvergenceError
 from ..muscle.model import MuscleModel
@@ -29,6 +28,7 @@ def rest_state(model: MuscleModel, p, lm: float) -> np.ndarray:
     """The resting state at muscle--tendon length ``lm`` (m): every state at its declared rest
     value, the remaining one (:attr:`MuscleModel.rest_index`) from the resting force balance,
     found by a scan of its bounds for a sign change and Brent's method inside it."""
+    from scipy.optimize import brentq  # lazy: scipy.optimize costs 0.3 s to import
     p = np.asarray(p, dtype=float)
     x = np.array([0.0 if s.rest is None else s.rest for s in model.states])
     i, row = model.rest_index, model.balance_row

@@ -189,12 +189,19 @@ def write_failure(out: Path, result: FitResult) -> Path:
     return Path(out) / "failure.json"
 
 
-def write_fit(out: Path, result: FitResult) -> dict:
+#: Which figures a fit report draws: ``default`` the one a reader looks at first (fast),
+#: ``all`` also per-subject curves, residuals, hip-knee maps and the widths.
+FIGURE_SETS = ("default", "all", "none")
+
+
+def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
     """``fit.json``, ``report.md``, figures and ``problem_resolved.toml``, written as one unit."""
+    if figures not in FIGURE_SETS:
+        raise ValueError(f"figures must be one of {FIGURE_SETS}, not {figures!r}")
     ident = result.ident
     with result_folder(out, "fit", _inputs(result)) as tmp:
         atomic_write_text(tmp / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
-        figures = _figures(tmp, result)
+        figures = [] if figures == "none" else _figures(tmp, result, everything=figures == "all")
         doc = fit_dict(result)
         doc["figures"] = figures
         atomic_write_json(tmp / "fit.json", doc)
@@ -202,9 +209,33 @@ def write_fit(out: Path, result: FitResult) -> dict:
     return doc
 
 
-def _figures(out: Path, result: FitResult) -> list[str]:
+def _task_points(result: FitResult, s_index: int, subject, task):
+    """Angles (deg, of the task's joint) and the indices into the result's point arrays."""
+    idx = np.flatnonzero(result.point_subject == s_index)[np.array([t is task for t in subject.data.tasks])]
+    mask = np.array([t is task for t in subject.data.tasks])
+    return subject.data.angles_deg[mask, task.joint_index], idx
+
+
+def _overview(out: Path, result: FitResult) -> str:
+    """All subjects in one six-panel figure: measured (markers) and fitted (lines), a colour per subject."""
+    curves = {t: [] for t in TASKS}
+    for s_index, subject in enumerate(result.ident.subjects):
+        for task in subject.data.task_set:
+            angle, idx = _task_points(result, s_index, subject, task)
+            curves[task] += [
+                dict(angle_deg=angle, moment_Nm=result.measured_Nm[idx], kind="measured",
+                     label=f"_{subject.id} measured", color=s_index),  # "_": no legend entry
+                dict(angle_deg=angle, moment_Nm=result.predicted_Nm[idx], kind="model",
+                     label=subject.id, color=s_index)]
+    plots.moment_angle_curves(out / "moments.png", curves, title="measured (markers) and fitted (lines)", dpi=80)
+    return "moments.png"
+
+
+def _figures(out: Path, result: FitResult, everything: bool = False) -> list[str]:
     ident = result.ident
-    names = []
+    names = [_overview(out, result)]
+    if not everything:
+        return names
     for s_index, subject in enumerate(ident.subjects):
         mask = result.point_subject == s_index
         curves = {t: [] for t in TASKS}

@@ -1,32 +1,42 @@
-"""Figures (matplotlib, no screen needed).  Functions of arrays, written atomically as PNG."""
+"""Figures (matplotlib, no screen needed).  Functions of arrays, written atomically as PNG.
+
+Figures are ``matplotlib.figure.Figure`` objects drawn by the Agg canvas, without pyplot:
+no global figure registry (nothing to close, safe in worker threads) and a lighter import.
+Fixed margins instead of constrained layout: the layout solver cost more than the drawing.
+"""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ..body.leg import TASKS  # noqa: E402
-from ..fileio import atomic_path  # noqa: E402
+from ..body.leg import TASKS
+from ..fileio import atomic_path
 
 _TASK_TITLES = {t: t.value.replace("_", " ") for t in TASKS}
 
 
-def _save(fig, path):
+def _figure(figsize, constrained: bool = False) -> Figure:
+    fig = Figure(figsize=figsize, layout="constrained" if constrained else None)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path, dpi: int = 110):
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+        fig.savefig(tmp, dpi=dpi, format="png")
 
 
-def moment_angle_curves(path, curves: dict, title: str = "") -> None:
+def moment_angle_curves(path, curves: dict, title: str = "", dpi: int = 110) -> None:
     """Six panels, one per task.
 
     ``curves[task]`` is a list of series ``dict(angle_deg, moment_Nm, label, kind)``
     with ``kind`` ``"model"`` (line) or ``"measured"`` (markers).
     """
-    fig, axes = plt.subplots(3, 2, figsize=(10, 11), constrained_layout=True)
+    fig = _figure((10, 11))
+    axes = fig.subplots(3, 2)
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.94, bottom=0.1, hspace=0.42, wspace=0.22)
     for ax, task in zip(axes.ravel(), TASKS):
         for k, series in enumerate(curves.get(task, [])):
             order = np.argsort(series["angle_deg"])
@@ -42,18 +52,25 @@ def moment_angle_curves(path, curves: dict, title: str = "") -> None:
         ax.set_ylabel("moment (N m)")
         ax.axhline(0, color="0.7", lw=0.6)
         ax.grid(alpha=0.3)
-    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    handles, labels = [], []
+    for ax in axes.ravel():  # a series may be missing from the first panel
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.append(h)
+            labels.append(lab)
     if handles:
-        fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=7)
+        # one entry per label: several subjects may share "measured"/"fitted"
+        unique = dict(zip(labels, handles))
+        fig.legend(list(unique.values()), list(unique.keys()), loc="lower center", ncol=min(len(unique), 3), fontsize=7)
     if title:
         fig.suptitle(title)
-    _save(fig, path)
+    _save(fig, path, dpi)
 
 
 def hip_knee_map(path, hip_deg, knee_deg, moment_Nm, title: str = "", vmax: float | None = None,
                  label: str = "hip extension moment (N m)") -> None:
     """Contour map of a moment over the hip x knee plane (the 1998 paper's Fig. 3)."""
-    fig, ax = plt.subplots(figsize=(6, 5), constrained_layout=True)
+    fig = _figure((6, 5), constrained=True)
+    ax = fig.subplots()
     levels = np.linspace(0, vmax if vmax else max(float(np.nanmax(moment_Nm)), 1.0), 13)
     cs = ax.contourf(hip_deg, knee_deg, moment_Nm, levels=levels, cmap="viridis", extend="both")
     ax.contour(hip_deg, knee_deg, moment_Nm, levels=levels, colors="k", linewidths=0.3)
@@ -66,7 +83,8 @@ def hip_knee_map(path, hip_deg, knee_deg, moment_Nm, title: str = "", vmax: floa
 
 def width_comparison(path, muscles, start, fitted, published) -> None:
     """Bar chart of force--length widths: start, fitted and published."""
-    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    fig = _figure((8, 4), constrained=True)
+    ax = fig.subplots()
     x = np.arange(len(muscles))
     for k, (values, label) in enumerate(((start, "start"), (fitted, "fitted"), (published, "published"))):
         ax.bar(x + (k - 1) * 0.27, values, width=0.27, label=label, color=f"C{[7, 3, 0][k]}")
@@ -80,7 +98,8 @@ def width_comparison(path, muscles, start, fitted, published) -> None:
 def stretch_trials(path, trials) -> None:
     """Measured force and model forces per trial: ``trials`` = [(name, t, measured, {label: force})]."""
     n = len(trials)
-    fig, axes = plt.subplots(n, 1, figsize=(9, 2.6 * n), constrained_layout=True, squeeze=False)
+    fig = _figure((9, 2.6 * n), constrained=True)
+    axes = fig.subplots(n, 1, squeeze=False)
     for ax, (name, t, measured, models) in zip(axes[:, 0], trials):
         ax.plot(t, measured, color="0.3", lw=1.2, label="measured")
         for k, (label, force) in enumerate(models.items()):
@@ -96,7 +115,8 @@ def stretch_trials(path, trials) -> None:
 def stretch_transients(path, panels, title: str = "") -> None:
     """Fig. 2-like panels around each stretch: ``panels`` = [(name, t, measured, {label: force}, (t0, t1))]."""
     n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.6), constrained_layout=True, squeeze=False)
+    fig = _figure((4.6 * n, 3.6), constrained=True)
+    axes = fig.subplots(1, n, squeeze=False)
     for ax, (name, t, measured, models, (t0, t1)) in zip(axes[0], panels):
         m = (t >= t0) & (t <= t1)
         ax.plot(t[m], measured[m], color="0.2", lw=2.0, label="measured")

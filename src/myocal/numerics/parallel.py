@@ -1,0 +1,55 @@
+"""Independent solves in parallel worker processes: multistart starts, cross-validation folds, refits.
+
+Workers are forked from the calling process, so they inherit every CasADi function and
+Ipopt solver already built there (nothing is pickled but the index and the result) and
+run exactly the computation the caller would have run: results are identical to a serial
+run, in the same order.  Inside a worker, nested calls run serially (a worker does not
+fork again).  Where ``fork`` is not available (Windows, macOS spawn default) everything
+runs serially.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+
+_JOB = None
+_IN_WORKER = False
+
+
+def available_workers() -> int:
+    """Cores this process may use (affinity-aware)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _mark_worker() -> None:
+    global _IN_WORKER
+    _IN_WORKER = True
+
+
+def _run(i):
+    return _JOB(i)
+
+
+def parallel_map(job, n: int, workers: int | None = None) -> list:
+    """``[job(0), ..., job(n - 1)]``, computed by up to ``workers`` forked processes (default: the cores).
+
+    ``job`` may be any callable (a closure over solvers and data); its results must pickle.
+    """
+    workers = available_workers() if workers is None else int(workers)
+    workers = min(workers, n)
+    if workers <= 1 or _IN_WORKER or "fork" not in mp.get_all_start_methods():
+        return [job(i) for i in range(n)]
+    global _JOB
+    previous, _JOB = _JOB, job
+    try:
+        with mp.get_context("fork").Pool(workers, initializer=_mark_worker) as pool:
+            return pool.map(_run, range(n), chunksize=1)
+    finally:
+        _JOB = previous
+
+
+__all__ = ["available_workers", "parallel_map"]
