@@ -74,8 +74,18 @@ class Identification:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def with_effect(self, effect, start_values: dict | None = None) -> "Identification":
-        """A copy with ``effect`` added; its parameters start neutral; ``start_values`` by label."""
+        """A copy with ``effect`` added; its parameters start neutral; ``start_values`` by label.
+
+        The same request returns the same object (and so its assembled NLP): the loop's
+        score test and refit of a candidate share one build.
+        """
         start_values = start_values or {}
+        key = ("with_effect", type(effect).__qualname__, effect.name, tuple(sorted(start_values.items())))
+        if key not in self._cache:
+            self._cache[key] = self._extended(effect, start_values)
+        return self._cache[key]
+
+    def _extended(self, effect, start_values: dict) -> "Identification":
         free = []
         for f in self.free:
             v = start_values.get(f.label, f.start)
@@ -422,6 +432,15 @@ class FitResult:
         return float(np.sqrt(np.mean((pred[mask] - self.measured_Nm[mask]) ** 2)))
 
 
+def _jacobian_functions(asm: Assembly) -> tuple:
+    if asm.jacobian_fns is None:
+        xs = ca.SX.sym("x", asm.lbx.size)
+        # sparse: each error depends on the few equilibria of its data point
+        asm.jacobian_fns = (ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)]),
+                            ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)]))
+    return asm.jacobian_fns
+
+
 def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.ndarray]:
     """Weighted errors and their total derivative with respect to the physical parameters.
 
@@ -429,12 +448,7 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     ``dLce/dz = -(dg/dLce)^-1 dg/dz`` with ``dg/dLce`` diagonal (each equilibrium
     depends only on its own CE length).
     """
-    if asm.jacobian_fns is None:
-        xs = ca.SX.sym("x", x.size)
-        # sparse: each error depends on the few equilibria of its data point
-        asm.jacobian_fns = (ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)]),
-                            ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)]))
-    Je, Jg = (fn(x).tocsc() for fn in asm.jacobian_fns)
+    Je, Jg = (fn(x).tocsc() for fn in _jacobian_functions(asm))
     nz = asm.n_free
     Je_z, Je_l = Je[:, :nz].toarray(), Je[:, nz:]
     Jg_z, diag = Jg[:, :nz].toarray(), Jg[:, nz:].diagonal()
@@ -597,4 +611,29 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         x=x, assembly=asm, mask=mask)
 
 
-__all__ = ["FreeParameter", "Identification", "resolve", "assemble", "compiled", "solve", "FitResult"]
+def solve_each(ident: Identification, runs: list[dict], workers: int | None = None) -> list[FitResult]:
+    """``[solve(ident, verbose=False, **run) for run in runs]`` in parallel worker processes.
+
+    Each run is a warm solve (its ``x0`` given; ``mask``, ``analyse``, ``ipopt_options``
+    optional).  The NLP, its solvers and the Jacobians of the analysis are built here
+    first, so the workers share them instead of each building its own.
+    """
+    asm = compiled(ident)
+    for run in runs:
+        _solver(ident, asm, _ipopt_options(ident, run.get("ipopt_options"), False, warm=run.get("x0") is not None))
+        if run.get("analyse", True):
+            _jacobian_functions(asm)
+
+    def one(i):
+        r = solve(ident, verbose=False, workers=1, **runs[i])
+        r.ident = r.assembly = None  # the worker's copies; the caller has its own
+        return r
+
+    results = parallel_map(one, len(runs), workers)
+    for r in results:
+        r.ident, r.assembly = ident, asm
+    return results
+
+
+__all__ = ["FreeParameter", "Identification", "resolve", "assemble", "compiled", "solve", "solve_each",
+           "FitResult"]

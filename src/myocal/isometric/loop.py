@@ -22,7 +22,7 @@ from scipy import stats
 from ..body.leg import TASKS
 from ..errors import ConvergenceError, InputError
 from .effects import CANDIDATES, make_effect
-from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve,
+from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,
                              total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
@@ -195,12 +195,9 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
             if f.effect == effect.name:
                 z[j] = rng.uniform(f.lower, f.upper) / f.scale
         candidates.append(z)
+    starts = [x0 for x0 in (equilibrium_start(ident, asm, z) for z in candidates) if x0 is not None]
     best = None
-    for z in candidates:
-        x0 = equilibrium_start(ident, asm, z)
-        if x0 is None:
-            continue
-        r = solve(ident, verbose=False, x0=x0)
+    for r in solve_each(ident, [{"x0": x0} for x0 in starts]):
         if best is None or (r.success and (not best.success or r.cost < best.cost)):
             best = r
     return best
@@ -233,9 +230,9 @@ def cross_validate(result: FitResult, k: int = FOLDS) -> dict:
     fold = folds_of(result.ident, k)
     heldout = np.full(fold.size, np.nan)
     statuses = []
-    for f in range(k):
-        mask = (fold != f).astype(float)
-        r = solve(result.ident, verbose=False, x0=result.x, mask=mask, analyse=False)
+    refits = solve_each(result.ident, [{"x0": result.x, "mask": (fold != f).astype(float), "analyse": False}
+                                       for f in range(k)])
+    for f, r in enumerate(refits):
         statuses.append(r.status)
         heldout[fold == f] = (r.predicted_Nm - r.measured_Nm)[fold == f]
     weights = result.assembly.weights
