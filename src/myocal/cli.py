@@ -74,10 +74,10 @@ def _parse_ipopt(text: str):
 
 
 def _cmd_fit(args) -> int:
+    import importlib
+
     from .isometric.identification import resolve, solve
     from .isometric.problem import load_problem
-    from .reports.fit import write_failure, write_fit
-
     from .numerics.ipopt import ipopt_option_error
 
     spec = load_problem(args.problem)
@@ -90,7 +90,11 @@ def _cmd_fit(args) -> int:
     _print_warnings(w for s in ident.subjects for w in s.warnings)
     print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
           f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)
-    result = solve(ident, dict(args.ipopt or []), verbose=not args.quiet)
+    # the report's plotting stack (0.4 s of matplotlib) loads while the starts are solved
+    result = solve(ident, dict(args.ipopt or []), verbose=not args.quiet,
+                   meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
+    from .reports.fit import write_failure, write_fit
+
     if not result.success:
         path = write_failure(out, result)
         print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "

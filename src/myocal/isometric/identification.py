@@ -491,7 +491,8 @@ def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bo
     return options
 
 
-def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool, workers=None):
+def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool, workers=None,
+                meanwhile=None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
     interleave); the record of each, and the best ``(converged, entry, x)``."""
     points = list(points)
@@ -506,7 +507,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verb
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
                 np.asarray(sol["x"]).ravel())
 
-    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers)))
+    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile)))
     starts, best = [], None
     for k in range(len(points)):
         if k not in solved:
@@ -570,14 +571,15 @@ def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> flo
 
 def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
           x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True,
-          workers: int | None = None) -> FitResult:
+          workers: int | None = None, meanwhile=None) -> FitResult:
     """Solve the identification NLP (assembled once per ``ident``), then estimate the parameter uncertainty.
 
     ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
     point) fits only some points, for cross-validation; ``analyse=False`` skips the
     standard errors and the forward-model check (for the many refits of the loop).
     The starts run in up to ``workers`` processes (default: one per core); the result
-    does not depend on it.
+    does not depend on it.  ``meanwhile()`` is called while they run (see
+    :func:`myocal.numerics.parallel.parallel_map`).
     """
     start_time = time.perf_counter()
     asm = compiled(ident)
@@ -585,7 +587,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     options = _ipopt_options(ident, ipopt_options, verbose, warm=x0 is not None)
     solver = _solver(ident, asm, options)
     points = [x0] if x0 is not None else start_points(ident, asm)
-    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers)
+    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers, meanwhile)
     free = ident.free
     z = x[:asm.n_free]
     values = z * np.array([f.scale for f in free])

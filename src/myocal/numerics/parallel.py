@@ -34,20 +34,28 @@ def _run(i):
     return _JOB(i)
 
 
-def parallel_map(job, n: int, workers: int | None = None) -> list:
+def parallel_map(job, n: int, workers: int | None = None, meanwhile=None) -> list:
     """``[job(0), ..., job(n - 1)]``, computed by up to ``workers`` forked processes (default: the cores).
 
     ``job`` may be any callable (a closure over solvers and data); its results must pickle.
+    ``meanwhile()`` runs in this process while the workers compute (after the jobs when
+    they run serially): work the caller needs next that does not depend on the results.
     """
     workers = available_workers() if workers is None else int(workers)
     workers = min(workers, n)
     if workers <= 1 or _IN_WORKER or "fork" not in mp.get_all_start_methods():
-        return [job(i) for i in range(n)]
+        results = [job(i) for i in range(n)]
+        if meanwhile is not None:
+            meanwhile()
+        return results
     global _JOB
     previous, _JOB = _JOB, job
     try:
         with mp.get_context("fork").Pool(workers, initializer=_mark_worker) as pool:
-            return pool.map(_run, range(n), chunksize=1)
+            pending = pool.map_async(_run, range(n), chunksize=1)
+            if meanwhile is not None:
+                meanwhile()
+            return pending.get()
     finally:
         _JOB = previous
 

@@ -52,6 +52,7 @@ def moment_angle_curves(path, curves: dict, title: str = "", dpi: int = 110) -> 
         ax.set_ylabel("moment (N m)")
         ax.axhline(0, color="0.7", lw=0.6)
         ax.grid(alpha=0.3)
+        ax.locator_params(nbins=5)  # ticks are most of matplotlib's drawing time
     handles, labels = [], []
     for ax in axes.ravel():  # a series may be missing from the first panel
         for h, lab in zip(*ax.get_legend_handles_labels()):
