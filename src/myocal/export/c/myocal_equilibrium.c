@@ -50,8 +50,8 @@ int myocal_isometric_equilibrium(const double *p, double a, double lm, double to
   const double lowest = sin_phi0 > 0.0 ? sin_phi0 * MYOCAL_EQ_LOWEST_FIBER_FACTOR : -INFINITY;
   double lo = fmax(start - MYOCAL_EQ_BRACKET_HALF_WIDTH, lowest), hi = start + MYOCAL_EQ_BRACKET_HALF_WIDTH;
   double step = MYOCAL_EQ_BRACKET_HALF_WIDTH, g_lo = residual_at(p, lo, a, lm), g_hi = residual_at(p, hi, a, lm);
-  double x, g, dg, f, newton, previous_step, new_x;
-  int k, it;
+  double x, g = NAN, dg, f, newton, previous_step, new_x;
+  int k, it, evaluated = 0;
   for (k = 0; k < MYOCAL_EQ_BRACKET_DOUBLINGS; ++k) {
     int need_lo, need_hi;
     if (g_lo <= 0.0 && lo <= lowest && g_hi > 0.0) { lo = hi; g_lo = g_hi; }  /* pennated, Lm < slack */
@@ -84,6 +84,7 @@ int myocal_isometric_equilibrium(const double *p, double a, double lm, double to
   previous_step = hi - lo;
   for (it = 1; it <= max_iter; ++it) {
     if (isometric_eval(p, x, a, lm, &g, &dg, &f)) return -2;
+    evaluated = 1;  /* g, dg, f belong to x */
     if (fabs(g) <= tol) break;
     if (g > 0.0) lo = x;
     if (g < 0.0) hi = x;
@@ -94,9 +95,10 @@ int myocal_isometric_equilibrium(const double *p, double a, double lm, double to
       new_x = 0.5 * (lo + hi);
     previous_step = fabs(new_x - x);
     x = new_x;
+    evaluated = 0;
     if (hi - lo <= 4.0 * 2.220446049250313e-16 * fmax(1.0, fabs(x))) break;
   }
-  if (isometric_eval(p, x, a, lm, &g, &dg, &f)) return -2;
+  if (!evaluated && isometric_eval(p, x, a, lm, &g, &dg, &f)) return -2;
   *lce = x; *force = f; *residual = g;
   return fabs(g) <= fmax(tol, MYOCAL_EQ_ACCEPTED_RESIDUAL) ? (it > max_iter ? max_iter : it) : -1;
 }
