@@ -1,121 +1,177 @@
-"""The width / SEE-slack identification: myocal's NLP against the baseline a user would write.
+"""Speed of the identification, the fit command, its report, the loop, and growth with subjects.
 
-Baseline: scipy.optimize.least_squares over the same free parameters and the same weighted
-residuals, every equilibrium found by a nested scalar root finder (brentq) and the Jacobian
-by finite differences.  Both run here, in the same process, on the shipped problem; the bench
-prints wall times, final costs and the ratio.  Then it shows how myocal's wall time grows
-with the number of subjects (generated replicas) and with points per task.
+Every target of issue 12 is measured here, in this run, against a baseline measured in the
+same run where there is one:
+
+- the identification itself (resolve + NLP build + the problem's 8 starts + the post-solve
+  checks) on the shipped subjects and on a generated 4-subject set, against the scipy
+  baseline of ``baseline_scipy.py`` (least_squares + vectorised root finding + 2-point
+  finite differences, one start from the declared start);
+- ``myocal fit`` end to end (a new process, report included), the default report figures,
+  ``myocal loop`` on the shipped subjects;
+- time per subject from 4 to 1 000 generated subjects (shared widths and slacks, one
+  strength per subject, 90 points each): NLP build and one solve from the declared start.
+
+``--quick`` skips the baselines and stops the growth curve at 64 subjects;
+``--max-subjects N`` caps the growth curve.
 """
 
 from __future__ import annotations
 
+import argparse
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import brentq, least_squares
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from numpy_hill import isometric_residual  # noqa: E402
+import baseline_scipy  # noqa: E402
 
-from myocal.body.leg import TASKS, ModelOptions, load_leg  # noqa: E402
-from myocal.isometric.identification import assemble, resolve, solve  # noqa: E402
-from myocal.muscle.hill import HILL_PARAMETERS  # noqa: E402
+from myocal.body.leg import TASKS, ModelOptions  # noqa: E402
+from myocal.body.parameter_sets import parameter_set  # noqa: E402
+from myocal.isometric.identification import _ipopt_options, _solver, compiled, resolve, solve  # noqa: E402
 from myocal.isometric.problem import load_problem  # noqa: E402
-from myocal.isometric.synth import SyntheticSubject, posture_grid, write_synthetic_subject  # noqa: E402
+from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects  # noqa: E402
 
-IDX = {n: HILL_PARAMETERS.index(n) for n in HILL_PARAMETERS}
+PROBLEM = ROOT / "problems" / "width_slack.toml"
+MYOCAL = str(Path(sys.executable).with_name("myocal"))
+TARGETS = []  #: (what, target text, measured text, met)
 
 
-def baseline(asm, max_nfev=None):
-    """least_squares with nested brentq equilibria and a 2-point finite-difference Jacobian."""
-    pair_a, pair_lm = asm.pair_a, asm.pair_lm
+def target(what: str, goal: str, measured: str, met: bool) -> None:
+    TARGETS.append((what, goal, measured, met))
 
-    def equilibria(z):
-        P = np.asarray(asm.parameter_fn(z))
-        lce = np.empty(pair_a.size)
-        for k in range(pair_a.size):
-            p = P[:, k]
-            args = (pair_a[k], pair_lm[k], p[IDX["max_isometric_force"]], p[IDX["optimal_fiber_length"]],
-                    p[IDX["fiber_width"]], p[IDX["tendon_slack_length"]], p[IDX["pee_slack_length"]],
-                    p[IDX["pee_stiffness"]], p[IDX["tendon_strain_at_max_force"]])
-            lce[k] = brentq(lambda L: isometric_residual(L, *args)[0], -10.0, 10.0, xtol=1e-12)
-        return lce
 
-    def residuals(z):
-        return np.asarray(asm.error_fn(np.concatenate([z, equilibria(z)]))).ravel()
+def median_time(action, repeats: int = 3) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = action()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
 
-    z0 = asm.x0[:asm.n_free]
+
+def synthetic(folder: Path, n: int, seed: int = 0, points: int = 5) -> Path:
+    """``n`` generated subjects of the published model (PEE off), as ``myocal synth`` writes them."""
+    _, leg = parameter_set("published")
+    rng = np.random.default_rng(seed)
+    subjects = []
+    for k in range(n):
+        height = float(rng.uniform(1.6, 1.9))
+        subjects.append(SyntheticSubject(f"synth{k:04d}", round(height, 3), round(25 * height**2, 1),
+                                         round(float(rng.uniform(0.6, 1.1)), 3), 2.0))
+    postures = {t: posture_grid(t, points) for t in TASKS}
+    write_with_effects(folder, leg, subjects, ModelOptions(parallel_elastic=False), postures, {}, rng, "bench")
+    return folder
+
+
+def identification(subjects=None, quick: bool = False, label: str = "") -> None:
+    """myocal's identification (fresh each time: the build is included) against the scipy baseline."""
+    spec = load_problem(PROBLEM)
+    paths = [subjects] if subjects else None
+    t_myocal, result = median_time(lambda: solve(resolve(spec, paths), verbose=False))
+    one = solve(resolve(replace(spec, starts=1), paths), verbose=False)
+    points = sum(len(s.data) for s in result.ident.subjects)
+    print(f"\n{label}: {len(result.ident.free)} parameters, {points} points, {result.assembly.n_lce} equilibria")
+    print(f"  myocal, {spec.starts} starts, build and checks included : {t_myocal:8.2f} s, cost {result.cost:.10g} "
+          f"({result.status}, {result.iterations} iterations, {result.n_starts_at_best} starts at the best cost)")
+    print(f"  myocal, declared start only                   : {one.wall_time_s:8.2f} s, cost {one.cost:.10g}")
+    if quick:
+        return
+    print("  baseline (least_squares + find_root + 2-point FD), declared start: running...", flush=True)
+    t_base, cost, nfev, status = baseline_scipy.fit(compiled(one.ident), one.ident.spec.options.parallel_elastic)
+    print(f"  baseline                                      : {t_base:8.2f} s, cost {cost:.10g} "
+          f"(least_squares status {status}, {nfev} residual evaluations without the Jacobian's)")
+    ratio = t_base / t_myocal
+    print(f"  ratio baseline (1 start) / myocal ({spec.starts} starts): {ratio:.0f}x; cost myocal / baseline "
+          f"{result.cost / cost:.4f}")
+    target(f"identification, {label}", ">= 20x the scipy baseline", f"{ratio:.0f}x ({t_myocal:.2f} s vs {t_base:.0f} s)",
+           ratio >= 20)
+
+
+def fit_command(out: Path) -> None:
+    args = [MYOCAL, "fit", str(PROBLEM), "--quiet", "--out", str(out / "fit")]
+    subprocess.run(args, check=True, capture_output=True)  # warm the file cache
+    t, _ = median_time(lambda: subprocess.run(args, check=True, capture_output=True), 5)
+    print(f"\n`myocal fit problems/width_slack.toml --quiet` end to end (new process, report): {t:.2f} s (median of 5)")
+    target("myocal fit end to end", "<= 2 s wall", f"{t:.2f} s", t <= 2.0)
+
+    from myocal.reports import fit as fit_report
+
+    result = solve(resolve(load_problem(PROBLEM)), verbose=False)
+    fit_report._figures(out, result)  # import and font cache
+    t_default, _ = median_time(lambda: fit_report._figures(out, result))
+    t_all, names = median_time(lambda: fit_report._figures(out, result, everything=True), 1)
+    print(f"report figures: default {t_default:.2f} s (1 figure), --figures all {t_all:.2f} s ({len(names)} figures)")
+    target("default fit report figures", "<= 0.5 s", f"{t_default:.2f} s", t_default <= 0.5)
+
+
+def loop_command(out: Path) -> None:
     t0 = time.perf_counter()
-    sol = least_squares(residuals, z0, bounds=(asm.lbx[:asm.n_free], asm.ubx[:asm.n_free]), jac="2-point",
-                        method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=max_nfev)
-    return time.perf_counter() - t0, float(sol.cost), sol.nfev, sol.status
+    run = subprocess.run([MYOCAL, "loop", str(PROBLEM), "--out", str(out / "loop")], check=True,
+                         capture_output=True, text=True)
+    t = time.perf_counter() - t0
+    print(f"\n`myocal loop problems/width_slack.toml` on the shipped subjects: {t:.1f} s")
+    print("  " + run.stdout.strip().splitlines()[-1])
+    target("myocal loop, shipped subjects", "<= 20 s wall", f"{t:.1f} s", t <= 20.0)
 
 
-def growth(tmp: Path):
-    leg = load_leg()
-    options = ModelOptions(parallel_elastic=False)
-    print("\nmyocal wall time vs number of subjects (generated replicas, 5 points per sweep):")
+def growth(tmp: Path, sizes) -> None:
+    """Time per subject: NLP build (assemble + Ipopt solver) and one solve from the declared start.
+
+    Ipopt's adaptive barrier update is used here (``mu_strategy = adaptive``): with the default
+    monotone update the declared start of 64 generated subjects already drifts into an
+    ill-conditioned region (MUMPS reallocating, hundreds of iterations).
+    """
+    spec = replace(load_problem(PROBLEM), starts=1, ipopt={"tol": 1e-10, "max_iter": 300, "mu_strategy": "adaptive"})
+    print("\ngrowth with subjects (generated, 90 points each; build = assemble + Ipopt solver; one start):")
+    print("  subjects  equilibria   build s  solve s  iterations  status              s/subject  vs 4")
     base = None
-    for n in (1, 2, 4, 8, 16):
-        folder = tmp / f"n{n}"
-        rng = np.random.default_rng(n)
-        postures = {t: posture_grid(t, 5) for t in TASKS}
-        for k in range(n):
-            write_synthetic_subject(folder, leg, SyntheticSubject(f"s{k}", 1.6 + 0.02 * k, 70.0,
-                                                                  0.7 + 0.04 * k, 2.0), options, postures, rng)
-        spec = load_problem(ROOT / "problems" / "width_slack.toml")
-        r = solve(resolve(spec, [folder]), verbose=False)
-        base = base or r.wall_time_s
-        pts = sum(len(s.data) for s in r.ident.subjects)
-        print(f"  {n:2d} subjects, {pts:5d} points: {r.wall_time_s:6.2f} s  ({r.wall_time_s / base:5.1f}x), "
-              f"{r.iterations} iterations, {r.status}")
-    print("\nmyocal wall time vs points per sweep (4 subjects):")
-    base = None
-    for points in (3, 7, 15, 31):
-        folder = tmp / f"p{points}"
-        rng = np.random.default_rng(points)
-        postures = {t: posture_grid(t, points) for t in TASKS}
-        for k in range(4):
-            write_synthetic_subject(folder, leg, SyntheticSubject(f"s{k}", 1.6 + 0.05 * k, 70.0, 0.8, 2.0),
-                                    options, postures, rng)
-        r = solve(resolve(load_problem(ROOT / "problems" / "width_slack.toml"), [folder]), verbose=False)
-        base = base or r.wall_time_s
-        pts = sum(len(s.data) for s in r.ident.subjects)
-        print(f"  {points:2d} per sweep, {pts:5d} points: {r.wall_time_s:6.2f} s  ({r.wall_time_s / base:5.1f}x), "
-              f"{r.iterations} iterations")
+    rows = []
+    for n in sizes:
+        folder = synthetic(tmp / f"n{n}", n)
+        t0 = time.perf_counter()
+        ident = resolve(spec, [folder])
+        asm = compiled(ident)
+        _solver(ident, asm, _ipopt_options(ident, None, False, False))
+        t_build = time.perf_counter() - t0
+        r = solve(ident, verbose=False, workers=1)
+        t_solve = r.wall_time_s
+        per = (t_build + t_solve) / n
+        base = base or per
+        rows.append((n, per / base))
+        print(f"  {n:8d}  {asm.n_lce:10d}  {t_build:8.2f}  {t_solve:7.2f}  {r.iterations:10d}  {r.status:18s}  "
+              f"{per:9.4f}  {per / base:4.1f}x", flush=True)
+    worst = max(ratio for _, ratio in rows)
+    target("time per subject, 4 -> %d subjects" % sizes[-1], "constant (ratio ~1)", f"up to {worst:.1f}x the 4-subject "
+           "time per subject", worst <= 1.5)
 
 
-def main():
-    from dataclasses import replace
-
-    spec = load_problem(ROOT / "problems" / "width_slack.toml")
-    ident = resolve(spec)
-    single = replace(ident, spec=replace(spec, starts=1))
-    solve(single, verbose=False)  # warm-up: imports, Ipopt plugin load
-    one = solve(single, verbose=False)
-    multi = solve(ident, verbose=False)
-    asm = assemble(ident)
-    print(f"width/SEE-slack fit, shipped problem: {len(ident.free)} parameters, "
-          f"{sum(len(s.data) for s in ident.subjects)} points, {asm.n_lce} equilibria")
-    print(f"  myocal, declared start only          : {one.wall_time_s:8.2f} s, cost {one.cost:.8g}, "
-          f"{one.status}, {one.iterations} iterations")
-    print(f"  myocal, {spec.starts} starts (as the problem says) : {multi.wall_time_s:8.2f} s, cost {multi.cost:.8g}, "
-          f"{multi.n_starts_at_best} of {spec.starts} starts at the best cost")
-    print("  baseline (least_squares + brentq + FD) from the declared start: running (several minutes)...", flush=True)
-    t_base, cost_base, nfev, status = baseline(asm)
-    print(f"  baseline                             : {t_base:8.2f} s, cost {cost_base:.8g}, "
-          f"least_squares status {status}, {nfev} residual evaluations")
-    print(f"  ratio baseline / myocal single start : {t_base / one.wall_time_s:.0f}x "
-          f"(cost myocal/baseline {one.cost / cost_base:.4f})")
-    print(f"  ratio baseline / myocal multistart   : {t_base / multi.wall_time_s:.0f}x "
-          f"(cost myocal/baseline {multi.cost / cost_base:.4f})")
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="no baselines; growth curve up to 64 subjects")
+    parser.add_argument("--max-subjects", type=int, default=1000)
+    args = parser.parse_args(argv)
+    sizes = [n for n in (4, 16, 64, 256, 1000) if n <= (64 if args.quick else args.max_subjects)]
+    solve(resolve(replace(load_problem(PROBLEM), starts=1)), verbose=False)  # imports, Ipopt plugin
     with tempfile.TemporaryDirectory() as tmp:
-        growth(Path(tmp))
+        tmp = Path(tmp)
+        identification(quick=args.quick, label="shipped subjects (problems/width_slack.toml)")
+        identification(synthetic(tmp / "generated4", 4, seed=4), quick=args.quick,
+                       label="generated 4-subject set (published model, 2 N m noise)")
+        fit_command(tmp)
+        loop_command(tmp)
+        growth(tmp, sizes)
+    print("\ntargets (issue 12):")
+    for what, goal, measured, met in TARGETS:
+        print(f"  {'met    ' if met else 'NOT met'}  {what:48s} {goal:28s} measured {measured}")
 
 
 if __name__ == "__main__":

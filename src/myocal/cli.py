@@ -414,6 +414,12 @@ def _add_moments(sub) -> None:
     p.set_defaults(func=_cmd_moments)
 
 
+def _add_workers_option(p) -> None:
+    p.add_argument("--workers", type=_positive(int, 256), default=None, metavar="N",
+                   help="worker processes for independent solves (starts, folds, refits; default: one per core); "
+                        "results do not depend on it")
+
+
 def _add_fit(sub) -> None:
     p = sub.add_parser("fit", help="identify muscle parameters from isometric joint moments (one Ipopt NLP)",
                        description="Fit the free parameters of a problem file to the maximal isometric moments "
@@ -427,6 +433,7 @@ def _add_fit(sub) -> None:
     p.add_argument("--ipopt", action="append", type=_parse_ipopt, metavar="KEY=VALUE",
                    help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
+    _add_workers_option(p)
     p.add_argument("--figures", choices=("default", "all", "none"), default="default",
                    help="default: one overview of measured and fitted moments (fast); all: also per-subject "
                         "curves, residuals, hip-knee maps and widths; none: no figures")
@@ -478,6 +485,7 @@ def _add_loop(sub) -> None:
     p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problem's subjects")
     p.add_argument("--out", help="output folder (default results/<problem name>_loop/)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects")
+    _add_workers_option(p)
     p.set_defaults(func=_cmd_loop)
 
 
@@ -576,6 +584,9 @@ def main(argv=None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    from .numerics.parallel import set_default_workers
+
+    set_default_workers(getattr(args, "workers", None))
     try:
         code = args.func(args)
     except InputError as exc:
@@ -590,6 +601,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("myocal: interrupted; results of the unfinished step were not written", file=sys.stderr)
         return 130
+    finally:
+        set_default_workers(None)
     return code
 
 

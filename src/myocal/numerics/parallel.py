@@ -15,6 +15,7 @@ import os
 
 _JOB = None
 _IN_WORKER = False
+_DEFAULT_WORKERS: int | None = None
 
 
 def available_workers() -> int:
@@ -23,6 +24,18 @@ def available_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
+
+
+def set_default_workers(workers: int | None) -> None:
+    """Worker processes of every later :func:`parallel_map` that does not name its own (None: the cores)."""
+    global _DEFAULT_WORKERS
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, not {workers!r}")
+    _DEFAULT_WORKERS = workers
+
+
+def default_workers() -> int:
+    return _DEFAULT_WORKERS if _DEFAULT_WORKERS is not None else available_workers()
 
 
 def _mark_worker() -> None:
@@ -41,7 +54,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None) -> lis
     ``meanwhile()`` runs in this process while the workers compute (after the jobs when
     they run serially): work the caller needs next that does not depend on the results.
     """
-    workers = available_workers() if workers is None else int(workers)
+    workers = default_workers() if workers is None else int(workers)
     workers = min(workers, n)
     if workers <= 1 or _IN_WORKER or "fork" not in mp.get_all_start_methods():
         results = [job(i) for i in range(n)]
@@ -60,4 +73,4 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None) -> lis
         _JOB = previous
 
 
-__all__ = ["available_workers", "parallel_map"]
+__all__ = ["available_workers", "default_workers", "set_default_workers", "parallel_map"]

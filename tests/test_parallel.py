@@ -1,0 +1,118 @@
+"""Parallel solves: the same numbers as serial ones, in the same order, and built once."""
+
+import os
+
+import numpy as np
+import pytest
+
+from fitting import make_subjects, write_leg_file, write_problem
+from myocal.body.leg import load_leg
+from myocal.cli import main
+from myocal.isometric.effects import make_effect
+from myocal.isometric.identification import compiled, resolve, solve, solve_each
+from myocal.isometric.problem import load_problem
+from myocal.numerics import parallel
+from myocal.numerics.parallel import parallel_map, set_default_workers
+
+PUBLISHED = load_leg()
+
+
+def test_parallel_map_keeps_the_order_and_equals_the_serial_map():
+    def job(i):
+        return i * i, os.getpid()
+
+    out = parallel_map(job, 7, workers=2)
+    assert [v for v, _ in out] == [i * i for i in range(7)]
+    if parallel.available_workers() > 1:
+        assert any(pid != os.getpid() for _, pid in out)  # it really ran elsewhere
+    assert [v for v, _ in parallel_map(job, 7, workers=1)] == [v for v, _ in out]
+    assert parallel_map(job, 0, workers=2) == []
+
+
+def test_a_worker_runs_nested_maps_serially_and_errors_reach_the_caller():
+    def nested(i):
+        return sum(parallel_map(lambda j: i + j, 3, workers=2))
+
+    assert parallel_map(nested, 4, workers=2) == [3 * i + 3 for i in range(4)]
+
+    def failing(i):
+        if i == 2:
+            raise ValueError("start 2 broke")
+        return i
+
+    with pytest.raises(ValueError, match="start 2 broke"):
+        parallel_map(failing, 4, workers=2)
+
+
+def test_meanwhile_runs_once_in_the_caller():
+    calls = []
+    assert parallel_map(lambda i: i, 3, workers=2, meanwhile=lambda: calls.append(os.getpid())) == [0, 1, 2]
+    assert calls == [os.getpid()]
+
+
+def test_default_workers_are_validated_and_reset():
+    with pytest.raises(ValueError):
+        set_default_workers(0)
+    set_default_workers(1)
+    assert parallel.default_workers() == 1
+    set_default_workers(None)
+    assert parallel.default_workers() == parallel.available_workers()
+
+
+@pytest.fixture(scope="module")
+def problem(tmp_path_factory):
+    root = tmp_path_factory.mktemp("parallel")
+    subjects = make_subjects(root / "subjects", noise_sd=2.0, seed=3)
+    start = write_leg_file(root / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    return write_problem(root / "p.toml", start, subjects, extra="max_iter = 200\n[multistart]\nstarts = 4\nseed = 1")
+
+
+def test_multistart_in_workers_gives_exactly_the_serial_result(problem):
+    spec = load_problem(problem)
+    serial = solve(resolve(spec), verbose=False, workers=1)
+    ident = resolve(spec)
+    parallel_result = solve(ident, verbose=False, workers=2)
+    assert len(serial.starts) == 4 and serial.starts == parallel_result.starts
+    np.testing.assert_array_equal(serial.x, parallel_result.x)
+    assert serial.cost == parallel_result.cost
+    # the NLP is kept with the identification and reused by the next solve
+    assert compiled(ident) is parallel_result.assembly
+    again = solve(ident, verbose=False, x0=parallel_result.x)
+    assert again.assembly is parallel_result.assembly
+
+
+def test_solve_each_equals_one_solve_after_another(problem):
+    ident = resolve(load_problem(problem))
+    base = solve(ident, verbose=False)
+    rng = np.random.default_rng(0)
+    masks = [(rng.uniform(size=base.measured_Nm.size) > 0.25).astype(float) for _ in range(3)]
+    runs = [{"x0": base.x, "mask": m, "analyse": False} for m in masks]
+    together = solve_each(ident, runs, workers=2)
+    for run, r in zip(runs, together):
+        alone = solve(ident, verbose=False, **run)
+        assert r.ident is ident and r.assembly is compiled(ident)
+        assert r.status == alone.status
+        np.testing.assert_array_equal(r.x, alone.x)
+
+
+def test_the_same_extension_is_built_once(problem):
+    ident = resolve(load_problem(problem))
+    values = {f.label: f.start for f in ident.free}
+    a = ident.with_effect(make_effect("angle_offset"), values)
+    assert ident.with_effect(make_effect("angle_offset"), dict(values)) is a
+    assert ident.with_effect(make_effect("angle_offset"), {**values, ident.free[0].label: 0.7}) is not a
+    assert ident.with_effect(make_effect("coactivation"), values) is not a
+
+
+def test_fit_workers_option_does_not_change_fit_json(problem, tmp_path):
+    import json
+
+    docs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"w{workers}"
+        assert main(["fit", str(problem), "--out", str(out), "--quiet", "--workers", workers, "--figures", "none"]) == 0
+        doc = json.loads((out / "fit.json").read_text())
+        docs.append({k: doc[k] for k in ("cost", "parameters", "multistart", "rms_Nm")})
+    assert docs[0] == docs[1]
+    with pytest.raises(SystemExit):
+        main(["fit", str(problem), "--out", str(tmp_path / "bad"), "--workers", "0"])
