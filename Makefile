@@ -47,11 +47,15 @@ test: $(BIN)/.installed
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -m "not slow"
 
+# Speed against baselines measured in the same run, each issue-12 target printed with its
+# measured value (bench/README.md); about an hour, most of it the scipy baselines, the
+# 1000-subject growth point and the stretch calibrations.
 bench: $(BIN)/.installed
 	MYOCAL_FUZZ_EXAMPLES=3000 $(BIN)/python -m pytest -q tests/test_fuzz.py
 	$(BIN)/python bench/bench_equilibrium.py
 	$(BIN)/python bench/bench_codegen.py
 	$(BIN)/python bench/bench_fit.py
+	$(BIN)/python bench/bench_stretch.py
 
 # Rebuild subjects/ from data/anderson2007/ (the shipped files are its output).
 subjects: $(BIN)/.installed

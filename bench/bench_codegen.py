@@ -127,7 +127,6 @@ def main():
         for name, rate in rows:
             print(f"  {name:46s}: {rate:14.0f} leg calls/s = {8 * rate / 1e6:9.3f} M muscle evals/s  "
                   f"({rate / np_single:8.1f}x numpy)")
-        print(f"  target >= 10 M muscle evaluations/s/core in C: {'met' if 8 * c_calls >= 1e7 else 'NOT met'}")
 
         # isometric equilibrium on a wide grid
         n_post = 10_000
@@ -149,8 +148,11 @@ def main():
         print(f"  myocal Python batch solver  : {1e6 * t_py / pts:7.3f} us/point, failures {eq.n_failed}")
         print(f"  ratio Python / C: {t_py / t_c:.1f}x;  max |Lce_C - Lce_Python| = "
               f"{np.nanmax(np.abs(lce_c - eq.fiber_length)):.1e}")
-        print("  target <= 1 us/point batched with zero failures: "
-              f"{'met' if t_c / pts <= 1e-6 and fails_c == 0 else 'NOT met'} (C)")
+        print("\ntargets (issue 12):")
+        print(f"  {'met    ' if 8 * c_calls >= 1e7 else 'NOT met'}  C state equation >= 10 M muscle evaluations/s   "
+              f"measured {8 * c_calls / 1e6:.1f} M/s")
+        print(f"  {'met    ' if t_c / pts <= 0.3e-6 and fails_c == 0 else 'NOT met'}  C equilibrium <= 0.3 us/point, "
+              f"no failures   measured {1e6 * t_c / pts:.3f} us/point, {fails_c} failures")
 
 
 if __name__ == "__main__":

@@ -448,12 +448,12 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     ``dLce/dz = -(dg/dLce)^-1 dg/dz`` with ``dg/dLce`` diagonal (each equilibrium
     depends only on its own CE length).
     """
-    Je, Jg = (fn(x).tocsc() for fn in _jacobian_functions(asm))
+    # sparse products in CasADi (not scipy.sparse: its import alone is 70 ms of `myocal fit`)
+    Je, Jg = (fn(x) for fn in _jacobian_functions(asm))
     nz = asm.n_free
-    Je_z, Je_l = Je[:, :nz].toarray(), Je[:, nz:]
-    Jg_z, diag = Jg[:, :nz].toarray(), Jg[:, nz:].diagonal()
+    Jg_z, diag = np.array(Jg[:, :nz]), np.array(ca.diag(Jg[:, nz:])).ravel()
     dl_dz = -Jg_z / diag[:, None]
-    J = (Je_z + Je_l @ dl_dz) / np.array([f.scale for f in free])[None, :]
+    J = (np.array(Je[:, :nz]) + np.array(ca.mtimes(Je[:, nz:], ca.DM(dl_dz)))) / np.array([f.scale for f in free])[None, :]
     return J, np.asarray(asm.error_fn(x)).ravel()
 
 
