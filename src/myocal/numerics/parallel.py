@@ -4,14 +4,16 @@ Workers are forked from the calling process, so they inherit every CasADi functi
 Ipopt solver already built there (nothing is pickled but the index and the result) and
 run exactly the computation the caller would have run: results are identical to a serial
 run, in the same order.  Inside a worker, nested calls run serially (a worker does not
-fork again).  Where ``fork`` is not available (Windows, macOS spawn default) everything
-runs serially.
+fork again).  Only on Linux: elsewhere ``fork`` is missing (Windows) or unsafe after
+threads have started (macOS), and everything runs serially.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import sys
 
 _JOB = None
 _IN_WORKER = False
@@ -41,6 +43,8 @@ def default_workers() -> int:
 def _mark_worker() -> None:
     global _IN_WORKER
     _IN_WORKER = True
+    # Ctrl-C reaches the whole process group: the caller stops the pool, workers stay quiet
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _run(i):
@@ -56,7 +60,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None) -> lis
     """
     workers = default_workers() if workers is None else int(workers)
     workers = min(workers, n)
-    if workers <= 1 or _IN_WORKER or "fork" not in mp.get_all_start_methods():
+    if workers <= 1 or _IN_WORKER or not sys.platform.startswith("linux"):
         results = [job(i) for i in range(n)]
         if meanwhile is not None:
             meanwhile()
