@@ -90,9 +90,9 @@ def identification(subjects=None, quick: bool = False, label: str = "") -> None:
     print(f"  baseline                                      : {t_base:8.2f} s, cost {cost:.10g} "
           f"(least_squares status {status}, {nfev} residual evaluations without the Jacobian's)")
     ratio = t_base / t_myocal
-    print(f"  ratio baseline (1 start) / myocal ({spec.starts} starts): {ratio:.0f}x; cost myocal / baseline "
-          f"{result.cost / cost:.4f}")
-    target(f"identification, {label}", ">= 20x the scipy baseline", f"{ratio:.0f}x ({t_myocal:.2f} s vs {t_base:.0f} s)",
+    print(f"  ratio baseline (1 start) / myocal ({spec.starts} starts): {ratio:.1f}x; cost myocal / baseline "
+          f"{result.cost / cost:.4f}; one start each: {t_base / one.wall_time_s:.1f}x")
+    target(f"identification, {label}", ">= 20x the scipy baseline", f"{ratio:.1f}x ({t_myocal:.2f} s vs {t_base:.1f} s)",
            ratio >= 20)
 
 

@@ -453,7 +453,8 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     nz = asm.n_free
     Jg_z, diag = np.array(Jg[:, :nz]), np.array(ca.diag(Jg[:, nz:])).ravel()
     dl_dz = -Jg_z / diag[:, None]
-    J = (np.array(Je[:, :nz]) + np.array(ca.mtimes(Je[:, nz:], ca.DM(dl_dz)))) / np.array([f.scale for f in free])[None, :]
+    J = np.array(Je[:, :nz]) + np.array(ca.mtimes(Je[:, nz:], ca.DM(dl_dz)))
+    J = J / np.array([f.scale for f in free])[None, :]
     return J, np.asarray(asm.error_fn(x)).ravel()
 
 
