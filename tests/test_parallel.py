@@ -1,6 +1,9 @@
 """Parallel solves: the same numbers as serial ones, in the same order, and built once."""
 
 import os
+import pickle
+import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,19 +15,21 @@ from myocal.isometric.effects import make_effect
 from myocal.isometric.identification import compiled, resolve, solve, solve_each
 from myocal.isometric.problem import load_problem
 from myocal.numerics import parallel
-from myocal.numerics.parallel import parallel_map, set_default_workers
+from myocal.errors import InputError
+from myocal.numerics.parallel import WorkerError, parallel_map, set_default_workers
 
 PUBLISHED = load_leg()
+linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="worker processes are forked on Linux only")
 
 
+@linux
 def test_parallel_map_keeps_the_order_and_equals_the_serial_map():
     def job(i):
         return i * i, os.getpid()
 
     out = parallel_map(job, 7, workers=2)
     assert [v for v, _ in out] == [i * i for i in range(7)]
-    if parallel.available_workers() > 1:
-        assert any(pid != os.getpid() for _, pid in out)  # it really ran elsewhere
+    assert any(pid != os.getpid() for _, pid in out)  # it really ran elsewhere
     assert [v for v, _ in parallel_map(job, 7, workers=1)] == [v for v, _ in out]
     assert parallel_map(job, 0, workers=2) == []
 
@@ -44,18 +49,44 @@ def test_a_worker_runs_nested_maps_serially_and_errors_reach_the_caller():
         parallel_map(failing, 4, workers=2)
 
 
+def test_a_dead_worker_or_an_exception_that_cannot_travel_ends_the_map_with_an_error():
+    def dies(i):
+        if i == 1:
+            os._exit(3)
+        return i
+
+    with pytest.raises(WorkerError):
+        parallel_map(dies, 3, workers=2)
+
+    class Unpicklable(Exception):
+        def __init__(self, a, b):
+            super().__init__(a)
+
+    def odd(i):
+        if i == 1:
+            raise Unpicklable("no way back", 2)
+        return i
+
+    with pytest.raises(RuntimeError, match="Unpicklable: no way back"):
+        parallel_map(odd, 3, workers=2)
+    error = InputError("/x.toml", "expected a number", line=3, column=7)
+    assert str(pickle.loads(pickle.dumps(error))) == str(error)
+
+
 def test_meanwhile_runs_once_in_the_caller():
     calls = []
     assert parallel_map(lambda i: i, 3, workers=2, meanwhile=lambda: calls.append(os.getpid())) == [0, 1, 2]
     assert calls == [os.getpid()]
 
 
-def test_default_workers_are_validated_and_reset():
+def test_default_workers_are_validated_and_restored():
     with pytest.raises(ValueError):
         set_default_workers(0)
-    set_default_workers(1)
-    assert parallel.default_workers() == 1
-    set_default_workers(None)
+    previous = set_default_workers(1)
+    try:
+        assert parallel.default_workers() == 1
+    finally:
+        set_default_workers(previous)
     assert parallel.default_workers() == parallel.available_workers()
 
 
@@ -93,6 +124,18 @@ def test_solve_each_equals_one_solve_after_another(problem):
         assert r.ident is ident and r.assembly is compiled(ident)
         assert r.status == alone.status
         np.testing.assert_array_equal(r.x, alone.x)
+
+
+def test_a_changed_identification_is_assembled_again(problem):
+    ident = resolve(load_problem(problem))
+    first = solve(ident, verbose=False)
+    j = next(k for k, e in enumerate(first.estimates) if e.parameter.name == "fiber_width")
+    value = first.estimates[j].value
+    ident.free[j] = replace(ident.free[j], upper=0.9 * value)
+    again = solve(ident, verbose=False)
+    assert again.assembly is not first.assembly
+    assert again.estimates[j].value <= 0.9 * value * (1 + 1e-7)  # Ipopt relaxes bounds by 1e-8
+    assert again.estimates[j].at_bound == "upper"
 
 
 def test_the_same_extension_is_built_once(problem):

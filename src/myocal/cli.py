@@ -417,7 +417,8 @@ def _add_moments(sub) -> None:
 def _add_workers_option(p) -> None:
     p.add_argument("--workers", type=_positive(int, 256), default=None, metavar="N",
                    help="worker processes for independent solves (starts, folds, refits; default: one per core); "
-                        "results do not depend on it")
+                        "results do not depend on it. Starts run one after another while Ipopt's output is shown "
+                        "(fit without --quiet), so that its tables stay readable")
 
 
 def _add_fit(sub) -> None:
@@ -586,7 +587,7 @@ def main(argv=None) -> int:
         return 2
     from .numerics.parallel import set_default_workers
 
-    set_default_workers(getattr(args, "workers", None))
+    previous_workers = set_default_workers(getattr(args, "workers", None))
     try:
         code = args.func(args)
     except InputError as exc:
@@ -602,7 +603,7 @@ def main(argv=None) -> int:
         print("myocal: interrupted; results of the unfinished step were not written", file=sys.stderr)
         return 130
     finally:
-        set_default_workers(None)
+        set_default_workers(previous_workers)
     return code
 
 

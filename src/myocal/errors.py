@@ -16,6 +16,9 @@ class InputError(Exception):
         self.column = column
         super().__init__(str(self))
 
+    def __reduce__(self):  # rebuilt from its fields when it crosses a process boundary
+        return (type(self), (self.path, self.message, self.line, self.column))
+
     def __str__(self) -> str:
         where = self.path
         if self.line is not None:

@@ -80,10 +80,15 @@ class Identification:
         score test and refit of a candidate share one build.
         """
         start_values = start_values or {}
-        key = ("with_effect", type(effect).__qualname__, effect.name, tuple(sorted(start_values.items())))
+        key = ("with_effect", type(effect), effect.name, tuple(sorted(start_values.items())))
         if key not in self._cache:
             self._cache[key] = self._extended(effect, start_values)
         return self._cache[key]
+
+    def forget_extensions(self, keep=None) -> None:
+        """Drop the remembered ``with_effect`` copies (and their NLPs), except ``keep``."""
+        for key in [k for k, v in self._cache.items() if k[0] == "with_effect" and v is not keep]:
+            del self._cache[key]
 
     def _extended(self, effect, start_values: dict) -> "Identification":
         free = []
@@ -332,11 +337,22 @@ def assemble(ident: Identification) -> Assembly:
         pair_inputs_fn=pair_inputs_fn)
 
 
+def _fingerprint(ident: Identification) -> tuple:
+    """What the assembled NLP depends on: a change (the object mutated) rebuilds it."""
+    spec = ident.spec
+    return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects),
+            id(ident.leg), spec.options, spec.weighting, repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
+
+
 def compiled(ident: Identification) -> Assembly:
-    """The identification's NLP, assembled on first use and kept with it."""
-    if "assembly" not in ident._cache:
-        ident._cache["assembly"] = assemble(ident)
-    return ident._cache["assembly"]
+    """The identification's NLP, assembled on first use and kept with it (rebuilt if it was changed since)."""
+    fingerprint, cache = _fingerprint(ident), ident._cache
+    if "fingerprint" in cache and cache["fingerprint"] != fingerprint:
+        cache.clear()  # changed since: its solvers and remembered extensions are stale too
+    if cache.get("fingerprint") != fingerprint:
+        cache["assembly"] = assemble(ident)
+        cache["fingerprint"] = fingerprint
+    return cache["assembly"]
 
 
 def _solver(ident: Identification, asm: Assembly, options: dict):
@@ -493,7 +509,7 @@ def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bo
 
 
 def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool, workers=None,
-                meanwhile=None):
+                meanwhile=None, timing=None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
     interleave); the record of each, and the best ``(converged, entry, x)``."""
     points = list(points)
@@ -508,7 +524,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verb
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
                 np.asarray(sol["x"]).ravel())
 
-    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile)))
+    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile, timing)))
     starts, best = [], None
     for k in range(len(points)):
         if k not in solved:
@@ -588,7 +604,11 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     options = _ipopt_options(ident, ipopt_options, verbose, warm=x0 is not None)
     solver = _solver(ident, asm, options)
     points = [x0] if x0 is not None else start_points(ident, asm)
-    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers, meanwhile)
+    timing = {}
+    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers, meanwhile,
+                                                   timing)
+    # the time of the identification, not of the caller's ``meanwhile`` work
+    waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
     free = ident.free
     z = x[:asm.n_free]
     values = z * np.array([f.scale for f in free])
@@ -604,7 +624,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         success, status = False, status + " (equilibrium mismatch with the forward model)"
     return FitResult(
         ident=ident, success=success, status=status, iterations=sum(s["iterations"] for s in starts),
-        wall_time_s=time.perf_counter() - start_time, cost=float(best_entry["cost"]),
+        wall_time_s=time.perf_counter() - start_time - waited, cost=float(best_entry["cost"]),
         estimates=[ParameterEstimate(f, float(v), None if not np.isfinite(s) else float(s), b)
                    for f, v, s, b in zip(free, values, gn["se"], at_bound)],
         correlation=gn["correlation"], correlation_labels=gn["labels"], predicted_Nm=predicted,

@@ -382,6 +382,8 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         for _, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]
             steps.append(entry)
+        # the candidates not taken (and their NLPs) are not needed again
+        current.ident.forget_extensions(keep=None if best is None else best[3].ident)
         if best is None:
             break
         _, _, entry, current, current_cv = best

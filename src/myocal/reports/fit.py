@@ -330,7 +330,8 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     if strong:
         L += ["", "Strongly correlated pairs (|r| > 0.9):", ""]
         L += [f"- {a} / {b}: {r:+.3f}" for a, b, r in strong]
-    L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc.get("figures", [])]
+    if doc.get("figures"):
+        L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc["figures"]]
     return "\n".join(L) + "\n"
 
 

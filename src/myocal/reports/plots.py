@@ -61,7 +61,11 @@ def moment_angle_curves(path, curves: dict, title: str = "", dpi: int = 110) -> 
     if handles:
         # one entry per label: several subjects may share "measured"/"fitted"
         unique = dict(zip(labels, handles))
-        fig.legend(list(unique.values()), list(unique.keys()), loc="lower center", ncol=min(len(unique), 3), fontsize=7)
+        ncol = min(len(unique), 3)
+        rows = -(-len(unique) // ncol)
+        # room below the panels for every legend row (about 0.16 inch each on the 11-inch figure)
+        fig.subplots_adjust(bottom=min(0.08 + 0.015 * rows, 0.45))
+        fig.legend(list(unique.values()), list(unique.keys()), loc="lower center", ncol=ncol, fontsize=7)
     if title:
         fig.suptitle(title)
     _save(fig, path, dpi)
