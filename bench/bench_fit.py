@@ -38,7 +38,7 @@ from myocal.body.leg import TASKS, ModelOptions  # noqa: E402
 from myocal.body.parameter_sets import parameter_set  # noqa: E402
 from myocal.isometric.identification import _ipopt_options, _solver, compiled, resolve, solve  # noqa: E402
 from myocal.isometric.problem import load_problem  # noqa: E402
-from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects  # noqa: E402
+from myocal.isometric.synth import posture_grid, random_subjects, write_with_effects  # noqa: E402
 
 PROBLEM = ROOT / "problems" / "width_slack.toml"
 MYOCAL = str(Path(sys.executable).with_name("myocal"))
@@ -62,11 +62,7 @@ def synthetic(folder: Path, n: int, seed: int = 0, points: int = 5) -> Path:
     """``n`` generated subjects of the published model (PEE off), as ``myocal synth`` writes them."""
     _, leg = parameter_set("published")
     rng = np.random.default_rng(seed)
-    subjects = []
-    for k in range(n):
-        height = float(rng.uniform(1.6, 1.9))
-        subjects.append(SyntheticSubject(f"synth{k:04d}", round(height, 3), round(25 * height**2, 1),
-                                         round(float(rng.uniform(0.6, 1.1)), 3), 2.0))
+    subjects = random_subjects(n, rng, noise_sd_Nm=2.0)
     postures = {t: posture_grid(t, points) for t in TASKS}
     write_with_effects(folder, leg, subjects, ModelOptions(parallel_elastic=False), postures, {}, rng, "bench")
     return folder
@@ -151,7 +147,7 @@ def growth(tmp: Path, sizes) -> None:
               f"{per:9.4f}  {per / base:4.1f}x", flush=True)
     worst = max(ratio for _, ratio in rows)
     target("time per subject, 4 -> %d subjects" % sizes[-1], "constant (ratio ~1)", f"up to {worst:.1f}x the 4-subject "
-           "time per subject", worst <= 1.5)
+           "time per subject", worst <= 1.25)
 
 
 def main(argv=None) -> None:

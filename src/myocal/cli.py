@@ -201,7 +201,7 @@ def _cmd_synth(args) -> int:
     from .body.leg import TASKS
     from .body.parameter_sets import parameter_set
     from .isometric.effects import CANDIDATES, planted_values
-    from .isometric.synth import SyntheticSubject, posture_grid, write_with_effects
+    from .isometric.synth import posture_grid, random_subjects, write_with_effects
 
     name, leg = parameter_set(args.params)
     effects = {}
@@ -222,11 +222,7 @@ def _cmd_synth(args) -> int:
         except ValueError as exc:
             raise InputError("--effect", f"{item}: {exc}") from None
     rng = np.random.default_rng(args.seed)
-    subjects = []
-    for k in range(args.n_subjects):
-        height = float(rng.uniform(1.6, 1.9))
-        subjects.append(SyntheticSubject(f"synth{k:02d}", round(height, 3), round(25 * height**2, 1),
-                                         round(float(rng.uniform(0.6, 1.1)), 3), args.noise_sd))
+    subjects = random_subjects(args.n_subjects, rng, args.noise_sd)
     postures = {t: posture_grid(t, args.points) for t in TASKS}
     with result_folder(args.out, "synth") as tmp:
         written = write_with_effects(tmp, leg, subjects, _model_options(args), postures, effects, rng,

@@ -52,6 +52,18 @@ class SyntheticSubject:
     noise_sd_Nm: float = 0.0
 
 
+def random_subjects(n: int, rng, noise_sd_Nm: float = 0.0) -> list[SyntheticSubject]:
+    """``n`` generated subjects: height uniform in 1.6-1.9 m, body mass 25 kg/m^2 x height^2,
+    strength scale uniform in 0.6-1.1 (ids ``synth00``, ``synth01``, ...)."""
+    digits = max(2, len(str(n - 1)))
+    subjects = []
+    for k in range(n):
+        height = float(rng.uniform(1.6, 1.9))
+        subjects.append(SyntheticSubject(f"synth{k:0{digits}d}", round(height, 3), round(25 * height**2, 1),
+                                         round(float(rng.uniform(0.6, 1.1)), 3), noise_sd_Nm))
+    return subjects
+
+
 def write_synthetic_subject(folder, leg: Leg, subject: SyntheticSubject, options: ModelOptions, postures_deg: dict,
                             rng=None, provenance: str = "") -> Path:
     """Write one generated subject (no planted effect) in the subject format."""

@@ -210,10 +210,10 @@ def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
 
 
 def _task_points(result: FitResult, s_index: int, subject, task):
-    """Angles (deg, of the task's joint) and the indices into the result's point arrays."""
-    idx = np.flatnonzero(result.point_subject == s_index)[np.array([t is task for t in subject.data.tasks])]
-    mask = np.array([t is task for t in subject.data.tasks])
-    return subject.data.angles_deg[mask, task.joint_index], idx
+    """Angles (deg, of the task's joint) of a subject's task and their indices into the result's point arrays."""
+    of_task = np.array([t is task for t in subject.data.tasks])
+    return (subject.data.angles_deg[of_task, task.joint_index],
+            np.flatnonzero(result.point_subject == s_index)[of_task])
 
 
 def _overview(out: Path, result: FitResult) -> str:
@@ -236,30 +236,22 @@ def _figures(out: Path, result: FitResult, everything: bool = False) -> list[str
     names = [_overview(out, result)]
     if not everything:
         return names
+    residual_curves = {t: [] for t in TASKS}
     for s_index, subject in enumerate(ident.subjects):
-        mask = result.point_subject == s_index
         curves = {t: [] for t in TASKS}
         for task in subject.data.task_set:
-            idx = np.array([t is task for t in subject.data.tasks])
-            angle = subject.data.angles_deg[idx, task.joint_index]
+            angle, idx = _task_points(result, s_index, subject, task)
             curves[task] += [
-                dict(angle_deg=angle, moment_Nm=result.measured_Nm[mask][idx], kind="measured", label="measured", color=0),
-                dict(angle_deg=angle, moment_Nm=result.start_predicted_Nm[mask][idx], kind="model", label="start",
+                dict(angle_deg=angle, moment_Nm=result.measured_Nm[idx], kind="measured", label="measured", color=0),
+                dict(angle_deg=angle, moment_Nm=result.start_predicted_Nm[idx], kind="model", label="start",
                      color=7, ls="--"),
-                dict(angle_deg=angle, moment_Nm=result.predicted_Nm[mask][idx], kind="model", label="fitted", color=3),
+                dict(angle_deg=angle, moment_Nm=result.predicted_Nm[idx], kind="model", label="fitted", color=3),
             ]
+            residual_curves[task].append(dict(angle_deg=angle, moment_Nm=result.predicted_Nm[idx] -
+                                              result.measured_Nm[idx], kind="model", label=subject.id, color=s_index))
         name = f"moments_{subject.id}.png"
         plots.moment_angle_curves(out / name, curves, title=f"{subject.id}: measured, start and fitted")
         names.append(name)
-    residual_curves = {t: [] for t in TASKS}
-    for s_index, subject in enumerate(ident.subjects):
-        mask = result.point_subject == s_index
-        for task in subject.data.task_set:
-            idx = np.array([t is task for t in subject.data.tasks])
-            residual_curves[task].append(dict(
-                angle_deg=subject.data.angles_deg[idx, task.joint_index],
-                moment_Nm=(result.predicted_Nm[mask] - result.measured_Nm[mask])[idx], kind="model",
-                label=subject.id, color=s_index))
     plots.moment_angle_curves(out / "residuals.png", residual_curves, title="residual (fitted - measured), N m")
     names.append("residuals.png")
     options = ident.spec.options
