@@ -159,3 +159,27 @@ def test_fit_workers_option_does_not_change_fit_json(problem, tmp_path):
     assert docs[0] == docs[1]
     with pytest.raises(SystemExit):
         main(["fit", str(problem), "--out", str(tmp_path / "bad"), "--workers", "0"])
+
+
+@linux
+def test_many_small_jobs_arrive_in_blocks_and_in_order():
+    # more jobs than index tokens the pipe holds: indices travel in blocks
+    n = 3 * parallel._PIPE_TOKENS + 5
+    out = parallel_map(lambda i: (i, os.getpid()), n, workers=2)
+    assert [i for i, _ in out] == list(range(n))
+    assert len({pid for _, pid in out} - {os.getpid()}) >= 1
+
+
+@linux
+def test_a_process_with_other_threads_maps_serially():
+    import threading
+
+    release = threading.Event()
+    helper = threading.Thread(target=release.wait)
+    helper.start()
+    try:
+        assert {pid for pid in parallel_map(lambda i: os.getpid(), 4, workers=2)} == {os.getpid()}
+    finally:
+        release.set()
+        helper.join()
+    assert os.getpid() not in parallel_map(lambda i: os.getpid(), 2, workers=2)

@@ -3,14 +3,20 @@
 Workers are forked from the calling process, so they inherit every CasADi function and
 Ipopt solver already built there (nothing is pickled but the index and the result) and
 run exactly the computation the caller would have run: results are identical to a serial
-run, in the same order.  Inside a worker, or inside any daemonic process, nested calls run
-serially.  Only on Linux: elsewhere ``fork`` is missing (Windows) or unsafe after threads
-have started (macOS), and everything runs serially.
+run, in the same order.  Inside a worker, inside any daemonic process, and in a process
+that runs other Python threads (forking those is unsafe), calls run serially.  Only on
+Linux: elsewhere ``fork`` is missing (Windows) or unsafe after threads have started
+(macOS), and everything runs serially.
 
-A worker that dies (killed, out of memory, a crash in native code) ends the map with
-:class:`WorkerError` instead of a hang; an exception raised by a job reaches the caller
-(as a ``RuntimeError`` naming it when it cannot be sent between processes).  Workers
-ignore Ctrl-C (the caller stops them) and die with the caller.
+The machinery is deliberately small and has no locks: the job indices wait in a pipe that
+the workers read four bytes at a time (Linux reads of a pipe are atomic with respect to
+each other), and every worker sends its results back through a pipe of its own.  A worker
+that dies (killed, out of memory, a crash in native code) therefore cannot leave anything
+locked; it ends the map with :class:`WorkerError`.  (``multiprocessing.Pool`` was used
+before and hung about one run in fifteen when a worker died: its ``terminate`` waits for a
+queue lock that an idle worker holds while it blocks.)  An exception raised by a job
+reaches the caller (as a ``RuntimeError`` naming it when it cannot be sent between
+processes).  Workers ignore Ctrl-C (the caller stops them) and die with the caller.
 """
 
 from __future__ import annotations
@@ -18,13 +24,18 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
+import select
 import signal
+import struct
 import sys
+import threading
 import time
 
-_JOB = None
 _IN_WORKER = False
 _DEFAULT_WORKERS: int | None = None
+_TOKEN = struct.Struct("<I")
+_FRAME = struct.Struct("<Q")
+_PIPE_TOKENS = 8192  # 32 KiB of indices: below the smallest pipe buffer Linux gives (64 KiB)
 
 
 class WorkerError(RuntimeError):
@@ -53,10 +64,15 @@ def default_workers() -> int:
     return _DEFAULT_WORKERS if _DEFAULT_WORKERS is not None else available_workers()
 
 
+def _serial() -> bool:
+    return (_IN_WORKER or not sys.platform.startswith("linux") or mp.current_process().daemon
+            or threading.active_count() > 1)
+
+
 def _mark_worker() -> None:
     global _IN_WORKER
     _IN_WORKER = True
-    # Ctrl-C reaches the whole process group: the caller stops the pool, workers stay quiet
+    # Ctrl-C reaches the whole process group: the caller stops the workers, they stay quiet
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:  # die with the caller, however it ends (Linux: PR_SET_PDEATHSIG)
         import ctypes
@@ -66,19 +82,45 @@ def _mark_worker() -> None:
         pass
 
 
-def _run(i):
+def _message(index: int, ok: bool, value) -> bytes:
+    """One result frame: its length, then the pickled ``(index, ok, value, finished_at)``."""
     try:
-        return _JOB(i)
-    except BaseException as exc:
-        try:
-            pickle.loads(pickle.dumps(exc))
-        except Exception:
-            raise RuntimeError(f"{type(exc).__name__}: {exc}") from None
-        raise
+        body = pickle.dumps((index, ok, value, time.perf_counter()), protocol=pickle.HIGHEST_PROTOCOL)
+        if not ok:
+            pickle.loads(body)  # an exception that pickles but cannot be rebuilt
+    except Exception as exc:
+        what = f"{type(value).__name__}: {value}" if not ok else f"the result of job {index} cannot be sent back ({exc})"
+        body = pickle.dumps((index, False, RuntimeError(what), time.perf_counter()))
+    return _FRAME.pack(len(body)) + body
 
 
-def _serial() -> bool:
-    return _IN_WORKER or mp.current_process().daemon or not sys.platform.startswith("linux")
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _worker(job, n: int, block: int, tasks: int, results: int) -> None:
+    """Take blocks of job indices from ``tasks`` until it is empty, send each result to ``results``."""
+    _mark_worker()
+    while True:
+        token = os.read(tasks, _TOKEN.size)
+        if len(token) < _TOKEN.size:
+            return
+        first = _TOKEN.unpack(token)[0] * block
+        for i in range(first, min(first + block, n)):
+            try:
+                frame = _message(i, True, job(i))
+            except BaseException as exc:
+                frame = _message(i, False, exc)
+            _write_all(results, frame)
+
+
+def _describe(status: int) -> str:
+    if os.WIFSIGNALED(status):
+        signum = os.WTERMSIG(status)
+        return f"killed by signal {signum} ({signal.Signals(signum).name})"
+    return f"exit code {os.waitstatus_to_exitcode(status)}"
 
 
 def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing: dict | None = None) -> list:
@@ -98,26 +140,97 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
         if meanwhile is not None:
             meanwhile()
         return results
-    global _JOB
-    previous, _JOB = _JOB, job
+
+    block = -(-n // _PIPE_TOKENS)  # indices per token, so that every token fits in the pipe at once
+    tasks_read, tasks_write = os.pipe()
+    _write_all(tasks_write, b"".join(_TOKEN.pack(k) for k in range(-(-n // block))))
+    os.close(tasks_write)  # an empty pipe now reads as the end: no more work
+    for stream in (sys.stdout, sys.stderr):  # or the children would print the caller's buffers again
+        try:
+            stream.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+    children: dict[int, int] = {}  # result pipe -> pid
     try:
-        # a multiprocessing Pool: it takes every job at once (no feeding by a parent thread that
-        # ``meanwhile`` would compete with); the pool's context exit terminates the workers
-        with mp.get_context("fork").Pool(workers, initializer=_mark_worker) as pool:
-            first = list(pool._pool)
-            pending = pool.map_async(_run, range(n), chunksize=1,
-                                     callback=lambda _: timing.__setitem__("finished", time.perf_counter()))
-            if meanwhile is not None:
-                meanwhile()
-            while not pending.ready():
-                pending.wait(0.05)
-                # the pool would silently replace a dead worker and wait forever for its job
-                if any(w.exitcode is not None for w in first) and not pending.ready():
-                    raise WorkerError("a worker process ended without a result (killed, out of memory, or a "
-                                      "crash in native code)")
-            return pending.get()
+        for _ in range(workers):
+            read_end, write_end = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the worker: never returns into the caller's code
+                code = 0
+                try:
+                    os.close(read_end)
+                    for fd in children:
+                        os.close(fd)
+                    _worker(job, n, block, tasks_read, write_end)
+                except BaseException:
+                    code = 1
+                finally:
+                    os._exit(code)
+            os.close(write_end)
+            children[read_end] = pid
+        os.close(tasks_read)
+        tasks_read = -1
+        if meanwhile is not None:
+            meanwhile()
+        return _collect(children, n, timing)
     finally:
-        _JOB = previous
+        if tasks_read >= 0:
+            os.close(tasks_read)
+        for fd, pid in children.items():
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                os.waitpid(pid, 0)
+            except ChildProcessError:
+                pass
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        children.clear()
+
+
+def _collect(children: dict[int, int], n: int, timing: dict) -> list:
+    """Read every worker's frames until all pipes end; the results in index order."""
+    results: dict[int, object] = {}
+    buffers = {fd: bytearray() for fd in children}
+    open_fds = set(children)
+    while open_fds:
+        ready, _, _ = select.select(list(open_fds), [], [])
+        for fd in ready:
+            chunk = os.read(fd, 1 << 20)
+            if chunk:
+                buffers[fd] += chunk
+                _unpack(buffers[fd], results, timing)
+                continue
+            open_fds.discard(fd)
+            pid = children.pop(fd)
+            os.close(fd)
+            _, status = os.waitpid(pid, 0)
+            if buffers[fd]:
+                raise WorkerError(f"worker process {pid} sent half a result ({_describe(status)})")
+            if status != 0:
+                raise WorkerError(f"worker process {pid} ended without its result ({_describe(status)}: "
+                                  "killed, out of memory, or a crash in native code)")
+    missing = [i for i in range(n) if i not in results]
+    if missing:
+        raise WorkerError(f"jobs {missing} returned no result")
+    return [results[i] for i in range(n)]
+
+
+def _unpack(buffer: bytearray, results: dict, timing: dict) -> None:
+    while len(buffer) >= _FRAME.size:
+        size = _FRAME.unpack_from(buffer)[0]
+        if len(buffer) < _FRAME.size + size:
+            return
+        index, ok, value, finished = pickle.loads(bytes(buffer[_FRAME.size:_FRAME.size + size]))
+        del buffer[:_FRAME.size + size]
+        if not ok:
+            raise value
+        results[index] = value
+        timing["finished"] = max(timing.get("finished", finished), finished)
 
 
 __all__ = ["available_workers", "default_workers", "set_default_workers", "parallel_map", "WorkerError"]
