@@ -83,7 +83,8 @@ def test_objective_gradient_equals_finite_differences(noiseless, rng):
     root, subjects, start = noiseless
     asm = assemble(resolve(load_problem(write_problem(root / "g.toml", start, subjects))))
     x = asm.x0 * (1 + 0.05 * rng.standard_normal(asm.x0.size))
-    ones = np.ones(asm.measured.size)
+    # the mask, then prior weights and means: the prior terms' gradient is checked too
+    ones = np.concatenate([np.ones(asm.measured.size), rng.uniform(0, 2, 2 * asm.n_free)])
     f = ca.Function("f", [asm.nlp["x"], asm.nlp["p"]], [asm.nlp["f"]])
     grad = ca.Function("g", [asm.nlp["x"], asm.nlp["p"]], [ca.gradient(asm.nlp["f"], asm.nlp["x"])])
     exact = np.asarray(grad(x, ones)).ravel()
@@ -103,7 +104,7 @@ def test_reduced_gradient_through_the_equilibria_equals_finite_differences(noise
     ident = resolve(load_problem(write_problem(root / "r.toml", start, subjects)))
     asm = assemble(ident)
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
-    ones = np.ones(asm.measured.size)
+    ones = np.concatenate([np.ones(asm.measured.size), np.zeros(2 * asm.n_free)])  # no priors
     f = ca.Function("f", [asm.nlp["x"], asm.nlp["p"]], [asm.nlp["f"]])
 
     def cost(z):

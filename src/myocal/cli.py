@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 from . import __version__
@@ -100,6 +101,13 @@ def _cmd_fit(args) -> int:
         print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "
               f"no result written (see {path})", file=sys.stderr)
         return 3
+    if args.profile:
+        from .isometric.identification import profile_likelihood
+
+        started = time.perf_counter()
+        profiles = profile_likelihood(result)
+        print(f"profile likelihood: {len(profiles)} parameters, {sum(p.solves for p in profiles)} solves, "
+              f"{time.perf_counter() - started:.1f} s", flush=True)
     doc = write_fit(out, result, figures=args.figures)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json and report.md")
@@ -434,6 +442,11 @@ def _add_fit(sub) -> None:
     p.add_argument("--figures", choices=("default", "all", "none"), default="default",
                    help="default: one overview of measured and fitted moments (fast); all: also per-subject "
                         "curves, residuals, hip-knee maps and widths; none: no figures")
+    p.add_argument("--profile", action="store_true",
+                   help="95%% confidence intervals of every free parameter from its profile likelihood (each "
+                        "parameter fixed on a sequence of values and the rest re-fitted; tens of warm solves per "
+                        "parameter, in parallel); without it the intervals are Wald intervals from the "
+                        "Gauss-Newton standard errors")
     p.set_defaults(func=_cmd_fit)
 
 

@@ -31,6 +31,7 @@ from ..numerics.parallel import parallel_map
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
+from .uncertainty import CHI2_95, Information, Profile, information, profile_side
 
 #: Parameters with the dimension of length: scaled with the subject's height.
 LENGTH_PARAMETERS = ("optimal_fiber_length", "tendon_slack_length")
@@ -51,6 +52,13 @@ class FreeParameter:
     scale: float
     effect: str | None = None  #: the candidate effect this parameter belongs to
     unit: str = ""  #: unit of an effect parameter (muscle parameters: HILL_PARAMETER_UNITS)
+    prior_mean: float | None = None  #: Gaussian prior (MAP estimation), physical units; None: no prior
+    prior_sd: float | None = None
+    prior_source: str | None = None  #: where the prior mean comes from ("published", "start", "declared")
+
+    @property
+    def has_prior(self) -> bool:
+        return self.prior_sd is not None
 
     @property
     def label(self) -> str:
@@ -132,9 +140,27 @@ def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[fl
     return float(start), float(lower), float(upper)
 
 
+def _prior(spec: ProblemSpec, text: str, p, muscle, start: float, published: Leg) -> dict:
+    """Prior mean, SD and source of one free parameter (empty without a prior)."""
+    if p.prior is None:
+        return {}
+    centre, mean, sd, rel = p.prior
+    if centre == "published":
+        mean = 1.0 if muscle is None else getattr(published.muscles[published.index(muscle)].parameters, p.name)
+    elif centre == "start":
+        mean = start
+    sd = sd if sd is not None else rel * abs(mean)
+    if not sd > 0:
+        raise InputError(spec.path, f"[parameters.{p.name}] ({muscle}): the prior mean is 0, so a relative prior SD "
+                                    "is 0 too; give an absolute sd", line=line_of(text, "prior", f"parameters.{p.name}"))
+    return {"prior_mean": float(mean), "prior_sd": float(sd), "prior_source": "declared" if centre == "value" else centre}
+
+
 def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     """Load the parameter set and subjects of ``spec`` and expand its free parameters."""
     _, leg = parameter_set(spec.parameter_set)
+    published = parameter_set("published")[1] if any(p.prior and p.prior[0] == "published"
+                                                      for p in spec.parameters) else None
     paths = subject_paths if subject_paths else spec.subject_folders
     if not paths:
         raise InputError(spec.path, "no subjects: give [subjects] folders or --subjects")
@@ -150,7 +176,8 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
             nominal = 1.0 if muscle is None else getattr(leg.muscles[leg.index(muscle)].parameters, p.name)
             start, lower, upper = _bounds(spec, text, p, muscle, nominal)
             scale = p.scale if p.scale is not None else (abs(start) if start != 0 else 1.0)
-            free += [FreeParameter(p.name, muscle, owner, start, lower, upper, float(scale)) for owner in owners]
+            prior = _prior(spec, text, p, muscle, start, published)
+            free += [FreeParameter(p.name, muscle, owner, start, lower, upper, float(scale), **prior) for owner in owners]
     labels = [f.label for f in free]
     if len(set(labels)) != len(labels):
         raise InputError(spec.path, "a parameter is declared free twice")
@@ -164,12 +191,29 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     return Identification(spec, leg, subjects, free)
 
 
-def task_weights(subject: Subject, weighting: str) -> np.ndarray:
+def noise_sd_Nm(subject: Subject, spec: ProblemSpec) -> np.ndarray:
+    """The declared measurement noise SD of every data point of ``subject``, N m.
+
+    ``sqrt(noise_sd_Nm^2 + (noise_sd_relative x peak)^2)``, the peak being the largest
+    measured moment of the point's (subject, task); zero where nothing is declared.
+    """
+    data = subject.data
+    absolute = np.full(len(data), spec.noise_sd_Nm or 0.0)
+    relative = np.zeros(len(data))
+    if spec.noise_sd_relative:
+        for task in data.task_set:
+            idx = np.array([t is task for t in data.tasks])
+            relative[idx] = spec.noise_sd_relative * max(np.abs(data.moment_Nm[idx]).max(), 1e-6)
+    return np.hypot(absolute, relative)
+
+
+def task_weights(subject: Subject, weighting: str, spec: ProblemSpec | None = None) -> np.ndarray:
     """Per-point weights of the squared moment errors.
 
     ``task_peak``: each (subject, task) contributes the mean of its squared errors
     relative to its peak measured moment, so weak tasks count as much as strong ones.
-    ``none``: plain errors in N m.
+    ``none``: plain errors in N m.  ``noise``: errors divided by the declared noise SD
+    (:func:`noise_sd_Nm`), so the cost is half the chi-square of the fit.
     """
     data = subject.data
     w = np.ones(len(data))
@@ -178,6 +222,8 @@ def task_weights(subject: Subject, weighting: str) -> np.ndarray:
             idx = np.array([t is task for t in data.tasks])
             peak = max(np.abs(data.moment_Nm[idx]).max(), 1e-6)
             w[idx] = 1.0 / (peak * np.sqrt(idx.sum()))
+    elif weighting == "noise":
+        w = 1.0 / noise_sd_Nm(subject, spec)
     return w
 
 
@@ -293,7 +339,7 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
             extra = extra + e.extra_moment(q, sym.effect[e.name], ctx)
         pairs.terms.append((offset + i, extra, None))
     pairs.measured.extend(data.moment_Nm)
-    pairs.weights.extend(task_weights(subject, ident.spec.weighting))
+    pairs.weights.extend(task_weights(subject, ident.spec.weighting, ident.spec))
     pairs.point_subject.extend([s_index] * len(data))
 
 
@@ -302,7 +348,9 @@ def _row(values) -> ca.SX:
 
 
 def assemble(ident: Identification) -> Assembly:
-    """Build the NLP: decision variables ``[z; lce]``, parameter ``mask`` (1 = fit this point)."""
+    """Build the NLP: decision variables ``[z; lce]``; its parameter is ``[mask; prior_weight; prior_mean_z]``
+    (:func:`nlp_parameters`): ``mask`` multiplies each point's error (1 = fit it, 0 = hold it out), and the
+    prior terms add ``0.5 sum (prior_weight (z - prior_mean_z))^2``."""
     sym = _Symbols(ident)
     pairs = _Pairs()
     for s_index, subject in enumerate(ident.subjects):
@@ -319,6 +367,7 @@ def assemble(ident: Identification) -> Assembly:
     measured, weights = np.array(pairs.measured), np.array(pairs.weights)
     error = weights * (moment - measured)
     mask = ca.SX.sym("mask", n_points)
+    prior_weight, prior_mean = ca.SX.sym("prior_weight", len(ident.free)), ca.SX.sym("prior_mean", len(ident.free))
     x = ca.vertcat(sym.z, lce)
     g = residual.T
     pair_inputs_fn = ca.Function("pair_inputs", [sym.z], [a_row, lm_row, P])
@@ -326,7 +375,8 @@ def assemble(ident: Identification) -> Assembly:
     a0, lm0, P0 = (np.asarray(v) for v in pair_inputs_fn(z0))
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
     return Assembly(
-        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error), "g": g, "p": mask}, n_free=len(ident.free), n_lce=K,
+        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (sym.z - prior_mean)),
+             "g": g, "p": ca.vertcat(mask, prior_weight, prior_mean)}, n_free=len(ident.free), n_lce=K,
         lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
         ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
         x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
@@ -341,7 +391,8 @@ def _fingerprint(ident: Identification) -> tuple:
     """What the assembled NLP depends on: a change (the object mutated) rebuilds it."""
     spec = ident.spec
     return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects),
-            id(ident.leg), spec.options, spec.weighting, repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
+            id(ident.leg), spec.options, spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative,
+            repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
 
 
 def compiled(ident: Identification) -> Assembly:
@@ -375,8 +426,22 @@ def equilibrium_start(ident: Identification, asm: Assembly, z) -> np.ndarray | N
 class ParameterEstimate:
     parameter: FreeParameter
     value: float
-    standard_error: float | None  #: None when at a bound or not identifiable
+    standard_error: float | None  #: None when at a bound or not identifiable (``reason`` says which)
     at_bound: str | None  #: "lower", "upper" or None
+    reason: str | None = None  #: why there is no standard error
+    profile: Profile | None = None  #: the profile likelihood, when computed (``profile_likelihood``)
+
+    def interval(self) -> dict:
+        """The 95 % interval: from the profile when computed, else Wald (value +- 1.96 SE)."""
+        if self.profile is not None:
+            pr = self.profile
+            return {"ci95_lower": pr.ci95_lower, "ci95_upper": pr.ci95_upper, "ci_method": "profile_likelihood",
+                    "open_at": pr.open_at}
+        if self.standard_error is not None:
+            half = 1.959963984540054 * self.standard_error
+            return {"ci95_lower": self.value - half, "ci95_upper": self.value + half, "ci_method": "wald",
+                    "open_at": None}
+        return {"ci95_lower": None, "ci95_upper": None, "ci_method": None, "open_at": self.at_bound}
 
 
 @dataclass
@@ -397,8 +462,10 @@ class FitResult:
     measured_Nm: np.ndarray
     point_subject: np.ndarray
     equilibrium_mismatch_Nm: float  #: NLP moments vs forward-solved moments at the fitted parameters
-    noise_sd_weighted: float
+    noise_sd_weighted: float  #: SD of the weighted errors behind the standard errors (1: the declared noise)
     identifiable: bool
+    information: Information | None = field(default=None, repr=False)  #: covariance analysis (None: skipped)
+    prior_stage: dict | None = None  #: priors with an estimated noise: the prior-free first stage
     ipopt_options: dict = field(default_factory=dict)
     starts: list = field(default_factory=list)  #: status, cost, iterations of every start
     best_start: int = 0
@@ -508,7 +575,21 @@ def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bo
     return options
 
 
-def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verbose: bool, workers=None,
+def nlp_parameters(free, mask: np.ndarray, noise_variance: float = 1.0, priors: bool = True) -> np.ndarray:
+    """The NLP's parameter vector ``[mask; prior_weight; prior_mean_z]``.
+
+    A prior ``N(mean, sd^2)`` on ``theta = scale z`` enters the cost (``0.5 sum e^2``, ``e``
+    the weighted errors, of noise variance ``s^2``) as ``0.5 s^2 ((theta - mean) / sd)^2``,
+    i.e. weight ``s scale / sd`` on ``z - mean / scale``: the cost divided by ``s^2`` is the
+    negative log posterior.
+    """
+    s = float(np.sqrt(noise_variance))
+    weight = [s * f.scale / f.prior_sd if priors and f.has_prior else 0.0 for f in free]
+    mean = [f.prior_mean / f.scale if f.has_prior else 0.0 for f in free]
+    return np.concatenate([np.asarray(mask, float), weight, mean])
+
+
+def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose: bool, workers=None,
                 meanwhile=None, timing=None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
     interleave); the record of each, and the best ``(converged, entry, x)``."""
@@ -519,7 +600,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verb
         k = feasible[i]
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
-        sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=mask)
+        sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
         stats = solver.stats()
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
                 np.asarray(sol["x"]).ravel())
@@ -542,6 +623,10 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, mask, verb
     return starts, best
 
 
+def _scales(free) -> np.ndarray:
+    return np.array([f.scale for f in free])
+
+
 def _at_bounds(free, values) -> list:
     out = []
     for f, v in zip(free, values):
@@ -551,29 +636,10 @@ def _at_bounds(free, values) -> list:
     return out
 
 
-def _gauss_newton(asm: Assembly, x, free, mask, at_bound) -> dict:
-    """Standard errors and correlations of the interior parameters: ``cov = s^2 (J^T J)^-1``."""
-    J, errors = total_jacobian(asm, x, free)
-    errors = errors * mask
-    J = J * mask[:, None]
-    interior = [j for j, b in enumerate(at_bound) if b is None]
-    dof = int(mask.sum()) - len(interior)
-    s2 = float(errors @ errors / dof) if dof > 0 else float("nan")
-    se = np.full(len(free), np.nan)
-    corr = np.zeros((len(interior), len(interior)))
-    identifiable = True
-    if interior:
-        JtJ = J[:, interior].T @ J[:, interior]
-        eig = np.linalg.eigvalsh(JtJ)
-        identifiable = bool(eig.min() > 1e-12 * max(eig.max(), 1e-300))
-        if identifiable:
-            cov = s2 * np.linalg.inv(JtJ)
-            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-            se[interior] = sd
-            with np.errstate(invalid="ignore", divide="ignore"):
-                corr = cov / np.outer(sd, sd)
-    return {"se": se, "correlation": corr, "labels": [free[j].label for j in interior], "identifiable": identifiable,
-            "noise_sd_weighted": float(np.sqrt(s2)) if np.isfinite(s2) else float("nan")}
+def _analysis(ident: Identification, asm: Assembly, x, mask, at_bound, noise_variance=None) -> Information:
+    """Covariance, identifiability and noise at ``x`` (:func:`myocal.isometric.uncertainty.information`)."""
+    J, errors = total_jacobian(asm, x, ident.free)
+    return information(J, errors, ident.free, mask, at_bound, ident.spec.noise_declared, noise_variance)
 
 
 def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> float:
@@ -605,18 +671,34 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     solver = _solver(ident, asm, options)
     points = [x0] if x0 is not None else start_points(ident, asm)
     timing = {}
-    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, mask, verbose, workers, meanwhile,
+    free = ident.free
+    declared, with_priors = ident.spec.noise_declared, any(f.has_prior for f in free)
+    # with a declared noise the cost is already a chi-square: the priors enter at once; otherwise
+    # the noise variance that weighs them comes from a first, prior-free fit
+    p = nlp_parameters(free, mask, 1.0, priors=declared)
+    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, p, verbose, workers, meanwhile,
                                                    timing)
     # the time of the identification, not of the caller's ``meanwhile`` work
     waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
-    free = ident.free
+    prior_stage, noise_variance = None, None
+    if with_priors and not declared:
+        e = np.asarray(asm.error_fn(x)).ravel() * mask
+        dof = int(np.count_nonzero(mask)) - sum(1 for b in _at_bounds(free, x[:asm.n_free] * _scales(free)) if b is None)
+        noise_variance = float(e @ e / dof) if dof > 0 else 1.0
+        prior_stage = {"status": best_entry["status"], "cost": best_entry["cost"],
+                       "noise_sd_weighted": float(np.sqrt(noise_variance))}
+        warm = _solver(ident, asm, _ipopt_options(ident, ipopt_options, verbose, warm=True))
+        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=nlp_parameters(free, mask, noise_variance))
+        stats = warm.stats()
+        x = np.asarray(sol["x"]).ravel()
+        best_entry = {**best_entry, "status": str(stats.get("return_status", "unknown")), "cost": float(sol["f"]),
+                      "iterations": best_entry["iterations"] + int(stats.get("iter_count", 0))}
+        success = success and best_entry["status"] == "Solve_Succeeded"
     z = x[:asm.n_free]
-    values = z * np.array([f.scale for f in free])
+    values = z * _scales(free)
     predicted = np.asarray(asm.moment_fn(x)).ravel()
     at_bound = _at_bounds(free, values)
-    gn = _gauss_newton(asm, x, free, mask, at_bound) if analyse else {
-        "se": np.full(len(free), np.nan), "correlation": np.zeros((0, 0)), "labels": [], "identifiable": True,
-        "noise_sd_weighted": float("nan")}
+    info = _analysis(ident, asm, x, mask, at_bound, noise_variance) if analyse else None
     status = best_entry["status"]
     mismatch = _forward_mismatch(ident, asm, z, predicted) if analyse else float("nan")
     if analyse and success and mismatch > 1e-6 * max(1.0, np.abs(asm.measured).max()):
@@ -625,13 +707,81 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     return FitResult(
         ident=ident, success=success, status=status, iterations=sum(s["iterations"] for s in starts),
         wall_time_s=time.perf_counter() - start_time - waited, cost=float(best_entry["cost"]),
-        estimates=[ParameterEstimate(f, float(v), None if not np.isfinite(s) else float(s), b)
-                   for f, v, s, b in zip(free, values, gn["se"], at_bound)],
-        correlation=gn["correlation"], correlation_labels=gn["labels"], predicted_Nm=predicted,
-        start_predicted_Nm=np.asarray(asm.moment_fn(asm.x0)).ravel(), measured_Nm=asm.measured,
-        point_subject=asm.point_subject, equilibrium_mismatch_Nm=mismatch, noise_sd_weighted=gn["noise_sd_weighted"],
-        identifiable=gn["identifiable"], ipopt_options=options, starts=starts, best_start=best_entry["start"],
-        x=x, assembly=asm, mask=mask)
+        estimates=[ParameterEstimate(f, float(v), float(se) if info is not None and np.isfinite(se) else None, b,
+                                     info.reasons[j] if info is not None else None)
+                   for j, (f, v, b, se) in enumerate(zip(free, values, at_bound,
+                                                          info.se if info is not None else [np.nan] * len(free)))],
+        correlation=info.correlation if info else np.zeros((0, 0)), correlation_labels=info.labels if info else [],
+        predicted_Nm=predicted, start_predicted_Nm=np.asarray(asm.moment_fn(asm.x0)).ravel(), measured_Nm=asm.measured,
+        point_subject=asm.point_subject, equilibrium_mismatch_Nm=mismatch,
+        noise_sd_weighted=float(np.sqrt(info.noise_variance)) if info else float("nan"),
+        identifiable=info.identifiable if info else True, information=info, prior_stage=prior_stage,
+        ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+
+
+def profile_likelihood(result: FitResult, workers: int | None = None, max_steps: int = 14) -> list[Profile]:
+    """The profile likelihood of every free parameter of ``result``; each estimate gets its ``profile``.
+
+    Each parameter is fixed at a sequence of values walking away from the optimum on both
+    sides (every other parameter and equilibrium re-optimised, warm-started from the
+    previous value), until ``2 dC / s^2`` passes the 95 % chi-square quantile or a bound is
+    reached (:func:`myocal.isometric.uncertainty.profile_side`).  The 2 x (free parameters)
+    walks run in parallel worker processes.
+    """
+    ident, asm, info = result.ident, result.assembly, result.information
+    if info is None or not np.isfinite(info.noise_variance):
+        raise ValueError("profile_likelihood needs an analysed fit with a noise estimate")
+    free, mask = ident.free, result.mask
+    prior_variance = 1.0 if result.prior_stage is None else result.prior_stage["noise_sd_weighted"] ** 2
+    p = nlp_parameters(free, mask, prior_variance)
+    s2, best = info.noise_variance, result.cost
+    threshold = CHI2_95
+    solver = _solver(ident, asm, _ipopt_options(ident, None, False, warm=True))
+    x_opt = result.x
+
+    def walk(k):
+        j, side = divmod(k, 2)
+        bound = (asm.lbx if side == 0 else asm.ubx)[j]
+
+        def solve_fixed(zj, x0):
+            lbx, ubx, start = asm.lbx.copy(), asm.ubx.copy(), np.array(x0, float)
+            lbx[j] = ubx[j] = start[j] = zj
+            sol = solver(x0=start, lbx=lbx, ubx=ubx, lbg=0, ubg=0, p=p)
+            ok = str(solver.stats().get("return_status")) in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+            return ok, 2.0 * (float(sol["f"]) - best) / s2, np.asarray(sol["x"]).ravel()
+
+        se = result.estimates[j].standard_error
+        z_opt = float(x_opt[j])
+        step = se / free[j].scale if se else 0.05 * max(abs(z_opt), 1.0)
+        step = float(np.clip(step, 1e-4 * max(abs(z_opt), 1.0), 0.5 * max(abs(z_opt), 1.0)))
+        return profile_side(solve_fixed, z_opt, x_opt, float(bound), step, threshold, max_steps)
+
+    walks = parallel_map(walk, 2 * len(free), workers)
+    profiles = []
+    for j, f in enumerate(free):
+        pr = Profile(f.label)
+        points = {float(x_opt[j]): 0.0}
+        for side, name in ((0, "lower"), (1, "upper")):
+            walked, crossing, why, solves, failures, lowest = walks[2 * j + side]
+            pr.solves += solves
+            pr.failed_solves += failures
+            points.update({float(z): float(d) for z, d in walked})
+            if lowest < -0.01:
+                pr.lower_cost_found = lowest if pr.lower_cost_found is None else min(pr.lower_cost_found, lowest)
+            if crossing is None:
+                pr.open_reasons[name] = why
+            elif name == "lower":
+                pr.ci95_lower = float(crossing * f.scale)
+            else:
+                pr.ci95_upper = float(crossing * f.scale)
+        order = sorted(points)
+        pr.values = [z * f.scale for z in order]
+        pr.delta_chi2 = [points[z] for z in order]
+        sides = list(pr.open_reasons)
+        pr.open_at = None if not sides else sides[0] if len(sides) == 1 else "both"
+        result.estimates[j].profile = pr
+        profiles.append(pr)
+    return profiles
 
 
 def solve_each(ident: Identification, runs: list[dict], workers: int | None = None) -> list[FitResult]:
@@ -659,4 +809,4 @@ def solve_each(ident: Identification, runs: list[dict], workers: int | None = No
 
 
 __all__ = ["FreeParameter", "Identification", "resolve", "assemble", "compiled", "solve", "solve_each",
-           "FitResult"]
+           "profile_likelihood", "nlp_parameters", "noise_sd_Nm", "FitResult"]

@@ -41,7 +41,18 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     upper = 5.0
 
     [objective]
-    weighting = "task_peak"         # task_peak | none
+    weighting = "task_peak"         # task_peak | none (no noise declared)
+    # or declare the measurement noise: the errors are then divided by it (maximum
+    # likelihood), and standard errors and intervals use it instead of the residual
+    # noise_sd_Nm = 2.0             # one SD for every point, N m
+    # noise_sd_relative = 0.05      # SD = 0.05 x the (subject, task) peak moment
+                                    # (both given: added in quadrature)
+
+    [parameters.fiber_width]        # a prior makes the fit a MAP estimate:
+    prior = {mean = 0.5, sd = 0.2}  # a Gaussian penalty ((value - mean) / sd)^2 / 2; or
+    # prior = {mean = 0.5, relative_sd = 0.3}
+    # prior = "published"           # mean from the published parameter set (or "start":
+    # prior_relative_sd = 0.3       # the start value), sd = prior_relative_sd x mean
 
     [multistart]                    # the NLP is not convex: solve from several starts
     starts = 8                      # the declared start + 7 seeded random ones in the bounds
@@ -72,19 +83,20 @@ from ..numerics.ipopt import ipopt_option_error
 
 STRENGTH_SCALE = "strength_scale"
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
-WEIGHTINGS = ("task_peak", "none")
+WEIGHTINGS = ("task_peak", "none", "noise")  # "noise": implied by a declared noise
 _SECTIONS = {
     "problem": {"name", "description"},
     "model": {"parameters", "force_length", "parallel_elastic"},
     "subjects": {"folders"},
     "fixed": {"from_morphology"},
     "parameters": None,  # checked per parameter
-    "objective": {"weighting"},
+    "objective": {"weighting", "noise_sd_Nm", "noise_sd_relative"},
     "multistart": {"starts", "seed"},
     "ipopt": None,  # passed to Ipopt
 }
 _PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
-                   "reference_subject"}
+                   "reference_subject", "prior", "prior_relative_sd"}
+PRIOR_CENTRES = ("published", "start")
 
 
 def is_positive(name: str) -> bool:
@@ -106,6 +118,9 @@ class ParameterSpec:
     relative_upper: float | None
     scale: float | None  #: None: |start| (or 1 where start is 0)
     reference_subject: str | None = None
+    #: None, or ``(centre, mean, sd, relative_sd)``: centre "value" (mean given), "published" or
+    #: "start" (mean per muscle); exactly one of sd / relative_sd is set
+    prior: tuple | None = None
 
 
 @dataclass
@@ -125,6 +140,12 @@ class ProblemSpec:
     starts: int = 1
     seed: int = 0
     document: dict = field(repr=False, default_factory=dict)
+    noise_sd_Nm: float | None = None  #: declared measurement noise, N m (None: estimated from the residual)
+    noise_sd_relative: float | None = None  #: declared noise as a fraction of each (subject, task) peak
+
+    @property
+    def noise_declared(self) -> bool:
+        return self.noise_sd_Nm is not None or self.noise_sd_relative is not None
 
     def input_paths(self, subject_folders=None) -> list[Path]:
         """The files a run of this problem reads: itself, its (or the given) subject folders, a leg file;
@@ -241,7 +262,76 @@ class _Reader:
         if ref is not None and (pname != STRENGTH_SCALE or sharing != "per_subject"):
             self.fail("reference_subject is only for a per-subject strength_scale", "reference_subject", section)
         return ParameterSpec(pname, muscles, sharing, n["start"], n["lower"], n["upper"], n["relative_lower"],
-                             n["relative_upper"], n["scale"], ref)
+                             n["relative_upper"], n["scale"], ref, self.prior(entry, section))
+
+    def _positive_number(self, value, what, key, section, allow_zero=False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or \
+                value < 0 or (value == 0 and not allow_zero):
+            self.fail(f"[{section}] {what} must be a positive number, not {value!r}", key, section)
+        return float(value)
+
+    def prior(self, entry, section) -> tuple | None:
+        prior, relative = entry.get("prior"), entry.get("prior_relative_sd")
+        if prior is None:
+            if relative is not None:
+                self.fail(f"[{section}] prior_relative_sd without a prior; add prior = \"published\" or "
+                          "\"start\"", "prior_relative_sd", section)
+            return None
+        if isinstance(prior, str):
+            if prior not in PRIOR_CENTRES:
+                self.fail(f"[{section}] prior must be \"published\", \"start\" or a table {{mean = ..., sd = ...}}, "
+                          f"not {prior!r}", "prior", section)
+            if relative is None:
+                self.fail(f"[{section}] prior = {prior!r} needs prior_relative_sd (e.g. 0.3: an SD of 30 % of the "
+                          "prior mean)", "prior", section)
+            return (prior, None, None, self._positive_number(relative, "prior_relative_sd", "prior_relative_sd",
+                                                              section))
+        if not isinstance(prior, dict):
+            self.fail(f"[{section}] prior must be \"published\", \"start\" or a table {{mean = ..., sd = ...}}",
+                      "prior", section)
+        if relative is not None:
+            self.fail(f"[{section}] prior_relative_sd goes with prior = \"published\" or \"start\"; in a prior "
+                      "table write relative_sd", "prior_relative_sd", section)
+        unknown = set(prior) - {"mean", "sd", "relative_sd"}
+        if unknown:
+            self.fail(f"[{section}] unknown key(s) {', '.join(sorted(unknown))} in prior; expected mean and sd "
+                      "(or relative_sd)", "prior", section)
+        mean = prior.get("mean")
+        if isinstance(mean, bool) or not isinstance(mean, (int, float)) or not math.isfinite(mean):
+            self.fail(f"[{section}] prior needs a finite mean", "prior", section)
+        if ("sd" in prior) == ("relative_sd" in prior):
+            self.fail(f"[{section}] prior needs exactly one of sd and relative_sd", "prior", section)
+        sd = self._positive_number(prior["sd"], "prior sd", "prior", section) if "sd" in prior else None
+        rel = (self._positive_number(prior["relative_sd"], "prior relative_sd", "prior", section)
+               if "relative_sd" in prior else None)
+        if rel is not None and mean == 0:
+            self.fail(f"[{section}] a relative prior SD needs a mean other than 0", "prior", section)
+        return ("value", float(mean), sd, rel)
+
+    def objective(self) -> tuple[str, float | None, float | None]:
+        objective = self.doc.get("objective", {})
+        absolute, relative = objective.get("noise_sd_Nm"), objective.get("noise_sd_relative")
+        if absolute is not None:
+            absolute = self._positive_number(absolute, "noise_sd_Nm", "noise_sd_Nm", "objective")
+            if absolute > 1e4:
+                self.fail(f"[objective] noise_sd_Nm = {absolute:g} N m is beyond any joint moment", "noise_sd_Nm",
+                          "objective")
+        if relative is not None:
+            relative = self._positive_number(relative, "noise_sd_relative", "noise_sd_relative", "objective")
+            if relative > 10:
+                self.fail(f"[objective] noise_sd_relative = {relative:g} is a fraction of the task peak; "
+                          "did you mean a percentage?", "noise_sd_relative", "objective")
+        declared = absolute is not None or relative is not None
+        weighting = objective.get("weighting", "noise" if declared else "task_peak")
+        if weighting not in WEIGHTINGS:
+            self.fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
+        if declared and weighting != "noise":
+            self.fail(f"[objective] with a declared noise the errors are divided by it; weighting = {weighting!r} "
+                      "would contradict it (remove weighting, or the noise)", "weighting", "objective")
+        if not declared and weighting == "noise":
+            self.fail("[objective] weighting = \"noise\" needs noise_sd_Nm or noise_sd_relative", "weighting",
+                      "objective")
+        return weighting, absolute, relative
 
     def multistart(self) -> tuple[int, int]:
         multistart = self.doc.get("multistart", {})
@@ -271,9 +361,7 @@ def load_problem(path) -> ProblemSpec:
         if p not in HILL_PARAMETERS:
             r.fail(f"fixed.from_morphology: unknown parameter {p!r}", "from_morphology", "fixed")
     specs = tuple(r.parameter(pname, entry, morphology) for pname, entry in doc.get("parameters", {}).items())
-    weighting = doc.get("objective", {}).get("weighting", "task_peak")
-    if weighting not in WEIGHTINGS:
-        r.fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
+    weighting, noise_sd_Nm, noise_sd_relative = r.objective()
     starts, seed = r.multistart()
     ipopt = dict(doc.get("ipopt", {}))
     for key, value in ipopt.items():
@@ -282,7 +370,7 @@ def load_problem(path) -> ProblemSpec:
             r.fail(f"[ipopt] {error}", key, "ipopt")
     return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
                        tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
-                       starts, seed, doc)
+                       starts, seed, doc, noise_sd_Nm, noise_sd_relative)
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -327,8 +415,18 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
             v = getattr(p, key)
             if v is not None:
                 lines.append(f"{key} = {value(v)}")
+        if p.prior is not None:
+            centre, mean, sd, rel = p.prior
+            if centre == "value":
+                lines.append(f"prior = {{mean = {value(mean)}, " + (f"sd = {value(sd)}}}" if sd is not None
+                                                                    else f"relative_sd = {value(rel)}}}"))
+            else:
+                lines += [f"prior = {value(centre)}", f"prior_relative_sd = {value(rel)}"]
         lines.append("")
-    lines += ["[objective]", f"weighting = {value(spec.weighting)}", "",
+    lines += ["[objective]", f"weighting = {value(spec.weighting)}"]
+    lines += [f"{k} = {value(getattr(spec, k))}" for k in ("noise_sd_Nm", "noise_sd_relative")
+              if getattr(spec, k) is not None]
+    lines += ["",
               "[multistart]", f"starts = {spec.starts}", f"seed = {spec.seed}", "", "[ipopt]"]
     lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]
     return "\n".join(lines) + "\n"

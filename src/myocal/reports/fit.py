@@ -16,6 +16,7 @@ from ..fileio import atomic_write_json, atomic_write_text, read_user_json, resul
 from ..isometric.identification import FitResult
 from ..isometric.moments import hip_extension_map
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
+from ..isometric.uncertainty import CHI2_95, combination_text
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
@@ -90,13 +91,132 @@ def _subjects_dict(result: FitResult) -> dict:
     return subjects
 
 
+def _prior_dict(e) -> dict | None:
+    f = e.parameter
+    if not f.has_prior:
+        return None
+    ratio = None if e.standard_error is None else e.standard_error / f.prior_sd
+    return {"mean": f.prior_mean, "sd": f.prior_sd, "source": f.prior_source,
+            "shift_in_prior_sd": (e.value - f.prior_mean) / f.prior_sd,
+            "posterior_sd_over_prior_sd": _num(ratio),
+            # the 'Done when' of the trust issue: a posterior SD above half the prior's is the prior's doing
+            "held_by_prior": None if ratio is None else bool(ratio > 0.5)}
+
+
+def _profile_dict(e) -> dict | None:
+    pr = e.profile
+    if pr is None:
+        return None
+    return {"values": pr.values, "delta_chi2": pr.delta_chi2, "open_reasons": pr.open_reasons, "solves": pr.solves,
+            "failed_solves": pr.failed_solves, "lower_cost_found": pr.lower_cost_found}
+
+
 def _parameters_list(result: FitResult) -> list[dict]:
-    return [{
-        "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
-        "subject": e.parameter.subject, "effect": e.parameter.effect, "unit": unit_of(e.parameter), "value": e.value,
-        "start": e.parameter.start, "lower": _num(e.parameter.lower), "upper": _num(e.parameter.upper),
-        "scale": e.parameter.scale, "standard_error": _num(e.standard_error), "at_bound": e.at_bound,
-    } for e in result.estimates]
+    out = []
+    for e in result.estimates:
+        entry = {
+            "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
+            "subject": e.parameter.subject, "effect": e.parameter.effect, "unit": unit_of(e.parameter),
+            "value": e.value, "start": e.parameter.start, "lower": _num(e.parameter.lower),
+            "upper": _num(e.parameter.upper), "scale": e.parameter.scale, "standard_error": _num(e.standard_error),
+            "at_bound": e.at_bound, "reason": e.reason}
+        entry.update({k: (_num(v) if k.startswith("ci95") else v) for k, v in e.interval().items()})
+        entry["prior"] = _prior_dict(e)
+        entry["profile"] = _profile_dict(e)
+        out.append(entry)
+    return out
+
+
+def noise_dict(result: FitResult) -> dict:
+    """What the standard errors and intervals assume about the noise, and how the residual compares."""
+    spec, info = result.ident.spec, result.information
+    if info is None:
+        return {"source": None}
+    chi2_per_dof = info.chi2 / info.dof if info.dof > 0 else None
+    doc = {"source": "declared" if spec.noise_declared else "residual",
+           "noise_sd_Nm": spec.noise_sd_Nm, "noise_sd_relative": spec.noise_sd_relative,
+           "weighting": spec.weighting, "residual_sd_weighted": _num(np.sqrt(info.chi2 / info.dof))
+           if info.dof > 0 else None, "dof": info.dof, "noise_sd_weighted": _num(np.sqrt(info.noise_variance))}
+    if spec.noise_declared:
+        doc["chi2_per_dof"] = _num(chi2_per_dof)
+        doc["statement"] = (
+            f"Intervals use the declared noise (chi-square per degree of freedom {chi2_per_dof:.2f}). "
+            + ("The residual is about as large as the declared noise." if chi2_per_dof is not None
+               and chi2_per_dof < 2 else "The residual is larger than the declared noise: the model misses "
+               "something the data show, and intervals from the declared noise are too narrow."))
+    else:
+        doc["statement"] = (
+            "No noise was declared: standard errors and intervals take the weighted residual as the noise. "
+            "On smooth curves without measurement noise (group-mean polynomials such as the shipped "
+            "Anderson et al. 2007 subjects) the residual is model misfit, not noise, and the intervals describe "
+            "how far a parameter may move before the misfit grows by that much, not a sampling uncertainty; "
+            "declare [objective] noise_sd_Nm or noise_sd_relative (e.g. the between-subject SD of the source) "
+            "for intervals of a population.")
+    return doc
+
+
+def _identifiability_dict(result: FitResult) -> dict:
+    info = result.information
+    doc = {
+        "identifiable": result.identifiable,
+        "at_bound": [e.parameter.label for e in result.estimates if e.at_bound],
+        "method": "Gauss-Newton covariance s^2 (J^T J)^-1 of the interior parameters, J the total derivative "
+                  "of the weighted moment errors (equilibria eliminated by the implicit function theorem); "
+                  "identifiability from the eigenvectors of the scaled Fisher information J_z^T J_z / s^2 "
+                  "(z = value / scale): a direction with an eigenvalue below 1e-8 of the largest is not "
+                  "identifiable; priors add (scale / sd)^2 to the diagonal",
+        "residual_sd_weighted": _num(result.noise_sd_weighted),
+    }
+    if info is not None:
+        doc["condition_number"] = _num(info.condition_number)
+        doc["insensitive"] = list(info.insensitive)
+        doc["directions"] = [{**d, "text": combination_text(d["combination"]),
+                              "separating_data": separating_data(result, d["combination"])}
+                             for d in info.directions]
+    return doc
+
+
+def separating_data(result: FitResult, combination: dict) -> str:
+    """In words: which measurements would tell the parameters of a direction apart."""
+    ident = result.ident
+    free = {f.label: f for f in ident.free}
+    params = [free[label] for label in combination if label in free]
+    muscles = sorted({f.muscle for f in params if f.muscle}, key=ident.leg.muscle_names.index)
+    subjects = sorted({f.subject for f in params if f.subject})
+    ranges = ident.joint_ranges()
+    joints = ("hip", "knee", "ankle")
+
+    def crossed(m):
+        arms = ident.leg.muscles[ident.leg.index(m)].path.moment_arms
+        return [joints[i] for i in range(3) if arms[i] != 0]
+
+    def measured(j):
+        lo, hi = np.degrees(ranges[j])
+        return f"{j} {lo:.0f} to {hi:.0f} deg"
+
+    info = result.information
+    if info is not None and params and all(f.label in info.insensitive for f in params):
+        return (f"the data are insensitive to these parameters ({', '.join(muscles) or 'they'} carry almost no force "
+                "at the fitted values): data where those muscles work near their optimal length, or the profile "
+                "likelihood (`--profile`), which shows the cost at other values, tell more")
+    if not muscles:
+        return ("these parameters change the moments alike; data from other tasks or subjects would separate them")
+    spanned = sorted({j for m in muscles for j in crossed(m)}, key=joints.index)
+    text = []
+    if len(muscles) == 1:
+        m = muscles[0]
+        text.append(f"{m}'s parameters trade against each other over the measured postures "
+                    f"({', '.join(measured(j) for j in spanned)}): moments over a wider range of "
+                    f"{' and '.join(spanned)} angles, where its fibres work further from their optimal length, "
+                    "would separate them")
+    else:
+        text.append(f"{', '.join(muscles)} act together at the {' and '.join(spanned)}: postures that lengthen one "
+                    "of them but not the others (a bi-articular muscle's other joint moved, e.g. knee moments at "
+                    "several hip angles) would separate them")
+    if subjects:
+        text.append(f"the strength of {', '.join(subjects)} takes part: a task of those subjects that loads the "
+                    "muscles differently would separate strength from the muscle parameters")
+    return "; ".join(text)
 
 
 def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
@@ -123,13 +243,12 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "parameters": _parameters_list(result),
         "correlation": {"labels": result.correlation_labels,
                         "matrix": [[_num(v) for v in row] for row in np.asarray(result.correlation)]},
-        "identifiability": {
-            "identifiable": result.identifiable,
-            "at_bound": [e.parameter.label for e in result.estimates if e.at_bound],
-            "method": "Gauss-Newton covariance s^2 (J^T J)^-1 of the interior parameters, J the total derivative "
-                      "of the weighted moment errors (equilibria eliminated by the implicit function theorem)",
-            "residual_sd_weighted": _num(result.noise_sd_weighted),
-        },
+        "identifiability": _identifiability_dict(result),
+        "noise": noise_dict(result),
+        "priors": None if result.prior_stage is None and not any(e.parameter.has_prior for e in result.estimates)
+        else {"prior_free_stage": result.prior_stage,
+              "method": "MAP: Gaussian priors as penalties 0.5 s^2 ((value - mean) / sd)^2 on the cost; with an "
+                        "undeclared noise s^2 comes from a first, prior-free fit (prior_free_stage)"},
         "equilibrium_mismatch_Nm": _num(result.equilibrium_mismatch_Nm),
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
@@ -231,9 +350,19 @@ def _overview(out: Path, result: FitResult) -> str:
     return "moments.png"
 
 
+def _profiles(out: Path, result: FitResult) -> str:
+    panels = [{"label": e.parameter.label, "unit": unit_of(e.parameter), "values": e.profile.values,
+               "delta_chi2": e.profile.delta_chi2, "estimate": e.value, "ci95_lower": e.profile.ci95_lower,
+               "ci95_upper": e.profile.ci95_upper} for e in result.estimates if e.profile is not None]
+    plots.profile_likelihoods(out / "profiles.png", panels, CHI2_95)
+    return "profiles.png"
+
+
 def _figures(out: Path, result: FitResult, everything: bool = False) -> list[str]:
     ident = result.ident
     names = [_overview(out, result)]
+    if any(e.profile is not None for e in result.estimates):
+        names.append(_profiles(out, result))
     if not everything:
         return names
     residual_curves = {t: [] for t in TASKS}
@@ -305,26 +434,77 @@ def report_markdown(doc: dict, result: FitResult) -> str:
         pub = m.get("published", {})
         L.append(f"| {name} | {m.get('width', float('nan')):.3f} | {pub.get('width', float('nan')):.3f} | "
                  f"{m.get('tendon_slack_length_m', float('nan')):.4f} | {pub.get('tendon_slack_length_m', float('nan')):.4f} |")
-    L += ["", "## Estimates, standard errors and identifiability", "",
-          "Gauss-Newton standard errors at the optimum; parameters at a bound are not determined by the data "
-          "and have none.", "", "| parameter | unit | value | SE | start | bounds | at bound |",
-          "|---|---|---|---|---|---|---|"]
-    for p in doc["parameters"]:
-        se = "-" if p["standard_error"] is None else f"{p['standard_error']:.3g}"
-        lo = "-inf" if p["lower"] is None else f"{p['lower']:.4g}"
-        hi = "inf" if p["upper"] is None else f"{p['upper']:.4g}"
-        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {se} | {p['start']:.4g} | {lo}..{hi} | "
-                 f"{p['at_bound'] or ''} |")
-    labels = result.correlation_labels
-    strong = [(labels[i], labels[j], result.correlation[i, j]) for i in range(len(labels))
-              for j in range(i + 1, len(labels)) if abs(result.correlation[i, j]) > 0.9]
-    L += ["", f"Identifiable (Gauss-Newton matrix of full rank): **{doc['identifiability']['identifiable']}**."]
-    if strong:
-        L += ["", "Strongly correlated pairs (|r| > 0.9):", ""]
-        L += [f"- {a} / {b}: {r:+.3f}" for a, b, r in strong]
+    L += _uncertainty_section(doc, result)
     if doc.get("figures"):
         L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc["figures"]]
     return "\n".join(L) + "\n"
+
+
+def _fmt(v, spec=".4g"):
+    return "-" if v is None else format(v, spec)
+
+
+def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
+    noise, ident = doc["noise"], doc["identifiability"]
+    profiled = any(p["ci_method"] == "profile_likelihood" for p in doc["parameters"])
+    L = ["", "## Estimates, intervals and identifiability", ""]
+    if noise.get("statement"):
+        L += [f"**Noise.** {noise['statement']}", ""]
+    L += ["95 % intervals: " + ("profile likelihood (`--profile`: each parameter fixed on a sequence of values, "
+                                "the rest re-fitted; the interval where 2 dC / s^2 < 3.84)." if profiled else
+                                "Wald, value +- 1.96 SE (Gauss-Newton); `myocal fit --profile` computes profile "
+                                "likelihood intervals, which follow a non-quadratic cost and stop at bounds."),
+          "An open end (`open`) means the profile reached a bound (or stayed flat) before the cost rose enough: "
+          "the data do not limit the parameter on that side.", "",
+          "| parameter | unit | value | SE | 95 % interval | method | start | bounds | note |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for p in doc["parameters"]:
+        lo = "-inf" if p["lower"] is None else f"{p['lower']:.4g}"
+        hi = "inf" if p["upper"] is None else f"{p['upper']:.4g}"
+        left = "open" if p["ci95_lower"] is None and p["ci_method"] else _fmt(p["ci95_lower"])
+        right = "open" if p["ci95_upper"] is None and p["ci_method"] else _fmt(p["ci95_upper"])
+        interval = f"{left} .. {right}" if p["ci_method"] else "-"
+        note = p["reason"] or ""
+        if p["profile"] and p["profile"]["lower_cost_found"] is not None:
+            note += f" the profile met a lower cost (d chi2 {p['profile']['lower_cost_found']:.2f}): not the global optimum"
+        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {_fmt(p['standard_error'], '.3g')} | {interval} | "
+                 f"{p['ci_method'] or '-'} | {p['start']:.4g} | {lo}..{hi} | {note.strip()} |")
+    cond = ident.get("condition_number")
+    L += ["", f"Identifiable (scaled Fisher information of full rank): **{ident['identifiable']}**"
+          + (f"; condition number {cond:.3g}." if cond is not None else ".")]
+    if ident.get("insensitive"):
+        L += ["", "The data are insensitive to " + ", ".join(f"`{x}`" for x in ident["insensitive"])
+              + " (the moments do not change with it at the fitted values, e.g. a muscle that carries almost no "
+                "force there)."]
+    if ident.get("directions"):
+        L += ["", "Weakest directions of the information (eigenvalue relative to the largest; below 1e-8: not "
+                  "identifiable), and which data would separate them:", ""]
+        for d in ident["directions"]:
+            kind = "not identifiable" if not d["identifiable"] else "poorly determined"
+            L.append(f"- {kind} ({d['relative_eigenvalue']:.1e}): `{d['text']}`. {d['separating_data'][:1].upper() + d['separating_data'][1:]}.")
+    if doc.get("priors"):
+        L += ["", "### Priors (MAP estimation)", ""]
+        stage = doc["priors"]["prior_free_stage"]
+        if stage:
+            L += [f"The noise that weighs the priors comes from a prior-free first fit (weighted residual SD "
+                  f"{stage['noise_sd_weighted']:.4g}, cost {stage['cost']:.6g}).", ""]
+        L += ["A posterior SD above half the prior SD means the prior, not the data, holds the parameter.", "",
+              "| parameter | prior mean | prior SD | source | posterior | posterior SD | shift (prior SDs) | held by |",
+              "|---|---|---|---|---|---|---|---|"]
+        for p in doc["parameters"]:
+            pr = p["prior"]
+            if pr is None:
+                continue
+            held = "-" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
+            L.append(f"| {p['label']} | {pr['mean']:.4g} | {pr['sd']:.3g} | {pr['source']} | {p['value']:.4g} | "
+                     f"{_fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
+    labels = result.correlation_labels
+    strong = [(labels[i], labels[j], result.correlation[i, j]) for i in range(len(labels))
+              for j in range(i + 1, len(labels)) if abs(result.correlation[i, j]) > 0.9]
+    if strong:
+        L += ["", "Strongly correlated pairs (|r| > 0.9):", ""]
+        L += [f"- {a} / {b}: {r:+.3f}" for a, b, r in strong]
+    return L
 
 
 __all__ = ["fit_dict", "write_fit", "write_failure", "leg_from_fit", "JSON_KEYS", "json_key"]

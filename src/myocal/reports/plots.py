@@ -71,6 +71,37 @@ def moment_angle_curves(path, curves: dict, title: str = "", dpi: int = 110) -> 
     _save(fig, path, dpi)
 
 
+def profile_likelihoods(path, panels, threshold: float, dpi: int = 80) -> None:
+    """One small panel per parameter: the profile's cost rise (chi-square units) against its value.
+
+    ``panels``: dicts ``label, unit, values, delta_chi2, estimate, ci95_lower, ci95_upper``
+    (interval ends None where open); the 95 % threshold as a dashed line.
+    """
+    n = max(len(panels), 1)
+    ncol = min(4, n)
+    nrow = -(-n // ncol)
+    fig = _figure((3.0 * ncol, 2.3 * nrow + 0.4))
+    axes = np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+    fig.subplots_adjust(left=0.07, right=0.98, top=1 - 0.6 / (2.3 * nrow + 0.4), bottom=0.5 / (2.3 * nrow + 0.4),
+                        hspace=0.75, wspace=0.3)
+    for ax, panel in zip(axes, panels):
+        ax.plot(panel["values"], panel["delta_chi2"], "o-", ms=2.5, lw=1.0, color="C0")
+        ax.axhline(threshold, color="C3", ls="--", lw=0.8)
+        ax.axvline(panel["estimate"], color="0.5", lw=0.6)
+        for end in (panel["ci95_lower"], panel["ci95_upper"]):
+            if end is not None:
+                ax.axvline(end, color="C3", lw=0.8)
+        ax.set_title(panel["label"], fontsize=7)
+        ax.set_xlabel(panel["unit"], fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.set_ylim(bottom=min(-0.2, min(panel["delta_chi2"], default=0)), top=max(2 * threshold, 1))
+        ax.locator_params(nbins=4)
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    fig.suptitle("profile likelihoods: 2 dC / s^2 (dashed: 95 % threshold; red lines: interval)", fontsize=9)
+    _save(fig, path, dpi)
+
+
 def hip_knee_map(path, hip_deg, knee_deg, moment_Nm, title: str = "", vmax: float | None = None,
                  label: str = "hip extension moment (N m)") -> None:
     """Contour map of a moment over the hip x knee plane (the 1998 paper's Fig. 3)."""
