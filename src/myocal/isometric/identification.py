@@ -736,7 +736,10 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
     p = nlp_parameters(free, mask, prior_variance)
     s2, best = info.noise_variance, result.cost
     threshold = CHI2_95
-    solver = _solver(ident, asm, _ipopt_options(ident, None, False, warm=True))
+    # the interval ends need the cost to ~1e-4 of a chi-square unit, not the fit's tolerance (a
+    # tolerance near machine precision ends warm solves with "search direction too small")
+    tol = min(float(result.ipopt_options.get("tol", 1e-8)) * 1e4, 1e-8)
+    solver = _solver(ident, asm, _ipopt_options(ident, {"tol": max(tol, 1e-10)}, False, warm=True))
     x_opt = result.x
 
     def walk(k):

@@ -1,0 +1,316 @@
+"""Trust in estimates: declared noise, identifiability directions, profile-likelihood intervals, priors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fitting import make_subjects, write_leg_file, write_problem
+from myocal.body.leg import load_leg
+from myocal.cli import main
+from myocal.errors import InputError
+from myocal.isometric.identification import (compiled, nlp_parameters, noise_sd_Nm, profile_likelihood, resolve,
+                                             solve, total_jacobian)
+from myocal.isometric.problem import load_problem, resolved_toml
+from myocal.isometric.uncertainty import CHI2_95, combination_text
+
+PUBLISHED = load_leg()
+TRUE_STRENGTH = {"synth0": 1.0, "synth1": 0.8}
+NOISE = "\n[objective]\nnoise_sd_Nm = 2.0\n"
+
+
+def truth(p):
+    if p.name == "strength_scale":
+        return TRUE_STRENGTH[p.subject]
+    return getattr(PUBLISHED.muscles[PUBLISHED.index(p.muscle)].parameters, p.name)
+
+
+@pytest.fixture(scope="module")
+def noisy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("uncertainty")
+    subjects = make_subjects(root / "subjects", noise_sd=2.0, seed=11)
+    start = write_leg_file(root / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    return root, subjects, start
+
+
+def _problem(root, start, subjects, name, extra=NOISE, **kw):
+    return load_problem(write_problem(root / f"{name}.toml", start, subjects, extra=extra, **kw))
+
+
+# --- problem files -------------------------------------------------------------------------------
+
+
+def _with(tmp_path, objective="", width_extra=""):
+    path = tmp_path / "p.toml"
+    path.write_text(f"""[model]
+parameters = "published"
+[subjects]
+folders = ["."]
+[parameters.fiber_width]
+muscles = ["vasti"]
+{width_extra}
+[objective]
+{objective}
+""")
+    return path
+
+
+@pytest.mark.parametrize("objective, width_extra, message, line", [
+    ("noise_sd_Nm = -2", "", "positive number", 9),
+    ("noise_sd_Nm = 2\nweighting = \"task_peak\"", "", "contradict", 10),
+    ("weighting = \"noise\"", "", "needs noise_sd_Nm", 9),
+    ("noise_sd_relative = 5.0e1", "", "percentage", 9),
+    ("", "prior_relative_sd = 0.3", "without a prior", 7),
+    ("", "prior = \"published\"", "needs prior_relative_sd", 7),
+    ("", "prior = \"paper\"\nprior_relative_sd = 0.3", "must be \"published\"", 7),
+    ("", "prior = {mean = 0.5}", "exactly one of sd and relative_sd", 7),
+    ("", "prior = {mean = 0.5, sd = 0}", "positive number", 7),
+    ("", "prior = {mean = 0.5, sigma = 1}", "unknown key", 7),
+])
+def test_bad_noise_and_prior_declarations_name_their_line(tmp_path, objective, width_extra, message, line):
+    with pytest.raises(InputError, match=message) as info:
+        load_problem(_with(tmp_path, objective, width_extra))
+    assert f":{line}" in str(info.value)
+
+
+def test_noise_and_priors_round_trip_through_the_resolved_problem(tmp_path):
+    spec = load_problem(_with(tmp_path, "noise_sd_Nm = 1.5\nnoise_sd_relative = 0.04",
+                              "prior = \"published\"\nprior_relative_sd = 0.3"))
+    assert (spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative) == ("noise", 1.5, 0.04)
+    again = tmp_path / "again.toml"
+    again.write_text(resolved_toml(spec, [tmp_path]))
+    spec2 = load_problem(again)
+    assert (spec2.weighting, spec2.noise_sd_Nm, spec2.noise_sd_relative) == ("noise", 1.5, 0.04)
+    assert spec2.parameters[0].prior == spec.parameters[0].prior == ("published", None, None, 0.3)
+
+
+def test_declared_noise_weights_each_error_by_its_sd(noisy):
+    root, subjects, start = noisy
+    spec = _problem(root, start, subjects, "w", extra="\n[objective]\nnoise_sd_Nm = 3.0\nnoise_sd_relative = 0.04\n")
+    ident = resolve(spec)
+    s = ident.subjects[0]
+    sd = noise_sd_Nm(s, spec)
+    task = s.data.tasks[0]
+    peak = np.abs(s.data.select(task).moment_Nm).max()
+    assert sd[0] == pytest.approx(np.hypot(3.0, 0.04 * peak))
+    asm = compiled(ident)
+    np.testing.assert_allclose(asm.weights[:len(sd)], 1 / sd)
+
+
+# --- identifiability ---------------------------------------------------------------------------
+
+
+def test_strength_traded_against_every_fmax_is_named_as_the_non_identifiable_direction(noisy, tmp_path):
+    # M = s * Fmax_m * f(...): a shared strength scale up and every Fmax down by the same factor
+    # leaves every moment unchanged, exactly
+    root, subjects, start = noisy
+    problem = tmp_path / "fmax.toml"
+    problem.write_text(f"""[model]
+parameters = "{start}"
+parallel_elastic = false
+[subjects]
+folders = ["{subjects}"]
+[parameters.max_isometric_force]
+muscles = "all"
+relative_lower = 0.3
+relative_upper = 3.0
+[parameters.strength_scale]
+sharing = "shared"
+lower = 0.2
+upper = 5.0
+[objective]
+noise_sd_Nm = 2.0
+""")
+    result = solve(resolve(load_problem(problem)), verbose=False)
+    assert result.success
+    info = result.information
+    assert not result.identifiable and info.condition_number > 1e8
+    null = [d for d in info.directions if not d["identifiable"]]
+    assert len(null) == 1
+    combo = null[0]["combination"]
+    labels = {f"max_isometric_force[{m}]" for m in PUBLISHED.muscle_names} | {"strength_scale"}
+    assert set(combo) == labels
+    signs = {np.sign(w) for k, w in combo.items() if k != "strength_scale"}
+    assert signs == {-np.sign(combo["strength_scale"])}
+    # it is a null vector of the sensitivities: moving along it changes no error (to first order)
+    J, _ = total_jacobian(result.assembly, result.x, result.ident.free)
+    scales = np.array([f.scale for f in result.ident.free])
+    v = np.array([combo.get(f.label, 0.0) for f in result.ident.free])
+    # (loadings are rounded to 4 decimals in the report)
+    assert np.linalg.norm((J * scales) @ v) < 1e-3 * np.linalg.norm(J * scales, 2)
+    # no standard error for any of them, and the reason names the combination
+    for e in result.estimates:
+        assert e.standard_error is None and "do not determine" in e.reason
+    assert "strength_scale" in combination_text(combo)
+    # a prior on the strength scale settles the direction: every parameter gets its SE back
+    problem.write_text(problem.read_text().replace('sharing = "shared"', 'sharing = "shared"\nprior = {mean = 0.9, sd = 0.01}'))
+    with_prior = solve(resolve(load_problem(problem)), verbose=False)
+    assert all(e.standard_error is not None for e in with_prior.estimates)
+    assert not with_prior.identifiable  # the data alone still do not
+
+
+def test_well_posed_generated_fit_is_identifiable_with_every_interval(noisy):
+    root, subjects, start = noisy
+    result = solve(resolve(_problem(root, start, subjects, "ok")), verbose=False)
+    assert result.success and result.identifiable
+    assert result.information.condition_number < 1e8
+    for e in result.estimates:
+        iv = e.interval()
+        assert iv["ci_method"] == "wald" and iv["ci95_lower"] < e.value < iv["ci95_upper"]
+
+
+# --- profile likelihood ---------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_profile_interval_ends_are_where_the_cost_rises_by_the_chi_square_quantile(noisy):
+    root, subjects, start = noisy
+    result = solve(resolve(_problem(root, start, subjects, "prof")), verbose=False)
+    assert result.success
+    profiles = profile_likelihood(result)
+    assert len(profiles) == len(result.estimates)
+    asm, ident = result.assembly, result.ident
+    from myocal.isometric.identification import _ipopt_options, _solver
+
+    solver = _solver(ident, asm, _ipopt_options(ident, {"tol": 1e-8}, False, warm=True))
+    p = nlp_parameters(ident.free, result.mask)
+    checked = 0
+    for j, e in enumerate(result.estimates):
+        pr = e.profile
+        assert pr.open_at is None, (e.parameter.label, pr.open_reasons)
+        assert pr.ci95_lower < e.value < pr.ci95_upper
+        wald = 1.959963984540054 * e.standard_error
+        # near-quadratic here: the profile interval is close to the Wald interval
+        assert (pr.ci95_upper - pr.ci95_lower) == pytest.approx(2 * wald, rel=0.25), e.parameter.label
+        if e.parameter.name == "fiber_width" and checked < 3:
+            for end in (pr.ci95_lower, pr.ci95_upper):
+                lbx, ubx, x0 = asm.lbx.copy(), asm.ubx.copy(), result.x.copy()
+                lbx[j] = ubx[j] = x0[j] = end / e.parameter.scale
+                sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, p=p)
+                assert str(solver.stats()["return_status"]) == "Solve_Succeeded"
+                rise = 2 * (float(sol["f"]) - result.cost) / result.information.noise_variance
+                assert rise == pytest.approx(CHI2_95, rel=0.05), e.parameter.label
+            checked += 1
+    assert checked == 3
+
+
+@pytest.mark.slow
+def test_a_profile_that_reaches_a_bound_leaves_the_interval_open_there(noisy, tmp_path):
+    root, subjects, start = noisy
+    first = solve(resolve(_problem(root, start, subjects, "free")), verbose=False)
+    vasti = next(e for e in first.estimates if e.parameter.label == "fiber_width[vasti]")
+    # a bound just above the estimate, inside its interval
+    ident = resolve(_problem(root, start, subjects, "bounded"))
+    j = next(k for k, f in enumerate(ident.free) if f.label == "fiber_width[vasti]")
+    from dataclasses import replace
+
+    ident.free[j] = replace(ident.free[j], upper=vasti.value + 0.3 * vasti.standard_error)
+    result = solve(ident, verbose=False)
+    profile_likelihood(result)
+    pr = result.estimates[j].profile
+    assert pr.open_at == "upper" and pr.ci95_upper is None and pr.open_reasons == {"upper": "bound"}
+    assert pr.ci95_lower is not None and pr.ci95_lower < result.estimates[j].value
+
+
+def _coverage(replicates, seed0=100, noise=2.0, tmp=None):
+    covered = total = 0
+    start = write_leg_file(tmp / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    for k in range(replicates):
+        subjects = make_subjects(tmp / f"rep{k}", noise_sd=noise, seed=seed0 + k)
+        result = solve(resolve(_problem(tmp, start, subjects, f"rep{k}")), verbose=False)
+        assert result.success, result.status
+        profile_likelihood(result)
+        for e in result.estimates:
+            iv = e.interval()
+            lo = -np.inf if iv["ci95_lower"] is None else iv["ci95_lower"]
+            hi = np.inf if iv["ci95_upper"] is None else iv["ci95_upper"]
+            covered += lo <= truth(e.parameter) <= hi
+            total += 1
+    return covered, total
+
+
+@pytest.mark.slow
+def test_profile_intervals_cover_the_truth_in_noisy_replicates_smoke(tmp_path):
+    # 5 replicates here (make bench: 50).  With a true 95 % coverage, fewer than 80 % of
+    # 90 intervals covering has a probability below 1e-6.
+    covered, total = _coverage(5, tmp=tmp_path)
+    assert total == 90 and covered / total >= 0.8, (covered, total)
+
+
+# --- priors ----------------------------------------------------------------------------------------
+
+
+def test_a_tight_prior_holds_its_parameter_and_a_vague_one_leaves_the_data_in_charge(noisy):
+    root, subjects, start = noisy
+    label = "fiber_width[glutei]"
+
+    def fit(prior, name):
+        # one width free (a prior table applies to every muscle it lists), with the slacks and strengths
+        spec_path = write_problem(root / f"{name}.toml", start, subjects, extra=NOISE)
+        text = spec_path.read_text().replace('[parameters.fiber_width]\nmuscles = "all"',
+                                             '[parameters.fiber_width]\nmuscles = ["glutei"]'
+                                             + (f"\nprior = {prior}" if prior else ""))
+        spec_path.write_text(text)
+        r = solve(resolve(load_problem(spec_path)), verbose=False)
+        assert r.success
+        return next(e for e in r.estimates if e.parameter.label == label), r
+
+    base, _ = fit(None, "np")
+    mean = base.value + 2 * base.standard_error  # near: where the model is nearly linear
+    tight, _ = fit(f"{{mean = {mean}, sd = {base.standard_error / 100}}}", "tight")
+    assert tight.value == pytest.approx(mean, abs=base.standard_error / 20)
+    assert tight.standard_error == pytest.approx(base.standard_error / 100, rel=0.01)
+    vague, r = fit(f"{{mean = {mean}, sd = {base.standard_error * 100}}}", "vague")
+    assert vague.value == pytest.approx(base.value, abs=base.standard_error / 100)
+    assert vague.standard_error == pytest.approx(base.standard_error, rel=0.01)
+    # in between, the posterior is the precision-weighted mean (to first order): shrinkage by w
+    # equal prior and data precision: (nearly, the model is not linear) half way, and SD / sqrt(2)
+    mid, _ = fit(f"{{mean = {mean}, sd = {base.standard_error}}}", "mid")
+    assert mid.value == pytest.approx(base.value + 1.0 * base.standard_error, abs=0.15 * base.standard_error)
+    assert mid.standard_error == pytest.approx(base.standard_error / np.sqrt(2), rel=0.1)
+
+
+def test_priors_with_an_estimated_noise_take_it_from_a_prior_free_first_fit(noisy, tmp_path):
+    root, subjects, start = noisy
+    path = write_problem(tmp_path / "est.toml", start, subjects)
+    path.write_text(path.read_text().replace('[parameters.fiber_width]\nmuscles = "all"',
+                                             '[parameters.fiber_width]\nmuscles = "all"\nprior = "published"\n'
+                                             'prior_relative_sd = 0.3'))
+    out = tmp_path / "out"
+    assert main(["fit", str(path), "--out", str(out), "--quiet", "--figures", "none"]) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    assert doc["noise"]["source"] == "residual"
+    stage = doc["priors"]["prior_free_stage"]
+    assert stage["status"] == "Solve_Succeeded" and stage["noise_sd_weighted"] > 0
+    widths = [p for p in doc["parameters"] if p["name"] == "fiber_width"]
+    for p in widths:
+        pub = p["prior"]["mean"]
+        assert pub == truth(type("P", (), {"name": "fiber_width", "muscle": p["muscle"]}))
+        assert p["prior"]["sd"] == pytest.approx(0.3 * pub)
+        assert p["prior"]["held_by_prior"] in (True, False)
+    assert "Priors (MAP estimation)" in (out / "report.md").read_text()
+
+
+# --- the command -----------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_fit_profile_writes_the_interval_keys_and_the_figure(noisy, tmp_path):
+    root, subjects, start = noisy
+    path = write_problem(tmp_path / "cli.toml", start, subjects, extra=NOISE)
+    out = tmp_path / "out"
+    assert main(["fit", str(path), "--out", str(out), "--quiet", "--profile"]) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    for p in doc["parameters"]:
+        assert p["ci_method"] == "profile_likelihood"
+        assert p["ci95_lower"] < p["value"] < p["ci95_upper"] and p["open_at"] is None
+        assert len(p["profile"]["values"]) == len(p["profile"]["delta_chi2"]) >= 3
+    ident = doc["identifiability"]
+    assert ident["identifiable"] and ident["condition_number"] > 1 and isinstance(ident["directions"], list)
+    assert doc["noise"]["source"] == "declared" and 0.5 < doc["noise"]["chi2_per_dof"] < 2
+    assert "profiles.png" in doc["figures"] and (out / "profiles.png").stat().st_size > 0
+    # without --profile: Wald intervals
+    out2 = tmp_path / "out2"
+    assert main(["fit", str(path), "--out", str(out2), "--quiet", "--figures", "none"]) == 0
+    doc2 = json.loads((out2 / "fit.json").read_text())
+    assert {p["ci_method"] for p in doc2["parameters"]} == {"wald"}
