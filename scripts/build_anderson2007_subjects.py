@@ -7,6 +7,11 @@ tasks the isometric maximal moment ``T = C1 m g h cos(C2 (theta - C3)) + T_P(the
 evaluated on a 5-degree grid over the tested range of the task's joint; the other joints sit
 at a declared posture.  Everything that is not in the source (body size, the posture of the
 untested joints, the angle range) is an assumption written into each subject.toml.
+
+The ``moment_sd_Nm`` column is the between-subject SD of the group's curve at each angle,
+propagated to first order from the coefficient SDs of Table 3 (``anderson2007_table3_sd.csv``)
+as if the coefficients were independent (the paper gives no covariances):
+``sd_T^2 = sum_c (dT/dc)^2 sd_c^2`` over C1, C2, C3, B1, k1, B2, k2.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from myocal.isometric.subjects import write_isometric_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE = ROOT / "data" / "anderson2007" / "anderson2007_table3_mean.csv"
+SD_TABLE = ROOT / "data" / "anderson2007" / "anderson2007_table3_sd.csv"
 GRAVITY = 9.81
 
 # Not reported in our source; assumed: approximate US adult means by sex and age
@@ -58,6 +64,24 @@ def isometric_moment(row: dict, theta_rad: np.ndarray, mass: float, height: floa
     return active + passive
 
 
+def between_subject_sd(row: dict, sd: dict, theta_rad: np.ndarray, mass: float, height: float) -> np.ndarray:
+    """First-order SD of ``isometric_moment`` from independent coefficient SDs."""
+    c1, c2, c3 = (float(row[k]) for k in ("C1_norm", "C2_per_rad", "C3_rad"))
+    b1, k1, b2, k2 = (float(row[k]) for k in ("B1_Nm", "k1_per_rad", "B2_Nm", "k2_per_rad"))
+    w = mass * GRAVITY * height
+    phase = c2 * (theta_rad - c3)
+    derivatives = {
+        "C1_norm": w * np.cos(phase),
+        "C2_per_rad": -c1 * w * np.sin(phase) * (theta_rad - c3),
+        "C3_rad": c1 * w * np.sin(phase) * c2,
+        "B1_Nm": np.exp(k1 * theta_rad),
+        "k1_per_rad": b1 * theta_rad * np.exp(k1 * theta_rad),
+        "B2_Nm": np.exp(k2 * theta_rad),
+        "k2_per_rad": b2 * theta_rad * np.exp(k2 * theta_rad),
+    }
+    return np.sqrt(sum((d * float(sd[k])) ** 2 for k, d in derivatives.items()))
+
+
 def subject_toml(sid, sex, age, height, mass, joints_used) -> str:
     lines = [
         "# Built by scripts/build_anderson2007_subjects.py; do not edit by hand.",
@@ -81,22 +105,28 @@ def subject_toml(sid, sex, age, height, mass, joints_used) -> str:
         desc = ", ".join(f"{k} = {v:g}" for k, v in posture.items())
         lines.append(f'{joint}_tests_other_joints = "{desc} (assumed typical dynamometer set-up; not reported)"')
     lines.append('velocity = "isometric (omega = 0): the velocity factor is 1"')
+    lines.append('moment_sd_Nm = "between-subject SD of the group curve, first-order propagation of the Table 3 '
+                 'coefficient SDs assumed independent (no covariances published)"')
     return "\n".join(lines) + "\n"
 
 
 def build(out: Path) -> list[Path]:
     with TABLE.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
+    with SD_TABLE.open(newline="") as fh:
+        sd_rows = list(csv.DictReader(fh))
     written = []
     for (sex, age), (height, mass) in BODY_SIZE.items():
         sid = f"anderson2007_{sex}_{age.replace('-', '_')}"
-        tasks, angles, moments = [], [], []
+        tasks, angles, moments, sds = [], [], [], []
         for task in Task:
             row = next(r for r in rows if r["task"] == task.value and r["sex"] == sex and r["age_group"] == age)
+            sd_row = next(r for r in sd_rows if r["task"] == task.value and r["sex"] == sex and r["age_group"] == age)
             joint = task.value.split("_")[0]
             lo, hi = ANGLE_RANGE_DEG[joint]
             grid = np.arange(lo, hi + 1e-9, 5.0)
             m = isometric_moment(row, np.radians(grid), mass, height)
+            sds.extend(between_subject_sd(row, sd_row, np.radians(grid), mass, height))
             for g, value in zip(grid, m):
                 posture = dict(OTHER_JOINTS_DEG[joint])
                 posture[task.angle_column] = float(g)
@@ -106,7 +136,7 @@ def build(out: Path) -> list[Path]:
         folder = out / sid
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(folder / "subject.toml", subject_toml(sid, sex, age, height, mass, None))
-        write_isometric_csv(folder / "isometric.csv", tasks, angles, moments)
+        write_isometric_csv(folder / "isometric.csv", tasks, angles, moments, sds)
         written.append(folder)
     return written
 

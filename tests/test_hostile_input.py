@@ -250,10 +250,10 @@ def test_implausible_isometric_data_are_refused_or_warned_about(tmp_path):
         load_subject(edited_subject(tmp_path / "a", scale_moment(1e-3)))
     with pytest.raises(InputError, match="a unit or a typo") as info:
         load_subject(edited_subject(tmp_path / "b", lambda n, line: line if n != 7 else
-                                    ",".join(line.split(",")[:4] + ["1e12"])))
+                                    ",".join(line.split(",")[:4] + ["1e12"] + line.split(",")[5:])))
     assert info.value.line == 7
     radians = edited_subject(tmp_path / "c", lambda n, line: ",".join(
-        [line.split(",")[0]] + [f"{float(v) * 3.14159 / 180:.6g}" for v in line.split(",")[1:4]] + [line.split(",")[4]]))
+        [line.split(",")[0]] + [f"{float(v) * 3.14159 / 180:.6g}" for v in line.split(",")[1:4]] + line.split(",")[4:]))
     with pytest.raises(InputError, match="look like radians"):
         load_subject(radians)
     flipped = load_subject(edited_subject(tmp_path / "d", scale_moment(-1.0, "knee_flexion")))

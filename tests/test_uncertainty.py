@@ -314,3 +314,47 @@ def test_fit_profile_writes_the_interval_keys_and_the_figure(noisy, tmp_path):
     assert main(["fit", str(path), "--out", str(out2), "--quiet", "--figures", "none"]) == 0
     doc2 = json.loads((out2 / "fit.json").read_text())
     assert {p["ci_method"] for p in doc2["parameters"]} == {"wald"}
+
+
+# --- noise from the data file, and the shipped subjects ---------------------------------------------
+
+
+def test_the_data_files_sd_column_is_read_checked_and_required_when_declared(noisy, tmp_path):
+    from myocal.isometric.subjects import read_isometric_csv
+
+    good = tmp_path / "good.csv"
+    good.write_text("task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm,moment_sd_Nm\n"
+                    "knee_extension,80,30,0,150.0,12.5\nknee_extension,80,60,0,180.0,14.0\n")
+    data = read_isometric_csv(good)
+    np.testing.assert_array_equal(data.moment_sd_Nm, [12.5, 14.0])
+    np.testing.assert_array_equal(data.select(data.tasks[0]).moment_sd_Nm, [12.5, 14.0])
+    bad = tmp_path / "bad.csv"
+    bad.write_text(good.read_text().replace("14.0", "-1"))
+    with pytest.raises(InputError, match="must be positive") as info:
+        read_isometric_csv(bad)
+    assert ":3:6" in str(info.value)
+    root, subjects, start = noisy  # generated subjects have no SD column
+    spec = _problem(root, start, subjects, "fromdata", extra="\n[objective]\nnoise_sd_from_data = true\n")
+    with pytest.raises(InputError, match="no moment_sd_Nm column"):
+        compiled(resolve(spec))
+
+
+@pytest.mark.slow
+def test_shipped_subjects_every_parameter_has_an_interval_or_a_reason():
+    # the 'done when' of the trust issue, on problems/width_slack_prior.toml (published priors,
+    # 30 % SD; noise: the between-subject SD of Anderson et al. 2007) and width_slack.toml
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "problems"
+    for name in ("width_slack.toml", "width_slack_prior.toml"):
+        result = solve(resolve(load_problem(root / name)), verbose=False)
+        assert result.success, (name, result.status)
+        profile_likelihood(result)
+        for e in result.estimates:
+            iv = e.interval()
+            has_interval = iv["ci95_lower"] is not None or iv["ci95_upper"] is not None
+            assert has_interval or e.reason, (name, e.parameter.label)
+            if iv["open_at"]:
+                assert e.profile.open_reasons, (name, e.parameter.label)
+    # with the priors every interior parameter has a posterior SD
+    assert all(e.standard_error is not None for e in result.estimates if e.at_bound is None)

@@ -194,17 +194,25 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
 def noise_sd_Nm(subject: Subject, spec: ProblemSpec) -> np.ndarray:
     """The declared measurement noise SD of every data point of ``subject``, N m.
 
-    ``sqrt(noise_sd_Nm^2 + (noise_sd_relative x peak)^2)``, the peak being the largest
-    measured moment of the point's (subject, task); zero where nothing is declared.
+    ``sqrt(noise_sd_Nm^2 + (noise_sd_relative x peak)^2 + moment_sd_Nm^2)``, the peak being
+    the largest measured moment of the point's (subject, task) and ``moment_sd_Nm`` the
+    data file's column (with ``noise_sd_from_data``); zero where nothing is declared.
     """
     data = subject.data
+    from_data = np.zeros(len(data))
+    if spec.noise_sd_from_data:
+        if data.moment_sd_Nm is None:
+            raise InputError(subject.path / "isometric.csv", "the problem takes the noise from the data "
+                             "([objective] noise_sd_from_data = true), but this file has no moment_sd_Nm column",
+                             line=1)
+        from_data = data.moment_sd_Nm
     absolute = np.full(len(data), spec.noise_sd_Nm or 0.0)
     relative = np.zeros(len(data))
     if spec.noise_sd_relative:
         for task in data.task_set:
             idx = np.array([t is task for t in data.tasks])
             relative[idx] = spec.noise_sd_relative * max(np.abs(data.moment_Nm[idx]).max(), 1e-6)
-    return np.hypot(absolute, relative)
+    return np.sqrt(absolute ** 2 + relative ** 2 + from_data ** 2)
 
 
 def task_weights(subject: Subject, weighting: str, spec: ProblemSpec | None = None) -> np.ndarray:
@@ -392,6 +400,7 @@ def _fingerprint(ident: Identification) -> tuple:
     spec = ident.spec
     return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects),
             id(ident.leg), spec.options, spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative,
+            spec.noise_sd_from_data,
             repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
 
 

@@ -46,7 +46,8 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     # likelihood), and standard errors and intervals use it instead of the residual
     # noise_sd_Nm = 2.0             # one SD for every point, N m
     # noise_sd_relative = 0.05      # SD = 0.05 x the (subject, task) peak moment
-                                    # (both given: added in quadrature)
+    # noise_sd_from_data = true     # each point's moment_sd_Nm column of isometric.csv
+                                    # (several given: added in quadrature)
 
     [parameters.fiber_width]        # a prior makes the fit a MAP estimate:
     prior = {mean = 0.5, sd = 0.2}  # a Gaussian penalty ((value - mean) / sd)^2 / 2; or
@@ -90,7 +91,7 @@ _SECTIONS = {
     "subjects": {"folders"},
     "fixed": {"from_morphology"},
     "parameters": None,  # checked per parameter
-    "objective": {"weighting", "noise_sd_Nm", "noise_sd_relative"},
+    "objective": {"weighting", "noise_sd_Nm", "noise_sd_relative", "noise_sd_from_data"},
     "multistart": {"starts", "seed"},
     "ipopt": None,  # passed to Ipopt
 }
@@ -142,10 +143,11 @@ class ProblemSpec:
     document: dict = field(repr=False, default_factory=dict)
     noise_sd_Nm: float | None = None  #: declared measurement noise, N m (None: estimated from the residual)
     noise_sd_relative: float | None = None  #: declared noise as a fraction of each (subject, task) peak
+    noise_sd_from_data: bool = False  #: each point's moment_sd_Nm column of isometric.csv
 
     @property
     def noise_declared(self) -> bool:
-        return self.noise_sd_Nm is not None or self.noise_sd_relative is not None
+        return self.noise_sd_Nm is not None or self.noise_sd_relative is not None or self.noise_sd_from_data
 
     def input_paths(self, subject_folders=None) -> list[Path]:
         """The files a run of this problem reads: itself, its (or the given) subject folders, a leg file;
@@ -321,7 +323,10 @@ class _Reader:
             if relative > 10:
                 self.fail(f"[objective] noise_sd_relative = {relative:g} is a fraction of the task peak; "
                           "did you mean a percentage?", "noise_sd_relative", "objective")
-        declared = absolute is not None or relative is not None
+        from_data = objective.get("noise_sd_from_data", False)
+        if not isinstance(from_data, bool):
+            self.fail("[objective] noise_sd_from_data must be true or false", "noise_sd_from_data", "objective")
+        declared = absolute is not None or relative is not None or from_data
         weighting = objective.get("weighting", "noise" if declared else "task_peak")
         if weighting not in WEIGHTINGS:
             self.fail(f"objective.weighting must be one of {', '.join(WEIGHTINGS)}", "weighting", "objective")
@@ -329,9 +334,9 @@ class _Reader:
             self.fail(f"[objective] with a declared noise the errors are divided by it; weighting = {weighting!r} "
                       "would contradict it (remove weighting, or the noise)", "weighting", "objective")
         if not declared and weighting == "noise":
-            self.fail("[objective] weighting = \"noise\" needs noise_sd_Nm or noise_sd_relative", "weighting",
-                      "objective")
-        return weighting, absolute, relative
+            self.fail("[objective] weighting = \"noise\" needs noise_sd_Nm, noise_sd_relative or "
+                      "noise_sd_from_data", "weighting", "objective")
+        return weighting, absolute, relative, from_data
 
     def multistart(self) -> tuple[int, int]:
         multistart = self.doc.get("multistart", {})
@@ -361,7 +366,7 @@ def load_problem(path) -> ProblemSpec:
         if p not in HILL_PARAMETERS:
             r.fail(f"fixed.from_morphology: unknown parameter {p!r}", "from_morphology", "fixed")
     specs = tuple(r.parameter(pname, entry, morphology) for pname, entry in doc.get("parameters", {}).items())
-    weighting, noise_sd_Nm, noise_sd_relative = r.objective()
+    weighting, noise_sd_Nm, noise_sd_relative, noise_sd_from_data = r.objective()
     starts, seed = r.multistart()
     ipopt = dict(doc.get("ipopt", {}))
     for key, value in ipopt.items():
@@ -370,7 +375,7 @@ def load_problem(path) -> ProblemSpec:
             r.fail(f"[ipopt] {error}", key, "ipopt")
     return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
                        tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
-                       starts, seed, doc, noise_sd_Nm, noise_sd_relative)
+                       starts, seed, doc, noise_sd_Nm, noise_sd_relative, noise_sd_from_data)
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -426,6 +431,7 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
     lines += ["[objective]", f"weighting = {value(spec.weighting)}"]
     lines += [f"{k} = {value(getattr(spec, k))}" for k in ("noise_sd_Nm", "noise_sd_relative")
               if getattr(spec, k) is not None]
+    lines += ["noise_sd_from_data = true"] if spec.noise_sd_from_data else []
     lines += ["",
               "[multistart]", f"starts = {spec.starts}", f"seed = {spec.seed}", "", "[ipopt]"]
     lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]

@@ -9,6 +9,9 @@ Format (a contract other tools rely on):
   ``task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg,moment_Nm``, one
   measured point per row; ``task`` is one of the six task names of
   :class:`myocal.body.leg.Task`; ``moment_Nm`` is positive in the task's direction.
+  An optional last column ``moment_sd_Nm`` gives each point's standard deviation (a
+  measurement's, or a group curve's between-subject SD), used by problems that declare
+  ``[objective] noise_sd_from_data = true``.
 
 Loading validates everything and raises :class:`myocal.errors.InputError` naming
 the file, line (and column) and what was expected.
@@ -31,6 +34,7 @@ from ..fileio import atomic_write_text, parse_number, parse_user_toml, read_user
 SUBJECT_FILE = "subject.toml"
 ISOMETRIC_FILE = "isometric.csv"
 ISOMETRIC_HEADER = ("task",) + ANGLE_COLUMNS + ("moment_Nm",)
+SD_COLUMN = "moment_sd_Nm"  #: optional, after moment_Nm
 #: Physiological joint ranges accepted in data files, degrees (myocal convention).
 ANGLE_LIMITS_DEG = {
     "hip_flexion_deg": (-40.0, 140.0),
@@ -48,6 +52,7 @@ class IsometricData:
     angles_deg: np.ndarray  #: (N, 3) hip flexion, knee flexion, ankle dorsiflexion
     moment_Nm: np.ndarray  #: (N,) positive in the task's direction
     lines: tuple[int, ...] = ()  #: line of each point in its file
+    moment_sd_Nm: np.ndarray | None = None  #: (N,) SD of each point, when the file gives one
 
     @property
     def postures_rad(self) -> np.ndarray:
@@ -56,7 +61,8 @@ class IsometricData:
     def select(self, task: Task) -> "IsometricData":
         idx = [i for i, t in enumerate(self.tasks) if t is task]
         return IsometricData(tuple(self.tasks[i] for i in idx), self.angles_deg[idx], self.moment_Nm[idx],
-                             tuple(self.lines[i] for i in idx) if self.lines else ())
+                             tuple(self.lines[i] for i in idx) if self.lines else (),
+                             None if self.moment_sd_Nm is None else self.moment_sd_Nm[idx])
 
     @property
     def task_set(self) -> tuple[Task, ...]:
@@ -141,6 +147,9 @@ def read_isometric_csv(path) -> IsometricData:
         raise InputError(path, f"empty file; expected the header {','.join(ISOMETRIC_HEADER)} and data rows")
     header_line, header = rows[0]
     header = [h.strip() for h in header]
+    with_sd = bool(header) and header[-1] == SD_COLUMN
+    if with_sd:
+        header = header[:-1]
     missing = [c for c in ISOMETRIC_HEADER if c not in header]
     extra = [c for c in header if c not in ISOMETRIC_HEADER]
     if missing or extra or len(header) != len(ISOMETRIC_HEADER):
@@ -151,24 +160,25 @@ def read_isometric_csv(path) -> IsometricData:
             parts.append(f"unexpected column(s) {', '.join(extra)}")
         if not parts:
             parts.append("duplicate column names")
-        raise InputError(path, f"{'; '.join(parts)}; expected the header {','.join(ISOMETRIC_HEADER)}",
-                         line=header_line)
+        raise InputError(path, f"{'; '.join(parts)}; expected the header {','.join(ISOMETRIC_HEADER)} "
+                               f"(optionally then {SD_COLUMN})", line=header_line)
     if tuple(header) != ISOMETRIC_HEADER:
         raise InputError(path, f"columns in the wrong order; expected {','.join(ISOMETRIC_HEADER)}", line=header_line)
     if len(rows) == 1:
         raise InputError(path, "no data rows after the header", line=header_line)
 
-    tasks, angles, moments, lines = [], [], [], []
+    tasks, angles, moments, lines, sds = [], [], [], [], []
     seen: dict[tuple, int] = {}
+    columns = ISOMETRIC_HEADER + ((SD_COLUMN,) if with_sd else ())
     for line, row in rows[1:]:
-        if len(row) != len(ISOMETRIC_HEADER):
-            raise InputError(path, f"expected {len(ISOMETRIC_HEADER)} fields, found {len(row)}", line=line)
+        if len(row) != len(columns):
+            raise InputError(path, f"expected {len(columns)} fields, found {len(row)}", line=line)
         name = row[0].strip()
         if name not in _TASK_NAMES:
             raise InputError(path, f"unknown task {name!r}; expected one of {', '.join(_TASK_NAMES)}",
                              line=line, column=1)
         values = []
-        for col, (column, cell) in enumerate(zip(ISOMETRIC_HEADER[1:], row[1:]), start=2):
+        for col, (column, cell) in enumerate(zip(columns[1:], row[1:]), start=2):
             try:
                 value = parse_number(cell)
             except ValueError:
@@ -182,6 +192,9 @@ def read_isometric_csv(path) -> IsometricData:
                 if not lo <= value <= hi:
                     raise InputError(path, f"column {column}: {value:g} deg is outside the physiological range "
                                            f"{lo:g}..{hi:g} deg", line=line, column=col)
+            if column == SD_COLUMN and not value > 0:
+                raise InputError(path, f"column {column}: a standard deviation must be positive, found {value:g}",
+                                 line=line, column=col)
             values.append(value)
         key = (name, *values[:3])
         if key in seen:
@@ -190,8 +203,10 @@ def read_isometric_csv(path) -> IsometricData:
         tasks.append(_TASK_NAMES[name])
         angles.append(values[:3])
         moments.append(values[3])
+        sds.append(values[4] if with_sd else np.nan)
         lines.append(line)
-    return IsometricData(tuple(tasks), np.array(angles, dtype=float), np.array(moments, dtype=float), tuple(lines))
+    return IsometricData(tuple(tasks), np.array(angles, dtype=float), np.array(moments, dtype=float), tuple(lines),
+                         np.array(sds, dtype=float) if with_sd else None)
 
 
 def _toml_position(text: str, key: str) -> int | None:
@@ -288,10 +303,11 @@ def load_subjects(paths) -> list[Subject]:
     return subjects
 
 
-def write_isometric_csv(path, tasks, angles_deg, moment_Nm) -> None:
-    """Write points in the ``isometric.csv`` format, atomically."""
-    lines = [",".join(ISOMETRIC_HEADER)]
-    for t, ang, m in zip(tasks, np.asarray(angles_deg), np.asarray(moment_Nm)):
+def write_isometric_csv(path, tasks, angles_deg, moment_Nm, moment_sd_Nm=None) -> None:
+    """Write points in the ``isometric.csv`` format (with the ``moment_sd_Nm`` column when given), atomically."""
+    lines = [",".join(ISOMETRIC_HEADER + ((SD_COLUMN,) if moment_sd_Nm is not None else ()))]
+    sds = np.asarray(moment_sd_Nm) if moment_sd_Nm is not None else [None] * len(tasks)
+    for t, ang, m, sd in zip(tasks, np.asarray(angles_deg), np.asarray(moment_Nm), sds):
         name = t.value if isinstance(t, Task) else str(t)
-        lines.append(f"{name},{ang[0]:.6g},{ang[1]:.6g},{ang[2]:.6g},{m:.6f}")
+        lines.append(f"{name},{ang[0]:.6g},{ang[1]:.6g},{ang[2]:.6g},{m:.6f}" + (f",{sd:.6f}" if sd is not None else ""))
     atomic_write_text(path, "\n".join(lines) + "\n")

@@ -96,11 +96,14 @@ def _prior_dict(e) -> dict | None:
     if not f.has_prior:
         return None
     ratio = None if e.standard_error is None else e.standard_error / f.prior_sd
+    shift = (e.value - f.prior_mean) / f.prior_sd
     return {"mean": f.prior_mean, "sd": f.prior_sd, "source": f.prior_source,
-            "shift_in_prior_sd": (e.value - f.prior_mean) / f.prior_sd,
+            "shift_in_prior_sd": shift,
             "posterior_sd_over_prior_sd": _num(ratio),
-            # the 'Done when' of the trust issue: a posterior SD above half the prior's is the prior's doing
-            "held_by_prior": None if ratio is None else bool(ratio > 0.5)}
+            # a posterior SD above half the prior's: the data add little precision, the prior holds it
+            "held_by_prior": None if ratio is None else bool(ratio > 0.5),
+            # the data pull the estimate more than two prior SDs away: prior and data disagree
+            "prior_data_conflict": bool(abs(shift) > 2)}
 
 
 def _profile_dict(e) -> dict | None:
@@ -139,11 +142,17 @@ def noise_dict(result: FitResult) -> dict:
            if info.dof > 0 else None, "dof": info.dof, "noise_sd_weighted": _num(np.sqrt(info.noise_variance))}
     if spec.noise_declared:
         doc["chi2_per_dof"] = _num(chi2_per_dof)
-        doc["statement"] = (
-            f"Intervals use the declared noise (chi-square per degree of freedom {chi2_per_dof:.2f}). "
-            + ("The residual is about as large as the declared noise." if chi2_per_dof is not None
-               and chi2_per_dof < 2 else "The residual is larger than the declared noise: the model misses "
-               "something the data show, and intervals from the declared noise are too narrow."))
+        c = float("nan") if chi2_per_dof is None else chi2_per_dof
+        if c > 2:
+            verdict = ("The residual is larger than the declared noise: the model misses something the data show, "
+                       "and intervals from the declared noise are too narrow.")
+        elif c < 0.5:
+            verdict = ("The residual is smaller than the declared noise: the declared SD overstates the scatter of "
+                       "these data (a between-subject SD declared for a group-mean curve, say), and the intervals "
+                       "are those of a new subject from the population rather than of this curve: conservative.")
+        else:
+            verdict = "The residual is about as large as the declared noise."
+        doc["statement"] = f"Intervals use the declared noise (chi-square per degree of freedom {c:.2f}). {verdict}"
     else:
         doc["statement"] = (
             "No noise was declared: standard errors and intervals take the weighted residual as the noise. "
@@ -488,14 +497,17 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
         if stage:
             L += [f"The noise that weighs the priors comes from a prior-free first fit (weighted residual SD "
                   f"{stage['noise_sd_weighted']:.4g}, cost {stage['cost']:.6g}).", ""]
-        L += ["A posterior SD above half the prior SD means the prior, not the data, holds the parameter.", "",
+        L += ["A posterior SD above half the prior SD means the data add little precision: the prior holds the "
+              "parameter. A shift of more than two prior SDs means the data disagree with the prior (conflict).", "",
               "| parameter | prior mean | prior SD | source | posterior | posterior SD | shift (prior SDs) | held by |",
               "|---|---|---|---|---|---|---|---|"]
         for p in doc["parameters"]:
             pr = p["prior"]
             if pr is None:
                 continue
-            held = "-" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
+            held = "- (at a bound)" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
+            if pr["prior_data_conflict"]:
+                held += ", conflict"
             L.append(f"| {p['label']} | {pr['mean']:.4g} | {pr['sd']:.3g} | {pr['source']} | {p['value']:.4g} | "
                      f"{_fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
     labels = result.correlation_labels
