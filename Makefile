@@ -55,6 +55,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_equilibrium.py
 	$(BIN)/python bench/bench_codegen.py
 	$(BIN)/python bench/bench_fit.py
+	$(BIN)/python bench/bench_coverage.py
 	$(BIN)/python bench/bench_stretch.py
 
 # Rebuild subjects/ from data/anderson2007/ (the shipped files are its output).
