@@ -106,7 +106,53 @@ def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):
     assert fit.rms_Nm() < 1.3  # noise level: nothing left to explain
     from myocal.isometric.effects import make_effect
 
-    assert score_test(fit, make_effect("angle_offset"))["p_value"] > 1e-3
+    test = score_test(fit, make_effect("angle_offset"))
+    assert test["p_value"] > 1e-3
+    # ... and the loop says why: the offset common to both subjects is aliased, joint by joint, with
+    # the slack lengths of the muscles crossing that joint; only the subjects' differences are tested
+    aliased = test["aliased"]
+    assert len(aliased) == 3 and test["df"] == 3
+    slack_of = {j: {f"tendon_slack_length[{m.name}]" for m in LEG.muscles if m.path.moment_arms[i] != 0}
+                for i, j in enumerate(("hip", "knee", "ankle"))}
+    for a in aliased:
+        assert a["cosine"] > 0.999 and a["effect"] == "angle_offset" and "slack" in a["hint"]
+        assert all(w.startswith("tendon_slack_length") for w in a["with"])
+        # a common offset: both subjects' offsets of a joint with equal weight
+        joints = {k.split("_")[0] for k in a["direction"]}
+        subjects = {k.split("[")[1].rstrip("]") for k in a["direction"] if abs(a["direction"][k]) > 0.3}
+        assert subjects == {"s1", "s2"}
+        for j in joints:
+            pair = [w for k, w in a["direction"].items() if k.startswith(j)]
+            if len(pair) == 2:
+                assert pair[0] == pytest.approx(pair[1], abs=0.05)
+    assert set().union(*(a["with"] for a in aliased)) <= set().union(*slack_of.values())
+
+
+@pytest.mark.slow
+def test_offsets_that_differ_between_subjects_are_found_despite_free_slack_lengths(tmp_path):
+    # a dynamometer re-aligned for every subject: the knee offsets differ between the subjects,
+    # which the shared slack lengths cannot absorb
+    deg = np.pi / 180
+    planted = {"angle_offset": {"knee_offset_rad[s1]": 9 * deg, "knee_offset_rad[s2]": -7 * deg,
+                                "hip_offset_rad": 0.0, "ankle_offset_rad": 0.0}}
+    subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, 1.0), SyntheticSubject("s2", 1.66, 60.0, 0.8, 1.0)]
+    folder = tmp_path / "subjects"
+    write_with_effects(folder, LEG, subjects, OPTIONS, {t: GRIDS["coarse"](t) for t in TASKS}, planted,
+                       np.random.default_rng(4))
+    spec = load_problem(write_problem(tmp_path / "p.toml", folder, slack=True))
+    fit = solve(resolve(spec), verbose=False)
+    from myocal.isometric.effects import make_effect
+
+    test = score_test(fit, make_effect("angle_offset"))
+    assert test["p_value"] < 1e-6 and len(test["aliased"]) == 3
+    result = run_loop(spec, max_steps=1, candidates=["angle_offset", "coactivation", "activation_deficit"],
+                      log=lambda *_: None)
+    assert result.effects_added == ["angle_offset"]
+    values = {e.parameter.label: e.value for e in result.final.estimates}
+    # the difference between the subjects is what the data determine
+    diff = values["angle_offset.knee_offset_rad[s1]"] - values["angle_offset.knee_offset_rad[s2]"]
+    assert diff == pytest.approx(16 * deg, abs=2 * deg)
+    assert result.aliased and all(a["round"] == 1 for a in result.aliased)
 
 
 def test_loop_rejects_bad_inputs(tmp_path):

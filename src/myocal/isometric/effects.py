@@ -32,6 +32,9 @@ class EffectParameter:
     scale: float
     unit: str
     score: bool = True  #: tested by the score test (False: a shape parameter, fixed while testing)
+    #: one value per subject (the physics differs between subjects, e.g. a dynamometer re-aligned for
+    #: each), not one shared by all
+    per_subject: bool = False
 
 
 class Effect:
@@ -40,6 +43,9 @@ class Effect:
     name = "effect"
     #: what the effect predicts in the residual (its sensitivity), for reports
     predicts = ""
+    #: why some of its directions may be aliased with free muscle parameters, and what would separate them
+    aliasing_hint = ("its effect on the moments is what a change of the named free parameters would do; fix those "
+                     "parameters, or add data where the two differ")
 
     def parameters(self, leg) -> list[EffectParameter]:
         """The effect's parameters for ``leg`` (:class:`myocal.body.leg.Leg`), neutral values included."""
@@ -121,13 +127,20 @@ class AngleOffset(Effect):
     axis, and soft tissue lets the limb rotate against the attachment, so the true
     angle differs from the recorded one (Arampatzis et al. 2004, J Biomech
     37:1817-1822 report several degrees at the ankle).  ``q_true = q_measured + delta``.
+    The dynamometer is aligned anew for every subject, so each subject has its own offsets
+    (one per joint).
     """
 
     name = "angle_offset"
     predicts = "residual proportional to the slope of the moment-angle curve: of opposite sign on its two flanks"
+    aliasing_hint = ("with constant moment arms an angle offset common to all subjects shifts every muscle-tendon "
+                     "length crossing the joint, exactly as a change of those muscles' SEE slack lengths does; fix "
+                     "the slack lengths, or measure the joint at two or more postures of the other joints (the "
+                     "bi-articular muscles then tell the two apart)")
 
     def parameters(self, leg):
-        return [EffectParameter(f"{j}_offset_rad", 0.0, -25 * DEG, 25 * DEG, 0.1, "rad") for j in JOINTS]
+        return [EffectParameter(f"{j}_offset_rad", 0.0, -25 * DEG, 25 * DEG, 0.1, "rad", per_subject=True)
+                for j in JOINTS]
 
     def true_posture(self, q, theta, ctx):
         return q + ca.vertcat(*[theta[f"{j}_offset_rad"] for j in JOINTS])

@@ -63,7 +63,7 @@ class FreeParameter:
     @property
     def label(self) -> str:
         if self.effect:
-            return f"{self.effect}.{self.name}"
+            return f"{self.effect}.{self.name}" + (f"[{self.subject}]" if self.subject else "")
         where = [w for w in (self.muscle, self.subject) if w]
         return f"{self.name}[{', '.join(where)}]" if where else self.name
 
@@ -104,8 +104,12 @@ class Identification:
             v = start_values.get(f.label, f.start)
             free.append(replace(f, start=float(np.clip(v, f.lower, f.upper))))
         for ep in effect.parameters(self.leg):
-            fp = FreeParameter(ep.name, None, None, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name, ep.unit)
-            free.append(replace(fp, start=float(start_values.get(fp.label, ep.neutral))))
+            shared = f"{effect.name}.{ep.name}"
+            for owner in ([s.id for s in self.subjects] if ep.per_subject else [None]):
+                fp = FreeParameter(ep.name, None, owner, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name, ep.unit)
+                # a per-subject parameter starts from its own value, else from the shared one
+                start = start_values.get(fp.label, start_values.get(shared, ep.neutral))
+                free.append(replace(fp, start=float(start)))
         return replace(self, free=free, effects=list(self.effects) + [effect])
 
     def joint_ranges(self) -> dict:
@@ -267,8 +271,13 @@ class _Symbols:
         self.z = ca.SX.sym("z", len(free))
         self.theta = [f.scale * self.z[j] for j, f in enumerate(free)]
         self.lookup = {(f.name, f.muscle, f.subject): j for j, f in enumerate(free) if f.effect is None}
-        self.effect = {e.name: {f.name: self.theta[j] for j, f in enumerate(free) if f.effect == e.name}
-                       for e in ident.effects}
+        self._effect = {(f.effect, f.name, f.subject): self.theta[j] for j, f in enumerate(free) if f.effect}
+        self._effect_names = {e.name: [p.name for p in e.parameters(ident.leg)] for e in ident.effects}
+
+    def effect(self, name: str, subject: str) -> dict:
+        """The parameter symbols of effect ``name`` as seen by ``subject`` (its own where per subject)."""
+        return {p: self._effect.get((name, p, subject), self._effect.get((name, p, None)))
+                for p in self._effect_names[name]}
 
     def value(self, name, muscle, subject, default):
         """The symbol of a free parameter (per subject first, then shared), or ``default``."""
@@ -301,7 +310,7 @@ def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject) -> l
         values = {n: sym.value(n, muscle.name, subject.id, base[k]) for k, n in enumerate(HILL_PARAMETERS)}
         ctx = Context(subject=subject, muscle=muscle.name, joint_ranges=ranges)
         for e in ident.effects:
-            values = e.muscle_parameters(values, sym.effect[e.name], ctx)
+            values = e.muscle_parameters(values, sym.effect(e.name, subject.id), ctx)
         for name in LENGTH_PARAMETERS:
             values[name] = values[name] * factor
         values["max_isometric_force"] = values["max_isometric_force"] * strength
@@ -325,7 +334,7 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
         q = ca.DM(data.postures_rad[i])
         ctx = Context(subject=subject, task=task, joint_ranges=ranges)
         for e in effects:
-            q = e.true_posture(q, sym.effect[e.name], ctx)
+            q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
         for m, muscle in enumerate(scaled.muscles):
             agonist = activations[m] > 0
             if muscle.path.moment_arms[j_axis] == 0.0 or not (agonist or antagonists_act):
@@ -336,15 +345,15 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
             a = activations[m]
             for e in effects:
                 if e.changes_path():
-                    lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect[e.name], mctx)
-                a = e.activation(a, sym.effect[e.name], mctx)
+                    lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
+                a = e.activation(a, sym.effect(e.name, subject.id), mctx)
             pairs.columns.append(columns[m])
             pairs.a.append(a)
             pairs.lm.append(lm)
             pairs.terms.append((offset + i, task.direction * r[j_axis], len(pairs.columns) - 1))
         extra = 0
         for e in effects:
-            extra = extra + e.extra_moment(q, sym.effect[e.name], ctx)
+            extra = extra + e.extra_moment(q, sym.effect(e.name, subject.id), ctx)
         pairs.terms.append((offset + i, extra, None))
     pairs.measured.extend(data.moment_Nm)
     pairs.weights.extend(task_weights(subject, ident.spec.weighting, ident.spec))

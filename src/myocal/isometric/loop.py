@@ -159,8 +159,20 @@ def score_test(result: FitResult, effect) -> dict:
     if not chosen:
         return {"effect": effect.name, "statistic": 0.0, "df": 0, "p_value": 1.0,
                 "note": "no feasible descent direction"}
-    cols = interior + chosen
-    Jc = J[:, cols]
+    scales = np.array([f.scale for f in ident.free])
+    Jz = J * scales[None, :]
+    labels = [f.label for f in ident.free]
+    aliased, testable = aliasing(Jz[:, interior], Jz[:, chosen], [labels[j] for j in interior],
+                                 [labels[j] for j in chosen])
+    for a in aliased:
+        a["effect"] = effect.name
+        a["hint"] = effect.aliasing_hint
+    if testable.shape[1] == 0:
+        return {"effect": effect.name, "statistic": 0.0, "df": 0, "p_value": 1.0, "aliased": aliased,
+                "note": "every direction of the effect is aliased with the free parameters: the data cannot show it"}
+    # the score test of the directions that are not aliased: columns of the free parameters and an
+    # orthonormal basis of the candidate's remaining sensitivities
+    Jc = np.hstack([Jz[:, interior], testable])
     dof = max(int(mask.sum()) - len(interior), 1)
     s2 = float(e @ e) / dof
     g = Jc.T @ e
@@ -168,8 +180,57 @@ def score_test(result: FitResult, effect) -> dict:
         statistic = float(g @ np.linalg.lstsq(Jc.T @ Jc, g, rcond=1e-12)[0] / s2)
     except np.linalg.LinAlgError:
         statistic = 0.0
-    df = len(chosen)
-    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(stats.chi2.sf(statistic, df))}
+    df = testable.shape[1]
+    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(stats.chi2.sf(statistic, df)),
+            "aliased": aliased}
+
+
+#: A candidate's direction whose sensitivity has at least this cosine with the span of the free
+#: parameters' sensitivities (principal angle below 8 deg) cannot be learnt from the data.
+ALIAS_COSINE = 0.99
+
+
+def _orthonormal(M: np.ndarray, rtol: float = 1e-10):
+    """``(Q, V / S)``: an orthonormal basis of the columns of ``M`` and the map from its coordinates back
+    to combinations of the columns (``M @ (V / S) = Q``)."""
+    U, S, Vt = np.linalg.svd(M, full_matrices=False)
+    keep = S > rtol * max(S.max(initial=0.0), 1e-300)
+    return U[:, keep], Vt[keep].T / S[keep]
+
+
+def aliasing(A: np.ndarray, B: np.ndarray, a_labels: list, b_labels: list, cosine: float = ALIAS_COSINE):
+    """Directions of the candidate's parameters (columns of ``B``) whose sensitivities lie (nearly) in the span
+    of the free parameters' (columns of ``A``): principal angles between the two column spaces.
+
+    Returns ``(aliased, free_basis)``: per aliased direction its cosine, the candidate-parameter direction
+    and the free-parameter combination that mimics it; and an orthonormal basis (in data space) of the
+    candidate's remaining directions, which the score test then tests (Bjorck & Golub 1973, Math Comp
+    27:579-594, for principal angles by SVD).
+    """
+    QA, _ = _orthonormal(A)
+    QB, to_b = _orthonormal(B)
+    if QB.shape[1] == 0:
+        return [], QB
+    P, sigma, Rt = np.linalg.svd(QA.T @ QB, full_matrices=True) if QA.shape[1] else (None, np.zeros(0), np.eye(QB.shape[1]))
+    sigma = np.concatenate([sigma, np.zeros(QB.shape[1] - sigma.size)])
+    R = Rt.T
+    aliased, remaining = [], []
+    pinv_A = np.linalg.pinv(A) if QA.shape[1] else None
+    for k in range(QB.shape[1]):
+        if sigma[k] < cosine:
+            remaining.append(k)
+            continue
+        w = to_b @ R[:, k]
+        w = w / np.linalg.norm(w)
+        w = w if w[np.argmax(np.abs(w))] > 0 else -w
+        mimic = pinv_A @ (QB @ R[:, k])
+        mimic = mimic / max(np.linalg.norm(mimic), 1e-300)
+        order = np.argsort(-np.abs(mimic))
+        aliased.append({"cosine": float(min(sigma[k], 1.0)),
+                        "direction": {b_labels[i]: round(float(w[i]), 4) for i in np.argsort(-np.abs(w))
+                                      if abs(w[i]) >= 0.05},
+                        "with": [a_labels[i] for i in order[:8] if abs(mimic[i]) >= 0.1]})
+    return aliased, QB @ R[:, remaining]
 
 
 #: Extra starts of a refit: the effect's parameters drawn inside their bounds (the rest warm).
@@ -267,6 +328,7 @@ class LoopResult:
     rankings: list = field(default_factory=list)
     effects_added: list = field(default_factory=list)
     wall_time_s: float = 0.0
+    aliased: list = field(default_factory=list)  #: aliased directions met in the score tests, with their round
 
 
 def check_subjects(ident: Identification) -> None:
@@ -299,7 +361,8 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log):
         entry["heldout_rms_after_Nm"] = cv["rms_Nm"]
         entry["evidence"].update({"heldout_paired_t": test["t"], "heldout_p_value": test["p_value"],
                                   "heldout_points": test["n"], "folds_converged": cv["converged"],
-                                  "effect_parameters": {e.parameter.name: e.value for e in cand.estimates
+                                  "effect_parameters": {e.parameter.label.split(".", 1)[1]: e.value
+                                                        for e in cand.estimates
                                                         if e.parameter.effect == effect.name}})
         ok = cv["converged"] and test["p_value"] < HELDOUT_ALPHA and cv["rms_Nm"] < current_cv["rms_Nm"]
         trial = (ok, test["t"], entry, cand, cv)
@@ -368,13 +431,19 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
     baseline, current_cv = current, cross_validate(current)
     baseline_cv, baseline_analysis = current_cv, residual_analysis(current)
-    steps, rankings, added = [], [], []
+    steps, rankings, added, aliased = [], [], [], []
     for _ in range(max_steps):
         remaining = [n for n in names if n not in added]
         if not remaining:
             break
         ranked = sorted((score_test(current, make_effect(n)) for n in remaining), key=lambda r: r["p_value"])
         rankings.append(ranked)
+        aliased += [{**a, "round": len(rankings)} for r in ranked for a in r.get("aliased", [])]
+        for r in ranked:
+            if r.get("aliased"):
+                log(f"  {r['effect']}: {len(r['aliased'])} direction(s) aliased with "
+                    f"{', '.join(sorted({w for a in r['aliased'] for w in a['with']})[:4])}...; tested the other "
+                    f"{r['df']}")
         log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
         trials = [_try_candidate(current, current_cv, r, log)
                   for r in [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]]
@@ -394,7 +463,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         # the final model gets the uncertainty analysis of a full fit
         current = solve(current.ident, verbose=False, x0=current.x)
     return LoopResult(baseline, current, baseline_cv, current_cv, baseline_analysis, residual_analysis(current),
-                      steps, rankings, added, time.perf_counter() - start)
+                      steps, rankings, added, time.perf_counter() - start, aliased)
 
 
 def task_rms(result: FitResult, errors=None) -> dict:

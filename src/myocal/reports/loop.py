@@ -51,6 +51,7 @@ def loop_dict(result: LoopResult) -> dict:
                      "status": base.status, "residual_analysis": result.baseline_analysis},
         "steps": result.steps,
         "score_tests": result.rankings,
+        "aliased": result.aliased,
         "effects_added": result.effects_added,
         "final": {"rms_Nm": final.rms_Nm(), "heldout_rms_Nm": result.final_cv["rms_Nm"],
                   "rms_per_task_Nm": task_rms(final),
@@ -110,6 +111,20 @@ def report(doc: dict) -> str:
     for k, ranking in enumerate(doc["score_tests"]):
         L.append(f"Round {k + 1}, score tests (Lagrange multiplier, from the NLP sensitivities at the current optimum): "
                  + ", ".join(f"`{r['effect']}` p = {r['p_value']:.2g}" for r in ranking))
+        L.append("")
+    if doc.get("aliased"):
+        L += ["Directions of candidates that the data cannot show (their sensitivity lies in the span of the free "
+              "parameters': principal-angle cosine >= "
+              f"{loop.ALIAS_COSINE}); they were left out of the score test, the rest was tested:", ""]
+        seen = set()
+        for a in doc["aliased"]:
+            key = (a["effect"], tuple(sorted(a["direction"])), a["round"])
+            if key in seen:
+                continue
+            seen.add(key)
+            direction = " ".join(f"{w:+.2f} {k}" for k, w in a["direction"].items())
+            L.append(f"- round {a['round']}, `{a['effect']}`: `{direction}` (cosine {a['cosine']:.4f}) looks like a "
+                     f"change of {', '.join(f'`{w}`' for w in a['with'])}: {a['hint']}.")
         L.append("")
     if doc["steps"]:
         L += ["| effect | accepted | RMS before | RMS after | held-out before | held-out after | score p | held-out p |",
