@@ -207,15 +207,18 @@ def aliasing(A: np.ndarray, B: np.ndarray, a_labels: list, b_labels: list, cosin
     candidate's remaining directions, which the score test then tests (Bjorck & Golub 1973, Math Comp
     27:579-594, for principal angles by SVD).
     """
-    QA, _ = _orthonormal(A)
-    QB, to_b = _orthonormal(B)
+    # Free-parameter directions that barely move the moments (singular value below 1e-6 of the largest,
+    # in scaled units: a parameter the data are insensitive to) could mimic an effect only by moving a
+    # million times their scale; they do not count as spanning anything.
+    QA, _ = _orthonormal(A, rtol=1e-6)
+    QB, to_b = _orthonormal(B, rtol=1e-6)
     if QB.shape[1] == 0:
         return [], QB
     P, sigma, Rt = np.linalg.svd(QA.T @ QB, full_matrices=True) if QA.shape[1] else (None, np.zeros(0), np.eye(QB.shape[1]))
     sigma = np.concatenate([sigma, np.zeros(QB.shape[1] - sigma.size)])
     R = Rt.T
     aliased, remaining = [], []
-    pinv_A = np.linalg.pinv(A) if QA.shape[1] else None
+    pinv_A = np.linalg.pinv(A, rcond=1e-6) if QA.shape[1] else None
     for k in range(QB.shape[1]):
         if sigma[k] < cosine:
             remaining.append(k)
@@ -375,6 +378,11 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log):
     return trial
 
 
+def _n_parameters(trial) -> int:
+    """Free parameters the candidate of ``trial`` adds (per-subject ones counted per subject)."""
+    return sum(1 for f in trial[3].ident.free if f.effect == trial[2]["effect"])
+
+
 def _choose(trials, leg):
     """Among the candidates that pass, the one that explains the held-out data best -- unless one
     with fewer parameters is not significantly worse (parsimony: a flexible effect can mimic a
@@ -382,9 +390,9 @@ def _choose(trials, leg):
     passing = sorted((t for t in trials if t[0]), key=lambda t: t[4]["rms_Nm"])
     best = passing[0] if passing else None
     if best is not None:
-        n_best = len(make_effect(best[2]["effect"]).parameters(leg))
+        n_best = _n_parameters(best)
         for t in passing[1:]:
-            n_t = len(make_effect(t[2]["effect"]).parameters(leg))
+            n_t = _n_parameters(t)
             if n_t < n_best and paired_improvement(t[4], best[4])["p_value"] >= HELDOUT_ALPHA:
                 t[2]["evidence"]["chosen_for_parsimony_over"] = best[2]["effect"]
                 best, n_best = t, n_t
