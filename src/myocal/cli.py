@@ -203,6 +203,41 @@ def _cmd_loop(args) -> int:
     return 0
 
 
+def _cmd_design(args) -> int:
+    from .body.leg import TASKS
+    from .isometric.design import design
+    from .isometric.identification import resolve
+    from .isometric.problem import load_problem
+    from .reports.design import write_design
+    import numpy as np
+
+    spec = load_problem(args.problem)
+    fit = Path(args.fit)
+    if not fit.is_file():
+        raise InputError(fit, "no such fit result (give the fit.json of `myocal fit` on this problem)")
+    inputs = spec.input_paths(args.subjects) + [fit]
+    out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_design",
+                              inputs, "design")
+    names = {t.value: t for t in TASKS}
+    tasks = None
+    if args.tasks:
+        unknown = [t for t in args.tasks if t not in names]
+        if unknown:
+            raise InputError("--tasks", f"unknown task(s) {', '.join(unknown)}; expected some of {', '.join(names)}")
+        tasks = [names[t] for t in args.tasks]
+    ident = resolve(spec, args.subjects)
+    try:
+        d = design(ident, fit, args.points, tasks)
+    except ValueError as exc:
+        raise InputError("--points", str(exc)) from None
+    write_design(out, d, spec.path, fit.resolve(), [s.id for s in ident.subjects], inputs)
+    shrunk = [b / a for a, b in zip(d.ci95_halfwidth_today, d.ci95_halfwidth_with_design) if a > 0]
+    print(f"design: {len(d.points)} postures of {d.candidates} candidates (D-optimal, greedy); predicted 95 % "
+          f"half-widths shrink to {100 * float(np.median(shrunk)) if shrunk else float('nan'):.0f} % of today's "
+          f"(median); wrote {out}/design.csv and design.json")
+    return 0
+
+
 def _cmd_synth(args) -> int:
     import numpy as np
 
@@ -499,6 +534,24 @@ def _add_loop(sub) -> None:
     p.set_defaults(func=_cmd_loop)
 
 
+def _add_design(sub) -> None:
+    p = sub.add_parser("design", help="propose the postures that most shrink the parameter uncertainty",
+                       description="Experiment design: from a fit of a problem, choose the N postures (task and "
+                                   "hip, knee, ankle angles within each task's reachable range), each measured on "
+                                   "every subject, that maximise the determinant of the Fisher information of the "
+                                   "free parameters at the fitted values (D-optimal, greedy). Writes design.csv "
+                                   "(task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg) and design.json "
+                                   "(predicted 95 %% half-widths per parameter with today's data and with the "
+                                   "design).")
+    p.add_argument("problem", help="problem file (problems/*.toml)")
+    p.add_argument("--fit", required=True, metavar="FIT.json", help="fit.json of `myocal fit` on this problem")
+    p.add_argument("--points", required=True, type=_positive(int, 10000), metavar="N", help="postures to propose")
+    p.add_argument("--tasks", nargs="+", metavar="TASK", help="restrict the design to these tasks")
+    p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problem's subjects")
+    p.add_argument("--out", help="output folder (default results/<problem name>_design/)")
+    p.set_defaults(func=_cmd_design)
+
+
 def _add_synth(sub) -> None:
     p = sub.add_parser("synth", help="generate subject folders from a parameter set, planted effects and noise",
                        description="Write synthetic subjects in the subject format from a known parameter set plus "
@@ -583,7 +636,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "derivatives).")
     parser.add_argument("--version", action="version", version=f"myocal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_moments, _add_fit, _add_compare, _add_codegen, _add_loop, _add_synth, _add_stretch, _add_params):
+    for add in (_add_moments, _add_fit, _add_compare, _add_codegen, _add_loop, _add_design, _add_synth,
+                _add_stretch, _add_params):
         add(sub)
     return parser
 

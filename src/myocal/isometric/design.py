@@ -1,0 +1,196 @@
+"""Experiment design: the postures that would most shrink the parameter uncertainty.
+
+Given a problem, its subjects and a fit, every candidate posture (a task, and the three
+joint angles within the task's reachable range) is scored by the information that
+measuring it on every subject would add about the free parameters, evaluated at the
+fitted values: ``F = F_data + sum_candidates G^T G``, with ``G`` the sensitivities
+d(moment)/d(z) of that posture for each subject divided by the noise SD expected there
+(``z = parameter / scale``).  The design is D-optimal (it maximises ``log det F``, i.e.
+minimises the volume of the confidence ellipsoid; Atkinson, Donev & Tobias 2007,
+*Optimum Experimental Designs*, ch. 9-11), chosen greedily one posture at a time with
+the matrix determinant lemma ``log det(F + G^T G) = log det F + log det(I + G F^-1 G^T)``.
+Numerics only: the sensitivities come from the identification NLP itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..body.leg import ANGLE_COLUMNS, TASKS, Task
+from ..errors import InputError
+from ..fileio import read_user_json
+from .identification import (Identification, compiled, equilibrium_start, noise_sd_Nm, total_jacobian)
+from .subjects import IsometricData, Subject
+
+#: Range of each joint a dynamometer can hold it at in a maximal isometric effort, deg.
+REACHABLE_DEG = {"hip": (-20.0, 90.0), "knee": (0.0, 110.0), "ankle": (-30.0, 25.0)}
+#: Postures of the other joints offered for each task's joint, deg.
+OTHER_DEG = {"hip": {"knee_flexion_deg": (0.0, 45.0, 90.0), "ankle_dorsiflexion_deg": (0.0,)},
+             "knee": {"hip_flexion_deg": (0.0, 45.0, 90.0), "ankle_dorsiflexion_deg": (0.0,)},
+             "ankle": {"hip_flexion_deg": (0.0, 45.0, 90.0), "knee_flexion_deg": (0.0, 45.0, 90.0)}}
+STEP_DEG = 10.0
+_Z95 = 1.959963984540054
+
+
+def candidate_postures(tasks=None, step_deg: float = STEP_DEG) -> list[tuple[Task, np.ndarray]]:
+    """Every (task, posture in deg) of the candidate grid: the task's joint every ``step_deg`` over its
+    reachable range, the other joints on :data:`OTHER_DEG`."""
+    out = []
+    for task in tasks or TASKS:
+        joint = task.value.split("_")[0]
+        lo, hi = REACHABLE_DEG[joint]
+        sweep = np.arange(lo, hi + 1e-9, step_deg)
+        others = OTHER_DEG[joint]
+        names = list(others)
+        grids = np.meshgrid(sweep, *[np.asarray(others[n], float) for n in names], indexing="ij")
+        columns = {task.angle_column: grids[0].ravel(), **{n: g.ravel() for n, g in zip(names, grids[1:])}}
+        for row in np.column_stack([columns[c] for c in ANGLE_COLUMNS]):
+            out.append((task, row))
+    return out
+
+
+def fitted_values(fit_path: Path, ident: Identification) -> dict:
+    """The fitted value of every free parameter of ``ident`` from a fit.json, by label."""
+    doc = read_user_json(fit_path, "fit result")
+    try:
+        values = {p["label"]: p["value"] for p in doc["parameters"]}
+    except (KeyError, TypeError):
+        raise InputError(fit_path, "not a fit.json: expected a 'parameters' list with 'label' and 'value'") from None
+    missing = [f.label for f in ident.free if f.label not in values]
+    if missing:
+        raise InputError(fit_path, f"the fit has no value for {', '.join(missing[:5])}"
+                                   f"{' ...' if len(missing) > 5 else ''}: it is not a fit of this problem")
+    for f in ident.free:
+        v = values[f.label]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise InputError(fit_path, f"parameter {f.label}: expected a finite number, found {v!r}")
+        slack = 1e-6 * max(1.0, abs(f.lower), abs(f.upper))  # Ipopt relaxes bounds by 1e-8 relative
+        if not f.lower - slack <= v <= f.upper + slack:
+            raise InputError(fit_path, f"parameter {f.label} = {v:g} lies outside the problem's bounds "
+                                       f"{f.lower:g}..{f.upper:g}")
+    return {f.label: float(values[f.label]) for f in ident.free}
+
+
+def _at(ident: Identification, values: dict) -> tuple[Identification, np.ndarray]:
+    """``ident`` with its starts at ``values`` and the NLP point ``[z; lce]`` there."""
+    free = [replace(f, start=float(np.clip(values[f.label], f.lower, f.upper))) for f in ident.free]
+    moved = replace(ident, free=free)
+    asm = compiled(moved)
+    x = equilibrium_start(moved, asm, np.array([f.start / f.scale for f in free]))
+    if x is None:
+        raise ValueError("no isometric equilibrium at the fitted parameters")
+    return moved, x
+
+
+def _sensitivities(ident: Identification, values: dict, postures) -> np.ndarray:
+    """d(moment)/d(z) of every candidate posture for every subject: (subjects, candidates, free)."""
+    spec = replace(ident.spec, weighting="none", noise_sd_Nm=None, noise_sd_relative=None, noise_sd_from_data=False)
+    tasks = tuple(t for t, _ in postures)
+    angles = np.array([q for _, q in postures])
+    subjects = [replace(s, data=IsometricData(tasks, angles, np.ones(len(tasks)))) for s in ident.subjects]
+    probe, x = _at(replace(ident, spec=spec, subjects=subjects), values)
+    J, _ = total_jacobian(compiled(probe), x, probe.free)  # weights 1: d moment / d parameter
+    J = J * np.array([f.scale for f in probe.free])[None, :]
+    return J.reshape(len(subjects), len(postures), -1)
+
+
+def _expected_noise(ident: Identification, fit_doc_rms: dict, postures) -> np.ndarray:
+    """The noise SD expected at each candidate for each subject, N m: the declared noise of the
+    subject's points of the same task (else of all its points); with no noise declared, the fit's
+    RMS residual of that subject and task (else of the subject)."""
+    sd = np.zeros((len(ident.subjects), len(postures)))
+    for i, s in enumerate(ident.subjects):
+        if ident.spec.noise_declared:
+            own = noise_sd_Nm(s, ident.spec)
+            per_task = {t: float(np.sqrt(np.mean(own[[x is t for x in s.data.tasks]] ** 2)))
+                        for t in s.data.task_set}
+            overall = float(np.sqrt(np.mean(own ** 2)))
+        else:
+            rms = fit_doc_rms.get(s.id, {})
+            per_task = {t: rms[t.value] for t in s.data.task_set if rms.get(t.value)}
+            overall = rms.get("all") or 1.0
+        for k, (task, _) in enumerate(postures):
+            sd[i, k] = per_task.get(task, overall)
+    return sd
+
+
+@dataclass
+class Design:
+    points: list  #: (task, posture deg) chosen, in the order chosen
+    labels: list
+    ci95_halfwidth_today: np.ndarray  #: physical units; nan where not identifiable today
+    ci95_halfwidth_with_design: np.ndarray
+    log_det_gain: float
+    candidates: int
+    noise: str
+    identifiable_today: bool
+    gains: list = field(default_factory=list)  #: log det gain of each chosen point
+
+
+def _information_today(ident: Identification, values: dict) -> tuple[np.ndarray, str]:
+    """The data's Fisher information at the fitted values in z units (priors included), and what it assumes."""
+    moved, x = _at(ident, values)
+    asm = compiled(moved)
+    J, e = total_jacobian(asm, x, moved.free)
+    Jz = J * np.array([f.scale for f in moved.free])[None, :]
+    if ident.spec.noise_declared:
+        s2, noise = 1.0, "declared in the problem"
+    else:
+        s2 = float(e @ e) / max(e.size - len(moved.free), 1)
+        noise = "estimated from the fit's residual (no noise declared)"
+    F = Jz.T @ Jz / s2
+    F += np.diag([(f.scale / f.prior_sd) ** 2 if f.has_prior else 0.0 for f in moved.free])
+    return F, noise
+
+
+def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> Design:
+    """The ``n_points`` postures (each measured on every subject) that maximise ``log det F``, greedily."""
+    if n_points < 1:
+        raise ValueError("the design needs at least one point")
+    values = fitted_values(fit_path, ident)
+    doc = read_user_json(fit_path, "fit result")
+    rms = {sid: s.get("rms_Nm", {}) for sid, s in doc.get("subjects", {}).items()}
+    # new postures only: a data file holds each (task, posture) once
+    measured = {(t, tuple(np.round(q, 6))) for s in ident.subjects for t, q in zip(s.data.tasks, s.data.angles_deg)}
+    postures = [(t, q) for t, q in candidate_postures(tasks) if (t, tuple(np.round(q, 6))) not in measured]
+    if n_points > len(postures):
+        raise ValueError(f"only {len(postures)} candidate postures for {n_points} points")
+    G = _sensitivities(ident, values, postures) / _expected_noise(ident, rms, postures)[:, :, None]
+    F, noise = _information_today(ident, values)
+    p = F.shape[0]
+    scales = np.array([f.scale for f in ident.free])
+    lam, V = np.linalg.eigh(F)
+    null = lam <= 1e-8 * lam.max()
+    identifiable = not null.any()
+    # today's covariance on the determined directions; a parameter loaded on an undetermined one has none
+    cov_today = (V[:, ~null] / lam[~null]) @ V[:, ~null].T
+    undetermined = (V[:, null] ** 2).sum(axis=1) > 1e-4
+    # a ridge far below any determined direction keeps the greedy steps defined when F is singular
+    ridge = 1e-9 * max(np.trace(F) / p, 1e-300)
+    Fk = F + ridge * np.eye(p)
+    chosen, gains = [], []
+    available = np.ones(len(postures), bool)
+    for _ in range(n_points):
+        Finv = np.linalg.inv(Fk)
+        best, best_gain = -1, -np.inf
+        for k in np.flatnonzero(available):
+            Gk = G[:, k, :]
+            gain = np.linalg.slogdet(np.eye(Gk.shape[0]) + Gk @ Finv @ Gk.T)[1]
+            if gain > best_gain:
+                best, best_gain = k, gain
+        chosen.append(best)
+        gains.append(float(best_gain))
+        available[best] = False
+        Fk = Fk + G[:, best, :].T @ G[:, best, :]
+    cov_after = np.linalg.inv(Fk)
+    half = lambda cov: _Z95 * np.sqrt(np.clip(np.diag(cov), 0, None)) * scales  # noqa: E731
+    return Design(points=[postures[k] for k in chosen], labels=[f.label for f in ident.free],
+                  ci95_halfwidth_today=np.where(undetermined, np.nan, half(cov_today)),
+                  ci95_halfwidth_with_design=half(cov_after), log_det_gain=float(sum(gains)),
+                  candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains)
+
+
+__all__ = ["design", "Design", "candidate_postures", "fitted_values", "REACHABLE_DEG"]

@@ -1,0 +1,66 @@
+"""Outputs of ``myocal design``: design.csv (the postures), design.json (predicted intervals), report.md."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from .. import __version__
+from ..body.leg import ANGLE_COLUMNS
+from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..isometric.design import REACHABLE_DEG, Design
+
+DESIGN_HEADER = ("task",) + ANGLE_COLUMNS
+
+
+def _num(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
+    return {
+        "myocal_version": __version__,
+        "command": " ".join(sys.argv),
+        "problem_file": str(problem),
+        "fit_file": str(fit),
+        "subjects": subjects,
+        "criterion": "D-optimal (maximal log det of the Fisher information at the fitted parameters), greedy; "
+                     "each point measured on every subject",
+        "noise": d.noise,
+        "candidates": d.candidates,
+        "reachable_deg": REACHABLE_DEG,
+        "identifiable_today": d.identifiable_today,
+        "log_det_gain": d.log_det_gain,
+        "points": [{"task": t.value, **{c: float(q[i]) for i, c in enumerate(ANGLE_COLUMNS)}, "log_det_gain": g}
+                   for (t, q), g in zip(d.points, d.gains)],
+        "parameters": [{"label": label, "ci95_halfwidth_today": _num(a), "ci95_halfwidth_with_design": _num(b),
+                        "ratio": _num(b / a) if math.isfinite(a) and a > 0 else None}
+                       for label, a, b in zip(d.labels, d.ci95_halfwidth_today, d.ci95_halfwidth_with_design)],
+    }
+
+
+def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list, inputs: list) -> dict:
+    doc = design_dict(d, problem, fit, subjects)
+    with result_folder(out, "design", inputs) as tmp:
+        lines = [",".join(DESIGN_HEADER)] + [f"{t.value}," + ",".join(f"{v:g}" for v in q) for t, q in d.points]
+        atomic_write_text(tmp / "design.csv", "\n".join(lines) + "\n")
+        atomic_write_json(tmp / "design.json", doc)
+        L = ["# Experiment design", "", f"Problem `{problem}`, fit `{fit}`; {doc['criterion']}.",
+             f"Noise: {d.noise}. {d.candidates} candidate postures.", "",
+             "| # | task | hip flexion (deg) | knee flexion (deg) | ankle dorsiflexion (deg) | log det gain |",
+             "|---|---|---|---|---|---|"]
+        L += [f"| {k + 1} | {p['task']} | {p['hip_flexion_deg']:g} | {p['knee_flexion_deg']:g} | "
+              f"{p['ankle_dorsiflexion_deg']:g} | {p['log_det_gain']:.3g} |" for k, p in enumerate(doc["points"])]
+        L += ["", "Predicted 95 % half-widths (linearised at the fit) with today's data and with the design added:",
+              "", "| parameter | today | with design | ratio |", "|---|---|---|---|"]
+        for p in doc["parameters"]:
+            today = "not identifiable" if p["ci95_halfwidth_today"] is None else f"{p['ci95_halfwidth_today']:.3g}"
+            ratio = "-" if p["ratio"] is None else f"{p['ratio']:.2f}"
+            L.append(f"| {p['label']} | {today} | {p['ci95_halfwidth_with_design']:.3g} | {ratio} |")
+        atomic_write_text(tmp / "report.md", "\n".join(L) + "\n")
+    return doc
+
+
+__all__ = ["write_design", "design_dict", "DESIGN_HEADER"]
