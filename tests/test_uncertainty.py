@@ -358,3 +358,48 @@ def test_shipped_subjects_every_parameter_has_an_interval_or_a_reason():
                 assert e.profile.open_reasons, (name, e.parameter.label)
     # with the priors every interior parameter has a posterior SD
     assert all(e.standard_error is not None for e in result.estimates if e.at_bound is None)
+
+
+# --- a calibration applied to new people ------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_calibration_validated_on_new_subjects_and_baked_to_a_leg_toml(noisy, tmp_path):
+    from myocal.body.leg import load_leg as read_leg
+    from myocal.body.parameter_sets import leg_from_fit
+
+    root, subjects, start = noisy
+    cal = tmp_path / "cal"
+    assert main(["fit", str(write_problem(tmp_path / "cal.toml", start, subjects, extra=NOISE)), "--out", str(cal),
+                 "--quiet", "--figures", "none"]) == 0
+    # the leg TOML of the calibration reads back to exactly the fitted values
+    leg_file = tmp_path / "calibrated.toml"
+    assert main(["params", str(cal / "fit.json"), "--out", str(leg_file)]) == 0
+    baked, direct = read_leg(leg_file), leg_from_fit(cal / "fit.json")
+    for a, b in zip(baked.muscles, direct.muscles):
+        assert a.parameters == b.parameters and a.path == b.path
+    assert main(["params", str(cal / "fit.json"), "--out", str(tmp_path / "x.txt")]) == 2
+    # new subjects (other sizes and noise), only their strength free: a validation of the calibration
+    new = make_subjects(tmp_path / "new", noise_sd=2.0, n_subjects=4, seed=99)
+    for params in (cal / "fit.json", leg_file):
+        problem = tmp_path / f"val_{params.suffix[1:]}.toml"
+        problem.write_text(f"""[model]
+parameters = "{params}"
+parallel_elastic = false
+[subjects]
+folders = ["{new}"]
+[parameters.strength_scale]
+lower = 0.1
+upper = 5.0
+[objective]
+noise_sd_Nm = 2.0
+""")
+        out = tmp_path / f"val_{params.suffix[1:]}"
+        assert main(["fit", str(problem), "--out", str(out), "--quiet", "--figures", "none"]) == 0
+        doc = json.loads((out / "fit.json").read_text())
+        assert doc["rms_Nm"] < 3.0  # the calibration carries over: noise level on unseen subjects
+        if params.suffix == ".json":
+            assert doc["calibration"]["fit_file"] == str(cal / "fit.json")
+            assert "The calibration on new subjects" in (out / "report.md").read_text()
+        else:
+            assert doc["calibration"] is None

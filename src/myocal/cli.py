@@ -54,6 +54,23 @@ def _cmd_params(args) -> int:
     from .muscle.hill import HILL_PARAMETER_UNITS
 
     name, leg = parameter_set(args.params)
+    if args.out is not None:
+        from .body.leg import leg_toml, load_leg
+        from .fileio import atomic_write_text
+
+        out = Path(args.out)
+        if out.suffix.lower() != ".toml":
+            raise InputError(out, "--out names the leg TOML file to write (ending in .toml)")
+        if Path(args.params).exists() and out.resolve() == Path(args.params).resolve():
+            raise InputError(out, "--out would overwrite the parameter file it is made from")
+        if out.is_dir() or not out.parent.is_dir():
+            raise InputError(out, "--out must be a file in an existing folder")
+        text = leg_toml(leg, f"Written by myocal {__version__} from parameter set {args.params}"
+                             + (f" ({leg.source})" if leg.source else ""))
+        atomic_write_text(out, text)
+        load_leg(out)  # what was written reads back
+        print(f"wrote {out}")
+        return 0
     columns = ["max_isometric_force", "optimal_fiber_length", "fiber_width", "tendon_slack_length", "pee_slack_length"]
     print(f"# parameter set {name}: {leg.source} (height {leg.height_m} m)")
     print("muscle".ljust(18) + "".join(f"{c} ({HILL_PARAMETER_UNITS[c]})".rjust(34) for c in columns))
@@ -623,9 +640,13 @@ def _add_stretch(sub) -> None:
 
 
 def _add_params(sub) -> None:
-    p = sub.add_parser("params", help="print a parameter set of the eight-muscle leg",
-                       description="Print the muscle parameters of a parameter set.")
-    p.add_argument("params", nargs="?", default="published", help="published, theoretical or a leg TOML file")
+    p = sub.add_parser("params", help="print (or write as a leg TOML) a parameter set of the eight-muscle leg",
+                       description="Print the muscle parameters of a parameter set, or write them as a leg TOML "
+                                   "file with --out.")
+    p.add_argument("params", nargs="?", default="published",
+                   help="published, theoretical, a leg TOML file or a fit.json (its fitted shared muscle values)")
+    p.add_argument("--out", metavar="LEG.toml", help="write the set as a leg TOML file (e.g. a fit's calibration, "
+                                                     "for [model] parameters of a problem) instead of printing it")
     p.set_defaults(func=_cmd_params)
 
 

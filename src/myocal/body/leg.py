@@ -257,6 +257,24 @@ def load_leg(path=None) -> Leg:
     return leg
 
 
+def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
+    """``leg`` as a leg TOML file (myocal's geometry convention) that :func:`load_leg` reads back unchanged."""
+
+    def number(v):
+        return repr(float(v))
+
+    lines = [f"# {source}", "[model]", f'name = "{name or leg.name}"', 'geometry_convention = "myocal"',
+             f"reference_height_m = {number(leg.height_m)}",  # the height its lengths describe
+             'source = "' + source.replace("\\", "\\\\").replace('"', '\\"') + '"', ""]
+    for m in leg.muscles:
+        lines.append(f"[muscles.{m.name}]")
+        lines += [f"{key} = {number(value)}" for key, value in m.parameters.as_dict().items()]
+        lines.append(f"muscle_tendon_length_neutral = {number(m.path.muscle_tendon_length_neutral)}")
+        lines += [f"moment_arm_{j} = {number(r)}" for j, r in zip(JOINTS, m.path.moment_arms)]
+        lines.append("")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------
 # CasADi functions of the whole leg
 # ---------------------------------------------------------------------------

@@ -4,7 +4,9 @@
   in ``myocal/body/data/leg8_gait2dc.toml``;
 * ``theoretical``: the 1998 paper's morphology-only model, every width 0.54 (van den
   Bogert, Gerritsen & Cole 1998, J Electromyogr Kinesiol 8:119-124);
-* any other value: the path of a leg TOML file (format in :func:`myocal.body.leg.load_leg`).
+* any other value: the path of a leg TOML file (format in :func:`myocal.body.leg.load_leg`), or of a
+  ``fit.json`` of ``myocal fit`` (its parameter set with the fitted shared muscle values:
+  a calibration applied to new subjects).
 
 To add a named set, add an entry to :data:`BUILTIN`.
 """
@@ -14,8 +16,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
+from ..fileio import read_user_json
+from ..muscle import hill
 from .architecture import theoretical_leg
 from .leg import Leg, load_leg
+
+#: fit.json key of each Hill parameter whose key differs from its name (units in the name),
+#: from the Hill model's record.
+JSON_KEYS = {p.name: p.json_key for p in hill.PARAMETERS if p.json_key != p.name}
 
 #: name -> function building the leg at its reference height
 BUILTIN = {
@@ -26,13 +34,59 @@ BUILTIN_PARAMETER_SETS = tuple(BUILTIN)
 
 
 def parameter_set(name_or_path: str) -> tuple[str, Leg]:
-    """``(name, leg)`` of a built-in set or of a leg TOML file."""
+    """``(name, leg)`` of a built-in set, a leg TOML file or a fit.json."""
     if name_or_path in BUILTIN:
         return name_or_path, BUILTIN[name_or_path]()
     path = Path(name_or_path)
     if not path.is_file():
-        raise InputError(path, f"no such parameter file; expected {' or '.join(BUILTIN)} or a leg TOML file")
+        raise InputError(path, f"no such parameter file; expected {' or '.join(BUILTIN)}, a leg TOML file or a "
+                               "fit.json")
+    if path.suffix.lower() == ".json":
+        return path.stem, leg_from_fit(path)
     return path.stem, load_leg(path)
 
 
-__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set"]
+def leg_from_fit(path, _depth: int = 0) -> Leg:
+    """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
+    path = Path(path)
+    doc = read_user_json(path, "fit.json")
+    if not isinstance(doc, dict) or not isinstance(doc.get("muscles"), dict) or not isinstance(doc.get("model"), dict) \
+            or not isinstance(doc["model"].get("parameter_set"), str) \
+            or not all(isinstance(e, dict) for e in doc["muscles"].values()):
+        raise InputError(path, "not a myocal fit.json (expected 'model' with 'parameter_set', and 'muscles' with a "
+                               "table per muscle)")
+    if doc.get("success") is not True:
+        raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
+    if not doc["muscles"]:
+        raise InputError(path, "no fitted muscles: 'muscles' is empty")
+    if _depth > 8:
+        raise InputError(path, "fit.json files name each other as parameter sets in a cycle")
+    try:
+        inner = doc["model"]["parameter_set"]
+        # a fit of a calibration applied to new subjects names the calibration's fit.json
+        _, leg = (inner, leg_from_fit(inner, _depth + 1)) if Path(inner).suffix.lower() == ".json" \
+            else parameter_set(inner)
+    except InputError as exc:
+        raise InputError(path, f"model.parameter_set: {exc}") from None
+    inverse = {v: k for k, v in JSON_KEYS.items()}
+    per_parameter: dict[str, dict] = {}
+    for muscle, entry in doc["muscles"].items():
+        for key, value in entry.items():
+            if key in ("published", "fitted"):
+                continue
+            name = inverse.get(key, key)
+            if name not in hill.HILL_PARAMETERS:
+                raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
+            error = hill.MODEL.parameter(name).problem(value)
+            if error is not None:
+                raise InputError(path, f"muscles.{muscle}.{key}: {error}; refusing to bake it")
+            per_parameter.setdefault(name, {})[muscle] = value
+    try:
+        return leg.with_muscle_parameters(**per_parameter)
+    except KeyError as exc:
+        raise InputError(path, str(exc.args[0])) from None
+
+
+
+
+__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set", "leg_from_fit", "JSON_KEYS"]

@@ -21,9 +21,7 @@ from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
 
-#: fit.json key of each Hill parameter whose key differs from its name (units in the name),
-#: from the Hill model's record.
-JSON_KEYS = {p.name: p.json_key for p in hill.PARAMETERS if p.json_key != p.name}
+from ..body.parameter_sets import JSON_KEYS, leg_from_fit  # noqa: F401  (leg_from_fit: re-exported)
 
 
 def json_key(name: str) -> str:
@@ -228,6 +226,23 @@ def separating_data(result: FitResult, combination: dict) -> str:
     return "; ".join(text)
 
 
+def calibration_dict(spec) -> dict | None:
+    """When the problem's parameter set is a fit.json (a calibration applied to new subjects): that fit's
+    own errors, to set beside the new subjects'."""
+    path = Path(spec.parameter_set)
+    if path.suffix.lower() != ".json" or not path.is_file():
+        return None
+    doc = read_user_json(path, "fit.json")
+    per_task: dict[str, list] = {}
+    for s in (doc.get("subjects") or {}).values():
+        for task, v in (s.get("rms_Nm") or {}).items():
+            if task != "all" and isinstance(v, (int, float)):
+                per_task.setdefault(task, []).append(float(v))
+    return {"fit_file": str(path), "problem": doc.get("problem"), "rms_Nm": doc.get("rms_Nm"),
+            "subjects": list((doc.get("subjects") or {}).keys()),
+            "rms_per_task_Nm": {t: float(np.sqrt(np.mean(np.square(v)))) for t, v in per_task.items()}}
+
+
 def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
     """The content of ``fit.json``."""
     spec, leg = result.ident.spec, result.ident.leg
@@ -258,48 +273,13 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         else {"prior_free_stage": result.prior_stage,
               "method": "MAP: Gaussian priors as penalties 0.5 s^2 ((value - mean) / sd)^2 on the cost; with an "
                         "undeclared noise s^2 comes from a first, prior-free fit (prior_free_stage)"},
+        "calibration": calibration_dict(spec),
         "equilibrium_mismatch_Nm": _num(result.equilibrium_mismatch_Nm),
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
         "warnings": [w for s in result.ident.subjects for w in s.warnings],
     }
-
-
-def leg_from_fit(path) -> Leg:
-    """The leg of a ``fit.json``: its parameter set with the fitted (shared) muscle values."""
-    path = Path(path)
-    doc = read_user_json(path, "fit.json")
-    if not isinstance(doc, dict) or not isinstance(doc.get("muscles"), dict) or not isinstance(doc.get("model"), dict) \
-            or not isinstance(doc["model"].get("parameter_set"), str) \
-            or not all(isinstance(e, dict) for e in doc["muscles"].values()):
-        raise InputError(path, "not a myocal fit.json (expected 'model' with 'parameter_set', and 'muscles' with a "
-                               "table per muscle)")
-    if doc.get("success") is not True:
-        raise InputError(path, "the fit did not converge (success is not true); refusing to bake its parameters")
-    if not doc["muscles"]:
-        raise InputError(path, "no fitted muscles: 'muscles' is empty")
-    try:
-        _, leg = parameter_set(doc["model"]["parameter_set"])
-    except InputError as exc:
-        raise InputError(path, f"model.parameter_set: {exc}") from None
-    inverse = {v: k for k, v in JSON_KEYS.items()}
-    per_parameter: dict[str, dict] = {}
-    for muscle, entry in doc["muscles"].items():
-        for key, value in entry.items():
-            if key in ("published", "fitted"):
-                continue
-            name = inverse.get(key, key)
-            if name not in hill.HILL_PARAMETERS:
-                raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")
-            error = hill.MODEL.parameter(name).problem(value)
-            if error is not None:
-                raise InputError(path, f"muscles.{muscle}.{key}: {error}; refusing to bake it")
-            per_parameter.setdefault(name, {})[muscle] = value
-    try:
-        return leg.with_muscle_parameters(**per_parameter)
-    except KeyError as exc:
-        raise InputError(path, str(exc.args[0])) from None
 
 
 def _inputs(result: FitResult) -> list:
@@ -437,6 +417,20 @@ def report_markdown(doc: dict, result: FitResult) -> str:
             v, v0, pct = s["rms_Nm"].get(t), s["start_rms_Nm"].get(t), s["rms_percent_of_peak"].get(t)
             cells.append("-" if v is None else f"{v:.1f} ({v0:.1f}) {pct:.0f}%")
         L.append(f"| {sid} | {s['strength_scale']:.3f} | " + " | ".join(cells) + f" | {s['rms_Nm']['all']:.1f} |")
+    cal = doc.get("calibration")
+    if cal:
+        L += ["", "## The calibration on new subjects", "",
+              f"The muscle parameters come from the fit `{cal['fit_file']}` (problem `{cal['problem']}`, subjects "
+              f"{', '.join(cal['subjects'])}); here they meet subjects that fit did not see. RMS per task in N m, the "
+              "new subjects (over all of them) beside the calibration's own subjects:", "",
+              "| task | new subjects | calibration's subjects |", "|---|---|---|"]
+        for t in tasks:
+            new = [s["rms_Nm"].get(t) for s in doc["subjects"].values() if s["rms_Nm"].get(t) is not None]
+            own = cal["rms_per_task_Nm"].get(t)
+            if new or own is not None:
+                rms_new = f"{float(np.sqrt(np.mean(np.square(new)))):.2f}" if new else "-"
+                L.append(f"| {t} | {rms_new} | {'-' if own is None else format(own, '.2f')} |")
+        L.append(f"| all | {doc['rms_Nm']:.2f} | {'-' if cal['rms_Nm'] is None else format(cal['rms_Nm'], '.2f')} |")
     L += ["", "## Fitted muscle parameters", "",
           "| muscle | width | published width | SEE slack (m) | published SEE slack (m) |", "|---|---|---|---|---|"]
     for name, m in doc["muscles"].items():
