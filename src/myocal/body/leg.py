@@ -68,8 +68,44 @@ class Task(Enum):
     def angle_column(self) -> str:
         return ANGLE_COLUMNS[self.joint_index]
 
+    @property
+    def passive(self) -> bool:
+        return False
+
+
+class PassiveTask(Enum):
+    """Passive sweeps: one joint moved with every muscle relaxed (``passive.csv``).  The moment is
+    positive in the moving joint's flexion / dorsiflexion direction (Silder et al. 2007's convention)."""
+
+    HIP = "passive_hip"
+    KNEE = "passive_knee"
+    ANKLE = "passive_ankle"
+
+    @property
+    def joint(self) -> str:
+        return self.value.split("_")[1]
+
+    @property
+    def joint_index(self) -> int:
+        return JOINTS.index(self.joint)
+
+    @property
+    def direction(self) -> int:
+        return 1
+
+    @property
+    def angle_column(self) -> str:
+        return ANGLE_COLUMNS[self.joint_index]
+
+    @property
+    def passive(self) -> bool:
+        return True
+
 
 TASKS = tuple(Task)
+PASSIVE_TASKS = tuple(PassiveTask)
+#: every kind of data point: the six maximal isometric tasks, then the passive sweeps
+ALL_TASKS = TASKS + PASSIVE_TASKS
 
 
 @dataclass(frozen=True)
@@ -122,7 +158,9 @@ class Leg:
             raise KeyError(f"unknown muscle {muscle_name!r}; the leg has {', '.join(self.muscle_names)}") from None
 
     def agonists(self, task: Task) -> tuple[int, ...]:
-        """Indices of the muscles whose moment acts in the task's direction."""
+        """Indices of the muscles whose moment acts in the task's direction (none in a passive sweep)."""
+        if task.passive:
+            return ()
         j = task.joint_index
         return tuple(i for i, m in enumerate(self.muscles) if task.direction * m.path.moment_arms[j] > 0)
 

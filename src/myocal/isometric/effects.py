@@ -166,7 +166,7 @@ class Coactivation(Effect):
         return True
 
     def activation(self, a, theta, ctx):
-        if ctx.agonist:
+        if ctx.agonist or ctx.task.passive:  # a relaxed (passive) sweep has no antagonists
             return a
         return theta[f"{JOINTS[ctx.task.joint_index]}_antagonist_activation"]
 

@@ -186,6 +186,11 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     if len(set(labels)) != len(labels):
         raise InputError(spec.path, "a parameter is declared free twice")
     n_points = sum(len(s.data) for s in subjects)
+    passive = [s.id for s in subjects if any(t.passive for t in s.data.tasks)]
+    if passive and not spec.options.parallel_elastic:
+        raise InputError(spec.path, f"subjects {', '.join(passive)} have passive moments (passive.csv), which only "
+                                    "the PEE can produce: set [model] parallel_elastic = true, or leave those "
+                                    "subjects out", line=line_of(text, "parallel_elastic", "model"))
     if not free:
         raise InputError(spec.path, "no free parameters: nothing to identify (declare [parameters.NAME] tables, or "
                                     "use `myocal moments` to predict with fixed parameters)")
@@ -210,6 +215,10 @@ def noise_sd_Nm(subject: Subject, spec: ProblemSpec) -> np.ndarray:
                              "([objective] noise_sd_from_data = true), but this file has no moment_sd_Nm column",
                              line=1)
         from_data = data.moment_sd_Nm
+        if np.isnan(from_data).any():
+            raise InputError(subject.path, "the problem takes the noise from the data ([objective] noise_sd_from_data "
+                             "= true), but one of the subject's files (isometric.csv or passive.csv) has no "
+                             "moment_sd_Nm column")
     absolute = np.full(len(data), spec.noise_sd_Nm or 0.0)
     relative = np.zeros(len(data))
     if spec.noise_sd_relative:

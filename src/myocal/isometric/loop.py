@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from ..body.leg import TASKS
+from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
 from .effects import CANDIDATES, make_effect
+from .subjects import sweeps
 from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,
                              total_jacobian)
 
@@ -36,20 +37,6 @@ REFIT_TOP = 3
 # ---------------------------------------------------------------------------
 # residual analysis
 # ---------------------------------------------------------------------------
-
-def _sweeps(subject, task):
-    """Indices of the points of each sweep of ``task`` (other joints fixed), sorted by the task's angle."""
-    data = subject.data
-    idx = np.array([i for i, t in enumerate(data.tasks) if t is task])
-    if idx.size == 0:
-        return []
-    j = task.joint_index
-    others = [c for c in range(3) if c != j]
-    keys = {}
-    for i in idx:
-        keys.setdefault(tuple(np.round(data.angles_deg[i, others], 6)), []).append(i)
-    return [np.array(sorted(v, key=lambda i: data.angles_deg[i, j])) for v in keys.values()]
-
 
 def residual_analysis(result: FitResult) -> dict:
     """Structure or noise?  Runs, lag-1 autocorrelation and a difference-based noise level per task.
@@ -68,9 +55,9 @@ def residual_analysis(result: FitResult) -> dict:
         offset = int(np.flatnonzero(result.point_subject == s_index)[0])
         per_task = {}
         for task in subject.data.task_set:
-            sweeps = _sweeps(subject, task)
+            task_sweeps = sweeps(subject, task)
             signs, d2, n_runs, n_pos, n_neg, lag = [], [], 0, 0, 0, []
-            for sw in sweeps:
+            for sw in task_sweeps:
                 r = residual[offset + sw]
                 s = np.sign(r)
                 s = s[s != 0]
@@ -86,10 +73,10 @@ def residual_analysis(result: FitResult) -> dict:
             n = n_pos + n_neg
             z = None
             if n_pos and n_neg and n > 2:
-                mu = 2 * n_pos * n_neg / n + len(sweeps)
+                mu = 2 * n_pos * n_neg / n + len(task_sweeps)
                 var = 2 * n_pos * n_neg * (2 * n_pos * n_neg - n) / (n**2 * (n - 1))
                 z = float((n_runs - mu) / np.sqrt(var)) if var > 0 else None
-            idx = np.concatenate(sweeps) + offset if sweeps else np.array([], int)
+            idx = np.concatenate(task_sweeps) + offset if task_sweeps else np.array([], int)
             rms = float(np.sqrt(np.mean(residual[idx] ** 2))) if idx.size else None
             noise = float(np.sqrt(np.mean(np.square(d2)) / 6)) if d2 else None
             ratio = rms / noise if (rms is not None and noise) else None
@@ -283,7 +270,7 @@ def folds_of(ident: Identification, k: int = FOLDS) -> np.ndarray:
     offset = 0
     for subject in ident.subjects:
         for task in subject.data.task_set:
-            for sw in _sweeps(subject, task):
+            for sw in sweeps(subject, task):
                 fold[offset + sw] = (np.arange(sw.size) + zlib.crc32(f"{subject.id}/{task.value}".encode()) % k) % k
         offset += len(subject.data)
     return fold
@@ -477,7 +464,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
 def task_rms(result: FitResult, errors=None) -> dict:
     err = result.predicted_Nm - result.measured_Nm if errors is None else errors
     out = {}
-    for task in TASKS:
+    for task in ALL_TASKS:
         parts = []
         for s_index, subject in enumerate(result.ident.subjects):
             idx = np.flatnonzero(result.point_subject == s_index)

@@ -12,6 +12,12 @@ Format (a contract other tools rely on):
   An optional last column ``moment_sd_Nm`` gives each point's standard deviation (a
   measurement's, or a group curve's between-subject SD), used by problems that declare
   ``[objective] noise_sd_from_data = true``.
+* ``passive.csv`` (optional; then ``isometric.csv`` is optional): passive joint moments with
+  every muscle relaxed, header ``moving_joint,hip_flexion_deg,knee_flexion_deg,
+  ankle_dorsiflexion_deg,moment_Nm`` (optionally ``moment_sd_Nm``); ``moving_joint`` is
+  ``hip``, ``knee`` or ``ankle``; the moment is positive in the moving joint's flexion /
+  dorsiflexion direction.  Its points enter every fit as the passive tasks
+  ``passive_hip``, ``passive_knee``, ``passive_ankle`` (:class:`myocal.body.leg.PassiveTask`).
 
 Loading validates everything and raises :class:`myocal.errors.InputError` naming
 the file, line (and column) and what was expected.
@@ -27,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..body.leg import ANGLE_COLUMNS, TASKS, Task
+from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, TASKS, Task
 from ..errors import InputError
 from ..fileio import atomic_write_text, parse_number, parse_user_toml, read_user_text
 
@@ -35,6 +41,8 @@ SUBJECT_FILE = "subject.toml"
 ISOMETRIC_FILE = "isometric.csv"
 ISOMETRIC_HEADER = ("task",) + ANGLE_COLUMNS + ("moment_Nm",)
 SD_COLUMN = "moment_sd_Nm"  #: optional, after moment_Nm
+PASSIVE_FILE = "passive.csv"
+PASSIVE_HEADER = ("moving_joint",) + ANGLE_COLUMNS + ("moment_Nm",)
 #: Physiological joint ranges accepted in data files, degrees (myocal convention).
 ANGLE_LIMITS_DEG = {
     "hip_flexion_deg": (-40.0, 140.0),
@@ -42,6 +50,7 @@ ANGLE_LIMITS_DEG = {
     "ankle_dorsiflexion_deg": (-70.0, 50.0),
 }
 _TASK_NAMES = {t.value: t for t in TASKS}
+_MOVING_JOINTS = {t.joint: t for t in PASSIVE_TASKS}
 
 
 @dataclass
@@ -66,7 +75,18 @@ class IsometricData:
 
     @property
     def task_set(self) -> tuple[Task, ...]:
-        return tuple(t for t in TASKS if t in self.tasks)
+        """The tasks present: maximal isometric tasks first, then passive sweeps."""
+        return tuple(t for t in ALL_TASKS if t in self.tasks)
+
+    def joined(self, other: "IsometricData") -> "IsometricData":
+        """This data followed by ``other`` (e.g. isometric.csv then passive.csv)."""
+        if self.moment_sd_Nm is None and other.moment_sd_Nm is None:
+            sd = None
+        else:
+            sd = np.concatenate([self.moment_sd_Nm if self.moment_sd_Nm is not None else np.full(len(self), np.nan),
+                                 other.moment_sd_Nm if other.moment_sd_Nm is not None else np.full(len(other), np.nan)])
+        return IsometricData(self.tasks + other.tasks, np.vstack([self.angles_deg, other.angles_deg]),
+                             np.concatenate([self.moment_Nm, other.moment_Nm]), self.lines + other.lines, sd)
 
     def __len__(self) -> int:
         return len(self.tasks)
@@ -112,7 +132,7 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
                                f"per kg of body mass ({body_mass_kg:g} kg); maximal joint moments stay below about "
                                f"{MAX_MOMENT_PER_KG:g} N m/kg: a unit or a typo?", line=data.lines[worst] if data.lines
                          else None, column=5)
-    if magnitude.max() < MIN_PEAK_MOMENT_PER_KG * body_mass_kg:
+    if magnitude.max() < MIN_PEAK_MOMENT_PER_KG * body_mass_kg and not all(t.passive for t in data.task_set):
         raise InputError(path, f"moment_Nm is at most {magnitude.max():.3g} N m ({magnitude.max() / body_mass_kg:.2g} "
                                f"N m/kg for {body_mass_kg:g} kg); maximal joint moments are 0.3-5 N m/kg: are the "
                                "moments in kN m? (the column must be N m)")
@@ -128,6 +148,8 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
                                    f"against {magnitude.max():.3g} N m elsewhere): missing data? leave the task out")
     warnings = []
     for task in data.task_set:
+        if task.passive:  # a passive moment's sign is physics, not a convention
+            continue
         m = data.select(task).moment_Nm
         negative = int(np.count_nonzero(m < 0))
         if negative > m.size / 2:
@@ -139,8 +161,17 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
 
 def read_isometric_csv(path) -> IsometricData:
     """Read and validate an ``isometric.csv`` file."""
+    return _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, "isometric data file")
+
+
+def read_passive_csv(path) -> IsometricData:
+    """Read and validate a ``passive.csv`` file (its points as passive tasks)."""
+    return _read_points(path, PASSIVE_HEADER, _MOVING_JOINTS, "passive moment file")
+
+
+def _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, what) -> IsometricData:
     path = Path(path)
-    text = read_user_text(path, "isometric data file")
+    text = read_user_text(path, what)
     rows = [(i + 1, row) for i, row in enumerate(csv.reader(text.splitlines()))]
     rows = [(n, r) for n, r in rows if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
     if not rows:
@@ -175,8 +206,8 @@ def read_isometric_csv(path) -> IsometricData:
             raise InputError(path, f"expected {len(columns)} fields, found {len(row)}", line=line)
         name = row[0].strip()
         if name not in _TASK_NAMES:
-            raise InputError(path, f"unknown task {name!r}; expected one of {', '.join(_TASK_NAMES)}",
-                             line=line, column=1)
+            raise InputError(path, f"unknown {ISOMETRIC_HEADER[0].replace('_', ' ')} {name!r}; expected one of "
+                                   f"{', '.join(_TASK_NAMES)}", line=line, column=1)
         values = []
         for col, (column, cell) in enumerate(zip(columns[1:], row[1:]), start=2):
             try:
@@ -207,6 +238,21 @@ def read_isometric_csv(path) -> IsometricData:
         lines.append(line)
     return IsometricData(tuple(tasks), np.array(angles, dtype=float), np.array(moments, dtype=float), tuple(lines),
                          np.array(sds, dtype=float) if with_sd else None)
+
+
+def sweeps(subject: Subject, task) -> list[np.ndarray]:
+    """Indices of the points of each sweep of ``task`` (the task's joint varied, the other joints fixed),
+    sorted by the task's angle."""
+    data = subject.data
+    idx = np.array([i for i, t in enumerate(data.tasks) if t is task])
+    if idx.size == 0:
+        return []
+    j = task.joint_index
+    others = [c for c in range(3) if c != j]
+    keys = {}
+    for i in idx:
+        keys.setdefault(tuple(np.round(data.angles_deg[i, others], 6)), []).append(i)
+    return [np.array(sorted(v, key=lambda i: data.angles_deg[i, j])) for v in keys.values()]
 
 
 def _toml_position(text: str, key: str) -> int | None:
@@ -244,8 +290,18 @@ def load_subject(folder) -> Subject:
     assumptions = meta.get("assumptions", {})
     if not isinstance(assumptions, dict):
         raise InputError(meta_path, "assumptions must be a table", line=_toml_position(text, "assumptions"))
-    data = read_isometric_csv(folder / ISOMETRIC_FILE)
-    warnings = check_plausibility(data, float(meta["body_mass_kg"]), folder / ISOMETRIC_FILE)
+    has_active, has_passive = (folder / ISOMETRIC_FILE).is_file(), (folder / PASSIVE_FILE).is_file()
+    if not has_active and not has_passive:
+        raise InputError(folder / ISOMETRIC_FILE, f"missing; a subject needs {ISOMETRIC_FILE} (maximal isometric "
+                                                  f"moments), {PASSIVE_FILE} (passive moments) or both")
+    warnings, data = [], None
+    if has_active:
+        data = read_isometric_csv(folder / ISOMETRIC_FILE)
+        warnings += check_plausibility(data, float(meta["body_mass_kg"]), folder / ISOMETRIC_FILE)
+    if has_passive:
+        passive = read_passive_csv(folder / PASSIVE_FILE)
+        warnings += check_plausibility(passive, float(meta["body_mass_kg"]), folder / PASSIVE_FILE)
+        data = passive if data is None else data.joined(passive)
     known = {"id", "body_mass_kg", "height_m", "source", "sex", "age_group", "assumptions"}
     for key in set(meta) - known:
         near = difflib.get_close_matches(key, sorted(known | {"notes"}), n=1, cutoff=0.75)
@@ -301,6 +357,14 @@ def load_subjects(paths) -> list[Subject]:
             raise InputError(s.path, f"subject id {s.id!r} also used by {ids[s.id]}")
         ids[s.id] = s.path
     return subjects
+
+
+def write_passive_csv(path, tasks, angles_deg, moment_Nm) -> None:
+    """Write passive points (:class:`myocal.body.leg.PassiveTask`) in the ``passive.csv`` format, atomically."""
+    lines = [",".join(PASSIVE_HEADER)]
+    for t, ang, m in zip(tasks, np.asarray(angles_deg), np.asarray(moment_Nm)):
+        lines.append(f"{t.joint},{ang[0]:.6g},{ang[1]:.6g},{ang[2]:.6g},{m:.6f}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def write_isometric_csv(path, tasks, angles_deg, moment_Nm, moment_sd_Nm=None) -> None:

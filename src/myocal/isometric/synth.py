@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..body.leg import ANGLE_COLUMNS, TASKS, Leg, ModelOptions, Task
+from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, Leg, ModelOptions, Task
 from ..fileio import atomic_write_text, result_folder
 from .effects import make_effect
 from .identification import FreeParameter, Identification, assemble, equilibrium_start
 from .problem import ProblemSpec
-from .subjects import IsometricData, Subject, write_isometric_csv
+from .subjects import IsometricData, Subject, write_isometric_csv, write_passive_csv
 
 #: Default sweep of each joint, deg, and the postures of the other joints that make
 #: bi-articular muscles identifiable (hip tasks at several knee angles, etc.).
@@ -74,7 +74,9 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
                        effects: dict, rng=None, provenance: str = "") -> list[Path]:
     """Generated subjects with planted effects, computed through the identification model itself.
 
-    ``effects`` maps effect names to parameter values (see
+    ``postures_deg`` maps tasks (maximal isometric ones, written to isometric.csv, and passive
+    sweeps, :class:`myocal.body.leg.PassiveTask`, written to passive.csv; those need the PEE on)
+    to (N, 3) postures.  ``effects`` maps effect names to parameter values (see
     :func:`myocal.isometric.effects.planted_values`).  The moments are those of the same NLP
     model the loop fits (one code path), at the true parameters, plus noise.
     """
@@ -83,7 +85,7 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
     in_memory = []
     for s in subjects:
         tasks, angles = [], []
-        for task in TASKS:
+        for task in ALL_TASKS:
             if task in postures_deg:
                 q = np.atleast_2d(np.asarray(postures_deg[task], dtype=float))
                 tasks += [task] * len(q)
@@ -123,6 +125,12 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
         ]) + "\n"
         with result_folder(out, "synthetic-subject") as tmp:  # a subject folder is complete or absent
             atomic_write_text(tmp / "subject.toml", toml)
-            write_isometric_csv(tmp / "isometric.csv", subj.data.tasks, subj.data.angles_deg, m)
+            active = np.array([not t.passive for t in subj.data.tasks])
+            if active.any():
+                write_isometric_csv(tmp / "isometric.csv", [t for t in subj.data.tasks if not t.passive],
+                                    subj.data.angles_deg[active], m[active])
+            if not active.all():
+                write_passive_csv(tmp / "passive.csv", [t for t in subj.data.tasks if t.passive],
+                                  subj.data.angles_deg[~active], m[~active])
         written.append(out)
     return written

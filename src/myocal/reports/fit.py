@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..body.leg import TASKS, Leg, load_leg
+from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, TASKS, Leg, load_leg
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
 from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
 from ..isometric.identification import FitResult
 from ..isometric.moments import hip_extension_map
+from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
 from ..isometric.uncertainty import CHI2_95, combination_text
 from ..muscle import hill
@@ -71,6 +72,7 @@ def _subjects_dict(result: FitResult) -> dict:
         per_task = {t.value: _num(result.rms_Nm(s_index, t)) for t in tasks}
         start_task = {t.value: _num(result.rms_Nm(s_index, t, start=True)) for t in tasks}
         peak = {t.value: float(np.abs(subject.data.select(t).moment_Nm).max()) for t in tasks}
+        passive = passive_sweep_errors(result, s_index)
         entry = {
             "strength_scale": result.value(STRENGTH_SCALE, None, subject.id),
             "rms_Nm": {**per_task, "all": _num(result.rms_Nm(s_index))},
@@ -79,8 +81,11 @@ def _subjects_dict(result: FitResult) -> dict:
             "height_m": subject.height_m,
             "body_mass_kg": subject.body_mass_kg,
             "folder": str(subject.path),
-            "data_file": str(subject.path / "isometric.csv"),
+            "data_file": str(subject.path / "isometric.csv") if any(not t.passive for t in tasks) else None,
         }
+        if passive:
+            entry["passive_file"] = str(subject.path / "passive.csv")
+            entry["passive_sweeps"] = passive
         own = [e for e in result.estimates if e.parameter.subject == subject.id and e.parameter.muscle
                and e.parameter.effect is None]
         for e in own:
@@ -324,9 +329,44 @@ def _task_points(result: FitResult, s_index: int, subject, task):
             np.flatnonzero(result.point_subject == s_index)[of_task])
 
 
+def _passive(out: Path, result: FitResult) -> str:
+    """The passive sweeps of every subject: measured (markers) and fitted (lines), a colour per sweep."""
+    curves = {t: [] for t in PASSIVE_TASKS}
+    names = ("hip", "knee", "ankle")
+    for s_index, subject in enumerate(result.ident.subjects):
+        offset = int(np.flatnonzero(result.point_subject == s_index)[0])
+        for task in (t for t in subject.data.task_set if t.passive):
+            for k, sweep in enumerate(sweeps(subject, task)):
+                others = [c for c in range(3) if c != task.joint_index]
+                held = ", ".join(f"{names[c]} {subject.data.angles_deg[sweep[0], c]:g}" for c in others)
+                label = f"{subject.id}: {held}" if len(result.ident.subjects) > 1 else held
+                angle = subject.data.angles_deg[sweep, task.joint_index]
+                curves[task] += [dict(angle_deg=angle, moment_Nm=result.measured_Nm[offset + sweep], kind="measured",
+                                      label=f"_{label}", color=k),
+                                 dict(angle_deg=angle, moment_Nm=result.predicted_Nm[offset + sweep], kind="model",
+                                      label=f"{task.joint} sweep, {label}", color=k)]
+    plots.passive_sweeps(out / "passive.png", curves, title="passive moments: measured (markers) and fitted (lines)")
+    return "passive.png"
+
+
+def passive_sweep_errors(result: FitResult, s_index: int) -> list[dict]:
+    """RMS error of every passive sweep of a subject (moving joint, the other joints' angles)."""
+    subject = result.ident.subjects[s_index]
+    offset = int(np.flatnonzero(result.point_subject == s_index)[0])
+    out = []
+    for task in (t for t in subject.data.task_set if t.passive):
+        for sweep in sweeps(subject, task):
+            err = result.predicted_Nm[offset + sweep] - result.measured_Nm[offset + sweep]
+            held = {c: float(subject.data.angles_deg[sweep[0], i]) for i, c in enumerate(ANGLE_COLUMNS)
+                    if i != task.joint_index}
+            out.append({"moving_joint": task.joint, **held, "points": int(sweep.size),
+                        "rms_Nm": float(np.sqrt(np.mean(err ** 2))), "max_abs_error_Nm": float(np.abs(err).max())})
+    return out
+
+
 def _overview(out: Path, result: FitResult) -> str:
     """All subjects in one six-panel figure: measured (markers) and fitted (lines), a colour per subject."""
-    curves = {t: [] for t in TASKS}
+    curves = {t: [] for t in ALL_TASKS}
     for s_index, subject in enumerate(result.ident.subjects):
         for task in subject.data.task_set:
             angle, idx = _task_points(result, s_index, subject, task)
@@ -349,14 +389,17 @@ def _profiles(out: Path, result: FitResult) -> str:
 
 def _figures(out: Path, result: FitResult, everything: bool = False) -> list[str]:
     ident = result.ident
-    names = [_overview(out, result)]
+    present = {t for s in ident.subjects for t in s.data.task_set}
+    names = [_overview(out, result)] if any(not t.passive for t in present) else []
+    if any(t.passive for t in present):
+        names.append(_passive(out, result))
     if any(e.profile is not None for e in result.estimates):
         names.append(_profiles(out, result))
     if not everything:
         return names
-    residual_curves = {t: [] for t in TASKS}
+    residual_curves = {t: [] for t in ALL_TASKS}
     for s_index, subject in enumerate(ident.subjects):
-        curves = {t: [] for t in TASKS}
+        curves = {t: [] for t in ALL_TASKS}
         for task in subject.data.task_set:
             angle, idx = _task_points(result, s_index, subject, task)
             curves[task] += [
@@ -408,7 +451,8 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     L += [""]
     L += ["## Error per subject and task", "",
           "RMS in N m, fitted (start), and as % of the task's peak measured moment.", ""]
-    tasks = [t.value for t in TASKS]
+    present = {t for s in result.ident.subjects for t in s.data.task_set}
+    tasks = [t.value for t in ALL_TASKS if t in present]
     L.append("| subject | strength | " + " | ".join(tasks) + " | all |")
     L.append("|---|---|" + "---|" * (len(tasks) + 1))
     for sid, s in doc["subjects"].items():
@@ -417,6 +461,15 @@ def report_markdown(doc: dict, result: FitResult) -> str:
             v, v0, pct = s["rms_Nm"].get(t), s["start_rms_Nm"].get(t), s["rms_percent_of_peak"].get(t)
             cells.append("-" if v is None else f"{v:.1f} ({v0:.1f}) {pct:.0f}%")
         L.append(f"| {sid} | {s['strength_scale']:.3f} | " + " | ".join(cells) + f" | {s['rms_Nm']['all']:.1f} |")
+    sweeps_rows = [(sid, sw) for sid, s in doc["subjects"].items() for sw in s.get("passive_sweeps", [])]
+    if sweeps_rows:
+        L += ["", "## Passive sweeps", "", "RMS and largest error per sweep (the moving joint swept, the others held).",
+              "", "| subject | moving joint | held at (deg) | points | RMS (N m) | max error (N m) |",
+              "|---|---|---|---|---|---|"]
+        for sid, sw in sweeps_rows:
+            held = ", ".join(f"{k.replace('_deg', '')} {v:g}" for k, v in sw.items() if k.endswith("_deg"))
+            L.append(f"| {sid} | {sw['moving_joint']} | {held} | {sw['points']} | {sw['rms_Nm']:.2f} | "
+                     f"{sw['max_abs_error_Nm']:.2f} |")
     cal = doc.get("calibration")
     if cal:
         L += ["", "## The calibration on new subjects", "",

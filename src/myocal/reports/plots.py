@@ -71,6 +71,43 @@ def moment_angle_curves(path, curves: dict, title: str = "", dpi: int = 110) -> 
     _save(fig, path, dpi)
 
 
+def passive_sweeps(path, curves: dict, title: str = "", dpi: int = 80) -> None:
+    """Three panels (hip, knee, ankle moved): passive moment against the moving joint's angle.
+
+    ``curves[passive task]``: series ``dict(angle_deg, moment_Nm, label, kind, color)`` as in
+    :func:`moment_angle_curves`.
+    """
+    from ..body.leg import PASSIVE_TASKS
+
+    fig = _figure((12, 4.6))
+    axes = fig.subplots(1, 3)
+    fig.subplots_adjust(left=0.06, right=0.99, top=0.86, bottom=0.27, wspace=0.25)
+    handles = {}
+    for ax, task in zip(axes, PASSIVE_TASKS):
+        for k, series in enumerate(curves.get(task, [])):
+            order = np.argsort(series["angle_deg"])
+            x, y = np.asarray(series["angle_deg"])[order], np.asarray(series["moment_Nm"])[order]
+            color = f"C{series.get('color', k) % 10}"
+            if series["kind"] == "measured":
+                (h,) = ax.plot(x, y, "o", ms=2.0, color=color, mfc="none", label=series["label"])
+            else:
+                (h,) = ax.plot(x, y, color=color, lw=1.5, label=series["label"])
+            if not series["label"].startswith("_"):
+                handles[series["label"]] = h
+        ax.set_title(f"{task.joint} moved (passive)")
+        ax.set_xlabel(f"{task.angle_column.replace('_deg', '').replace('_', ' ')} (deg)")
+        ax.set_ylabel("moment, flexion + (N m)")
+        ax.axhline(0, color="0.7", lw=0.6)
+        ax.grid(alpha=0.3)
+        ax.locator_params(nbins=5)
+    if handles:
+        fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=min(len(handles), 4),
+                   fontsize=7)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path, dpi)
+
+
 def profile_likelihoods(path, panels, threshold: float, dpi: int = 80) -> None:
     """One small panel per parameter: the profile's cost rise (chi-square units) against its value.
 
