@@ -65,6 +65,9 @@ def _cmd_params(args) -> int:
             raise InputError(out, "--out would overwrite the parameter file it is made from")
         if out.is_dir() or not out.parent.is_dir():
             raise InputError(out, "--out must be a file in an existing folder")
+        if out.exists() and not out.read_text(encoding="utf-8", errors="replace").startswith("# Written by myocal"):
+            raise InputError(out, "exists and was not written by `myocal params`; refusing to overwrite it (choose "
+                                  "another name or remove it)")
         text = leg_toml(leg, f"Written by myocal {__version__} from parameter set {args.params}"
                              + (f" ({leg.source})" if leg.source else ""))
         atomic_write_text(out, text)
@@ -241,12 +244,9 @@ def _cmd_design(args) -> int:
         unknown = [t for t in args.tasks if t not in names]
         if unknown:
             raise InputError("--tasks", f"unknown task(s) {', '.join(unknown)}; expected some of {', '.join(names)}")
-        tasks = [names[t] for t in args.tasks]
+        tasks = [names[t] for t in dict.fromkeys(args.tasks)]  # each once, in the order given
     ident = resolve(spec, args.subjects)
-    try:
-        d = design(ident, fit, args.points, tasks)
-    except ValueError as exc:
-        raise InputError("--points", str(exc)) from None
+    d = design(ident, fit, args.points, tasks)
     write_design(out, d, spec.path, fit.resolve(), [s.id for s in ident.subjects], inputs)
     shrunk = [b / a for a, b in zip(d.ci95_halfwidth_today, d.ci95_halfwidth_with_design) if a > 0]
     print(f"design: {len(d.points)} postures of {d.candidates} candidates (D-optimal, greedy); predicted 95 % "

@@ -52,17 +52,32 @@ def candidate_postures(tasks=None, step_deg: float = STEP_DEG) -> list[tuple[Tas
     return out
 
 
-def fitted_values(fit_path: Path, ident: Identification) -> dict:
-    """The fitted value of every free parameter of ``ident`` from a fit.json, by label."""
-    doc = read_user_json(fit_path, "fit result")
+def fitted_values(fit_path: Path, ident: Identification, doc: dict | None = None) -> dict:
+    """The fitted value of every free parameter of ``ident`` from a fit.json, by label; the fit must be a
+    converged fit of the same model and free parameters."""
+    doc = read_user_json(fit_path, "fit result") if doc is None else doc
     try:
+        labels = [p["label"] for p in doc["parameters"]]
         values = {p["label"]: p["value"] for p in doc["parameters"]}
     except (KeyError, TypeError):
         raise InputError(fit_path, "not a fit.json: expected a 'parameters' list with 'label' and 'value'") from None
+    if len(labels) != len(values):
+        raise InputError(fit_path, "a parameter label appears twice in 'parameters'")
+    if doc.get("success") is not True:
+        raise InputError(fit_path, "the fit did not converge (success is not true); design from a converged fit")
     missing = [f.label for f in ident.free if f.label not in values]
-    if missing:
-        raise InputError(fit_path, f"the fit has no value for {', '.join(missing[:5])}"
-                                   f"{' ...' if len(missing) > 5 else ''}: it is not a fit of this problem")
+    extra = sorted(set(values) - {f.label for f in ident.free})
+    if missing or extra:
+        what = (f"no value for {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}" if missing else
+                f"other free parameters ({', '.join(extra[:5])}{' ...' if len(extra) > 5 else ''})")
+        raise InputError(fit_path, f"the fit has {what}: it is not a fit of this problem")
+    model = doc.get("model") if isinstance(doc.get("model"), dict) else {}
+    spec = ident.spec
+    for key, mine in (("force_length", spec.options.force_length.value),
+                      ("parallel_elastic", spec.options.parallel_elastic)):
+        if model.get(key) != mine:
+            raise InputError(fit_path, f"the fit's model has {key} = {model.get(key)!r}, the problem {mine!r}: it is "
+                                       "not a fit of this problem")
     for f in ident.free:
         v = values[f.label]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
@@ -95,6 +110,25 @@ def _sensitivities(ident: Identification, values: dict, postures) -> np.ndarray:
     J, _ = total_jacobian(compiled(probe), x, probe.free)  # weights 1: d moment / d parameter
     J = J * np.array([f.scale for f in probe.free])[None, :]
     return J.reshape(len(subjects), len(postures), -1)
+
+
+def _subject_rms(fit_path: Path, doc: dict, ident: Identification) -> dict:
+    """Per subject, the fit's RMS per task (N m), checked: the noise of new points where none is declared."""
+    subjects = doc.get("subjects")
+    if ident.spec.noise_declared:
+        return {}
+    if not isinstance(subjects, dict):
+        raise InputError(fit_path, "no 'subjects' table: the fit's residual per subject is needed as the noise of "
+                                   "new points (or declare the noise in the problem)")
+    out = {}
+    for s in ident.subjects:
+        entry = subjects.get(s.id)
+        rms = entry.get("rms_Nm") if isinstance(entry, dict) else None
+        if not isinstance(rms, dict) or not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                              and v >= 0) for v in rms.values()):
+            raise InputError(fit_path, f"subjects.{s.id}.rms_Nm: expected a table of RMS errors in N m per task")
+        out[s.id] = rms
+    return out
 
 
 def _expected_noise(ident: Identification, fit_doc_rms: dict, postures) -> np.ndarray:
@@ -149,15 +183,18 @@ def _information_today(ident: Identification, values: dict) -> tuple[np.ndarray,
 def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> Design:
     """The ``n_points`` postures (each measured on every subject) that maximise ``log det F``, greedily."""
     if n_points < 1:
-        raise ValueError("the design needs at least one point")
-    values = fitted_values(fit_path, ident)
+        raise InputError("--points", "the design needs at least one point")
     doc = read_user_json(fit_path, "fit result")
-    rms = {sid: s.get("rms_Nm", {}) for sid, s in doc.get("subjects", {}).items()}
+    values = fitted_values(fit_path, ident, doc)
+    if not any(not t.passive for s in ident.subjects for t in s.data.tasks):
+        raise InputError(ident.spec.path, "the design proposes maximal isometric postures, but these subjects have "
+                                          "passive data only")
+    rms = _subject_rms(fit_path, doc, ident)
     # new postures only: a data file holds each (task, posture) once
     measured = {(t, tuple(np.round(q, 6))) for s in ident.subjects for t, q in zip(s.data.tasks, s.data.angles_deg)}
     postures = [(t, q) for t, q in candidate_postures(tasks) if (t, tuple(np.round(q, 6))) not in measured]
     if n_points > len(postures):
-        raise ValueError(f"only {len(postures)} candidate postures for {n_points} points")
+        raise InputError("--points", f"only {len(postures)} new candidate postures for {n_points} points")
     G = _sensitivities(ident, values, postures) / _expected_noise(ident, rms, postures)[:, :, None]
     F, noise = _information_today(ident, values)
     p = F.shape[0]

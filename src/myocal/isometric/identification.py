@@ -149,14 +149,28 @@ def _prior(spec: ProblemSpec, text: str, p, muscle, start: float, published: Leg
     if p.prior is None:
         return {}
     centre, mean, sd, rel = p.prior
+    line = line_of(text, "prior", f"parameters.{p.name}")
+    where = f"[parameters.{p.name}]" + (f" ({muscle})" if muscle else "")
     if centre == "published":
-        mean = 1.0 if muscle is None else getattr(published.muscles[published.index(muscle)].parameters, p.name)
+        if muscle is None:
+            raise InputError(spec.path, f"{where}: the published set has no {p.name}; give prior = {{mean = ..., "
+                                        "sd = ...}", line=line)
+        if muscle not in published.muscle_names:
+            raise InputError(spec.path, f"{where}: the published set has no muscle {muscle!r} (it has "
+                                        f"{', '.join(published.muscle_names)}); give prior = {{mean = ..., sd = ...}}",
+                             line=line)
+        mean = getattr(published.muscles[published.index(muscle)].parameters, p.name)
     elif centre == "start":
         mean = start
     sd = sd if sd is not None else rel * abs(mean)
     if not sd > 0:
-        raise InputError(spec.path, f"[parameters.{p.name}] ({muscle}): the prior mean is 0, so a relative prior SD "
-                                    "is 0 too; give an absolute sd", line=line_of(text, "prior", f"parameters.{p.name}"))
+        raise InputError(spec.path, f"{where}: the prior mean is 0, so a relative prior SD is 0 too; give an absolute "
+                                    "sd", line=line)
+    limits = (0.0, 100.0) if p.name == STRENGTH_SCALE else hill.MODEL.parameter(p.name).limits
+    if (is_positive(p.name) and mean <= 0) or (limits is not None and not limits[0] <= mean <= limits[1]):
+        raise InputError(spec.path, f"{where}: prior mean {mean:g} lies outside the physical range of {p.name}"
+                                    + (f" ({limits[0]:g}..{limits[1]:g})" if limits else " (it must be positive)"),
+                         line=line)
     return {"prior_mean": float(mean), "prior_sd": float(sd), "prior_source": "declared" if centre == "value" else centre}
 
 
@@ -181,6 +195,11 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
             start, lower, upper = _bounds(spec, text, p, muscle, nominal)
             scale = p.scale if p.scale is not None else (abs(start) if start != 0 else 1.0)
             prior = _prior(spec, text, p, muscle, start, published)
+            if prior and not lower <= prior["prior_mean"] <= upper:
+                raise InputError(spec.path, f"[parameters.{p.name}]" + (f" ({muscle})" if muscle else "")
+                                 + f": prior mean {prior['prior_mean']:g} lies outside the bounds {lower:g}..{upper:g}; "
+                                   "a prior the bounds exclude cannot be right", line=line_of(text, "prior",
+                                                                                             f"parameters.{p.name}"))
             free += [FreeParameter(p.name, muscle, owner, start, lower, upper, float(scale), **prior) for owner in owners]
     labels = [f.label for f in free]
     if len(set(labels)) != len(labels):
@@ -211,14 +230,16 @@ def noise_sd_Nm(subject: Subject, spec: ProblemSpec) -> np.ndarray:
     from_data = np.zeros(len(data))
     if spec.noise_sd_from_data:
         if data.moment_sd_Nm is None:
-            raise InputError(subject.path / "isometric.csv", "the problem takes the noise from the data "
+            name = "passive.csv" if all(t.passive for t in data.tasks) else "isometric.csv"
+            raise InputError(subject.path / name, "the problem takes the noise from the data "
                              "([objective] noise_sd_from_data = true), but this file has no moment_sd_Nm column",
                              line=1)
         from_data = data.moment_sd_Nm
         if np.isnan(from_data).any():
-            raise InputError(subject.path, "the problem takes the noise from the data ([objective] noise_sd_from_data "
-                             "= true), but one of the subject's files (isometric.csv or passive.csv) has no "
-                             "moment_sd_Nm column")
+            without = [t for t, sd in zip(data.tasks, from_data) if np.isnan(sd)]
+            name = "passive.csv" if without[0].passive else "isometric.csv"
+            raise InputError(subject.path / name, "the problem takes the noise from the data ([objective] "
+                             "noise_sd_from_data = true), but this file has no moment_sd_Nm column", line=1)
     absolute = np.full(len(data), spec.noise_sd_Nm or 0.0)
     relative = np.zeros(len(data))
     if spec.noise_sd_relative:
@@ -798,6 +819,8 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
             points.update({float(z): float(d) for z, d in walked})
             if lowest < -0.01:
                 pr.lower_cost_found = lowest if pr.lower_cost_found is None else min(pr.lower_cost_found, lowest)
+            if why == "jump":
+                pr.jumps.append(name)
             if crossing is None:
                 pr.open_reasons[name] = why
             elif name == "lower":

@@ -286,8 +286,11 @@ class _Reader:
             if relative is None:
                 self.fail(f"[{section}] prior = {prior!r} needs prior_relative_sd (e.g. 0.3: an SD of 30 % of the "
                           "prior mean)", "prior", section)
-            return (prior, None, None, self._positive_number(relative, "prior_relative_sd", "prior_relative_sd",
-                                                              section))
+            rel = self._positive_number(relative, "prior_relative_sd", "prior_relative_sd", section)
+            if rel < 1e-9:
+                self.fail(f"[{section}] a prior SD this small fixes the parameter; fix it instead", "prior_relative_sd",
+                          section)
+            return (prior, None, None, rel)
         if not isinstance(prior, dict):
             self.fail(f"[{section}] prior must be \"published\", \"start\" or a table {{mean = ..., sd = ...}}",
                       "prior", section)
@@ -306,6 +309,9 @@ class _Reader:
         sd = self._positive_number(prior["sd"], "prior sd", "prior", section) if "sd" in prior else None
         rel = (self._positive_number(prior["relative_sd"], "prior relative_sd", "prior", section)
                if "relative_sd" in prior else None)
+        if (sd is not None and sd < 1e-9 * max(abs(mean), 1e-3)) or (rel is not None and rel < 1e-9):
+            self.fail(f"[{section}] a prior SD this small fixes the parameter; fix it instead (leave it out of "
+                      "[parameters])", "prior", section)
         if rel is not None and mean == 0:
             self.fail(f"[{section}] a relative prior SD needs a mean other than 0", "prior", section)
         return ("value", float(mean), sd, rel)
@@ -315,14 +321,21 @@ class _Reader:
         absolute, relative = objective.get("noise_sd_Nm"), objective.get("noise_sd_relative")
         if absolute is not None:
             absolute = self._positive_number(absolute, "noise_sd_Nm", "noise_sd_Nm", "objective")
+            if absolute < 1e-6:
+                self.fail(f"[objective] noise_sd_Nm = {absolute:g} N m is below any measurement's resolution "
+                          "(1e-6 N m at least)", "noise_sd_Nm", "objective")
             if absolute > 1e4:
                 self.fail(f"[objective] noise_sd_Nm = {absolute:g} N m is beyond any joint moment", "noise_sd_Nm",
                           "objective")
         if relative is not None:
             relative = self._positive_number(relative, "noise_sd_relative", "noise_sd_relative", "objective")
-            if relative > 10:
-                self.fail(f"[objective] noise_sd_relative = {relative:g} is a fraction of the task peak; "
-                          "did you mean a percentage?", "noise_sd_relative", "objective")
+            if relative > 1:
+                self.fail(f"[objective] noise_sd_relative = {relative:g} is a fraction of the task peak (0.05 = 5 %); "
+                          "above 1 the noise exceeds the signal: did you mean a percentage?", "noise_sd_relative",
+                          "objective")
+            if relative < 1e-6:
+                self.fail(f"[objective] noise_sd_relative = {relative:g} is below any measurement's resolution",
+                          "noise_sd_relative", "objective")
         from_data = objective.get("noise_sd_from_data", False)
         if not isinstance(from_data, bool):
             self.fail("[objective] noise_sd_from_data must be true or false", "noise_sd_from_data", "objective")

@@ -115,6 +115,9 @@ MAX_MOMENT_PER_KG = 10.0
 #: Smallest peak moment of a subject accepted, N m per kg: below it the file is in another unit
 #: (kN m) or not maximal efforts (the weakest task of frail adults stays above ~0.1 N m/kg).
 MIN_PEAK_MOMENT_PER_KG = 0.05
+#: Smallest peak of a passive-moment file accepted, N m per kg (Silder et al. 2007: about 0.9 N m/kg
+#: at the hip's ends): below it the file is in kN m.
+MIN_PEAK_PASSIVE_MOMENT_PER_KG = 0.01
 
 
 def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> list[dict]:
@@ -126,13 +129,25 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
     points (moments are positive in the task's direction: a sign convention?).
     """
     magnitude = np.abs(data.moment_Nm)
+    if not magnitude.max() > 0:
+        raise InputError(path, "every moment_Nm is 0: missing data?")
+    if data.moment_sd_Nm is not None and np.nanmax(data.moment_sd_Nm) > MAX_MOMENT_PER_KG * body_mass_kg:
+        k = int(np.nanargmax(data.moment_sd_Nm))
+        raise InputError(path, f"moment_sd_Nm {data.moment_sd_Nm[k]:g} N m is larger than any joint moment "
+                               f"({MAX_MOMENT_PER_KG:g} N m per kg): a unit or a typo?",
+                         line=data.lines[k] if data.lines else None, column=6)
     worst = int(np.argmax(magnitude))
     if magnitude[worst] > MAX_MOMENT_PER_KG * body_mass_kg:
         raise InputError(path, f"moment_Nm {data.moment_Nm[worst]:g} N m is {magnitude[worst] / body_mass_kg:.3g} N m "
                                f"per kg of body mass ({body_mass_kg:g} kg); maximal joint moments stay below about "
                                f"{MAX_MOMENT_PER_KG:g} N m/kg: a unit or a typo?", line=data.lines[worst] if data.lines
                          else None, column=5)
-    if magnitude.max() < MIN_PEAK_MOMENT_PER_KG * body_mass_kg and not all(t.passive for t in data.task_set):
+    passive_only = all(t.passive for t in data.task_set)
+    if passive_only and magnitude.max() < MIN_PEAK_PASSIVE_MOMENT_PER_KG * body_mass_kg:
+        raise InputError(path, f"moment_Nm is at most {magnitude.max():.3g} N m ({magnitude.max() / body_mass_kg:.2g} "
+                               f"N m/kg for {body_mass_kg:g} kg); passive moments at the ends of a joint's range reach "
+                               "0.1-1 N m/kg: are the moments in kN m? (the column must be N m)")
+    if magnitude.max() < MIN_PEAK_MOMENT_PER_KG * body_mass_kg and not passive_only:
         raise InputError(path, f"moment_Nm is at most {magnitude.max():.3g} N m ({magnitude.max() / body_mass_kg:.2g} "
                                f"N m/kg for {body_mass_kg:g} kg); maximal joint moments are 0.3-5 N m/kg: are the "
                                "moments in kN m? (the column must be N m)")
@@ -229,7 +244,8 @@ def _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, what) -> IsometricData:
             values.append(value)
         key = (name, *values[:3])
         if key in seen:
-            raise InputError(path, f"duplicate point: task {name} at the same angles as line {seen[key]}", line=line)
+            raise InputError(path, f"duplicate point: {ISOMETRIC_HEADER[0].replace('_', ' ')} {name} at the same angles "
+                                   f"as line {seen[key]}", line=line)
         seen[key] = line
         tasks.append(_TASK_NAMES[name])
         angles.append(values[:3])

@@ -101,6 +101,11 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
         return result
     labels = [free[j].label for j in interior]
     Fd = Jz[:, interior].T @ Jz[:, interior] / s2
+    if not np.isfinite(Fd).all():
+        for j in interior:
+            reasons[j] = "no standard error: the information matrix is not finite (a noise SD near 0?)"
+        result.identifiable = False
+        return result
     lam, V = np.linalg.eigh(Fd)
     top = max(lam.max(), 1e-300)
     result.condition_number = float(top / lam.min()) if lam.min() > 0 else float("inf")
@@ -165,6 +170,7 @@ class Profile:
     open_reasons: dict = field(default_factory=dict)  #: side -> why it is open
     solves: int = 0
     failed_solves: int = 0
+    jumps: list = field(default_factory=list)  #: sides whose end lies at an unresolved jump of the profile
     lower_cost_found: float | None = None  #: a cost below the optimum's met on the way (a better optimum)
 
 
@@ -203,8 +209,10 @@ def _bracket(solve_fixed, inner, outer, threshold, points, max_solves: int = 5):
         else:
             z_out, d_out = trial, d
         if abs(d - threshold) < 0.05 * threshold:
-            return trial, solves, failures
-    return _crossing(z_in, d_in, z_out, d_out, threshold), solves, failures
+            return trial, solves, failures, False
+    # still a jump across the threshold: the end lies somewhere in [z_in, z_out], at the jump
+    jumped = bool(d_out > 4 * threshold and abs(z_out - z_in) > 1e-6 * max(abs(z_in), 1.0))
+    return _crossing(z_in, d_in, z_out, d_out, threshold), solves, failures, jumped
 
 
 def profile_side(solve_fixed, z_opt: float, x_opt, z_bound: float, step: float, threshold: float,
@@ -212,8 +220,9 @@ def profile_side(solve_fixed, z_opt: float, x_opt, z_bound: float, step: float, 
     """Walk from the optimum toward ``z_bound`` (scaled units) until the cost rise passes ``threshold``.
 
     ``solve_fixed(z, x0) -> (ok, delta_chi2, x)``.  Returns the points ``[(z, delta)]`` walked,
-    the crossing (None if not reached), why it is open, the number of solves and failures,
-    and the lowest cost rise met (negative: a better optimum than the fit's).
+    the crossing (None if not reached), why it is open (or "jump": reached, but across a jump of
+    the profile that bisection did not resolve), the number of solves and failures, and the lowest
+    cost rise met (negative: a better optimum than the fit's).
     """
     direction = np.sign(z_bound - z_opt) if np.isfinite(z_bound) else (1.0 if z_bound > 0 else -1.0)
     points, x, z, delta, h = [], x_opt, z_opt, 0.0, step
@@ -236,8 +245,9 @@ def profile_side(solve_fixed, z_opt: float, x_opt, z_bound: float, step: float, 
         lowest = min(lowest, d_next)
         points.append((z_next, d_next))
         if d_next >= threshold:
-            crossing, extra, failed = _bracket(solve_fixed, (z, delta, x), (z_next, d_next), threshold, points)
-            return points, crossing, None, solves + extra, failures + failed, min(lowest, *(d for _, d in points))
+            crossing, extra, failed, jumped = _bracket(solve_fixed, (z, delta, x), (z_next, d_next), threshold, points)
+            return (points, crossing, "jump" if jumped else None, solves + extra, failures + failed,
+                    min(lowest, *(d for _, d in points)))
         # aim the next step at the threshold (quadratic extrapolation in the signed root), within 4x
         if d_next > 1e-12:
             aim = abs(z_next - z_opt) * (np.sqrt(threshold / d_next) - 1.0)

@@ -76,7 +76,8 @@ def _subjects_dict(result: FitResult) -> dict:
         entry = {
             "strength_scale": result.value(STRENGTH_SCALE, None, subject.id),
             "rms_Nm": {**per_task, "all": _num(result.rms_Nm(s_index))},
-            "rms_percent_of_peak": {t: _num(100 * v / peak[t]) if v is not None else None for t, v in per_task.items()},
+            "rms_percent_of_peak": {t: _num(100 * v / peak[t]) if v is not None and peak[t] > 0 else None
+                                    for t, v in per_task.items()},
             "start_rms_Nm": {**start_task, "all": _num(result.rms_Nm(s_index, start=True))},
             "height_m": subject.height_m,
             "body_mass_kg": subject.body_mass_kg,
@@ -113,7 +114,8 @@ def _profile_dict(e) -> dict | None:
     pr = e.profile
     if pr is None:
         return None
-    return {"values": pr.values, "delta_chi2": pr.delta_chi2, "open_reasons": pr.open_reasons, "solves": pr.solves,
+    return {"values": pr.values, "delta_chi2": pr.delta_chi2, "open_reasons": pr.open_reasons, "jumps": pr.jumps,
+            "solves": pr.solves,
             "failed_solves": pr.failed_solves, "lower_cost_found": pr.lower_cost_found}
 
 
@@ -521,6 +523,9 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
         right = "open" if p["ci95_upper"] is None and p["ci_method"] else _fmt(p["ci95_upper"])
         interval = f"{left} .. {right}" if p["ci_method"] else "-"
         note = p["reason"] or ""
+        if p["profile"] and p["profile"]["jumps"]:
+            note += (f" the profile jumps across the threshold at its {' and '.join(p['profile']['jumps'])} end (a "
+                     "wall or another basin): that end is where the jump is, not a smooth crossing.")
         if p["profile"] and p["profile"]["lower_cost_found"] is not None:
             note += f" the profile met a lower cost (d chi2 {p['profile']['lower_cost_found']:.2f}): not the global optimum"
         L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {_fmt(p['standard_error'], '.3g')} | {interval} | "
