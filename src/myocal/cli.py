@@ -558,7 +558,7 @@ def _add_design(sub) -> None:
                                    "every subject, that maximise the determinant of the Fisher information of the "
                                    "free parameters at the fitted values (D-optimal, greedy). Writes design.csv "
                                    "(task,hip_flexion_deg,knee_flexion_deg,ankle_dorsiflexion_deg) and design.json "
-                                   "(predicted 95 %% half-widths per parameter with today's data and with the "
+                                   "(predicted 95 % half-widths per parameter with today's data and with the "
                                    "design).")
     p.add_argument("problem", help="problem file (problems/*.toml)")
     p.add_argument("--fit", required=True, metavar="FIT.json", help="fit.json of `myocal fit` on this problem")

@@ -299,7 +299,7 @@ def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
     """``leg`` as a leg TOML file (myocal's geometry convention) that :func:`load_leg` reads back unchanged."""
 
     def number(v):
-        return repr(float(v))
+        return repr(float(v) + 0.0)  # + 0.0: no "-0.0"
 
     lines = [f"# {source}", "[model]", f'name = "{name or leg.name}"', 'geometry_convention = "myocal"',
              f"reference_height_m = {number(leg.height_m)}",  # the height its lengths describe

@@ -162,6 +162,7 @@ class Design:
     noise: str
     identifiable_today: bool
     gains: list = field(default_factory=list)  #: log det gain of each chosen point
+    at_bound: list = field(default_factory=list)  #: parameters at a bound in the fit: held there
 
 
 def _information_today(ident: Identification, values: dict) -> tuple[np.ndarray, str]:
@@ -197,8 +198,12 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
         raise InputError("--points", f"only {len(postures)} new candidate postures for {n_points} points")
     G = _sensitivities(ident, values, postures) / _expected_noise(ident, rms, postures)[:, :, None]
     F, noise = _information_today(ident, values)
+    # parameters at a bound in the fit are held there, as in the fit's own standard errors
+    at_bound = {p.get("label") for p in doc["parameters"] if isinstance(p, dict) and p.get("at_bound")}
+    keep = np.array([f.label not in at_bound for f in ident.free])
+    F, G = F[np.ix_(keep, keep)], G[:, :, keep]
     p = F.shape[0]
-    scales = np.array([f.scale for f in ident.free])
+    scales = np.array([f.scale for f in ident.free])[keep]
     lam, V = np.linalg.eigh(F)
     null = lam <= 1e-8 * lam.max()
     identifiable = not null.any()
@@ -223,10 +228,17 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
         available[best] = False
         Fk = Fk + G[:, best, :].T @ G[:, best, :]
     cov_after = np.linalg.inv(Fk)
-    half = lambda cov: _Z95 * np.sqrt(np.clip(np.diag(cov), 0, None)) * scales  # noqa: E731
+
+    def half(values):
+        out = np.full(len(ident.free), np.nan)
+        out[keep] = values
+        return out
+
+    width = lambda cov: _Z95 * np.sqrt(np.clip(np.diag(cov), 0, None)) * scales  # noqa: E731
     return Design(points=[postures[k] for k in chosen], labels=[f.label for f in ident.free],
-                  ci95_halfwidth_today=np.where(undetermined, np.nan, half(cov_today)),
-                  ci95_halfwidth_with_design=half(cov_after), log_det_gain=float(sum(gains)),
+                  ci95_halfwidth_today=half(np.where(undetermined, np.nan, width(cov_today))),
+                  ci95_halfwidth_with_design=half(width(cov_after)), log_det_gain=float(sum(gains)),
+                  at_bound=sorted(at_bound),
                   candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains)
 
 

@@ -794,12 +794,30 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
         j, side = divmod(k, 2)
         bound = (asm.lbx if side == 0 else asm.ubx)[j]
 
-        def solve_fixed(zj, x0):
+        def solve_from(zj, x0):
             lbx, ubx, start = asm.lbx.copy(), asm.ubx.copy(), np.array(x0, float)
             lbx[j] = ubx[j] = start[j] = zj
             sol = solver(x0=start, lbx=lbx, ubx=ubx, lbg=0, ubg=0, p=p)
             ok = str(solver.stats().get("return_status")) in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
             return ok, 2.0 * (float(sol["f"]) - best) / s2, np.asarray(sol["x"]).ravel()
+
+        def solve_fixed(zj, x0):
+            """The profile at ``zj``, warm from ``x0``; where the cost rises steeply (a warm start can fall
+            into a worse basin, a false wall) also from the optimum and from the forward-solved equilibria
+            of the optimum's other parameters, keeping the lowest cost."""
+            ok, delta, x = solve_from(zj, x0)
+            if ok and delta < 2 * threshold:
+                return ok, delta, x
+            z_alt = np.array(x_opt[:asm.n_free], float)
+            z_alt[j] = zj
+            forward = equilibrium_start(ident, asm, z_alt)
+            for alt in (x_opt, forward):
+                if alt is None:
+                    continue
+                ok_a, delta_a, x_a = solve_from(zj, alt)
+                if ok_a and (not ok or delta_a < delta):
+                    ok, delta, x = ok_a, delta_a, x_a
+            return ok, delta, x
 
         se = result.estimates[j].standard_error
         z_opt = float(x_opt[j])

@@ -21,7 +21,7 @@ from scipy import stats
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
-from .effects import CANDIDATES, make_effect
+from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
 from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,
                              total_jacobian)
@@ -153,7 +153,10 @@ def score_test(result: FitResult, effect) -> dict:
                                  [labels[j] for j in chosen])
     for a in aliased:
         a["effect"] = effect.name
-        a["hint"] = effect.aliasing_hint
+        # the effect's own explanation where its usual partners mimic it, the general one otherwise
+        slack = any(w.startswith("tendon_slack_length") for w in a["with"])
+        a["hint"] = effect.aliasing_hint if slack or effect.aliasing_hint == Effect.aliasing_hint else \
+            Effect.aliasing_hint
     if testable.shape[1] == 0:
         return {"effect": effect.name, "statistic": 0.0, "df": 0, "p_value": 1.0, "aliased": aliased,
                 "note": "every direction of the effect is aliased with the free parameters: the data cannot show it"}
@@ -395,6 +398,13 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
         keep = [n for n in added if n != name]
         reduced = _refit_subset(baseline, keep, _current_values(current))
         if reduced is None or not reduced.success:
+            log(f"  backward: without {name} the refit did not converge "
+                f"({'no equilibrium at its start' if reduced is None else reduced.status}); {name} kept")
+            steps.append({"effect": name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
+                          "rms_after_Nm": None, "heldout_rms_before_Nm": current_cv["rms_Nm"],
+                          "heldout_rms_after_Nm": None,
+                          "evidence": {"backward_pass": "kept: the model without it did not converge, so its "
+                                                        "removal could not be tested"}})
             continue
         reduced_cv = cross_validate(reduced)
         test = paired_improvement(reduced_cv, current_cv)

@@ -35,7 +35,9 @@ def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
         "log_det_gain": d.log_det_gain,
         "points": [{"task": t.value, **{c: float(q[i]) for i, c in enumerate(ANGLE_COLUMNS)}, "log_det_gain": g}
                    for (t, q), g in zip(d.points, d.gains)],
-        "parameters": [{"label": label, "ci95_halfwidth_today": _num(a), "ci95_halfwidth_with_design": _num(b),
+        "parameters": [{"label": label, "at_bound_in_fit": label in d.at_bound,
+                        "ci95_halfwidth_today": _num(a), "ci95_halfwidth_with_design": _num(b),
+                        "ci95_width_today": _num(2 * a), "ci95_width_with_design": _num(2 * b),
                         "ratio": _num(b / a) if math.isfinite(a) and a > 0 else None}
                        for label, a, b in zip(d.labels, d.ci95_halfwidth_today, d.ci95_halfwidth_with_design)],
     }
@@ -56,6 +58,9 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
         L += ["", "Predicted 95 % half-widths (linearised at the fit) with today's data and with the design added:",
               "", "| parameter | today | with design | ratio |", "|---|---|---|---|"]
         for p in doc["parameters"]:
+            if p["at_bound_in_fit"]:
+                L.append(f"| {p['label']} | at a bound in the fit (held there) | - | - |")
+                continue
             today = "not identifiable" if p["ci95_halfwidth_today"] is None else f"{p['ci95_halfwidth_today']:.3g}"
             ratio = "-" if p["ratio"] is None else f"{p['ratio']:.2f}"
             L.append(f"| {p['label']} | {today} | {p['ci95_halfwidth_with_design']:.3g} | {ratio} |")

@@ -210,23 +210,40 @@ def separating_data(result: FitResult, combination: dict) -> str:
 
     info = result.information
     if info is not None and params and all(f.label in info.insensitive for f in params):
-        return (f"the data are insensitive to these parameters ({', '.join(muscles) or 'they'} carry almost no force "
+        return (f"the data are insensitive to these parameters ({', '.join(muscles) or 'their muscles'} "
+                f"{'carries' if len(muscles) == 1 else 'carry'} almost no force "
                 "at the fitted values): data where those muscles work near their optimal length, or the profile "
                 "likelihood (`--profile`), which shows the cost at other values, tell more")
     if not muscles:
         return ("these parameters change the moments alike; data from other tasks or subjects would separate them")
     spanned = sorted({j for m in muscles for j in crossed(m)}, key=joints.index)
+    common = sorted(set.intersection(*(set(crossed(m)) for m in muscles)), key=joints.index) if muscles else []
+    passive_element = all(f.name.startswith("pee_") for f in params)
     text = []
-    if len(muscles) == 1:
+    if len(params) == 1:
+        f = params[0]
+        text.append(f"the moments barely change with {f.label} over the measured postures: "
+                    + ("passive moments further towards the ends of the range, where its fibres are stretched, "
+                       "would determine it" if passive_element else
+                       f"moments over a wider range of {' and '.join(spanned)} angles would determine it"))
+    elif passive_element and len(muscles) == 1:
+        text.append(f"{muscles[0]}'s passive-element parameters trade against each other: passive moments further "
+                    f"towards the ends of the {' and '.join(spanned)} range, where its fibres are stretched more, "
+                    "would separate them")
+    elif len(muscles) == 1:
         m = muscles[0]
         text.append(f"{m}'s parameters trade against each other over the measured postures "
                     f"({', '.join(measured(j) for j in spanned)}): moments over a wider range of "
                     f"{' and '.join(spanned)} angles, where its fibres work further from their optimal length, "
                     "would separate them")
-    else:
-        text.append(f"{', '.join(muscles)} act together at the {' and '.join(spanned)}: postures that lengthen one "
+    elif common:
+        text.append(f"{', '.join(muscles)} act together at the {' and '.join(common)}: postures that lengthen one "
                     "of them but not the others (a bi-articular muscle's other joint moved, e.g. knee moments at "
                     "several hip angles) would separate them")
+    else:
+        text.append(f"{', '.join(muscles)} cross different joints ({', '.join(spanned)}) and trade against each "
+                    "other only through what they share (the subjects' strength scales): tasks that load them in "
+                    "other proportions would separate them")
     if subjects:
         text.append(f"the strength of {', '.join(subjects)} takes part: a task of those subjects that loads the "
                     "muscles differently would separate strength from the muscle parameters")
@@ -474,10 +491,14 @@ def report_markdown(doc: dict, result: FitResult) -> str:
                      f"{sw['max_abs_error_Nm']:.2f} |")
     cal = doc.get("calibration")
     if cal:
+        same = sorted(set(cal["subjects"]) & set(doc["subjects"]))
+        seen = (f"here they meet subjects that fit did not see" if not same else
+                f"note: {', '.join(same)} {'is' if len(same) == 1 else 'are'} among the calibration's own subjects, "
+                "so this is not a validation on unseen data for them")
         L += ["", "## The calibration on new subjects", "",
               f"The muscle parameters come from the fit `{cal['fit_file']}` (problem `{cal['problem']}`, subjects "
-              f"{', '.join(cal['subjects'])}); here they meet subjects that fit did not see. RMS per task in N m, the "
-              "new subjects (over all of them) beside the calibration's own subjects:", "",
+              f"{', '.join(cal['subjects'])}); {seen}. RMS per task in N m, the subjects of this fit beside the "
+              "calibration's own subjects:", "",
               "| task | new subjects | calibration's subjects |", "|---|---|---|"]
         for t in tasks:
             new = [s["rms_Nm"].get(t) for s in doc["subjects"].values() if s["rms_Nm"].get(t) is not None]
@@ -486,12 +507,25 @@ def report_markdown(doc: dict, result: FitResult) -> str:
                 rms_new = f"{float(np.sqrt(np.mean(np.square(new)))):.2f}" if new else "-"
                 L.append(f"| {t} | {rms_new} | {'-' if own is None else format(own, '.2f')} |")
         L.append(f"| all | {doc['rms_Nm']:.2f} | {'-' if cal['rms_Nm'] is None else format(cal['rms_Nm'], '.2f')} |")
-    L += ["", "## Fitted muscle parameters", "",
-          "| muscle | width | published width | SEE slack (m) | published SEE slack (m) |", "|---|---|---|---|---|"]
-    for name, m in doc["muscles"].items():
-        pub = m.get("published", {})
-        L.append(f"| {name} | {m.get('width', float('nan')):.3f} | {pub.get('width', float('nan')):.3f} | "
-                 f"{m.get('tendon_slack_length_m', float('nan')):.4f} | {pub.get('tendon_slack_length_m', float('nan')):.4f} |")
+    fitted_keys = sorted({k for m in doc["muscles"].values() for k in m["fitted"]},
+                         key=lambda k: list(JSON_KEYS.values()).index(k) if k in JSON_KEYS.values() else -1)
+    if fitted_keys:
+        header, rule = ["muscle"], ["---"]
+        for k in fitted_keys:
+            header.append(k)
+            if k in ("width", "tendon_slack_length_m"):
+                header.append(f"published {k}")
+        L += ["", "## Fitted muscle parameters (shared by the subjects)", "", "| " + " | ".join(header) + " |",
+              "|" + "---|" * len(header)]
+        for name, m in doc["muscles"].items():
+            cells = [name]
+            for k in fitted_keys:
+                v = m.get(k)
+                cells.append("-" if v is None or k not in m["fitted"] else f"{v:.4g}")
+                if k in ("width", "tendon_slack_length_m"):
+                    pub = m.get("published", {}).get(k)
+                    cells.append("-" if pub is None else f"{pub:.4g}")
+            L.append("| " + " | ".join(cells) + " |")
     L += _uncertainty_section(doc, result)
     if doc.get("figures"):
         L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc["figures"]]
@@ -550,16 +584,18 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
             L += [f"The noise that weighs the priors comes from a prior-free first fit (weighted residual SD "
                   f"{stage['noise_sd_weighted']:.4g}, cost {stage['cost']:.6g}).", ""]
         L += ["A posterior SD above half the prior SD means the data add little precision: the prior holds the "
-              "parameter. A shift of more than two prior SDs means the data disagree with the prior (conflict).", "",
+              "parameter; a shift of more than two prior SDs means the data disagree with the prior (a conflict: "
+              "the data moved it, however wide its posterior).", "",
               "| parameter | prior mean | prior SD | source | posterior | posterior SD | shift (prior SDs) | held by |",
               "|---|---|---|---|---|---|---|---|"]
         for p in doc["parameters"]:
             pr = p["prior"]
             if pr is None:
                 continue
-            held = "- (at a bound)" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
-            if pr["prior_data_conflict"]:
-                held += ", conflict"
+            if pr["prior_data_conflict"]:  # the data moved it far: whatever the posterior SD, not the prior's doing
+                held = "data, in conflict with the prior"
+            else:
+                held = "- (at a bound)" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
             L.append(f"| {p['label']} | {pr['mean']:.4g} | {pr['sd']:.3g} | {pr['source']} | {p['value']:.4g} | "
                      f"{_fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
     labels = result.correlation_labels

@@ -133,16 +133,21 @@ def report(doc: dict) -> str:
             ev = s["evidence"]
             hp = ev.get("heldout_p_value")
             sp = ev.get("score_p_value")
-            L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {s['rms_before_Nm']:.2f} | "
-                     f"{s['rms_after_Nm']:.2f} | {s['heldout_rms_before_Nm']:.2f} | {s['heldout_rms_after_Nm']:.2f} | "
+            def cell(v):
+                return "-" if v is None else f"{v:.2f}"
+
+            backward = ev.get("backward_pass", "")
+            L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {cell(s['rms_before_Nm'])} | "
+                     f"{cell(s['rms_after_Nm'])} | {cell(s['heldout_rms_before_Nm'])} | {cell(s['heldout_rms_after_Nm'])} | "
                      f"{'-' if sp is None else format(sp, '.2g')} | {'-' if hp is None else format(hp, '.2g')} |"
-                     + (" (backward pass: removed)" if "backward_pass" in ev else ""))
+                     + ((" (backward pass: kept, removal untestable)" if backward.startswith("kept") else
+                         " (backward pass: removed)") if backward else ""))
     else:
         L.append("No candidate passed the score test: nothing to add.")
     L += ["", "## Which effect explained it, and why", ""]
     if doc["effects_added"]:
         for s in doc["steps"]:
-            if s["accepted"] and s["effect"] in doc["effects_added"]:
+            if s["accepted"] and s["effect"] in doc["effects_added"] and "backward_pass" not in s["evidence"]:
                 ev = s["evidence"]
                 L.append(f"- **{s['effect']}** ({ev['predicts']}): held-out RMS {s['heldout_rms_before_Nm']:.2f} -> "
                          f"{s['heldout_rms_after_Nm']:.2f} N m (paired t = {ev['heldout_paired_t']:.1f}); parameters "
@@ -159,7 +164,8 @@ def report(doc: dict) -> str:
                      f"{b['heldout_rms_per_task_Nm'][n]:.2f} | {f['heldout_rms_per_task_Nm'][n]:.2f} |")
     L += [f"| all | {b['rms_Nm']:.2f} | {f['rms_Nm']:.2f} | {b['heldout_rms_Nm']:.2f} | {f['heldout_rms_Nm']:.2f} |",
           "", "![residual after](residual_after.png)", "",
-          "What remains: " + ("structure (see the residual analysis in loop.json)" if f["residual_analysis"]["pooled"]["structure"]
+          "What remains: " + (f"structure (pooled runs z = {f['residual_analysis']['pooled']['runs_z']:.1f}; see the residual "
+                              "analysis in loop.json)" if f["residual_analysis"]["pooled"]["structure"]
                               else "consistent with noise") + ".", "",
           f"Wall time {doc['wall_time_s']:.1f} s."]
     return "\n".join(L) + "\n"
