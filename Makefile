@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations loop stretch test test-fast bench subjects clean
+.PHONY: demo moments calibrations loop stretch pee-leg test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,13 @@ stretch: $(BIN)/.installed
 	$(BIN)/myocal stretch study --out results/stretch --quiet --reuse \
 	  --calibration $(HL)/trial43_*.csv $(HL)/trial44_*.csv $(HL)/trial45_*.csv $(HL)/trial47_*.csv $(HL)/trial50_*.csv \
 	  --prediction $(HL)/trial52_*.csv $(HL)/trial53_*.csv $(HL)/trial55_*.csv $(HL)/trial57_*.csv
+
+# The PEE of the eight muscles calibrated on the passive moments of Silder et al. (2007)
+# (problems/passive.toml), baked into the leg file that problems/width_slack_calibrated_pee.toml
+# uses (shipped; this rebuilds it).
+pee-leg: $(BIN)/.installed
+	$(BIN)/myocal fit problems/passive.toml --out results/passive --quiet
+	$(BIN)/myocal params results/passive/fit.json --out problems/legs/leg8_silder2007_pee.toml
 
 # The whole suite, slow tests included.
 test: $(BIN)/.installed

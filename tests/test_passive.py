@@ -123,3 +123,20 @@ def test_silder_passive_moments_are_fitted_within_a_few_newton_metres_per_sweep(
     assert doc["rms_Nm"] < 2.5 and max(rms) < 3.5, rms
     assert "passive.png" in doc["figures"] and "moments.png" not in doc["figures"]
     assert "## Passive sweeps" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_the_shipped_calibrated_pee_leg_is_what_the_passive_fit_gives_and_helps_the_isometric_fit(tmp_path):
+    # problems/legs/leg8_silder2007_pee.toml is `make pee-leg`'s output: refit and bake it again
+    out = tmp_path / "passive"
+    assert main(["fit", str(ROOT / "problems" / "passive.toml"), "--out", str(out), "--quiet", "--figures", "none"]) == 0
+    baked = tmp_path / "pee.toml"
+    assert main(["params", str(out / "fit.json"), "--out", str(baked)]) == 0
+    shipped, again = load_leg(ROOT / "problems" / "legs" / "leg8_silder2007_pee.toml"), load_leg(baked)
+    for a, b in zip(shipped.muscles, again.muscles):
+        for name in ("pee_slack_length", "pee_stiffness"):
+            assert getattr(a.parameters, name) == pytest.approx(getattr(b.parameters, name), rel=1e-5, abs=1e-6)
+    # with that PEE on, the width/slack fit of the shipped subjects (whose curves contain passive
+    # moments) leaves less than the PEE-off fit of problems/width_slack.toml (19.0 N m)
+    result = solve(resolve(load_problem(ROOT / "problems" / "width_slack_calibrated_pee.toml")), verbose=False)
+    assert result.success and result.rms_Nm() < 16.0

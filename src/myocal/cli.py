@@ -68,8 +68,16 @@ def _cmd_params(args) -> int:
         if out.exists() and not out.read_text(encoding="utf-8", errors="replace").startswith("# Written by myocal"):
             raise InputError(out, "exists and was not written by `myocal params`; refusing to overwrite it (choose "
                                   "another name or remove it)")
-        text = leg_toml(leg, f"Written by myocal {__version__} from parameter set {args.params}"
-                             + (f" ({leg.source})" if leg.source else ""))
+        source = f"Written by myocal {__version__} from parameter set {args.params}"
+        if Path(args.params).suffix.lower() == ".json":
+            from .fileio import read_user_json
+
+            fit = read_user_json(Path(args.params), "fit.json")
+            source += (f": the fit of problem {fit.get('problem')!r} ({fit.get('problem_file')}) to the subjects "
+                       f"{', '.join(fit.get('subjects') or {})}, on the parameter set {leg.source}")
+        elif leg.source:
+            source += f" ({leg.source})"
+        text = leg_toml(leg, source, name=out.stem)
         atomic_write_text(out, text)
         load_leg(out)  # what was written reads back
         print(f"wrote {out}")
