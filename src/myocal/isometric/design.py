@@ -165,18 +165,25 @@ class Design:
     at_bound: list = field(default_factory=list)  #: parameters at a bound in the fit: held there
 
 
-def _information_today(ident: Identification, values: dict) -> tuple[np.ndarray, str]:
-    """The data's Fisher information at the fitted values in z units (priors included), and what it assumes."""
-    moved, x = _at(ident, values)
-    asm = compiled(moved)
-    J, e = total_jacobian(asm, x, moved.free)
-    Jz = J * np.array([f.scale for f in moved.free])[None, :]
+def _information_today(ident: Identification, values: dict, rms: dict) -> tuple[np.ndarray, str]:
+    """The data's Fisher information at the fitted values in z units (priors included), and what it assumes.
+
+    With a declared noise the NLP's errors are already divided by it.  Without, every point's
+    sensitivity in N m is divided by the fit's RMS residual of its subject and task: the same
+    noise model as the candidates' (:func:`_expected_noise`)."""
     if ident.spec.noise_declared:
-        s2, noise = 1.0, "declared in the problem"
+        moved, x = _at(ident, values)
+        J, _ = total_jacobian(compiled(moved), x, moved.free)
+        sd, noise = 1.0, "declared in the problem"
     else:
-        s2 = float(e @ e) / max(e.size - len(moved.free), 1)
-        noise = "estimated from the fit's residual (no noise declared)"
-    F = Jz.T @ Jz / s2
+        spec = replace(ident.spec, weighting="none")
+        moved, x = _at(replace(ident, spec=spec), values)
+        J, _ = total_jacobian(compiled(moved), x, moved.free)  # d moment / d parameter, N m
+        sd = np.concatenate([[rms[s.id].get(t.value) or rms[s.id].get("all") or 1.0 for t in s.data.tasks]
+                             for s in ident.subjects])[:, None]
+        noise = "the fit's RMS residual of each subject and task (no noise declared)"
+    Jz = J * np.array([f.scale for f in moved.free])[None, :] / sd
+    F = Jz.T @ Jz
     F += np.diag([(f.scale / f.prior_sd) ** 2 if f.has_prior else 0.0 for f in moved.free])
     return F, noise
 
@@ -197,7 +204,7 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
     if n_points > len(postures):
         raise InputError("--points", f"only {len(postures)} new candidate postures for {n_points} points")
     G = _sensitivities(ident, values, postures) / _expected_noise(ident, rms, postures)[:, :, None]
-    F, noise = _information_today(ident, values)
+    F, noise = _information_today(ident, values, rms)
     # parameters at a bound in the fit are held there, as in the fit's own standard errors
     at_bound = {p.get("label") for p in doc["parameters"] if isinstance(p, dict) and p.get("at_bound")}
     keep = np.array([f.label not in at_bound for f in ident.free])
@@ -227,6 +234,10 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
         gains.append(float(best_gain))
         available[best] = False
         Fk = Fk + G[:, best, :].T @ G[:, best, :]
+    # what the design still leaves undetermined (the ridge aside)
+    lam_a, V_a = np.linalg.eigh(Fk - ridge * np.eye(p))
+    null_a = lam_a <= 1e-8 * lam_a.max()
+    undetermined_after = (V_a[:, null_a] ** 2).sum(axis=1) > 1e-4
     cov_after = np.linalg.inv(Fk)
 
     def half(values):
@@ -237,7 +248,8 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
     width = lambda cov: _Z95 * np.sqrt(np.clip(np.diag(cov), 0, None)) * scales  # noqa: E731
     return Design(points=[postures[k] for k in chosen], labels=[f.label for f in ident.free],
                   ci95_halfwidth_today=half(np.where(undetermined, np.nan, width(cov_today))),
-                  ci95_halfwidth_with_design=half(width(cov_after)), log_det_gain=float(sum(gains)),
+                  ci95_halfwidth_with_design=half(np.where(undetermined_after, np.nan, width(cov_after))),
+                  log_det_gain=float(sum(gains)),
                   at_bound=sorted(at_bound),
                   candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains)
 

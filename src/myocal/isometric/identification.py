@@ -524,8 +524,10 @@ class FitResult:
     @property
     def n_starts_at_best(self) -> int:
         """How many converged starts reached the best cost (to 1e-6 relative)."""
+        # with priors and an estimated noise the starts are prior-free: compare with that stage's best
+        best = self.prior_stage["cost"] if self.prior_stage else self.cost
         return sum(1 for s in self.starts if s["status"] == "Solve_Succeeded" and s["cost"] is not None
-                   and s["cost"] <= self.cost * (1 + 1e-6) + 1e-12)
+                   and s["cost"] <= best * (1 + 1e-6) + 1e-12)
 
     def value(self, name: str, muscle: str | None = None, subject: str | None = None) -> float:
         """Fitted value (the parameter set's value where the parameter is not free)."""
@@ -784,6 +786,11 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
     p = nlp_parameters(free, mask, prior_variance)
     s2, best = info.noise_variance, result.cost
     threshold = CHI2_95
+    if not ident.spec.noise_declared and info.dof > 0:
+        from scipy import stats  # only here: its import costs the default fit 70 ms
+
+        # s^2 estimated from the residual: the profile statistic follows F(1, dof), not chi-square(1)
+        threshold = float(stats.f.ppf(0.95, 1, info.dof))
     # the interval ends need the cost to ~1e-4 of a chi-square unit, not the fit's tolerance (a
     # tolerance near machine precision ends warm solves with "search direction too small")
     tol = min(float(result.ipopt_options.get("tol", 1e-8)) * 1e4, 1e-8)
@@ -806,7 +813,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
             into a worse basin, a false wall) also from the optimum and from the forward-solved equilibria
             of the optimum's other parameters, keeping the lowest cost."""
             ok, delta, x = solve_from(zj, x0)
-            if ok and delta < 2 * threshold:
+            if ok and delta < threshold:
                 return ok, delta, x
             z_alt = np.array(x_opt[:asm.n_free], float)
             z_alt[j] = zj
@@ -828,7 +835,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
     walks = parallel_map(walk, 2 * len(free), workers)
     profiles = []
     for j, f in enumerate(free):
-        pr = Profile(f.label)
+        pr = Profile(f.label, threshold=threshold)
         points = {float(x_opt[j]): 0.0}
         for side, name in ((0, "lower"), (1, "upper")):
             walked, crossing, why, solves, failures, lowest = walks[2 * j + side]

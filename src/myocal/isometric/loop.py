@@ -164,8 +164,28 @@ def score_test(result: FitResult, effect) -> dict:
     # orthonormal basis of the candidate's remaining sensitivities
     Jc = np.hstack([Jz[:, interior], testable])
     dof = max(int(mask.sum()) - len(interior), 1)
-    s2 = float(e @ e) / dof
-    g = Jc.T @ e
+    spec = result.ident.spec
+    if spec.noise_declared:
+        s2 = 1.0
+    elif result.prior_stage is not None:  # the noise that weighs the priors of a MAP fit
+        s2 = result.prior_stage["noise_sd_weighted"] ** 2
+    else:
+        s2 = float(e @ e) / dof
+    # a MAP fit: the priors are observations too (rows w (z - mean / scale)); without them the free
+    # parameters' own gradient, which the priors balance at a MAP optimum, would count as a score
+    prior_rows = [(i, j) for i, j in enumerate(interior) if ident.free[j].has_prior]
+    e_all = e
+    if prior_rows:
+        z_now = np.array([f.start / f.scale for f in ident.free])
+        rows = np.zeros((len(prior_rows), Jc.shape[1]))
+        r = np.zeros(len(prior_rows))
+        for k, (i, j) in enumerate(prior_rows):
+            f = ident.free[j]
+            w = np.sqrt(s2) * f.scale / f.prior_sd
+            rows[k, i] = w
+            r[k] = w * (z_now[j] - f.prior_mean / f.scale)
+        Jc, e_all = np.vstack([Jc, rows]), np.concatenate([e, r])
+    g = Jc.T @ e_all
     try:
         statistic = float(g @ np.linalg.lstsq(Jc.T @ Jc, g, rcond=1e-12)[0] / s2)
     except np.linalg.LinAlgError:
@@ -197,18 +217,18 @@ def aliasing(A: np.ndarray, B: np.ndarray, a_labels: list, b_labels: list, cosin
     candidate's remaining directions, which the score test then tests (Bjorck & Golub 1973, Math Comp
     27:579-594, for principal angles by SVD).
     """
-    # Free-parameter directions that barely move the moments (singular value below 1e-6 of the largest,
-    # in scaled units: a parameter the data are insensitive to) could mimic an effect only by moving a
-    # million times their scale; they do not count as spanning anything.
-    QA, _ = _orthonormal(A, rtol=1e-6)
-    QB, to_b = _orthonormal(B, rtol=1e-6)
+    # Free-parameter directions that barely move the moments (singular value below 1e-4 of the largest,
+    # in scaled units: the directions the fit itself calls non-identifiable) could mimic an effect only
+    # by moving ten thousand times their scale; they do not count as spanning anything.
+    QA, _ = _orthonormal(A, rtol=1e-4)  # 1e-8 in eigenvalue: the identifiability threshold
+    QB, to_b = _orthonormal(B, rtol=1e-4)
     if QB.shape[1] == 0:
         return [], QB
     P, sigma, Rt = np.linalg.svd(QA.T @ QB, full_matrices=True) if QA.shape[1] else (None, np.zeros(0), np.eye(QB.shape[1]))
     sigma = np.concatenate([sigma, np.zeros(QB.shape[1] - sigma.size)])
     R = Rt.T
     aliased, remaining = [], []
-    pinv_A = np.linalg.pinv(A, rcond=1e-6) if QA.shape[1] else None
+    pinv_A = np.linalg.pinv(A, rcond=1e-4) if QA.shape[1] else None
     for k in range(QB.shape[1]):
         if sigma[k] < cosine:
             remaining.append(k)

@@ -19,7 +19,8 @@ Gaussian prior, ``0.5 s^2 sum ((theta - mean) / sd)^2``.
   doi:10.1093/bioinformatics/btp358): each parameter is fixed on a sequence of values
   (warm-started Ipopt solves, every other parameter and every equilibrium re-optimised),
   and its 95 % interval is where ``2 (C_profile - C_min) / s^2`` stays below the chi-square
-  quantile ``3.841`` (one degree of freedom).  A profile that reaches a bound, or stays
+  quantile ``3.841`` (one degree of freedom; with ``s^2`` estimated from the residual, the
+  F(1, dof) quantile).  A profile that reaches a bound, or stays
   flat, leaves the interval open on that side.
 """
 
@@ -123,10 +124,17 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     # direction determines it).
     F = Fd + np.diag(prior_info)
     lamF, VF = np.linalg.eigh(F)
-    topF = max(lamF.max(), 1e-300)
+    # undetermined relative to the data's largest eigenvalue, not F's: a tight prior on one parameter
+    # (a huge diagonal entry) must not make the others look undetermined beside it
+    topF = top
     good = lamF > NONIDENTIFIABLE * topF
     cov_z = (VF[:, good] / lamF[good]) @ VF[:, good].T
-    undetermined = (VF[:, ~good] ** 2).sum(axis=1) if (~good).any() else np.zeros(len(interior))
+    # the variance an undetermined direction would add, against the determined part: a small loading
+    # on a nearly-null direction can still dominate (its eigenvalue is tiny)
+    retained = ((VF[:, good] ** 2) / lamF[good]).sum(axis=1)
+    dropped = ((VF[:, ~good] ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
+        else np.zeros(len(interior))
+    undetermined = np.where(dropped > 0.01 * retained, 1.0, 0.0)
     # a parameter the data are insensitive to on its own (a muscle that carries no force at
     # the fitted values, say) spans null directions with any partner: name it as such
     sensitivity = np.diag(Fd) / max(np.diag(Fd).max(), 1e-300)
@@ -171,6 +179,7 @@ class Profile:
     solves: int = 0
     failed_solves: int = 0
     jumps: list = field(default_factory=list)  #: sides whose end lies at an unresolved jump of the profile
+    threshold: float = CHI2_95  #: the rise of 2 dC / s^2 that bounds the interval
     lower_cost_found: float | None = None  #: a cost below the optimum's met on the way (a better optimum)
 
 

@@ -35,7 +35,7 @@ _IN_WORKER = False
 _DEFAULT_WORKERS: int | None = None
 _TOKEN = struct.Struct("<I")
 _FRAME = struct.Struct("<Q")
-_PIPE_TOKENS = 8192  # 32 KiB of indices: below the smallest pipe buffer Linux gives (64 KiB)
+_PIPE_TOKENS = 1000  # 4 000 bytes of indices: within one page, the smallest pipe buffer Linux gives
 
 
 class WorkerError(RuntimeError):
@@ -72,8 +72,10 @@ def _serial() -> bool:
 def _mark_worker() -> None:
     global _IN_WORKER
     _IN_WORKER = True
-    # Ctrl-C reaches the whole process group: the caller stops the workers, they stay quiet
+    # Ctrl-C reaches the whole process group: the caller stops the workers, they stay quiet; and
+    # SIGTERM (the caller stopping them) kills, whatever handler the caller had installed
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:  # die with the caller, however it ends (Linux: PR_SET_PDEATHSIG)
         import ctypes
 
@@ -154,7 +156,12 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
     try:
         for _ in range(workers):
             read_end, write_end = os.pipe()
-            pid = os.fork()
+            try:
+                pid = os.fork()
+            except OSError:
+                os.close(read_end)
+                os.close(write_end)
+                raise
             if pid == 0:  # the worker: never returns into the caller's code
                 code = 0
                 try:
@@ -197,8 +204,11 @@ def _collect(children: dict[int, int], n: int, timing: dict) -> list:
     results: dict[int, object] = {}
     buffers = {fd: bytearray() for fd in children}
     open_fds = set(children)
+    poller = select.poll()  # not select(): it fails on descriptors above 1023
+    for fd in open_fds:
+        poller.register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
     while open_fds:
-        ready, _, _ = select.select(list(open_fds), [], [])
+        ready = [fd for fd, _ in poller.poll()]
         for fd in ready:
             chunk = os.read(fd, 1 << 20)
             if chunk:
@@ -206,6 +216,7 @@ def _collect(children: dict[int, int], n: int, timing: dict) -> list:
                 _unpack(buffers[fd], results, timing)
                 continue
             open_fds.discard(fd)
+            poller.unregister(fd)
             pid = children.pop(fd)
             os.close(fd)
             _, status = os.waitpid(pid, 0)

@@ -38,7 +38,7 @@ def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
         "parameters": [{"label": label, "at_bound_in_fit": label in d.at_bound,
                         "ci95_halfwidth_today": _num(a), "ci95_halfwidth_with_design": _num(b),
                         "ci95_width_today": _num(2 * a), "ci95_width_with_design": _num(2 * b),
-                        "ratio": _num(b / a) if math.isfinite(a) and a > 0 else None}
+                        "ratio": _num(b / a) if math.isfinite(a) and math.isfinite(b) and a > 0 else None}
                        for label, a, b in zip(d.labels, d.ci95_halfwidth_today, d.ci95_halfwidth_with_design)],
     }
 
@@ -63,7 +63,9 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
                 continue
             today = "not identifiable" if p["ci95_halfwidth_today"] is None else f"{p['ci95_halfwidth_today']:.3g}"
             ratio = "-" if p["ratio"] is None else f"{p['ratio']:.2f}"
-            L.append(f"| {p['label']} | {today} | {p['ci95_halfwidth_with_design']:.3g} | {ratio} |")
+            after = ("still not identifiable" if p["ci95_halfwidth_with_design"] is None
+                     else f"{p['ci95_halfwidth_with_design']:.3g}")
+            L.append(f"| {p['label']} | {today} | {after} | {ratio} |")
         atomic_write_text(tmp / "report.md", "\n".join(L) + "\n")
     return doc
 

@@ -101,20 +101,24 @@ def _prior_dict(e) -> dict | None:
         return None
     ratio = None if e.standard_error is None else e.standard_error / f.prior_sd
     shift = (e.value - f.prior_mean) / f.prior_sd
+    # if the prior is right, value - mean has variance sd^2 - posterior sd^2 (linear-Gaussian), not sd^2
+    conflict_z = shift / np.sqrt(max(1 - ratio ** 2, 1e-12)) if ratio is not None and ratio < 1 else shift
     return {"mean": f.prior_mean, "sd": f.prior_sd, "source": f.prior_source,
             "shift_in_prior_sd": shift,
             "posterior_sd_over_prior_sd": _num(ratio),
             # a posterior SD above half the prior's: the data add little precision, the prior holds it
             "held_by_prior": None if ratio is None else bool(ratio > 0.5),
-            # the data pull the estimate more than two prior SDs away: prior and data disagree
-            "prior_data_conflict": bool(abs(shift) > 2)}
+            "conflict_z": float(conflict_z),
+            # the estimate lies further from the prior mean than a right prior would put it (|z| > 2)
+            "prior_data_conflict": bool(abs(conflict_z) > 2)}
 
 
 def _profile_dict(e) -> dict | None:
     pr = e.profile
     if pr is None:
         return None
-    return {"values": pr.values, "delta_chi2": pr.delta_chi2, "open_reasons": pr.open_reasons, "jumps": pr.jumps,
+    return {"values": pr.values, "delta_chi2": pr.delta_chi2, "threshold": pr.threshold,
+            "open_reasons": pr.open_reasons, "jumps": pr.jumps,
             "solves": pr.solves,
             "failed_solves": pr.failed_solves, "lower_cost_found": pr.lower_cost_found}
 
@@ -402,7 +406,8 @@ def _profiles(out: Path, result: FitResult) -> str:
     panels = [{"label": e.parameter.label, "unit": unit_of(e.parameter), "values": e.profile.values,
                "delta_chi2": e.profile.delta_chi2, "estimate": e.value, "ci95_lower": e.profile.ci95_lower,
                "ci95_upper": e.profile.ci95_upper} for e in result.estimates if e.profile is not None]
-    plots.profile_likelihoods(out / "profiles.png", panels, CHI2_95)
+    thresholds = [e.profile.threshold for e in result.estimates if e.profile is not None]
+    plots.profile_likelihoods(out / "profiles.png", panels, thresholds[0] if thresholds else CHI2_95)
     return "profiles.png"
 
 
@@ -542,8 +547,11 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
     L = ["", "## Estimates, intervals and identifiability", ""]
     if noise.get("statement"):
         L += [f"**Noise.** {noise['statement']}", ""]
+    threshold = next((p["profile"]["threshold"] for p in doc["parameters"] if p["profile"]), CHI2_95)
     L += ["95 % intervals: " + ("profile likelihood (`--profile`: each parameter fixed on a sequence of values, "
-                                "the rest re-fitted; the interval where 2 dC / s^2 < 3.84)." if profiled else
+                                f"the rest re-fitted; the interval where 2 dC / s^2 < {threshold:.3f}: the chi-square "
+                                "quantile with a declared noise, F(1, dof) with one estimated from the residual)."
+                                if profiled else
                                 "Wald, value +- 1.96 SE (Gauss-Newton); `myocal fit --profile` computes profile "
                                 "likelihood intervals, which follow a non-quadratic cost and stop at bounds."),
           "An open end (`open`) means the profile reached a bound (or stayed flat) before the cost rose enough: "
