@@ -817,13 +817,26 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
                 return ok, delta, x
             z_alt = np.array(x_opt[:asm.n_free], float)
             z_alt[j] = zj
-            forward = equilibrium_start(ident, asm, z_alt)
-            for alt in (x_opt, forward):
+            alternatives = [x_opt, equilibrium_start(ident, asm, z_alt)]
+            for alt in alternatives:
                 if alt is None:
                     continue
                 ok_a, delta_a, x_a = solve_from(zj, alt)
                 if ok_a and (not ok or delta_a < delta):
                     ok, delta, x = ok_a, delta_a, x_a
+            if not ok or delta > 4 * threshold:
+                # still a wall: the other parameters perturbed by 10 % (seeded), each from its equilibria
+                rng = np.random.default_rng([j, int(abs(zj) * 1e6) % 2**31])
+                for _ in range(3):
+                    z_p = np.clip(z_alt * (1 + 0.1 * rng.standard_normal(z_alt.size)), asm.lbx[:asm.n_free],
+                                  asm.ubx[:asm.n_free])
+                    z_p[j] = zj
+                    start = equilibrium_start(ident, asm, z_p)
+                    if start is None:
+                        continue
+                    ok_a, delta_a, x_a = solve_from(zj, start)
+                    if ok_a and (not ok or delta_a < delta):
+                        ok, delta, x = ok_a, delta_a, x_a
             return ok, delta, x
 
         se = result.estimates[j].standard_error
