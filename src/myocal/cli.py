@@ -73,6 +73,9 @@ def _cmd_params(args) -> int:
             from .fileio import read_user_json
 
             fit = read_user_json(Path(args.params), "fit.json")
+            if not any(m.get("fitted") for m in (fit.get("muscles") or {}).values() if isinstance(m, dict)):
+                print(f"myocal: warning: {args.params} fitted no shared muscle parameter: the leg written is its "
+                      "parameter set unchanged (per-subject values are not baked)", file=sys.stderr)
             source += (f": the fit of problem {fit.get('problem')!r} ({fit.get('problem_file')}) to the subjects "
                        f"{', '.join(fit.get('subjects') or {})}, on the parameter set {leg.source}")
         elif leg.source:
@@ -682,6 +685,9 @@ def main(argv=None) -> int:
     previous_workers = set_default_workers(getattr(args, "workers", None))
     try:
         code = args.func(args)
+    except BrokenPipeError:  # the reader of stdout went away (`| head`): the work is done, stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except InputError as exc:
         print(f"myocal: error: {exc}", file=sys.stderr)
         return 2

@@ -45,7 +45,19 @@ LEG_MUSCLE_PARAMETERS = HILL_PARAMETERS + PATH_PARAMETERS
 N_LEG_MUSCLE_PARAMETERS = len(LEG_MUSCLE_PARAMETERS)
 
 
-class Task(Enum):
+class _JointTask:
+    """What a task (maximal isometric or passive sweep) derives from its joint."""
+
+    @property
+    def joint_index(self) -> int:
+        return JOINTS.index(self.joint)
+
+    @property
+    def angle_column(self) -> str:
+        return ANGLE_COLUMNS[self.joint_index]
+
+
+class Task(_JointTask, Enum):
     """The six maximal isometric tasks; the value is the name used in files."""
 
     HIP_FLEXION = "hip_flexion"
@@ -56,8 +68,8 @@ class Task(Enum):
     ANKLE_PLANTARFLEXION = "ankle_plantarflexion"
 
     @property
-    def joint_index(self) -> int:
-        return JOINTS.index(self.value.split("_")[0])
+    def joint(self) -> str:
+        return self.value.split("_")[0]
 
     @property
     def direction(self) -> int:
@@ -65,15 +77,11 @@ class Task(Enum):
         return 1 if self.value.endswith(("hip_flexion", "knee_flexion", "dorsiflexion")) else -1
 
     @property
-    def angle_column(self) -> str:
-        return ANGLE_COLUMNS[self.joint_index]
-
-    @property
     def passive(self) -> bool:
         return False
 
 
-class PassiveTask(Enum):
+class PassiveTask(_JointTask, Enum):
     """Passive sweeps: one joint moved with every muscle relaxed (``passive.csv``).  The moment is
     positive in the moving joint's flexion / dorsiflexion direction (Silder et al. 2007's convention)."""
 
@@ -86,16 +94,8 @@ class PassiveTask(Enum):
         return self.value.split("_")[1]
 
     @property
-    def joint_index(self) -> int:
-        return JOINTS.index(self.joint)
-
-    @property
     def direction(self) -> int:
         return 1
-
-    @property
-    def angle_column(self) -> str:
-        return ANGLE_COLUMNS[self.joint_index]
 
     @property
     def passive(self) -> bool:

@@ -131,23 +131,24 @@ def _subject_rms(fit_path: Path, doc: dict, ident: Identification) -> dict:
     return out
 
 
+def _task_noise(ident: Identification, subject, fit_doc_rms: dict) -> tuple[dict, float]:
+    """The noise SD of each of a subject's tasks and of the subject overall, N m: the declared noise
+    of its points (RMS over the task's points); with no noise declared, the fit's RMS residual."""
+    if ident.spec.noise_declared:
+        own = noise_sd_Nm(subject, ident.spec)
+        return ({t: float(np.sqrt(np.mean(own[[x is t for x in subject.data.tasks]] ** 2)))
+                 for t in subject.data.task_set}, float(np.sqrt(np.mean(own ** 2))))
+    rms = fit_doc_rms.get(subject.id, {})
+    return {t: rms[t.value] for t in subject.data.task_set if rms.get(t.value)}, rms.get("all") or 1.0
+
+
 def _expected_noise(ident: Identification, fit_doc_rms: dict, postures) -> np.ndarray:
-    """The noise SD expected at each candidate for each subject, N m: the declared noise of the
-    subject's points of the same task (else of all its points); with no noise declared, the fit's
-    RMS residual of that subject and task (else of the subject)."""
+    """The noise SD expected at each candidate for each subject, N m (:func:`_task_noise`; a task the
+    subject was not measured in: the subject's overall value)."""
     sd = np.zeros((len(ident.subjects), len(postures)))
     for i, s in enumerate(ident.subjects):
-        if ident.spec.noise_declared:
-            own = noise_sd_Nm(s, ident.spec)
-            per_task = {t: float(np.sqrt(np.mean(own[[x is t for x in s.data.tasks]] ** 2)))
-                        for t in s.data.task_set}
-            overall = float(np.sqrt(np.mean(own ** 2)))
-        else:
-            rms = fit_doc_rms.get(s.id, {})
-            per_task = {t: rms[t.value] for t in s.data.task_set if rms.get(t.value)}
-            overall = rms.get("all") or 1.0
-        for k, (task, _) in enumerate(postures):
-            sd[i, k] = per_task.get(task, overall)
+        per_task, overall = _task_noise(ident, s, fit_doc_rms)
+        sd[i] = [per_task.get(task, overall) for task, _ in postures]
     return sd
 
 
@@ -179,8 +180,9 @@ def _information_today(ident: Identification, values: dict, rms: dict) -> tuple[
         spec = replace(ident.spec, weighting="none")
         moved, x = _at(replace(ident, spec=spec), values)
         J, _ = total_jacobian(compiled(moved), x, moved.free)  # d moment / d parameter, N m
-        sd = np.concatenate([[rms[s.id].get(t.value) or rms[s.id].get("all") or 1.0 for t in s.data.tasks]
-                             for s in ident.subjects])[:, None]
+        sd = np.concatenate([[per_task.get(t, overall) for t in s.data.tasks]
+                             for s in ident.subjects
+                             for per_task, overall in [_task_noise(ident, s, rms)]])[:, None]
         noise = "the fit's RMS residual of each subject and task (no noise declared)"
     Jz = J * np.array([f.scale for f in moved.free])[None, :] / sd
     F = Jz.T @ Jz

@@ -184,21 +184,21 @@ def read_passive_csv(path) -> IsometricData:
     return _read_points(path, PASSIVE_HEADER, _MOVING_JOINTS, "passive moment file")
 
 
-def _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, what) -> IsometricData:
+def _read_points(path, header_names, kinds, what) -> IsometricData:
     path = Path(path)
     text = read_user_text(path, what)
     rows = [(i + 1, row) for i, row in enumerate(csv.reader(text.splitlines()))]
     rows = [(n, r) for n, r in rows if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
     if not rows:
-        raise InputError(path, f"empty file; expected the header {','.join(ISOMETRIC_HEADER)} and data rows")
+        raise InputError(path, f"empty file; expected the header {','.join(header_names)} and data rows")
     header_line, header = rows[0]
     header = [h.strip() for h in header]
     with_sd = bool(header) and header[-1] == SD_COLUMN
     if with_sd:
         header = header[:-1]
-    missing = [c for c in ISOMETRIC_HEADER if c not in header]
-    extra = [c for c in header if c not in ISOMETRIC_HEADER]
-    if missing or extra or len(header) != len(ISOMETRIC_HEADER):
+    missing = [c for c in header_names if c not in header]
+    extra = [c for c in header if c not in header_names]
+    if missing or extra or len(header) != len(header_names):
         parts = []
         if missing:
             parts.append(f"missing column(s) {', '.join(missing)}")
@@ -206,23 +206,23 @@ def _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, what) -> IsometricData:
             parts.append(f"unexpected column(s) {', '.join(extra)}")
         if not parts:
             parts.append("duplicate column names")
-        raise InputError(path, f"{'; '.join(parts)}; expected the header {','.join(ISOMETRIC_HEADER)} "
+        raise InputError(path, f"{'; '.join(parts)}; expected the header {','.join(header_names)} "
                                f"(optionally then {SD_COLUMN})", line=header_line)
-    if tuple(header) != ISOMETRIC_HEADER:
-        raise InputError(path, f"columns in the wrong order; expected {','.join(ISOMETRIC_HEADER)}", line=header_line)
+    if tuple(header) != header_names:
+        raise InputError(path, f"columns in the wrong order; expected {','.join(header_names)}", line=header_line)
     if len(rows) == 1:
         raise InputError(path, "no data rows after the header", line=header_line)
 
     tasks, angles, moments, lines, sds = [], [], [], [], []
     seen: dict[tuple, int] = {}
-    columns = ISOMETRIC_HEADER + ((SD_COLUMN,) if with_sd else ())
+    columns = header_names + ((SD_COLUMN,) if with_sd else ())
     for line, row in rows[1:]:
         if len(row) != len(columns):
             raise InputError(path, f"expected {len(columns)} fields, found {len(row)}", line=line)
         name = row[0].strip()
-        if name not in _TASK_NAMES:
-            raise InputError(path, f"unknown {ISOMETRIC_HEADER[0].replace('_', ' ')} {name!r}; expected one of "
-                                   f"{', '.join(_TASK_NAMES)}", line=line, column=1)
+        if name not in kinds:
+            raise InputError(path, f"unknown {header_names[0].replace('_', ' ')} {name!r}; expected one of "
+                                   f"{', '.join(kinds)}", line=line, column=1)
         values = []
         for col, (column, cell) in enumerate(zip(columns[1:], row[1:]), start=2):
             try:
@@ -238,16 +238,16 @@ def _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, what) -> IsometricData:
                 if not lo <= value <= hi:
                     raise InputError(path, f"column {column}: {value:g} deg is outside the physiological range "
                                            f"{lo:g}..{hi:g} deg", line=line, column=col)
-            if column == SD_COLUMN and not value > 0:
-                raise InputError(path, f"column {column}: a standard deviation must be positive, found {value:g}",
-                                 line=line, column=col)
+            if column == SD_COLUMN and not value >= 1e-6:
+                raise InputError(path, f"column {column}: a standard deviation must be positive (1e-6 N m at least), "
+                                       f"found {value:g}", line=line, column=col)
             values.append(value)
         key = (name, *values[:3])
         if key in seen:
-            raise InputError(path, f"duplicate point: {ISOMETRIC_HEADER[0].replace('_', ' ')} {name} at the same angles "
+            raise InputError(path, f"duplicate point: {header_names[0].replace('_', ' ')} {name} at the same angles "
                                    f"as line {seen[key]}", line=line)
         seen[key] = line
-        tasks.append(_TASK_NAMES[name])
+        tasks.append(kinds[name])
         angles.append(values[:3])
         moments.append(values[3])
         sds.append(values[4] if with_sd else np.nan)

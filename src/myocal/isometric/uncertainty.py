@@ -44,7 +44,7 @@ SMALL_LOADING = 0.05
 class Information:
     """The covariance analysis at an optimum (all arrays over the free parameters)."""
 
-    se: np.ndarray  #: physical units; nan where none (bound, non-identifiable)
+    se: np.ndarray  #: physical units, priors included (the posterior SD); nan where none (bound, non-identifiable)
     reasons: list  #: why a parameter has no standard error (None where it has one)
     correlation: np.ndarray
     labels: list  #: of the correlation matrix
@@ -54,7 +54,6 @@ class Information:
     noise_variance: float  #: s^2 of the weighted errors (1 when the noise is declared)
     dof: int
     chi2: float  #: sum of the squared weighted errors (no prior terms)
-    posterior_sd: np.ndarray = field(default=None)  #: SD with the priors (same as ``se`` where no prior)
     insensitive: list = field(default_factory=list)  #: labels whose own information is below NONIDENTIFIABLE
 
 
@@ -95,9 +94,9 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
         s2 = float(noise_variance)
     else:
         s2 = chi2 / dof if dof > 0 else float("nan")
-    se, post = np.full(n, np.nan), np.full(n, np.nan)
+    se = np.full(n, np.nan)
     reasons = [f"at its {b} bound: the data push beyond it" if b else None for b in at_bound]
-    result = Information(se, reasons, np.zeros((0, 0)), [], True, float("nan"), [], s2, dof, chi2, post)
+    result = Information(se, reasons, np.zeros((0, 0)), [], True, float("nan"), [], s2, dof, chi2)
     if not interior or not np.isfinite(s2) or s2 <= 0:
         return result
     labels = [free[j].label for j in interior]
@@ -149,9 +148,7 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
             combo = combination_text(_direction(VF[:, ~good][:, k], labels))
             reasons[j] = f"not identifiable: the data do not determine {combo}"
             continue
-        sd = free[j].scale * float(np.sqrt(max(cov_z[i, i], 0.0)))
-        post[j] = sd
-        se[j] = sd
+        se[j] = free[j].scale * float(np.sqrt(max(cov_z[i, i], 0.0)))
         with_se.append(i)
     if with_se:
         c = cov_z[np.ix_(with_se, with_se)]
