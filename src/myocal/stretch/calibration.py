@@ -26,15 +26,16 @@ from __future__ import annotations
 
 import time
 import tomllib
-from dataclasses import dataclass
 from importlib import resources
 
 import casadi as ca
 import numpy as np
+from scipy import sparse
 
 from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
+from ..numerics.structured import ElementGroup, StructuredNLP
 from .simulation import STEP, StretchModel, simulation_grid
 from .trials import Trial
 
@@ -110,45 +111,104 @@ def _interpolation(grid, times):
     return j, weight
 
 
-@dataclass
-class _Problem:
-    """The NLP under construction: variables with bounds and start, constraints, objective."""
+def _elements(model: MuscleModel, step: float, parameters, short):
+    """The NLP's two element types as SX functions of their local variables and data.
 
-    w: list
-    lbw: list
-    ubw: list
-    w0: list
-    g: list
-    cost: object = 0
-    fitted: list = None
-
-
-def _add_trial(nlp: _Problem, model: MuscleModel, trial: Trial, pvec, short, start: StretchModel, step: float):
-    """The trial's states on its grid, their step equations, and its share of the objective."""
-    tg, dl, u = simulation_grid(trial, step)
-    n, nx = tg.size - 1, model.n_states
-    try:
-        guess = start.simulate(trial, states=True)[2]
-    except ConvergenceError:
-        guess = np.tile(rest_state(model, start.vector(), start.short_length_m + dl[0])[:, None], (1, n + 1))
-    X = ca.MX.sym(f"x_{trial.name}", nx, n + 1)
-    nlp.w.append(ca.vec(X))
-    nlp.lbw += list(np.tile(model.state_lower, n + 1))
-    nlp.ubw += list(np.tile(model.state_upper, n + 1))
-    nlp.w0 += list(np.clip(guess, model.state_lower[:, None], model.state_upper[:, None]).T.ravel())
-    lm = short + ca.DM(dl).T
-    nlp.g.append(model.rest_equations(X[:, 0], pvec, lm[0]))
+    ``parameters(z)`` and ``short(z)`` give the model's parameter vector and the short length
+    from the scaled free variables ``z``.  A step: ``y = (x_k, x_{k-1}, z)``, ``d = (u_k,
+    length change_k)``, its backward-Euler equations (ODE rows scaled by ``h``) and the force at
+    node ``k``; the rest: ``y = (x_0, z)``, ``d = (length change_0)``, the resting-state
+    equations and the resting force.
+    """
+    nx = model.n_states
     row_scale = ca.DM([1.0 if r in model.algebraic_rows else step for r in range(nx)])
-    residual, force = backward_euler_residual(model, step).map(n)(X[:, 1:], X[:, :-1], ca.DM(u[1:]).T, lm[1:], pvec)
-    nlp.g.append(ca.vec(residual * ca.repmat(row_scale, 1, n)))
-    f0 = model.function()(X[:, 0], ca.DM.zeros(nx), 0.0, pvec, lm[0])[1]
-    # the model force at the recorded samples: linear interpolation on the grid, as in simulate()
-    j, weight = _interpolation(tg, trial.time_s)
-    grid_force = ca.horzcat(f0, force)
-    at_samples = grid_force[0, list(j)] * ca.DM(1 - weight).T + grid_force[0, list(j + 1)] * ca.DM(weight).T
-    e = (at_samples - ca.DM(trial.force_N).T) / float(np.max(trial.force_N))
-    nlp.cost = nlp.cost + ca.sumsqr(e) / trial.time_s.size
-    nlp.fitted.append((trial, grid_force))
+    one_step = backward_euler_residual(model, step)
+    y = ca.SX.sym("y", 2 * nx + parameters.n_z)
+    d = ca.SX.sym("d", 2)
+    z = y[2 * nx:]
+    residual, force = one_step(y[:nx], y[nx:2 * nx], d[0], short(z) + d[1], parameters(z))
+    step_element = ca.Function("collocation_step", [y, d], [residual * row_scale, force])
+    y0 = ca.SX.sym("y0", nx + parameters.n_z)
+    d0 = ca.SX.sym("d0", 1)
+    z0 = y0[nx:]
+    lm0 = short(z0) + d0[0]
+    rest_force = model.function()(y0[:nx], ca.DM.zeros(nx), 0.0, parameters(z0), lm0)[1]
+    rest_element = ca.Function("rest_state", [y0, d0], [model.rest_equations(y0[:nx], parameters(z0), lm0),
+                                                         rest_force])
+    return step_element, rest_element
+
+
+class _Parameters:
+    """The model's parameter vector and the short length as functions of the scaled free variables."""
+
+    def __init__(self, model: MuscleModel, names: list, base: dict, scale: np.ndarray, relative: bool):
+        self.model, self.names, self.base, self.scale, self.relative = model, names, base, scale, relative
+        self.n_z = len(names) + 1
+
+    def __call__(self, z):
+        theta = z * ca.DM(self.scale)
+        return ca.vertcat(*[theta[self.names.index(n)] if n in self.names else self.base[n]
+                            for n in self.model.parameter_names])
+
+    def short(self, z):
+        theta = z * ca.DM(self.scale)
+        return theta[-1] + (theta[self.names.index(SLACK)] if self.relative else 0.0)
+
+
+def _collocation(model: MuscleModel, trials: list[Trial], parameters: _Parameters, start: StretchModel,
+                 step: float, z_bounds, z_start):
+    """The calibration NLP (:class:`~myocal.numerics.structured.StructuredNLP`), its bounds and start,
+    and where each trial's grid forces sit among its outputs."""
+    step_element, rest_element = _elements(model, step, parameters, parameters.short)
+    nx, nz = model.n_states, parameters.n_z
+    lbw, ubw, w0 = [list(z_bounds[0])], [list(z_bounds[1])], [list(z_start)]
+    step_vars, step_data, rest_vars, rest_data = [], [], [], []
+    rows, cols, values, b, weights, grids = [], [], [], [], [], []
+    offset, n_steps, n_samples = nz, 0, 0
+    z_index = np.arange(nz)
+    for t, trial in enumerate(trials):
+        tg, dl, u = simulation_grid(trial, step)
+        n = tg.size - 1
+        try:
+            guess = start.simulate(trial, states=True)[2]
+        except ConvergenceError:
+            guess = np.tile(rest_state(model, start.vector(), start.short_length_m + dl[0])[:, None], (1, n + 1))
+        lbw.append(np.tile(model.state_lower, n + 1))
+        ubw.append(np.tile(model.state_upper, n + 1))
+        w0.append(np.clip(guess, model.state_lower[:, None], model.state_upper[:, None]).T.ravel())
+        node = offset + nx * np.arange(n + 1)[None, :] + np.arange(nx)[:, None]  # nx x (n + 1)
+        rest_vars.append(np.concatenate([node[:, 0], z_index]))
+        rest_data.append([dl[0]])
+        step_vars.append(np.vstack([node[:, 1:], node[:, :-1], np.repeat(z_index[:, None], n, axis=1)]))
+        step_data.append(np.vstack([u[1:], dl[1:]]))
+        # the grid force's output index: the rest force of trial t, then its steps in the step group
+        grids.append((t, n_steps, n))
+        # the model force at the recorded samples: linear interpolation on the grid, as in simulate()
+        j, weight = _interpolation(tg, trial.time_s)
+        peak = float(np.max(trial.force_N))
+        sample = n_samples + np.arange(trial.time_s.size)
+        for nodes, share in ((j, 1 - weight), (j + 1, weight)):
+            rows.append(sample)
+            cols.append((nodes, t, n_steps))  # an output index once the number of trials is known
+            values.append(share / peak)
+        b.append(trial.force_N / peak)
+        weights.append(np.full(trial.time_s.size, 1.0 / trial.time_s.size))
+        offset += nx * (n + 1)
+        n_steps += n
+        n_samples += trial.time_s.size
+    n_trials = len(trials)
+
+    def output_index(nodes, t, first_step):
+        return np.where(nodes == 0, t, n_trials + first_step + nodes - 1)
+
+    A = sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows),
+                                                     np.concatenate([output_index(*c) for c in cols]))),
+                          shape=(n_samples, n_trials + n_steps))
+    groups = [ElementGroup(rest_element, np.array(rest_vars).T, np.array(rest_data).T),
+              ElementGroup(step_element, np.hstack(step_vars), np.hstack(step_data))]
+    nlp = StructuredNLP(offset, groups, A, np.concatenate(b), np.concatenate(weights))
+    where = [np.concatenate([[t], n_trials + first + np.arange(n)]) for t, first, n in grids]
+    return nlp, np.concatenate(lbw), np.concatenate(ubw), np.concatenate(w0), where
 
 
 #: Ipopt's tolerance 1e-8, or its "acceptable" level (KKT error 1e-5, objective changing by
@@ -157,6 +217,9 @@ def _add_trial(nlp: _Problem, model: MuscleModel, trial: Trial, pvec, short, sta
 #: approach to 1e-8 otherwise takes hundreds of iterations.
 IPOPT = {"tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10, "acceptable_obj_change_tol": 1e-6,
          "sb": "yes", "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6}
+#: MUMPS with the QAMD ordering, which sets the shared parameters' dense rows and columns aside:
+#: the default ordering spends 2 s on the analysis and twice as long per factorization.
+IPOPT["mumps_pivot_order"] = 6
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -190,20 +253,15 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
                                   "to guess the short length from: give a start model (short_length_m)")
     offset0 = short0 - (base[SLACK] if relative else 0.0)
     scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [offset0])
-    z = ca.MX.sym("z", len(names) + 1)
-    theta = z * scale
-    pvec = ca.vertcat(*[theta[names.index(n)] if n in names else base[n] for n in model.parameter_names])
-    short = theta[-1] + (theta[names.index(SLACK)] if relative else 0.0)
+    parameters = _Parameters(model, names, base, scale, relative)
     start_model = StretchModel(model.family, base, short0, model.effect, step)
-    nlp = _Problem([z], [free[n][1] / s for n, s in zip(names, scale)] + [0.2],
-                   [free[n][2] / s for n, s in zip(names, scale)] + [5.0],
-                   [base[n] / s for n, s in zip(names, scale)] + [1.0], [], fitted=[])
-    for trial in trials:
-        _add_trial(nlp, model, trial, pvec, short, start_model, step)
-    problem = {"x": ca.vertcat(*nlp.w), "f": nlp.cost, "g": ca.vertcat(*nlp.g)}
-    solver = ca.nlpsol("stretch_fit", "ipopt", problem, {"expand": True, "print_time": False, "ipopt": {
+    z_bounds = ([free[n][1] / s for n, s in zip(names, scale)] + [0.2],
+                [free[n][2] / s for n, s in zip(names, scale)] + [5.0])
+    z_start = [base[n] / s for n, s in zip(names, scale)] + [1.0]
+    nlp, lbw, ubw, w0, where = _collocation(model, trials, parameters, start_model, step, z_bounds, z_start)
+    solver = nlp.nlpsol("stretch_fit", {"print_time": False, "ipopt": {
         **IPOPT, "max_iter": max_iter, "print_level": 5 if verbose else 0}})
-    sol = solver(x0=nlp.w0, lbx=nlp.lbw, ubx=nlp.ubw, lbg=0, ubg=0)
+    sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
@@ -213,14 +271,14 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
             "iterations": stats["iter_count"], "cost": float(sol["f"]), "wall_time_s": None,
             "free": names + ["short_length_m"],
             "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
-            "n_variables": int(problem["x"].numel()), "n_constraints": int(problem["g"].numel()),
+            "n_variables": nlp.n, "n_constraints": nlp.n_constraints,
             "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
                          <= 1e-4 * (free[n][2] - free[n][1])]}
     if info["success"]:
         # the simulator must reproduce the forces the NLP fitted (same discrete equations)
-        nlp_forces = np.asarray(ca.Function("fitted", [problem["x"]], [ca.horzcat(*[f for _, f in nlp.fitted])])(
-            sol["x"])).ravel()
-        sim_forces = np.concatenate([fitted.simulate(trial, states=True)[3] for trial, _ in nlp.fitted])
+        outputs = np.asarray(nlp.outputs(sol["x"])).ravel()
+        nlp_forces = np.concatenate([outputs[index] for index in where])
+        sim_forces = np.concatenate([fitted.simulate(trial, states=True)[3] for trial in trials])
         info["simulation_minus_fit_max_N"] = float(np.max(np.abs(sim_forces - nlp_forces)))
     info["wall_time_s"] = time.perf_counter() - t0
     return fitted, info

@@ -1,0 +1,224 @@
+"""Exact derivatives of an NLP assembled from many small elements that share a few variables.
+
+A collocation or equilibrium NLP is a sum of small pieces: one backward-Euler step, one posture's
+force balance.  Each piece (an *element*) is a small function of its own local variables ``y``
+(a few nodes' states and the shared model parameters) and constant data ``d``:
+
+    c_e = c(y_e, d_e)   (constraint rows, imposed = 0),     q_e = q(y_e, d_e)   (outputs),
+
+and the objective is a weighted least-squares fit of linear combinations of the outputs:
+
+    f = sum_i W_i (A q - b)_i^2.
+
+Given the assembled graph, CasADi forms the Hessian of the Lagrangian by star colouring, which
+is quadratic in the number of nodes that share the parameters: the dense parameter rows make it
+36 s of a 38 s build for 15 000 steps sharing 11 parameters.  Here every derivative is formed
+once per element *type* (SX, exact) and mapped over its elements, and the global matrices are
+assembled by constant index lists and a sparse summation matrix:
+
+    J_g  = the element Jacobians dc_e/dy_e, placed (each row of g belongs to one element);
+    grad f = 2 J_q' A' W (A q - b);
+    H_L  = sum_e P_e' Hess_y(lambda_e' c_e + mu_e' q_e) P_e + 2 sigma J_q' A' W A J_q,
+           mu = 2 sigma A' W (A q - b),
+
+which is the exact Hessian of ``sigma f + lambda' g`` (f is quadratic in q, so its curvature is
+the Gauss-Newton term plus the outputs' own curvature weighted by mu).  Only the upper triangle
+is kept, as Ipopt takes it.  Numerics only: what the elements mean is the caller's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy import sparse
+
+
+@dataclass
+class ElementGroup:
+    """Elements of one type: ``function(y, d) -> (c, q)`` (SX), mapped over ``count`` elements.
+
+    ``variables`` (m x count, int): the global index of each local variable of each element;
+    ``data`` (n_data x count): each element's constants.
+    """
+
+    function: ca.Function
+    variables: np.ndarray
+    data: np.ndarray
+
+    def __post_init__(self):
+        self.variables = np.atleast_2d(np.asarray(self.variables, dtype=np.int64))
+        self.data = np.atleast_2d(np.asarray(self.data, dtype=float))
+        fn = self.function
+        if fn.n_in() != 2 or fn.n_out() != 2:
+            raise ValueError(f"{fn.name()}: an element function maps (y, d) to (c, q)")
+        if self.variables.shape[0] != fn.size1_in(0):
+            raise ValueError(f"{fn.name()}: {fn.size1_in(0)} local variables, {self.variables.shape[0]} indices given")
+        if self.data.shape != (fn.size1_in(1), self.count):
+            raise ValueError(f"{fn.name()}: data must be {fn.size1_in(1)} x {self.count}, got {self.data.shape}")
+        ordered = np.sort(self.variables, axis=0)
+        if np.any(ordered[1:] == ordered[:-1]):
+            raise ValueError(f"{fn.name()}: an element lists one variable twice")
+
+    @property
+    def count(self) -> int:
+        return self.variables.shape[1]
+
+    @property
+    def n_local(self) -> int:
+        return self.variables.shape[0]
+
+    @property
+    def n_constraints(self) -> int:
+        return self.function.size1_out(0)
+
+    @property
+    def n_outputs(self) -> int:
+        return self.function.size1_out(1)
+
+
+def _dm(matrix) -> ca.DM:
+    """A scipy sparse matrix as a CasADi DM with the same (CCS) sparsity."""
+    m = sparse.csc_matrix(matrix)
+    m.sort_indices()
+    return ca.DM(ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist()), m.data)
+
+
+def _nonzeros(X: ca.MX) -> ca.MX:
+    """The structural nonzeros of ``X`` as a column (column-major order)."""
+    return ca.vec(X.nz[:]) if X.nnz() else ca.MX(0, 1)
+
+
+def _placed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
+    """The sparse MX matrix with ``values[k]`` at ``(rows[k], cols[k])`` (no position twice)."""
+    order = np.lexsort((rows, cols))
+    r, c = rows[order], cols[order]
+    if r.size > 1 and np.any((r[1:] == r[:-1]) & (c[1:] == c[:-1])):
+        raise ValueError("an entry of a placed matrix is given twice")
+    sp = ca.Sparsity.triplet(int(shape[0]), int(shape[1]), r.tolist(), c.tolist())
+    return ca.MX(sp, values[order.tolist()]) if r.size else ca.MX(sp)
+
+
+def _summed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
+    """The sparse MX matrix of the sums of ``values[k]`` at ``(rows[k], cols[k])``."""
+    target = sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=shape).tocsc()
+    target.sort_indices()
+    # every triplet's position among the matrix's nonzeros (column-major), duplicates sharing one
+    linear = target.indices.astype(np.int64) + shape[0] * np.repeat(np.arange(shape[1]), np.diff(target.indptr))
+    position = np.searchsorted(linear, cols.astype(np.int64) * shape[0] + rows)
+    S = sparse.csc_matrix((np.ones(rows.size), (position, np.arange(rows.size))), shape=(linear.size, rows.size))
+    sp = ca.Sparsity(int(shape[0]), int(shape[1]), target.indptr.tolist(), target.indices.tolist())
+    return ca.MX(sp, ca.mtimes(_dm(S), values)) if rows.size else ca.MX(sp)
+
+
+class StructuredNLP:
+    """``min sum W (A q - b)^2  s.t.  c_e(y_e, d_e) = 0`` over ``n_variables`` variables, with exact
+    derivatives assembled from the element groups (see the module docstring).
+
+    ``A`` (scipy sparse, residuals x outputs), ``b`` and ``weights`` (per residual).  Outputs and
+    constraints are numbered group by group, element by element (``c`` of element 0, then of
+    element 1, ...).  :meth:`nlpsol` gives an Ipopt solver with these derivatives.
+    """
+
+    def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights):
+        self.n = int(n_variables)
+        self.groups = list(groups)
+        self.A = sparse.csr_matrix(A)
+        self.b = np.asarray(b, dtype=float).ravel()
+        self.weights = np.asarray(weights, dtype=float).ravel()
+        n_q = sum(g.count * g.n_outputs for g in self.groups)
+        if self.A.shape != (self.b.size, n_q) or self.weights.size != self.b.size:
+            raise ValueError(f"A must be {self.b.size} x {n_q} (residuals x outputs) with one weight per residual")
+        for g in self.groups:
+            if g.variables.size and (g.variables.min() < 0 or g.variables.max() >= self.n):
+                raise ValueError(f"{g.function.name()}: a variable index is outside 0..{self.n - 1}")
+        self.n_outputs = n_q
+        self.n_constraints = sum(g.count * g.n_constraints for g in self.groups)
+        self._build()
+
+    def _local(self, w, group):
+        flat = group.variables.T.ravel().tolist()
+        return ca.reshape(w[flat], group.n_local, group.count)
+
+    def _build(self):
+        n = self.n
+        w = ca.MX.sym("w", n)
+        p = ca.MX.sym("p", 0)
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", self.n_constraints)
+        gs, qs, jc, jq, hs = [], [], [], [], []
+        row0 = q0 = 0
+        # constant triplets of the assembled matrices
+        jc_r, jc_c, jq_r, jq_c, h_r, h_c = [], [], [], [], [], []
+        locals_ = []
+        for group in self.groups:
+            Y, D = self._local(w, group), ca.DM(group.data)
+            locals_.append((Y, D))
+            C, Q = group.function.map(group.count, "serial")(Y, D)
+            gs.append(ca.vec(C))
+            qs.append(ca.vec(Q))
+            y = ca.SX.sym("y", group.n_local)
+            d = ca.SX.sym("d", group.function.size1_in(1))
+            c, q = group.function(y, d)
+            dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
+            jac = ca.Function(f"{group.function.name()}_jac", [y, d], [dc, dq])
+            DC, DQ = jac.map(group.count, "serial")(Y, D)
+            jc.append(_nonzeros(DC))
+            jq.append(_nonzeros(DQ))
+            for derivative, rows_out, cols_out, offset, nrow in ((dc, jc_r, jc_c, row0, group.n_constraints),
+                                                                  (dq, jq_r, jq_c, q0, group.n_outputs)):
+                lr, lc = (np.asarray(v, dtype=np.int64) for v in derivative.sparsity().get_triplet())
+                e = np.arange(group.count)
+                rows_out.append((offset + e[:, None] * nrow + lr[None, :]).ravel())
+                cols_out.append(group.variables[lc[None, :].repeat(group.count, 0), e[:, None]].ravel())
+            lc_ = ca.SX.sym("lam_c", group.n_constraints)
+            mq = ca.SX.sym("mu_q", group.n_outputs)
+            hess = ca.tril(ca.hessian(ca.dot(lc_, c) + ca.dot(mq, q), y)[0])
+            hfun = ca.Function(f"{group.function.name()}_hess", [y, d, lc_, mq], [hess])
+            hs.append((hfun, hess.sparsity(), row0, q0))
+            hr, hc = (np.asarray(v, dtype=np.int64) for v in hess.sparsity().get_triplet())
+            e = np.arange(group.count)
+            gi = group.variables[hr[None, :].repeat(group.count, 0), e[:, None]].ravel()
+            gj = group.variables[hc[None, :].repeat(group.count, 0), e[:, None]].ravel()
+            h_r.append(np.minimum(gi, gj))
+            h_c.append(np.maximum(gi, gj))
+            row0 += group.count * group.n_constraints
+            q0 += group.count * group.n_outputs
+        cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)  # noqa: E731
+        g = ca.vertcat(*gs) if gs else ca.MX(0, 1)
+        q = ca.vertcat(*qs)
+        A = _dm(self.A)
+        residual = ca.mtimes(A, q) - ca.DM(self.b)
+        W = ca.DM(self.weights)
+        f = ca.sum1(W * residual ** 2)
+        J_g = _placed(ca.vertcat(*jc), cat(jc_r), cat(jc_c), (self.n_constraints, n))
+        J_q = _placed(ca.vertcat(*jq), cat(jq_r), cat(jq_c), (self.n_outputs, n))
+        weighted = ca.mtimes(A.T, W * residual)
+        grad_f = ca.densify(2 * ca.mtimes(J_q.T, weighted))  # Ipopt's interface reads it dense
+        mu = 2 * lam_f * weighted
+        values = []
+        for (hfun, _, r0, s0), group, (Y, D) in zip(hs, self.groups, locals_):
+            LC = ca.reshape(lam_g[r0:r0 + group.count * group.n_constraints], group.n_constraints, group.count)
+            MQ = ca.reshape(mu[s0:s0 + group.count * group.n_outputs], group.n_outputs, group.count)
+            values.append(_nonzeros(hfun.map(group.count, "serial")(Y, D, LC, MQ)))
+        H_elements = _summed(ca.vertcat(*values), cat(h_r), cat(h_c), (n, n))
+        M = (self.A.T @ sparse.diags(self.weights) @ self.A).tocsc()
+        H_gn = 2 * lam_f * ca.triu(ca.mtimes(J_q.T, ca.mtimes(_dm(M), J_q)))
+        H = ca.triu(H_elements + H_gn)
+        self.w, self.f, self.g = w, f, g
+        self.functions = {
+            "grad_f": ca.Function("nlp_grad_f", [w, p], [f, grad_f], ["x", "p"], ["f", "grad_f_x"]),
+            "jac_g": ca.Function("nlp_jac_g", [w, p], [g, J_g], ["x", "p"], ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
+                                    ["triu_hess_gamma_x_x"]),
+        }
+        self.outputs = ca.Function("outputs", [w], [q])
+
+    def nlpsol(self, name: str, options: dict) -> ca.Function:
+        """An Ipopt solver of this NLP using the assembled derivatives (``options``: nlpsol options)."""
+        return ca.nlpsol(name, "ipopt", {"x": self.w, "f": self.f, "g": self.g},
+                         {**options, **self.functions})
+
+
+__all__ = ["ElementGroup", "StructuredNLP"]
