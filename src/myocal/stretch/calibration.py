@@ -9,7 +9,9 @@ each trial's mean squared force error at its recorded samples (the grid force in
 linearly, as the simulator reports it) relative to its peak force, summed over trials.  The
 model parameters and the absolute length of the short position are the remaining variables
 (scaled by their start values).  Derivatives are exact, including the Hessian of the
-Lagrangian (CasADi).  Because the constraints are exactly the simulator's steps, the
+Lagrangian: formed once per element type (a step, the rest state) and assembled
+(:mod:`myocal.numerics.structured`), which takes a second where CasADi's colouring of the whole
+graph took most of a minute.  Because the constraints are exactly the simulator's steps, the
 calibrated model simulates (:func:`myocal.stretch.simulation.simulate`) the trajectory that
 was fitted; :func:`fit` checks this and reports the largest difference.
 
