@@ -8,7 +8,7 @@ OUT    ?= results/demo
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,opensim]'
 	touch $@
 
 # Main job on the shipped subjects: the width / SEE-slack identification of the

@@ -650,6 +650,82 @@ def _add_stretch(sub) -> None:
     q.set_defaults(func=_cmd_stretch_predict)
 
 
+def _command_line(argv=None) -> str:
+    return "myocal " + " ".join(sys.argv[1:] if argv is None else argv)
+
+
+def _cmd_osim_export(args) -> int:
+    from .body.leg import ModelOptions
+    from .muscle.force_length import ForceLengthShape
+    from .osim.export import export, export_source
+
+    options = None
+    if args.pee is not None or args.force_length is not None:
+        if Path(args.params).suffix.lower() == ".json":
+            raise InputError("--pee/--force-length", "a fit.json states its own model options; these apply to a "
+                                                     "parameter set or leg TOML only")
+        options = ModelOptions(ForceLengthShape(args.force_length or "gaussian"), (args.pee or "on") == "on")
+    check_output_folder(args.out, [args.params] if Path(args.params).exists() else [], "osim")
+    source = export_source(args.params, args.subject, args.body_mass_kg, options)
+    record = export(args.out, source, args.muscle_model, _command_line())
+    worst = max((m["active_force_length"].get("residual_Fmax") or {}).get("max_abs_Fmax", 0.0)
+                for m in record["muscles"])
+    print(f"osim export: {record['opensim_class']} leg at {record['height_m']:.2f} m"
+          f"{' (' + args.subject + ', strength x' + format(record['strength_scale'], '.3f') + ')' if args.subject else ''}; "
+          f"largest active force-length mapping error {worst:.3f} Fmax; wrote {args.out}/leg8.osim and export.json")
+    return 0
+
+
+def _cmd_osim_verify(args) -> int:
+    from .osim.verify import verify
+
+    subjects = args.subjects
+    if not subjects:
+        if Path(args.params).suffix.lower() != ".json":
+            raise InputError("--subjects", "give the subject folders whose postures to compare on (a fit.json "
+                                           "names its own)")
+        from .fileio import read_user_json
+
+        doc = read_user_json(Path(args.params), "fit.json")
+        subjects = [v["folder"] for v in (doc.get("subjects") or {}).values() if isinstance(v, dict) and "folder" in v]
+        if not subjects:
+            raise InputError(args.params, "names no subject folders; give --subjects")
+    record = verify(args.model, args.params, subjects, args.out, _command_line())
+    print(f"osim verify: {record['opensim_class']} vs myocal on {record['points']} points: largest difference "
+          f"{record['max_diff_pct_of_peak']:.2f} % of a task's peak ({record['max_diff_pct_of_peak_in_domain']:.2f} % "
+          f"where every loaded fibre is within 0.4..1.8 Lceopt); OpenSim equilibrium failures "
+          f"{record['opensim_equilibrium_failures']}; wrote {args.out}/osim_verify.json")
+    return 0
+
+
+def _add_osim(sub) -> None:
+    from .osim.export import MUSCLE_MODELS
+
+    p = sub.add_parser("osim", help="OpenSim: export the leg as a .osim model, verify it against myocal",
+                       description="OpenSim interface (needs the opensim package: pip install 'myocal[opensim]'); "
+                                   "OpenSim runs in a subprocess.")
+    osub = p.add_subparsers(dest="osim_command", metavar="ACTION", required=True)
+    q = osub.add_parser("export", help="write the eight-muscle leg as DIR/leg8.osim with DIR/export.json")
+    q.add_argument("--params", required=True, help="published, theoretical, a leg TOML file or a fit.json")
+    q.add_argument("--subject", help="scale to this subject of the fit.json (height) with its strength scale")
+    q.add_argument("--muscle-model", choices=MUSCLE_MODELS, default="dgf",
+                   help="OpenSim muscle class: dgf (DeGrooteFregly2016Muscle, default), millard "
+                        "(Millard2012EquilibriumMuscle), thelen (Thelen2003Muscle)")
+    q.add_argument("--body-mass-kg", type=_positive(float, 500.0), default=None,
+                   help="body mass for the segments (default the subject's, else 75 kg)")
+    q.add_argument("--pee", choices=("on", "off"), help="parameter sets only: PEE on (default) or off")
+    q.add_argument("--force-length", choices=("gaussian", "parabola"), help="parameter sets only (default gaussian)")
+    q.add_argument("--out", required=True, help="output folder: leg8.osim, export.json")
+    q.set_defaults(func=_cmd_osim_export)
+    q = osub.add_parser("verify", help="maximal isometric moments by OpenSim and by myocal at the same activations")
+    q.add_argument("model", help="DIR/leg8.osim written by `myocal osim export` (its export.json beside it)")
+    q.add_argument("--params", required=True, help="the parameters it was exported from")
+    q.add_argument("--subjects", nargs="+", metavar="DIR", help="subject folders whose postures to compare on "
+                                                                "(default: those of a fit.json)")
+    q.add_argument("--out", required=True, help="output folder (usually the export's): osim_verify.json and .png")
+    q.set_defaults(func=_cmd_osim_verify)
+
+
 def _add_params(sub) -> None:
     p = sub.add_parser("params", help="print (or write as a leg TOML) a parameter set of the eight-muscle leg",
                        description="Print the muscle parameters of a parameter set, or write them as a leg TOML "
@@ -669,7 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"myocal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for add in (_add_moments, _add_fit, _add_compare, _add_codegen, _add_loop, _add_design, _add_synth,
-                _add_stretch, _add_params):
+                _add_stretch, _add_params, _add_osim):
         add(sub)
     return parser
 

@@ -125,7 +125,7 @@ RESULT_NAMES = set(LEGACY_RESULT_FILES) | {
     MARKER, "report.md", "problem_resolved.toml", "predictions.csv", "comparison.md", "verify.json",
     "myocal_model.c", "myocal_model.h", "myocal.h", "myocal_equilibrium.c", "example.c", "Makefile",
     "libmyocal_model.so", "example", "subject.toml", "isometric.csv", "passive.csv", "trials.png", "design.csv",
-    "design.json"}
+    "design.json", "leg8.osim", "export.json", "osim_verify.json"}
 
 
 def _is_synthetic_subject(folder: Path) -> bool:

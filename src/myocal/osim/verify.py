@@ -1,0 +1,187 @@
+"""Maximal isometric moments of an exported model, by OpenSim and by myocal: ``myocal osim verify``.
+
+On the subjects' posture grid, for each of the six tasks: the task's agonists at activation 1,
+every other muscle at the lowest activation the OpenSim class accepts
+(:data:`~myocal.osim.export.MIN_ACTIVATION`), and myocal evaluated at exactly the same
+activations.  OpenSim equilibrates the muscles (``Model.equilibrateMuscles``) and the moment is
+the sum of tendon force times moment arm about the task's joint; myocal solves its own
+isometric equilibria.  A point where OpenSim's equilibrium fails is counted and left out of the
+comparison.
+
+Where the difference comes from is estimated point by point, to first order: each muscle's
+force difference if only its curves differed, at myocal's equilibrium fibre length
+(active: ``a Fmax |dFL|``, passive: ``Fmax |dFPE|``, tendon: the SEE force change that the
+strain difference makes through the fibre's force--length slope), times its moment arm.  The
+report states that estimate beside the measured difference.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..body.leg import TASKS, isometric_function
+from ..errors import InputError
+from ..fileio import atomic_write_json, open_growing_folder, commit_item
+from ..isometric.moments import equilibrium
+from ..isometric.subjects import load_subjects
+from . import run
+from .export import MIN_ACTIVATION, export_source, load_export, myocal_active
+
+#: normalised fibre lengths within which the curve mappings are compared (export.py fits there)
+FIBER_DOMAIN = (0.4, 1.8)
+
+
+def _points(subject_dirs):
+    """Every (task, posture) of the subjects' isometric data, each posture once per task."""
+    subjects = load_subjects(subject_dirs)
+    points = {t: [] for t in TASKS}
+    for s in subjects:
+        for task, q in zip(s.data.tasks, s.data.postures_rad):
+            points[task].append(tuple(np.round(q, 12)))
+    return {t: np.array(sorted(set(v))) for t, v in points.items() if v}, [s.id for s in subjects]
+
+
+def _myocal_moments(leg, options, activations, postures):
+    """myocal's moments (N, 3), forces (N, n) and fibre lengths at the given activations (N, n)."""
+    n = len(leg.muscles)
+    lce = np.zeros((postures.shape[0], n))
+    converged = np.ones(postures.shape[0], bool)
+    for k in range(postures.shape[0]):  # one posture at a time: activations differ by point
+        eq = equilibrium(leg, activations[k], postures[k:k + 1], options)
+        lce[k] = eq.fiber_length
+        converged[k] = bool(np.all(eq.converged))
+    fn = isometric_function(n, options)
+    out = fn(lce.T, activations.T, np.repeat(leg.parameter_vector()[:, None], postures.shape[0], axis=1), postures.T)
+    return np.asarray(out[2]).T, np.asarray(out[1]).T, lce, converged
+
+
+def verify(model_path, params: str, subject_dirs, out, command: str = "") -> dict:
+    """Compare the exported model with myocal; write ``out/osim_verify.json`` and ``out/osim_verify.png``."""
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise InputError(model_path, "no such OpenSim model (write it with `myocal osim export`)")
+    exported = load_export(model_path)
+    kind = exported["muscle_model"]
+    source = export_source(params, exported.get("subject"))
+    leg, options = source.leg, source.options
+    mismatch = [m["muscle"] for m, leg_m in zip(exported["muscles"], leg.muscles) if m["muscle"] != leg_m.name]
+    if mismatch or len(exported["muscles"]) != len(leg.muscles):
+        raise InputError(model_path, f"the exported muscles do not match the leg of {params}")
+    points, subject_ids = _points(subject_dirs)
+    low = MIN_ACTIVATION[kind]
+    tasks, postures, activations = [], [], []
+    for task, qs in points.items():
+        a = np.full(len(leg.muscles), low)
+        a[list(leg.agonists(task))] = 1.0
+        tasks += [task] * len(qs)
+        postures.append(qs)
+        activations.append(np.tile(a, (len(qs), 1)))
+    postures, activations = np.vstack(postures), np.vstack(activations)
+    response = run("moments", {"model": str(model_path.resolve()), "postures_rad": postures.tolist(),
+                               "activations": activations.tolist(),
+                               "coordinates": exported["coordinates"]["names"]})
+    if response["muscles"] != [m.name for m in leg.muscles]:
+        raise InputError(model_path, f"its muscles {response['muscles']} are not the leg's {list(leg.muscle_names)}")
+    forces_osim = np.array(response["tendon_force_N"], float)
+    arms_osim = np.array(response["moment_arm_m"], float)  # (N, n, 3)
+    moments_osim = np.einsum("ki,kij->kj", forces_osim, arms_osim)
+    moments_my, forces_my, lce, converged = _myocal_moments(leg, options, activations, postures)
+    failed = {f["point"] for f in response["failed"]}
+    estimate = _first_order_estimate(exported, leg, options, activations, lce)
+    per_task, rows = {}, []
+    for task in points:
+        idx = np.array([k for k, t in enumerate(tasks) if t is task])
+        j = task.joint_index
+        ok = np.array([k not in failed and converged[k] for k in idx])
+        my = task.direction * moments_my[idx, j]
+        os_ = task.direction * moments_osim[idx, j]
+        peak = float(np.max(np.abs(my)))
+        diff = np.abs(os_ - my)[ok]
+        est = estimate[idx, j][ok]
+        # points where a muscle that carries force sits at a fibre length outside 0.4..1.8 Lceopt in
+        # myocal: there the classes' own limits (minimum fibre length, curve ends) take over
+        loaded = forces_my[idx] > 0.01 * np.array([m.parameters.max_isometric_force for m in leg.muscles])
+        spans = np.array([m.path.moment_arms[j] != 0.0 for m in leg.muscles])
+        outside = (((lce[idx] < FIBER_DOMAIN[0]) | (lce[idx] > FIBER_DOMAIN[1])) & loaded & spans).any(axis=1)
+        inside = ~outside[ok]
+        per_task[task.value] = {
+            "points": int(idx.size), "compared": int(ok.sum()),
+            "opensim_equilibrium_failures": int(sum(k in failed for k in idx)),
+            "myocal_equilibrium_failures": int((~converged[idx]).sum()),
+            "peak_moment_Nm": peak,
+            "max_diff_Nm": float(diff.max()) if diff.size else None,
+            "max_diff_pct_of_peak": float(100 * diff.max() / peak) if diff.size and peak > 0 else None,
+            "rms_diff_Nm": float(np.sqrt(np.mean(diff ** 2))) if diff.size else None,
+            "expected_max_diff_pct_of_peak": float(100 * est.max() / peak) if est.size and peak > 0 else None,
+            "points_outside_fiber_domain": int(outside.sum()),
+            "max_diff_pct_of_peak_in_domain": float(100 * diff[inside].max() / peak) if inside.any() and peak > 0
+            else None,
+        }
+        rows.append((task, postures[idx], my, os_, ok))
+    worst = max((v["max_diff_pct_of_peak"] or 0.0) for v in per_task.values())
+    worst_in_domain = max((v["max_diff_pct_of_peak_in_domain"] or 0.0) for v in per_task.values())
+    record = {"command": command, "model": str(model_path), "params": params, "muscle_model": kind,
+              "opensim_class": exported["opensim_class"], "subjects": subject_ids,
+              "activations": {"agonists": 1.0, "others": low,
+                              "note": "myocal evaluated at exactly these activations"},
+              "tasks": per_task, "max_diff_pct_of_peak": worst, "max_diff_pct_of_peak_in_domain": worst_in_domain,
+              "opensim_equilibrium_failures": len(failed), "points": int(postures.shape[0]),
+              "failed_points": response["failed"][:50],
+              "explanation": "expected_max_diff_pct_of_peak: first-order effect of the curve mappings alone "
+                             "(export.json residuals) at myocal's equilibria; points_outside_fiber_domain: points "
+                             "where a loaded muscle spanning the joint has a myocal fibre length outside "
+                             f"{FIBER_DOMAIN[0]}..{FIBER_DOMAIN[1]} Lceopt, where the classes' own limits "
+                             "(minimum fibre length, curve ends) decide instead of the mapped curves"}
+    folder = open_growing_folder(Path(out), "osim")
+    atomic_write_json(folder / "osim_verify.json", record)
+    commit_item(folder, "osim_verify.json")
+    _figure(folder / "osim_verify.png", rows, kind)
+    commit_item(folder, "osim_verify.png")
+    return record
+
+
+def _first_order_estimate(exported, leg, options, activations, lce):
+    """(N, 3) first-order moment difference the curve mappings alone would make (see the module)."""
+    est = np.zeros((lce.shape[0], 3))
+    for i, (m, entry) in enumerate(zip(leg.muscles, exported["muscles"])):
+        p = m.parameters
+        active_residual = (entry["active_force_length"].get("residual_Fmax") or {}).get("max_abs_Fmax", 0.0)
+        passive = entry["passive_force_length"].get("residual_Fmax") or {}
+        tendon = entry["tendon_force_length"].get("residual") or {}
+        d_strain = tendon.get("max_abs_strain", 0.0)
+        # a strain error moves the fibre by d_strain * slack / Lceopt: through the active curve's slope
+        slope = np.abs(np.gradient(myocal_active(np.linspace(0.3, 2.0, 341), p.fiber_width, options.force_length),
+                                   np.linspace(0.3, 2.0, 341)))
+        local = np.interp(lce[:, i], np.linspace(0.3, 2.0, 341), slope)
+        dF = p.max_isometric_force * (activations[:, i] * (active_residual + local * d_strain * p.tendon_slack_length
+                                                             / p.optimal_fiber_length)
+                                      + passive.get("max_abs_Fmax", 0.0))
+        est += dF[:, None] * np.abs(np.array(m.path.moment_arms))[None, :]
+    return est
+
+
+def _figure(path, rows, kind) -> None:
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6.5), layout="constrained")
+    for ax, (task, q, my, os_, ok) in zip(axes.ravel(), rows):
+        ax.plot(my, os_, ".", ms=3, color="C0", label="points")
+        ax.plot(my[~ok], np.zeros(int((~ok).sum())), "x", color="C3", label="OpenSim failed")
+        lim = [0, max(1.0, float(np.nanmax(np.abs(my))) * 1.05)]
+        ax.plot(lim, lim, "k-", lw=0.6)
+        ax.set_title(task.value.replace("_", " "))
+        ax.set_xlabel("myocal moment_Nm")
+        ax.set_ylabel(f"OpenSim ({kind}) moment_Nm")
+    axes.ravel()[0].legend(fontsize=7)
+    tmp = path.with_name("." + path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+__all__ = ["verify"]

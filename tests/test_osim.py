@@ -1,0 +1,123 @@
+"""OpenSim round trip (issue 14): the exported model's paths, curves and moments against myocal's.
+
+OpenSim runs in a subprocess (:mod:`myocal.osim.worker`); these tests need the ``opensim``
+package (the ``opensim`` extra, which ``make test`` installs) and are skipped with that reason
+where it is missing.  Facts checked: the path polynomials reproduce myocal's muscle-tendon
+lengths and moment arms to rounding; Thelen2003Muscle's active curve is myocal's Gaussian
+exactly (KshapeActive = W^2), and the worker's Thelen curve formulas agree with the class's
+own multipliers at equilibrium; the moments of the six tasks agree where every loaded fibre is
+within the curves' domain (published parameters: measured 0.3-4 % of each task's peak, below
+the first-order estimate from the mapping residuals); OpenSim 4.6 refuses DGF width scales
+below 1, so narrower fitted curves end at that bound and export.json says so.
+"""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from myocal import osim
+from myocal.cli import main
+from myocal.errors import BuildError
+
+pytestmark = pytest.mark.skipif(not osim.available(), reason="the opensim package (OpenSim 4.6) is not installed: "
+                                                             "pip install 'myocal[opensim]'")
+
+
+@pytest.fixture(scope="module")
+def thelen_export(tmp_path_factory):
+    out = tmp_path_factory.mktemp("osim") / "thelen"
+    assert main(["osim", "export", "--params", "published", "--muscle-model", "thelen", "--out", str(out)]) == 0
+    return out
+
+
+def test_paths_reproduce_myocal_lengths_and_moment_arms(thelen_export):
+    from myocal.body.parameter_sets import parameter_set
+
+    _, leg = parameter_set("published")
+    doc = json.loads((thelen_export / "export.json").read_text())
+    assert max(p["length_fit_max_abs_m"] for p in doc["paths"]) < 1e-9
+    q = np.radians([[-20.0, 10.0, -25.0], [60.0, 90.0, 15.0], [100.0, 40.0, 0.0]])
+    sample = osim.run("sample", {"model": str(thelen_export / "leg8.osim"), "muscles": list(leg.muscle_names),
+                                 "coordinates": doc["coordinates"]["names"], "values": q.tolist()})
+    lengths = leg.muscle_tendon_lengths(q)
+    for i, m in enumerate(leg.muscles):
+        got = sample["samples"][m.name]
+        assert np.allclose(got["length_m"], lengths[:, i], atol=1e-12)
+        assert np.allclose(got["moment_arm_m"], np.tile(m.path.moment_arms, (3, 1)), atol=1e-9)
+
+
+def test_thelen_active_curve_is_the_gaussian_and_the_worker_formulas_are_the_class(thelen_export):
+    doc = json.loads((thelen_export / "export.json").read_text())
+    for m in doc["muscles"]:
+        assert m["curve_parameters"]["KshapeActive"] == pytest.approx(m["myocal"]["fiber_width"] ** 2, rel=1e-12)
+    # the class's own multipliers at equilibrated states against the worker's formulas
+    script = r'''
+import json, math, sys
+import opensim as osim
+sys.path.insert(0, sys.argv[1])
+import worker
+model = osim.Model(sys.argv[2]); state = model.initSystem()
+m = osim.Thelen2003Muscle.safeDownCast(model.getMuscles().get("soleus"))
+c = model.getCoordinateSet().get("ankle_dorsiflexion")
+out = []
+for q in (-0.4, 0.0, 0.3, 0.6):
+    c.setValue(state, q); m.setActivation(state, 1.0); model.equilibrateMuscles(state); model.realizeDynamics(state)
+    l, e = m.getNormalizedFiberLength(state), m.getTendonStrain(state)
+    out.append([m.getActiveForceLengthMultiplier(state), math.exp(-(l - 1) ** 2 / m.get_KshapeActive()),
+                m.getPassiveForceMultiplier(state),
+                (math.exp(m.get_KshapePassive() * (l - 1) / m.get_FmaxMuscleStrain()) - 1) / (math.exp(m.get_KshapePassive()) - 1),
+                m.getTendonForce(state) / m.getMaxIsometricForce(), worker._thelen_tendon(e, m.get_FmaxTendonStrain())])
+print(json.dumps(out))
+'''
+    done = subprocess.run([sys.executable, "-c", script, str(osim.WORKER.parent), str(thelen_export / "leg8.osim")],
+                          capture_output=True, text=True, timeout=300, check=True)
+    rows = np.array(json.loads(done.stdout.strip().splitlines()[-1]))
+    assert np.allclose(rows[:, 0], rows[:, 1], rtol=1e-6, atol=1e-9)  # active
+    passive = rows[:, 3] > 0
+    assert np.allclose(rows[passive, 2], rows[passive, 3], rtol=1e-6, atol=1e-9)  # passive (above the optimum)
+    assert np.allclose(rows[:, 4], rows[:, 5], rtol=1e-4, atol=1e-6)  # tendon
+
+
+def test_moments_agree_within_the_curves_domain(thelen_export):
+    assert main(["osim", "verify", str(thelen_export / "leg8.osim"), "--params", "published",
+                 "--subjects", "subjects", "--out", str(thelen_export)]) == 0
+    doc = json.loads((thelen_export / "osim_verify.json").read_text())
+    assert doc["opensim_equilibrium_failures"] == 0 and doc["points"] > 50
+    assert set(doc["tasks"]) == {"hip_flexion", "hip_extension", "knee_flexion", "knee_extension",
+                                 "ankle_dorsiflexion", "ankle_plantarflexion"}
+    for task, entry in doc["tasks"].items():
+        # within the domain the difference is the mappings' (tendon curve shape, Thelen's passive curve)
+        assert entry["max_diff_pct_of_peak_in_domain"] <= entry["expected_max_diff_pct_of_peak"], task
+        assert entry["max_diff_pct_of_peak_in_domain"] < 5.0, task
+    assert (thelen_export / "osim_verify.png").stat().st_size > 10000
+
+
+@pytest.mark.slow
+def test_dgf_export_of_a_fit_for_a_subject_states_the_width_scale_bound(tmp_path):
+    fit = tmp_path / "fit"
+    assert main(["fit", "problems/width_slack.toml", "--out", str(fit), "--quiet"]) == 0
+    out = tmp_path / "dgf"
+    assert main(["osim", "export", "--params", str(fit / "fit.json"), "--subject", "anderson2007_male_18_25",
+                 "--out", str(out)]) == 0
+    doc = json.loads((out / "export.json").read_text())
+    fitted = json.loads((fit / "fit.json").read_text())["subjects"]["anderson2007_male_18_25"]
+    assert doc["height_m"] == pytest.approx(fitted["height_m"]) and doc["strength_scale"] == pytest.approx(
+        fitted["strength_scale"])
+    assert doc["muscles"][0]["class_properties"]["ignore_passive_fiber_force"] is True  # the fit has no PEE
+    narrow = [m for m in doc["muscles"] if "active_force_width_scale" in
+              m["active_force_length"]["residual_Fmax"]["at_bound"]]
+    assert narrow and all(m["curve_parameters"]["active_force_width_scale"] == pytest.approx(1.0) for m in narrow)
+
+
+def test_bad_requests_are_refused_clearly(tmp_path, capsys, monkeypatch):
+    assert main(["osim", "export", "--params", "published", "--subject", "x", "--out", str(tmp_path / "a")]) == 2
+    assert "needs --params FIT.json" in capsys.readouterr().err
+    assert main(["osim", "verify", str(tmp_path / "missing.osim"), "--params", "published", "--subjects",
+                 "subjects", "--out", str(tmp_path / "b")]) == 2
+    assert "no such OpenSim model" in capsys.readouterr().err
+    monkeypatch.setattr(osim, "available", lambda: False)
+    with pytest.raises(BuildError, match="pip install 'myocal\\[opensim\\]'"):
+        osim.run("sample", {})
