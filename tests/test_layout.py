@@ -20,8 +20,9 @@ ALLOWED = {
     "isometric": {"base", "muscle", "body", "numerics"},
     "stretch": {"base", "muscle", "numerics"},
     "export": {"base", "muscle", "body", "numerics"},
-    "reports": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export"},
-    "cli": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export", "reports"},
+    "osim": {"base", "muscle", "body", "numerics", "isometric"},
+    "reports": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export", "osim"},
+    "cli": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export", "osim", "reports"},
 }
 
 

@@ -8,7 +8,9 @@ exactly (KshapeActive = W^2), and the worker's Thelen curve formulas agree with 
 own multipliers at equilibrium; the moments of the six tasks agree where every loaded fibre is
 within the curves' domain (published parameters: measured 0.3-4 % of each task's peak, below
 the first-order estimate from the mapping residuals); OpenSim 4.6 refuses DGF width scales
-below 1, so narrower fitted curves end at that bound and export.json says so.
+below 1, so narrower fitted curves end at that bound and export.json says so; an exported model
+imported back gives the leg back; the real LaiUhlrich2022 model's varying moment arms are
+reported as what the leg's constant arms lose.
 """
 
 import json
@@ -112,12 +114,61 @@ def test_dgf_export_of_a_fit_for_a_subject_states_the_width_scale_bound(tmp_path
     assert narrow and all(m["curve_parameters"]["active_force_width_scale"] == pytest.approx(1.0) for m in narrow)
 
 
+def test_import_of_an_exported_model_gives_the_leg_back(thelen_export, tmp_path):
+    """Round trip: a model written by OpenSim itself (the Thelen export) read back into a leg TOML."""
+    from myocal.body.leg import load_leg
+    from myocal.body.parameter_sets import parameter_set
+
+    _, leg = parameter_set("published")
+    out = tmp_path / "back.toml"
+    groups = [f"{m}={m}" for m in leg.muscle_names]
+    assert main(["osim", "import", str(thelen_export / "leg8.osim"), "--muscles", *groups, "--coordinates",
+                 "hip=hip_flexion", "knee=knee_flexion", "ankle=ankle_dorsiflexion", "--height-m", "1.8",
+                 "--out", str(out)]) == 0
+    back = load_leg(out)
+    for a, b in zip(leg.muscles, back.muscles):
+        assert b.path.muscle_tendon_length_neutral == pytest.approx(a.path.muscle_tendon_length_neutral, abs=1e-9)
+        assert np.allclose(b.path.moment_arms, a.path.moment_arms, atol=1e-9)
+        for name in ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length", "max_contraction_velocity"):
+            assert getattr(b.parameters, name) == pytest.approx(getattr(a.parameters, name), rel=1e-9), (a.name, name)
+        # Thelen's active curve is the Gaussian of width sqrt(KshapeActive): the width comes back
+        assert b.parameters.fiber_width == pytest.approx(a.parameters.fiber_width, rel=1e-4), a.name
+    report = json.loads(out.with_suffix(".import.json").read_text())
+    assert all(m["path"]["length_fit_max_abs_m"] < 1e-9 for m in report["muscles"])
+
+
+@pytest.mark.slow
+def test_import_of_the_lai_uhlrich_model_reports_what_constant_moment_arms_lose(tmp_path):
+    # LaiUhlrich2022 (data/opensim/README.md): the vastus lateralis arm is 4.3 cm at 30 deg and 1.9 cm at 90 deg
+    out = tmp_path / "lai.toml"
+    groups = ["iliopsoas=iliacus_r,psoas_r", "glutei=glmax1_r,glmax2_r,glmax3_r",
+              "hamstrings=semimem_r,semiten_r,bflh_r", "rectus_femoris=recfem_r", "vasti=vasint_r,vaslat_r,vasmed_r",
+              "gastrocnemius=gasmed_r,gaslat_r", "soleus=soleus_r", "tibialis_anterior=tibant_r"]
+    assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", *groups, "--height-m", "1.70",
+                 "--out", str(out)]) == 0
+    report = json.loads(out.with_suffix(".import.json").read_text())
+    vasti = next(m for m in report["muscles"] if m["muscle"] == "vasti")
+    low, high = vasti["path"]["sampled_moment_arm_range_m"]["knee"]  # myocal: knee extensors negative
+    assert low < -0.035 and high > -0.022
+    assert vasti["path"]["moment_arm_max_abs_error_m"]["knee"] > 0.008  # what the constant arm cannot follow
+    assert vasti["path"]["moment_arms_m"]["hip"] == 0.0 and vasti["path"]["moment_arms_m"]["ankle"] == 0.0
+    from myocal.body.leg import load_leg
+    leg = load_leg(out)
+    assert leg.muscles[leg.index("vasti")].parameters.max_isometric_force > 5000
+
+
 def test_bad_requests_are_refused_clearly(tmp_path, capsys, monkeypatch):
     assert main(["osim", "export", "--params", "published", "--subject", "x", "--out", str(tmp_path / "a")]) == 2
     assert "needs --params FIT.json" in capsys.readouterr().err
     assert main(["osim", "verify", str(tmp_path / "missing.osim"), "--params", "published", "--subjects",
                  "subjects", "--out", str(tmp_path / "b")]) == 2
     assert "no such OpenSim model" in capsys.readouterr().err
+    assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "vasti=nosuch_r",
+                 "--height-m", "1.7", "--out", str(tmp_path / "c.toml")]) == 1
+    assert "no muscle(s) nosuch_r" in capsys.readouterr().err
+    assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "quads=vaslat_r",
+                 "--height-m", "1.7", "--out", str(tmp_path / "c.toml")]) == 2
+    assert "not a leg muscle" in capsys.readouterr().err
     monkeypatch.setattr(osim, "available", lambda: False)
     with pytest.raises(BuildError, match="pip install 'myocal\\[opensim\\]'"):
         osim.run("sample", {})

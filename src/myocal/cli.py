@@ -678,7 +678,9 @@ def _cmd_osim_export(args) -> int:
 
 def _cmd_osim_verify(args) -> int:
     from .osim.verify import verify
+    from .reports.osim import write_verify
 
+    check_output_folder(args.out, [], "osim")
     subjects = args.subjects
     if not subjects:
         if Path(args.params).suffix.lower() != ".json":
@@ -690,11 +692,28 @@ def _cmd_osim_verify(args) -> int:
         subjects = [v["folder"] for v in (doc.get("subjects") or {}).values() if isinstance(v, dict) and "folder" in v]
         if not subjects:
             raise InputError(args.params, "names no subject folders; give --subjects")
-    record = verify(args.model, args.params, subjects, args.out, _command_line())
+    record, rows = verify(args.model, args.params, subjects, _command_line())
+    write_verify(args.out, record, rows)
     print(f"osim verify: {record['opensim_class']} vs myocal on {record['points']} points: largest difference "
           f"{record['max_diff_pct_of_peak']:.2f} % of a task's peak ({record['max_diff_pct_of_peak_in_domain']:.2f} % "
           f"where every loaded fibre is within 0.4..1.8 Lceopt); OpenSim equilibrium failures "
           f"{record['opensim_equilibrium_failures']}; wrote {args.out}/osim_verify.json")
+    return 0
+
+
+def _cmd_osim_import(args) -> int:
+    from .body.parameter_sets import parameter_set
+    from .osim.importer import import_model, parse_coordinates, parse_groups
+
+    _, base = parameter_set(args.base)
+    groups = parse_groups(args.muscles, base.muscle_names)
+    record = import_model(args.model, groups, parse_coordinates(args.coordinates), args.out, args.height_m,
+                          args.base, _command_line())
+    worst = max(m["path"]["length_fit_max_abs_m"] for m in record["muscles"])
+    arm = max(max(m["path"]["moment_arm_max_abs_error_m"].values()) for m in record["muscles"])
+    print(f"osim import: {len(record['muscles'])} leg muscles from {len(sum(groups.values(), []))} OpenSim muscles; "
+          f"constant moment arms: length error up to {1000 * worst:.1f} mm, moment arm error up to {100 * arm:.1f} cm "
+          f"(see {Path(args.out).with_suffix('.import.json')}); wrote {args.out}")
     return 0
 
 
@@ -724,6 +743,20 @@ def _add_osim(sub) -> None:
                                                                 "(default: those of a fit.json)")
     q.add_argument("--out", required=True, help="output folder (usually the export's): osim_verify.json and .png")
     q.set_defaults(func=_cmd_osim_verify)
+    q = osub.add_parser("import", help="read an OpenSim model's muscles into a leg parameter file (LEG.toml)")
+    q.add_argument("model", help="the .osim file")
+    q.add_argument("--muscles", nargs="+", required=True, metavar="NAME=OSIM[,OSIM...]",
+                   help="leg muscle = the OpenSim muscle(s) that form it, e.g. vasti=vasint_r,vaslat_r,vasmed_r")
+    q.add_argument("--coordinates", nargs="+", metavar="JOINT=NAME",
+                   help="the model's hip, knee and ankle coordinates (default hip=hip_flexion_r knee=knee_angle_r "
+                        "ankle=ankle_angle_r; NAME=-COORD if it is minus myocal's flexion/dorsiflexion)")
+    q.add_argument("--height-m", type=_positive(float, 2.5), required=True,
+                   help="body height of the subject the model describes, m (the leg's reference height)")
+    q.add_argument("--base", default="published",
+                   help="parameter set for what OpenSim has no value for (force-velocity, damping) and for the "
+                        "muscles not named (default published)")
+    q.add_argument("--out", required=True, metavar="LEG.toml", help="leg TOML file to write (and LEG.import.json)")
+    q.set_defaults(func=_cmd_osim_import)
 
 
 def _add_params(sub) -> None:

@@ -17,14 +17,12 @@ report states that estimate beside the measured difference.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
 from ..body.leg import TASKS, isometric_function
 from ..errors import InputError
-from ..fileio import atomic_write_json, open_growing_folder, commit_item
 from ..isometric.moments import equilibrium
 from ..isometric.subjects import load_subjects
 from . import run
@@ -58,8 +56,9 @@ def _myocal_moments(leg, options, activations, postures):
     return np.asarray(out[2]).T, np.asarray(out[1]).T, lce, converged
 
 
-def verify(model_path, params: str, subject_dirs, out, command: str = "") -> dict:
-    """Compare the exported model with myocal; write ``out/osim_verify.json`` and ``out/osim_verify.png``."""
+def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[dict, list]:
+    """Compare the exported model with myocal: the ``osim_verify.json`` record and, per task, the rows
+    ``(task, postures, myocal moment, OpenSim moment, compared)`` for its figure."""
     model_path = Path(model_path)
     if not model_path.is_file():
         raise InputError(model_path, "no such OpenSim model (write it with `myocal osim export`)")
@@ -135,12 +134,7 @@ def verify(model_path, params: str, subject_dirs, out, command: str = "") -> dic
                              "where a loaded muscle spanning the joint has a myocal fibre length outside "
                              f"{FIBER_DOMAIN[0]}..{FIBER_DOMAIN[1]} Lceopt, where the classes' own limits "
                              "(minimum fibre length, curve ends) decide instead of the mapped curves"}
-    folder = open_growing_folder(Path(out), "osim")
-    atomic_write_json(folder / "osim_verify.json", record)
-    commit_item(folder, "osim_verify.json")
-    _figure(folder / "osim_verify.png", rows, kind)
-    commit_item(folder, "osim_verify.png")
-    return record
+    return record, rows
 
 
 def _first_order_estimate(exported, leg, options, activations, lce):
@@ -161,27 +155,6 @@ def _first_order_estimate(exported, leg, options, activations, lce):
                                       + passive.get("max_abs_Fmax", 0.0))
         est += dF[:, None] * np.abs(np.array(m.path.moment_arms))[None, :]
     return est
-
-
-def _figure(path, rows, kind) -> None:
-    import matplotlib  # noqa: PLC0415
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    fig, axes = plt.subplots(2, 3, figsize=(11, 6.5), layout="constrained")
-    for ax, (task, q, my, os_, ok) in zip(axes.ravel(), rows):
-        ax.plot(my, os_, ".", ms=3, color="C0", label="points")
-        ax.plot(my[~ok], np.zeros(int((~ok).sum())), "x", color="C3", label="OpenSim failed")
-        lim = [0, max(1.0, float(np.nanmax(np.abs(my))) * 1.05)]
-        ax.plot(lim, lim, "k-", lw=0.6)
-        ax.set_title(task.value.replace("_", " "))
-        ax.set_xlabel("myocal moment_Nm")
-        ax.set_ylabel(f"OpenSim ({kind}) moment_Nm")
-    axes.ravel()[0].legend(fontsize=7)
-    tmp = path.with_name("." + path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
 
 
 __all__ = ["verify"]

@@ -77,7 +77,6 @@ def _set_curve(muscle, kind: str, curve: dict) -> None:
 def _curve_values(kind: str, curve: dict, lengths, strains) -> dict:
     """Active and passive force--length multipliers at normalised fibre ``lengths`` and the tendon
     force multiplier at tendon ``strains`` of ``kind`` with parameters ``curve``."""
-    osim = _osim()
     muscle = _muscle(kind, curve)
     if kind == "dgf":
         active = [muscle.calcActiveForceLengthMultiplier(float(x)) for x in lengths]
@@ -323,9 +322,18 @@ def command_sample(request: dict) -> dict:
     model = osim.Model(request["model"])
     state = model.initSystem()
     coordinate_set = model.getCoordinateSet()
+    absent = [c for c in request["coordinates"] if not coordinate_set.contains(c)]
+    if absent:
+        raise ValueError(f"the model has no coordinate(s) {', '.join(absent)}; it has "
+                         + ", ".join(coordinate_set.get(i).getName() for i in range(coordinate_set.getSize())))
     coords = [coordinate_set.get(c) for c in request["coordinates"]]
     ranges = [[c.getRangeMin(), c.getRangeMax()] for c in coords]
     forces = model.getForceSet()
+    missing = [n for n in request["muscles"] if not forces.contains(n)]
+    if missing:
+        have = [model.getMuscles().get(i).getName() for i in range(model.getMuscles().getSize())]
+        raise ValueError(f"the model has no muscle(s) {', '.join(missing)}; it has {', '.join(have[:40])}"
+                         + (" ..." if len(have) > 40 else ""))
     out = {name: {"length_m": [], "moment_arm_m": []} for name in request["muscles"]}
     muscles = {name: osim.Muscle.safeDownCast(forces.get(name)) for name in request["muscles"]}
     for values in request["values"]:
@@ -336,14 +344,52 @@ def command_sample(request: dict) -> dict:
         for name, m in muscles.items():
             out[name]["length_m"].append(m.getLength(state))
             out[name]["moment_arm_m"].append([m.computeMomentArm(state, c) for c in coords])
-    return {"samples": out, "coordinate_ranges_rad": ranges,
+    curves = {}
+    if request.get("curves"):
+        lengths, strains = request["curves"]["lengths"], request["curves"]["strains"]
+        for name, m in muscles.items():
+            curves[name] = _model_muscle_curves(osim, m, lengths, strains)
+    return {"samples": out, "coordinate_ranges_rad": ranges, "curves": curves,
             "properties": {name: {"class": m.getConcreteClassName(),
+                                  "activation_time_constant": _maybe(m, "activation_time_constant"),
+                                  "deactivation_time_constant": _maybe(m, "deactivation_time_constant"),
                                   "max_isometric_force": m.getMaxIsometricForce(),
                                   "optimal_fiber_length": m.getOptimalFiberLength(),
                                   "tendon_slack_length": m.getTendonSlackLength(),
                                   "pennation_angle_at_optimal": m.getPennationAngleAtOptimalFiberLength(),
                                   "max_contraction_velocity": m.getMaxContractionVelocity()}
                            for name, m in muscles.items()}}
+
+
+def _maybe(muscle, prop):
+    """A numeric property of the muscle's concrete class, or None if it has none."""
+    concrete = getattr(_osim(), muscle.getConcreteClassName(), None)
+    down = concrete.safeDownCast(muscle) if concrete is not None else None
+    getter = getattr(down, f"get_{prop}", None)
+    return float(getter()) if getter is not None else None
+
+
+def _model_muscle_curves(osim, muscle, lengths, strains) -> dict:
+    """Active and passive force--length (normalised fibre lengths) and tendon force (strains) of a
+    muscle of a loaded model, by its own class."""
+    name = muscle.getConcreteClassName()
+    if name == "Millard2012EquilibriumMuscle":
+        m = osim.Millard2012EquilibriumMuscle.safeDownCast(muscle)
+        a, p, t = m.getActiveForceLengthCurve(), m.getFiberForceLengthCurve(), m.getTendonForceLengthCurve()
+        return {"active": [a.calcValue(float(x)) for x in lengths], "passive": [p.calcValue(float(x)) for x in lengths],
+                "tendon": [t.calcValue(1.0 + float(e)) for e in strains]}
+    if name == "DeGrooteFregly2016Muscle":
+        m = osim.DeGrooteFregly2016Muscle.safeDownCast(muscle)
+        return {"active": [m.calcActiveForceLengthMultiplier(float(x)) for x in lengths],
+                "passive": [m.calcPassiveForceMultiplier(float(x)) for x in lengths],
+                "tendon": [m.calcTendonForceMultiplier(1.0 + float(e)) for e in strains]}
+    if name == "Thelen2003Muscle":
+        m = osim.Thelen2003Muscle.safeDownCast(muscle)
+        curve = {"KshapeActive": m.get_KshapeActive(), "KshapePassive": m.get_KshapePassive(),
+                 "FmaxMuscleStrain": m.get_FmaxMuscleStrain(), "FmaxTendonStrain": m.get_FmaxTendonStrain()}
+        return _curve_values("thelen", curve, lengths, strains)
+    raise ValueError(f"{muscle.getName()}: muscle class {name} is not one myocal reads (Millard2012EquilibriumMuscle, "
+                     "DeGrooteFregly2016Muscle, Thelen2003Muscle)")
 
 
 COMMANDS = {"build": command_build, "curves": command_curves, "fit_curves": command_fit_curves,
