@@ -267,8 +267,11 @@ def test_warnings_reach_fit_json(tmp_path, capsys):
     problem = write_problem(tmp_path / "p.toml", "published", folder.parent)
     assert main(["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"]) == 0
     assert "moment_Nm of ankle_dorsiflexion is negative" in capsys.readouterr().err
-    (w,) = json.loads((tmp_path / "out" / "fit.json").read_text())["warnings"]
-    assert w["code"] == "moment_sign" and w["file"].endswith("isometric.csv")
+    warnings = json.loads((tmp_path / "out" / "fit.json").read_text())["warnings"]
+    (w,) = [x for x in warnings if x["code"] == "moment_sign"]
+    assert w["file"].endswith("isometric.csv")
+    # any other warning is the fitted model's own (fibre lengths), never a data file's
+    assert all(x["code"] == "fiber_length_outside_range" for x in warnings if x is not w)
     assert main(["fit", str(problem), "--out", str(tmp_path / "failed"), "--quiet", "--ipopt", "max_iter=1"]) == 3
     assert json.loads((tmp_path / "failed" / "failure.json").read_text())["warnings"] == [w]
 
@@ -390,3 +393,15 @@ def test_a_task_whose_moments_are_all_zero_is_named(tmp_path):
 
     with pytest.raises(InputError, match="every moment_Nm of ankle_dorsiflexion is"):
         load_subject(edited_subject(tmp_path, scale_moment(0.0, "ankle_dorsiflexion")))
+
+
+def test_a_fit_that_carries_force_at_impossible_fibre_lengths_says_so(tmp_path, capsys):
+    # the shipped width_slack fit: SEE slack lengths above the muscle-tendon length put loaded fibres
+    # at negative lengths (tibialis anterior at all 48 of its points); the fit.json says so by muscle
+    assert main(["fit", "problems/width_slack.toml", "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    doc = json.loads((tmp_path / "out" / "fit.json").read_text())
+    flagged = {w["muscle"]: w for w in doc["warnings"] if w["code"] == "fiber_length_outside_range"}
+    assert "tibialis_anterior" in flagged and "iliopsoas" not in flagged
+    assert "tibialis_anterior: the fitted model carries force at fibre lengths no muscle reaches" in err
+    assert "at 48 of 48 of its data points" in flagged["tibialis_anterior"]["message"]

@@ -291,6 +291,7 @@ class Assembly:
     start_converged: bool
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
     jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx), built on first use
+    pair_muscle: np.ndarray = None  #: muscle name of each (data point, muscle) pair
 
 
 class _Symbols:
@@ -326,6 +327,7 @@ class _Pairs:
     measured: list = field(default_factory=list)
     weights: list = field(default_factory=list)
     point_subject: list = field(default_factory=list)
+    muscle: list = field(default_factory=list)  #: muscle name of each pair
 
 
 def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject) -> list:
@@ -378,6 +380,7 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
                     lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
                 a = e.activation(a, sym.effect(e.name, subject.id), mctx)
             pairs.columns.append(columns[m])
+            pairs.muscle.append(muscle.name)
             pairs.a.append(a)
             pairs.lm.append(lm)
             pairs.terms.append((offset + i, task.direction * r[j_axis], len(pairs.columns) - 1))
@@ -431,7 +434,7 @@ def assemble(ident: Identification) -> Assembly:
         constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=ca.Function("pair_parameters", [sym.z], [P]),
         point_subject=np.array(pairs.point_subject), measured=measured, weights=weights,
         pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
-        pair_inputs_fn=pair_inputs_fn)
+        pair_inputs_fn=pair_inputs_fn, pair_muscle=np.array(pairs.muscle))
 
 
 def _fingerprint(ident: Identification) -> tuple:
@@ -767,6 +770,42 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         noise_sd_weighted=float(np.sqrt(info.noise_variance)) if info else float("nan"),
         identifiable=info.identifiable if info else True, information=info, prior_stage=prior_stage,
         ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+
+
+#: normalised fibre lengths (Lceopt) outside which a fitted model that still carries force is
+#: extrapolating beyond any muscle: thick filaments abut the Z-discs near 0.46 Lceopt (1.27 of
+#: 2.76 um, van den Bogert et al. 1998), so a fibre at a quarter of its optimum (or negative, when
+#: the SEE slack exceeds the muscle-tendon length) does not exist; beyond 2 Lceopt (5.5 um) the
+#: filaments no longer overlap and fibres are near rupture.
+FIBER_LENGTH_RANGE = (0.25, 2.0)
+#: a pair counts as carrying force from this fraction of its Fmax on
+LOADED_FRACTION = 0.01
+
+
+def fiber_length_warnings(result: "FitResult") -> list[dict]:
+    """Warnings (``code``, ``message``, ``file``) for muscles whose fitted equilibria carry force at fibre
+    lengths outside :data:`FIBER_LENGTH_RANGE`: numbers a user should not trust, however well they fit."""
+    asm = result.assembly
+    if asm is None or asm.pair_muscle is None or asm.n_lce == 0:
+        return []
+    fn = hill.isometric_function(result.ident.spec.options.force_length, result.ident.spec.options.parallel_elastic)
+    z, lce = result.x[:asm.n_free], result.x[asm.n_free:]
+    a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z))
+    force = np.asarray(fn(lce[None, :], a, lm, P)[2]).ravel()
+    fmax = P[hill.HILL_PARAMETERS.index("max_isometric_force"), :]
+    low, high = FIBER_LENGTH_RANGE
+    bad = ((lce < low) | (lce > high)) & (force > LOADED_FRACTION * fmax)
+    out = []
+    for muscle in dict.fromkeys(asm.pair_muscle[bad]):
+        sel = bad & (asm.pair_muscle == muscle)
+        out.append({"code": "fiber_length_outside_range", "file": str(result.ident.spec.path), "muscle": muscle,
+                    "message": f"{muscle}: the fitted model carries force at fibre lengths no muscle reaches "
+                               f"({lce[sel].min():.2f} to {lce[sel].max():.2f} Lceopt, outside {low}..{high}) at "
+                               f"{int(sel.sum())} of {int((asm.pair_muscle == muscle).sum())} of its data points, "
+                               f"up to {force[sel].max():.0f} N; its parameters fit the moments through an "
+                               "extrapolated curve (a SEE slack length near or above the muscle-tendon length "
+                               "does this)"})
+    return out
 
 
 def profile_likelihood(result: FitResult, workers: int | None = None, max_steps: int = 14) -> list[Profile]:

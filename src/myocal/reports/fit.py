@@ -13,7 +13,7 @@ from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, TASKS, Leg, load
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
 from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
-from ..isometric.identification import FitResult
+from ..isometric.identification import FitResult, fiber_length_warnings
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
@@ -306,7 +306,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
-        "warnings": [w for s in result.ident.subjects for w in s.warnings],
+        "warnings": [w for s in result.ident.subjects for w in s.warnings] + fiber_length_warnings(result),
     }
 
 
