@@ -97,6 +97,19 @@ def test_moments_agree_within_the_curves_domain(thelen_export):
     assert (thelen_export / "osim_verify.png").stat().st_size > 10000
 
 
+@pytest.mark.parametrize("kind", ["dgf", "millard"])
+def test_every_class_meets_the_bound_its_curve_mappings_set(kind, tmp_path):
+    # measured (published): in-domain max differences DGF 3.1-23 %, Millard 1.0-3.5 % of each task's peak,
+    # each below the first-order effect of its mapping residuals (export.json)
+    out = tmp_path / kind
+    assert main(["osim", "export", "--params", "published", "--muscle-model", kind, "--out", str(out)]) == 0
+    assert main(["osim", "verify", str(out / "leg8.osim"), "--params", "published", "--subjects", "subjects",
+                 "--out", str(out)]) == 0
+    doc = json.loads((out / "osim_verify.json").read_text())
+    for task, entry in doc["tasks"].items():
+        assert entry["max_diff_pct_of_peak_in_domain"] <= entry["expected_max_diff_pct_of_peak"], (kind, task)
+
+
 @pytest.mark.slow
 def test_dgf_export_of_a_fit_for_a_subject_states_the_width_scale_bound(tmp_path):
     fit = tmp_path / "fit"
