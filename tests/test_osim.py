@@ -75,7 +75,7 @@ for q in (-0.4, 0.0, 0.3, 0.6):
 print(json.dumps(out))
 '''
     done = subprocess.run([sys.executable, "-c", script, str(osim.WORKER.parent), str(thelen_export / "leg8.osim")],
-                          capture_output=True, text=True, timeout=300, check=True)
+                          capture_output=True, text=True, timeout=300, check=True, cwd=thelen_export.parent)
     rows = np.array(json.loads(done.stdout.strip().splitlines()[-1]))
     assert np.allclose(rows[:, 0], rows[:, 1], rtol=1e-6, atol=1e-9)  # active
     passive = rows[:, 3] > 0
@@ -177,11 +177,33 @@ def test_bad_requests_are_refused_clearly(tmp_path, capsys, monkeypatch):
                  "subjects", "--out", str(tmp_path / "b")]) == 2
     assert "no such OpenSim model" in capsys.readouterr().err
     assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "vasti=nosuch_r",
-                 "--height-m", "1.7", "--out", str(tmp_path / "c.toml")]) == 1
+                 "--height-m", "1.7", "--out", str(tmp_path / "c.toml")]) == 2
     assert "no muscle(s) nosuch_r" in capsys.readouterr().err
     assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "quads=vaslat_r",
                  "--height-m", "1.7", "--out", str(tmp_path / "c.toml")]) == 2
     assert "not a leg muscle" in capsys.readouterr().err
+    # a verify must compare the leg that was exported: other parameters, or a model swapped under its
+    # export.json, are refused
+    out = tmp_path / "x"
+    assert main(["osim", "export", "--params", "published", "--muscle-model", "thelen", "--out", str(out)]) == 0
+    assert main(["osim", "verify", str(out / "leg8.osim"), "--params", "theoretical", "--subjects", "subjects",
+                 "--out", str(out)]) == 2
+    assert "is not what" in capsys.readouterr().err
+    (out / "leg8.osim").write_text((out / "leg8.osim").read_text().replace("<KshapeActive>", "<KshapeActive> "))
+    assert main(["osim", "verify", str(out / "leg8.osim"), "--params", "published", "--subjects", "subjects",
+                 "--out", str(out)]) == 2
+    assert "sha256 differs" in capsys.readouterr().err
+    assert main(["osim", "import", str(out / "export.json"), "--muscles", "vasti=vasti", "--height-m", "1.8",
+                 "--out", str(tmp_path / "d.toml")]) == 2
+    assert "not an OpenSim model" in capsys.readouterr().err
+    assert not (out / "opensim.log").exists() and not list(tmp_path.glob("**/opensim.log"))
+    assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "vasti=vaslat_r", "--coordinates",
+                 "hip=knee_angle_r", "--height-m", "1.7", "--out", str(tmp_path / "e.toml")]) == 2
+    assert "one coordinate for two joints" in capsys.readouterr().err
+    (tmp_path / "f.import.json").write_text('{"mine": 1}')
+    assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", "vasti=vaslat_r",
+                 "--height-m", "1.7", "--out", str(tmp_path / "f.toml")]) == 2
+    assert json.loads((tmp_path / "f.import.json").read_text()) == {"mine": 1}
     monkeypatch.setattr(osim, "available", lambda: False)
     with pytest.raises(BuildError, match="pip install 'myocal\\[opensim\\]'"):
         osim.run("sample", {})

@@ -651,8 +651,12 @@ def _add_stretch(sub) -> None:
     q.set_defaults(func=_cmd_stretch_predict)
 
 
-def _command_line(argv=None) -> str:
-    return "myocal " + " ".join(sys.argv[1:] if argv is None else argv)
+#: the arguments of the running command (main's argv), for the provenance of what it writes
+_ARGV: list = []
+
+
+def _command_line() -> str:
+    return "myocal " + " ".join(_ARGV)
 
 
 def _cmd_osim_export(args) -> int:
@@ -785,6 +789,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    global _ARGV
+    _ARGV = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):

@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ..errors import BuildError
+from ..errors import BuildError, InputError
 
 WORKER = Path(__file__).with_name("worker.py")
 #: seconds one worker request may take (the moments of a few thousand points take seconds)
@@ -37,8 +37,9 @@ def available() -> bool:
 def run(command: str, request: dict, timeout: float = TIMEOUT_S) -> dict:
     """Run one ``command`` of the OpenSim worker in a subprocess and return its response.
 
-    Raises :class:`~myocal.errors.BuildError` naming the command if OpenSim is missing, the
-    worker fails, or it runs past ``timeout`` seconds.
+    Raises :class:`~myocal.errors.InputError` (naming the model) if the request names what the
+    model does not have or the file is no OpenSim model, and :class:`~myocal.errors.BuildError`
+    naming the command if OpenSim is missing, the worker fails, or it runs past ``timeout`` seconds.
     """
     if not available():
         raise BuildError("the OpenSim interface needs the opensim package (OpenSim 4.6): "
@@ -56,6 +57,8 @@ def run(command: str, request: dict, timeout: float = TIMEOUT_S) -> dict:
             raise BuildError(f"OpenSim {command}: the worker exited with status {done.returncode}:\n{tail}")
         response = json.loads(resp.read_text(encoding="utf-8"))
     if not response.get("ok"):
+        if response.get("input_error"):
+            raise InputError(request.get("model", command), response.get("error"))
         raise BuildError(f"OpenSim {command} failed: {response.get('error')}")
     return response
 

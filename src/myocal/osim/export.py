@@ -29,6 +29,7 @@ The residual of every fit (largest and RMS difference, in Fmax or in strain) is 
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,8 +75,8 @@ class ExportSource:
 
 def export_source(params: str, subject: str | None = None, body_mass_kg: float | None = None,
                   options: ModelOptions | None = None) -> ExportSource:
-    """The leg of ``params`` (``published``, ``theoretical``, a leg TOML or a fit.json), at the reference
-    height, or scaled to ``subject`` of the fit.json with its strength scale applied to every Fmax."""
+    """The leg of ``params`` (``published``, ``theoretical``, a leg TOML or a fit.json), at its own
+    reference height, or scaled to ``subject`` of the fit.json with its strength scale applied to every Fmax."""
     name, leg = parameter_set(params)
     fit_options, subjects = None, {}
     if Path(params).suffix.lower() == ".json":
@@ -85,7 +86,7 @@ def export_source(params: str, subject: str | None = None, body_mass_kg: float |
                                    bool(model.get("parallel_elastic", True)))
         subjects = doc.get("subjects") or {}
     options = options or fit_options or ModelOptions()
-    height, mass, strength = REFERENCE_HEIGHT_M, body_mass_kg or DEFAULT_BODY_MASS_KG, 1.0
+    height, mass, strength = leg.height_m, body_mass_kg or DEFAULT_BODY_MASS_KG, 1.0
     if subject is not None:
         if not subjects:
             raise InputError("--subject", "needs --params FIT.json (a fit that estimated the subject's strength)")
@@ -100,8 +101,15 @@ def export_source(params: str, subject: str | None = None, body_mass_kg: float |
     if strength != 1.0:
         leg = leg.with_muscle_parameters(max_isometric_force={m.name: m.parameters.max_isometric_force * strength
                                                               for m in leg.muscles})
-    return ExportSource(leg, options, name if Path(params).suffix.lower() != ".json" else str(params), subject,
-                        height, mass, strength)
+    return ExportSource(leg, options, str(params), subject, height, mass, strength)
+
+
+def params_identity(params: str) -> dict:
+    """What identifies the exported parameters: the name of a built-in set, or a file's path and sha256."""
+    path = Path(params)
+    if path.is_file():
+        return {"params": str(path.resolve()), "params_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    return {"params": str(params), "params_sha256": None}
 
 
 # ------------------------------------------------------------------------------------------
@@ -248,7 +256,9 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
     with result_folder(out, "osim", [source.params] if Path(source.params).exists() else []) as tmp:
         request["out"] = str(tmp / "leg8.osim")
         built = run("build", request)
-        record = {"command": command, "params": source.params, "subject": source.subject,
+        model_file = tmp / "leg8.osim"
+        record = {"command": command, **params_identity(source.params), "subject": source.subject,
+                  "model_sha256": hashlib.sha256(model_file.read_bytes()).hexdigest(),
                   "muscle_model": kind, "opensim_class": CLASS_NAMES[kind],
                   "opensim_version": built.get("opensim_version"),
                   "height_m": source.height_m, "body_mass_kg": source.body_mass_kg,
@@ -275,8 +285,13 @@ def load_export(path) -> dict:
     if not sidecar.is_file():
         raise InputError(sidecar, "no export.json beside the model (write the model with `myocal osim export`)")
     doc = read_user_json(sidecar, "export.json")
-    if not isinstance(doc, dict) or doc.get("muscle_model") not in MUSCLE_MODELS:
-        raise InputError(sidecar, "not a myocal export.json (expected 'muscle_model')")
+    required = ("muscle_model", "opensim_class", "muscles", "coordinates", "options", "params", "model_sha256")
+    if not isinstance(doc, dict) or doc.get("muscle_model") not in MUSCLE_MODELS \
+            or any(k not in doc for k in required) or not isinstance(doc.get("muscles"), list) \
+            or not isinstance(doc.get("coordinates"), dict) or "names" not in doc["coordinates"]:
+        raise InputError(sidecar, "not a myocal export.json (expected " + ", ".join(required) + ")")
+    if not path.is_dir() and hashlib.sha256(path.read_bytes()).hexdigest() != doc["model_sha256"]:
+        raise InputError(path, f"is not the model {sidecar} describes (its sha256 differs): export it again")
     return doc
 
 

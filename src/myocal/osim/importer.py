@@ -66,6 +66,9 @@ def parse_coordinates(items) -> dict:
             raise InputError("--coordinates", f"{item!r}: expected hip=NAME, knee=NAME or ankle=NAME (a leading - "
                                               "if the model's coordinate is minus myocal's flexion/dorsiflexion)")
         out[joint] = (name.lstrip("-"), -1.0 if name.startswith("-") else 1.0)
+    names = [n for n, _ in out.values()]
+    if len(set(names)) != len(names):
+        raise InputError("--coordinates", f"one coordinate for two joints ({', '.join(f'{j}={n}' for j, (n, _) in out.items())})")
     return out
 
 
@@ -108,10 +111,18 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
     model, out = Path(model), Path(out)
     if not model.is_file():
         raise InputError(model, "no such OpenSim model file")
+    report = out.with_suffix(".import.json")
     if out.suffix.lower() != ".toml":
         raise InputError(out, "--out names the leg TOML file to write (ending in .toml)")
+    for target in (out, report):
+        if target.is_dir() or not target.parent.is_dir():
+            raise InputError(target, "must be a file in an existing folder")
+        if target.resolve() in (model.resolve(), Path(base).resolve()):
+            raise InputError(target, "would overwrite an input of the import")
     if out.exists() and not out.read_text(encoding="utf-8", errors="replace").startswith("# Written by myocal"):
         raise InputError(out, "exists and was not written by myocal; refusing to overwrite it")
+    if report.exists() and '"written_by": "myocal osim import"' not in report.read_text(encoding="utf-8", errors="replace"):
+        raise InputError(report, "exists and was not written by `myocal osim import`; refusing to overwrite it")
     if not 0.5 <= height_m <= 2.5:
         raise InputError("--height-m", f"{height_m} m is outside 0.5..2.5 m")
     _, leg = parameter_set(base)
@@ -137,6 +148,9 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
         design = np.column_stack([np.ones(len(postures)), -postures])
         coef, *_ = np.linalg.lstsq(design, length, rcond=None)
         spanned = np.max(np.abs(arms), axis=0) > NOT_SPANNED_M
+        if not spanned.any():
+            raise InputError("--muscles", f"{name}={','.join(ms)} spans none of the coordinates "
+                                          f"{', '.join(names)} (moment arms below {NOT_SPANNED_M} m everywhere)")
         if not spanned.all():  # refit with the joints it does not span left out
             cols = [0] + [1 + j for j in range(3) if spanned[j]]
             sub, *_ = np.linalg.lstsq(design[:, cols], length, rcond=None)
@@ -194,8 +208,9 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
               "muscles": report_muscles, "not_imported": [m.name for m in leg.muscles if m.name not in groups],
               "base": base,
               "note": "myocal's leg has constant moment arms: see each muscle's moment_arm_max_abs_error_m"}
+    # the report first: a leg file is only ever there with the report that describes it
+    atomic_write_json(report, {"written_by": "myocal osim import", **record})
     atomic_write_text(out, leg_toml(imported, source))
-    atomic_write_json(out.with_suffix(".import.json"), record)
     return record
 
 

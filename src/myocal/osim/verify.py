@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..body.leg import TASKS, isometric_function
+from ..body.leg import TASKS, ModelOptions, isometric_function
 from ..errors import InputError
 from ..isometric.moments import equilibrium
 from ..isometric.subjects import load_subjects
 from . import run
-from .export import MIN_ACTIVATION, export_source, load_export, myocal_active
+from ..muscle.force_length import ForceLengthShape
+from .export import MIN_ACTIVATION, export_source, load_export, myocal_active, params_identity
 
 #: normalised fibre lengths within which the curve mappings are compared (export.py fits there)
 FIBER_DOMAIN = (0.4, 1.8)
@@ -64,7 +65,13 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
         raise InputError(model_path, "no such OpenSim model (write it with `myocal osim export`)")
     exported = load_export(model_path)
     kind = exported["muscle_model"]
-    source = export_source(params, exported.get("subject"))
+    given = params_identity(params)
+    if given["params"] != exported["params"] or given["params_sha256"] != exported["params_sha256"]:
+        raise InputError("--params", f"{params} is not what {model_path} was exported from ({exported['params']}"
+                                     f"{', a different file content' if given['params'] == exported['params'] else ''})")
+    options = ModelOptions(ForceLengthShape(exported["options"]["force_length"]),
+                           bool(exported["options"]["parallel_elastic"]))
+    source = export_source(params, exported.get("subject"), exported.get("body_mass_kg"), options)
     leg, options = source.leg, source.options
     mismatch = [m["muscle"] for m, leg_m in zip(exported["muscles"], leg.muscles) if m["muscle"] != leg_m.name]
     if mismatch or len(exported["muscles"]) != len(leg.muscles):
@@ -84,6 +91,9 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
                                "coordinates": exported["coordinates"]["names"]})
     if response["muscles"] != [m.name for m in leg.muscles]:
         raise InputError(model_path, f"its muscles {response['muscles']} are not the leg's {list(leg.muscle_names)}")
+    if set(response["classes"]) != {exported["opensim_class"]}:
+        raise InputError(model_path, f"its muscles are {sorted(set(response['classes']))}, export.json says "
+                                     f"{exported['opensim_class']}")
     forces_osim = np.array(response["tendon_force_N"], float)
     arms_osim = np.array(response["moment_arm_m"], float)  # (N, n, 3)
     moments_osim = np.einsum("ki,kij->kj", forces_osim, arms_osim)

@@ -35,9 +35,23 @@ CLASSES = {"dgf": "DeGrooteFregly2016Muscle", "millard": "Millard2012Equilibrium
            "thelen": "Thelen2003Muscle"}
 
 
+class RequestError(ValueError):
+    """The request names something the model does not have (reported to the caller as bad input)."""
+
+
 def _osim():
     import opensim  # noqa: PLC0415 - the heavy import belongs to the commands that need it
+    # OpenSim logs to opensim.log in the folder of the model it parses: never into a user's folder
+    opensim.Logger.removeFileSink()
     return opensim
+
+
+def _load(osim, path):
+    """The model of ``path``, or a RequestError saying it is not one."""
+    try:
+        return osim.Model(path)
+    except Exception as exc:  # noqa: BLE001 - OpenSim raises RuntimeError with Simbody's XML message
+        raise RequestError(f"{path}: not an OpenSim model OpenSim 4.6 can read ({str(exc).strip()[:300]})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,7 +101,9 @@ def _curve_values(kind: str, curve: dict, lengths, strains) -> dict:
         g = muscle.get_KshapeActive()
         kpe, e0 = muscle.get_KshapePassive(), muscle.get_FmaxMuscleStrain()
         active = [math.exp(-(float(x) - 1.0) ** 2 / g) for x in lengths]
-        passive = [(math.exp(kpe * (float(x) - 1.0) / e0) - 1.0) / (math.exp(kpe) - 1.0) for x in lengths]
+        # zero at and below the optimal length, as OpenSim's Thelen2003Muscle::calcfpe
+        passive = [(math.exp(kpe * (float(x) - 1.0) / e0) - 1.0) / (math.exp(kpe) - 1.0) if float(x) > 1.0 else 0.0
+                   for x in lengths]
         et = muscle.get_FmaxTendonStrain()
         tendon = [_thelen_tendon(float(e), et) for e in strains]
     else:
@@ -277,7 +293,7 @@ def command_build(request: dict) -> dict:
 def command_moments(request: dict) -> dict:
     """Tendon forces and moment arms at every (posture, activations) point after equilibration."""
     osim = _osim()
-    model = osim.Model(request["model"])
+    model = _load(osim, request["model"])
     state = model.initSystem()
     muscles = model.getMuscles()
     names = [muscles.get(i).getName() for i in range(muscles.getSize())]
@@ -303,7 +319,8 @@ def command_moments(request: dict) -> dict:
                            f"equilibrium residual {residual:.3g} of Fmax"})
         forces.append(f)
         arms.append(r)
-    return {"muscles": names, "tendon_force_N": forces, "moment_arm_m": arms, "failed": failed}
+    return {"muscles": names, "classes": [muscles.get(i).getConcreteClassName() for i in range(len(names))],
+            "tendon_force_N": forces, "moment_arm_m": arms, "failed": failed}
 
 
 def _equilibrium_residual(model, muscles, state, names) -> float:
@@ -319,12 +336,12 @@ def _equilibrium_residual(model, muscles, state, names) -> float:
 def command_sample(request: dict) -> dict:
     """Lengths (m) and moment arms (m) of ``muscles`` at ``values`` of ``coordinates`` (others at default)."""
     osim = _osim()
-    model = osim.Model(request["model"])
+    model = _load(osim, request["model"])
     state = model.initSystem()
     coordinate_set = model.getCoordinateSet()
     absent = [c for c in request["coordinates"] if not coordinate_set.contains(c)]
     if absent:
-        raise ValueError(f"the model has no coordinate(s) {', '.join(absent)}; it has "
+        raise RequestError(f"the model has no coordinate(s) {', '.join(absent)}; it has "
                          + ", ".join(coordinate_set.get(i).getName() for i in range(coordinate_set.getSize())))
     coords = [coordinate_set.get(c) for c in request["coordinates"]]
     ranges = [[c.getRangeMin(), c.getRangeMax()] for c in coords]
@@ -332,10 +349,13 @@ def command_sample(request: dict) -> dict:
     missing = [n for n in request["muscles"] if not forces.contains(n)]
     if missing:
         have = [model.getMuscles().get(i).getName() for i in range(model.getMuscles().getSize())]
-        raise ValueError(f"the model has no muscle(s) {', '.join(missing)}; it has {', '.join(have[:40])}"
+        raise RequestError(f"the model has no muscle(s) {', '.join(missing)}; it has {', '.join(have[:40])}"
                          + (" ..." if len(have) > 40 else ""))
     out = {name: {"length_m": [], "moment_arm_m": []} for name in request["muscles"]}
     muscles = {name: osim.Muscle.safeDownCast(forces.get(name)) for name in request["muscles"]}
+    not_muscles = [n for n, m in muscles.items() if m is None]
+    if not_muscles:
+        raise RequestError(f"{', '.join(not_muscles)}: a force of the model but not a Muscle")
     for values in request["values"]:
         for c, v in zip(coords, values):
             c.setValue(state, float(v), False)
@@ -388,7 +408,7 @@ def _model_muscle_curves(osim, muscle, lengths, strains) -> dict:
         curve = {"KshapeActive": m.get_KshapeActive(), "KshapePassive": m.get_KshapePassive(),
                  "FmaxMuscleStrain": m.get_FmaxMuscleStrain(), "FmaxTendonStrain": m.get_FmaxTendonStrain()}
         return _curve_values("thelen", curve, lengths, strains)
-    raise ValueError(f"{muscle.getName()}: muscle class {name} is not one myocal reads (Millard2012EquilibriumMuscle, "
+    raise RequestError(f"{muscle.getName()}: muscle class {name} is not one myocal reads (Millard2012EquilibriumMuscle, "
                      "DeGrooteFregly2016Muscle, Thelen2003Muscle)")
 
 
@@ -404,6 +424,8 @@ def main(argv) -> int:
         request = json.load(fh)
     try:
         response = {"ok": True, **COMMANDS[request["command"]](request)}
+    except RequestError as exc:
+        response = {"ok": False, "input_error": True, "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - reported to the caller, which raises a clear error
         response = {"ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
     folder = os.path.dirname(os.path.abspath(argv[2]))
