@@ -207,3 +207,37 @@ def test_bad_requests_are_refused_clearly(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(osim, "available", lambda: False)
     with pytest.raises(BuildError, match="pip install 'myocal\\[opensim\\]'"):
         osim.run("sample", {})
+
+
+@pytest.mark.slow
+def test_anatomical_paths_from_the_lai_uhlrich_model_go_round_trip(tmp_path):
+    """--path-order 3: the muscle-tendon lengths as cubics of the joint angles (item 4 of the issue); the
+    vasti arm falls with knee flexion as the model's does, the export holds the cubic exactly, and the
+    moments agree within the bound of the curve mappings."""
+    groups = ["iliopsoas=iliacus_r,psoas_r", "glutei=glmax1_r,glmax2_r,glmax3_r",
+              "hamstrings=semimem_r,semiten_r,bflh_r", "rectus_femoris=recfem_r", "vasti=vasint_r,vaslat_r,vasmed_r",
+              "gastrocnemius=gasmed_r,gaslat_r", "soleus=soleus_r", "tibialis_anterior=tibant_r"]
+    reports = {}
+    for order in (1, 3):
+        out = tmp_path / f"lai{order}.toml"
+        assert main(["osim", "import", "data/opensim/LaiUhlrich2022.osim", "--muscles", *groups, "--height-m", "1.70",
+                     "--path-order", str(order), "--out", str(out)]) == 0
+        reports[order] = {m["muscle"]: m["path"] for m in json.loads(out.with_suffix(".import.json").read_text())
+                          ["muscles"]}
+    for muscle in reports[1]:
+        assert reports[3][muscle]["length_fit_max_abs_m"] < reports[1][muscle]["length_fit_max_abs_m"], muscle
+    from myocal.body.leg import load_leg
+    leg = load_leg(tmp_path / "lai3.toml")
+    vasti = leg.muscles[leg.index("vasti")].path
+    arms = vasti.arms(np.radians([[0.0, 30.0, 0.0], [0.0, 90.0, 0.0]]))[:, 1]  # knee extensor: negative
+    assert arms[0] < -0.03 and arms[1] > -0.03 and arms[1] - arms[0] > 0.01
+    out = tmp_path / "exp"
+    assert main(["osim", "export", "--params", str(tmp_path / "lai3.toml"), "--muscle-model", "thelen",
+                 "--out", str(out)]) == 0
+    doc = json.loads((out / "export.json").read_text())
+    assert doc["height_m"] == 1.70 and all(p["length_fit_max_abs_m"] < 1e-9 for p in doc["paths"])
+    assert main(["osim", "verify", str(out / "leg8.osim"), "--params", str(tmp_path / "lai3.toml"),
+                 "--subjects", "subjects", "--out", str(out)]) == 0
+    verify = json.loads((out / "osim_verify.json").read_text())
+    for task, entry in verify["tasks"].items():
+        assert entry["max_diff_pct_of_peak_in_domain"] <= entry["expected_max_diff_pct_of_peak"], task

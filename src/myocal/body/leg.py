@@ -110,10 +110,78 @@ ALL_TASKS = TASKS + PASSIVE_TASKS
 
 @dataclass(frozen=True)
 class MusclePath:
-    """Constant-moment-arm muscle path in myocal's joint convention."""
+    """A muscle path in myocal's joint convention: gait2d's constant moment arms, or a polynomial.
+
+    Constant arms: ``Lm(q) = L0 - r . q``.  Polynomial (an anatomical path, e.g. fitted to an
+    OpenSim model's wrapping paths by ``myocal osim import``): ``Lm(q) = sum_k c_k q_hip^i_k
+    q_knee^j_k q_ankle^l_k`` over the terms ``(i, j, l, c)`` of :attr:`polynomial`, and the moment
+    arms are ``r(q) = -dLm/dq`` (virtual work).  For a polynomial path ``muscle_tendon_length_neutral``
+    and ``moment_arms`` are their values at ``q = 0`` (what decides a task's agonists).
+    """
 
     muscle_tendon_length_neutral: float  #: L0, m: muscle--tendon length at q = 0
-    moment_arms: tuple[float, float, float]  #: r (hip flexion, knee flexion, ankle dorsiflexion), m
+    moment_arms: tuple[float, float, float]  #: r (hip flexion, knee flexion, ankle dorsiflexion), m, at q = 0
+    #: ``((i, j, l, c), ...)``: Lm = sum c q_hip^i q_knee^j q_ankle^l (m, q in rad); None: constant arms
+    polynomial: tuple | None = None
+
+    @classmethod
+    def from_polynomial(cls, terms) -> "MusclePath":
+        terms = tuple((int(i), int(j), int(k), float(c)) for i, j, k, c in terms)
+        L0 = sum(t[3] for t in terms if t[:3] == (0, 0, 0))
+        linear = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
+        r0 = tuple(-sum(t[3] for t in terms if t[:3] == e) + 0.0 for e in linear)
+        return cls(float(L0), r0, terms)
+
+    def spans(self, joint_index: int) -> bool:
+        if self.polynomial is None:
+            return self.moment_arms[joint_index] != 0.0
+        return any(t[joint_index] > 0 and t[3] != 0.0 for t in self.polynomial)
+
+    def length(self, postures_rad) -> np.ndarray:
+        """Muscle--tendon length (m) at (N, 3) joint angles (rad)."""
+        q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+        if self.polynomial is None:
+            return self.muscle_tendon_length_neutral - q @ np.asarray(self.moment_arms)
+        return sum(c * q[:, 0] ** i * q[:, 1] ** j * q[:, 2] ** k for i, j, k, c in self.polynomial)
+
+    def arms(self, postures_rad) -> np.ndarray:
+        """Moment arms (N, 3), m, at (N, 3) joint angles (rad): ``-dLm/dq``."""
+        q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+        if self.polynomial is None:
+            return np.tile(np.asarray(self.moment_arms, dtype=float), (q.shape[0], 1))
+        out = np.zeros_like(q)
+        for i, j, k, c in self.polynomial:
+            e = (i, j, k)
+            for axis in range(3):
+                if e[axis]:
+                    d = list(e)
+                    d[axis] -= 1
+                    out[:, axis] -= c * e[axis] * q[:, 0] ** d[0] * q[:, 1] ** d[1] * q[:, 2] ** d[2]
+        return out
+
+    def symbolic(self, q, L0=None, r=None):
+        """``(Lm, r)`` as CasADi expressions of the joint angles ``q`` (3); for constant arms from
+        ``L0`` and ``r`` if given (entries of a parameter vector), else from this path."""
+        if self.polynomial is None:
+            L0 = self.muscle_tendon_length_neutral if L0 is None else L0
+            r = ca.DM(self.moment_arms) if r is None else r
+            return L0 - ca.dot(r, q), r
+        length, arms = 0, [0, 0, 0]
+        for i, j, k, c in self.polynomial:
+            e = (i, j, k)
+            length = length + c * q[0] ** i * q[1] ** j * q[2] ** k
+            for axis in range(3):
+                if e[axis]:
+                    d = list(e)
+                    d[axis] -= 1
+                    arms[axis] = arms[axis] - c * e[axis] * q[0] ** d[0] * q[1] ** d[1] * q[2] ** d[2]
+        return length, ca.vertcat(*arms)
+
+    def scaled(self, factor: float) -> "MusclePath":
+        """The path of a geometrically similar body ``factor`` times as tall (every length x factor)."""
+        if self.polynomial is None:
+            return MusclePath(self.muscle_tendon_length_neutral * factor, tuple(r * factor for r in self.moment_arms))
+        return MusclePath.from_polynomial((i, j, k, c * factor) for i, j, k, c in self.polynomial)
 
     def to_vector(self) -> np.ndarray:
         return np.array([self.muscle_tendon_length_neutral, *self.moment_arms], dtype=float)
@@ -126,7 +194,7 @@ class Muscle:
     path: MusclePath
 
     def spans(self, joint_index: int) -> bool:
-        return self.path.moment_arms[joint_index] != 0.0
+        return self.path.spans(joint_index)
 
 
 @dataclass(frozen=True)
@@ -200,17 +268,23 @@ class Leg:
             p = replace(m.parameters,
                         optimal_fiber_length=m.parameters.optimal_fiber_length * factor,
                         tendon_slack_length=m.parameters.tendon_slack_length * factor)
-            path = MusclePath(m.path.muscle_tendon_length_neutral * factor,
-                              tuple(r * factor for r in m.path.moment_arms))
-            muscles.append(replace(m, parameters=p, path=path))
+            muscles.append(replace(m, parameters=p, path=m.path.scaled(factor)))
         return replace(self, muscles=tuple(muscles), height_m=height_m)
 
     def muscle_tendon_lengths(self, postures_rad) -> np.ndarray:
         """(N, 8) muscle--tendon lengths, m, at (N, 3) joint angles in rad."""
         q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
-        L0 = np.array([m.path.muscle_tendon_length_neutral for m in self.muscles])
-        R = np.array([m.path.moment_arms for m in self.muscles])
-        return L0[None, :] - q @ R.T
+        return np.stack([m.path.length(q) for m in self.muscles], axis=1)
+
+    def moment_arm_matrix(self, postures_rad) -> np.ndarray:
+        """(N, 8, 3) moment arms, m, at (N, 3) joint angles in rad."""
+        q = np.atleast_2d(np.asarray(postures_rad, dtype=float))
+        return np.stack([m.path.arms(q) for m in self.muscles], axis=1)
+
+    def polynomial_paths(self) -> tuple | None:
+        """The muscles' paths if any is a polynomial (what the leg's CasADi functions need), else None."""
+        paths = tuple(m.path for m in self.muscles)
+        return paths if any(p.polynomial is not None for p in paths) else None
 
 
 def _default_leg_file():
@@ -229,7 +303,7 @@ def _muscle(label, name: str, entry, common: dict, knee_sign: float) -> Muscle:
     """One muscle of a leg file: its Hill parameters (over ``[common]``) and its path."""
     if not isinstance(entry, dict):
         raise InputError(label, f"[muscles.{name}] must be a table")
-    unknown = set(entry) - set(HILL_PARAMETERS) - set(PATH_PARAMETERS)
+    unknown = set(entry) - set(HILL_PARAMETERS) - set(PATH_PARAMETERS) - {"path_polynomial"}
     if unknown:
         raise InputError(label, f"muscle {name!r}: unknown keys {sorted(unknown)}; expected some of "
                                 f"{list(HILL_PARAMETERS + PATH_PARAMETERS)}")
@@ -252,7 +326,28 @@ def _muscle(label, name: str, entry, common: dict, knee_sign: float) -> Muscle:
             raise InputError(label, f"{where}: {k} = {geometry[k]:g} m is beyond {limit:g} m (human geometry, in m)")
     path = MusclePath(geometry["muscle_tendon_length_neutral"],
                       (geometry["moment_arm_hip"], knee_sign * geometry["moment_arm_knee"], geometry["moment_arm_ankle"]))
+    if "path_polynomial" in entry:
+        path = _polynomial_path(label, where, entry["path_polynomial"], knee_sign, path)
     return Muscle(name, parameters, path)
+
+
+def _polynomial_path(label, where, terms, knee_sign: float, linear: MusclePath) -> MusclePath:
+    """``path_polynomial = [[i, j, k, c], ...]`` of a leg file: checked, in myocal's convention, and
+    consistent with the file's L0 and moment arms (its values at q = 0)."""
+    if not isinstance(terms, list) or not terms or not all(
+            isinstance(t, list) and len(t) == 4 and all(isinstance(e, int) and not isinstance(e, bool) and 0 <= e <= 6
+                                                        for e in t[:3])
+            and isinstance(t[3], (int, float)) and not isinstance(t[3], bool) and np.isfinite(t[3]) for t in terms):
+        raise InputError(label, f"{where}: path_polynomial must be a list of [i, j, k, coefficient_m] (exponents of "
+                                "hip, knee, ankle angle in rad, 0..6)")
+    # a file in the gait2d convention measures the knee in extension: q_knee(gait2d) = -q_knee(myocal)
+    path = MusclePath.from_polynomial((i, j, k, c * (knee_sign ** j)) for i, j, k, c in terms)
+    if abs(path.muscle_tendon_length_neutral - linear.muscle_tendon_length_neutral) > 1e-9 or \
+            max(abs(a - b) for a, b in zip(path.moment_arms, linear.moment_arms)) > 1e-9:
+        raise InputError(label, f"{where}: path_polynomial at q = 0 (L0 {path.muscle_tendon_length_neutral:.6g} m, "
+                                f"moment arms {', '.join(f'{v:.6g}' for v in path.moment_arms)} m) disagrees with "
+                                "muscle_tendon_length_neutral and moment_arm_* (they must be its values at q = 0)")
+    return path
 
 
 def load_leg(path=None) -> Leg:
@@ -309,6 +404,10 @@ def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
         lines += [f"{key} = {number(value)}" for key, value in m.parameters.as_dict().items()]
         lines.append(f"muscle_tendon_length_neutral = {number(m.path.muscle_tendon_length_neutral)}")
         lines += [f"moment_arm_{j} = {number(r)}" for j, r in zip(JOINTS, m.path.moment_arms)]
+        if m.path.polynomial is not None:
+            lines.append("# Lm = sum c q_hip^i q_knee^j q_ankle^k (m; q in rad, myocal's convention): [i, j, k, c]")
+            lines.append("path_polynomial = [" + ", ".join(f"[{i}, {j}, {k}, {number(c)}]"
+                                                          for i, j, k, c in m.path.polynomial) + "]")
         lines.append("")
     return "\n".join(lines)
 
@@ -321,14 +420,16 @@ def _muscle_blocks(p, n_muscles):
     return [p[i * N_LEG_MUSCLE_PARAMETERS:(i + 1) * N_LEG_MUSCLE_PARAMETERS] for i in range(n_muscles)]
 
 
-def _path(block, q):
+def _path(block, q, path: MusclePath | None = None):
     L0 = block[N_HILL_PARAMETERS]
     r = block[N_HILL_PARAMETERS + 1:N_HILL_PARAMETERS + 4]
+    if path is not None and path.polynomial is not None:
+        return path.symbolic(q)  # an anatomical path: fixed geometry, not in the parameter vector
     return L0 - ca.dot(r, q), r
 
 
 @lru_cache(maxsize=None)
-def state_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -> ca.Function:
+def state_function(n_muscles: int = 8, options: ModelOptions = ModelOptions(), paths: tuple | None = None) -> ca.Function:
     """Implicit state equation of the whole leg, ``f(x, xdot, u, p, q) = 0``.
 
     ``x = [a_1..a_n, Lce_1..Lce_n]`` (normalised Lce), ``xdot`` its rate, ``u``
@@ -345,7 +446,7 @@ def state_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -
     q = ca.SX.sym("q", 3)
     f_act, f_force, forces, moment = [], [], [], ca.SX.zeros(3)
     for i, block in enumerate(_muscle_blocks(p, n_muscles)):
-        lm, r = _path(block, q)
+        lm, r = _path(block, q, paths[i] if paths else None)
         f, force = muscle(ca.vertcat(x[i], x[n_muscles + i]), ca.vertcat(xdot[i], xdot[n_muscles + i]),
                           u[i], block[:N_HILL_PARAMETERS], lm)
         f_act.append(f[0])
@@ -358,7 +459,7 @@ def state_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -
 
 
 @lru_cache(maxsize=None)
-def isometric_function(n_muscles: int = 8, options: ModelOptions = ModelOptions()) -> ca.Function:
+def isometric_function(n_muscles: int = 8, options: ModelOptions = ModelOptions(), paths: tuple | None = None) -> ca.Function:
     """Isometric force balance of the whole leg at given fibre lengths.
 
     Inputs ``lce`` (n, normalised), ``a`` (n), ``p`` (leg parameter vector), ``q``
@@ -374,7 +475,7 @@ def isometric_function(n_muscles: int = 8, options: ModelOptions = ModelOptions(
     q = ca.SX.sym("q", 3)
     residuals, forces, moment = [], [], ca.SX.zeros(3)
     for i, block in enumerate(_muscle_blocks(p, n_muscles)):
-        lm, r = _path(block, q)
+        lm, r = _path(block, q, paths[i] if paths else None)
         out = muscle(lce=lce[i], a=a[i], lm=lm, p=block[:N_HILL_PARAMETERS])
         residuals.append(out["residual"])
         forces.append(out["force"])

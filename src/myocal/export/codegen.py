@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from ..body.leg import LEG_MUSCLE_PARAMETERS, Leg, ModelOptions, load_leg, state_function
-from ..errors import BuildError
+from ..errors import InputError, BuildError
 from ..fileio import atomic_write_text
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
@@ -139,6 +139,10 @@ def _c_array(values) -> str:
 
 def _functions(leg: Leg, options: ModelOptions, muscles) -> tuple[list[ca.Function], ca.Function, ca.Function]:
     """The Functions to generate: muscle, isometric residual, leg, baked leg, baked single muscles."""
+    if leg.polynomial_paths() is not None:
+        # the C layout carries each path as L0 and three constant moment arms (myocal.h)
+        raise InputError("--params", f"{leg.name} has anatomical (polynomial) muscle paths; the C export's parameter "
+                                     "layout holds gait2d's constant moment arms only")
     muscle = _renamed(hill.state_function(options.force_length, options.parallel_elastic), "myocal_muscle")
     # Simulators need df/d(x, xdot, u) at every step; identification also df/dp.
     # Two functions, so that a simulator does not pay for the parameter Jacobian.

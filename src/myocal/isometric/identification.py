@@ -372,14 +372,17 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
             q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
         for m, muscle in enumerate(scaled.muscles):
             agonist = activations[m] > 0
-            if muscle.path.moment_arms[j_axis] == 0.0 or not (agonist or antagonists_act):
+            if not muscle.spans(j_axis) or not (agonist or antagonists_act):
                 continue
             mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
             r0 = ca.DM(muscle.path.moment_arms)
-            lm, r = muscle.path.muscle_tendon_length_neutral - ca.dot(r0, q), r0
+            lm, r = muscle.path.symbolic(q)
             a = activations[m]
             for e in effects:
                 if e.changes_path():
+                    if muscle.path.polynomial is not None:
+                        raise InputError(ident.spec.path, f"the {e.name} effect varies gait2d's constant moment arms; "
+                                                          f"{muscle.name} has an anatomical (polynomial) path")
                     lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
                 a = e.activation(a, sym.effect(e.name, subject.id), mctx)
             pairs.columns.append(columns[m])

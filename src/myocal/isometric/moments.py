@@ -50,7 +50,7 @@ def isometric_moments(leg: Leg, task: Task, postures_rad, options: ModelOptions 
     a = leg.activations(task)
     eq = equilibrium(leg, a, q, options)
     lce = eq.fiber_length.reshape(q.shape[0], n)
-    fn = isometric_function(n, options)
+    fn = isometric_function(n, options, leg.polynomial_paths())
     out = fn(lce.T, np.repeat(a[:, None], q.shape[0], axis=1),
              np.repeat(leg.parameter_vector()[:, None], q.shape[0], axis=1), q.T)
     moment = task.direction * np.asarray(out[2])[task.joint_index, :]
@@ -122,7 +122,8 @@ def hip_extension_map(leg: Leg, options: ModelOptions, hip_deg=(-20.0, 100.0), k
         moment = prediction.moment_Nm
     else:
         i = leg.index(muscle)
-        moment = task.direction * leg.muscles[i].path.moment_arms[task.joint_index] * prediction.force_N[:, i]
+        arms = leg.muscles[i].path.arms(prediction.postures_rad)[:, task.joint_index]
+        moment = task.direction * arms * prediction.force_N[:, i]
     return H, K, moment.reshape(H.shape)
 
 
@@ -130,7 +131,7 @@ def muscle_moment_at(leg: Leg, task: Task, muscle: str, posture_deg, options: Mo
     """Moment (N m, task direction) contributed by one muscle during a maximal ``task`` effort."""
     prediction = isometric_moments(leg, task, np.radians(np.atleast_2d(posture_deg)), options)
     i = leg.index(muscle)
-    r = leg.muscles[i].path.moment_arms[task.joint_index]
+    r = leg.muscles[i].path.arms(prediction.postures_rad)[0, task.joint_index]
     return float(task.direction * r * prediction.force_N[0, i])
 
 

@@ -190,6 +190,12 @@ def _segments(height: float, mass: float) -> list[dict]:
     return out
 
 
+def path_order(leg: Leg) -> int:
+    """The polynomial order that holds every path of the leg exactly (1: gait2d's linear paths)."""
+    return max([1] + [max(i + j + k for i, j, k, _ in m.path.polynomial) for m in leg.muscles
+                      if m.path.polynomial is not None])
+
+
 def path_postures(leg: Leg) -> np.ndarray:
     """Postures (rad) on which the path polynomials are fitted: a 7 x 7 x 7 grid over the ranges."""
     axes = [np.radians(np.linspace(lo, hi, 7)) for lo, hi in COORDINATE_RANGES_DEG]
@@ -251,7 +257,7 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
                                    "pee_stiffness": p.pee_stiffness}})
     request = {"class": kind, "name": "leg8", "segments": _segments(source.height_m, source.body_mass_kg),
                "coordinate_ranges_rad": [list(map(math.radians, r)) for r in COORDINATE_RANGES_DEG],
-               "path_postures_rad": postures.tolist(), "path_order": 1, "muscles": muscles}
+               "path_postures_rad": postures.tolist(), "path_order": path_order(leg), "muscles": muscles}
     out = Path(out)
     with result_folder(out, "osim", [source.params] if Path(source.params).exists() else []) as tmp:
         request["out"] = str(tmp / "leg8.osim")
@@ -268,8 +274,8 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
                                   "columns": list(ANGLE_COLUMNS), "unit": "rad",
                                   "convention": "myocal: flexion and dorsiflexion positive, zero standing"},
                   "minimum_activation": MIN_ACTIVATION[kind],
-                  "paths": [{"muscle": pth["muscle"], "function": "MultivariatePolynomialFunction order 1 of "
-                             "(hip_flexion, knee_flexion, ankle_dorsiflexion)",
+                  "paths": [{"muscle": pth["muscle"], "function": f"MultivariatePolynomialFunction order "
+                             f"{path_order(leg)} of (hip_flexion, knee_flexion, ankle_dorsiflexion)",
                              "length_fit_max_abs_m": pth["length_fit_max_abs_m"]} for pth in built["paths"]],
                   "muscles": mapping,
                   "segments": "Winter (2009) Table 4.1 for the height and body mass; they do not enter the muscles",

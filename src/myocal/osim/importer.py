@@ -7,9 +7,11 @@ coordinates at their defaults.  A group's Fmax is the sum of its members'; its l
 arms, optimal fibre length, SEE slack length, pennation and maximal contraction velocity are
 Fmax-weighted means; its curves are the Fmax-weighted means of the members' curves.
 
-myocal's leg has gait2d's constant moment arms (``Lm = L0 - r . q``): ``L0`` and ``r`` are the
-least-squares line through the sampled lengths, and the report (``LEG.import.json``) states what
-that loses: the length error and how far the sampled moment arms range from the constant one.
+By default the path is gait2d's (constant moment arms, ``Lm = L0 - r . q``): ``L0`` and ``r`` are
+the least-squares line through the sampled lengths.  With ``path_order`` N > 1 it is an anatomical
+path: the least-squares polynomial of total degree N in the coordinates the muscle spans, whose
+derivatives are the moment arms.  The report (``LEG.import.json``) states what either loses: the
+length error and the largest moment-arm error against the sampled ones.
 The curve parameters are least-squares fits: the Gaussian width ``W`` to the class's active
 force--length curve where it is above 0.05; PEE slack and stiffness to its passive curve up to
 1.5 Fmax; the SEE strain at Fmax where its tendon curve reaches 1.
@@ -105,8 +107,28 @@ def _fit_pee(lengths, passive) -> tuple[float, float, float]:
     return float(fit.x[0]), float(fit.x[1]), float(np.max(np.abs(residual(fit.x))))
 
 
+def _monomials(order: int, spanned) -> list[tuple[int, int, int]]:
+    """Exponents of every monomial of total degree <= ``order`` in the spanned coordinates."""
+    out = []
+    for i in range(order + 1):
+        for j in range(order + 1 - i):
+            for k in range(order + 1 - i - j):
+                e = (i, j, k)
+                if all(spanned[a] or e[a] == 0 for a in range(3)):
+                    out.append(e)
+    return out
+
+
+def _fit_polynomial(postures, length, spanned, order: int) -> MusclePath:
+    """The least-squares polynomial path of total degree ``order`` over the spanned coordinates."""
+    exps = _monomials(order, spanned)
+    design = np.column_stack([postures[:, 0] ** i * postures[:, 1] ** j * postures[:, 2] ** k for i, j, k in exps])
+    coef, *_ = np.linalg.lstsq(design, length, rcond=None)
+    return MusclePath.from_polynomial((i, j, k, c) for (i, j, k), c in zip(exps, coef))
+
+
 def import_model(model, groups: dict, coordinates: dict, out, height_m: float, base: str = "published",
-                 command: str = "") -> dict:
+                 command: str = "", path_order: int = 1) -> dict:
     """Write the leg TOML ``out`` from the OpenSim ``model``'s muscles and ``out``'s ``.import.json`` report."""
     model, out = Path(model), Path(out)
     if not model.is_file():
@@ -157,7 +179,12 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
             coef = np.zeros(4)
             coef[cols] = sub
         L0, r = float(coef[0]), coef[1:]
-        error = design @ coef - length
+        if path_order > 1:
+            path = _fit_polynomial(postures, length, spanned, path_order)
+        else:
+            path = MusclePath(L0, tuple(float(v) for v in r))
+        error = path.length(postures) - length
+        arm_error = path.arms(postures) - arms
         mean = lambda key: float(sum(wk * p[key] for wk, p in zip(w, props)))  # noqa: E731
         curve = {k: sum(wk * np.array(sample["curves"][m][k]) for wk, m in zip(w, ms)) for k in
                  ("active", "passive", "tendon")}
@@ -179,16 +206,19 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
                                    **({"tendon_strain_at_max_force": umax} if umax else {}),
                                    **({"activation_time": float(np.mean(act))} if None not in act else {}),
                                    **({"deactivation_time": float(np.mean(deact))} if None not in deact else {})})
-        muscles[i] = Muscle(name, params, MusclePath(L0, tuple(float(v) for v in r)))
+        muscles[i] = Muscle(name, params, path)
         report_muscles.append({
             "muscle": name, "opensim_muscles": ms, "classes": sorted({p["class"] for p in props}),
             "fmax_weights": w.tolist(),
-            "path": {"muscle_tendon_length_neutral_m": L0, "moment_arms_m": dict(zip(JOINTS, r.tolist())),
+            "path": {"kind": f"polynomial of degree {path_order}" if path_order > 1 else "constant moment arms",
+                     "muscle_tendon_length_neutral_m": path.muscle_tendon_length_neutral,
+                     "moment_arms_m": dict(zip(JOINTS, path.moment_arms)),
+                     "polynomial_terms": None if path.polynomial is None else [list(t) for t in path.polynomial],
                      "length_fit_max_abs_m": float(np.max(np.abs(error))),
                      "length_fit_rms_m": float(np.sqrt(np.mean(error ** 2))),
                      "sampled_moment_arm_range_m": {j: [float(arms[:, k].min()), float(arms[:, k].max())]
                                                     for k, j in enumerate(JOINTS)},
-                     "moment_arm_max_abs_error_m": {j: float(np.max(np.abs(arms[:, k] - r[k])))
+                     "moment_arm_max_abs_error_m": {j: float(np.max(np.abs(arm_error[:, k])))
                                                     for k, j in enumerate(JOINTS)}},
             "curves": {"fiber_width": width, "fiber_width_fit_max_abs_Fmax": width_error,
                        "pee_slack_length": pee_slack, "pee_stiffness": pee_k, "pee_fit_max_abs_Fmax": pee_error,
@@ -207,7 +237,9 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
                                       [(postures[:, k].min(), postures[:, k].max()) for k in range(3)]]},
               "muscles": report_muscles, "not_imported": [m.name for m in leg.muscles if m.name not in groups],
               "base": base,
-              "note": "myocal's leg has constant moment arms: see each muscle's moment_arm_max_abs_error_m"}
+              "path_order": path_order,
+              "note": "moment_arm_max_abs_error_m: what the leg's path (constant moment arms, or the polynomial of "
+                      "path_order) cannot follow of the sampled moment arms"}
     # the report first: a leg file is only ever there with the report that describes it
     atomic_write_json(report, {"written_by": "myocal osim import", **record})
     atomic_write_text(out, leg_toml(imported, source))

@@ -52,7 +52,7 @@ def _myocal_moments(leg, options, activations, postures):
         eq = equilibrium(leg, activations[k], postures[k:k + 1], options)
         lce[k] = eq.fiber_length
         converged[k] = bool(np.all(eq.converged))
-    fn = isometric_function(n, options)
+    fn = isometric_function(n, options, leg.polynomial_paths())
     out = fn(lce.T, activations.T, np.repeat(leg.parameter_vector()[:, None], postures.shape[0], axis=1), postures.T)
     return np.asarray(out[2]).T, np.asarray(out[1]).T, lce, converged
 
@@ -107,9 +107,10 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
         ok = np.array([k not in failed and converged[k] for k in idx])
         my = task.direction * moments_my[idx, j]
         os_ = task.direction * moments_osim[idx, j]
-        peak = float(np.max(np.abs(my)))
+        # points where myocal's own equilibrium failed (a slack pennated muscle) are left out like OpenSim's
+        peak = float(np.max(np.abs(my[converged[idx]]))) if converged[idx].any() else 0.0
         diff = np.abs(os_ - my)[ok]
-        est = estimate[idx, j][ok]
+        est = np.nan_to_num(estimate[idx, j][ok], nan=np.inf)
         # points where a muscle that carries force sits at a fibre length outside 0.4..1.8 Lceopt in
         # myocal: there the classes' own limits (minimum fibre length, curve ends) take over
         loaded = forces_my[idx] > 0.01 * np.array([m.parameters.max_isometric_force for m in leg.muscles])
@@ -124,7 +125,8 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
             "max_diff_Nm": float(diff.max()) if diff.size else None,
             "max_diff_pct_of_peak": float(100 * diff.max() / peak) if diff.size and peak > 0 else None,
             "rms_diff_Nm": float(np.sqrt(np.mean(diff ** 2))) if diff.size else None,
-            "expected_max_diff_pct_of_peak": float(100 * est.max() / peak) if est.size and peak > 0 else None,
+            "expected_max_diff_pct_of_peak": float(100 * est.max() / peak) if est.size and peak > 0
+            and np.isfinite(est.max()) else None,
             "points_outside_fiber_domain": int(outside.sum()),
             "max_diff_pct_of_peak_in_domain": float(100 * diff[inside].max() / peak) if inside.any() and peak > 0
             else None,

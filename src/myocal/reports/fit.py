@@ -205,8 +205,8 @@ def separating_data(result: FitResult, combination: dict) -> str:
     joints = ("hip", "knee", "ankle")
 
     def crossed(m):
-        arms = ident.leg.muscles[ident.leg.index(m)].path.moment_arms
-        return [joints[i] for i in range(3) if arms[i] != 0]
+        muscle = ident.leg.muscles[ident.leg.index(m)]
+        return [joints[i] for i in range(3) if muscle.spans(i)]
 
     def measured(j):
         lo, hi = np.degrees(ranges[j])
