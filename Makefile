@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations loop stretch pee-leg test test-fast bench subjects clean
+.PHONY: demo moments calibrations loop stretch pee-leg anatomical-leg test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +46,18 @@ stretch: $(BIN)/.installed
 pee-leg: $(BIN)/.installed
 	$(BIN)/myocal fit problems/passive.toml --out results/passive --quiet
 	$(BIN)/myocal params results/passive/fit.json --out problems/legs/leg8_silder2007_pee.toml
+
+# The leg parameter sets imported from the OpenSim model LaiUhlrich2022 (data/opensim/): its muscles
+# with cubic anatomical paths, and the theoretical model's muscles on those paths (for
+# problems/width_slack_anatomical.toml); shipped, this rebuilds them with their .import.json.
+LAI = iliopsoas=iliacus_r,psoas_r glutei=glmax1_r,glmax2_r,glmax3_r hamstrings=semimem_r,semiten_r,bflh_r \
+  rectus_femoris=recfem_r vasti=vasint_r,vaslat_r,vasmed_r gastrocnemius=gasmed_r,gaslat_r soleus=soleus_r \
+  tibialis_anterior=tibant_r
+anatomical-leg: $(BIN)/.installed
+	$(BIN)/myocal osim import data/opensim/LaiUhlrich2022.osim --muscles $(LAI) --height-m 1.70 --path-order 3 \
+	  --out problems/legs/leg8_laiuhlrich2022.toml
+	$(BIN)/myocal osim import data/opensim/LaiUhlrich2022.osim --muscles $(LAI) --height-m 1.70 --path-order 3 \
+	  --paths-only --base theoretical --out problems/legs/leg8_theoretical_laiuhlrich2022_paths.toml
 
 # The whole suite, slow tests included.
 test: $(BIN)/.installed

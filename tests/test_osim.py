@@ -148,6 +148,15 @@ def test_import_of_an_exported_model_gives_the_leg_back(thelen_export, tmp_path)
         assert b.parameters.fiber_width == pytest.approx(a.parameters.fiber_width, rel=1e-4), a.name
     report = json.loads(out.with_suffix(".import.json").read_text())
     assert all(m["path"]["length_fit_max_abs_m"] < 1e-9 for m in report["muscles"])
+    # the round trip's moments: what comes back differs only by the tendon curve's mapping (Thelen's strain at
+    # Fmax 0.0494 for myocal's 0.05) -- the passive curves are left out (PEE off), Thelen's is not myocal's
+    from myocal.body.leg import TASKS, ModelOptions
+    from myocal.isometric.moments import isometric_moments
+    q = np.radians(np.array([[h, k, a] for h in (0.0, 60.0) for k in (10.0, 70.0) for a in (-15.0, 10.0)]))
+    off = ModelOptions(parallel_elastic=False)
+    for task in TASKS:
+        before, after = isometric_moments(leg, task, q, off).moment_Nm, isometric_moments(back, task, q, off).moment_Nm
+        assert np.max(np.abs(after - before)) < 0.01 * np.max(np.abs(before)), task.value
 
 
 @pytest.mark.slow

@@ -105,3 +105,28 @@ def test_what_needs_constant_arms_refuses_a_polynomial_path(tmp_path, capsys):
     path.write_text(leg_toml(_as_polynomial(leg, {"vasti": [(0, 2, 0, 0.01)]}), "Written by myocal (test)"))
     assert main(["codegen", "--params", str(path), "--out", str(tmp_path / "c"), "--no-build"]) == 2
     assert "polynomial" in capsys.readouterr().err
+
+
+def test_the_shipped_anatomical_parameter_sets_load_and_fit(tmp_path):
+    # problems/legs/leg8_*laiuhlrich2022*.toml: imported by `make anatomical-leg` (cubic paths); their
+    # reports state the path-fit errors (measured: lengths within 1.7 mm)
+    for name in ("leg8_laiuhlrich2022", "leg8_theoretical_laiuhlrich2022_paths"):
+        leg = load_leg(ROOT / "problems" / "legs" / f"{name}.toml")
+        assert all(m.path.polynomial is not None for m in leg.muscles)
+        report = json.loads((ROOT / "problems" / "legs" / f"{name}.import.json").read_text())
+        assert max(m["path"]["length_fit_max_abs_m"] for m in report["muscles"]) < 0.002
+    assert main(["fit", "problems/width_slack_anatomical.toml", "--out", str(tmp_path / "fit"), "--quiet",
+                 "--figures", "none"]) == 0
+    doc = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert doc["success"] and doc["model"]["parameter_set"].endswith("leg8_theoretical_laiuhlrich2022_paths.toml")
+
+
+def test_the_loop_does_not_offer_a_moment_arm_effect_on_anatomical_paths():
+    from myocal.isometric.loop import run_loop
+    from myocal.isometric.problem import load_problem
+
+    lines = []
+    result = run_loop(load_problem(ROOT / "problems" / "width_slack_anatomical.toml"),
+                      candidates=["moment_arm_variation"], max_steps=1, log=lines.append)
+    assert "moment_arm_variation: not a candidate on anatomical (polynomial) paths" in " ".join(lines)
+    assert result.effects_added == [] and not any(step["effect"] == "moment_arm_variation" for step in result.steps)

@@ -713,7 +713,7 @@ def _cmd_osim_import(args) -> int:
     _, base = parameter_set(args.base)
     groups = parse_groups(args.muscles, base.muscle_names)
     record = import_model(args.model, groups, parse_coordinates(args.coordinates), args.out, args.height_m,
-                          args.base, _command_line(), args.path_order)
+                          args.base, _command_line(), args.path_order, args.paths_only)
     worst = max(m["path"]["length_fit_max_abs_m"] for m in record["muscles"])
     arm = max(max(m["path"]["moment_arm_max_abs_error_m"].values()) for m in record["muscles"])
     kind = "constant moment arms" if args.path_order == 1 else f"polynomial paths of degree {args.path_order}"
@@ -764,6 +764,9 @@ def _add_osim(sub) -> None:
     q.add_argument("--path-order", type=_positive(int, 6), default=1,
                    help="1: gait2d's constant moment arms (default); N > 1: anatomical paths, the muscle-tendon length "
                         "a polynomial of degree N of the joint angles, its derivatives the moment arms")
+    q.add_argument("--paths-only", action="store_true",
+                   help="import the paths only: the muscles keep the --base set's parameters (a problem's start, "
+                        "e.g. theoretical, on the model's anatomy)")
     q.add_argument("--out", required=True, metavar="LEG.toml", help="leg TOML file to write (and LEG.import.json)")
     q.set_defaults(func=_cmd_osim_import)
 

@@ -450,6 +450,13 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     for w in (w for s in ident.subjects for w in s.warnings):
         log(f"  warning: {w['file']}: {w['message']}")
     names = list(candidates or CANDIDATES)
+    if ident.leg.polynomial_paths() is not None:
+        # anatomical paths already vary their moment arms with the angles; an effect that varies gait2d's
+        # constant arms has nothing to act on
+        dropped = [n for n in names if make_effect(n).changes_path()]
+        names = [n for n in names if n not in dropped]
+        for n in dropped:
+            log(f"  {n}: not a candidate on anatomical (polynomial) paths")
     log(f"loop: fitting the declared model ({len(ident.free)} parameters, {len(ident.subjects)} subjects)")
     current = solve(ident, verbose=False)
     if not current.success:

@@ -128,7 +128,7 @@ def _fit_polynomial(postures, length, spanned, order: int) -> MusclePath:
 
 
 def import_model(model, groups: dict, coordinates: dict, out, height_m: float, base: str = "published",
-                 command: str = "", path_order: int = 1) -> dict:
+                 command: str = "", path_order: int = 1, paths_only: bool = False) -> dict:
     """Write the leg TOML ``out`` from the OpenSim ``model``'s muscles and ``out``'s ``.import.json`` report."""
     model, out = Path(model), Path(out)
     if not model.is_file():
@@ -206,7 +206,8 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
                                    **({"tendon_strain_at_max_force": umax} if umax else {}),
                                    **({"activation_time": float(np.mean(act))} if None not in act else {}),
                                    **({"deactivation_time": float(np.mean(deact))} if None not in deact else {})})
-        muscles[i] = Muscle(name, params, path)
+        # paths only: the base set's muscles (e.g. the theoretical model of a fit) on the model's anatomy
+        muscles[i] = Muscle(name, old if paths_only else params, path)
         report_muscles.append({
             "muscle": name, "opensim_muscles": ms, "classes": sorted({p["class"] for p in props}),
             "fmax_weights": w.tolist(),
@@ -226,7 +227,9 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
     imported = Leg(out.stem, tuple(muscles), height_m, height_m,
                    f"imported from {model.name} by myocal osim import")
     digest = hashlib.sha256(model.read_bytes()).hexdigest()
-    source = (f"Written by myocal osim import from {model.name} (sha256 {digest[:16]}); muscles "
+    source = (f"Written by myocal osim import from {model.name} (sha256 {digest[:16]})"
+              + (f"; paths only (degree {path_order}), muscle parameters of {base}" if paths_only else "")
+              + "; muscles "
               + "; ".join(f"{k}={','.join(v)}" for k, v in groups.items())
               + (f"; not imported (from {base}): " + ", ".join(m.name for m in leg.muscles if m.name not in groups)
                  if len(groups) < len(leg.muscles) else ""))
@@ -237,7 +240,7 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
                                       [(postures[:, k].min(), postures[:, k].max()) for k in range(3)]]},
               "muscles": report_muscles, "not_imported": [m.name for m in leg.muscles if m.name not in groups],
               "base": base,
-              "path_order": path_order,
+              "path_order": path_order, "paths_only": paths_only,
               "note": "moment_arm_max_abs_error_m: what the leg's path (constant moment arms, or the polynomial of "
                       "path_order) cannot follow of the sampled moment arms"}
     # the report first: a leg file is only ever there with the report that describes it
