@@ -250,3 +250,21 @@ def test_anatomical_paths_from_the_lai_uhlrich_model_go_round_trip(tmp_path):
     verify = json.loads((out / "osim_verify.json").read_text())
     for task, entry in verify["tasks"].items():
         assert entry["max_diff_pct_of_peak_in_domain"] <= entry["expected_max_diff_pct_of_peak"], task
+
+
+def test_the_shipped_fit_meets_the_bound_where_its_fibres_exist(tmp_path):
+    # the shipped width_slack fit puts loaded fibres at negative lengths (fiber_length_outside_range):
+    # there OpenSim's classes cannot follow; where every loaded fibre is within the domain the
+    # difference stays below the mappings' bound (measured: hip flexion 1.3 %, knee flexion 0.6 %,
+    # knee extension 0.9 %; hip extension and both ankle tasks have no such posture)
+    fit = tmp_path / "fit"
+    assert main(["fit", "problems/width_slack.toml", "--out", str(fit), "--quiet", "--figures", "none"]) == 0
+    out = tmp_path / "osim"
+    assert main(["osim", "export", "--params", str(fit / "fit.json"), "--muscle-model", "thelen", "--out",
+                 str(out)]) == 0
+    assert main(["osim", "verify", str(out / "leg8.osim"), "--params", str(fit / "fit.json"), "--out", str(out)]) == 0
+    doc = json.loads((out / "osim_verify.json").read_text())
+    inside = {t: e for t, e in doc["tasks"].items() if e["max_diff_pct_of_peak_in_domain"] is not None}
+    assert {"hip_flexion", "knee_flexion", "knee_extension"} <= set(inside)
+    for task, entry in inside.items():
+        assert entry["max_diff_pct_of_peak_in_domain"] <= entry["expected_max_diff_pct_of_peak"], task
