@@ -35,8 +35,10 @@ from .export import COORDINATE_RANGES_DEG
 
 DEFAULT_COORDINATES = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
 GRID = 7
-#: moment arms below this everywhere on the grid are taken as "does not span the joint", m
-NOT_SPANNED_M = 1e-4
+#: moment arms below this everywhere on the grid are taken as "does not span the joint", m (OpenSim's
+#: wrapping surfaces give muscles sub-millimetre arms about joints they do not cross, e.g. 0.7 mm for the
+#: gastrocnemius about the hip in LaiUhlrich2022; fitted, they would make it a hip agonist)
+NOT_SPANNED_M = 1e-3
 
 
 def parse_groups(items, leg_names) -> dict:

@@ -99,7 +99,7 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
     moments_osim = np.einsum("ki,kij->kj", forces_osim, arms_osim)
     moments_my, forces_my, lce, converged = _myocal_moments(leg, options, activations, postures)
     failed = {f["point"] for f in response["failed"]}
-    estimate = _first_order_estimate(exported, leg, options, activations, lce)
+    estimate = _first_order_estimate(exported, leg, options, activations, lce, postures)
     per_task, rows = {}, []
     for task in points:
         idx = np.array([k for k, t in enumerate(tasks) if t is task])
@@ -114,7 +114,7 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
         # points where a muscle that carries force sits at a fibre length outside 0.4..1.8 Lceopt in
         # myocal: there the classes' own limits (minimum fibre length, curve ends) take over
         loaded = forces_my[idx] > 0.01 * np.array([m.parameters.max_isometric_force for m in leg.muscles])
-        spans = np.array([m.path.moment_arms[j] != 0.0 for m in leg.muscles])
+        spans = np.array([m.spans(j) for m in leg.muscles])
         outside = (((lce[idx] < FIBER_DOMAIN[0]) | (lce[idx] > FIBER_DOMAIN[1])) & loaded & spans).any(axis=1)
         inside = ~outside[ok]
         per_task[task.value] = {
@@ -149,7 +149,7 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
     return record, rows
 
 
-def _first_order_estimate(exported, leg, options, activations, lce):
+def _first_order_estimate(exported, leg, options, activations, lce, postures):
     """(N, 3) first-order moment difference the curve mappings alone would make (see the module)."""
     est = np.zeros((lce.shape[0], 3))
     for i, (m, entry) in enumerate(zip(leg.muscles, exported["muscles"])):
@@ -165,7 +165,7 @@ def _first_order_estimate(exported, leg, options, activations, lce):
         dF = p.max_isometric_force * (activations[:, i] * (active_residual + local * d_strain * p.tendon_slack_length
                                                              / p.optimal_fiber_length)
                                       + passive.get("max_abs_Fmax", 0.0))
-        est += dF[:, None] * np.abs(np.array(m.path.moment_arms))[None, :]
+        est += dF[:, None] * np.abs(m.path.arms(postures))  # the arms at each posture (anatomical paths vary)
     return est
 
 
