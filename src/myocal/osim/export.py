@@ -49,7 +49,6 @@ CLASS_NAMES = {"dgf": "DeGrooteFregly2016Muscle", "millard": "Millard2012Equilib
 #: the lowest activation each class accepts (OpenSim 4.6: Thelen2003Muscle refuses below 0.01;
 #: Millard2012EquilibriumMuscle's minimum_activation default 0.01; DGF accepts 0)
 MIN_ACTIVATION = {"dgf": 0.0, "millard": 0.01, "thelen": 0.01}
-REFERENCE_HEIGHT_M = 1.80
 DEFAULT_BODY_MASS_KG = 75.0
 #: coordinate ranges of the model, deg (myocal's accepted data ranges)
 COORDINATE_RANGES_DEG = ((-40.0, 140.0), (-15.0, 160.0), (-70.0, 50.0))

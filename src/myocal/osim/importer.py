@@ -169,22 +169,13 @@ def import_model(model, groups: dict, coordinates: dict, out, height_m: float, b
         w = fmax / fmax.sum()
         length = sum(wk * np.array(sample["samples"][m]["length_m"]) for wk, m in zip(w, ms))
         arms = sum(wk * np.array(sample["samples"][m]["moment_arm_m"]) for wk, m in zip(w, ms)) * signs[None, :]
-        design = np.column_stack([np.ones(len(postures)), -postures])
-        coef, *_ = np.linalg.lstsq(design, length, rcond=None)
         spanned = np.max(np.abs(arms), axis=0) > NOT_SPANNED_M
         if not spanned.any():
             raise InputError("--muscles", f"{name}={','.join(ms)} spans none of the coordinates "
                                           f"{', '.join(names)} (moment arms below {NOT_SPANNED_M} m everywhere)")
-        if not spanned.all():  # refit with the joints it does not span left out
-            cols = [0] + [1 + j for j in range(3) if spanned[j]]
-            sub, *_ = np.linalg.lstsq(design[:, cols], length, rcond=None)
-            coef = np.zeros(4)
-            coef[cols] = sub
-        L0, r = float(coef[0]), coef[1:]
-        if path_order > 1:
-            path = _fit_polynomial(postures, length, spanned, path_order)
-        else:
-            path = MusclePath(L0, tuple(float(v) for v in r))
+        path = _fit_polynomial(postures, length, spanned, path_order)
+        if path_order == 1:  # gait2d's constant-arm path: the line's L0 and r
+            path = MusclePath(path.muscle_tendon_length_neutral, path.moment_arms)
         error = path.length(postures) - length
         arm_error = path.arms(postures) - arms
         mean = lambda key: float(sum(wk * p[key] for wk, p in zip(w, props)))  # noqa: E731

@@ -46,12 +46,9 @@ def _points(subject_dirs):
 def _myocal_moments(leg, options, activations, postures):
     """myocal's moments (N, 3), forces (N, n) and fibre lengths at the given activations (N, n)."""
     n = len(leg.muscles)
-    lce = np.zeros((postures.shape[0], n))
-    converged = np.ones(postures.shape[0], bool)
-    for k in range(postures.shape[0]):  # one posture at a time: activations differ by point
-        eq = equilibrium(leg, activations[k], postures[k:k + 1], options)
-        lce[k] = eq.fiber_length
-        converged[k] = bool(np.all(eq.converged))
+    eq = equilibrium(leg, activations, postures, options)  # activations (N, n): one row per posture
+    lce = eq.fiber_length.reshape(postures.shape[0], n)
+    converged = eq.converged.reshape(postures.shape[0], n).all(axis=1)
     fn = isometric_function(n, options, leg.polynomial_paths())
     out = fn(lce.T, activations.T, np.repeat(leg.parameter_vector()[:, None], postures.shape[0], axis=1), postures.T)
     return np.asarray(out[2]).T, np.asarray(out[1]).T, lce, converged

@@ -72,10 +72,7 @@ def _muscle(kind: str, curve: dict | None = None):
 
 def _set_curve(muscle, kind: str, curve: dict) -> None:
     """Set the curve parameters of ``muscle`` (names as in the class's properties)."""
-    if kind == "dgf":
-        for name, value in curve.items():
-            getattr(muscle, f"set_{name}")(value)
-    elif kind == "thelen":
+    if kind in ("dgf", "thelen"):  # the curves' parameters are the muscle's own properties
         for name, value in curve.items():
             getattr(muscle, f"set_{name}")(value)
     else:

@@ -113,10 +113,10 @@ def _interpolation(grid, times):
     return j, weight
 
 
-def _elements(model: MuscleModel, step: float, parameters, short):
+def _elements(model: MuscleModel, step: float, parameters):
     """The NLP's two element types as SX functions of their local variables and data.
 
-    ``parameters(z)`` and ``short(z)`` give the model's parameter vector and the short length
+    ``parameters(z)`` and ``parameters.short(z)`` give the model's parameter vector and the short length
     from the scaled free variables ``z``.  A step: ``y = (x_k, x_{k-1}, z)``, ``d = (u_k,
     length change_k)``, its backward-Euler equations (ODE rows scaled by ``h``) and the force at
     node ``k``; the rest: ``y = (x_0, z)``, ``d = (length change_0)``, the resting-state
@@ -128,12 +128,12 @@ def _elements(model: MuscleModel, step: float, parameters, short):
     y = ca.SX.sym("y", 2 * nx + parameters.n_z)
     d = ca.SX.sym("d", 2)
     z = y[2 * nx:]
-    residual, force = one_step(y[:nx], y[nx:2 * nx], d[0], short(z) + d[1], parameters(z))
+    residual, force = one_step(y[:nx], y[nx:2 * nx], d[0], parameters.short(z) + d[1], parameters(z))
     step_element = ca.Function("collocation_step", [y, d], [residual * row_scale, force])
     y0 = ca.SX.sym("y0", nx + parameters.n_z)
     d0 = ca.SX.sym("d0", 1)
     z0 = y0[nx:]
-    lm0 = short(z0) + d0[0]
+    lm0 = parameters.short(z0) + d0[0]
     rest_force = model.function()(y0[:nx], ca.DM.zeros(nx), 0.0, parameters(z0), lm0)[1]
     rest_element = ca.Function("rest_state", [y0, d0], [model.rest_equations(y0[:nx], parameters(z0), lm0),
                                                          rest_force])
@@ -161,7 +161,7 @@ def _collocation(model: MuscleModel, trials: list[Trial], parameters: _Parameter
                  step: float, z_bounds, z_start):
     """The calibration NLP (:class:`~myocal.numerics.structured.StructuredNLP`), its bounds and start,
     and where each trial's grid forces sit among its outputs."""
-    step_element, rest_element = _elements(model, step, parameters, parameters.short)
+    step_element, rest_element = _elements(model, step, parameters)
     nx, nz = model.n_states, parameters.n_z
     lbw, ubw, w0 = [list(z_bounds[0])], [list(z_bounds[1])], [list(z_start)]
     step_vars, step_data, rest_vars, rest_data = [], [], [], []
