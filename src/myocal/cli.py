@@ -146,6 +146,28 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_cohort(args) -> int:
+    from .fileio import open_growing_folder
+    from .isometric.cohort import COHORT_KIND, run_cohort
+    from .isometric.problem import load_problem
+
+    spec = load_problem(args.problem)
+    if args.workers is not None and args.scheduler:
+        raise InputError("--workers", "give --workers (a local cluster) or --scheduler (an existing one), not both")
+    out = Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_cohort"
+    out = open_growing_folder(out, COHORT_KIND, spec.input_paths(args.subjects))
+    result = run_cohort(spec, args.subjects, out, workers=args.workers, scheduler=args.scheduler,
+                        resume=args.resume, quiet=args.quiet, verbose=args.verbose)
+    from .reports.cohort import write_report
+
+    write_report(out, result)
+    failed = result.population["subjects"]["failed"]
+    print(f"cohort {spec.name}: {len(result.records)} subjects, {len(failed)} not converged or failed; population "
+          f"{'settled' if result.population['settled'] else 'NOT settled'} after {result.population['rounds']} "
+          f"rounds; wrote {out}/cohort.csv, population.json and report.md")
+    return 0
+
+
 def _cmd_compare(args) -> int:
     from .reports.compare import DEFAULT_PROBLEMS, run_compare
 
@@ -273,7 +295,7 @@ def _cmd_synth(args) -> int:
     from .body.leg import TASKS
     from .body.parameter_sets import parameter_set
     from .isometric.effects import CANDIDATES, planted_values
-    from .isometric.synth import posture_grid, random_subjects, write_with_effects
+    from .isometric.synth import posture_grid, write_with_effects
 
     name, leg = parameter_set(args.params)
     effects = {}
@@ -293,14 +315,45 @@ def _cmd_synth(args) -> int:
             effects[effect] = planted_values(effect, magnitude, leg, strict=True)
         except ValueError as exc:
             raise InputError("--effect", f"{item}: {exc}") from None
+    from .isometric.population import DEFAULT_POPULATION, load_population, subjects_from
+
+    population = load_population(args.population or DEFAULT_POPULATION,
+                                 lambda name: parameter_set(name or args.params)[1])
+    if population.parameter_set is not None and args.params != "published" and population.parameter_set != args.params:
+        raise InputError(population.path, f"the population is of parameter set {population.parameter_set!r}, but "
+                                          f"--params says {args.params!r}; give one of them")
+    name, leg = parameter_set(population.parameter_set or args.params)
     rng = np.random.default_rng(args.seed)
-    subjects = random_subjects(args.n_subjects, rng, args.noise_sd)
+    drawn = subjects_from(population, args.n_subjects, rng, args.noise_sd)
+    subjects = []
+    for s, values in drawn:
+        s.parameters = {(p.name, p.muscle): values[p.label] for p in population.parameters if p.muscle is not None}
+        subjects.append(s)
     postures = {t: posture_grid(t, args.points) for t in TASKS}
+    provenance = f"seed {args.seed}; population {population.name} ({population.path.name})"
+    # in chunks: one NLP of every subject grows superlinearly (a thousand subjects)
+    chunk = 50
     with result_folder(args.out, "synth") as tmp:
-        written = write_with_effects(tmp, leg, subjects, _model_options(args), postures, effects, rng,
-                                     provenance=f"seed {args.seed}")
-    print(f"wrote {len(written)} subjects to {args.out} (planted: {', '.join(effects) or 'nothing'})")
+        written = []
+        for k in range(0, len(subjects), chunk):
+            written += write_with_effects(tmp, leg, subjects[k:k + chunk], _model_options(args), postures, effects,
+                                          rng, provenance=provenance)
+        _write_truth(tmp / "population_truth.csv", population, subjects)
+    print(f"wrote {len(written)} subjects to {args.out} (population {population.name}; planted: "
+          f"{', '.join(effects) or 'nothing'}); their true values in {args.out}/population_truth.csv")
     return 0
+
+
+def _write_truth(path, population, subjects) -> None:
+    """One row per generated subject with its drawn values (the truth a cohort calibration is checked against)."""
+    from .fileio import atomic_write_text
+
+    labels = ["strength_scale"] + [p.label for p in population.parameters if p.muscle is not None]
+    lines = ["subject,height_m," + ",".join(labels)]
+    for s in subjects:
+        truth = s.truth
+        lines.append(f"{s.id},{s.height_m!r}," + ",".join(repr(float(truth[k])) for k in labels))
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _stimulation(args):
@@ -514,6 +567,34 @@ def _add_fit(sub) -> None:
     p.set_defaults(func=_cmd_fit)
 
 
+def _add_cohort(sub) -> None:
+    p = sub.add_parser("cohort", help="calibrate every subject of a cohort, with the population as prior (Dask)",
+                       description="Cohort calibration: the population stage (the problem's shared fit, on every "
+                                   "subject or on [cohort] population_subjects), then every subject fitted on its own "
+                                   "with the population estimate and spread as the prior of its parameters marked "
+                                   "sharing = \"personal\" (log-normal for positive ones), the population prior "
+                                   "re-estimated from the personal fits for up to [cohort] rounds. Subjects run on "
+                                   "Dask: a local cluster with one worker process per core, or an existing "
+                                   "scheduler. Writes subjects/<id>.json as each subject finishes, then cohort.csv, "
+                                   "population.json and report.md.")
+    p.add_argument("problem", help="problem file with personal parameters (problems/cohort.toml)")
+    p.add_argument("--subjects", nargs="+", metavar="DIR",
+                   help="subject folders or folders of subject folders (overrides the problem's list)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive(int, 256), default=None, metavar="N",
+                       help="worker processes of the local Dask cluster (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (start one with `dask scheduler`, "
+                            "its workers with `dask worker tcp://10.0.0.5:8786`; myocal must be installed where "
+                            "they run)")
+    p.add_argument("--out", help="output folder (default results/<problem name>_cohort/)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a killed run in --out: subjects already fitted in the current round are kept")
+    p.add_argument("--quiet", action="store_true", help="no progress, only the summary")
+    p.add_argument("--verbose", action="store_true", help="Ipopt's tables of the population stage")
+    p.set_defaults(func=_cmd_cohort)
+
+
 def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="run several problem files in turn and tabulate error and parameters",
                        description="Run problem files one after another (default: the four hybrid calibrations "
@@ -593,6 +674,10 @@ def _add_synth(sub) -> None:
     p.add_argument("--n-subjects", type=_positive(int, 1000), default=3, help="number of subjects (default 3)")
     p.add_argument("--points", type=_positive(int, 200), default=7, help="points per sweep (default 7)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
+    p.add_argument("--population", metavar="POP.toml", default=None,
+                   help="draw each subject's parameters from this population (per parameter a mean and an SD; "
+                        "log-normal for positive ones); default: myocal's default test population (strength scale "
+                        "0.85 +- 0.15, SEE slack lengths +- 4 %%)")
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
 
@@ -789,7 +874,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "derivatives).")
     parser.add_argument("--version", action="version", version=f"myocal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_moments, _add_fit, _add_compare, _add_codegen, _add_loop, _add_design, _add_synth,
+    for add in (_add_moments, _add_fit, _add_cohort, _add_compare, _add_codegen, _add_loop, _add_design, _add_synth,
                 _add_stretch, _add_params, _add_osim):
         add(sub)
     return parser

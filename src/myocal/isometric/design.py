@@ -186,7 +186,7 @@ def _information_today(ident: Identification, values: dict, rms: dict) -> tuple[
         noise = "the fit's RMS residual of each subject and task (no noise declared)"
     Jz = J * np.array([f.scale for f in moved.free])[None, :] / sd
     F = Jz.T @ Jz
-    F += np.diag([(f.scale / f.prior_sd) ** 2 if f.has_prior else 0.0 for f in moved.free])
+    F += np.diag([f.prior_precision_z(f.start) for f in moved.free])
     return F, noise
 
 

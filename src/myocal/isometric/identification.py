@@ -57,11 +57,23 @@ class FreeParameter:
     unit: str = ""  #: unit of an effect parameter (muscle parameters: HILL_PARAMETER_UNITS)
     prior_mean: float | None = None  #: Gaussian prior (MAP estimation), physical units; None: no prior
     prior_sd: float | None = None
-    prior_source: str | None = None  #: where the prior mean comes from ("published", "start", "declared")
+    prior_source: str | None = None  #: where the prior mean comes from ("published", "start", "declared", "population")
+    #: a log-normal prior: ``prior_mean`` and ``prior_sd`` are the mean and SD of ``ln(value)``
+    prior_log: bool = False
 
     @property
     def has_prior(self) -> bool:
         return self.prior_sd is not None
+
+    def prior_precision_z(self, value: float) -> float:
+        """The prior's Gauss--Newton information on ``z = value / scale``: ``(scale / sd)^2``, or for a
+        log-normal prior ``(scale / (value sd))^2`` (the curvature of ``0.5 ((ln value - mean) / sd)^2``
+        without its residual term)."""
+        if not self.has_prior:
+            return 0.0
+        if self.prior_log:
+            return (self.scale / (max(abs(value), 1e-300) * self.prior_sd)) ** 2
+        return (self.scale / self.prior_sd) ** 2
 
     @property
     def label(self) -> str:
@@ -406,7 +418,8 @@ def _row(values) -> ca.SX:
 def assemble(ident: Identification) -> Assembly:
     """Build the NLP: decision variables ``[z; lce]``; its parameter is ``[mask; prior_weight; prior_mean_z]``
     (:func:`nlp_parameters`): ``mask`` multiplies each point's error (1 = fit it, 0 = hold it out), and the
-    prior terms add ``0.5 sum (prior_weight (z - prior_mean_z))^2``."""
+    prior terms add ``0.5 sum (prior_weight (u - prior_mean_z))^2`` with ``u = z``, or ``u = ln z`` for a
+    log-normal prior (``prior_log``)."""
     sym = _Symbols(ident)
     pairs = _Pairs()
     for s_index, subject in enumerate(ident.subjects):
@@ -426,12 +439,14 @@ def assemble(ident: Identification) -> Assembly:
     prior_weight, prior_mean = ca.SX.sym("prior_weight", len(ident.free)), ca.SX.sym("prior_mean", len(ident.free))
     x = ca.vertcat(sym.z, lce)
     g = residual.T
+    # log-normal priors act on ln z (= ln value - ln scale); whether a parameter has one is structure
+    u = ca.vertcat(*[ca.log(sym.z[j]) if f.prior_log else sym.z[j] for j, f in enumerate(ident.free)])
     pair_inputs_fn = ca.Function("pair_inputs", [sym.z], [a_row, lm_row, P])
     z0 = np.array([fr.start / fr.scale for fr in ident.free])
     a0, lm0, P0 = (np.asarray(v) for v in pair_inputs_fn(z0))
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
     return Assembly(
-        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (sym.z - prior_mean)),
+        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (u - prior_mean)),
              "g": g, "p": ca.vertcat(mask, prior_weight, prior_mean)}, n_free=len(ident.free), n_lce=K,
         lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
         ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
@@ -640,11 +655,14 @@ def nlp_parameters(free, mask: np.ndarray, noise_variance: float = 1.0, priors: 
     A prior ``N(mean, sd^2)`` on ``theta = scale z`` enters the cost (``0.5 sum e^2``, ``e``
     the weighted errors, of noise variance ``s^2``) as ``0.5 s^2 ((theta - mean) / sd)^2``,
     i.e. weight ``s scale / sd`` on ``z - mean / scale``: the cost divided by ``s^2`` is the
-    negative log posterior.
+    negative log posterior.  A log-normal prior (``ln theta ~ N(mean, sd^2)``) has weight
+    ``s / sd`` on ``ln z - (mean - ln scale)``.
     """
     s = float(np.sqrt(noise_variance))
-    weight = [s * f.scale / f.prior_sd if priors and f.has_prior else 0.0 for f in free]
-    mean = [f.prior_mean / f.scale if f.has_prior else 0.0 for f in free]
+    weight = [(s / f.prior_sd if f.prior_log else s * f.scale / f.prior_sd) if priors and f.has_prior else 0.0
+              for f in free]
+    mean = [(f.prior_mean - np.log(f.scale) if f.prior_log else f.prior_mean / f.scale) if f.has_prior else 0.0
+            for f in free]
     return np.concatenate([np.asarray(mask, float), weight, mean])
 
 
@@ -698,7 +716,8 @@ def _at_bounds(free, values) -> list:
 def _analysis(ident: Identification, asm: Assembly, x, mask, at_bound, noise_variance=None) -> Information:
     """Covariance, identifiability and noise at ``x`` (:func:`myocal.isometric.uncertainty.information`)."""
     J, errors = total_jacobian(asm, x, ident.free)
-    return information(J, errors, ident.free, mask, at_bound, ident.spec.noise_declared, noise_variance)
+    values = x[:asm.n_free] * _scales(ident.free)
+    return information(J, errors, ident.free, mask, at_bound, ident.spec.noise_declared, noise_variance, values)
 
 
 def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> float:
@@ -713,7 +732,7 @@ def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> flo
 
 def solve(ident: Identification, ipopt_options: dict | None = None, verbose: bool = True,
           x0: np.ndarray | None = None, mask: np.ndarray | None = None, analyse: bool = True,
-          workers: int | None = None, meanwhile=None) -> FitResult:
+          workers: int | None = None, meanwhile=None, noise_variance: float | None = None) -> FitResult:
     """Solve the identification NLP (assembled once per ``ident``), then estimate the parameter uncertainty.
 
     ``x0`` (a warm start ``[z; lce]``) replaces the multistart; ``mask`` (0/1 per data
@@ -721,7 +740,9 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     standard errors and the forward-model check (for the many refits of the loop).
     The starts run in up to ``workers`` processes (default: one per core); the result
     does not depend on it.  ``meanwhile()`` is called while they run (see
-    :func:`myocal.numerics.parallel.parallel_map`).
+    :func:`myocal.numerics.parallel.parallel_map`).  ``noise_variance``: the ``s^2`` of the
+    weighted errors when the noise is not declared but known from elsewhere (a cohort's
+    population stage): the priors then enter at once, with no prior-free first fit.
     """
     start_time = time.perf_counter()
     asm = compiled(ident)
@@ -734,13 +755,15 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     declared, with_priors = ident.spec.noise_declared, any(f.has_prior for f in free)
     # with a declared noise the cost is already a chi-square: the priors enter at once; otherwise
     # the noise variance that weighs them comes from a first, prior-free fit
-    p = nlp_parameters(free, mask, 1.0, priors=declared)
+    known = noise_variance is not None and not declared
+    p = nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known)
     starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, p, verbose, workers, meanwhile,
                                                    timing)
     # the time of the identification, not of the caller's ``meanwhile`` work
     waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
-    prior_stage, noise_variance = None, None
-    if with_priors and not declared:
+    prior_stage = None
+    noise_variance = noise_variance if known else None
+    if with_priors and not declared and not known:
         e = np.asarray(asm.error_fn(x)).ravel() * mask
         dof = int(np.count_nonzero(mask)) - sum(1 for b in _at_bounds(free, x[:asm.n_free] * _scales(free)) if b is None)
         noise_variance = float(e @ e / dof) if dof > 0 else 1.0

@@ -181,9 +181,14 @@ def score_test(result: FitResult, effect) -> dict:
         r = np.zeros(len(prior_rows))
         for k, (i, j) in enumerate(prior_rows):
             f = ident.free[j]
-            w = np.sqrt(s2) * f.scale / f.prior_sd
-            rows[k, i] = w
-            r[k] = w * (z_now[j] - f.prior_mean / f.scale)
+            if f.prior_log:  # rows w (ln z - (mean - ln scale)), d/dz = w / z
+                w = np.sqrt(s2) / f.prior_sd
+                rows[k, i] = w / z_now[j]
+                r[k] = w * (np.log(z_now[j]) - (f.prior_mean - np.log(f.scale)))
+            else:
+                w = np.sqrt(s2) * f.scale / f.prior_sd
+                rows[k, i] = w
+                r[k] = w * (z_now[j] - f.prior_mean / f.scale)
         Jc, e_all = np.vstack([Jc, rows]), np.concatenate([e, r])
     g = Jc.T @ e_all
     try:

@@ -26,7 +26,7 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
 
     [parameters.fiber_width]
     muscles = "all"                 # or a list of muscle names
-    sharing = "shared"              # shared | per_subject
+    sharing = "shared"              # shared | per_subject | personal (myocal cohort: population prior)
     lower = 0.2
     upper = 3.0
 
@@ -62,6 +62,13 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     [ipopt]
     tol = 1e-10
 
+    [cohort]                        # myocal cohort only (parameters with sharing = "personal")
+    population_subjects = 30        # the population stage on a seeded sample (or a list of ids;
+                                    # default: every subject)
+    rounds = 10                     # hierarchical rounds re-estimating the population prior
+    tolerance = 0.01                # settled: no population mean or SD moves > 0.01 x its SD
+    initial_spread = 0.2            # population SD of the first round (log scale)
+
 Values are in SI units at the parameter set's reference height (1.80 m for the
 gait2dc leg); lengths are scaled to each subject's height.  Everything not listed
 under ``[parameters]`` is fixed at the parameter set's value.  Errors name the
@@ -85,6 +92,7 @@ from ..numerics.ipopt import ipopt_option_error
 STRENGTH_SCALE = "strength_scale"
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
 WEIGHTINGS = ("task_peak", "none", "noise")  # "noise": implied by a declared noise
+SHARINGS = ("shared", "per_subject", "personal")
 _SECTIONS = {
     "problem": {"name", "description"},
     "model": {"parameters", "force_length", "parallel_elastic"},
@@ -93,6 +101,7 @@ _SECTIONS = {
     "parameters": None,  # checked per parameter
     "objective": {"weighting", "noise_sd_Nm", "noise_sd_relative", "noise_sd_from_data"},
     "multistart": {"starts", "seed"},
+    "cohort": {"population_subjects", "rounds", "tolerance", "initial_spread"},
     "ipopt": None,  # passed to Ipopt
 }
 _PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
@@ -111,7 +120,9 @@ class ParameterSpec:
 
     name: str
     muscles: tuple[str, ...]  #: empty for strength_scale
-    sharing: str  #: "shared" or "per_subject"
+    #: "shared", "per_subject" (each subject its own, no prior) or "personal" (each subject its own; in
+    #: ``myocal cohort`` with the population estimate and its spread as the prior, elsewhere as per_subject)
+    sharing: str
     start: float | None  #: None: the parameter set's value
     lower: float | None
     upper: float | None
@@ -122,6 +133,20 @@ class ParameterSpec:
     #: None, or ``(centre, mean, sd, relative_sd)``: centre "value" (mean given), "published" or
     #: "start" (mean per muscle); exactly one of sd / relative_sd is set
     prior: tuple | None = None
+
+
+@dataclass(frozen=True)
+class CohortSettings:
+    """The ``[cohort]`` table: how ``myocal cohort`` runs its population and personal stages."""
+
+    #: None: every subject in the population stage; an int N: a seeded random sample of N of them
+    #: (seed: ``[multistart] seed``); a tuple: those subject ids
+    population_subjects: int | tuple | None = None
+    rounds: int = 10  #: hierarchical rounds re-estimating the population prior (0: the first prior only)
+    tolerance: float = 0.01  #: settled when no population mean or SD moves more than this x its SD
+    #: the population SD of the first round: log-scale SD of positive parameters (about a relative
+    #: SD), else a fraction of the population value
+    initial_spread: float = 0.2
 
 
 @dataclass
@@ -144,6 +169,7 @@ class ProblemSpec:
     noise_sd_Nm: float | None = None  #: declared measurement noise, N m (None: estimated from the residual)
     noise_sd_relative: float | None = None  #: declared noise as a fraction of each (subject, task) peak
     noise_sd_from_data: bool = False  #: each point's moment_sd_Nm column of isometric.csv
+    cohort: CohortSettings = field(default_factory=CohortSettings)
 
     @property
     def noise_declared(self) -> bool:
@@ -257,8 +283,8 @@ class _Reader:
                           key, section)
         muscles = self._muscles(pname, entry, section)
         sharing = entry.get("sharing", "per_subject" if pname == STRENGTH_SCALE else "shared")
-        if sharing not in ("shared", "per_subject"):
-            self.fail(f"[{section}] sharing must be 'shared' or 'per_subject'", "sharing", section)
+        if sharing not in SHARINGS:
+            self.fail(f"[{section}] sharing must be 'shared', 'per_subject' or 'personal'", "sharing", section)
         n = self._numbers(entry, section)
         ref = entry.get("reference_subject")
         if ref is not None and (pname != STRENGTH_SCALE or sharing != "per_subject"):
@@ -360,6 +386,34 @@ class _Reader:
             self.fail("multistart.seed must be a non-negative integer", "seed", "multistart")
         return starts, seed
 
+    def cohort(self) -> CohortSettings:
+        table = self.doc.get("cohort", {})
+        if not isinstance(table, dict):
+            self.fail("[cohort] must be a table", "cohort")
+        population = table.get("population_subjects")
+        if population is not None:
+            if isinstance(population, list):
+                if not population or not all(isinstance(x, str) for x in population) or \
+                        len(set(population)) != len(population):
+                    self.fail("[cohort] population_subjects must be a number of subjects or a list of distinct "
+                              "subject ids", "population_subjects", "cohort")
+                population = tuple(population)
+            elif isinstance(population, bool) or not isinstance(population, int) or population < 2:
+                self.fail("[cohort] population_subjects must be a number of subjects (2 or more) or a list of "
+                          "subject ids", "population_subjects", "cohort")
+        rounds = table.get("rounds", 10)
+        if isinstance(rounds, bool) or not isinstance(rounds, int) or not 0 <= rounds <= 100:
+            self.fail("[cohort] rounds must be an integer from 0 to 100", "rounds", "cohort")
+        tolerance = table.get("tolerance", 0.01)
+        if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0 < tolerance < 1:
+            self.fail("[cohort] tolerance must be a number between 0 and 1 (a fraction of each population SD)",
+                      "tolerance", "cohort")
+        spread = table.get("initial_spread", 0.2)
+        if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 1e-3 <= spread <= 5:
+            self.fail("[cohort] initial_spread must be a number from 0.001 to 5 (0.2: a population SD of about "
+                      "20 %)", "initial_spread", "cohort")
+        return CohortSettings(population, rounds, float(tolerance), float(spread))
+
 
 def load_problem(path) -> ProblemSpec:
     """Read and validate a problem file; raise :class:`InputError` naming file and line."""
@@ -388,7 +442,7 @@ def load_problem(path) -> ProblemSpec:
             r.fail(f"[ipopt] {error}", key, "ipopt")
     return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
                        tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
-                       starts, seed, doc, noise_sd_Nm, noise_sd_relative, noise_sd_from_data)
+                       starts, seed, doc, noise_sd_Nm, noise_sd_relative, noise_sd_from_data, r.cohort())
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -448,4 +502,10 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
     lines += ["",
               "[multistart]", f"starts = {spec.starts}", f"seed = {spec.seed}", "", "[ipopt]"]
     lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]
+    if "cohort" in spec.document:
+        c = spec.cohort
+        lines += ["", "[cohort]"] + ([f"population_subjects = {value(c.population_subjects)}"]
+                                     if c.population_subjects is not None else [])
+        lines += [f"rounds = {c.rounds}", f"tolerance = {value(c.tolerance)}",
+                  f"initial_spread = {value(c.initial_spread)}"]
     return "\n".join(lines) + "\n"

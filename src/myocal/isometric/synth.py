@@ -7,7 +7,7 @@ as it reads measured data.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,15 @@ class SyntheticSubject:
     body_mass_kg: float
     strength_scale: float = 1.0
     noise_sd_Nm: float = 0.0
+    #: the subject's own Hill parameter values at the reference height, ``(name, muscle) -> value``
+    #: (drawn from a population); the others are the parameter set's
+    parameters: dict = field(default_factory=dict)
+
+    @property
+    def truth(self) -> dict:
+        """The subject's true values by label (``strength_scale``, ``tendon_slack_length[soleus]``)."""
+        return {"strength_scale": self.strength_scale,
+                **{f"{name}[{muscle}]": v for (name, muscle), v in self.parameters.items()}}
 
 
 def random_subjects(n: int, rng, noise_sd_Nm: float = 0.0) -> list[SyntheticSubject]:
@@ -94,8 +103,10 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
         in_memory.append(Subject(s.id, s.body_mass_kg, s.height_m, "synthetic",
                                  IsometricData(tuple(tasks), angles, np.zeros(len(tasks))), folder / s.id))
     spec = ProblemSpec(Path("synthetic.toml"), "synthetic", "", "published", options, (), (), (), "none", {})
-    # strength scales as free parameters fixed at their true values (start = truth)
+    # strength scales and the subjects' own values as free parameters fixed at the truth (start = truth)
     free = [FreeParameter("strength_scale", None, s.id, s.strength_scale, 0.0, 10.0, 1.0) for s in subjects]
+    free += [FreeParameter(name, muscle, s.id, v, -np.inf, np.inf, abs(v) or 1.0)
+             for s in subjects for (name, muscle), v in s.parameters.items()]
     ident = Identification(spec, leg, in_memory, free)
     for name, values in effects.items():
         effect = make_effect(name)
@@ -123,6 +134,9 @@ def write_with_effects(folder, leg: Leg, subjects: list[SyntheticSubject], optio
             f'{options.force_length.value}, PEE {"on" if options.parallel_elastic else "off"}"',
             f'planted_effects = "{planted}"',
         ]) + "\n"
+        if s.parameters:
+            toml += ("\n# the true values this subject was generated with (reference height; lengths scale with "
+                     "height_m)\n[truth]\n" + "\n".join(f'"{k}" = {v!r}' for k, v in s.truth.items()) + "\n")
         with result_folder(out, "synthetic-subject") as tmp:  # a subject folder is complete or absent
             atomic_write_text(tmp / "subject.toml", toml)
             active = np.array([not t.passive for t in subj.data.tasks])

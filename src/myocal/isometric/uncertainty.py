@@ -74,12 +74,13 @@ def _direction(vector: np.ndarray, labels: list) -> dict:
 
 
 def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bound: list,
-                noise_declared: bool, noise_variance: float | None = None) -> Information:
+                noise_declared: bool, noise_variance: float | None = None, values=None) -> Information:
     """The Gauss-Newton covariance, identifiability and noise of a solution.
 
     ``J``: d(weighted errors)/d(physical parameters); ``errors``: the weighted errors.
     ``noise_variance``: the ``s^2`` to use when the noise is not declared (default: the
-    residual's, ``sum e^2 / (points - interior parameters)``).
+    residual's, ``sum e^2 / (points - interior parameters)``).  ``values``: the physical
+    parameter values (needed by log-normal priors, whose information depends on the value).
     """
     n = len(free)
     scale = np.array([f.scale for f in free])
@@ -118,7 +119,8 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
                                   "identifiable": bool(not null[k]), "combination": _direction(V[:, k], labels)})
     diag = np.diag(Fd) / top
     result.insensitive = [labels[i] for i in range(len(labels)) if diag[i] <= NONIDENTIFIABLE]
-    prior_info = np.array([(free[j].scale / free[j].prior_sd) ** 2 if free[j].has_prior else 0.0 for j in interior])
+    prior_info = np.array([free[j].prior_precision_z(values[j] if values is not None else free[j].scale)
+                           for j in interior])
     # Data directions that no prior reaches stay undetermined (a prior on one parameter of a
     # direction determines it).
     F = Fd + np.diag(prior_info)

@@ -1,0 +1,583 @@
+"""Cohort calibration: a population stage, then every subject on its own with the population as prior.
+
+1. **Population stage**: the problem's shared fit (on every subject, or on the declared subset
+   ``[cohort] population_subjects``), the parameters marked ``sharing = "personal"`` taken as
+   one population value; shared parameters are fixed at their estimates from here on.
+2. **Personal stage**: each subject fitted alone, its personal parameters with the population
+   prior (MAP, empirical Bayes): ``ln theta_i ~ N(mu, tau^2)`` for positive parameters (a
+   log-normal population), ``theta_i ~ N(mu, tau^2)`` for others; ``per_subject`` parameters
+   are the subject's own without a prior.  ``mu`` starts at the population stage's value, ``tau``
+   at ``[cohort] initial_spread``.
+3. **Hierarchical rounds** (``[cohort] rounds``): the population prior re-estimated from the
+   personal estimates and the personal fits repeated until it settles: the iterative two-stage
+   method (Steimer et al. 1984, Drug Metab Rev 15:265-292), an EM algorithm for the normal
+   hierarchical model with each subject's Laplace posterior ``N(m_i, v_i)``::
+
+       mu = mean(m_i),    tau^2 = mean((m_i - mu)^2 + v_i)
+
+   At its fixed point ``mu`` is the generalised least-squares mean of the data-only estimates,
+   whose variance is ``1 / sum 1 / (tau^2 + s_i^2)`` (``s_i^2 = 1 / (1 / v_i - 1 / tau^2)``, the
+   data-only variance; a subject whose data say nothing adds nothing): the 95 % interval of the
+   population mean.  Shrinkage (Savic & Karlsson 2009, AAPS J 11:558-569) is
+   ``1 - SD(m_i - mu) / tau``: near 0 the subjects' data determine their values, near 1 the prior does.
+
+The personal fits run on Dask (:mod:`dask.distributed`): a ``LocalCluster`` with one worker process
+per core by default, or an existing scheduler.  Each subject's result is written as it arrives
+(``DIR/subjects/<id>.json``), with the round and the prior it was fitted under, so a killed run
+resumes where it stopped (``--resume``) and gives the same numbers.  The shared parameters'
+uncertainty is not propagated into the personal intervals (they are conditional on it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..body.leg import ALL_TASKS, Leg
+from ..errors import ConvergenceError, InputError
+from ..fileio import atomic_write_json, atomic_write_text
+from .identification import FreeParameter, Identification, resolve, solve
+from .problem import ProblemSpec, is_positive, line_of
+from .subjects import Subject, load_subjects
+
+Z95 = 1.959963984540054
+COHORT_KIND = "cohort"
+STATE_FILE = "state.json"
+
+
+def _key(f: FreeParameter) -> tuple:
+    return (f.name, f.muscle)
+
+
+def _label(f: FreeParameter) -> str:
+    """A parameter's label without its subject (``tendon_slack_length[soleus]``, ``strength_scale``)."""
+    return replace(f, subject=None).label
+
+
+def _file_digest(paths) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(Path(p).name.encode())
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()
+
+
+def subject_digest(subject: Subject) -> str:
+    """sha256 of a subject's files: a resumed run must see the same data."""
+    return _file_digest(sorted(f for f in Path(subject.path).iterdir() if f.is_file() and not f.name.startswith(".")))
+
+
+# ---------------------------------------------------------------------------------------------
+# the population stage
+
+
+def population_spec(spec: ProblemSpec) -> ProblemSpec:
+    """The problem of the population stage: personal parameters per subject, without a prior.
+
+    Not one shared value: a strength or a slack length forced equal across subjects leaves a misfit that
+    the shared parameters would absorb (biased), and makes a slow, badly conditioned NLP."""
+    return replace(spec, parameters=tuple(replace(p, sharing="per_subject") if p.sharing == "personal" else p
+                                          for p in spec.parameters))
+
+
+def check_cohort_problem(spec: ProblemSpec) -> None:
+    text = spec.path.read_text(encoding="utf-8-sig")
+    if not any(p.sharing == "personal" for p in spec.parameters):
+        raise InputError(spec.path, "a cohort needs at least one parameter with sharing = \"personal\" (each "
+                                    "subject's own value, with the population as prior); this problem has none")
+    for p in spec.parameters:
+        if p.reference_subject is not None:
+            raise InputError(spec.path, f"[parameters.{p.name}] reference_subject has no meaning in a cohort: the "
+                                        "population prior sets the scale; remove it",
+                             line=line_of(text, "reference_subject", f"parameters.{p.name}"))
+
+
+def population_subjects(spec: ProblemSpec, subjects: list[Subject]) -> list[Subject]:
+    """The subjects of the population stage: all, a seeded sample, or the declared ids."""
+    chosen = spec.cohort.population_subjects
+    if chosen is None:
+        return subjects
+    text = spec.path.read_text(encoding="utf-8-sig")
+    line = line_of(text, "population_subjects", "cohort")
+    if isinstance(chosen, int):
+        if chosen > len(subjects):
+            raise InputError(spec.path, f"[cohort] population_subjects = {chosen}, but the cohort has "
+                                        f"{len(subjects)} subjects", line=line)
+        pick = np.sort(np.random.default_rng(spec.seed).choice(len(subjects), chosen, replace=False))
+        return [subjects[i] for i in pick]
+    by_id = {s.id: s for s in subjects}
+    missing = [i for i in chosen if i not in by_id]
+    if missing:
+        raise InputError(spec.path, f"[cohort] population_subjects names {', '.join(missing)}, not among the "
+                                    "cohort's subjects", line=line)
+    return [by_id[i] for i in chosen]
+
+
+def _bake(leg: Leg, free, values) -> Leg:
+    """The leg with the population values of the shared (and population-stage personal) muscle parameters."""
+    muscles = list(leg.muscles)
+    for f, v in zip(free, values):
+        if f.subject is None and f.muscle is not None and f.effect is None:
+            k = leg.index(f.muscle)
+            muscles[k] = replace(muscles[k], parameters=replace(muscles[k].parameters, **{f.name: float(v)}))
+    return replace(leg, muscles=tuple(muscles))
+
+
+def run_population_stage(spec: ProblemSpec, subjects: list[Subject], workers=None, verbose=False) -> dict:
+    """Solve the population stage; its record (JSON-able) for ``state.json`` and the report."""
+    pop = population_subjects(spec, subjects)
+    ident = resolve(population_spec(spec), [s.path for s in pop])
+    result = solve(ident, verbose=verbose, workers=workers)
+    if not result.success:
+        raise ConvergenceError(f"the population stage did not converge ({result.status}); no cohort without it. "
+                               "Try more [multistart] starts or a declared population_subjects subset")
+    info = result.information
+    noise_variance = None if spec.noise_declared else float(info.noise_variance)
+    return {
+        "status": result.status, "iterations": result.iterations, "wall_time_s": result.wall_time_s,
+        "cost": result.cost, "subjects": [s.id for s in pop], "noise_variance": noise_variance,
+        "n_starts_at_best": result.n_starts_at_best,
+        "parameters": [{"label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
+                        "subject": e.parameter.subject, "value": e.value, "standard_error": e.standard_error,
+                        "at_bound": e.at_bound, "reason": e.reason, **{k: v for k, v in e.interval().items()}}
+                       for e in result.estimates],
+    }
+
+
+@dataclass(frozen=True)
+class Template:
+    """What every subject's personal identification is made of (picklable: sent to the workers)."""
+
+    spec: ProblemSpec  #: the problem, one start
+    leg: Leg  #: the population values baked in
+    personal: tuple  #: FreeParameter of each personal parameter (subject None; start: population value)
+    own: tuple  #: FreeParameter of each per_subject parameter (subject None)
+    noise_variance: float | None  #: s^2 of the weighted errors (population stage), None when declared
+
+
+def template(spec: ProblemSpec, stage: dict) -> Template:
+    """The personal identification's parts, rebuilt from the population stage's record (so a resumed
+    run needs only ``state.json``)."""
+    pspec = population_spec(spec)
+    ident = resolve(pspec, [Path(p) for p in stage["subject_paths"]])
+    values = [p["value"] for p in stage["parameters"]]
+    if [f.label for f in ident.free] != [p["label"] for p in stage["parameters"]]:
+        raise InputError(spec.path, "the population stage on record does not match this problem's parameters; "
+                                    "run without --resume")
+    personal_names = {p.name for p in spec.parameters if p.sharing == "personal"}
+    own_names = {p.name for p in spec.parameters if p.sharing == "per_subject"}
+    by_key: dict = {}
+    for f, v in zip(ident.free, values):
+        if f.subject is not None and f.effect is None:
+            by_key.setdefault(_key(f), (f, []))[1].append(v)
+    personal, own = [], []
+    for key, (f, vs) in by_key.items():
+        if f.name in personal_names:
+            # the population centre to start from: the median over the stage's subjects (log scale for
+            # positive parameters, where a mean would be pulled by a subject at a bound)
+            centre = float(np.exp(np.median(np.log(vs)))) if is_positive(f.name) else float(np.median(vs))
+            personal.append(replace(f, subject=None, start=float(np.clip(centre, f.lower, f.upper))))
+        elif f.name in own_names:
+            own.append(replace(f, subject=None))
+    return Template(replace(spec, starts=1), _bake(ident.leg, ident.free, values), tuple(personal), tuple(own),
+                    stage["noise_variance"])
+
+
+# ---------------------------------------------------------------------------------------------
+# the population prior
+
+
+def initial_prior(tmpl: Template, spread: float) -> dict:
+    """``label -> {"log", "mean", "sd"}`` from the population stage: mean its value, SD ``spread``."""
+    prior = {}
+    for f in tmpl.personal:
+        log = is_positive(f.name)
+        v = f.start
+        prior[_label(f)] = {"log": log, "mean": math.log(v) if log else v,
+                            "sd": spread if log else spread * max(abs(v), 1e-6)}
+    return prior
+
+
+def prior_key(prior: dict) -> str:
+    return hashlib.sha256(json.dumps(prior, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
+    """One EM step (module docstring): the new prior and, per label, the population estimate
+    (mean, SD, SE of the mean, shrinkage, subjects) from the personal results fitted under ``prior``."""
+    new, estimate = {}, {}
+    ok = [r for r in records if r["status"] == "converged"]
+    for label, pr in prior.items():
+        m, v, s2 = [], [], []
+        for r in ok:
+            p = r["parameters"][label]
+            value = p["value"]
+            if pr["log"] and value <= 0:
+                continue
+            m.append(math.log(value) if pr["log"] else value)
+            se = p["standard_error"]
+            if se is None:
+                vi = pr["sd"] ** 2  # at a bound: the data leave it where the prior put it
+            else:
+                vi = (se / value) ** 2 if pr["log"] else se ** 2
+            vi = min(vi, pr["sd"] ** 2)
+            v.append(vi)
+            # the data-only variance behind the posterior: 1/v = 1/s^2 + 1/tau^2
+            inv = 1.0 / vi - 1.0 / pr["sd"] ** 2
+            s2.append(1.0 / inv if inv > 1e-12 / pr["sd"] ** 2 else math.inf)
+        if len(m) < 2:
+            new[label], estimate[label] = dict(pr), None
+            continue
+        m, v = np.array(m), np.array(v)
+        mu = float(m.mean())
+        tau = float(math.sqrt(max(float(np.mean((m - mu) ** 2 + v)), 1e-12)))
+        weights = np.array([1.0 / (tau ** 2 + x) for x in s2])
+        se_mu = float(1.0 / math.sqrt(weights.sum()))
+        shrinkage = float(1.0 - np.std(m - mu) / tau) if tau > 0 else float("nan")
+        informative = int(sum(1 for x in s2 if math.isfinite(x) and x < tau ** 2))
+        new[label] = {"log": pr["log"], "mean": mu, "sd": tau}
+        estimate[label] = {"mean": mu, "sd": tau, "se_mean": se_mu, "shrinkage": shrinkage, "subjects": len(m),
+                           "subjects_data_dominate": informative}
+    return new, estimate
+
+
+def prior_change(old: dict, new: dict) -> float:
+    """Largest move of a population mean or SD, in units of the SD."""
+    worst = 0.0
+    for label, o in old.items():
+        n = new[label]
+        worst = max(worst, abs(n["mean"] - o["mean"]) / o["sd"], abs(n["sd"] - o["sd"]) / o["sd"])
+    return worst
+
+
+# ---------------------------------------------------------------------------------------------
+# one subject (runs on a worker)
+
+
+def personal_free(tmpl: Template, subject_id: str, prior: dict | None) -> list[FreeParameter]:
+    free = []
+    for f in tmpl.personal:
+        f = replace(f, subject=subject_id)
+        if prior is not None:
+            pr = prior[_label(f)]
+            centre = math.exp(pr["mean"]) if pr["log"] else pr["mean"]
+            f = replace(f, start=float(np.clip(centre, f.lower, f.upper)), prior_mean=pr["mean"], prior_sd=pr["sd"],
+                        prior_source="population", prior_log=pr["log"])
+        free.append(f)
+    return free + [replace(f, subject=subject_id) for f in tmpl.own]
+
+
+def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
+    """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record."""
+    start = time.perf_counter()
+    record = {"subject": subject.id, "round": round_, "prior_key": prior_key(prior) if prior else None,
+              "prior": prior}
+    try:
+        ident = Identification(tmpl.spec, tmpl.leg, [subject], personal_free(tmpl, subject.id, prior))
+        result = solve(ident, verbose=False, workers=1, noise_variance=tmpl.noise_variance)
+    except (ConvergenceError, InputError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+        return {**record, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
+                "wall_time_s": time.perf_counter() - start}
+    personal = {_key(f) for f in tmpl.personal}
+    parameters = {}
+    for e in result.estimates:
+        f = e.parameter
+        parameters[_label(f)] = {"name": f.name, "muscle": f.muscle, "value": e.value,
+                                 "standard_error": e.standard_error, "at_bound": e.at_bound, "reason": e.reason,
+                                 "sharing": "personal" if _key(f) in personal else "per_subject", **e.interval()}
+    rms = {}
+    for task in ALL_TASKS:
+        if task in subject.data.task_set:
+            rms[task.value] = result.rms_Nm(0, task)
+    info = result.information
+    return {**record, "status": "converged" if result.success else "not_converged",
+            "reason": None if result.success else result.status, "ipopt_status": result.status,
+            "iterations": result.iterations, "cost": result.cost, "wall_time_s": time.perf_counter() - start,
+            "parameters": parameters, "rms_Nm": rms,
+            "identifiable_from_data_alone": bool(info.identifiable) if info is not None else None,
+            "not_identifiable_alone": [d["combination"] for d in (info.directions if info else [])
+                                       if not d["identifiable"]]}
+
+
+# ---------------------------------------------------------------------------------------------
+# distribution
+
+
+class _Runner:
+    """Runs :func:`fit_subject` for many subjects on a Dask cluster (local unless a scheduler is given)."""
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None):
+        import logging
+
+        from dask.distributed import Client, LocalCluster
+
+        self.cluster = None
+        self._template = None
+        if scheduler:
+            try:
+                self.client = Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError) as exc:
+                raise InputError("--scheduler", f"no Dask scheduler answers at {scheduler} ({exc}); start one with "
+                                                "`dask scheduler` and workers with `dask worker ADDRESS`") from None
+        else:
+            n = workers or os.cpu_count() or 1
+            # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                        silence_logs=logging.ERROR,
+                                        env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                                             "MKL_NUM_THREADS": "1"})
+            self.client = Client(self.cluster)
+        self.n_workers = max(len(self.client.scheduler_info().get("workers", {})), 1)
+
+    def map(self, tmpl, jobs, on_result):
+        """``jobs``: [(subject, prior, round)]; ``on_result(record)`` as each finishes (any order)."""
+        from dask.distributed import as_completed
+
+        if not jobs:
+            return
+        if self._template is None or self._template[0] is not tmpl:
+            # sent once to every worker and kept for all rounds (a re-scatter of the same data would
+            # share its key with the one being released: "lost dependencies")
+            self._template = (tmpl, self.client.scatter(tmpl, broadcast=True, hash=False))
+        scattered = self._template[1]
+        futures = {self.client.submit(fit_subject, scattered, s, prior, r, pure=False): s for s, prior, r in jobs}
+        for future in as_completed(futures):
+            subject = futures[future]
+            try:
+                record = future.result()
+            except Exception as exc:  # a worker that died (KilledWorker) or an unexpected error in it
+                record = {"subject": subject.id, "round": jobs[0][2], "prior_key": prior_key(jobs[0][1]) if jobs[0][1]
+                          else None, "prior": jobs[0][1], "status": "failed",
+                          "reason": f"{type(exc).__name__}: {exc}"}
+            on_result(record)
+
+    def close(self):
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+class _Progress:
+    """Subjects done / failed / running with an ETA (tqdm on a terminal; one line per round otherwise)."""
+
+    def __init__(self, total: int, label: str, running: int, quiet: bool):
+        self.total, self.label, self.running, self.quiet = total, label, running, quiet
+        self.done = self.failed = 0
+        self.start = time.perf_counter()
+        self.bar = None
+        if total and not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=label, unit="subject", leave=True, dynamic_ncols=True)
+
+    def update(self, record: dict) -> None:
+        self.done += 1
+        self.failed += record["status"] != "converged"
+        if self.bar is not None:
+            left = self.total - self.done
+            self.bar.set_postfix_str(f"failed {self.failed}, running {min(left, self.running)}")
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if not self.quiet:
+            print(f"{self.label}: {self.done} subjects fitted ({self.failed} not converged or failed) in "
+                  f"{time.perf_counter() - self.start:.1f} s", flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole run
+
+
+@dataclass
+class CohortResult:
+    folder: Path
+    state: dict
+    records: list  #: the last round's subject records, in subject order
+    population: dict  #: population.json's content
+
+
+def _subject_file(folder: Path, sid: str) -> Path:
+    return folder / "subjects" / f"{sid}.json"
+
+
+def _read_record(folder: Path, sid: str) -> dict | None:
+    try:
+        return json.loads(_subject_file(folder, sid).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None  # absent, or cut short by a kill before the rename: fitted again
+
+
+def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None = None,
+               scheduler: str | None = None, resume: bool = False, quiet: bool = False,
+               verbose: bool = False) -> CohortResult:
+    """Population stage, personal rounds and the cohort's files in ``out`` (see the module docstring)."""
+    check_cohort_problem(spec)
+    subjects = load_subjects(subject_paths or spec.subject_folders)
+    if len(subjects) < 2:
+        raise InputError(spec.path, f"a cohort needs at least 2 subjects, found {len(subjects)}")
+    out = Path(out)
+    identity = {"problem": str(spec.path), "problem_sha256": _file_digest([spec.path]),
+                "subjects": {s.id: subject_digest(s) for s in subjects}}
+    state = None
+    if resume and (out / STATE_FILE).is_file():
+        state = json.loads((out / STATE_FILE).read_text(encoding="utf-8"))
+        for key in ("problem_sha256", "subjects"):
+            if state.get(key) != identity[key]:
+                what = "the problem file" if key == "problem_sha256" else "the subjects (ids or data files)"
+                raise InputError(out / STATE_FILE, f"--resume: {what} differ from the run on record; run without "
+                                                   "--resume to start over")
+    elif not resume:
+        for name in (STATE_FILE, "cohort.csv", "population.json"):
+            (out / name).unlink(missing_ok=True)
+        if (out / "subjects").is_dir():
+            for f in (out / "subjects").iterdir():
+                f.unlink()
+    (out / "subjects").mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    if state is None or "population_stage" not in state:
+        say(f"population stage: {spec.name} on {len(population_subjects(spec, subjects))} subjects")
+        stage = run_population_stage(spec, subjects, workers, verbose)
+        stage["subject_paths"] = [str(s.path) for s in subjects if s.id in stage["subjects"]]
+        state = {**identity, "population_stage": stage, "rounds": []}
+        atomic_write_json(out / STATE_FILE, state)
+        say(f"population stage: {stage['status']}, {stage['iterations']} iterations, {stage['wall_time_s']:.1f} s")
+    else:
+        say(f"resuming: population stage and {len(state['rounds'])} finished rounds on record")
+    tmpl = template(spec, state["population_stage"])
+    settings = spec.cohort
+    rounds = state["rounds"]
+    prior = rounds[-1]["next_prior"] if rounds else initial_prior(tmpl, settings.initial_spread)
+    finished = bool(rounds) and (rounds[-1]["settled"] or rounds[-1]["round"] >= settings.rounds)
+    runner = None
+    try:
+        while not finished:
+            r = len(rounds)
+            key = prior_key(prior)
+            records, jobs = {}, []
+            for s in subjects:
+                old = _read_record(out, s.id)
+                if old is not None and old.get("round") == r and old.get("prior_key") == key:
+                    records[s.id] = old
+                else:
+                    jobs.append((s, prior, r))
+            progress = _Progress(len(jobs), f"round {r}", runner.n_workers if runner else (workers or 1), quiet)
+            if jobs:
+                runner = runner or _Runner(workers, scheduler)
+                progress.running = runner.n_workers
+
+                def arrived(record):
+                    atomic_write_json(_subject_file(out, record["subject"]), record)
+                    records[record["subject"]] = record
+                    progress.update(record)
+
+                runner.map(tmpl, jobs, arrived)
+            progress.close()
+            ordered = [records[s.id] for s in subjects]
+            new, estimate = update_prior(prior, ordered)
+            change = prior_change(prior, new)
+            settled = change < settings.tolerance
+            last = settled or r >= settings.rounds
+            rounds.append({"round": r, "prior": prior, "estimate": estimate, "change_in_sd": change,
+                           "settled": settled, "next_prior": new,
+                           "failed": [x["subject"] for x in ordered if x["status"] != "converged"]})
+            state["rounds"] = rounds
+            atomic_write_json(out / STATE_FILE, state)
+            say(f"round {r}: population moved {change:.3g} SD" + (" (settled)" if settled else ""))
+            finished = last
+            prior = new
+    finally:
+        if runner is not None:
+            runner.close()
+    ordered = [_read_record(out, s.id) for s in subjects]
+    if any(r is None or r.get("round") != rounds[-1]["round"] for r in ordered):
+        raise InputError(out / "subjects", "the subjects' results on record do not belong to the last round; run "
+                                           "without --resume")
+    population = population_summary(spec, state, tmpl)
+    atomic_write_json(out / "population.json", population)
+    atomic_write_text(out / "cohort.csv", cohort_csv(tmpl, subjects, ordered))
+    return CohortResult(out, state, ordered, population)
+
+
+def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
+    """population.json: the population estimate per personal parameter, the shared values, the rounds."""
+    last = state["rounds"][-1]
+    params = []
+    for f in tmpl.personal:
+        label = _label(f)
+        est = last["estimate"][label]
+        log = last["prior"][label]["log"]
+        entry = {"label": label, "name": f.name, "muscle": f.muscle, "scale": "log" if log else "linear"}
+        if est is None:
+            params.append({**entry, "estimate": None, "reason": "fewer than 2 subjects converged"})
+            continue
+        mu, tau, se = est["mean"], est["sd"], est["se_mean"]
+        lo, hi = mu - Z95 * se, mu + Z95 * se
+        if log:
+            entry.update({"log_mean": mu, "log_mean_ci95_lower": lo, "log_mean_ci95_upper": hi, "log_sd": tau,
+                          "median": math.exp(mu), "median_ci95_lower": math.exp(lo), "median_ci95_upper": math.exp(hi),
+                          "mean": math.exp(mu + tau ** 2 / 2), "mean_ci95_lower": math.exp(lo + tau ** 2 / 2),
+                          "mean_ci95_upper": math.exp(hi + tau ** 2 / 2),
+                          "sd": math.exp(mu + tau ** 2 / 2) * math.sqrt(math.expm1(tau ** 2))})
+        else:
+            entry.update({"mean": mu, "mean_ci95_lower": lo, "mean_ci95_upper": hi, "sd": tau})
+        entry.update({"shrinkage": est["shrinkage"], "subjects": est["subjects"],
+                      "subjects_data_dominate": est["subjects_data_dominate"],
+                      "population_stage_value": f.start})
+        params.append(entry)
+    stage = state["population_stage"]
+    return {
+        "problem": state["problem"], "problem_sha256": state["problem_sha256"],
+        "method": "population stage, then personal MAP fits with the population prior, re-estimated by the "
+                  "iterative two-stage EM (Steimer et al. 1984)",
+        "settled": last["settled"], "rounds": len(state["rounds"]), "tolerance_sd": spec.cohort.tolerance,
+        "personal": params,
+        "shared": [p for p in stage["parameters"] if p["subject"] is None and p["label"] not in
+                   {_label(f) for f in tmpl.personal}],
+        "population_stage": {k: stage[k] for k in ("status", "iterations", "wall_time_s", "cost", "subjects",
+                                                   "noise_variance", "n_starts_at_best")},
+        "history": [{"round": x["round"], "change_in_sd": x["change_in_sd"], "prior": x["prior"],
+                     "failed": x["failed"]} for x in state["rounds"]],
+        "subjects": {"total": len(state["subjects"]), "failed": last["failed"]},
+    }
+
+
+def cohort_csv(tmpl: Template, subjects, records) -> str:
+    """``subject, status``, per parameter ``<label>, <label>_ci95_lower, <label>_ci95_upper``, then
+    ``rms_<task>_Nm``: one row per subject."""
+    import csv
+    import io
+
+    labels = [_label(f) for f in tmpl.personal] + [_label(f) for f in tmpl.own]
+    tasks = [t.value for t in ALL_TASKS if any(t in s.data.task_set for s in subjects)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["subject", "status"] + [c for label in labels for c in (label, f"{label}_ci95_lower",
+                                                                        f"{label}_ci95_upper")]
+               + [f"rms_{t}_Nm" for t in tasks])
+
+    def cell(v):
+        return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else repr(float(v))
+
+    for rec in records:
+        row = [rec["subject"], rec["status"]]
+        params = rec.get("parameters", {})
+        for label in labels:
+            p = params.get(label, {})
+            row += [cell(p.get("value")), cell(p.get("ci95_lower")), cell(p.get("ci95_upper"))]
+        row += [cell(rec.get("rms_Nm", {}).get(t)) for t in tasks]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+__all__ = ["run_cohort", "CohortResult", "fit_subject", "template", "update_prior", "initial_prior",
+           "population_spec", "population_subjects"]

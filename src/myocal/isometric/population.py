@@ -1,0 +1,190 @@
+"""Declared populations (``myocal synth --population POP.toml``): per parameter a mean and an SD.
+
+A population file draws each generated subject's own parameter values, so the cohort
+calibration can be tested against a known truth::
+
+    [population]
+    name = "default"
+    description = "..."
+    parameter_set = "published"     # means default to its values (optional; else synth's --params)
+
+    [parameters.strength_scale]
+    mean = 0.85                     # arithmetic mean and SD of the value in the population
+    sd = 0.15
+
+    [parameters.tendon_slack_length]
+    muscles = "all"                 # or a list; one draw per muscle
+    relative_sd = 0.05              # SD = 0.05 x mean; mean = the parameter set's value
+
+Positive parameters (every Hill parameter that must stay positive, and the strength scale)
+are log-normal with that mean and SD: ``sigma^2 = ln(1 + (sd / mean)^2)``,
+``mu = ln(mean) - sigma^2 / 2``; the others are normal.  Draws are independent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+
+from ..errors import InputError
+from ..fileio import read_user_toml
+from .problem import FREE_PARAMETER_NAMES, STRENGTH_SCALE, is_positive, line_of
+
+#: the population ``myocal synth --n-subjects N`` draws from without ``--population``
+DEFAULT_POPULATION = Path(__file__).parent / "data" / "default_population.toml"
+
+
+@dataclass(frozen=True)
+class PopulationParameter:
+    """One parameter's distribution in a population (of one muscle; ``muscle`` None for the strength scale)."""
+
+    name: str
+    muscle: str | None
+    mean: float  #: arithmetic mean of the value
+    sd: float  #: arithmetic SD of the value
+
+    @property
+    def log_normal(self) -> bool:
+        return is_positive(self.name)
+
+    @property
+    def label(self) -> str:
+        return f"{self.name}[{self.muscle}]" if self.muscle else self.name
+
+    @property
+    def log_mean(self) -> float:
+        """``mu`` of ``ln value`` (log-normal parameters)."""
+        return math.log(self.mean) - 0.5 * self.log_sd ** 2
+
+    @property
+    def log_sd(self) -> float:
+        """``sigma`` of ``ln value`` (log-normal parameters)."""
+        return math.sqrt(math.log1p((self.sd / self.mean) ** 2))
+
+    def draw(self, rng) -> float:
+        if self.sd == 0:
+            return self.mean
+        if self.log_normal:
+            return float(math.exp(self.log_mean + self.log_sd * rng.standard_normal()))
+        return float(self.mean + self.sd * rng.standard_normal())
+
+
+@dataclass(frozen=True)
+class Population:
+    path: Path
+    name: str
+    description: str
+    parameter_set: str | None
+    parameters: tuple[PopulationParameter, ...]
+
+    def draw(self, rng) -> dict:
+        """One subject's values, by label, in the file's order."""
+        return {p.label: p.draw(rng) for p in self.parameters}
+
+
+_KEYS = {"muscles", "mean", "sd", "relative_sd"}
+
+
+def load_population(path, leg_for=None) -> Population:
+    """Read a population file; ``leg_for(name)`` gives the parameter set the means default to.
+
+    Errors name the file and the line of the offending key.
+    """
+    path = Path(path)
+    doc, text = read_user_toml(path, "population file")
+
+    def fail(message, key=None, section=None):
+        raise InputError(path, message, line=line_of(text, key, section) if key else None)
+
+    for section in doc:
+        if section not in ("population", "parameters"):
+            fail(f"unknown section [{section}]; expected [population] and [parameters.NAME] tables", section)
+    head = doc.get("population", {})
+    if not isinstance(head, dict):
+        fail("[population] must be a table", "population")
+    for key in head:
+        if key not in ("name", "description", "parameter_set"):
+            fail(f"unknown key {key!r} in [population]; expected name, description, parameter_set", key, "population")
+    parameter_set = head.get("parameter_set")
+    if parameter_set is not None and not isinstance(parameter_set, str):
+        fail("[population] parameter_set must be a name (published, theoretical) or a leg file", "parameter_set",
+             "population")
+    tables = doc.get("parameters", {})
+    if not isinstance(tables, dict) or not tables:
+        fail("a population needs at least one [parameters.NAME] table with mean and sd")
+    leg = None
+    out = []
+    for name, entry in tables.items():
+        section = f"parameters.{name}"
+        if name not in FREE_PARAMETER_NAMES:
+            fail(f"unknown parameter {name!r}; expected one of {', '.join(FREE_PARAMETER_NAMES)}", name)
+        if not isinstance(entry, dict):
+            fail(f"[{section}] must be a table", name)
+        for key in entry:
+            if key not in _KEYS:
+                fail(f"unknown key {key!r} in [{section}]; expected one of {', '.join(sorted(_KEYS))}", key, section)
+        if ("sd" in entry) == ("relative_sd" in entry):
+            fail(f"[{section}] needs exactly one of sd and relative_sd", name)
+        for key in ("mean", "sd", "relative_sd"):
+            v = entry.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+                fail(f"[{section}] {key} must be a finite number, not {v!r}", key, section)
+        if entry.get("sd", 0) < 0 or entry.get("relative_sd", 0) < 0:
+            fail(f"[{section}] an SD cannot be negative", "sd" if "sd" in entry else "relative_sd", section)
+        if name == STRENGTH_SCALE:
+            if "muscles" in entry:
+                fail(f"[{section}] the strength scale is one per subject: no muscles", "muscles", section)
+            if "mean" not in entry:
+                fail(f"[{section}] needs a mean (the parameter set has no strength scale; 1 = as published)",
+                     name)
+            muscles = [None]
+        else:
+            if leg is None:
+                if leg_for is None:
+                    fail(f"[{section}] needs the parameter set of the muscles")
+                leg = leg_for(parameter_set)
+            m = entry.get("muscles", "all")
+            muscles = list(leg.muscle_names) if m == "all" else m
+            if not isinstance(muscles, list) or not muscles or not all(isinstance(x, str) for x in muscles):
+                fail(f"[{section}] muscles must be \"all\" or a list of muscle names", "muscles", section)
+            for x in muscles:
+                if x not in leg.muscle_names:
+                    fail(f"[{section}] unknown muscle {x!r}; the leg has {', '.join(leg.muscle_names)}", "muscles",
+                         section)
+            if "mean" in entry and len(muscles) > 1:
+                fail(f"[{section}] one mean for {len(muscles)} muscles: leave mean out (each muscle's own value "
+                     "from the parameter set) or give one table per muscle list", "mean", section)
+        for muscle in muscles:
+            mean = entry["mean"] if "mean" in entry else getattr(leg.muscles[leg.index(muscle)].parameters, name)
+            sd = entry["sd"] if "sd" in entry else entry["relative_sd"] * abs(mean)
+            if is_positive(name) and mean <= 0:
+                fail(f"[{section}] mean {mean:g} of a positive parameter (log-normal) must be positive", "mean",
+                     section)
+            if sd > 2 * abs(mean) and is_positive(name):
+                fail(f"[{section}] SD {sd:g} is more than twice the mean {mean:g}: no population of muscles is that "
+                     "spread (did you mean a relative_sd?)", "sd" if "sd" in entry else "relative_sd", section)
+            out.append(PopulationParameter(name, muscle, float(mean), float(sd)))
+    labels = [p.label for p in out]
+    if len(set(labels)) != len(labels):
+        fail("a parameter is declared twice")
+    return Population(path.resolve(), str(head.get("name", path.stem)), str(head.get("description", "")),
+                      parameter_set, tuple(out))
+
+
+def subjects_from(population: Population, n: int, rng, noise_sd_Nm: float):
+    """``n`` generated subjects (height 1.6-1.9 m, BMI 25) and each one's drawn values, by label."""
+    from .synth import SyntheticSubject
+
+    digits = max(2, len(str(n - 1)))
+    out = []
+    for k in range(n):
+        height = round(float(rng.uniform(1.6, 1.9)), 3)
+        values = population.draw(rng)
+        out.append((SyntheticSubject(f"synth{k:0{digits}d}", height, round(25 * height ** 2, 1),
+                                     float(values.pop(STRENGTH_SCALE, 1.0)), noise_sd_Nm), values))
+    return out
+
+
+__all__ = ["Population", "PopulationParameter", "load_population", "subjects_from", "DEFAULT_POPULATION"]

@@ -1,0 +1,113 @@
+"""The report of ``myocal cohort``: report.md and population.png beside cohort.csv and population.json."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+
+from .. import __version__
+from ..fileio import atomic_path, atomic_write_text
+
+
+def _fmt(v, spec=".4g"):
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def _figure(path, result) -> bool:
+    """A histogram of the personal estimates of every personal parameter, with the population density."""
+    personal = [p for p in result.population["personal"] if p.get("median") is not None or p.get("mean") is not None]
+    if not personal:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(personal)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, p in zip(axes.ravel(), personal):
+        values = np.array([r["parameters"][p["label"]]["value"] for r in result.records
+                           if r["status"] == "converged" and p["label"] in r.get("parameters", {})])
+        if values.size:
+            ax.hist(values, bins=max(5, min(30, values.size // 3)), density=True, color="0.75", edgecolor="0.4",
+                    label="personal estimates")
+        lo, hi = (values.min(), values.max()) if values.size else (0.5 * p["mean"], 1.5 * p["mean"])
+        span = hi - lo if hi > lo else abs(hi) * 0.2 + 1e-9
+        x = np.linspace(lo - 0.3 * span, hi + 0.3 * span, 200)
+        if p["scale"] == "log":
+            xs = x[x > 0]
+            mu, tau = p["log_mean"], p["log_sd"]
+            ax.plot(xs, np.exp(-0.5 * ((np.log(xs) - mu) / tau) ** 2) / (xs * tau * math.sqrt(2 * math.pi)), "C0",
+                    label="population (log-normal)")
+            ax.axvspan(p["median_ci95_lower"], p["median_ci95_upper"], color="C0", alpha=0.15,
+                       label="median, 95 % CI")
+        else:
+            mu, tau = p["mean"], p["sd"]
+            ax.plot(x, np.exp(-0.5 * ((x - mu) / tau) ** 2) / (tau * math.sqrt(2 * math.pi)), "C0",
+                    label="population (normal)")
+            ax.axvspan(p["mean_ci95_lower"], p["mean_ci95_upper"], color="C0", alpha=0.15, label="mean, 95 % CI")
+        ax.set_title(f"{p['label']}\nshrinkage {_fmt(p['shrinkage'], '.2f')}", fontsize=9)
+        ax.tick_params(labelsize=8)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return True
+
+
+def write_report(out, result) -> None:
+    pop, state = result.population, result.state
+    stage = pop["population_stage"]
+    records = result.records
+    failed = [r for r in records if r["status"] != "converged"]
+    drawn = _figure(out / "population.png", result)
+    L = [f"# Cohort calibration: {state['problem']}", "",
+         f"myocal {__version__}; command `{' '.join(sys.argv)}`; problem sha256 `{state['problem_sha256'][:16]}...`", "",
+         f"- **{len(records)} subjects**, {len(failed)} not converged or failed.",
+         f"- Population stage on {len(stage['subjects'])} subjects: {stage['status']}, {stage['iterations']} "
+         f"iterations, {stage['wall_time_s']:.1f} s ({stage['n_starts_at_best']} starts at the best cost).",
+         f"- Population prior **{'settled' if pop['settled'] else 'NOT settled'}** after {pop['rounds']} personal "
+         f"rounds (tolerance {pop['tolerance_sd']:g} SD); method: {pop['method']}.",
+         "- The personal intervals are conditional on the shared parameters of the population stage (their "
+         "uncertainty is not propagated).", ""]
+    if drawn:
+        L += ["![personal estimates and the population](population.png)", ""]
+    L += ["## Population (personal parameters)", "",
+          "Positive parameters are log-normal: median and its 95 % interval, log-scale SD (about a relative SD); "
+          "shrinkage 1 - SD(personal deviations) / population SD (near 0: each subject's data determine its value; "
+          "near 1: the prior does).", "",
+          "| parameter | population stage | median or mean | 95 % CI | SD | log SD | shrinkage | subjects whose data dominate |",
+          "|---|---|---|---|---|---|---|---|"]
+    for p in pop["personal"]:
+        if p.get("mean") is None:
+            L.append(f"| {p['label']} | - | - | - | - | - | - | {p.get('reason', '')} |")
+            continue
+        centre, lo, hi = ((p["median"], p["median_ci95_lower"], p["median_ci95_upper"]) if p["scale"] == "log"
+                          else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
+        L.append(f"| {p['label']} | {_fmt(p['population_stage_value'])} | {_fmt(centre)} | {_fmt(lo)} .. {_fmt(hi)} | "
+                 f"{_fmt(p['sd'])} | {_fmt(p.get('log_sd'), '.3f')} | {_fmt(p['shrinkage'], '.2f')} | "
+                 f"{p['subjects_data_dominate']} of {p['subjects']} |")
+    L += ["", "## Shared parameters (population stage)", "", "| parameter | value | 95 % CI |", "|---|---|---|"]
+    for p in pop["shared"]:
+        L.append(f"| {p['label']} | {_fmt(p['value'])} | {_fmt(p.get('ci95_lower'))} .. {_fmt(p.get('ci95_upper'))} |")
+    L += ["", "## Rounds", "", "| round | population moved (SD) | not converged |", "|---|---|---|"]
+    for h in pop["history"]:
+        L.append(f"| {h['round']} | {h['change_in_sd']:.3g} | {len(h['failed'])} |")
+    alone = [r["subject"] for r in records if r["status"] == "converged" and r.get("identifiable_from_data_alone")
+             is False]
+    L += ["", "## Subjects", "",
+          f"Per subject values and intervals: `cohort.csv`; everything else: `subjects/<id>.json`. "
+          f"{len(alone)} of {len(records)} subjects' data alone do not identify their personal parameters (the "
+          "population prior does)" + (f": {', '.join(alone[:20])}{' ...' if len(alone) > 20 else ''}." if alone
+                                      else ".")]
+    if failed:
+        L += ["", "Not converged or failed:", ""]
+        L += [f"- `{r['subject']}`: {r['status']}: {r.get('reason')}" for r in failed[:50]]
+    atomic_write_text(out / "report.md", "\n".join(L) + "\n")
