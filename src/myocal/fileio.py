@@ -125,7 +125,9 @@ RESULT_NAMES = set(LEGACY_RESULT_FILES) | {
     MARKER, "report.md", "problem_resolved.toml", "predictions.csv", "comparison.md", "verify.json",
     "myocal_model.c", "myocal_model.h", "myocal.h", "myocal_equilibrium.c", "example.c", "Makefile",
     "libmyocal_model.so", "example", "subject.toml", "isometric.csv", "passive.csv", "trials.png", "design.csv",
-    "design.json", "leg8.osim", "export.json", "osim_verify.json"}
+    "design.json", "leg8.osim", "export.json", "osim_verify.json", "state.json", "cohort.csv", "population.json", "population_truth.csv"}
+#: a folder of per-item JSON results (a cohort's subjects/), recognised by its marker's kind
+JSON_ITEM_KINDS = ("cohort-subjects",)
 
 
 def _is_synthetic_subject(folder: Path) -> bool:
@@ -141,11 +143,12 @@ def _foreign(folder: Path) -> list[str]:
     if (folder / "subject.toml").exists() and not _is_synthetic_subject(folder):
         return ["subject.toml"]
     out = []
+    items = _kind(folder) in JSON_ITEM_KINDS
     for entry in folder.iterdir():
         if entry.is_dir():
             if _foreign(entry) or not (_has_result(entry) or _is_synthetic_subject(entry)):
                 out.append(entry.name + "/")
-        elif entry.name not in RESULT_NAMES and entry.suffix != ".png":
+        elif entry.name not in RESULT_NAMES and entry.suffix != ".png" and not (items and entry.suffix == ".json"):
             out.append(entry.name)
     return sorted(out)
 

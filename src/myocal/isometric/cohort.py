@@ -9,17 +9,15 @@
    are the subject's own without a prior.  ``mu`` starts at the population stage's value, ``tau``
    at ``[cohort] initial_spread``.
 3. **Hierarchical rounds** (``[cohort] rounds``): the population prior re-estimated from the
-   personal estimates and the personal fits repeated until it settles: the iterative two-stage
-   method (Steimer et al. 1984, Drug Metab Rev 15:265-292), an EM algorithm for the normal
-   hierarchical model with each subject's Laplace posterior ``N(m_i, v_i)``::
-
-       mu = mean(m_i),    tau^2 = mean((m_i - mu)^2 + v_i)
-
-   At its fixed point ``mu`` is the generalised least-squares mean of the data-only estimates,
-   whose variance is ``1 / sum 1 / (tau^2 + s_i^2)`` (``s_i^2 = 1 / (1 / v_i - 1 / tau^2)``, the
-   data-only variance; a subject whose data say nothing adds nothing): the 95 % interval of the
-   population mean.  Shrinkage (Savic & Karlsson 2009, AAPS J 11:558-569) is
-   ``1 - SD(m_i - mu) / tau``: near 0 the subjects' data determine their values, near 1 the prior does.
+   personal estimates and the personal fits repeated until it settles, in the spirit of the
+   iterative two-stage method (Steimer et al. 1984, Drug Metab Rev 15:265-292).  Each subject's
+   Laplace posterior ``N(m_i, v_i)`` is inverted to its data-only estimate ``y_i`` of variance
+   ``s_i^2`` (:func:`update_prior`), and the population is the normal random-effects model
+   ``y_i ~ N(mu, tau^2 + s_i^2)``: ``tau`` by REML (as in random-effects meta-analysis), ``mu``
+   its GLS mean with variance ``1 / sum 1 / (tau^2 + s_i^2)``, the 95 % interval of the population
+   mean (a subject whose data say nothing adds nothing).  Shrinkage (Savic & Karlsson 2009, AAPS J
+   11:558-569) is ``1 - SD(m_i) / tau``: near 0 the subjects' data determine their values, near 1
+   the prior does.
 
 The personal fits run on Dask (:mod:`dask.distributed`): a ``LocalCluster`` with one worker process
 per core by default, or an existing scheduler.  Each subject's result is written as it arrives
@@ -43,7 +41,7 @@ import numpy as np
 
 from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
-from ..fileio import atomic_write_json, atomic_write_text
+from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
 from .identification import FreeParameter, Identification, resolve, solve
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
@@ -210,51 +208,93 @@ def prior_key(prior: dict) -> str:
     return hashlib.sha256(json.dumps(prior, sort_keys=True).encode()).hexdigest()[:16]
 
 
+#: the smallest population SD (log scale: 0.1 %): a spread the data cannot tell from none
+MIN_SPREAD = 1e-3
+
+
+def _reml_spread(y: np.ndarray, s2: np.ndarray, floor: float) -> float:
+    """The REML estimate of ``tau`` in ``y_i ~ N(mu, tau^2 + s_i^2)`` (``mu`` profiled out by GLS)."""
+    from scipy.optimize import minimize_scalar
+
+    def negative(log_tau):
+        w = 1.0 / (math.exp(2 * log_tau) + s2)
+        mu = float((w * y).sum() / w.sum())
+        return 0.5 * float(np.sum(np.log(1.0 / w) + w * (y - mu) ** 2) + math.log(w.sum()))
+
+    spread = max(float(np.std(y)), 10 * floor)
+    best = minimize_scalar(negative, bounds=(math.log(floor), math.log(10 * spread)), method="bounded",
+                           options={"xatol": 1e-6})
+    return float(math.exp(best.x)) if negative(best.x) <= negative(math.log(floor)) else floor
+
+
+def data_only(record: dict, prior: dict) -> dict:
+    """A subject's data-only estimate of each personal parameter, ``label -> (y, s^2)``, from its Laplace
+    posterior under ``prior``: the posterior precision ``F = V^-1`` is the data's ``F_d`` plus the prior's
+    diagonal ``P``, so ``S = F_d^-1`` and ``y = S (F m - P mu_p)`` (exact for a linear model; the posterior
+    correlations between a subject's parameters are kept).  A parameter the subject's data alone leave
+    undetermined (``F_d`` singular in a direction it loads on) has no data-only estimate."""
+    post = record.get("posterior")
+    if not post or not post["labels"]:
+        return {}
+    labels = post["labels"]
+    V, m = np.array(post["covariance"], float), np.array(post["mean"], float)
+    try:
+        F = np.linalg.inv(V)
+    except np.linalg.LinAlgError:
+        return {}
+    P = np.array([1.0 / prior[n]["sd"] ** 2 if n in prior else 0.0 for n in labels])
+    mu_p = np.array([prior[n]["mean"] if n in prior else 0.0 for n in labels])
+    Fd = 0.5 * (F + F.T) - np.diag(P)
+    lam, Q = np.linalg.eigh(Fd)
+    keep = lam > 1e-8 * max(lam.max(), 1e-300)
+    S = (Q[:, keep] / lam[keep]) @ Q[:, keep].T
+    y = S @ (F @ m - P * mu_p)
+    undetermined = (Q[:, ~keep] ** 2).sum(axis=1)
+    return {n: (float(y[i]), float(S[i, i])) for i, n in enumerate(labels)
+            if n in prior and undetermined[i] < 1e-6 and S[i, i] > 0}
+
+
 def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
-    """One EM step (module docstring): the new prior and, per label, the population estimate
-    (mean, SD, SE of the mean, shrinkage, subjects) from the personal results fitted under ``prior``."""
-    new, estimate = {}, {}
+    """The population prior re-estimated from the personal results fitted under ``prior``; and per label
+    the estimate (mean, SD, SE of the mean, shrinkage, subjects).
+
+    Each subject's Laplace posterior is turned back into its data-only estimates ``y_i`` of variance
+    ``s_i^2`` (:func:`data_only`); per parameter, ``tau`` is then the REML estimate of the normal
+    random-effects model ``y_i ~ N(mu, tau^2 + s_i^2)`` and ``mu`` its GLS mean, of variance
+    ``1 / sum 1 / (tau^2 + s_i^2)``.  This is the fixed point the iterative two-stage EM (module
+    docstring) approaches, reached in one step for a linear model instead of the EM's slow approach
+    where the data leave the spread loosely determined.  The population parameters are independent.
+    """
     ok = [r for r in records if r["status"] == "converged"]
+    estimates = [data_only(r, prior) for r in ok]
+    new, estimate = {}, {}
     for label, pr in prior.items():
-        m, v, s2 = [], [], []
-        for r in ok:
-            p = r["parameters"][label]
-            value = p["value"]
-            if pr["log"] and value <= 0:
-                continue
-            m.append(math.log(value) if pr["log"] else value)
-            se = p["standard_error"]
-            if se is None:
-                vi = pr["sd"] ** 2  # at a bound: the data leave it where the prior put it
-            else:
-                vi = (se / value) ** 2 if pr["log"] else se ** 2
-            vi = min(vi, pr["sd"] ** 2)
-            v.append(vi)
-            # the data-only variance behind the posterior: 1/v = 1/s^2 + 1/tau^2
-            inv = 1.0 / vi - 1.0 / pr["sd"] ** 2
-            s2.append(1.0 / inv if inv > 1e-12 / pr["sd"] ** 2 else math.inf)
-        if len(m) < 2:
+        floor = MIN_SPREAD if pr["log"] else MIN_SPREAD * max(abs(pr["mean"]), 1e-6)
+        pairs = [e[label] for e in estimates if label in e]
+        modes = np.array([math.log(r["parameters"][label]["value"]) if pr["log"] else r["parameters"][label]["value"]
+                          for r in ok if r["parameters"][label]["value"] > 0 or not pr["log"]])
+        if len(pairs) < 2:
             new[label], estimate[label] = dict(pr), None
             continue
-        m, v = np.array(m), np.array(v)
-        mu = float(m.mean())
-        tau = float(math.sqrt(max(float(np.mean((m - mu) ** 2 + v)), 1e-12)))
-        weights = np.array([1.0 / (tau ** 2 + x) for x in s2])
-        se_mu = float(1.0 / math.sqrt(weights.sum()))
-        shrinkage = float(1.0 - np.std(m - mu) / tau) if tau > 0 else float("nan")
-        informative = int(sum(1 for x in s2 if math.isfinite(x) and x < tau ** 2))
+        y, s2 = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+        tau = _reml_spread(y, s2, floor)
+        w = 1.0 / (tau ** 2 + s2)
+        mu = float((w * y).sum() / w.sum())
         new[label] = {"log": pr["log"], "mean": mu, "sd": tau}
-        estimate[label] = {"mean": mu, "sd": tau, "se_mean": se_mu, "shrinkage": shrinkage, "subjects": len(m),
-                           "subjects_data_dominate": informative}
+        estimate[label] = {"mean": mu, "sd": tau, "se_mean": float(1.0 / math.sqrt(w.sum())),
+                           "shrinkage": float(1.0 - np.std(modes) / pr["sd"]),
+                           "subjects": int(modes.size), "subjects_informative": len(pairs),
+                           "subjects_data_dominate": int(np.sum(s2 < tau ** 2)), "at_floor": tau <= floor * 1.0001}
     return new, estimate
 
 
-def prior_change(old: dict, new: dict) -> float:
-    """Largest move of a population mean or SD, in units of the SD."""
+def prior_change(old: dict, new: dict, estimate: dict) -> float:
+    """Largest move of a population mean or SD, in units of its SD (or of the mean's SE, where larger)."""
     worst = 0.0
     for label, o in old.items():
-        n = new[label]
-        worst = max(worst, abs(n["mean"] - o["mean"]) / o["sd"], abs(n["sd"] - o["sd"]) / o["sd"])
+        n, e = new[label], estimate.get(label)
+        unit = max(o["sd"], e["se_mean"] if e else 0.0)
+        worst = max(worst, abs(n["mean"] - o["mean"]) / unit, abs(n["sd"] - o["sd"]) / unit)
     return worst
 
 
@@ -275,6 +315,25 @@ def personal_free(tmpl: Template, subject_id: str, prior: dict | None) -> list[F
     return free + [replace(f, subject=subject_id) for f in tmpl.own]
 
 
+def _posterior(result, prior: dict) -> dict:
+    """The Laplace posterior of the parameters with a standard error, in ``u`` units (``ln value`` for a
+    log-normal prior): labels, mode and covariance."""
+    by_label = {e.parameter.label: e for e in result.estimates}
+    labels = [label for label in result.correlation_labels if by_label[label].standard_error is not None]
+    names, mean, sd = [], [], []
+    for label in labels:
+        e = by_label[label]
+        name = _label(e.parameter)
+        log = prior.get(name, {}).get("log", False)
+        names.append(name)
+        mean.append(math.log(e.value) if log else e.value)
+        sd.append(e.standard_error / abs(e.value) if log else e.standard_error)
+    index = [result.correlation_labels.index(label) for label in labels]
+    c = np.asarray(result.correlation)[np.ix_(index, index)] if index else np.zeros((0, 0))
+    cov = c * np.outer(sd, sd)
+    return {"labels": names, "mean": [float(x) for x in mean], "covariance": cov.tolist()}
+
+
 def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
     """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record."""
     start = time.perf_counter()
@@ -293,6 +352,7 @@ def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: in
         parameters[_label(f)] = {"name": f.name, "muscle": f.muscle, "value": e.value,
                                  "standard_error": e.standard_error, "at_bound": e.at_bound, "reason": e.reason,
                                  "sharing": "personal" if _key(f) in personal else "per_subject", **e.interval()}
+    posterior = _posterior(result, prior) if prior is not None else None
     rms = {}
     for task in ALL_TASKS:
         if task in subject.data.task_set:
@@ -301,7 +361,7 @@ def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: in
     return {**record, "status": "converged" if result.success else "not_converged",
             "reason": None if result.success else result.status, "ipopt_status": result.status,
             "iterations": result.iterations, "cost": result.cost, "wall_time_s": time.perf_counter() - start,
-            "parameters": parameters, "rms_Nm": rms,
+            "parameters": parameters, "posterior": posterior, "rms_Nm": rms,
             "identifiable_from_data_alone": bool(info.identifiable) if info is not None else None,
             "not_identifiable_alone": [d["combination"] for d in (info.directions if info else [])
                                        if not d["identifiable"]]}
@@ -440,9 +500,9 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
         for name in (STATE_FILE, "cohort.csv", "population.json"):
             (out / name).unlink(missing_ok=True)
         if (out / "subjects").is_dir():
-            for f in (out / "subjects").iterdir():
+            for f in (out / "subjects").glob("*.json"):
                 f.unlink()
-    (out / "subjects").mkdir(parents=True, exist_ok=True)
+    open_growing_folder(out / "subjects", "cohort-subjects")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     if state is None or "population_stage" not in state:
         say(f"population stage: {spec.name} on {len(population_subjects(spec, subjects))} subjects")
@@ -484,7 +544,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
             progress.close()
             ordered = [records[s.id] for s in subjects]
             new, estimate = update_prior(prior, ordered)
-            change = prior_change(prior, new)
+            change = prior_change(prior, new, estimate)
             settled = change < settings.tolerance
             last = settled or r >= settings.rounds
             rounds.append({"round": r, "prior": prior, "estimate": estimate, "change_in_sd": change,
