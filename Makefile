@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations loop stretch pee-leg anatomical-leg test test-fast bench subjects clean
+.PHONY: demo moments calibrations loop stretch pee-leg anatomical-leg cohort test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -76,6 +76,14 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_fit.py
 	$(BIN)/python bench/bench_coverage.py
 	$(BIN)/python bench/bench_stretch.py
+	$(BIN)/python bench/bench_cohort.py
+
+# A generated cohort of 200 subjects (default population) calibrated with problems/cohort.toml on a
+# local Dask cluster: about a minute on 2 cores.
+cohort: $(BIN)/.installed
+	$(BIN)/myocal synth --out results/synth_cohort --n-subjects 200 --seed 1
+	$(BIN)/myocal cohort problems/cohort.toml --out results/cohort
+	@echo "open results/cohort/report.md; truth: results/synth_cohort/population_truth.csv"
 
 # Rebuild subjects/ from data/anderson2007/ (the shipped files are its output).
 subjects: $(BIN)/.installed
