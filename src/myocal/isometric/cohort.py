@@ -423,6 +423,20 @@ class _Runner:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+        # distributed keeps an offload thread alive after the client is gone; a process with other
+        # threads runs myocal's forked solves serially (forking a threaded process is unsafe), so a
+        # later fit in the same Python session would lose its parallel starts: replace the executor
+        # with a fresh one (its thread starts only if Dask is used again)
+        try:
+            from concurrent.futures import ThreadPoolExecutor
+
+            import distributed.utils as dask_utils
+
+            old, dask_utils._offload_executor = dask_utils._offload_executor, ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="Dask-Offload")
+            old.shutdown(wait=True)
+        except (ImportError, AttributeError):
+            pass
 
 
 class _Progress:
