@@ -79,7 +79,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_cohort.py
 
 # A generated cohort of 200 subjects (default population) calibrated with problems/cohort.toml on a
-# local Dask cluster: about a minute on 2 cores.
+# local Dask cluster: about 30 s on 2 cores.
 cohort: $(BIN)/.installed
 	$(BIN)/myocal synth --out results/synth_cohort --n-subjects 200 --seed 1
 	$(BIN)/myocal cohort problems/cohort.toml --out results/cohort

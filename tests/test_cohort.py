@@ -306,3 +306,36 @@ def test_personal_outside_a_cohort_is_per_subject(tmp_path):
     ident = resolve(load_problem(_problem(tmp_path, 2.0)), [tmp_path / "s"])
     strength = [f for f in ident.free if f.name == "strength_scale"]
     assert [f.subject for f in strength] == ["synth00", "synth01"] and not any(f.has_prior for f in strength)
+
+
+def test_a_template_nlp_serves_every_subject_with_the_plain_result(tmp_path):
+    """The workers' NLP built once (the subject's data as NLP parameters) gives each subject the result of
+    its own NLP, and refuses a subject measured in other tasks."""
+    from myocal.isometric.cohort import initial_prior, personal_free, population_spec
+    from myocal.isometric.identification import (Identification, bind, compiled_from_template, resolve,
+                                                 solve)
+
+    _synth(tmp_path / "s", 3, 2, 2.0, 3)
+    spec = load_problem(_problem(tmp_path, 2.0))
+    subjects = load_subjects([tmp_path / "s"])
+    ident = resolve(population_spec(spec), [tmp_path / "s"])
+    stage = {"subject_paths": [str(s.path) for s in subjects], "noise_variance": None,
+             "parameters": [{"label": f.label, "value": f.start} for f in ident.free]}
+    tmpl = template(spec, stage)
+    prior = initial_prior(tmpl, 0.2)
+    templates = {}
+    for s in subjects:
+        plain = solve(Identification(tmpl.spec, tmpl.leg, [s], personal_free(tmpl, s.id, prior)), verbose=False,
+                      workers=1)
+        shared = Identification(tmpl.spec, tmpl.leg, [s], personal_free(tmpl, s.id, prior))
+        compiled_from_template(shared, templates)
+        result = solve(shared, verbose=False, workers=1)
+        assert result.success and result.iterations == plain.iterations
+        for a, b in zip(result.estimates, plain.estimates):
+            assert a.value == pytest.approx(b.value, rel=1e-12)
+            assert a.standard_error == pytest.approx(b.standard_error, rel=1e-9)
+    assert len(templates) == 1  # one build for the three subjects
+    other = load_subjects([_synth(tmp_path / "o", 1, 2, 2.0, 2)])[0]
+    with pytest.raises(ValueError, match="other tasks"):
+        bind(next(iter(templates.values())), Identification(tmpl.spec, tmpl.leg, [other],
+                                                           personal_free(tmpl, other.id, prior)))

@@ -42,7 +42,7 @@ import numpy as np
 from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
-from .identification import FreeParameter, Identification, resolve, solve
+from .identification import FreeParameter, Identification, compiled_from_template, resolve, solve
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
 
@@ -334,6 +334,10 @@ def _posterior(result, prior: dict) -> dict:
     return {"labels": names, "mean": [float(x) for x in mean], "covariance": cov.tolist()}
 
 
+#: this process's template NLPs (a Dask worker keeps them for every subject and round it is given)
+_TEMPLATES: dict = {}
+
+
 def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
     """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record."""
     start = time.perf_counter()
@@ -341,6 +345,7 @@ def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: in
               "prior": prior}
     try:
         ident = Identification(tmpl.spec, tmpl.leg, [subject], personal_free(tmpl, subject.id, prior))
+        compiled_from_template(ident, _TEMPLATES)
         result = solve(ident, verbose=False, workers=1, noise_variance=tmpl.noise_variance)
     except (ConvergenceError, InputError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
         return {**record, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",

@@ -307,6 +307,31 @@ class Assembly:
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
     jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx), built on first use
     pair_muscle: np.ndarray = None  #: muscle name of each (data point, muscle) pair
+    #: the data of a template's subject (:func:`bind`), appended to the NLP parameter; empty otherwise
+    data: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: Ipopt solvers by options, created on first use; shared by the assemblies bound from one template
+    solvers: dict = field(default_factory=dict)
+    template: "Assembly | None" = None  #: the template this assembly was bound from
+    structure: tuple | None = None  #: a template's :func:`structure_key`
+
+
+class _DataSymbols:
+    """A template's subject data as symbols (:func:`assemble` with ``template=True``): the height
+    factor, the postures, the measured moments and the weights of ``n`` points."""
+
+    def __init__(self, n: int):
+        self.factor = ca.SX.sym("height_factor")
+        self.q = ca.SX.sym("q", n, 3)
+        self.measured = ca.SX.sym("measured", n)
+        self.weights = ca.SX.sym("weights", n)
+        self.vector = ca.vertcat(self.factor, ca.vec(self.q), self.measured, self.weights)
+
+
+def subject_data(ident: "Identification", subject: Subject) -> np.ndarray:
+    """The numbers :class:`_DataSymbols` stand for, for ``subject`` (in the same order)."""
+    data = subject.data
+    return np.concatenate([[subject.height_m / ident.leg.height_m], data.postures_rad.ravel(order="F"),
+                           data.moment_Nm, task_weights(subject, ident.spec.weighting, ident.spec)])
 
 
 class _Symbols:
@@ -345,10 +370,10 @@ class _Pairs:
     muscle: list = field(default_factory=list)  #: muscle name of each pair
 
 
-def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject) -> list:
+def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject, factor=None) -> list:
     """The Hill parameter column (CasADi) of every muscle for ``subject``: free values, effects,
     lengths scaled to the subject's height, Fmax by its strength scale."""
-    factor = subject.height_m / ident.leg.height_m
+    factor = subject.height_m / ident.leg.height_m if factor is None else factor
     strength = sym.value(STRENGTH_SCALE, None, subject.id, 1.0)
     ranges = ident.joint_ranges()
     columns = []
@@ -365,20 +390,22 @@ def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject) -> l
     return columns
 
 
-def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: int, subject: Subject) -> None:
+def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: int, subject: Subject,
+                 symbols: _DataSymbols | None = None) -> None:
     """Every data point of ``subject``: its force-carrying muscles as pairs, and its moment terms."""
     effects, ranges = ident.effects, ident.joint_ranges()
     # Inactive muscles carry force only through the PEE (or an effect that activates them);
     # otherwise their equilibrium force is exactly zero and they are left out.
     antagonists_act = ident.spec.options.parallel_elastic or any(e.activates_antagonists() for e in effects)
-    columns = _muscle_columns(ident, sym, subject)
-    scaled = ident.leg.scaled_to_height(subject.height_m)
+    columns = _muscle_columns(ident, sym, subject, symbols.factor if symbols is not None else None)
+    # a template scales the reference paths by its symbolic height factor (every length x factor)
+    scaled = ident.leg.scaled_to_height(subject.height_m) if symbols is None else ident.leg
     data = subject.data
     offset = len(pairs.measured)
     for i, task in enumerate(data.tasks):
         activations = scaled.activations(task)
         j_axis = task.joint_index
-        q = ca.DM(data.postures_rad[i])
+        q = ca.DM(data.postures_rad[i]) if symbols is None else symbols.q[i, :].T
         ctx = Context(subject=subject, task=task, joint_ranges=ranges)
         for e in effects:
             q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
@@ -389,6 +416,8 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
             mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
             r0 = ca.DM(muscle.path.moment_arms)
             lm, r = muscle.path.symbolic(q)
+            if symbols is not None:
+                lm, r = symbols.factor * lm, symbols.factor * r
             a = activations[m]
             for e in effects:
                 if e.changes_path():
@@ -415,15 +444,26 @@ def _row(values) -> ca.SX:
     return ca.horzcat(*[v if isinstance(v, ca.SX) else ca.SX(v) for v in values])
 
 
-def assemble(ident: Identification) -> Assembly:
+def assemble(ident: Identification, template: bool = False) -> Assembly:
     """Build the NLP: decision variables ``[z; lce]``; its parameter is ``[mask; prior_weight; prior_mean_z]``
     (:func:`nlp_parameters`): ``mask`` multiplies each point's error (1 = fit it, 0 = hold it out), and the
     prior terms add ``0.5 sum (prior_weight (u - prior_mean_z))^2`` with ``u = z``, or ``u = ln z`` for a
-    log-normal prior (``prior_log``)."""
+    log-normal prior (``prior_log``).
+
+    ``template=True`` (one subject, no effects): the subject's data (height, postures, moments,
+    weights) are symbols appended to the NLP parameter, so that the same NLP and its solvers serve
+    every subject measured in the same tasks (:func:`bind`); the assembly returned is the one bound
+    to this subject.
+    """
+    symbols = None
+    if template:
+        if len(ident.subjects) != 1 or ident.effects:
+            raise ValueError("a template NLP is built for one subject without effects")
+        symbols = _DataSymbols(len(ident.subjects[0].data))
     sym = _Symbols(ident)
     pairs = _Pairs()
     for s_index, subject in enumerate(ident.subjects):
-        _add_subject(pairs, ident, sym, s_index, subject)
+        _add_subject(pairs, ident, sym, s_index, subject, symbols)
     n_points, K = len(pairs.measured), len(pairs.columns)
     lce = ca.SX.sym("lce", K)
     P, a_row, lm_row = ca.horzcat(*pairs.columns), _row(pairs.a), _row(pairs.lm)
@@ -434,28 +474,108 @@ def assemble(ident: Identification) -> Assembly:
         moment[i] = moment[i] + (c * force[k] if k is not None else c)
     moment = ca.vertcat(*[m if isinstance(m, ca.SX) else ca.SX(m) for m in moment])
     measured, weights = np.array(pairs.measured), np.array(pairs.weights)
-    error = weights * (moment - measured)
+    error = weights * (moment - measured) if symbols is None else symbols.weights * (moment - symbols.measured)
     mask = ca.SX.sym("mask", n_points)
     prior_weight, prior_mean = ca.SX.sym("prior_weight", len(ident.free)), ca.SX.sym("prior_mean", len(ident.free))
     x = ca.vertcat(sym.z, lce)
     g = residual.T
     # log-normal priors act on ln z (= ln value - ln scale); whether a parameter has one is structure
     u = ca.vertcat(*[ca.log(sym.z[j]) if f.prior_log else sym.z[j] for j, f in enumerate(ident.free)])
-    pair_inputs_fn = ca.Function("pair_inputs", [sym.z], [a_row, lm_row, P])
+    data = [] if symbols is None else [symbols.vector]
+    nlp = {"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (u - prior_mean)),
+           "g": g, "p": ca.vertcat(mask, prior_weight, prior_mean, *data)}
+    functions = {
+        "moment_fn": ca.Function("moments", [x, *data], [moment]),
+        "error_fn": ca.Function("errors", [x, *data], [error]),
+        "constraint_fn": ca.Function("equilibria", [x, *data], [g]),
+        "parameter_fn": ca.Function("pair_parameters", [sym.z, *data], [P]),
+        "pair_inputs_fn": ca.Function("pair_inputs", [sym.z, *data], [a_row, lm_row, P])}
+    if symbols is not None:
+        shell = Assembly(nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=None, ubx=None, x0=None, measured=None,
+                         weights=None, point_subject=None, pair_a=None, pair_lm=None, start_converged=False,
+                         pair_muscle=np.array(pairs.muscle), data=subject_data(ident, ident.subjects[0]),
+                         structure=structure_key(ident), **functions)
+        return bind(shell, ident)
     z0 = np.array([fr.start / fr.scale for fr in ident.free])
-    a0, lm0, P0 = (np.asarray(v) for v in pair_inputs_fn(z0))
+    a0, lm0, P0 = (np.asarray(v) for v in functions["pair_inputs_fn"](z0))
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
     return Assembly(
-        nlp={"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (u - prior_mean)),
-             "g": g, "p": ca.vertcat(mask, prior_weight, prior_mean)}, n_free=len(ident.free), n_lce=K,
+        nlp=nlp, n_free=len(ident.free), n_lce=K,
         lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
         ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
         x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
-        moment_fn=ca.Function("moments", [x], [moment]), error_fn=ca.Function("errors", [x], [error]),
-        constraint_fn=ca.Function("equilibria", [x], [g]), parameter_fn=ca.Function("pair_parameters", [sym.z], [P]),
         point_subject=np.array(pairs.point_subject), measured=measured, weights=weights,
         pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
-        pair_inputs_fn=pair_inputs_fn, pair_muscle=np.array(pairs.muscle))
+        pair_muscle=np.array(pairs.muscle), **functions)
+
+
+class _Bound:
+    """A template's function with the subject's data filled in: ``f(x) = template_f(x, data)``."""
+
+    def __init__(self, function: ca.Function, data: np.ndarray):
+        self.function, self.data = function, data
+
+    def __call__(self, *args):
+        return self.function(*args, self.data)
+
+
+def bind(template: Assembly, ident: Identification) -> Assembly:
+    """The assembly of ``ident`` (one subject, the template's tasks and free parameters) from a template
+    built by ``assemble(..., template=True)``: the same NLP and solvers, the subject's data as its
+    parameter, its own bounds and start."""
+    if template.template is not None:
+        template = template.template
+    subject = ident.subjects[0]
+    data = subject_data(ident, subject)
+    if structure_key(ident) != template.structure:
+        raise ValueError(f"subject {subject.id} was measured in other tasks (or has other free parameters) than "
+                         "the template's")
+    bound = {name: _Bound(getattr(template, name), data)
+             for name in ("moment_fn", "error_fn", "constraint_fn", "parameter_fn", "pair_inputs_fn")}
+    z0 = np.array([fr.start / fr.scale for fr in ident.free])
+    a0, lm0, P0 = (np.asarray(v) for v in bound["pair_inputs_fn"](z0))
+    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
+    eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
+    K = template.n_lce
+    return Assembly(
+        nlp=template.nlp, n_free=template.n_free, n_lce=K,
+        lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
+        ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
+        x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
+        point_subject=np.zeros(len(subject.data), dtype=int), measured=np.asarray(subject.data.moment_Nm, float),
+        weights=task_weights(subject, ident.spec.weighting, ident.spec), pair_a=a0.ravel(), pair_lm=lm0.ravel(),
+        start_converged=bool(eq.converged.all()), pair_muscle=template.pair_muscle, data=data,
+        solvers=template.solvers, template=template, **bound)
+
+
+#: templates kept per process by :func:`compiled_from_template` (the oldest dropped beyond this)
+MAX_TEMPLATES = 64
+
+
+def structure_key(ident: Identification) -> tuple:
+    """What a template NLP of a one-subject identification depends on besides the subject's data: the
+    leg and model options, the tasks of its points in order, the free parameters' kind and scale."""
+    import hashlib
+
+    subject = ident.subjects[0]
+    leg = hashlib.sha256(repr((ident.leg, ident.spec.options)).encode()).hexdigest()
+    return (leg, tuple((type(t).__name__, t.value) for t in subject.data.tasks),
+            tuple((f.name, f.muscle, f.prior_log, f.scale) for f in ident.free))
+
+
+def compiled_from_template(ident: Identification, templates: dict) -> Assembly:
+    """The assembly of a one-subject identification, bound from the template of its structure in
+    ``templates`` (built from this subject and added when there is none): a cohort's workers build the NLP
+    and its solvers once and reuse them for every subject measured the same way."""
+    key = structure_key(ident)
+    template = templates.get(key)
+    asm = assemble(ident, template=True) if template is None else bind(template, ident)
+    templates[key] = asm.template
+    while len(templates) > MAX_TEMPLATES:
+        templates.pop(next(iter(templates)))
+    ident._cache.clear()
+    ident._cache.update(assembly=asm, fingerprint=_fingerprint(ident))
+    return asm
 
 
 def _fingerprint(ident: Identification) -> tuple:
@@ -479,11 +599,12 @@ def compiled(ident: Identification) -> Assembly:
 
 
 def _solver(ident: Identification, asm: Assembly, options: dict):
-    """An Ipopt solver of the NLP for these options, created once per identification."""
-    key = ("solver", tuple(sorted((k, repr(v)) for k, v in options.items())))
-    if key not in ident._cache:
-        ident._cache[key] = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
-    return ident._cache[key]
+    """An Ipopt solver of the NLP for these options, created once per assembly (and so per
+    identification, or per template for the assemblies bound from one)."""
+    key = tuple(sorted((k, repr(v)) for k, v in options.items()))
+    if key not in asm.solvers:
+        asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+    return asm.solvers[key]
 
 
 def equilibrium_start(ident: Identification, asm: Assembly, z) -> np.ndarray | None:
@@ -590,6 +711,13 @@ class FitResult:
 
 
 def _jacobian_functions(asm: Assembly) -> tuple:
+    if asm.jacobian_fns is None and asm.template is not None:
+        t = asm.template
+        if t.jacobian_fns is None:  # once per template, with the data as an input
+            xs, ds = ca.SX.sym("x", asm.lbx.size), ca.SX.sym("data", asm.data.size)
+            t.jacobian_fns = (ca.Function("jerr", [xs, ds], [ca.jacobian(t.error_fn(xs, ds), xs)]),
+                              ca.Function("jg", [xs, ds], [ca.jacobian(t.constraint_fn(xs, ds), xs)]))
+        asm.jacobian_fns = tuple(_Bound(f, asm.data) for f in t.jacobian_fns)
     if asm.jacobian_fns is None:
         xs = ca.SX.sym("x", asm.lbx.size)
         # sparse: each error depends on the few equilibria of its data point
@@ -756,7 +884,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     # with a declared noise the cost is already a chi-square: the priors enter at once; otherwise
     # the noise variance that weighs them comes from a first, prior-free fit
     known = noise_variance is not None and not declared
-    p = nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known)
+    p = np.concatenate([nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known),
+                        asm.data])
     starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, p, verbose, workers, meanwhile,
                                                    timing)
     # the time of the identification, not of the caller's ``meanwhile`` work
@@ -770,7 +899,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         prior_stage = {"status": best_entry["status"], "cost": best_entry["cost"],
                        "noise_sd_weighted": float(np.sqrt(noise_variance))}
         warm = _solver(ident, asm, _ipopt_options(ident, ipopt_options, verbose, warm=True))
-        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=nlp_parameters(free, mask, noise_variance))
+        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=np.concatenate([nlp_parameters(free, mask, noise_variance), asm.data]))
         stats = warm.stats()
         x = np.asarray(sol["x"]).ravel()
         best_entry = {**best_entry, "status": str(stats.get("return_status", "unknown")), "cost": float(sol["f"]),
@@ -851,7 +980,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
         raise ValueError("profile_likelihood needs an analysed fit with a noise estimate")
     free, mask = ident.free, result.mask
     prior_variance = 1.0 if result.prior_stage is None else result.prior_stage["noise_sd_weighted"] ** 2
-    p = nlp_parameters(free, mask, prior_variance)
+    p = np.concatenate([nlp_parameters(free, mask, prior_variance), asm.data])
     s2, best = info.noise_variance, result.cost
     threshold = CHI2_95
     if not ident.spec.noise_declared and info.dof > 0:
