@@ -339,3 +339,32 @@ def test_a_template_nlp_serves_every_subject_with_the_plain_result(tmp_path):
     with pytest.raises(ValueError, match="other tasks"):
         bind(next(iter(templates.values())), Identification(tmpl.spec, tmpl.leg, [other],
                                                            personal_free(tmpl, other.id, prior)))
+
+
+@pytest.mark.slow
+def test_a_failing_subject_is_recorded_and_the_others_go_on(tmp_path):
+    """A subject whose fit raises in the worker (here: no data at all) becomes a ``failed`` record with the
+    reason; the subjects before and after it are fitted."""
+    from dataclasses import replace as dc_replace
+
+    from myocal.isometric.cohort import _Runner, initial_prior, population_spec
+    from myocal.isometric.identification import resolve
+
+    _synth(tmp_path / "s", 2, 4, 2.0, 2)
+    spec = load_problem(_problem(tmp_path, 2.0))
+    subjects = load_subjects([tmp_path / "s"])
+    ident = resolve(population_spec(spec), [tmp_path / "s"])
+    tmpl = template(spec, {"subject_paths": [str(s.path) for s in subjects], "noise_variance": None,
+                           "parameters": [{"label": f.label, "value": f.start} for f in ident.free]})
+    prior = initial_prior(tmpl, 0.2)
+    broken = dc_replace(subjects[0], id="broken", data=None)
+    records = []
+    runner = _Runner(1)
+    try:
+        runner.map(tmpl, [(subjects[0], prior, 0), (broken, prior, 0), (subjects[1], prior, 0)], records.append)
+    finally:
+        runner.close()
+    by_id = {r["subject"]: r for r in records}
+    assert set(by_id) == {"synth00", "synth01", "broken"}
+    assert by_id["broken"]["status"] == "failed" and "AttributeError" in by_id["broken"]["reason"]
+    assert by_id["synth00"]["status"] == by_id["synth01"]["status"] == "converged"
