@@ -78,10 +78,10 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_stretch.py
 	$(BIN)/python bench/bench_cohort.py
 
-# A generated cohort of 200 subjects (default population) calibrated with problems/cohort.toml on a
+# A generated cohort of 200 subjects (problems/populations/strength_and_slack.toml) calibrated with problems/cohort.toml on a
 # local Dask cluster: about 30 s on 2 cores.
 cohort: $(BIN)/.installed
-	$(BIN)/myocal synth --out results/synth_cohort --n-subjects 200 --seed 1
+	$(BIN)/myocal synth --out results/synth_cohort --n-subjects 200 --seed 1 --population problems/populations/strength_and_slack.toml
 	$(BIN)/myocal cohort problems/cohort.toml --out results/cohort
 	@echo "open results/cohort/report.md; truth: results/synth_cohort/population_truth.csv"
 

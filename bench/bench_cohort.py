@@ -1,7 +1,7 @@
 """Throughput of ``myocal cohort`` (issue 15): subjects per second with 1 and 2 Dask workers, and the
 time per subject from 50 to 1 000 generated subjects.
 
-The subjects come from ``myocal synth`` (default population, 2 N m noise, 7 points per sweep: 126
+The subjects come from ``myocal synth`` (problems/populations/strength_and_slack.toml, 2 N m noise, 7 points per sweep: 126
 points each); the problem is ``problems/cohort.toml`` (8 shared widths from a 20-subject population
 stage, 9 personal parameters per subject).  One personal round is timed (every subject fitted once
 under the population stage's prior), after a warm-up that starts the workers, so the numbers are the
@@ -31,7 +31,8 @@ TARGETS = []
 
 
 def synth(folder: Path, n: int) -> Path:
-    assert main(["synth", "--out", str(folder), "--n-subjects", str(n), "--seed", "1", "--noise-sd", "2"]) == 0
+    assert main(["synth", "--out", str(folder), "--n-subjects", str(n), "--seed", "1", "--noise-sd", "2",
+                 "--population", str(ROOT / "problems" / "populations" / "strength_and_slack.toml")]) == 0
     return folder
 
 

@@ -59,7 +59,8 @@ def median_time(action, repeats: int = 3) -> tuple[float, object]:
 
 
 def synthetic(folder: Path, n: int, seed: int = 0, points: int = 5) -> Path:
-    """``n`` generated subjects of the published model (PEE off), as ``myocal synth`` writes them."""
+    """``n`` generated subjects of the published model (PEE off), in the subject format: strength scale
+    uniform 0.6-1.1 (``random_subjects``), every other parameter the published one."""
     _, leg = parameter_set("published")
     rng = np.random.default_rng(seed)
     subjects = random_subjects(n, rng, noise_sd_Nm=2.0)

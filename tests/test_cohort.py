@@ -1,8 +1,8 @@
 """Cohort calibration (``myocal cohort``): population recovery, shrinkage, resume, a Dask scheduler.
 
-The generated cohorts come from ``myocal synth`` with the default population (strength scale
-0.85 +- 0.15, SEE slack lengths +- 4 %, log-normal), so every subject's truth is known
-(``population_truth.csv``) and so is the population's.
+The generated cohorts come from ``myocal synth`` with problems/populations/strength_and_slack.toml
+(strength scale 0.85 +- 0.15, SEE slack lengths +- 4 %, log-normal), so every subject's truth is
+known (``population_truth.csv``) and so is the population's.
 """
 
 from __future__ import annotations
@@ -25,11 +25,12 @@ from myocal.body.parameter_sets import parameter_set
 from myocal.cli import main
 from myocal.errors import InputError
 from myocal.isometric.cohort import data_only, fit_subject, template, update_prior
-from myocal.isometric.population import DEFAULT_POPULATION, load_population
+from myocal.isometric.population import load_population
 from myocal.isometric.problem import load_problem
 from myocal.isometric.subjects import load_subjects
 
 ROOT = Path(__file__).resolve().parents[1]
+POPULATION = ROOT / "problems" / "populations" / "strength_and_slack.toml"
 MYOCAL = [sys.executable, "-m", "myocal.cli"]
 
 
@@ -47,7 +48,7 @@ def _problem(tmp: Path, noise_sd: float, rounds: int = 10, tolerance: float = 0.
 
 def _synth(folder: Path, n: int, seed: int, noise_sd: float, points: int) -> Path:
     assert main(["synth", "--out", str(folder), "--n-subjects", str(n), "--seed", str(seed), "--noise-sd",
-                 str(noise_sd), "--points", str(points)]) == 0
+                 str(noise_sd), "--points", str(points), "--population", str(POPULATION)]) == 0
     return folder
 
 
@@ -72,15 +73,14 @@ def noisy_cohort(tmp_path_factory):
 def test_population_means_recovered_within_their_intervals(noisy_cohort):
     _, _, _, out = noisy_cohort
     pop = json.loads((out / "population.json").read_text())
-    truth = {p.label: p for p in load_population(DEFAULT_POPULATION, lambda n: parameter_set(n or "published")[1])
+    truth = {p.label: p for p in load_population(POPULATION, lambda n: parameter_set(n or "published")[1])
              .parameters}
     assert pop["settled"], pop["history"][-1]
     inside, z = 0, []
     for p in pop["personal"]:
         t = truth[p["label"]]
         assert p["scale"] == "log"
-        se = (p["log_mean_ci95_upper"] - p["log_mean_ci95_lower"]) / (2 * 1.959963984540054)
-        z.append((p["log_mean"] - t.log_mean) / se)
+        z.append((p["log_mean"] - t.log_mean) / p["log_mean_se"])
         inside += p["median_ci95_lower"] <= math.exp(t.log_mean) <= p["median_ci95_upper"]
         if p["subjects_data_dominate"] >= 15:
             # where the subjects' data determine their values the spread is found too: 20 subjects give
@@ -368,3 +368,37 @@ def test_a_failing_subject_is_recorded_and_the_others_go_on(tmp_path):
     assert set(by_id) == {"synth00", "synth01", "broken"}
     assert by_id["broken"]["status"] == "failed" and "AttributeError" in by_id["broken"]["reason"]
     assert by_id["synth00"]["status"] == by_id["synth01"]["status"] == "converged"
+
+
+def test_population_stage_on_declared_ids_in_any_order_and_a_shared_strength_is_kept(tmp_path):
+    """The stage's subjects named in another order than the cohort's; a shared strength scale is baked
+    into every Fmax of the personal stage."""
+    from myocal.isometric.cohort import run_population_stage
+
+    _synth(tmp_path / "s", 3, 6, 2.0, 2)
+    problem = _problem(tmp_path, 2.0)
+    text = problem.read_text().replace("population_subjects = 20", 'population_subjects = ["synth02", "synth00"]')
+    text = text.replace('[parameters.strength_scale]\nsharing = "personal"', '[parameters.strength_scale]\nsharing = "shared"')
+    problem.write_text(text)
+    spec = load_problem(problem)
+    subjects = load_subjects([tmp_path / "s"])
+    stage = run_population_stage(spec, subjects)
+    assert stage["subjects"] == ["synth02", "synth00"]
+    tmpl = template(spec, stage, subjects)
+    strength = next(p["value"] for p in stage["parameters"] if p["label"] == "strength_scale")
+    assert abs(strength - 1) > 1e-3
+    published = parameter_set("published")[1]
+    for m in tmpl.leg.muscles:
+        fmax = published.muscles[published.index(m.name)].parameters.max_isometric_force
+        assert m.parameters.max_isometric_force == pytest.approx(fmax * strength, rel=1e-12)
+    assert [f.name for f in tmpl.personal] == ["tendon_slack_length"] * 8 and not tmpl.own
+
+
+def test_cohort_refuses_task_peak_weights_without_a_noise(tmp_path):
+    path = _problem(tmp_path, 2.0)
+    path.write_text(path.read_text().replace("noise_sd_Nm = 2.0", 'weighting = "task_peak"'))
+    from myocal.isometric.cohort import check_cohort_problem
+
+    with pytest.raises(InputError, match="task_peak") as err:
+        check_cohort_problem(load_problem(path))
+    assert err.value.line is not None

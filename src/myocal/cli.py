@@ -585,8 +585,8 @@ def _add_cohort(sub) -> None:
                        help="worker processes of the local Dask cluster (default: one per core)")
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (start one with `dask scheduler`, "
-                            "its workers with `dask worker tcp://10.0.0.5:8786`; myocal must be installed where "
-                            "they run)")
+                            "its workers with `dask worker tcp://10.0.0.5:8786 --nthreads 1`; myocal must be "
+                            "installed where they run)")
     p.add_argument("--out", help="output folder (default results/<problem name>_cohort/)")
     p.add_argument("--resume", action="store_true",
                    help="continue a killed run in --out: subjects already fitted in the current round are kept")
@@ -676,8 +676,8 @@ def _add_synth(sub) -> None:
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--population", metavar="POP.toml", default=None,
                    help="draw each subject's parameters from this population (per parameter a mean and an SD; "
-                        "log-normal for positive ones); default: myocal's default test population (strength scale "
-                        "0.85 +- 0.15, SEE slack lengths +- 4 %%)")
+                        "log-normal for positive ones; e.g. problems/populations/strength_and_slack.toml); default: "
+                        "myocal's default test population (strength scale 0.85 +- 0.15, muscle parameters as --params)")
     _add_model_options(p)
     p.set_defaults(func=_cmd_synth, pee="off")
 

@@ -9,15 +9,20 @@
    are the subject's own without a prior.  ``mu`` starts at the population stage's value, ``tau``
    at ``[cohort] initial_spread``.
 3. **Hierarchical rounds** (``[cohort] rounds``): the population prior re-estimated from the
-   personal estimates and the personal fits repeated until it settles, in the spirit of the
-   iterative two-stage method (Steimer et al. 1984, Drug Metab Rev 15:265-292).  Each subject's
-   Laplace posterior ``N(m_i, v_i)`` is inverted to its data-only estimate ``y_i`` of variance
-   ``s_i^2`` (:func:`update_prior`), and the population is the normal random-effects model
-   ``y_i ~ N(mu, tau^2 + s_i^2)``: ``tau`` by REML (as in random-effects meta-analysis), ``mu``
-   its GLS mean with variance ``1 / sum 1 / (tau^2 + s_i^2)``, the 95 % interval of the population
-   mean (a subject whose data say nothing adds nothing).  Shrinkage (Savic & Karlsson 2009, AAPS J
-   11:558-569) is ``1 - SD(m_i) / tau``: near 0 the subjects' data determine their values, near 1
-   the prior does.
+   personal estimates and the personal fits repeated until it settles, a two-stage method in the
+   spirit of the iterative two-stage method (Steimer et al. 1984, Drug Metab Rev 15:265-292).  Each
+   subject's Laplace posterior is inverted to its data-only estimate ``y_i`` of variance ``s_i^2``
+   (:func:`data_only`), and the population is the normal random-effects model
+   ``y_i ~ N(mu, tau^2 + s_i^2)`` of meta-analysis: ``tau`` by REML (Viechtbauer 2005, J Educ Behav
+   Stat 30:261-293; the iterative two-stage EM would converge to the ML estimate, smaller by about
+   (n-1)/n), ``mu`` its GLS mean.  The 95 % interval of the population mean is the modified
+   Hartung-Knapp-Sidik-Jonkman one (a t quantile with n-1 degrees of freedom, the SE at least the GLS
+   one ``1 / sqrt(sum 1 / (tau^2 + s_i^2))``), so that an estimated ``tau`` does not make it too
+   narrow for small cohorts; it is conditional on the shared parameters and on the linearisation.
+   A subject whose data say nothing adds nothing; a personal estimate at a bound has no data-only
+   estimate and is left out (counted in population.json).  Shrinkage (Savic & Karlsson 2009, AAPS J
+   11:558-569) is ``1 - SD(m_i) / omega``, ``omega`` the prior SD of the last round: near 0 the
+   subjects' data determine their values, near 1 the prior does.
 
 The personal fits run on Dask (:mod:`dask.distributed`): a ``LocalCluster`` with one worker process
 per core by default, or an existing scheduler.  Each subject's result is written as it arrives
@@ -33,6 +38,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -46,7 +52,7 @@ from .identification import FreeParameter, Identification, compiled_from_templat
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
 
-Z95 = 1.959963984540054
+Z95 = 1.959963984540054  #: the personal (Wald) intervals
 COHORT_KIND = "cohort"
 STATE_FILE = "state.json"
 
@@ -91,7 +97,18 @@ def check_cohort_problem(spec: ProblemSpec) -> None:
     if not any(p.sharing == "personal" for p in spec.parameters):
         raise InputError(spec.path, "a cohort needs at least one parameter with sharing = \"personal\" (each "
                                     "subject's own value, with the population as prior); this problem has none")
+    if not spec.noise_declared and spec.weighting == "task_peak":
+        raise InputError(spec.path, "a cohort weighs each subject's data against the population prior with one "
+                                    "noise variance; with weighting = \"task_peak\" the weights differ between "
+                                    "subjects and so would their noise: declare the noise ([objective] noise_sd_Nm, "
+                                    "noise_sd_relative or noise_sd_from_data) or use weighting = \"none\" (one noise "
+                                    "SD in N m for every subject, estimated in the population stage)",
+                         line=line_of(text, "weighting", "objective"))
     for p in spec.parameters:
+        if p.sharing == "personal" and p.prior is not None:
+            raise InputError(spec.path, f"[parameters.{p.name}] a personal parameter's prior is the population; "
+                                        "remove its prior (or make it shared)",
+                             line=line_of(text, "prior", f"parameters.{p.name}"))
         if p.reference_subject is not None:
             raise InputError(spec.path, f"[parameters.{p.name}] reference_subject has no meaning in a cohort: the "
                                         "population prior sets the scale; remove it",
@@ -122,10 +139,16 @@ def population_subjects(spec: ProblemSpec, subjects: list[Subject]) -> list[Subj
 def _bake(leg: Leg, free, values) -> Leg:
     """The leg with the population values of the shared (and population-stage personal) muscle parameters."""
     muscles = list(leg.muscles)
+    strength = 1.0
     for f, v in zip(free, values):
-        if f.subject is None and f.muscle is not None and f.effect is None:
+        if f.subject is None and f.effect is None:
+            if f.muscle is None:  # a shared strength scale: every Fmax
+                strength = float(v)
+                continue
             k = leg.index(f.muscle)
             muscles[k] = replace(muscles[k], parameters=replace(muscles[k].parameters, **{f.name: float(v)}))
+    muscles = [replace(m, parameters=replace(m.parameters, max_isometric_force=m.parameters.max_isometric_force
+                                             * strength)) for m in muscles]
     return replace(leg, muscles=tuple(muscles))
 
 
@@ -142,6 +165,7 @@ def run_population_stage(spec: ProblemSpec, subjects: list[Subject], workers=Non
     return {
         "status": result.status, "iterations": result.iterations, "wall_time_s": result.wall_time_s,
         "cost": result.cost, "subjects": [s.id for s in pop], "noise_variance": noise_variance,
+        "subject_paths": [str(s.path) for s in pop],  # in the stage's order: its labels follow it
         "n_starts_at_best": result.n_starts_at_best,
         "parameters": [{"label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
                         "subject": e.parameter.subject, "value": e.value, "standard_error": e.standard_error,
@@ -161,11 +185,14 @@ class Template:
     noise_variance: float | None  #: s^2 of the weighted errors (population stage), None when declared
 
 
-def template(spec: ProblemSpec, stage: dict) -> Template:
+def template(spec: ProblemSpec, stage: dict, subjects: list[Subject] | None = None) -> Template:
     """The personal identification's parts, rebuilt from the population stage's record (so a resumed
-    run needs only ``state.json``)."""
+    run needs only ``state.json``); the stage's subjects found among ``subjects`` by id when given."""
     pspec = population_spec(spec)
-    ident = resolve(pspec, [Path(p) for p in stage["subject_paths"]])
+    by_id = {s.id: s.path for s in subjects or ()}
+    paths = [by_id.get(sid, Path(p)) for sid, p in zip(stage["subjects"], stage["subject_paths"])] \
+        if "subjects" in stage else [Path(p) for p in stage["subject_paths"]]
+    ident = resolve(pspec, paths)
     values = [p["value"] for p in stage["parameters"]]
     if [f.label for f in ident.free] != [p["label"] for p in stage["parameters"]]:
         raise InputError(spec.path, "the population stage on record does not match this problem's parameters; "
@@ -280,8 +307,15 @@ def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
         tau = _reml_spread(y, s2, floor)
         w = 1.0 / (tau ** 2 + s2)
         mu = float((w * y).sum() / w.sum())
+        k = len(y)
+        # modified Hartung-Knapp-Sidik-Jonkman: the weighted residual scale, never below the GLS SE
+        se_gls = float(1.0 / math.sqrt(w.sum()))
+        se_hk = float(math.sqrt(float((w * (y - mu) ** 2).sum()) / ((k - 1) * w.sum())))
+        from scipy import stats
+
         new[label] = {"log": pr["log"], "mean": mu, "sd": tau}
-        estimate[label] = {"mean": mu, "sd": tau, "se_mean": float(1.0 / math.sqrt(w.sum())),
+        estimate[label] = {"mean": mu, "sd": tau, "se_mean": max(se_gls, se_hk), "se_mean_gls": se_gls,
+                           "ci_quantile": float(stats.t.ppf(0.975, k - 1)),
                            "shrinkage": float(1.0 - np.std(modes) / pr["sd"]),
                            "subjects": int(modes.size), "subjects_informative": len(pairs),
                            "subjects_data_dominate": int(np.sum(s2 < tau ** 2)), "at_floor": tau <= floor * 1.0001}
@@ -336,10 +370,30 @@ def _posterior(result, prior: dict) -> dict:
 
 #: this process's template NLPs (a Dask worker keeps them for every subject and round it is given)
 _TEMPLATES: dict = {}
+_LOCK = threading.Lock()
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
-    """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record."""
+    """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record
+    (JSON-able; a fit that raised or gave non-finite numbers is ``failed`` with the reason)."""
+    # a worker process with several threads shares its templates and their Ipopt solvers (whose
+    # statistics are per solver): one fit at a time
+    with _LOCK:
+        return _finite(_fit_subject(tmpl, subject, prior, round_))
+
+
+def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
     start = time.perf_counter()
     record = {"subject": subject.id, "round": round_, "prior_key": prior_key(prior) if prior else None,
               "prior": prior}
@@ -350,13 +404,22 @@ def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: in
     except (ConvergenceError, InputError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
         return {**record, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
                 "wall_time_s": time.perf_counter() - start}
+    if not (math.isfinite(result.cost) and all(math.isfinite(e.value) for e in result.estimates)):
+        return {**record, "status": "failed", "reason": f"non-finite result ({result.status})",
+                "wall_time_s": time.perf_counter() - start}
     personal = {_key(f) for f in tmpl.personal}
     parameters = {}
     for e in result.estimates:
         f = e.parameter
+        interval = e.interval()
+        if f.prior_log and e.standard_error is not None and e.value > 0:
+            # the posterior is Gaussian in ln(value): its interval is symmetric there
+            half = Z95 * e.standard_error / e.value
+            interval = {"ci95_lower": e.value * math.exp(-half), "ci95_upper": e.value * math.exp(half),
+                        "ci_method": "wald_log", "open_at": None}
         parameters[_label(f)] = {"name": f.name, "muscle": f.muscle, "value": e.value,
                                  "standard_error": e.standard_error, "at_bound": e.at_bound, "reason": e.reason,
-                                 "sharing": "personal" if _key(f) in personal else "per_subject", **e.interval()}
+                                 "sharing": "personal" if _key(f) in personal else "per_subject", **interval}
     posterior = _posterior(result, prior) if prior is not None else None
     rms = {}
     for task in ALL_TASKS:
@@ -395,7 +458,7 @@ class _Runner:
         else:
             n = workers or os.cpu_count() or 1
             # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                         silence_logs=logging.ERROR,
                                         env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                                              "MKL_NUM_THREADS": "1"})
@@ -505,7 +568,8 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
     if len(subjects) < 2:
         raise InputError(spec.path, f"a cohort needs at least 2 subjects, found {len(subjects)}")
     out = Path(out)
-    identity = {"problem": str(spec.path), "problem_sha256": _file_digest([spec.path]),
+    leg_file = [Path(spec.parameter_set)] if Path(spec.parameter_set).is_file() else []
+    identity = {"problem": str(spec.path), "problem_sha256": _file_digest([spec.path, *leg_file]),
                 "subjects": {s.id: subject_digest(s) for s in subjects}}
     state = None
     if resume and (out / STATE_FILE).is_file():
@@ -526,13 +590,12 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
     if state is None or "population_stage" not in state:
         say(f"population stage: {spec.name} on {len(population_subjects(spec, subjects))} subjects")
         stage = run_population_stage(spec, subjects, workers, verbose)
-        stage["subject_paths"] = [str(s.path) for s in subjects if s.id in stage["subjects"]]
         state = {**identity, "population_stage": stage, "rounds": []}
         atomic_write_json(out / STATE_FILE, state)
         say(f"population stage: {stage['status']}, {stage['iterations']} iterations, {stage['wall_time_s']:.1f} s")
     else:
         say(f"resuming: population stage and {len(state['rounds'])} finished rounds on record")
-    tmpl = template(spec, state["population_stage"])
+    tmpl = template(spec, state["population_stage"], subjects)
     settings = spec.cohort
     rounds = state["rounds"]
     prior = rounds[-1]["next_prior"] if rounds else initial_prior(tmpl, settings.initial_spread)
@@ -545,7 +608,10 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
             records, jobs = {}, []
             for s in subjects:
                 old = _read_record(out, s.id)
-                if old is not None and old.get("round") == r and old.get("prior_key") == key:
+                # kept: fitted in this round, under this prior, on these data; a failure (a worker that died,
+                # say) is tried again
+                if old is not None and old.get("round") == r and old.get("prior_key") == key and \
+                        old.get("data_sha256") == identity["subjects"][s.id] and old.get("status") != "failed":
                     records[s.id] = old
                 else:
                     jobs.append((s, prior, r))
@@ -555,6 +621,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
                 progress.running = runner.n_workers
 
                 def arrived(record):
+                    record["data_sha256"] = identity["subjects"][record["subject"]]
                     atomic_write_json(_subject_file(out, record["subject"]), record)
                     records[record["subject"]] = record
                     progress.update(record)
@@ -597,27 +664,32 @@ def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
         log = last["prior"][label]["log"]
         entry = {"label": label, "name": f.name, "muscle": f.muscle, "scale": "log" if log else "linear"}
         if est is None:
-            params.append({**entry, "estimate": None, "reason": "fewer than 2 subjects converged"})
+            params.append({**entry, "estimate": None,
+                           "reason": "fewer than 2 converged subjects with a data-only estimate (estimates at a "
+                                     "bound or undetermined by their subject's data have none)"})
             continue
         mu, tau, se = est["mean"], est["sd"], est["se_mean"]
-        lo, hi = mu - Z95 * se, mu + Z95 * se
+        lo, hi = mu - est["ci_quantile"] * se, mu + est["ci_quantile"] * se
         if log:
-            entry.update({"log_mean": mu, "log_mean_ci95_lower": lo, "log_mean_ci95_upper": hi, "log_sd": tau,
+            entry.update({"log_mean": mu, "log_mean_se": se, "log_mean_ci95_lower": lo, "log_mean_ci95_upper": hi, "log_sd": tau,
                           "median": math.exp(mu), "median_ci95_lower": math.exp(lo), "median_ci95_upper": math.exp(hi),
                           "mean": math.exp(mu + tau ** 2 / 2), "mean_ci95_lower": math.exp(lo + tau ** 2 / 2),
                           "mean_ci95_upper": math.exp(hi + tau ** 2 / 2),
                           "sd": math.exp(mu + tau ** 2 / 2) * math.sqrt(math.expm1(tau ** 2))})
         else:
-            entry.update({"mean": mu, "mean_ci95_lower": lo, "mean_ci95_upper": hi, "sd": tau})
+            entry.update({"mean": mu, "mean_se": se, "mean_ci95_lower": lo, "mean_ci95_upper": hi, "sd": tau})
         entry.update({"shrinkage": est["shrinkage"], "subjects": est["subjects"],
-                      "subjects_data_dominate": est["subjects_data_dominate"],
+                      "subjects_informative": est["subjects_informative"],
+                      "subjects_data_dominate": est["subjects_data_dominate"], "sd_at_floor": est["at_floor"],
+                      "ci_method": f"modified Hartung-Knapp (t, {est['subjects_informative'] - 1} dof)",
                       "population_stage_value": f.start})
         params.append(entry)
     stage = state["population_stage"]
     return {
         "problem": state["problem"], "problem_sha256": state["problem_sha256"],
-        "method": "population stage, then personal MAP fits with the population prior, re-estimated by the "
-                  "iterative two-stage EM (Steimer et al. 1984)",
+        "method": "population stage, then personal MAP fits with the population prior; the prior re-estimated "
+                  "from the subjects' data-only estimates as a normal random-effects model (REML spread, GLS "
+                  "mean, modified Hartung-Knapp interval) until it settles",
         "settled": last["settled"], "rounds": len(state["rounds"]), "tolerance_sd": spec.cohort.tolerance,
         "personal": params,
         "shared": [p for p in stage["parameters"] if p["subject"] is None and p["label"] not in

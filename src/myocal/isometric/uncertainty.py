@@ -8,7 +8,8 @@ Gaussian prior, ``0.5 s^2 sum ((theta - mean) / sd)^2``.
 * **Fisher information** of the data, in the NLP's scaled variables ``z = theta / scale``
   (so that every parameter counts relative to its own size): ``F = J_z^T J_z / s^2``, ``J_z``
   the total derivative of ``e`` (equilibria eliminated by the implicit function theorem).
-  A prior adds ``(scale / sd)^2`` on its diagonal; the covariance is ``F^-1`` (Gauss-Newton,
+  A prior adds ``(scale / sd)^2`` on its diagonal (a log-normal prior on ``ln theta``:
+  ``(scale / (theta sd))^2``); the covariance is ``F^-1`` (Gauss-Newton,
   Bates & Watts 1988, ch. 2; with priors the Laplace approximation of the posterior).
 * **Identifiability**: eigenvectors of the data's ``F`` whose eigenvalue is below
   ``NONIDENTIFIABLE * max eigenvalue`` are combinations of parameters that the data do
