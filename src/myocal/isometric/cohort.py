@@ -48,6 +48,7 @@ import numpy as np
 from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
+from ..numerics.parallel import available_workers
 from .identification import FreeParameter, Identification, compiled_from_template, resolve, solve
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
@@ -456,10 +457,10 @@ class _Runner:
                 raise InputError("--scheduler", f"no Dask scheduler answers at {scheduler} ({exc}); start one with "
                                                 "`dask scheduler` and workers with `dask worker ADDRESS`") from None
         else:
-            n = workers or os.cpu_count() or 1
+            n = workers or available_workers()
             # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                                        silence_logs=logging.ERROR,
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                        dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
                                         env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                                              "MKL_NUM_THREADS": "1"})
             self.client = Client(self.cluster)
