@@ -124,10 +124,12 @@ def small_cohort(tmp_path_factory):
     """8 subjects and one uninterrupted run: the reference of the resume and scheduler tests."""
     tmp = tmp_path_factory.mktemp("cohort8")
     subjects = _synth(tmp / "subjects", 8, 11, 6.0, 4)
-    problem = _problem(tmp, 6.0, rounds=6, tolerance=1e-6, population=6)
+    # a tolerance it does not reach: all 7 rounds run (a kill can land in any), and the run says so (exit 3)
+    problem = _problem(tmp, 6.0, rounds=6, tolerance=1e-9, population=6)
     out = tmp / "reference"
     assert main(["cohort", str(problem), "--subjects", str(subjects), "--out", str(out), "--workers", "2",
-                 "--quiet"]) == 0
+                 "--quiet"]) == 3
+    assert not json.loads((out / "population.json").read_text())["settled"]
     return tmp, subjects, problem, out
 
 
@@ -155,7 +157,7 @@ def test_killed_run_resumes_to_the_same_cohort(small_cohort):
     assert not (out / "cohort.csv").exists()
     assert 2 <= _rounds_done(out) < 7
     done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr
+    assert done.returncode == 3 and "did not settle" in done.stderr, done.stderr
     assert (out / "cohort.csv").read_text() == (reference / "cohort.csv").read_text()
     a, b = (json.loads((d / "population.json").read_text()) for d in (out, reference))
     assert a["personal"] == b["personal"] and a["history"] == b["history"]
@@ -172,7 +174,7 @@ def test_resume_refuses_other_data(small_cohort, tmp_path):
     lines = csv_path.read_text().splitlines()
     lines[1] = lines[1].rsplit(",", 1)[0] + ",123.456"
     csv_path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(InputError, match="the subjects .* differ"):
+    with pytest.raises(InputError, match="subjects synth03 are new, gone or have other data files"):
         from myocal.isometric.cohort import run_cohort
 
         run_cohort(load_problem(problem), [other], out, workers=1, resume=True, quiet=True)
@@ -201,7 +203,7 @@ def test_scheduler_gives_the_local_result(small_cohort, tmp_path):
         run = subprocess.run(MYOCAL + ["cohort", str(problem), "--subjects", str(subjects), "--out", str(out),
                                        "--scheduler", address, "--quiet"], capture_output=True, text=True,
                              timeout=600)
-        assert run.returncode == 0, run.stderr
+        assert run.returncode == 3, run.stderr  # as the reference: not settled at this tolerance
         assert (out / "cohort.csv").read_text() == (reference / "cohort.csv").read_text()
     finally:
         for p in procs:
@@ -402,3 +404,33 @@ def test_cohort_refuses_task_peak_weights_without_a_noise(tmp_path):
     with pytest.raises(InputError, match="task_peak") as err:
         check_cohort_problem(load_problem(path))
     assert err.value.line is not None
+
+
+@pytest.mark.parametrize("address, message", [("garbage", "missing port"), ("http://127.0.0.1:1", "unknown scheme"),
+                                              ("", "is empty")])
+def test_a_bad_scheduler_address_is_refused_before_any_work(tmp_path, capsys, address, message):
+    _synth(tmp_path / "s", 2, 0, 2.0, 2)
+    out = tmp_path / "o"
+    assert main(["cohort", str(_problem(tmp_path, 2.0, population=2)), "--subjects", str(tmp_path / "s"), "--out",
+                 str(out), "--scheduler", address]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()  # nothing written, not even the folder
+
+
+@pytest.mark.slow
+def test_a_failed_rerun_keeps_the_earlier_results_and_a_damaged_state_is_refused(small_cohort, tmp_path, capsys):
+    tmp, subjects, problem, reference = small_cohort
+    out = tmp_path / "copy"
+    shutil.copytree(reference, out)
+    before = {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    failing = tmp_path / "failing.toml"
+    failing.write_text(problem.read_text().replace("max_iter = 500", "max_iter = 2"))
+    assert main(["cohort", str(failing), "--subjects", str(subjects), "--out", str(out), "--quiet"]) == 3
+    assert "population stage did not converge" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    (out / "state.json").write_text('{"format": 1, "rounds": ')
+    assert main(["cohort", str(problem), "--subjects", str(subjects), "--out", str(out), "--resume"]) == 2
+    assert "state.json: unreadable" in capsys.readouterr().err
+    (out / "subjects" / "mine.json").write_text("{}")  # not a subject record: someone else's file
+    assert main(["cohort", str(problem), "--subjects", str(subjects), "--out", str(out)]) == 2
+    assert "not myocal results (subjects/)" in capsys.readouterr().err

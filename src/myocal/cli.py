@@ -147,24 +147,29 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_cohort(args) -> int:
-    from .fileio import open_growing_folder
     from .isometric.cohort import COHORT_KIND, run_cohort
     from .isometric.problem import load_problem
 
     spec = load_problem(args.problem)
-    if args.workers is not None and args.scheduler:
-        raise InputError("--workers", "give --workers (a local cluster) or --scheduler (an existing one), not both")
+    if args.out is not None and not args.out.strip():
+        raise InputError("--out", "is empty; expected a folder")
     out = Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_cohort"
-    out = open_growing_folder(out, COHORT_KIND, spec.input_paths(args.subjects))
+    out = check_output_folder(out, spec.input_paths(args.subjects), COHORT_KIND)
     result = run_cohort(spec, args.subjects, out, workers=args.workers, scheduler=args.scheduler,
                         resume=args.resume, quiet=args.quiet, verbose=args.verbose)
     from .reports.cohort import write_report
 
     write_report(out, result)
-    failed = result.population["subjects"]["failed"]
+    pop = result.population
+    failed = pop["subjects"]["failed"]
     print(f"cohort {spec.name}: {len(result.records)} subjects, {len(failed)} not converged or failed; population "
-          f"{'settled' if result.population['settled'] else 'NOT settled'} after {result.population['rounds']} "
-          f"rounds; wrote {out}/cohort.csv, population.json and report.md")
+          f"{'settled' if pop['settled'] else 'NOT settled'} after {pop['rounds']} rounds; wrote {out}/cohort.csv, "
+          "population.json and report.md")
+    if not pop["settled"] and spec.cohort.rounds > 0:
+        print(f"myocal: NOT CONVERGED: the population prior did not settle in {spec.cohort.rounds} rounds (last move "
+              f"{pop['history'][-1]['change_in_sd']:.3g} SD, tolerance {spec.cohort.tolerance:g}); the files say so; "
+              "raise [cohort] rounds, or see report.md for subjects that misfit", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -295,9 +300,15 @@ def _cmd_synth(args) -> int:
     from .body.leg import TASKS
     from .body.parameter_sets import parameter_set
     from .isometric.effects import CANDIDATES, planted_values
+    from .isometric.population import DEFAULT_POPULATION, load_population, subjects_from
     from .isometric.synth import posture_grid, write_with_effects
 
-    name, leg = parameter_set(args.params)
+    population = load_population(args.population or DEFAULT_POPULATION,
+                                 lambda name: parameter_set(name or args.params or "published")[1])
+    if population.parameter_set is not None and args.params is not None and population.parameter_set != args.params:
+        raise InputError(population.path, f"the population is of parameter set {population.parameter_set!r}, but "
+                                          f"--params says {args.params!r}; give one of them")
+    name, leg = parameter_set(population.parameter_set or args.params or "published")
     effects = {}
     for item in args.effect or []:
         effect, _, mag = item.partition("=")
@@ -315,14 +326,6 @@ def _cmd_synth(args) -> int:
             effects[effect] = planted_values(effect, magnitude, leg, strict=True)
         except ValueError as exc:
             raise InputError("--effect", f"{item}: {exc}") from None
-    from .isometric.population import DEFAULT_POPULATION, load_population, subjects_from
-
-    population = load_population(args.population or DEFAULT_POPULATION,
-                                 lambda name: parameter_set(name or args.params)[1])
-    if population.parameter_set is not None and args.params != "published" and population.parameter_set != args.params:
-        raise InputError(population.path, f"the population is of parameter set {population.parameter_set!r}, but "
-                                          f"--params says {args.params!r}; give one of them")
-    name, leg = parameter_set(population.parameter_set or args.params)
     rng = np.random.default_rng(args.seed)
     drawn = subjects_from(population, args.n_subjects, rng, args.noise_sd)
     subjects = []
@@ -336,8 +339,12 @@ def _cmd_synth(args) -> int:
     with result_folder(args.out, "synth") as tmp:
         written = []
         for k in range(0, len(subjects), chunk):
-            written += write_with_effects(tmp, leg, subjects[k:k + chunk], _model_options(args), postures, effects,
-                                          rng, provenance=provenance)
+            try:
+                written += write_with_effects(tmp, leg, subjects[k:k + chunk], _model_options(args), postures,
+                                              effects, rng, provenance=provenance)
+            except RuntimeError as exc:  # no equilibrium: parameters no muscle has
+                raise InputError(population.path, f"{exc} (a subject drawn from this population); check its means "
+                                                  "and SDs") from None
         _write_truth(tmp / "population_truth.csv", population, subjects)
     print(f"wrote {len(written)} subjects to {args.out} (population {population.name}; planted: "
           f"{', '.join(effects) or 'nothing'}); their true values in {args.out}/population_truth.csv")
@@ -667,7 +674,7 @@ def _add_synth(sub) -> None:
                        description="Write synthetic subjects in the subject format from a known parameter set plus "
                                    "planted effects (--effect NAME[=MAGNITUDE], magnitude 1 = typical) and noise.")
     p.add_argument("--out", required=True, help="folder to write subject folders into")
-    p.add_argument("--params", default="published", help="true parameter set (default published)")
+    p.add_argument("--params", default=None, help="true parameter set (default: the population's, else published)")
     p.add_argument("--effect", action="append", metavar="NAME[=MAGNITUDE]", help="plant an effect (repeatable)")
     p.add_argument("--noise-sd", type=_non_negative, default=2.0,
                    help="noise standard deviation, N m, 0 to 100 (default 2)")

@@ -148,9 +148,30 @@ def _foreign(folder: Path) -> list[str]:
         if entry.is_dir():
             if _foreign(entry) or not (_has_result(entry) or _is_synthetic_subject(entry)):
                 out.append(entry.name + "/")
-        elif entry.name not in RESULT_NAMES and entry.suffix != ".png" and not (items and entry.suffix == ".json"):
+        elif entry.name not in RESULT_NAMES and entry.suffix != ".png" and not (items and _is_item(entry)) \
+                and not _is_own_temporary(entry.name, items):
             out.append(entry.name)
     return sorted(out)
+
+
+def _is_item(path: Path) -> bool:
+    """A per-item result (a JSON object naming itself by the file's stem, ``{"subject": "<stem>", ...}``)."""
+    if path.suffix != ".json":
+        return False
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("subject") == path.stem
+
+
+def _is_own_temporary(name: str, items: bool) -> bool:
+    """A temporary file of :func:`atomic_path` (``.<result name>.<random><suffix>``) a kill left behind."""
+    if not name.startswith("."):
+        return False
+    rest = name[1:]
+    return any(rest.startswith(r + ".") for r in RESULT_NAMES) or (items and ".json." in rest) or \
+        (rest.split(".png.")[0] != rest and "/" not in rest)
 
 
 def _has_result(folder: Path) -> bool:

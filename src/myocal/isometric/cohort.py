@@ -48,7 +48,8 @@ from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
 from ..numerics.parallel import available_workers
-from .identification import FreeParameter, Identification, compiled_from_template, resolve, solve
+from .identification import (FreeParameter, Identification, compiled_from_template, fiber_length_warnings,
+                             resolve, solve)
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
 
@@ -158,15 +159,16 @@ def run_population_stage(spec: ProblemSpec, subjects: list[Subject], workers=Non
     ident = resolve(population_spec(spec), [s.path for s in pop])
     result = solve(ident, verbose=verbose, workers=workers)
     if not result.success:
-        raise ConvergenceError(f"the population stage did not converge ({result.status}); no cohort without it. "
-                               "Try more [multistart] starts or a declared population_subjects subset")
+        raise ConvergenceError(f"the population stage did not converge ({result.status} after {result.iterations} "
+                               "iterations); no cohort without it. Raise [ipopt] max_iter, try more [multistart] "
+                               "starts, or declare [cohort] population_subjects (a subset)")
     info = result.information
     noise_variance = None if spec.noise_declared else float(info.noise_variance)
     return {
         "status": result.status, "iterations": result.iterations, "wall_time_s": result.wall_time_s,
         "cost": result.cost, "subjects": [s.id for s in pop], "noise_variance": noise_variance,
         "subject_paths": [str(s.path) for s in pop],  # in the stage's order: its labels follow it
-        "n_starts_at_best": result.n_starts_at_best,
+        "n_starts_at_best": result.n_starts_at_best, "warnings": fiber_length_warnings(result),
         "parameters": [{"label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
                         "subject": e.parameter.subject, "value": e.value, "standard_error": e.standard_error,
                         "at_bound": e.at_bound, "reason": e.reason, **{k: v for k, v in e.interval().items()}}
@@ -426,7 +428,10 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
         if task in subject.data.task_set:
             rms[task.value] = result.rms_Nm(0, task)
     info = result.information
+    s2 = tmpl.noise_variance if tmpl.noise_variance is not None else 1.0
+    chi2 = float(np.sum(np.asarray(result.assembly.error_fn(result.x)).ravel() ** 2)) / (s2 * len(subject.data))
     return {**record, "status": "converged" if result.success else "not_converged",
+            "chi2_per_point": chi2,
             "reason": None if result.success else result.status, "ipopt_status": result.status,
             "iterations": result.iterations, "cost": result.cost, "wall_time_s": time.perf_counter() - start,
             "parameters": parameters, "posterior": posterior, "rms_Nm": rms,
@@ -439,6 +444,69 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
 # distribution
 
 
+def _ignore_sigint():
+    """Ignore SIGINT (in the main thread only; elsewhere nothing changes); the previous handler."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _restore_sigint(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.signal(signal.SIGINT, previous)
+
+
+#: seconds to reach a scheduler, and to wait for its first worker
+CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S = 30.0, 60.0
+
+
+def _connect(address: str):
+    """A client of the Dask scheduler at ``address`` with at least one worker, or a clear InputError."""
+    from dask.distributed import Client
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import backends
+
+    expected = "expected an address like tcp://HOST:8786 (printed by `dask scheduler`)"
+    if not address.strip():
+        raise InputError("--scheduler", f"is empty; {expected}")
+    try:
+        scheme, location = parse_address(address, strict=False)
+        if scheme not in backends:
+            raise ValueError(f"unknown scheme {scheme!r}")
+        parse_host_port(location)
+    except (ValueError, TypeError) as exc:
+        raise InputError("--scheduler", f"{address!r} is not a Dask scheduler address ({exc}); {expected}") from None
+    outcome = {}
+
+    def connect():  # in a thread: a server that is not Dask's can hold a handshake forever
+        try:
+            outcome["client"] = Client(address, timeout=f"{CONNECT_TIMEOUT_S / 2:g}s")
+        except BaseException as exc:  # anything a foreign server's answer provokes
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=connect, daemon=True)
+    thread.start()
+    thread.join(CONNECT_TIMEOUT_S)
+    if thread.is_alive() or "error" in outcome:
+        why = f"no answer in {CONNECT_TIMEOUT_S:g} s" if thread.is_alive() else \
+            f"{type(outcome['error']).__name__}: {outcome['error']}"
+        raise InputError("--scheduler", f"no Dask scheduler answers at {address} ({why}); start one with "
+                                        "`dask scheduler` and workers with `dask worker ADDRESS --nthreads 1`")
+    client = outcome["client"]
+    try:
+        client.wait_for_workers(1, timeout=WORKER_TIMEOUT_S)
+    except (TimeoutError, OSError) as exc:
+        client.close()
+        raise InputError("--scheduler", f"the scheduler at {address} has no workers (waited {WORKER_TIMEOUT_S:g} s: "
+                                        f"{exc}); start some with `dask worker {address} --nthreads 1`") from None
+    return client
+
+
 class _Runner:
     """Runs :func:`fit_subject` for many subjects on a Dask cluster (local unless a scheduler is given)."""
 
@@ -449,19 +517,21 @@ class _Runner:
 
         self.cluster = None
         self._template = None
-        if scheduler:
-            try:
-                self.client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError) as exc:
-                raise InputError("--scheduler", f"no Dask scheduler answers at {scheduler} ({exc}); start one with "
-                                                "`dask scheduler` and workers with `dask worker ADDRESS`") from None
+        if scheduler is not None:
+            self.client = _connect(scheduler)
         else:
             n = workers or available_workers()
-            # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
-                                        env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                                             "MKL_NUM_THREADS": "1"})
+            # Ctrl-C reaches the whole process group: the worker processes inherit an ignored SIGINT and
+            # leave it to this one, which closes them (instead of each printing its tracebacks)
+            previous = _ignore_sigint()
+            try:
+                # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
+                                            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                                                 "MKL_NUM_THREADS": "1"})
+            finally:
+                _restore_sigint(previous)
             self.client = Client(self.cluster)
         self.n_workers = max(len(self.client.scheduler_info().get("workers", {})), 1)
 
@@ -553,57 +623,107 @@ def _subject_file(folder: Path, sid: str) -> Path:
 
 
 def _read_record(folder: Path, sid: str) -> dict | None:
+    """A subject's record, or None where it is absent or damaged (it is then fitted again)."""
     try:
-        return json.loads(_subject_file(folder, sid).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None  # absent, or cut short by a kill before the rename: fitted again
+        doc = json.loads(_subject_file(folder, sid).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and doc.get("subject") == sid else None
+
+
+STATE_FORMAT = 1  #: the layout of state.json; another one is not resumed
+#: a subject whose squared errors average more than this many noise variances misfits (named in the report)
+MISFIT_CHI2 = 4.0
+
+
+def _read_state(path: Path) -> dict:
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(path, f"unreadable ({type(exc).__name__}: {exc}); run without --resume to start over") \
+            from None
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT or \
+            not isinstance(state.get("rounds"), list) or not isinstance(state.get("subjects"), dict):
+        raise InputError(path, "not the state of a cohort run of this myocal version; run without --resume to "
+                               "start over")
+    return state
+
+
+def _is_record(path: Path) -> bool:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return path.name.startswith(".")  # a temporary file cut short by a kill
+    return isinstance(doc, dict) and doc.get("subject") == path.stem
+
+
+def _clear(out: Path) -> None:
+    """Remove an earlier run's results (only myocal's own: subject records, the run's files)."""
+    for name in (STATE_FILE, "cohort.csv", "population.json", "report.md", "population.png"):
+        (out / name).unlink(missing_ok=True)
+    if (out / "subjects").is_dir():
+        for f in (out / "subjects").glob("*.json"):
+            if _is_record(f):
+                f.unlink()
 
 
 def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None = None,
                scheduler: str | None = None, resume: bool = False, quiet: bool = False,
                verbose: bool = False) -> CohortResult:
-    """Population stage, personal rounds and the cohort's files in ``out`` (see the module docstring)."""
+    """Population stage, personal rounds and the cohort's files in ``out`` (see the module docstring).
+
+    Every input is checked, and a scheduler connected, before anything in ``out`` changes; an earlier
+    run's results there are replaced only once the population stage has succeeded."""
     check_cohort_problem(spec)
-    subjects = load_subjects(subject_paths or spec.subject_folders)
+    paths = subject_paths or spec.subject_folders
+    if not paths:
+        raise InputError(spec.path, "no subjects: give [subjects] folders or --subjects")
+    # in id order: the seeded population sample and the result do not depend on how they were listed
+    subjects = sorted(load_subjects(paths), key=lambda s: s.id)
     if len(subjects) < 2:
         raise InputError(spec.path, f"a cohort needs at least 2 subjects, found {len(subjects)}")
+    chosen = population_subjects(spec, subjects)
     out = Path(out)
     leg_file = [Path(spec.parameter_set)] if Path(spec.parameter_set).is_file() else []
-    identity = {"problem": str(spec.path), "problem_sha256": _file_digest([spec.path, *leg_file]),
+    identity = {"format": STATE_FORMAT, "problem": str(spec.path),
+                "problem_sha256": _file_digest([spec.path, *leg_file]),
                 "subjects": {s.id: subject_digest(s) for s in subjects}}
     state = None
     if resume and (out / STATE_FILE).is_file():
-        state = json.loads((out / STATE_FILE).read_text(encoding="utf-8"))
-        for key in ("problem_sha256", "subjects"):
-            if state.get(key) != identity[key]:
-                what = "the problem file" if key == "problem_sha256" else "the subjects (ids or data files)"
-                raise InputError(out / STATE_FILE, f"--resume: {what} differ from the run on record; run without "
-                                                   "--resume to start over")
-    elif not resume:
-        for name in (STATE_FILE, "cohort.csv", "population.json"):
-            (out / name).unlink(missing_ok=True)
-        if (out / "subjects").is_dir():
-            for f in (out / "subjects").glob("*.json"):
-                f.unlink()
-    open_growing_folder(out / "subjects", "cohort-subjects")
+        state = _read_state(out / STATE_FILE)
+        if state.get("problem_sha256") != identity["problem_sha256"]:
+            raise InputError(out / STATE_FILE, "--resume: the problem file (or its leg file) differs from the run "
+                                               "on record; run without --resume to start over")
+        before, now = state["subjects"], identity["subjects"]
+        changed = sorted(i for i in set(before) | set(now) if before.get(i) != now.get(i))
+        if changed:
+            raise InputError(out / STATE_FILE, f"--resume: subjects {', '.join(changed[:5])}"
+                                               f"{' ...' if len(changed) > 5 else ''} are new, gone or have other "
+                                               "data files than in the run on record; run without --resume")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    if state is None or "population_stage" not in state:
-        say(f"population stage: {spec.name} on {len(population_subjects(spec, subjects))} subjects")
-        stage = run_population_stage(spec, subjects, workers, verbose)
-        state = {**identity, "population_stage": stage, "rounds": []}
-        atomic_write_json(out / STATE_FILE, state)
-        say(f"population stage: {stage['status']}, {stage['iterations']} iterations, {stage['wall_time_s']:.1f} s")
-    else:
-        say(f"resuming: population stage and {len(state['rounds'])} finished rounds on record")
-    tmpl = template(spec, state["population_stage"], subjects)
-    settings = spec.cohort
-    rounds = state["rounds"]
-    prior = rounds[-1]["next_prior"] if rounds else initial_prior(tmpl, settings.initial_spread)
-    finished = bool(rounds) and (rounds[-1]["settled"] or rounds[-1]["round"] >= settings.rounds)
-    runner = None
+    runner = _Runner(workers, scheduler) if scheduler is not None else None  # a bad address fails first
     try:
-        while not finished:
-            r = len(rounds)
+        if state is None or "population_stage" not in state:
+            say(f"population stage: {spec.name} on {len(chosen)} subjects")
+            stage = run_population_stage(spec, subjects, workers, verbose)
+            _clear(out)
+            state = {**identity, "population_stage": stage, "rounds": []}
+            open_growing_folder(out, COHORT_KIND)
+            atomic_write_json(out / STATE_FILE, state)
+            say(f"population stage: {stage['status']}, {stage['iterations']} iterations, "
+                f"{stage['wall_time_s']:.1f} s")
+        else:
+            say(f"resuming: population stage and {len(state['rounds'])} finished rounds on record")
+        open_growing_folder(out / "subjects", "cohort-subjects")
+        tmpl = template(spec, state["population_stage"], subjects)
+        settings = spec.cohort
+        rounds = state["rounds"]
+        prior = rounds[-1]["next_prior"] if rounds else initial_prior(tmpl, settings.initial_spread)
+        finished = bool(rounds) and (rounds[-1]["settled"] or rounds[-1]["round"] >= settings.rounds)
+
+        def fit_round(r: int, prior: dict) -> list:
+            """Every subject's record of round ``r`` under ``prior``: those on record kept, the others fitted."""
+            nonlocal runner
             key = prior_key(prior)
             records, jobs = {}, []
             for s in subjects:
@@ -628,27 +748,37 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
 
                 runner.map(tmpl, jobs, arrived)
             progress.close()
-            ordered = [records[s.id] for s in subjects]
+            return [records[s.id] for s in subjects]
+
+        previous_change = None
+        while not finished:
+            r = len(rounds)
+            ordered = fit_round(r, prior)
             new, estimate = update_prior(prior, ordered)
             change = prior_change(prior, new, estimate)
             settled = change < settings.tolerance
-            last = settled or r >= settings.rounds
+            # no contraction (the prior swinging between two states): take half the step from here
+            damped = not settled and previous_change is not None and change > 0.8 * previous_change
+            if damped:
+                new = {label: {**n, "mean": 0.5 * (n["mean"] + prior[label]["mean"]),
+                               "sd": 0.5 * (n["sd"] + prior[label]["sd"])} for label, n in new.items()}
             rounds.append({"round": r, "prior": prior, "estimate": estimate, "change_in_sd": change,
-                           "settled": settled, "next_prior": new,
+                           "settled": settled, "damped": damped, "next_prior": new,
                            "failed": [x["subject"] for x in ordered if x["status"] != "converged"]})
             state["rounds"] = rounds
             atomic_write_json(out / STATE_FILE, state)
-            say(f"round {r}: population moved {change:.3g} SD" + (" (settled)" if settled else ""))
-            finished = last
-            prior = new
+            say(f"round {r}: population moved {change:.3g} SD" + (" (settled)" if settled else
+                                                                   " (next step halved)" if damped else ""))
+            finished = settled or r >= settings.rounds
+            previous_change, prior = change, new
+        # the last round's records, refitted under its prior where one is missing or damaged
+        ordered = fit_round(rounds[-1]["round"], rounds[-1]["prior"])
     finally:
         if runner is not None:
             runner.close()
-    ordered = [_read_record(out, s.id) for s in subjects]
-    if any(r is None or r.get("round") != rounds[-1]["round"] for r in ordered):
-        raise InputError(out / "subjects", "the subjects' results on record do not belong to the last round; run "
-                                           "without --resume")
     population = population_summary(spec, state, tmpl)
+    population["subjects"]["misfit"] = [{"subject": r["subject"], "chi2_per_point": r["chi2_per_point"]}
+                                        for r in ordered if (r.get("chi2_per_point") or 0) > MISFIT_CHI2]
     atomic_write_json(out / "population.json", population)
     atomic_write_text(out / "cohort.csv", cohort_csv(tmpl, subjects, ordered))
     return CohortResult(out, state, ordered, population)
@@ -696,9 +826,10 @@ def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
                    {_label(f) for f in tmpl.personal}],
         "population_stage": {k: stage[k] for k in ("status", "iterations", "wall_time_s", "cost", "subjects",
                                                    "noise_variance", "n_starts_at_best")},
-        "history": [{"round": x["round"], "change_in_sd": x["change_in_sd"], "prior": x["prior"],
-                     "failed": x["failed"]} for x in state["rounds"]],
+        "history": [{"round": x["round"], "change_in_sd": x["change_in_sd"], "damped": x.get("damped", False),
+                     "prior": x["prior"], "failed": x["failed"]} for x in state["rounds"]],
         "subjects": {"total": len(state["subjects"]), "failed": last["failed"]},
+        "warnings": stage.get("warnings", []),
     }
 
 

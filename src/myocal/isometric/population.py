@@ -30,7 +30,16 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..fileio import read_user_toml
+from ..muscle import hill
 from .problem import FREE_PARAMETER_NAMES, STRENGTH_SCALE, is_positive, line_of
+
+#: the strength scales a population may have: beyond 3 x the published Fmax no human muscle
+STRENGTH_LIMITS = (0.05, 3.0)
+
+
+def physical_limits(name: str) -> tuple[float, float] | None:
+    """The range a parameter's values (mean and every draw) must stay in."""
+    return STRENGTH_LIMITS if name == STRENGTH_SCALE else hill.MODEL.parameter(name).limits
 
 #: the population ``myocal synth --n-subjects N`` draws from without ``--population``
 DEFAULT_POPULATION = Path(__file__).parent / "data" / "default_population.toml"
@@ -64,11 +73,18 @@ class PopulationParameter:
         return math.sqrt(math.log1p((self.sd / self.mean) ** 2))
 
     def draw(self, rng) -> float:
+        """One value; ValueError if it falls outside the parameter's physical range (an SD too wide)."""
         if self.sd == 0:
             return self.mean
         if self.log_normal:
-            return float(math.exp(self.log_mean + self.log_sd * rng.standard_normal()))
-        return float(self.mean + self.sd * rng.standard_normal())
+            value = float(math.exp(self.log_mean + self.log_sd * rng.standard_normal()))
+        else:
+            value = float(self.mean + self.sd * rng.standard_normal())
+        limits = physical_limits(self.name)
+        if limits is not None and not limits[0] <= value <= limits[1]:
+            raise ValueError(f"{self.label}: a draw of {value:g} falls outside its physical range {limits[0]:g}.."
+                             f"{limits[1]:g}; the SD {self.sd:g} is too wide for the mean {self.mean:g}")
+        return value
 
 
 @dataclass(frozen=True)
@@ -107,6 +123,8 @@ def load_population(path, leg_for=None) -> Population:
     for key in head:
         if key not in ("name", "description", "parameter_set"):
             fail(f"unknown key {key!r} in [population]; expected name, description, parameter_set", key, "population")
+        if not isinstance(head[key], str):
+            fail(f"[population] {key} must be a string", key, "population")
     parameter_set = head.get("parameter_set")
     if parameter_set is not None and not isinstance(parameter_set, str):
         fail("[population] parameter_set must be a name (published, theoretical) or a leg file", "parameter_set",
@@ -144,7 +162,10 @@ def load_population(path, leg_for=None) -> Population:
             if leg is None:
                 if leg_for is None:
                     fail(f"[{section}] needs the parameter set of the muscles")
-                leg = leg_for(parameter_set)
+                try:
+                    leg = leg_for(parameter_set)
+                except InputError as exc:
+                    fail(f"parameter_set {parameter_set!r}: {exc}", "parameter_set", "population")
             m = entry.get("muscles", "all")
             muscles = list(leg.muscle_names) if m == "all" else m
             if not isinstance(muscles, list) or not muscles or not all(isinstance(x, str) for x in muscles):
@@ -153,6 +174,8 @@ def load_population(path, leg_for=None) -> Population:
                 if x not in leg.muscle_names:
                     fail(f"[{section}] unknown muscle {x!r}; the leg has {', '.join(leg.muscle_names)}", "muscles",
                          section)
+            if len(set(muscles)) != len(muscles):
+                fail(f"[{section}] a muscle is listed twice", "muscles", section)
             if "mean" in entry and len(muscles) > 1:
                 fail(f"[{section}] one mean for {len(muscles)} muscles: leave mean out (each muscle's own value "
                      "from the parameter set) or give one table per muscle list", "mean", section)
@@ -162,6 +185,10 @@ def load_population(path, leg_for=None) -> Population:
             if is_positive(name) and mean <= 0:
                 fail(f"[{section}] mean {mean:g} of a positive parameter (log-normal) must be positive", "mean",
                      section)
+            limits = physical_limits(name)
+            if limits is not None and not limits[0] <= mean <= limits[1]:
+                fail(f"[{section}] mean {mean:g}{f' ({muscle})' if muscle else ''} lies outside the physical range "
+                     f"{limits[0]:g}..{limits[1]:g} of {name}", "mean" if "mean" in entry else name, section)
             if sd > 2 * abs(mean) and is_positive(name):
                 fail(f"[{section}] SD {sd:g} is more than twice the mean {mean:g}: no population of muscles is that "
                      "spread (did you mean a relative_sd?)", "sd" if "sd" in entry else "relative_sd", section)
@@ -174,14 +201,18 @@ def load_population(path, leg_for=None) -> Population:
 
 
 def subjects_from(population: Population, n: int, rng, noise_sd_Nm: float):
-    """``n`` generated subjects (height 1.6-1.9 m, BMI 25) and each one's drawn values, by label."""
+    """``n`` generated subjects (height 1.6-1.9 m, BMI 25) and each one's drawn values, by label
+    (InputError naming the population file when a draw leaves a parameter's physical range)."""
     from .synth import SyntheticSubject
 
     digits = max(2, len(str(n - 1)))
     out = []
     for k in range(n):
         height = round(float(rng.uniform(1.6, 1.9)), 3)
-        values = population.draw(rng)
+        try:
+            values = population.draw(rng)
+        except ValueError as exc:
+            raise InputError(population.path, str(exc)) from None
         out.append((SyntheticSubject(f"synth{k:0{digits}d}", height, round(25 * height ** 2, 1),
                                      float(values.pop(STRENGTH_SCALE, 1.0)), noise_sd_Nm), values))
     return out

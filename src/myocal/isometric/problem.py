@@ -393,10 +393,10 @@ class _Reader:
         population = table.get("population_subjects")
         if population is not None:
             if isinstance(population, list):
-                if not population or not all(isinstance(x, str) for x in population) or \
+                if len(population) < 2 or not all(isinstance(x, str) for x in population) or \
                         len(set(population)) != len(population):
-                    self.fail("[cohort] population_subjects must be a number of subjects or a list of distinct "
-                              "subject ids", "population_subjects", "cohort")
+                    self.fail("[cohort] population_subjects must be a number of subjects (2 or more) or a list of "
+                              "2 or more distinct subject ids", "population_subjects", "cohort")
                 population = tuple(population)
             elif isinstance(population, bool) or not isinstance(population, int) or population < 2:
                 self.fail("[cohort] population_subjects must be a number of subjects (2 or more) or a list of "

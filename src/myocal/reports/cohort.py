@@ -77,6 +77,19 @@ def write_report(out, result) -> None:
          f"rounds (tolerance {pop['tolerance_sd']:g} SD); method: {pop['method']}.",
          "- The personal intervals are conditional on the shared parameters of the population stage (their "
          "uncertainty is not propagated).", ""]
+    warnings = pop.get("warnings", [])
+    misfit = pop["subjects"].get("misfit", [])
+    if warnings or misfit or not pop["settled"]:
+        L += ["> **Warnings**", ">"]
+        if not pop["settled"]:
+            L.append(f"> - The population prior did not settle (last move {pop['history'][-1]['change_in_sd']:.3g} "
+                     "SD): the numbers below are those of the last round, not a converged estimate.")
+        L += [f"> - Population stage: {w['message']}" for w in warnings]
+        if misfit:
+            L.append(f"> - {len(misfit)} subjects misfit (squared errors above 4 noise variances per point), which "
+                     "pulls the population: " + ", ".join(f"{m['subject']} ({m['chi2_per_point']:.1f})"
+                                                          for m in misfit[:20]) + (" ..." if len(misfit) > 20 else ""))
+        L.append("")
     if drawn:
         L += ["![personal estimates and the population](population.png)", ""]
     L += ["## Population (personal parameters)", "",
@@ -97,9 +110,10 @@ def write_report(out, result) -> None:
     L += ["", "## Shared parameters (population stage)", "", "| parameter | value | 95 % CI |", "|---|---|---|"]
     for p in pop["shared"]:
         L.append(f"| {p['label']} | {_fmt(p['value'])} | {_fmt(p.get('ci95_lower'))} .. {_fmt(p.get('ci95_upper'))} |")
-    L += ["", "## Rounds", "", "| round | population moved (SD) | not converged |", "|---|---|---|"]
+    L += ["", "## Rounds", "", "| round | population moved (SD) | next step halved | not converged |",
+          "|---|---|---|---|"]
     for h in pop["history"]:
-        L.append(f"| {h['round']} | {h['change_in_sd']:.3g} | {len(h['failed'])} |")
+        L.append(f"| {h['round']} | {h['change_in_sd']:.3g} | {'yes' if h.get('damped') else ''} | {len(h['failed'])} |")
     alone = [r["subject"] for r in records if r["status"] == "converged" and r.get("identifiable_from_data_alone")
              is False]
     L += ["", "## Subjects", "",
