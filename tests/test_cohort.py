@@ -269,6 +269,21 @@ def test_population_file_errors_name_the_line(tmp_path):
     bad.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\"]\nmean = -1.0\nsd = 0.1\n")
     with pytest.raises(InputError, match="must be positive"):
         load_population(bad, lambda n: parameter_set("published")[1])
+    bad.write_text("[parameters.strength_scale]\nmean = 50\nsd = 1\n")
+    with pytest.raises(InputError, match="outside the physical range") as err:
+        load_population(bad, lambda n: parameter_set("published")[1])
+    assert err.value.line == 2
+    bad.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\", \"soleus\"]\nmean = 1.0\nsd = 0.1\n")
+    with pytest.raises(InputError, match="listed twice"):
+        load_population(bad, lambda n: parameter_set("published")[1])
+
+
+def test_synth_refuses_draws_outside_the_physical_range(tmp_path, capsys):
+    pop = tmp_path / "pop.toml"
+    pop.write_text("[parameters.pee_stiffness]\nmuscles = [\"soleus\"]\nmean = 1.0\nrelative_sd = 1.9\n")
+    assert main(["synth", "--out", str(tmp_path / "s"), "--n-subjects", "50", "--points", "2",
+                 "--population", str(pop)]) == 2
+    assert "outside its physical range" in capsys.readouterr().err and not (tmp_path / "s").exists()
 
 
 def test_synth_draws_from_the_declared_population(tmp_path):
