@@ -601,7 +601,7 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-        if not self.quiet:
+        if not self.quiet and self.total:
             print(f"{self.label}: {self.done} subjects fitted ({self.failed} not converged or failed) in "
                   f"{time.perf_counter() - self.start:.1f} s", flush=True)
 
