@@ -120,10 +120,11 @@ def _cmd_fit(args) -> int:
         raise InputError("--ipopt", error)
     ident = resolve(spec, args.subjects)
     _print_warnings(w for s in ident.subjects for w in s.warnings)
-    print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
-          f"{sum(len(s.data) for s in ident.subjects)} data points", flush=True)
+    if not args.quiet:
+        print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
+              f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
     # the report's plotting stack (0.4 s of matplotlib) loads while the starts are solved
-    result = solve(ident, dict(args.ipopt or []), verbose=not args.quiet,
+    result = solve(ident, dict(args.ipopt or []), verbose=args.verbose,
                    meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
     from .reports.fit import write_failure, write_fit
 
@@ -561,7 +562,10 @@ def _add_fit(sub) -> None:
     p.add_argument("--out", help="output folder (default results/<problem name>/)")
     p.add_argument("--ipopt", action="append", type=_parse_ipopt, metavar="KEY=VALUE",
                    help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
-    p.add_argument("--quiet", action="store_true", help="no Ipopt iteration output")
+    talk = p.add_mutually_exclusive_group()
+    talk.add_argument("--verbose", action="store_true",
+                      help="Ipopt's iteration tables of every start (the starts then run one after another)")
+    talk.add_argument("--quiet", action="store_true", help="only warnings, errors and the summary")
     _add_workers_option(p)
     p.add_argument("--figures", choices=("default", "all", "none"), default="default",
                    help="default: one overview of measured and fitted moments (fast); all: also per-subject "
