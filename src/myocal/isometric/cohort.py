@@ -48,8 +48,8 @@ from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
 from ..numerics.parallel import available_workers
-from .identification import (FreeParameter, Identification, compiled_from_template, fiber_length_warnings,
-                             resolve, solve)
+from .identification import (FreeParameter, Identification, compiled_from_template, equilibrium_start,
+                             fiber_length_warnings, resolve, solve)
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
 
@@ -370,6 +370,11 @@ def _posterior(result, prior: dict) -> dict:
     return {"labels": names, "mean": [float(x) for x in mean], "covariance": cov.tolist()}
 
 
+#: seeded starts tried when a subject's fit from the population centre does not converge, and their
+#: log-scale spread around it; Ipopt's cold-start settings for them (``solve`` warm-starts a given x0)
+EXTRA_STARTS, EXTRA_START_SPREAD = 3, 0.05
+COLD_START = {"mu_init": 0.1, "bound_push": 0.01, "bound_frac": 0.01}
+
 #: this process's template NLPs (a Dask worker keeps them for every subject and round it is given)
 _TEMPLATES: dict = {}
 _LOCK = threading.Lock()
@@ -401,8 +406,27 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
               "prior": prior}
     try:
         ident = Identification(tmpl.spec, tmpl.leg, [subject], personal_free(tmpl, subject.id, prior))
-        compiled_from_template(ident, _TEMPLATES)
+        asm = compiled_from_template(ident, _TEMPLATES)
         result = solve(ident, verbose=False, workers=1, noise_variance=tmpl.noise_variance)
+        starts = 1
+        if not result.success:
+            # from the population centre Ipopt can stall (infeasible steps, the iteration limit) where a
+            # nearby start converges: seeded starts around it (by the subject's id: reproducible anywhere),
+            # the lowest converged cost kept
+            rng = np.random.default_rng(int(hashlib.sha256(subject.id.encode()).hexdigest()[:12], 16))
+            n = asm.n_free
+            for _ in range(EXTRA_STARTS):
+                z = np.clip(asm.x0[:n] * np.exp(EXTRA_START_SPREAD * rng.standard_normal(n)), asm.lbx[:n],
+                            asm.ubx[:n])
+                x0 = equilibrium_start(ident, asm, z)
+                if x0 is None:
+                    continue
+                starts += 1
+                other = solve(ident, COLD_START, verbose=False, workers=1, noise_variance=tmpl.noise_variance,
+                              x0=x0)
+                if other.success and (not result.success or other.cost < result.cost):
+                    result = other
+        record["starts"] = starts
     except (ConvergenceError, InputError, RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
         return {**record, "status": "failed", "reason": f"{type(exc).__name__}: {exc}",
                 "wall_time_s": time.perf_counter() - start}
