@@ -391,6 +391,26 @@ def _finite(obj):
     return obj
 
 
+#: the most subjects one Dask task fits
+MAX_CHUNK = 8
+
+
+def _failed(subject_id: str, prior: dict | None, round_: int, exc: BaseException) -> dict:
+    return {"subject": subject_id, "round": round_, "prior_key": prior_key(prior) if prior else None, "prior": prior,
+            "status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
+
+
+def fit_subjects(tmpl: Template, subjects: list[Subject], prior: dict | None, round_: int) -> list[dict]:
+    """:func:`fit_subject` for each of ``subjects`` (one Dask task); an unexpected error fails only its subject."""
+    records = []
+    for subject in subjects:
+        try:
+            records.append(fit_subject(tmpl, subject, prior, round_))
+        except Exception as exc:  # a bug or broken data in one subject must not take the others with it
+            records.append(_failed(getattr(subject, "id", "?"), prior, round_, exc))
+    return records
+
+
 def fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: int) -> dict:
     """Fit one subject under the population ``prior`` (None: without it, the independent fit); its record
     (JSON-able; a fit that raised or gave non-finite numbers is ``failed`` with the reason)."""
@@ -570,16 +590,20 @@ class _Runner:
             # share its key with the one being released: "lost dependencies")
             self._template = (tmpl, self.client.scatter(tmpl, broadcast=True, hash=False))
         scattered = self._template[1]
-        futures = {self.client.submit(fit_subject, scattered, s, prior, r, pure=False): s for s, prior, r in jobs}
+        # a few subjects per task: one fit is ~20 ms, and each task costs the scheduler and this process
+        # (which shares the cores with the workers) a few ms; 4 tasks per worker at least, for balance
+        size = max(1, min(MAX_CHUNK, len(jobs) // (4 * self.n_workers)))
+        chunks = [jobs[k:k + size] for k in range(0, len(jobs), size)]
+        futures = {self.client.submit(fit_subjects, scattered, [s for s, _, _ in chunk], chunk[0][1], chunk[0][2],
+                                      pure=False): chunk for chunk in chunks}
         for future in as_completed(futures):
-            subject = futures[future]
+            chunk = futures[future]
             try:
-                record = future.result()
+                records = future.result()
             except Exception as exc:  # a worker that died (KilledWorker) or an unexpected error in it
-                record = {"subject": subject.id, "round": jobs[0][2], "prior_key": prior_key(jobs[0][1]) if jobs[0][1]
-                          else None, "prior": jobs[0][1], "status": "failed",
-                          "reason": f"{type(exc).__name__}: {exc}"}
-            on_result(record)
+                records = [_failed(s.id, prior, r, exc) for s, prior, r in chunk]
+            for record in records:
+                on_result(record)
 
     def close(self):
         self.client.close()
