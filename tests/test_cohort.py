@@ -256,26 +256,21 @@ def test_data_only_estimate_keeps_the_posterior_correlation():
     assert got["x"][1] == pytest.approx(np.linalg.inv(Fd)[0, 0], rel=1e-10)
 
 
-def test_population_file_errors_name_the_line(tmp_path):
+@pytest.mark.parametrize("text, message, line", [
+    ("[population]\nname = \"x\"\n\n[parameters.tendon_slack_length]\nmuscles = \"all\"\nrelative_sd = 0.05\n"
+     "sd = 0.01\n", "exactly one of sd and relative_sd", None),
+    ("[parameters.strength_scale]\nmean = 0.8\nsdd = 0.1\n", "unknown key 'sdd'", 3),
+    ("[parameters.fiber_width]\nmuscles = [\"soleus\"]\nmean = -1.0\nsd = 0.1\n", "must be positive", None),
+    ("[parameters.strength_scale]\nmean = 50\nsd = 1\n", "outside the physical range", 2),
+    ("[parameters.fiber_width]\nmuscles = [\"soleus\", \"soleus\"]\nmean = 1.0\nsd = 0.1\n", "listed twice", None),
+])
+def test_population_file_errors_name_the_line(tmp_path, text, message, line):
     bad = tmp_path / "pop.toml"
-    bad.write_text("[population]\nname = \"x\"\n\n[parameters.tendon_slack_length]\nmuscles = \"all\"\n"
-                   "relative_sd = 0.05\nsd = 0.01\n")
-    with pytest.raises(InputError, match="exactly one of sd and relative_sd"):
+    bad.write_text(text)
+    with pytest.raises(InputError, match=message) as err:
         load_population(bad, lambda n: parameter_set("published")[1])
-    bad.write_text("[parameters.strength_scale]\nmean = 0.8\nsdd = 0.1\n")
-    with pytest.raises(InputError, match="unknown key 'sdd'") as err:
-        load_population(bad, lambda n: parameter_set("published")[1])
-    assert err.value.line == 3
-    bad.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\"]\nmean = -1.0\nsd = 0.1\n")
-    with pytest.raises(InputError, match="must be positive"):
-        load_population(bad, lambda n: parameter_set("published")[1])
-    bad.write_text("[parameters.strength_scale]\nmean = 50\nsd = 1\n")
-    with pytest.raises(InputError, match="outside the physical range") as err:
-        load_population(bad, lambda n: parameter_set("published")[1])
-    assert err.value.line == 2
-    bad.write_text("[parameters.fiber_width]\nmuscles = [\"soleus\", \"soleus\"]\nmean = 1.0\nsd = 0.1\n")
-    with pytest.raises(InputError, match="listed twice"):
-        load_population(bad, lambda n: parameter_set("published")[1])
+    if line is not None:
+        assert err.value.line == line
 
 
 def test_synth_refuses_draws_outside_the_physical_range(tmp_path, capsys):
@@ -449,3 +444,17 @@ def test_a_failed_rerun_keeps_the_earlier_results_and_a_damaged_state_is_refused
     (out / "subjects" / "mine.json").write_text("{}")  # not a subject record: someone else's file
     assert main(["cohort", str(problem), "--subjects", str(subjects), "--out", str(out)]) == 2
     assert "not myocal results (subjects/)" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_temporary_files_a_kill_leaves_do_not_make_the_folder_foreign(small_cohort, tmp_path):
+    from myocal.fileio import is_myocal_folder
+
+    _, _, _, reference = small_cohort
+    out = tmp_path / "copy"
+    shutil.copytree(reference, out)
+    (out / ".state.json.k2j3h4.json").write_text('{"form')
+    (out / "subjects" / ".synth01.json.a8b9.json").write_text("")
+    assert is_myocal_folder(out)
+    (out / ".notes.txt").write_text("mine")
+    assert not is_myocal_folder(out)

@@ -167,11 +167,9 @@ def _is_item(path: Path) -> bool:
 
 def _is_own_temporary(name: str, items: bool) -> bool:
     """A temporary file of :func:`atomic_path` (``.<result name>.<random><suffix>``) a kill left behind."""
-    if not name.startswith("."):
-        return False
     rest = name[1:]
-    return any(rest.startswith(r + ".") for r in RESULT_NAMES) or (items and ".json." in rest) or \
-        (rest.split(".png.")[0] != rest and "/" not in rest)
+    return name.startswith(".") and (any(rest.startswith(r + ".") for r in RESULT_NAMES) or ".png." in rest
+                                     or (items and ".json." in rest))
 
 
 def _has_result(folder: Path) -> bool:

@@ -294,6 +294,8 @@ def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
     docstring) approaches, reached in one step for a linear model instead of the EM's slow approach
     where the data leave the spread loosely determined.  The population parameters are independent.
     """
+    from scipy import stats
+
     ok = [r for r in records if r["status"] == "converged"]
     estimates = [data_only(r, prior) for r in ok]
     new, estimate = {}, {}
@@ -313,8 +315,6 @@ def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
         # modified Hartung-Knapp-Sidik-Jonkman: the weighted residual scale, never below the GLS SE
         se_gls = float(1.0 / math.sqrt(w.sum()))
         se_hk = float(math.sqrt(float((w * (y - mu) ** 2).sum()) / ((k - 1) * w.sum())))
-        from scipy import stats
-
         new[label] = {"log": pr["log"], "mean": mu, "sd": tau}
         estimate[label] = {"mean": mu, "sd": tau, "se_mean": max(se_gls, se_hk), "se_mean_gls": se_gls,
                            "ci_quantile": float(stats.t.ppf(0.975, k - 1)),
@@ -473,7 +473,7 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
             rms[task.value] = result.rms_Nm(0, task)
     info = result.information
     s2 = tmpl.noise_variance if tmpl.noise_variance is not None else 1.0
-    chi2 = float(np.sum(np.asarray(result.assembly.error_fn(result.x)).ravel() ** 2)) / (s2 * len(subject.data))
+    chi2 = info.chi2 / (s2 * len(subject.data)) if info is not None else None
     return {**record, "status": "converged" if result.success else "not_converged",
             "chi2_per_point": chi2,
             "reason": None if result.success else result.status, "ipopt_status": result.status,
