@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: demo moments calibrations loop stretch pee-leg anatomical-leg cohort test test-fast bench subjects clean
+.PHONY: browser demo moments calibrations loop stretch pee-leg anatomical-leg cohort test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,7 +15,7 @@ $(BIN)/.installed: pyproject.toml
 # 1998 paper (problems/width_slack.toml) as one Ipopt NLP, with its report.
 demo: $(BIN)/.installed
 	$(BIN)/myocal fit problems/width_slack.toml --out $(OUT)
-	@echo "open $(OUT)/report.md"
+	@echo "open $(OUT)/report.html"
 
 # Moment-angle curves of the published and theoretical (width 0.54) sets, PEE off
 # and parabolic force-length as in the 1998 paper's Fig. 3, with the subjects overlaid.
@@ -60,8 +60,17 @@ anatomical-leg: $(BIN)/.installed
 	  --paths-only --base theoretical --out problems/legs/leg8_theoretical_laiuhlrich2022_paths.toml
 
 # The whole suite, slow tests included.
-test: $(BIN)/.installed
+test: $(BIN)/.installed browser
 	$(BIN)/python -m pytest
+
+# Debian's Chromium for the browser test of report.html (tests/test_report_html.py); where it cannot be
+# installed (no root, no registry) that test skips and says why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { echo "installing Debian's chromium for the report browser test"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
+	  { apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && \
+	    apt-get install -y -q chromium >/dev/null 2>&1; }; } || \
+	  echo "chromium could not be installed: the browser test of report.html will skip"; }
 
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -m "not slow"

@@ -45,7 +45,7 @@ def _cmd_moments(args) -> int:
     from .reports.moments import run_moments
 
     run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
-    print(f"wrote {args.out}/report.md")
+    print(f"wrote {args.out}/report.md; open {args.out}/report.html")
     return 0
 
 
@@ -143,7 +143,7 @@ def _cmd_fit(args) -> int:
     doc = write_fit(out, result, figures=args.figures)
     _print_warnings(w for w in doc["warnings"] if w.get("code") == "fiber_length_outside_range")
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
-          f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json and report.md")
+          f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json; open {out}/report.html")
     return 0
 
 
@@ -165,7 +165,7 @@ def _cmd_cohort(args) -> int:
     failed = pop["subjects"]["failed"]
     print(f"cohort {spec.name}: {len(result.records)} subjects, {len(failed)} not converged or failed; population "
           f"{'settled' if pop['settled'] else 'NOT settled'} after {pop['rounds']} rounds; wrote {out}/cohort.csv, "
-          "population.json and report.md")
+          f"population.json; open {out}/report.html")
     if not pop["settled"] and spec.cohort.rounds > 0:
         print(f"myocal: NOT CONVERGED: the population prior did not settle in {spec.cohort.rounds} rounds (last move "
               f"{pop['history'][-1]['change_in_sd']:.3g} SD, tolerance {spec.cohort.tolerance:g}); the files say so; "
@@ -182,7 +182,7 @@ def _cmd_compare(args) -> int:
     for name, r in doc["problems"].items():
         rms = f"RMS {r['rms_Nm']:.2f} N m" if r["success"] else "NOT CONVERGED"
         print(f"{name:18s} {r['status']:28s} {rms}")
-    print(f"wrote {args.out}/comparison.md")
+    print(f"wrote {args.out}/comparison.md; open {args.out}/report.html")
     return 0 if all(r["success"] for r in doc["problems"].values()) else 3
 
 
@@ -259,7 +259,7 @@ def _cmd_loop(args) -> int:
     doc = write_loop(out, result)
     print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
           f"{doc['final']['rms_Nm']:.2f} N m, held-out {doc['baseline']['heldout_rms_Nm']:.2f} -> "
-          f"{doc['final']['heldout_rms_Nm']:.2f} N m; wrote {out}/loop.json and report.md")
+          f"{doc['final']['heldout_rms_Nm']:.2f} N m; wrote {out}/loop.json; open {out}/report.html")
     return 0
 
 
@@ -396,7 +396,7 @@ def _cmd_stretch_fit(args) -> int:
     doc = write_fit(out, model, info, trials)
     for name, e in doc["errors"].items():
         print(f"{name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak)")
-    print(f"wrote {out}/params.json and report.md")
+    print(f"wrote {out}/params.json; open {out}/report.html")
     return 0
 
 
@@ -418,7 +418,7 @@ def _cmd_stretch_study(args) -> int:
         c, p = m["calibration_pooled"], m.get("prediction_pooled")
         print(f"{label}: calibration RMS {c['rms_N']:.2f} N ({c['rms_percent_of_peak']:.1f} %)"
               + (f", prediction RMS {p['rms_N']:.2f} N ({p['rms_percent_of_peak']:.1f} %)" if p else ""))
-    print(f"wrote {args.out}/study.json and report.md")
+    print(f"wrote {args.out}/study.json; open {args.out}/report.html")
     return 0 if all(m["converged"] for m in doc["models"].values()) else 3
 
 

@@ -125,7 +125,7 @@ RESULT_NAMES = set(LEGACY_RESULT_FILES) | {
     MARKER, "report.md", "problem_resolved.toml", "predictions.csv", "comparison.md", "verify.json",
     "myocal_model.c", "myocal_model.h", "myocal.h", "myocal_equilibrium.c", "example.c", "Makefile",
     "libmyocal_model.so", "example", "subject.toml", "isometric.csv", "passive.csv", "trials.png", "design.csv",
-    "design.json", "leg8.osim", "export.json", "osim_verify.json", "state.json", "cohort.csv", "population.json", "population_truth.csv"}
+    "design.json", "report.html", "leg8.osim", "export.json", "osim_verify.json", "state.json", "cohort.csv", "population.json", "population_truth.csv"}
 #: a folder of per-item JSON results (a cohort's subjects/), recognised by its marker's kind
 JSON_ITEM_KINDS = ("cohort-subjects",)
 

@@ -21,6 +21,7 @@ from ..isometric.uncertainty import CHI2_95, combination_text
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
+from .html import Summary, Table, fmt, write_html
 
 from ..body.parameter_sets import JSON_KEYS, leg_from_fit  # noqa: F401  (leg_from_fit: re-exported)
 
@@ -337,12 +338,69 @@ def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
     ident = result.ident
     with result_folder(out, "fit", _inputs(result)) as tmp:
         atomic_write_text(tmp / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
-        figures = [] if figures == "none" else _figures(tmp, result, everything=figures == "all")
         doc = fit_dict(result)
-        doc["figures"] = figures
+        doc["figures"] = [] if figures == "none" else _figures(tmp, result, doc, everything=figures == "all")
         atomic_write_json(tmp / "fit.json", doc)
-        atomic_write_text(tmp / "report.md", report_markdown(doc, result))
+        markdown = report_markdown(doc, result)
+        atomic_write_text(tmp / "report.md", markdown)
+        write_html(tmp, fit_summary(doc), markdown, doc["warnings"], _inputs(result), command=doc["command"],
+                   result_files=["fit.json", "report.md", "problem_resolved.toml"] + doc["figures"])
     return doc
+
+
+def _interval_note(p: dict) -> str:
+    if p.get("at_bound"):
+        return f"at its {p['at_bound']} bound"
+    if p.get("reason"):
+        return p["reason"].split(":")[0]
+    if p.get("open_at"):
+        return f"interval open at {p['open_at']}"
+    return ""
+
+
+def parameter_rows(parameters: list[dict]) -> list[list[str]]:
+    """Summary rows ``parameter, value, 95 % interval, note`` of a result's parameter list."""
+    rows = []
+    for p in parameters:
+        lo, hi = p.get("ci95_lower"), p.get("ci95_upper")
+        ci = "-" if lo is None and hi is None else f"{fmt(lo, '.4g')} .. {fmt(hi, '.4g')}"
+        rows.append([p["label"], fmt(p["value"], ".4g") + (f" {p['unit']}" if p.get("unit") and not p["unit"].startswith("1") else ""),
+                     ci, _interval_note(p)])
+    return rows
+
+
+def fit_summary(doc: dict) -> Summary:
+    """The top of report.html: what was fitted on what, Ipopt's status, error per subject and task, parameters."""
+    subjects = doc["subjects"]
+    tasks = [t.value for t in ALL_TASKS if any(t.value in s["rms_Nm"] for s in subjects.values())]
+    shown = list(subjects.items())[:12]
+    error = Table("RMS error per subject and task (N m)", ["subject"] + tasks + ["all"],
+                  [[sid] + [fmt(s["rms_Nm"].get(t), ".1f") for t in tasks] + [fmt(s["rms_Nm"]["all"], ".1f")]
+                   for sid, s in shown],
+                  note=f"{len(subjects) - len(shown)} more subjects in the table below" if len(subjects) > len(shown)
+                  else "")
+    params = Table("Parameters with 95 % intervals", ["parameter", "value", "95 % interval", "note"],
+                   parameter_rows(doc["parameters"]),
+                   note=f"intervals: {doc['parameters'][0]['ci_method'] if doc['parameters'] else '-'}; "
+                        f"noise: {doc['noise']['source']}" if doc.get("noise") else "")
+    ok = doc["success"]
+    model = doc["model"]
+    facts = [("problem", f"{doc['problem']} ({doc['problem_file']})"),
+             ("fitted", f"{len(doc['parameters'])} free parameters: "
+                        + ", ".join(sorted({p['name'] for p in doc['parameters']}))),
+             ("on", f"{len(subjects)} subjects: " + ", ".join(list(subjects)[:6]) + (" ..." if len(subjects) > 6 else "")),
+             ("model", f"parameter set {model['parameter_set']}, force-length {model['force_length']}, "
+                       f"PEE {'on' if model['parallel_elastic'] else 'off'}"),
+             ("RMS error", f"{doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)"),
+             ("starts", f"{len(doc['multistart']['starts'])}; {doc['multistart']['starts_at_best_cost']} reached the "
+                        "best cost"),
+             ("identifiable", "yes" if doc["identifiability"].get("identifiable") else
+              "no: see 'Estimates, intervals and identifiability'")]
+    status = "ok" if ok and not doc["warnings"] else ("warning" if ok else "failed")
+    return Summary(title=f"Fit {doc['problem']}",
+                   status_text=f"{'converged' if ok else 'NOT converged'}: {doc['status']}, {doc['iterations']} "
+                               f"iterations, {doc['wall_time_s']:.2f} s",
+                   status=status, facts=facts, tables=[error, params])
 
 
 def _task_points(result: FitResult, s_index: int, subject, task):
@@ -411,10 +469,28 @@ def _profiles(out: Path, result: FitResult) -> str:
     return "profiles.png"
 
 
-def _figures(out: Path, result: FitResult, everything: bool = False) -> list[str]:
+def _estimates(out: Path, doc: dict) -> str | None:
+    """Fitted muscle parameters against their published values, with their intervals."""
+    rows = []
+    for p in doc["parameters"]:
+        pub = doc["muscles"].get(p["muscle"] or "", {}).get("published", {}).get(json_key(p["name"]))
+        if pub and p["effect"] is None and p["subject"] is None:
+            rows.append(dict(label=p["label"], value=p["value"], published=pub, lower=p["ci95_lower"],
+                             upper=p["ci95_upper"]))
+    if not rows:
+        return None
+    plots.estimates_vs_published(out / "estimates.png", rows,
+                                 title="fitted muscle parameters against the published set")
+    return "estimates.png"
+
+
+def _figures(out: Path, result: FitResult, doc: dict, everything: bool = False) -> list[str]:
     ident = result.ident
     present = {t for s in ident.subjects for t in s.data.task_set}
     names = [_overview(out, result)] if any(not t.passive for t in present) else []
+    estimates = _estimates(out, doc)
+    if estimates:
+        names.append(estimates)
     if any(t.passive for t in present):
         names.append(_passive(out, result))
     if any(e.profile is not None for e in result.estimates):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
 
 from ..body.leg import TASKS
 from ..fileio import atomic_path
@@ -203,3 +204,36 @@ def stretch_transients(path, panels, title: str = "") -> None:
     if title:
         fig.suptitle(title, fontsize=10)
     _save(fig, path)
+
+
+def estimates_vs_published(path, rows, title: str = "") -> None:
+    """Estimates with 95 % intervals as ratios to their published values, one row per parameter.
+
+    ``rows`` = [dict(label, value, published, lower, upper, note)]; ``lower``/``upper`` may be ``None``
+    (no interval: at a bound or not identifiable, drawn as an open marker). Log scale, 1 = published.
+    """
+    n = len(rows)
+    height = 1.0 + 0.24 * n  # inches: 0.6 below the axes for the label, 0.4 above for the title
+    fig = _figure((7.5, height))
+    ax = fig.add_axes((0.36, 0.6 / height, 0.6, (height - 1.0) / height))
+    y = np.arange(n)[::-1]
+    for yk, r in zip(y, rows):
+        ratio = r["value"] / r["published"]
+        if r.get("lower") is not None and r.get("upper") is not None:
+            lo = max(r["lower"] / r["published"], 1e-3)
+            ax.plot([lo, r["upper"] / r["published"]], [yk, yk], color="C0", lw=2)
+            ax.plot(ratio, yk, "o", color="C0", ms=5)
+        else:
+            ax.plot(ratio, yk, "o", mfc="white", color="C3", ms=5)
+    ax.axvline(1.0, color="0.4", lw=1, ls="--")
+    ax.set_xscale("log")
+    ax.xaxis.set_major_locator(FixedLocator([0.125, 0.25, 0.5, 1, 2, 4, 8]))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.set_yticks(y, [r["label"] for r in rows], fontsize=8)
+    ax.set_ylim(-0.7, n - 0.3)
+    ax.set_xlabel("estimate / published value (filled: 95 % interval; open: no interval)")
+    ax.grid(axis="x", alpha=0.3, which="both")
+    if title:
+        ax.set_title(title, fontsize=10)
+    _save(fig, path, dpi=90)
