@@ -24,7 +24,7 @@ def test_help_lists_subcommands():
         assert name in out.stdout
 
 
-def test_moments_writes_figures_and_report_into_the_named_folder(tmp_path):
+def test_moments_writes_figures_and_report_into_the_named_folder(tmp_path, in_browser):
     out_dir = tmp_path / "out"
     before = set(os.listdir(tmp_path))
     code = main(["moments", "--subjects", str(ROOT / "subjects" / "anderson2007_male_18_25"),
@@ -38,6 +38,8 @@ def test_moments_writes_figures_and_report_into_the_named_folder(tmp_path):
     ham = summary["hamstrings_hip_extension_at_neutral_Nm"]
     assert ham["theoretical"] < 0.02 * ham["published"]
     assert summary["rms_Nm"]["published"]["anderson2007_male_18_25"]["all"] > 0
+    seen = in_browser(out_dir / "report.html", "moments_report.png")
+    assert {i["file"] for i in seen["images"]} == set(summary["figures"])
     header = (out_dir / "predictions.csv").read_text().splitlines()[0]
     assert header.endswith("measured_moment_Nm,predicted_moment_Nm")
 

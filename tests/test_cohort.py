@@ -92,6 +92,15 @@ def test_population_means_recovered_within_their_intervals(noisy_cohort):
 
 
 @pytest.mark.slow
+def test_cohort_report_renders_in_chromium(noisy_cohort, in_browser):
+    _, _, _, out = noisy_cohort
+    seen = in_browser(out / "report.html", "cohort_report.png")
+    assert {i["file"] for i in seen["images"]} == {"population.png"}
+    page = (out / "report.html").read_text()
+    assert "population prior settled" in page and "Population of the personal parameters" in page
+
+
+@pytest.mark.slow
 def test_population_prior_lowers_the_personal_error(noisy_cohort):
     tmp, subjects_dir, problem, out = noisy_cohort
     truth = _csv(subjects_dir / "population_truth.csv")

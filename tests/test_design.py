@@ -71,7 +71,7 @@ def _log_volume(problem_text, subjects, tmp, name):
 
 
 @pytest.mark.slow
-def test_designed_postures_shrink_the_intervals_more_than_random_or_grid_ones(tmp_path):
+def test_designed_postures_shrink_the_intervals_more_than_random_or_grid_ones(tmp_path, in_browser):
     base = tmp_path / "base"
     postures = {t: posture_grid(t, 4, other_deg=SPARSE) for t in TASKS}
     write_with_effects(base, LEG, SUBJECTS, OPTIONS, postures, {}, np.random.default_rng(1))
@@ -88,6 +88,7 @@ def test_designed_postures_shrink_the_intervals_more_than_random_or_grid_ones(tm
     designed = [(names[r["task"]], np.array([float(r[c]) for c in ANGLE_COLUMNS])) for r in rows]
     doc = json.loads((tmp_path / "design" / "design.json").read_text())
     assert len(doc["points"]) == n and all(p["ratio"] is None or p["ratio"] <= 1 + 1e-9 for p in doc["parameters"])
+    in_browser(tmp_path / "design" / "report.html", "design_report.png", figures=False)
     measured = {(t, tuple(q)) for t in TASKS for q in postures[t]}
     candidates = [(t, q) for t, q in candidate_postures() if (t, tuple(q)) not in measured]  # new postures, as designed
     rng = np.random.default_rng(7)

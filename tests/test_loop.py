@@ -83,7 +83,7 @@ def test_noise_only_data_gets_no_effect(tmp_path, grid, seed):
 
 
 @pytest.mark.slow
-def test_two_planted_effects_are_both_found(tmp_path):
+def test_two_planted_effects_are_both_found(tmp_path, in_browser):
     data = make_data(tmp_path / "subjects", {"coactivation": 1.0, "moment_arm_variation": 1.0}, "coarse", seed=5)
     out = tmp_path / "out"
     code = main(["loop", str(write_problem(tmp_path / "p.toml", data)), "--out", str(out)])
@@ -96,6 +96,8 @@ def test_two_planted_effects_are_both_found(tmp_path):
         assert all(key in s for s in doc["steps"])
     assert doc["baseline"]["rms_Nm"] > doc["final"]["rms_Nm"]
     assert "parameters" in doc["final"] and (out / "report.md").is_file()
+    seen = in_browser(out / "report.html", "loop_report.png")
+    assert {i["file"] for i in seen["images"]} == {"residual_before.png", "residual_after.png"}
 
 
 def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-import shutil
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -19,7 +18,6 @@ from myocal.reports.html import Summary, Table, render, write_html
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEM = ROOT / "problems" / "width_slack.toml"
-SCREENSHOTS = ROOT / "build" / "browser"
 PNG_1x1 = bytes.fromhex("89504e470d0a1a0a0000000d4948445200000001000000010806000000"
                         "1f15c4890000000d49444154789c6360f8cfc0f01f0005fe02fe0def46b80000000049454e44ae426082")
 
@@ -82,59 +80,20 @@ def test_write_html_is_atomic_and_leaves_no_temporary(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["report.html"]
 
 
-def _chromium():
-    path = shutil.which("chromium") or shutil.which("chromium-browser")
-    if path is None:
-        pytest.skip("Debian's chromium is not installed (make test installs it with apt-get where it can: root and "
-                    "a package registry are needed); report.html was not checked in a browser")
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        pytest.skip("playwright is not installed (pip install -e '.[test]'); report.html was not checked in a browser")
-    return path
-
-
-#: Chromium as the machine allows it: no sandbox as root, and no background connections to a closed network
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage"]
-
-
-def check_in_browser(html_file: Path, screenshot_name: str) -> dict:
-    """Open ``html_file`` in headless Chromium: no errors, every image loaded, no request leaving the file,
-    the summary's status line on the first screen; a screenshot of that screen is kept."""
-    from playwright.sync_api import sync_playwright
-
-    executable = _chromium()
-    errors, requests = [], []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.on("request", lambda r: requests.append(r.url) if not r.url.startswith(("file:", "data:")) else None)
-            page.goto(html_file.resolve().as_uri(), wait_until="load")
-            images = page.evaluate("Array.from(document.images).map(i => ({file: i.dataset.file, complete: i.complete,"
-                                   " width: i.naturalWidth}))")
-            status = page.locator("#status").bounding_box()
-            summary = page.locator("#summary").bounding_box()
-            visible = page.locator("#status").is_visible()
-            SCREENSHOTS.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(SCREENSHOTS / screenshot_name))
-        finally:
-            browser.close()
-    assert errors == [], errors
-    assert requests == [], requests
-    assert images, "the page has no figure"
-    assert all(i["complete"] and i["width"] > 0 for i in images), images
-    assert visible and status["y"] + status["height"] <= 800 and summary["y"] < 800, (status, summary)
-    return {"images": images}
-
-
-def test_fit_report_renders_in_chromium(tmp_path, capsys):
+def test_fit_report_renders_in_chromium(tmp_path, capsys, in_browser):
     out = tmp_path / "fit"
     assert main(["fit", str(PROBLEM), "--out", str(out), "--quiet"]) == 0
     assert "report.html" in capsys.readouterr().out
-    seen = check_in_browser(out / "report.html", "fit_report.png")
+    seen = in_browser(out / "report.html", "fit_report.png")
     assert {i["file"] for i in seen["images"]} >= {"moments.png", "estimates.png"}
-    assert (SCREENSHOTS / "fit_report.png").stat().st_size > 10_000
+    assert seen["screenshot"].stat().st_size > 10_000
+
+
+def test_compare_report_renders_in_chromium(tmp_path, in_browser):
+    out = tmp_path / "compare"
+    problems = [str(ROOT / "problems" / f"{n}.toml") for n in ("theoretical", "width_slack")]
+    assert main(["compare", *problems, "--out", str(out)]) == 0
+    seen = in_browser(out / "report.html", "compare_report.png")
+    assert {i["file"] for i in seen["images"]} == {"errors.png"}
+    # each calibration's own page beside it
+    in_browser(out / "width_slack" / "report.html", "compare_width_slack_report.png")

@@ -268,7 +268,7 @@ def write_trial_csv(path, trial):
 
 
 @pytest.mark.slow
-def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
+def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     from myocal.cli import main
 
     params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
@@ -289,6 +289,8 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     for name in ("study.json", "report.md", "calibration_stretches.png", "prediction_trials.png",
                  "hill/params.json", "hill_titin/params.json"):
         assert (tmp_path / "study" / name).is_file(), name
+    seen = in_browser(tmp_path / "study" / "report.html", "stretch_study_report.png")
+    assert {i["file"] for i in seen["images"]} >= {"calibration_stretches.png", "prediction_trials.png"}
     marker = json.loads((tmp_path / "study" / ".myocal").read_text())
     assert marker["kind"] == "stretch-study" and marker["complete"] == ["hill", "hill_titin", "study.json"]
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
@@ -306,6 +308,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path):
     assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
                  "--trials", *map(str, files), "--out", str(out)]) == 0
     assert (out / "params.json").is_file() and (out / "report.md").is_file() and (out / "trials.png").is_file()
+    in_browser(out / "report.html", "stretch_fit_report.png")
     assert main(["stretch", "predict", "--params", str(out / "params.json"), "--trial", str(fast),
                  "--stimulation", "0.2", "2.2", "--out", str(tmp_path / "fast_pred.csv")]) == 0
     predicted = np.loadtxt(tmp_path / "fast_pred.csv", delimiter=",", skiprows=1)

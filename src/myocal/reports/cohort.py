@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..fileio import atomic_path, atomic_write_text
+from .html import Summary, Table, write_html
 
 
 def _fmt(v, spec=".4g"):
@@ -124,4 +126,47 @@ def write_report(out, result) -> None:
     if failed:
         L += ["", "Not converged or failed:", ""]
         L += [f"- `{r['subject']}`: {r['status']}: {r.get('reason')}" for r in failed[:50]]
-    atomic_write_text(out / "report.md", "\n".join(L) + "\n")
+    markdown = "\n".join(L) + "\n"
+    atomic_write_text(out / "report.md", markdown)
+    html_warnings = ([f"The population prior did not settle (last move {pop['history'][-1]['change_in_sd']:.3g} SD)"]
+                     if not pop["settled"] else []) + [w["message"] for w in warnings]
+    if misfit:
+        html_warnings.append(f"{len(misfit)} subjects misfit (squared errors above 4 noise variances per point)")
+    write_html(out, cohort_summary(result), markdown, html_warnings, [state["problem"]], command=" ".join(["myocal"] + sys.argv[1:]),
+               result_files=["cohort.csv", "population.json", "state.json", "report.md"]
+               + (["population.png"] if drawn else []))
+
+
+def cohort_summary(result) -> Summary:
+    """The top of the cohort's report.html: the population's personal and shared parameters, subjects' status."""
+    pop, state = result.population, result.state
+    records = result.records
+    failed = [r for r in records if r["status"] != "converged"]
+    stage = pop["population_stage"]
+    personal = []
+    for p in pop["personal"]:
+        if p.get("mean") is None:
+            personal.append([p["label"], "-", "-", "-", p.get("reason", "")])
+            continue
+        centre, lo, hi = ((p["median"], p["median_ci95_lower"], p["median_ci95_upper"]) if p["scale"] == "log"
+                          else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
+        personal.append([p["label"], _fmt(centre), f"{_fmt(lo)} .. {_fmt(hi)}",
+                         _fmt(p.get("log_sd") if p["scale"] == "log" else p["sd"], ".3g"), _fmt(p["shrinkage"], ".2f")])
+    shared = [[p["label"], _fmt(p["value"]), f"{_fmt(p.get('ci95_lower'))} .. {_fmt(p.get('ci95_upper'))}"]
+              for p in pop["shared"]]
+    tables = [Table("Population of the personal parameters", ["parameter", "median or mean", "95 % CI",
+                                                              "SD (log SD if log-normal)", "shrinkage"], personal)]
+    if shared:
+        tables.append(Table("Shared parameters (population stage)", ["parameter", "value", "95 % CI"], shared[:30],
+                            note=f"{len(shared) - 30} more below" if len(shared) > 30 else ""))
+    facts = [("problem", state["problem"]),
+             ("subjects", f"{len(records)}; {len(failed)} not converged or failed"),
+             ("population stage", f"{len(stage['subjects'])} subjects, {stage['status']}, {stage['iterations']} "
+                                  f"iterations, {stage['wall_time_s']:.1f} s"),
+             ("rounds", f"{pop['rounds']} (tolerance {pop['tolerance_sd']:g} SD)"),
+             ("method", pop["method"])]
+    settled = pop["settled"]
+    return Summary(title=f"Cohort calibration: {Path(state['problem']).stem}", facts=facts, tables=tables,
+                   status="failed" if not settled else ("warning" if failed or pop.get("warnings") else "ok"),
+                   status_text=f"population prior {'settled' if settled else 'NOT settled'} after {pop['rounds']} "
+                               f"rounds; {len(records) - len(failed)} of {len(records)} subjects converged")

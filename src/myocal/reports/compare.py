@@ -16,7 +16,9 @@ from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..errors import InputError
 from ..isometric.identification import resolve, solve
 from ..isometric.problem import load_problem
+from . import plots
 from .fit import json_key, write_failure, write_fit
+from .html import Summary, Table, fmt, write_html
 
 DEFAULT_PROBLEMS = ("theoretical", "width_slack", "lceopt_slack", "phenomenological")
 TABLE_PARAMETERS = ("fiber_width", "optimal_fiber_length", "tendon_slack_length", "max_isometric_force")
@@ -41,11 +43,11 @@ def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) 
     idents = [resolve(spec, subject_paths) for spec in specs]
     inputs = [p for spec, ident in zip(specs, idents) for p in spec.input_paths() + [s.path for s in ident.subjects]]
     with result_folder(out, "compare", inputs + list(subject_paths or [])) as tmp:
-        return _write_compare(idents, tmp, verbose)
+        return _write_compare(idents, tmp, verbose, inputs + list(subject_paths or []))
 
 
-def _write_compare(idents, out: Path, verbose: bool) -> dict:
-    rows = {}
+def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
+    rows, warnings = {}, []
     for ident in idents:
         spec = ident.spec
         result = solve(ident, verbose=verbose)
@@ -57,20 +59,48 @@ def _write_compare(idents, out: Path, verbose: bool) -> dict:
             write_failure(folder, result)
             rows[spec.name] = entry
             continue
-        write_fit(folder, result)
+        fit_doc = write_fit(folder, result)
+        warnings += [{**w, "message": f"{spec.name}: {w['message']}"} for w in fit_doc["warnings"]]
         entry["rms_Nm"] = result.rms_Nm()
         entry["rms_per_task_Nm"] = {t.value: _task_rms(result, t) for t in TASKS}
         entry["at_bound"] = [e.parameter.label for e in result.estimates if e.at_bound]
         entry["muscles"] = {m.name: {json_key(p): result.value(p, m.name) for p in TABLE_PARAMETERS}
                             for m in ident.leg.muscles}
         rows[spec.name] = entry
-    doc = {"problems": rows}
+    doc = {"problems": rows, "warnings": warnings}
     atomic_write_json(out / "comparison.json", doc)
-    atomic_write_text(out / "comparison.md", comparison_markdown(doc))
+    figures = []
+    if any(r["success"] for r in rows.values()):
+        plots.task_errors(out / "errors.png", {n: r["rms_per_task_Nm"] for n, r in rows.items() if r["success"]},
+                          title="RMS error per task of each calibration")
+        figures.append("errors.png")
+    markdown = comparison_markdown(doc, figures)
+    atomic_write_text(out / "comparison.md", markdown)
+    write_html(out, compare_summary(doc), markdown, warnings, inputs, result_files=["comparison.json", "comparison.md"]
+               + figures)
     return doc
 
 
-def comparison_markdown(doc: dict) -> str:
+def compare_summary(doc: dict) -> Summary:
+    rows = doc["problems"]
+    ok = [n for n, r in rows.items() if r["success"]]
+    failed = [n for n in rows if n not in ok]
+    tasks = [t.value for t in TASKS]
+    table = Table("RMS error per task (N m)", ["problem", "free", "all"] + tasks,
+                  [[n, str(r["n_free"]), fmt(r.get("rms_Nm"), ".1f")]
+                   + [fmt(r.get("rms_per_task_Nm", {}).get(t), ".1f") for t in tasks] for n, r in rows.items()])
+    best = min(ok, key=lambda n: rows[n]["rms_Nm"]) if ok else None
+    facts = [("calibrations", ", ".join(rows)),
+             ("converged", f"{len(ok)} of {len(rows)}" + (f" (NOT converged: {', '.join(failed)})" if failed else "")),
+             ("lowest error", f"{best}: {rows[best]['rms_Nm']:.2f} N m with {rows[best]['n_free']} free parameters"
+              if best else "-"),
+             ("at a bound", "; ".join(f"{n}: {len(rows[n]['at_bound'])}" for n in ok) or "-")]
+    return Summary(title="Hybrid calibrations compared", facts=facts, tables=[table],
+                   status="failed" if failed else ("warning" if doc["warnings"] else "ok"),
+                   status_text=f"{len(ok)} of {len(rows)} calibrations converged")
+
+
+def comparison_markdown(doc: dict, figures=()) -> str:
     rows = doc["problems"]
     tasks = [t.value for t in TASKS]
     L = ["# Hybrid calibrations compared", "",
@@ -95,5 +125,7 @@ def comparison_markdown(doc: dict) -> str:
         L.append("")
     L += ["Parameters at a bound (not determined by the data):", ""]
     L += [f"- {n}: {', '.join(r.get('at_bound', [])) or 'none'}" for n, r in rows.items() if r["success"]]
-    L += ["", "Each problem's own report is in its subfolder."]
+    L += [""] + [f"![{f}]({f})" for f in figures]
+    L += ["", "Each problem's own report is in its subfolder: "
+          + ", ".join(f"[{n}]({n}/report.html)" for n, r in rows.items() if r["success"]) + "."]
     return "\n".join(L) + "\n"

@@ -14,7 +14,8 @@ from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric import loop
 from ..isometric.loop import LoopResult, task_rms
 from . import plots
-from .fit import fit_dict
+from .fit import fit_dict, parameter_rows
+from .html import Summary, Table, fmt, write_html
 
 
 def _num(v):
@@ -94,8 +95,40 @@ def write_loop(out: Path, result: LoopResult) -> dict:
                                   title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
         doc["figures"] = ["residual_before.png", "residual_after.png"]
         atomic_write_json(tmp / "loop.json", doc)
-        atomic_write_text(tmp / "report.md", report(doc))
+        markdown = report(doc)
+        atomic_write_text(tmp / "report.md", markdown)
+        write_html(tmp, loop_summary(doc), markdown, doc["warnings"], inputs, command=doc["command"],
+                   result_files=["loop.json", "report.md"] + doc["figures"])
     return doc
+
+
+def loop_summary(doc: dict) -> Summary:
+    """The top of the loop's report.html: what was added, the error before and after, the final parameters."""
+    b, f = doc["baseline"], doc["final"]
+    tasks = [t.value for t in TASKS if t.value in b["rms_per_task_Nm"]]
+    error = Table("RMS error per task before and after (N m)", ["task", "before", "after", "held-out before",
+                                                                "held-out after"],
+                  [[t, fmt(b["rms_per_task_Nm"][t], ".2f"), fmt(f["rms_per_task_Nm"][t], ".2f"),
+                    fmt(b["heldout_rms_per_task_Nm"][t], ".2f"), fmt(f["heldout_rms_per_task_Nm"][t], ".2f")]
+                   for t in tasks] + [["all", fmt(b["rms_Nm"], ".2f"), fmt(f["rms_Nm"], ".2f"),
+                                       fmt(b["heldout_rms_Nm"], ".2f"), fmt(f["heldout_rms_Nm"], ".2f")]])
+    params = Table("Final parameters with 95 % intervals", ["parameter", "value", "95 % interval", "note"],
+                   parameter_rows(f["parameters"]))
+    added = ", ".join(doc["effects_added"]) or "none"
+    tested = sorted({s["effect"] for s in doc["steps"]})
+    facts = [("problem", doc["problem_file"]),
+             ("on", f"{len(doc['subjects'])} subjects: " + ", ".join(list(doc["subjects"])[:6])
+              + (" ..." if len(doc["subjects"]) > 6 else "")),
+             ("effects added", added),
+             ("refitted with", ", ".join(tested) or "no candidate passed the score test"),
+             ("RMS error", f"{b['rms_Nm']:.2f} -> {f['rms_Nm']:.2f} N m (held-out {b['heldout_rms_Nm']:.2f} -> "
+                           f"{f['heldout_rms_Nm']:.2f} N m)"),
+             ("what remains", "structure" if f["residual_analysis"]["pooled"]["structure"] else "consistent with noise"),
+             ("wall time", f"{doc['wall_time_s']:.1f} s")]
+    ok = bool(f.get("success", True))
+    return Summary(title="Residual loop", status=("ok" if not doc["warnings"] else "warning") if ok else "failed",
+                   status_text=f"final fit {'converged' if ok else 'NOT converged'} ({f['status']}); effects added: "
+                               f"{added}", facts=facts, tables=[error, params])
 
 
 def report(doc: dict) -> str:

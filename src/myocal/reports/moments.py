@@ -17,6 +17,7 @@ from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
+from .html import Summary, Table, fmt, write_html
 
 #: Posture where the 1998 paper's Fig. 3 claim is checked: neutral hip, straight knee.
 NEUTRAL_DEG = (0.0, 0.0, 0.0)
@@ -86,9 +87,33 @@ def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, 
             writer.writerow(r[:3] + [f"{v:.6g}" for v in r[3:]])
         atomic_write_text(out / "predictions.csv", buf.getvalue())
     summary["wall_time_s"] = time.perf_counter() - start
+    warnings = [w for s in subjects for w in s.warnings]
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "report.md", _report(summary, subjects))
+    markdown = _report(summary, subjects)
+    atomic_write_text(out / "report.md", markdown)
+    inputs = list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]
+    write_html(out, _summary(summary), markdown, warnings, inputs,
+               result_files=["summary.json", "report.md"] + (["predictions.csv"] if rows else []) + summary["figures"])
     return summary
+
+
+def _summary(summary: dict) -> Summary:
+    sets = list(summary["parameter_sets"])
+    tasks = [t.value for t in TASKS]
+    rows = [[name, sid, fmt(r["all"], ".1f")] + [fmt(r.get(t), ".1f") for t in tasks]
+            for name, per_subject in summary["rms_Nm"].items() for sid, r in per_subject.items()]
+    tables = [Table("RMS error against the subjects' data (N m)", ["set", "subject", "all"] + tasks, rows[:24],
+                    note=f"{len(rows) - 24} more rows below" if len(rows) > 24 else "")] if rows else []
+    facts = [("parameter sets", "; ".join(f"{n}: {src}" for n, src in summary["parameter_sets"].items())),
+             ("model", f"force-length {summary['options']['force_length']}, "
+                       f"PEE {'on' if summary['options']['parallel_elastic'] else 'off'}"),
+             ("subjects", ", ".join(summary["subjects"]) or "none (curves at the posture given)"),
+             ("hamstrings' hip extension at neutral", "; ".join(
+                 f"{n}: {v:.1f} N m" for n, v in summary["hamstrings_hip_extension_at_neutral_Nm"].items()))]
+    return Summary(title="Maximal isometric moments", status_text=f"predicted by {len(sets)} parameter set"
+                   f"{'s' if len(sets) != 1 else ''}" + (f" against {len(summary['subjects'])} subjects"
+                                                        if summary["subjects"] else ""),
+                   facts=facts, tables=tables)
 
 
 def _report(summary: dict, subjects) -> str:

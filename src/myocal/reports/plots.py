@@ -237,3 +237,25 @@ def estimates_vs_published(path, rows, title: str = "") -> None:
     if title:
         ax.set_title(title, fontsize=10)
     _save(fig, path, dpi=90)
+
+
+def task_errors(path, errors: dict, title: str = "") -> None:
+    """Grouped bars: ``errors[label][task] = RMS (N m)`` (``None``: no bar), one group per task."""
+    labels = list(errors)
+    tasks = [t.value for t in TASKS if any(errors[k].get(t.value) is not None for k in labels)]
+    fig = _figure((9, 3.6))
+    ax = fig.add_axes((0.08, 0.3, 0.9, 0.6))
+    width = 0.8 / max(len(labels), 1)
+    x = np.arange(len(tasks))
+    for k, label in enumerate(labels):
+        values = [errors[label].get(t) for t in tasks]
+        ax.bar(x + (k - (len(labels) - 1) / 2) * width, [np.nan if v is None else v for v in values], width=width,
+               label=label, color=f"C{k % 10}")
+    ax.set_xticks(x, [_TASK_TITLES.get(t, t) if isinstance(t, str) else t for t in
+                      [next((tt for tt in TASKS if tt.value == t), t) for t in tasks]], rotation=20, ha="right")
+    ax.set_ylabel("RMS error (N m)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, ncols=min(len(labels), 4))
+    if title:
+        ax.set_title(title, fontsize=10)
+    _save(fig, path, dpi=90)

@@ -26,6 +26,7 @@ from ..stretch.simulation import STEP, StretchModel
 from ..stretch.study import STUDY_MODELS, run_study
 from ..stretch.trials import Trial, trial_phases
 from . import plots
+from .html import Summary, Table, fmt, write_html
 
 PARAMS_FILE = "params.json"
 #: the top-level keys of a params.json (the model's, then what a fit adds)
@@ -97,8 +98,24 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
     lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value |", "|---|---|"]
     lines += [f"| {k} | {v:.5g} |" for k, v in model.parameters.items()] + [f"| short_length_m | {model.short_length_m:.5g} |"]
     lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    markdown = "\n".join(lines) + "\n"
+    atomic_write_text(out / "report.md", markdown)
     atomic_write_json(out / PARAMS_FILE, doc)
+    pooled = doc["pooled_errors"]
+    facts = [("model", label), ("method", str(info["method"])),
+             ("on", f"{len(trials)} trials: " + ", ".join(t.name for t in trials)),
+             ("RMS error (pooled)", f"{pooled['rms_N']:.2f} N ({pooled['rms_percent_of_peak']:.1f} % of peak)"),
+             ("simulation vs fit", f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N"),
+             ("at a bound", ", ".join(info.get("at_bound", [])) or "none")]
+    table = Table("Parameters", ["parameter", "value"], [[k, fmt(v, ".5g")] for k, v in model.parameters.items()]
+                  + [["short_length_m", fmt(model.short_length_m, ".5g")]])
+    errors = Table("RMS error per trial", ["trial", "RMS (N)", "% of peak"],
+                   [[n, fmt(e["rms_N"], ".2f"), fmt(e["rms_percent_of_peak"], ".1f")] for n, e in per_trial.items()])
+    write_html(out, Summary(title=f"Stretch fit: {label} model", facts=facts, tables=[errors, table],
+                            status="warning" if doc["warnings"] or info.get("at_bound") else "ok",
+                            status_text=f"converged: {info['status']}, {info['iterations']} iterations, "
+                                        f"{info['wall_time_s']:.1f} s"),
+               markdown, doc["warnings"], [t.path for t in trials], result_files=[PARAMS_FILE, "report.md", "trials.png"])
     return doc
 
 
@@ -195,10 +212,37 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         if entry["converged"]:
             entry["params"] = f"{label.replace('+', '_')}/{PARAMS_FILE}"
     _study_figures(out, calibration, prediction, forces)
-    atomic_write_text(out / "report.md", study_markdown(doc))
+    markdown = study_markdown(doc)
+    atomic_write_text(out / "report.md", markdown)
+    write_html(out, study_summary(doc), markdown, doc["warnings"], [t.path for t in calibration + prediction],
+               result_files=["study.json", "report.md"])
     atomic_write_json(out / "study.json", doc)
     commit_item(out, "study.json")
     return doc
+
+
+def study_summary(doc: dict) -> Summary:
+    """The top of the study's report.html: each model's calibration status and errors."""
+    rows = []
+    for label, m in doc["models"].items():
+        c, p = m.get("calibration_pooled"), m.get("prediction_pooled")
+        rows.append([label, m["fit"]["status"], fmt(c["rms_N"], ".2f") if c and m["converged"] else "-",
+                     fmt(c["rms_percent_of_peak"], ".1f") if c and m["converged"] else "-",
+                     fmt(p["rms_N"], ".2f") if p and m["converged"] else "-",
+                     fmt(p["rms_percent_of_peak"], ".1f") if p and m["converged"] else "-"])
+    failed = [label for label, m in doc["models"].items() if not m["converged"]]
+    facts = [("calibration trials", ", ".join(doc["calibration_trials"])),
+             ("prediction trials (parameters fixed)", ", ".join(doc["prediction_trials"]) or "none")]
+    for role, h in doc.get("history_effect", {}).items():
+        facts.append((f"history effect, {role}", f"{h['without']} {h['without_N']:.2f} N -> {h['with']} "
+                                                 f"{h['with_N']:.2f} N"))
+    table = Table("Errors pooled over trials", ["model", "Ipopt status", "calibration RMS (N)", "%",
+                                                "prediction RMS (N)", "%"], rows)
+    n = len(doc["models"])
+    return Summary(title="Stretch study", facts=facts, tables=[table],
+                   status="failed" if failed else ("warning" if doc["warnings"] else "ok"),
+                   status_text=f"{n - len(failed)} of {n} models calibrated"
+                               + (f" (NOT converged: {', '.join(failed)})" if failed else ""))
 
 
 def study_markdown(doc: dict) -> str:
