@@ -11,7 +11,6 @@ import re
 from html.parser import HTMLParser
 from pathlib import Path
 
-import pytest
 
 from myocal.cli import main
 from myocal.reports.html import Summary, Table, render, write_html

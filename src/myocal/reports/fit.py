@@ -9,16 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, TASKS, Leg, load_leg
-from ..body.parameter_sets import parameter_set
-from ..errors import InputError
+from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
 from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
 from ..isometric.identification import FitResult, fiber_length_warnings
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
 from ..isometric.uncertainty import CHI2_95, combination_text
-from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
 from .html import Summary, Table, fmt, write_html
@@ -573,7 +570,7 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     cal = doc.get("calibration")
     if cal:
         same = sorted(set(cal["subjects"]) & set(doc["subjects"]))
-        seen = (f"here they meet subjects that fit did not see" if not same else
+        seen = ("here they meet subjects that fit did not see" if not same else
                 f"note: {', '.join(same)} {'is' if len(same) == 1 else 'are'} among the calibration's own subjects, "
                 "so this is not a validation on unseen data for them")
         L += ["", "## The calibration on new subjects", "",
@@ -591,7 +588,7 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     fitted_keys = sorted({k for m in doc["muscles"].values() for k in m["fitted"]},
                          key=lambda k: list(JSON_KEYS.values()).index(k) if k in JSON_KEYS.values() else -1)
     if fitted_keys:
-        header, rule = ["muscle"], ["---"]
+        header = ["muscle"]
         for k in fitted_keys:
             header.append(k)
             if k in ("width", "tendon_slack_length_m"):
