@@ -178,7 +178,7 @@ def _cmd_compare(args) -> int:
     from .reports.compare import DEFAULT_PROBLEMS, run_compare
 
     problems = args.problems or [str(Path("problems") / f"{n}.toml") for n in DEFAULT_PROBLEMS]
-    doc = run_compare(problems, args.subjects, Path(args.out), verbose=False)
+    doc = run_compare(problems, args.subjects, Path(args.out), verbose=args.verbose)
     for name, r in doc["problems"].items():
         rms = f"RMS {r['rms_Nm']:.2f} N m" if r["success"] else "NOT CONVERGED"
         print(f"{name:18s} {r['status']:28s} {rms}")
@@ -246,6 +246,12 @@ def _verify(out: Path, leg, args) -> int:
     return 0
 
 
+def _quiet_log(line: str) -> None:
+    """--quiet: of the loop's log, only the warnings (to standard error)."""
+    if line.lstrip().startswith("warning:"):
+        print(f"myocal: {line.strip()}", file=sys.stderr)
+
+
 def _cmd_loop(args) -> int:
     from .isometric.loop import run_loop
     from .isometric.problem import load_problem
@@ -255,7 +261,7 @@ def _cmd_loop(args) -> int:
     out = check_output_folder(Path(args.out) if args.out is not None else Path("results") / f"{spec.name}_loop",
                               spec.input_paths(args.subjects), "loop")
     _check_candidates(args.candidates)
-    result = run_loop(spec, args.subjects, args.candidates)
+    result = run_loop(spec, args.subjects, args.candidates, log=_quiet_log if args.quiet else print)
     doc = write_loop(out, result)
     print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
           f"{doc['final']['rms_Nm']:.2f} N m, held-out {doc['baseline']['heldout_rms_Nm']:.2f} -> "
@@ -386,7 +392,7 @@ def _cmd_stretch_fit(args) -> int:
         raise InputError("--free", "a parameter is named twice")
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
-    model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=not args.quiet,
+    model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=args.verbose,
                       step=args.step, free_names=args.free)
     if not info["success"]:
         path = write_failure(out, info, trials)
@@ -410,7 +416,7 @@ def _cmd_stretch_study(args) -> int:
     _print_warnings(w for t in calibration + prediction for w in t.warnings)
     models = tuple((registered()[label].family, registered()[label].effect) for label in args.models)
     doc = write_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
-                      verbose=not args.quiet, reuse=args.reuse)
+                      verbose=args.verbose, reuse=args.reuse)
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -550,6 +556,15 @@ def _add_workers_option(p) -> None:
                         "(fit without --quiet), so that its tables stay readable")
 
 
+def _add_verbosity(p, verbose: str | None) -> None:
+    """``--quiet`` (only warnings, errors and the summary; no progress bars) and, where the command runs
+    Ipopt, ``--verbose`` (Ipopt's iteration tables), mutually exclusive."""
+    talk = p.add_mutually_exclusive_group()
+    if verbose:
+        talk.add_argument("--verbose", action="store_true", help=verbose)
+    talk.add_argument("--quiet", action="store_true", help="only warnings, errors and the summary (no progress bars)")
+
+
 def _add_fit(sub) -> None:
     p = sub.add_parser("fit", help="identify muscle parameters from isometric joint moments (one Ipopt NLP)",
                        description="Fit the free parameters of a problem file to the maximal isometric moments "
@@ -562,10 +577,7 @@ def _add_fit(sub) -> None:
     p.add_argument("--out", help="output folder (default results/<problem name>/)")
     p.add_argument("--ipopt", action="append", type=_parse_ipopt, metavar="KEY=VALUE",
                    help="override an Ipopt option, e.g. --ipopt max_iter=50 (repeatable)")
-    talk = p.add_mutually_exclusive_group()
-    talk.add_argument("--verbose", action="store_true",
-                      help="Ipopt's iteration tables of every start (the starts then run one after another)")
-    talk.add_argument("--quiet", action="store_true", help="only warnings, errors and the summary")
+    _add_verbosity(p, "Ipopt's iteration tables of every start (the starts then run one after another)")
     _add_workers_option(p)
     p.add_argument("--figures", choices=("default", "all", "none"), default="default",
                    help="default: one overview of measured and fitted moments (fast); all: also per-subject "
@@ -601,8 +613,7 @@ def _add_cohort(sub) -> None:
     p.add_argument("--out", help="output folder (default results/<problem name>_cohort/)")
     p.add_argument("--resume", action="store_true",
                    help="continue a killed run in --out: subjects already fitted in the current round are kept")
-    p.add_argument("--quiet", action="store_true", help="no progress, only the summary")
-    p.add_argument("--verbose", action="store_true", help="Ipopt's tables of the population stage")
+    _add_verbosity(p, "Ipopt's tables of the population stage")
     p.set_defaults(func=_cmd_cohort)
 
 
@@ -614,6 +625,7 @@ def _add_compare(sub) -> None:
     p.add_argument("problems", nargs="*", help="problem files (default: the four hybrid calibrations)")
     p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problems' subjects")
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
+    _add_verbosity(p, "Ipopt's iteration tables of every problem's starts")
     p.set_defaults(func=_cmd_compare)
 
 
@@ -652,6 +664,7 @@ def _add_loop(sub) -> None:
     p.add_argument("--out", help="output folder (default results/<problem name>_loop/)")
     p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects")
     _add_workers_option(p)
+    _add_verbosity(p, None)
     p.set_defaults(func=_cmd_loop)
 
 
@@ -702,7 +715,7 @@ def _add_stretch_fit_options(q) -> None:
     """Options shared by ``stretch fit`` and ``stretch study``."""
     q.add_argument("--max-iter", type=_positive(int, 100000), default=1000,
                    help="Ipopt iteration limit per fit (default 1000)")
-    q.add_argument("--quiet", action="store_true")
+    _add_verbosity(q, "Ipopt's iteration tables (by default a progress bar on a terminal)")
     _add_stimulation_option(q)
 
 
@@ -901,7 +914,10 @@ def main(argv=None) -> int:
         return 2
     from .numerics.parallel import set_default_workers
 
+    from . import terminal
+
     previous_workers = set_default_workers(getattr(args, "workers", None))
+    terminal.configure(quiet=getattr(args, "quiet", False))
     try:
         code = args.func(args)
     except BrokenPipeError:  # the reader of stdout went away (`| head`): the work is done, stop quietly
@@ -921,6 +937,7 @@ def main(argv=None) -> int:
         return 130
     finally:
         set_default_workers(previous_workers)
+        terminal.configure(quiet=False)
     return code
 
 

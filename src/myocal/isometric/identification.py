@@ -28,6 +28,7 @@ from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.parallel import parallel_map
+from ..terminal import progress
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
@@ -810,7 +811,16 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
                 np.asarray(sol["x"]).ravel())
 
-    solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile, timing)))
+    best_cost = []
+
+    def tick(i, value):
+        if value[0] == "Solve_Succeeded":
+            best_cost.append(value[1])
+        bar.update(1, best=f"{min(best_cost):.6g}" if best_cost else "-")
+
+    with progress(len(feasible) if len(feasible) > 1 and not verbose else 0, "starts", "start") as bar:
+        solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile, timing,
+                                                 on_result=tick if bar.shown else None)))
     starts, best = [], None
     for k in range(len(points)):
         if k not in solved:
@@ -1042,7 +1052,10 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
         step = float(np.clip(step, 1e-4 * max(abs(z_opt), 1.0), 0.5 * max(abs(z_opt), 1.0)))
         return profile_side(solve_fixed, z_opt, x_opt, float(bound), step, threshold, max_steps)
 
-    walks = parallel_map(walk, 2 * len(free), workers)
+    with progress(2 * len(free), "profile walks", "walk") as bar:
+        walks = parallel_map(walk, 2 * len(free), workers,
+                             on_result=(lambda i, v: bar.update(1, parameter=free[i // 2].label)) if bar.shown
+                             else None)
     profiles = []
     for j, f in enumerate(free):
         pr = Profile(f.label, threshold=threshold)

@@ -21,6 +21,7 @@ from scipy import stats
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
+from ..terminal import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
 from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,
@@ -482,8 +483,13 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
                     f"{', '.join(sorted({w for a in r['aliased'] for w in a['with']})[:4])}...; tested the other "
                     f"{r['df']}")
         log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
-        trials = [_try_candidate(current, current_cv, r, log)
-                  for r in [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]]
+        to_refit = [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]
+        trials = []
+        with progress(len(to_refit), f"round {len(rankings)}: refits", "candidate") as bar:
+            say = bar.write if bar.shown and log is print else log
+            for r in to_refit:
+                trials.append(_try_candidate(current, current_cv, r, say))
+                bar.update(1, last=r["effect"])
         best = _choose(trials, current.ident.leg)
         for _, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]

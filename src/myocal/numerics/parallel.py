@@ -125,19 +125,25 @@ def _describe(status: int) -> str:
     return f"exit code {os.waitstatus_to_exitcode(status)}"
 
 
-def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing: dict | None = None) -> list:
+def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing: dict | None = None,
+                 on_result=None) -> list:
     """``[job(0), ..., job(n - 1)]``, computed by up to ``workers`` forked processes (default: the cores).
 
     ``job`` may be any callable (a closure over solvers and data); its results must pickle.
     ``meanwhile()`` runs in this process while the workers compute (after the jobs when
     they run serially): work the caller needs next that does not depend on the results.
     ``timing["finished"]`` is set to the ``time.perf_counter()`` when the last job ended.
+    ``on_result(i, value)`` runs in this process as each result arrives (a progress bar).
     """
     workers = default_workers() if workers is None else int(workers)
     workers = min(workers, n)
     timing = {} if timing is None else timing
     if workers <= 1 or _serial():
-        results = [job(i) for i in range(n)]
+        results = []
+        for i in range(n):
+            results.append(job(i))
+            if on_result is not None:
+                on_result(i, results[-1])
         timing["finished"] = time.perf_counter()
         if meanwhile is not None:
             meanwhile()
@@ -179,7 +185,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
         tasks_read = -1
         if meanwhile is not None:
             meanwhile()
-        return _collect(children, n, timing)
+        return _collect(children, n, timing, on_result)
     finally:
         if tasks_read >= 0:
             os.close(tasks_read)
@@ -199,7 +205,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
         children.clear()
 
 
-def _collect(children: dict[int, int], n: int, timing: dict) -> list:
+def _collect(children: dict[int, int], n: int, timing: dict, on_result=None) -> list:
     """Read every worker's frames until all pipes end; the results in index order."""
     results: dict[int, object] = {}
     buffers = {fd: bytearray() for fd in children}
@@ -213,7 +219,11 @@ def _collect(children: dict[int, int], n: int, timing: dict) -> list:
             chunk = os.read(fd, 1 << 20)
             if chunk:
                 buffers[fd] += chunk
+                before = set(results) if on_result is not None else None
                 _unpack(buffers[fd], results, timing)
+                if on_result is not None:
+                    for i in sorted(set(results) - before):
+                        on_result(i, results[i])
                 continue
             open_fds.discard(fd)
             poller.unregister(fd)

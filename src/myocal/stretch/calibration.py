@@ -38,6 +38,7 @@ from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
 from ..numerics.structured import ElementGroup, StructuredNLP
+from ..terminal import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
 from .trials import Trial
 
@@ -261,9 +262,11 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
                 [free[n][2] / s for n, s in zip(names, scale)] + [5.0])
     z_start = [base[n] / s for n, s in zip(names, scale)] + [1.0]
     nlp, lbw, ubw, w0, where = _collocation(model, trials, parameters, start_model, step, z_bounds, z_start)
-    solver = nlp.nlpsol("stretch_fit", {"print_time": False, "ipopt": {
-        **IPOPT, "max_iter": max_iter, "print_level": 5 if verbose else 0}})
-    sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
+    with progress(0 if verbose else max_iter, f"{model.name} calibration", "iteration") as bar:
+        solver = nlp.nlpsol("stretch_fit", {"print_time": False, **ipopt_progress(bar, nlp.n, nlp.n_constraints, 0),
+                                            "ipopt": {**IPOPT, "max_iter": max_iter,
+                                                      "print_level": 5 if verbose else 0}})
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
