@@ -171,7 +171,8 @@ def test_cli_fit_writes_the_contracted_outputs(noiseless, tmp_path):
     every = tmp_path / "every"
     assert main(["fit", str(out / "problem_resolved.toml"), "--out", str(every), "--quiet", "--figures", "all"]) == 0
     doc3 = json.loads((every / "fit.json").read_text())
-    assert len(doc3["figures"]) == 2 + len(doc3["subjects"]) + 4 + 1
+    # overview, estimates, one per subject, residuals, residual postures, 4 hip x knee maps, widths
+    assert len(doc3["figures"]) == 2 + len(doc3["subjects"]) + 2 + 4 + 1
     report = (every / "report.md").read_text()
     for name in doc3["figures"]:
         assert (every / name).stat().st_size > 0 and f"]({name})" in report

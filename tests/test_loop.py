@@ -97,7 +97,8 @@ def test_two_planted_effects_are_both_found(tmp_path, in_browser):
     assert doc["baseline"]["rms_Nm"] > doc["final"]["rms_Nm"]
     assert "parameters" in doc["final"] and (out / "report.md").is_file()
     seen = in_browser(out / "report.html", "loop_report.png")
-    assert {i["file"] for i in seen["images"]} == {"residual_before.png", "residual_after.png"}
+    assert {i["file"] for i in seen["images"]} == set(doc["figures"])
+    assert {"residual_before.png", "residual_postures_after.png"} <= set(doc["figures"])
 
 
 def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):

@@ -481,6 +481,21 @@ def _estimates(out: Path, doc: dict) -> str | None:
     return "estimates.png"
 
 
+def residual_panels(result: FitResult, errors=None) -> dict:
+    """Per task the data points' two most varied joint angles and their residuals, pooled over subjects
+    (``errors``: other residuals than the fit's, e.g. held-out ones)."""
+    err = result.predicted_Nm - result.measured_Nm if errors is None else np.asarray(errors)
+    angles, tasks, residual = [], [], []
+    for s_index, subject in enumerate(result.ident.subjects):
+        idx = np.flatnonzero(result.point_subject == s_index)
+        angles.append(subject.data.angles_deg)
+        tasks += list(subject.data.tasks)
+        residual.append(err[idx])
+    index = np.concatenate([np.full(len(s.data.tasks), k) for k, s in enumerate(result.ident.subjects)])
+    return plots.posture_panels(np.vstack(angles), tasks, np.concatenate(residual), index,
+                                [s.id for s in result.ident.subjects])
+
+
 def _figures(out: Path, result: FitResult, doc: dict, everything: bool = False) -> list[str]:
     ident = result.ident
     present = {t for s in ident.subjects for t in s.data.task_set}
@@ -512,6 +527,9 @@ def _figures(out: Path, result: FitResult, doc: dict, everything: bool = False) 
         names.append(name)
     plots.moment_angle_curves(out / "residuals.png", residual_curves, title="residual (fitted - measured), N m")
     names.append("residuals.png")
+    plots.residual_postures(out / "residual_postures.png", residual_panels(result),
+                            title="residual over the postures, every subject (fitted - measured)")
+    names.append("residual_postures.png")
     options = ident.spec.options
     fitted = result.fitted_leg()
     for label, leg in (("start", ident.leg), ("fitted", fitted)):

@@ -14,7 +14,7 @@ from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric import loop
 from ..isometric.loop import LoopResult, task_rms
 from . import plots
-from .fit import fit_dict, parameter_rows
+from .fit import fit_dict, parameter_rows, residual_panels
 from .html import Summary, Table, fmt, write_html
 
 
@@ -93,7 +93,12 @@ def write_loop(out: Path, result: LoopResult) -> dict:
                                   title="residual of the declared model (model - measured), N m")
         plots.moment_angle_curves(tmp / "residual_after.png", _residual_curves(result.final),
                                   title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
-        doc["figures"] = ["residual_before.png", "residual_after.png"]
+        plots.residual_postures(tmp / "residual_postures_before.png", residual_panels(result.baseline),
+                                title="residual of the declared model over the postures (model - measured)")
+        plots.residual_postures(tmp / "residual_postures_after.png", residual_panels(result.final),
+                                title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}")
+        doc["figures"] = ["residual_before.png", "residual_after.png", "residual_postures_before.png",
+                          "residual_postures_after.png"]
         atomic_write_json(tmp / "loop.json", doc)
         markdown = report(doc)
         atomic_write_text(tmp / "report.md", markdown)
@@ -197,6 +202,9 @@ def report(doc: dict) -> str:
                      f"{b['heldout_rms_per_task_Nm'][n]:.2f} | {f['heldout_rms_per_task_Nm'][n]:.2f} |")
     L += [f"| all | {b['rms_Nm']:.2f} | {f['rms_Nm']:.2f} | {b['heldout_rms_Nm']:.2f} | {f['heldout_rms_Nm']:.2f} |",
           "", "![residual after](residual_after.png)", "",
+          "Over the postures (each point at its task's joint angle and the most varied other one):", "",
+          "![residual over the postures, before](residual_postures_before.png)", "",
+          "![residual over the postures, after](residual_postures_after.png)", "",
           "What remains: " + (f"structure (pooled runs z = {f['residual_analysis']['pooled']['runs_z']:.1f}; see the residual "
                               "analysis in loop.json)" if f["residual_analysis"]["pooled"]["structure"]
                               else "consistent with noise") + ".", "",

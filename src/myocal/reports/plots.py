@@ -259,3 +259,61 @@ def task_errors(path, errors: dict, title: str = "") -> None:
     if title:
         ax.set_title(title, fontsize=10)
     _save(fig, path, dpi=90)
+
+
+def residual_postures(path, panels: dict, title: str = "") -> None:
+    """Residual maps over the two-joint postures: one panel per task, every data point at its two most
+    varied joint angles, coloured by its residual (model - measured, N m; one symmetric colour scale).
+
+    ``panels[task] = (x_deg, y_deg, residual_Nm, x_label, y_label)``.
+    """
+    fig = _figure((10, 10.5))
+    axes = fig.subplots(3, 2)
+    fig.subplots_adjust(left=0.18, right=0.88, top=0.93, bottom=0.06, hspace=0.38, wspace=0.62)
+    values = [np.asarray(p[2]) for p in panels.values() if len(p[2])]
+    limit = max((float(np.nanmax(np.abs(v))) for v in values), default=1.0) or 1.0
+    mappable = None
+    for ax, task in zip(axes.ravel(), TASKS):
+        ax.set_title(_TASK_TITLES[task])
+        if task not in panels or not len(panels[task][2]):
+            ax.axis("off")
+            continue
+        x, y, r, xl, yl = panels[task]
+        mappable = ax.scatter(x, y, c=r, cmap="RdBu_r", vmin=-limit, vmax=limit, s=28, edgecolors="0.3",
+                              linewidths=0.3)
+        ax.set_xlabel(xl)
+        ax.grid(alpha=0.3)
+        ax.locator_params(axis="x", nbins=5)
+        if isinstance(yl, list):  # one row per subject
+            ax.set_yticks(range(len(yl)), [label if len(label) <= 26 else label[:25] + "…" for label in yl], fontsize=7)
+            ax.set_ylim(-0.6, len(yl) - 0.4)
+        else:
+            ax.set_ylabel(yl)
+            ax.locator_params(axis="y", nbins=5)
+    if mappable is not None:
+        fig.colorbar(mappable, cax=fig.add_axes((0.91, 0.25, 0.02, 0.5)), label="model - measured (N m)")
+    if title:
+        fig.suptitle(title)
+    _save(fig, path, dpi=80)
+
+
+def posture_panels(angles_deg: np.ndarray, tasks, residual_Nm: np.ndarray, subject_index=None,
+                   subject_ids=()) -> dict:
+    """The panels of :func:`residual_postures`: per task its points' joint angle against the most varied
+    other joint angle; where the other joints are held fixed (single sweeps), against the subject
+    (``subject_index`` per point, ``subject_ids`` the tick labels), so that subjects do not hide each other."""
+    names = ("hip flexion (deg)", "knee flexion (deg)", "ankle dorsiflexion (deg)")
+    panels = {}
+    for task in TASKS:
+        sel = np.array([t is task for t in tasks])
+        if not sel.any():
+            continue
+        q = angles_deg[sel]
+        other = max((c for c in range(3) if c != task.joint_index), key=lambda c: float(np.ptp(q[:, c])))
+        if np.ptp(q[:, other]) > 0 or subject_index is None:
+            panels[task] = (q[:, task.joint_index], q[:, other], residual_Nm[sel], names[task.joint_index],
+                            names[other])
+        else:
+            panels[task] = (q[:, task.joint_index], np.asarray(subject_index)[sel], residual_Nm[sel],
+                            names[task.joint_index], list(subject_ids))
+    return panels
