@@ -164,7 +164,7 @@ def test_cli_fit_writes_the_contracted_outputs(noiseless, tmp_path):
     assert main(["fit", str(out / "problem_resolved.toml"), "--out", str(again), "--quiet"]) == 0
     doc2 = json.loads((again / "fit.json").read_text())
     assert doc2["cost"] == pytest.approx(doc["cost"], rel=1e-6, abs=1e-12)
-    assert doc["figures"] == ["moments.png"]
+    assert doc["figures"] == ["moments.png", "estimates.png"]
     assert (out / "report.md").stat().st_size > 0 and (out / "moments.png").stat().st_size > 0
     assert not (out / "widths.png").exists()
     # --figures all draws the rest too, and report.md links every one

@@ -6,7 +6,7 @@ from pathlib import Path
 import casadi as ca
 import pytest
 
-from myocal import terminal
+from myocal.numerics import progress as terminal
 from myocal.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -914,7 +914,7 @@ def main(argv=None) -> int:
         return 2
     from .numerics.parallel import set_default_workers
 
-    from . import terminal
+    from .numerics import progress as terminal
 
     previous_workers = set_default_workers(getattr(args, "workers", None))
     terminal.configure(quiet=getattr(args, "quiet", False))

@@ -28,7 +28,7 @@ from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.parallel import parallel_map
-from ..terminal import progress
+from ..numerics.progress import progress
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects

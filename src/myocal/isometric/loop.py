@@ -21,7 +21,7 @@ from scipy import stats
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
-from ..terminal import progress
+from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
 from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,

@@ -38,7 +38,7 @@ from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
 from ..numerics.structured import ElementGroup, StructuredNLP
-from ..terminal import ipopt_progress, progress
+from ..numerics.progress import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
 from .trials import Trial
 
