@@ -69,6 +69,20 @@ def test_page_embeds_figures_escapes_user_text_and_lists_inputs_with_checksums(t
     assert not re.search(r'(src|href)="(https?:)?//', page)  # nothing loaded from elsewhere
 
 
+def test_links_and_images_from_user_text_cannot_run_script_or_load_from_elsewhere(tmp_path):
+    (tmp_path / "fig.png").write_bytes(PNG_1x1)
+    md = ("Subject [l](javascript:alert(3)) and [m](JaVaScRiPt:alert(4)) and [d](data:text/html,x) and "
+          "[p](//evil.example/x)\n\n![b](https:/evil.example/t.png) ![c](../fig.png) ![e](fig.png)\n\n"
+          "[ok](width_slack/report.html) [web](https://doi.org/10.1115/1.2834295)\n")
+    page = render(tmp_path, _summary(), md)
+    parsed = _Page(page)
+    hrefs = [a["href"] for t, a in parsed.tags if t == "a"]
+    assert hrefs.count("#") == 4 and "width_slack/report.html" in hrefs and "https://doi.org/10.1115/1.2834295" in hrefs
+    sources = [a["src"] for t, a in parsed.tags if t == "img"]
+    assert len(sources) == 1 and sources[0].startswith("data:image/png;base64,")  # only the folder's own figure
+    assert page.count("figure not available") == 2
+
+
 def test_page_without_warnings_has_no_warning_box(tmp_path):
     page = render(tmp_path, _summary(), "text\n")
     assert 'id="warnings"' not in page and 'id="summary"' in page

@@ -120,6 +120,20 @@ def test_bad_subject_toml(tmp_path, toml, fragment):
     assert fragment in str(info.value)
 
 
+@pytest.mark.parametrize("sid", ["a|b", "x[l](javascript:1)", "<b>", "_leading", "tab\tid", "a*b"])
+def test_subject_ids_that_would_break_tables_and_file_names_are_refused(tmp_path, sid):
+    folder = make_subject(tmp_path, sid, toml=f'id = "{sid}"\nbody_mass_kg = 70\nheight_m = 1.75\nsource = "x"\n'
+                          .replace("\t", "\\t"))
+    with pytest.raises(InputError, match="expected letters, digits, spaces") as info:
+        load_subject(folder)
+    assert info.value.line == 1
+
+
+def test_subject_ids_with_spaces_dots_and_dashes_load(tmp_path):
+    for sid in ("P01 visit-2.b", "Müller_3"):
+        assert load_subject(make_subject(tmp_path, sid)).id == sid
+
+
 def test_subject_lists(tmp_path):
     make_subject(tmp_path, "a")
     make_subject(tmp_path, "b")

@@ -1,6 +1,8 @@
 """What a person sees in the terminal (issue 16): a quiet fit by default, Ipopt's tables on request."""
 
 import io
+import os
+import time
 from pathlib import Path
 
 import casadi as ca
@@ -75,6 +77,20 @@ def test_ipopt_progress_ticks_once_per_iteration_with_the_cost(drawn_bars):
     iterations = solver.stats()["iter_count"]
     assert ticks == iterations + 1  # the starting point is reported too
     assert postfix.startswith("cost=") and abs(float(postfix[5:])) < 1e-6  # the last: Rosenbrock's minimum, 0
+
+
+def test_a_bar_starts_no_thread_so_solves_under_it_stay_parallel(drawn_bars):
+    import threading
+
+    from myocal.numerics import parallel
+
+    before = threading.active_count()
+    with terminal.progress(4, "starts") as bar:
+        assert bar.shown
+        bar.update(1)
+        assert threading.active_count() == before and not parallel._serial()
+        pids = parallel.parallel_map(lambda i: (time.sleep(0.2), os.getpid())[1], 4, workers=2)
+    assert os.getpid() not in pids and len(set(pids)) == 2  # two worker processes, not a serial fallback
 
 
 def test_only_the_outermost_loop_draws_a_bar(drawn_bars):

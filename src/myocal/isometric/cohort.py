@@ -39,7 +39,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,7 @@ import numpy as np
 from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
+from ..numerics import progress
 from ..numerics.parallel import available_workers
 from .identification import (FreeParameter, Identification, compiled_from_template, equilibrium_start,
                              fiber_length_warnings, resolve, solve)
@@ -402,6 +403,7 @@ def _failed(subject_id: str, prior: dict | None, round_: int, exc: BaseException
 
 def fit_subjects(tmpl: Template, subjects: list[Subject], prior: dict | None, round_: int) -> list[dict]:
     """:func:`fit_subject` for each of ``subjects`` (one Dask task); an unexpected error fails only its subject."""
+    progress.configure(quiet=True)  # a Dask worker's terminal, if it has one, is not the user's
     records = []
     for subject in subjects:
         try:
@@ -664,6 +666,7 @@ class CohortResult:
     state: dict
     records: list  #: the last round's subject records, in subject order
     population: dict  #: population.json's content
+    inputs: list = field(default_factory=list)  #: the problem (and leg) file and the subject folders
 
 
 def _subject_file(folder: Path, sid: str) -> Path:
@@ -707,7 +710,7 @@ def _is_record(path: Path) -> bool:
 
 def _clear(out: Path) -> None:
     """Remove an earlier run's results (only myocal's own: subject records, the run's files)."""
-    for name in (STATE_FILE, "cohort.csv", "population.json", "report.md", "population.png"):
+    for name in (STATE_FILE, "cohort.csv", "population.json", "report.md", "report.html", "population.png"):
         (out / name).unlink(missing_ok=True)
     if (out / "subjects").is_dir():
         for f in (out / "subjects").glob("*.json"):
@@ -829,7 +832,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
                                         for r in ordered if (r.get("chi2_per_point") or 0) > MISFIT_CHI2]
     atomic_write_json(out / "population.json", population)
     atomic_write_text(out / "cohort.csv", cohort_csv(tmpl, subjects, ordered))
-    return CohortResult(out, state, ordered, population)
+    return CohortResult(out, state, ordered, population, [spec.path, *leg_file, *[s.path for s in subjects]])
 
 
 def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
@@ -868,7 +871,8 @@ def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
         "method": "population stage, then personal MAP fits with the population prior; the prior re-estimated "
                   "from the subjects' data-only estimates as a normal random-effects model (REML spread, GLS "
                   "mean, modified Hartung-Knapp interval) until it settles",
-        "settled": last["settled"], "rounds": len(state["rounds"]), "tolerance_sd": spec.cohort.tolerance,
+        "settled": last["settled"], "rounds": len(state["rounds"]), "rounds_allowed": spec.cohort.rounds,
+        "tolerance_sd": spec.cohort.tolerance,
         "personal": params,
         "shared": [p for p in stage["parameters"] if p["subject"] is None and p["label"] not in
                    {_label(f) for f in tmpl.personal}],

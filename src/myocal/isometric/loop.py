@@ -489,7 +489,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
             say = bar.write if bar.shown and log is print else log
             for r in to_refit:
                 trials.append(_try_candidate(current, current_cv, r, say))
-                bar.update(1, last=r["effect"])
+                bar.update(1, last=r["effect"], heldout_rms=f"{trials[-1][2]['heldout_rms_after_Nm']:.2f} N m")
         best = _choose(trials, current.ident.leg)
         for _, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]

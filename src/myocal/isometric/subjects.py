@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import difflib
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +52,9 @@ ANGLE_LIMITS_DEG = {
 }
 _TASK_NAMES = {t.value: t for t in TASKS}
 _MOVING_JOINTS = {t.joint: t for t in PASSIVE_TASKS}
+
+#: what a subject id (= its folder name) may be made of
+SUBJECT_ID = re.compile(r"[^\W_][\w .+-]{0,99}")
 
 
 @dataclass
@@ -297,6 +301,10 @@ def load_subject(folder) -> Subject:
     if meta["id"] != folder.name:
         raise InputError(meta_path, f"id {meta['id']!r} differs from the folder name {folder.name!r}",
                          line=_toml_position(text, "id"))
+    if not SUBJECT_ID.fullmatch(meta["id"]):
+        # ids become CSV cells, JSON keys, file names and table cells of the reports
+        raise InputError(meta_path, f"id {meta['id']!r}: expected letters, digits, spaces and _ . + - only, "
+                                    "starting with a letter or digit", line=_toml_position(text, "id"))
     if not 20 <= meta["body_mass_kg"] <= 250:
         raise InputError(meta_path, f"body_mass_kg {meta['body_mass_kg']} is outside 20..250 kg",
                          line=_toml_position(text, "body_mass_kg"))

@@ -53,6 +53,9 @@ class Progress:
         if (total is None or total > 0) and bars_enabled():
             from tqdm import tqdm
 
+            # tqdm's monitor thread would make every parallel_map under a bar serial (forking a process
+            # with threads is refused there); a bar needs no monitor
+            tqdm.monitor_interval = 0
             forced = _settings["file"] is not None  # a test's buffer: every update drawn, for exact checks
             self.bar = tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True,
                             file=_settings["file"] or sys.stderr, mininterval=0 if forced else 0.2,

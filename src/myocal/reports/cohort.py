@@ -64,6 +64,13 @@ def _figure(path, result) -> bool:
     return True
 
 
+def _settling(pop: dict) -> str:
+    """``settled``, ``NOT settled``, or ``not re-estimated`` where the problem asked for no rounds."""
+    if pop["settled"]:
+        return "settled"
+    return "not re-estimated ([cohort] rounds = 0)" if pop.get("rounds_allowed") == 0 else "NOT settled"
+
+
 def write_report(out, result) -> None:
     pop, state = result.population, result.state
     stage = pop["population_stage"]
@@ -75,15 +82,16 @@ def write_report(out, result) -> None:
          f"- **{len(records)} subjects**, {len(failed)} not converged or failed.",
          f"- Population stage on {len(stage['subjects'])} subjects: {stage['status']}, {stage['iterations']} "
          f"iterations, {stage['wall_time_s']:.1f} s ({stage['n_starts_at_best']} starts at the best cost).",
-         f"- Population prior **{'settled' if pop['settled'] else 'NOT settled'}** after {pop['rounds']} personal "
+         f"- Population prior **{_settling(pop)}** after {pop['rounds']} personal "
          f"rounds (tolerance {pop['tolerance_sd']:g} SD); method: {pop['method']}.",
          "- The personal intervals are conditional on the shared parameters of the population stage (their "
          "uncertainty is not propagated).", ""]
     warnings = pop.get("warnings", [])
     misfit = pop["subjects"].get("misfit", [])
-    if warnings or misfit or not pop["settled"]:
+    unsettled = _settling(pop) == "NOT settled"
+    if warnings or misfit or unsettled:
         L += ["> **Warnings**", ">"]
-        if not pop["settled"]:
+        if unsettled:
             L.append(f"> - The population prior did not settle (last move {pop['history'][-1]['change_in_sd']:.3g} "
                      "SD): the numbers below are those of the last round, not a converged estimate.")
         L += [f"> - Population stage: {w['message']}" for w in warnings]
@@ -129,10 +137,11 @@ def write_report(out, result) -> None:
     markdown = "\n".join(L) + "\n"
     atomic_write_text(out / "report.md", markdown)
     html_warnings = ([f"The population prior did not settle (last move {pop['history'][-1]['change_in_sd']:.3g} SD)"]
-                     if not pop["settled"] else []) + [w["message"] for w in warnings]
+                     if unsettled else []) + [w["message"] for w in warnings]
     if misfit:
         html_warnings.append(f"{len(misfit)} subjects misfit (squared errors above 4 noise variances per point)")
-    write_html(out, cohort_summary(result), markdown, html_warnings, [state["problem"]], command=" ".join(["myocal"] + sys.argv[1:]),
+    write_html(out, cohort_summary(result), markdown, html_warnings, result.inputs or [state["problem"]],
+               command=" ".join(["myocal"] + sys.argv[1:]),
                result_files=["cohort.csv", "population.json", "state.json", "report.md"]
                + (["population.png"] if drawn else []))
 
@@ -165,8 +174,8 @@ def cohort_summary(result) -> Summary:
                                   f"iterations, {stage['wall_time_s']:.1f} s"),
              ("rounds", f"{pop['rounds']} (tolerance {pop['tolerance_sd']:g} SD)"),
              ("method", pop["method"])]
-    settled = pop["settled"]
+    settled = _settling(pop) != "NOT settled"
     return Summary(title=f"Cohort calibration: {Path(state['problem']).stem}", facts=facts, tables=tables,
                    status="failed" if not settled else ("warning" if failed or pop.get("warnings") else "ok"),
-                   status_text=f"population prior {'settled' if settled else 'NOT settled'} after {pop['rounds']} "
+                   status_text=f"population prior {_settling(pop)} after {pop['rounds']} "
                                f"rounds; {len(records) - len(failed)} of {len(records)} subjects converged")

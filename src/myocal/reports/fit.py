@@ -359,8 +359,10 @@ def parameter_rows(parameters: list[dict]) -> list[list[str]]:
     """Summary rows ``parameter, value, 95 % interval, note`` of a result's parameter list."""
     rows = []
     for p in parameters:
-        lo, hi = p.get("ci95_lower"), p.get("ci95_upper")
-        ci = "-" if lo is None and hi is None else f"{fmt(lo, '.4g')} .. {fmt(hi, '.4g')}"
+        # as the Markdown's table: a missing end of an interval that has a method is open (a bound or a flat profile)
+        lo, hi, method = p.get("ci95_lower"), p.get("ci95_upper"), p.get("ci_method")
+        ci = (f"{'open' if lo is None else fmt(lo, '.4g')} .. {'open' if hi is None else fmt(hi, '.4g')}"
+              if method else "-")
         rows.append([p["label"], fmt(p["value"], ".4g") + (f" {p['unit']}" if p.get("unit") and not p["unit"].startswith("1") else ""),
                      ci, _interval_note(p)])
     return rows

@@ -66,13 +66,17 @@ def _markdown_to_html(text: str) -> str:
     return md.convert(text)
 
 
-_IMG = re.compile(r'<img([^>]*?)src="([^"]+)"')
+_IMG = re.compile(r'<img([^>]*?)src="([^"]*)"([^>]*)>')
+_HREF = re.compile(r'href="([^"]*)"')
+_SCHEME = re.compile(r"^\s*([a-zA-Z][a-zA-Z0-9+.-]*):")
+#: link targets a report may carry; anything else (javascript:, data:, file:, //host) loses its link
+_SAFE_SCHEMES = ("http", "https", "mailto")
 
 
 def _data_uri(folder: Path, name: str) -> str | None:
     name = html.unescape(name)
     path = folder / name
-    if "/" in name or "\\" in name or name.startswith(".") or not path.is_file():
+    if not name or "/" in name or "\\" in name or ":" in name or name.startswith(".") or not path.is_file():
         return None
     kind = {".png": "image/png", ".svg": "image/svg+xml", ".jpg": "image/jpeg"}.get(path.suffix.lower())
     if kind is None:
@@ -80,16 +84,28 @@ def _data_uri(folder: Path, name: str) -> str | None:
     return f"data:{kind};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
 
 
+def _safe_href(target: str) -> bool:
+    raw = html.unescape(target).strip()
+    if raw.startswith(("//", "\\")):
+        return False
+    scheme = _SCHEME.match(raw)
+    return scheme is None or scheme.group(1).lower() in _SAFE_SCHEMES
+
+
 def _embed_images(body: str, folder: Path) -> tuple[str, set[str]]:
+    """Every ``<img>`` of the converted Markdown becomes a ``data:`` URI of a figure of ``folder``, or, where
+    there is no such figure (missing, or a path or address from user text), a visible note: a page never
+    loads anything from elsewhere. Links keep only relative, http(s) and mailto targets."""
     used: set[str] = set()
 
     def sub(m):
         uri = _data_uri(folder, m.group(2))
         if uri is None:
-            return m.group(0)
+            return f'<span class="missing">[figure not available: {m.group(2)}]</span>'
         used.add(html.unescape(m.group(2)))
-        return f'<img{m.group(1)}src="{uri}" data-file="{m.group(2)}"'
+        return f'<img{m.group(1)}src="{uri}" data-file="{m.group(2)}"{m.group(3)}>'
 
+    body = _HREF.sub(lambda m: m.group(0) if _safe_href(m.group(1)) else 'href="#" data-unsafe-link=""', body)
     return _IMG.sub(sub, body), used
 
 
@@ -101,13 +117,32 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _visible_files(folder: Path, depth: int = 2) -> list[Path]:
+    """The visible files of ``folder`` and of its visible subfolders, ``depth`` levels down (a folder of
+    subject folders: each subject's files), sorted."""
+    out = []
+    try:
+        entries = sorted(folder.iterdir())
+    except OSError:
+        return out
+    for q in entries:
+        if q.name.startswith("."):
+            continue
+        if q.is_file():
+            out.append(q)
+        elif q.is_dir() and depth > 1:
+            out += _visible_files(q, depth - 1)
+    return out
+
+
 def _input_files(inputs) -> tuple[list[Path], int]:
-    """The files behind ``inputs`` (a folder stands for its visible files), and how many were left out."""
+    """The files behind ``inputs`` (a folder stands for its visible files and its subfolders'), and how many
+    were left out."""
     files, left = [], 0
     for p in inputs:
         p = Path(p)
         if p.is_dir():
-            inner = sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith("."))
+            inner = _visible_files(p)
             files += inner[:MAX_FILES_PER_FOLDER]
             left += max(0, len(inner) - MAX_FILES_PER_FOLDER)
         elif p.is_file():
@@ -147,7 +182,7 @@ img{max-width:100%;height:auto;border:1px solid #e3e6ea;margin:.4em 0}
 .status.ok{background:#e3f4e6;color:#145a22}.status.warning{background:#fff1cc;color:#6b4a00}.status.failed{background:#fde2e2;color:#8a1414}
 dl.facts{display:grid;grid-template-columns:max-content 1fr;gap:2px 14px;margin:8px 0}dl.facts dt{color:#5b6573}dl.facts dd{margin:0}
 .tables{display:flex;flex-wrap:wrap;gap:4px 28px}.tables figure{margin:0}.tables figcaption{font-weight:600;font-size:.9em}
-.note{color:#5b6573;font-size:.85em}.provenance td{font-size:.85em;word-break:break-all}
+.note{color:#5b6573;font-size:.85em}.missing{color:#8a1414;font-style:italic}.provenance td{font-size:.85em;word-break:break-all}
 """
 
 
@@ -161,8 +196,8 @@ def _table_html(t: Table) -> str:
 
 def _warning_text(w) -> str:
     if isinstance(w, dict):
-        return str(w.get("message") or w.get("code") or w)
-    return str(w)
+        return str(w.get("message") or w.get("code") or "")
+    return "" if w is None else str(w)
 
 
 def render(folder: Path, summary: Summary, markdown_text: str, warnings=(), inputs=(), command: str | None = None,
@@ -172,12 +207,13 @@ def render(folder: Path, summary: Summary, markdown_text: str, warnings=(), inpu
     # the page's header carries the title; the Markdown's own first heading would repeat it
     markdown_text = re.sub(r"\A# [^\n]*\n", "", markdown_text)
     body, used = _embed_images(_markdown_to_html(markdown_text), folder)
-    loose = sorted(p.name for p in folder.glob("*.png") if p.name not in used and not p.name.startswith("."))
+    loose = sorted(p.name for p in folder.glob("*.png") if p.name not in used and not p.name.startswith(".")
+                   and _data_uri(folder, p.name) is not None)
     if loose:
         body += "<h2>Figures</h2>" + "".join(
             f'<figure><img alt="{html.escape(n)}" src="{_data_uri(folder, n)}" data-file="{html.escape(n)}">'
             f"<figcaption>{html.escape(n)}</figcaption></figure>" for n in loose)
-    warnings = [_warning_text(w) for w in warnings]
+    warnings = [t for t in (_warning_text(w) for w in warnings) if t]
     warn_html = ""
     if warnings:
         items = "".join(f"<li>{html.escape(w)}</li>" for w in warnings)

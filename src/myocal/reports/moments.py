@@ -92,12 +92,12 @@ def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, 
     markdown = _report(summary, subjects)
     atomic_write_text(out / "report.md", markdown)
     inputs = list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]
-    write_html(out, _summary(summary), markdown, warnings, inputs,
+    write_html(out, _summary(summary, warnings), markdown, warnings, inputs,
                result_files=["summary.json", "report.md"] + (["predictions.csv"] if rows else []) + summary["figures"])
     return summary
 
 
-def _summary(summary: dict) -> Summary:
+def _summary(summary: dict, warnings=()) -> Summary:
     sets = list(summary["parameter_sets"])
     tasks = [t.value for t in TASKS]
     rows = [[name, sid, fmt(r["all"], ".1f")] + [fmt(r.get(t), ".1f") for t in tasks]
@@ -110,7 +110,7 @@ def _summary(summary: dict) -> Summary:
              ("subjects", ", ".join(summary["subjects"]) or "none (curves at the posture given)"),
              ("hamstrings' hip extension at neutral", "; ".join(
                  f"{n}: {v:.1f} N m" for n, v in summary["hamstrings_hip_extension_at_neutral_Nm"].items()))]
-    return Summary(title="Maximal isometric moments", status_text=f"predicted by {len(sets)} parameter set"
+    return Summary(title="Maximal isometric moments", status="warning" if warnings else "ok", status_text=f"predicted by {len(sets)} parameter set"
                    f"{'s' if len(sets) != 1 else ''}" + (f" against {len(summary['subjects'])} subjects"
                                                         if summary["subjects"] else ""),
                    facts=facts, tables=tables)
