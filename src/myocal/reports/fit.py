@@ -16,6 +16,7 @@ from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
 from ..isometric.uncertainty import CHI2_95, combination_text
+from ..numerics.parallel import parallel_map
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
 from .html import Summary, Table, fmt, write_html
@@ -499,18 +500,25 @@ def residual_panels(result: FitResult, errors=None) -> dict:
 
 
 def _figures(out: Path, result: FitResult, doc: dict, everything: bool = False) -> list[str]:
+    """Draw the report's figures into ``out``, each in a worker process (matplotlib is single-threaded and
+    each figure is independent: on 2 cores the default pair takes the time of the larger one)."""
+    jobs = _figure_jobs(out, result, doc, everything)
+    names = parallel_map(lambda i: jobs[i](), len(jobs))
+    return [n for n in names if n]
+
+
+def _figure_jobs(out: Path, result: FitResult, doc: dict, everything: bool) -> list:
+    """One callable per figure, each drawing it and returning its file name (or None: nothing to draw)."""
     ident = result.ident
     present = {t for s in ident.subjects for t in s.data.task_set}
-    names = [_overview(out, result)] if any(not t.passive for t in present) else []
-    estimates = _estimates(out, doc)
-    if estimates:
-        names.append(estimates)
+    jobs = [lambda: _overview(out, result)] if any(not t.passive for t in present) else []
+    jobs.append(lambda: _estimates(out, doc))
     if any(t.passive for t in present):
-        names.append(_passive(out, result))
+        jobs.append(lambda: _passive(out, result))
     if any(e.profile is not None for e in result.estimates):
-        names.append(_profiles(out, result))
+        jobs.append(lambda: _profiles(out, result))
     if not everything:
-        return names
+        return jobs
     residual_curves = {t: [] for t in ALL_TASKS}
     for s_index, subject in enumerate(ident.subjects):
         curves = {t: [] for t in ALL_TASKS}
@@ -524,30 +532,41 @@ def _figures(out: Path, result: FitResult, doc: dict, everything: bool = False) 
             ]
             residual_curves[task].append(dict(angle_deg=angle, moment_Nm=result.predicted_Nm[idx] -
                                               result.measured_Nm[idx], kind="model", label=subject.id, color=s_index))
-        name = f"moments_{subject.id}.png"
-        plots.moment_angle_curves(out / name, curves, title=f"{subject.id}: measured, start and fitted")
-        names.append(name)
-    plots.moment_angle_curves(out / "residuals.png", residual_curves, title="residual (fitted - measured), N m")
-    names.append("residuals.png")
-    plots.residual_postures(out / "residual_postures.png", residual_panels(result),
-                            title="residual over the postures, every subject (fitted - measured)")
-    names.append("residual_postures.png")
+        jobs.append(_drawing(plots.moment_angle_curves, out, f"moments_{subject.id}.png", curves,
+                             title=f"{subject.id}: measured, start and fitted"))
+    jobs.append(_drawing(plots.moment_angle_curves, out, "residuals.png", residual_curves,
+                         title="residual (fitted - measured), N m"))
+    jobs.append(_drawing(plots.residual_postures, out, "residual_postures.png", residual_panels(result),
+                         title="residual over the postures, every subject (fitted - measured)"))
     options = ident.spec.options
     fitted = result.fitted_leg()
     for label, leg in (("start", ident.leg), ("fitted", fitted)):
         for muscle in (None, "hamstrings"):
-            H, K, M = hip_extension_map(leg, options, muscle=muscle)
-            name = f"hip_extension_map_{label}{'_hamstrings' if muscle else ''}.png"
-            plots.hip_knee_map(out / name, H, K, M, title=f"hip extension moment{' of the hamstrings' if muscle else ''}, "
-                                                          f"{label} (1.80 m, strength 1)")
-            names.append(name)
+            jobs.append(_map_drawing(out, leg, options, label, muscle))
     published = load_leg()
-    plots.width_comparison(out / "widths.png", fitted.muscle_names,
-                           [m.parameters.fiber_width for m in ident.leg.muscles],
-                           [m.parameters.fiber_width for m in fitted.muscles],
-                           [published.muscles[published.index(n)].parameters.fiber_width for n in fitted.muscle_names])
-    names.append("widths.png")
-    return names
+    jobs.append(_drawing(plots.width_comparison, out, "widths.png", fitted.muscle_names,
+                         [m.parameters.fiber_width for m in ident.leg.muscles],
+                         [m.parameters.fiber_width for m in fitted.muscles],
+                         [published.muscles[published.index(n)].parameters.fiber_width
+                          for n in fitted.muscle_names]))
+    return jobs
+
+
+def _drawing(plot, out: Path, name: str, *args, **kwargs):
+    def draw():
+        plot(out / name, *args, **kwargs)
+        return name
+    return draw
+
+
+def _map_drawing(out: Path, leg, options, label: str, muscle):
+    def draw():
+        H, K, M = hip_extension_map(leg, options, muscle=muscle)
+        name = f"hip_extension_map_{label}{'_hamstrings' if muscle else ''}.png"
+        plots.hip_knee_map(out / name, H, K, M, title=f"hip extension moment{' of the hamstrings' if muscle else ''}, "
+                                                      f"{label} (1.80 m, strength 1)")
+        return name
+    return draw
 
 
 def report_markdown(doc: dict, result: FitResult) -> str:
