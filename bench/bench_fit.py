@@ -103,10 +103,12 @@ def fit_command(out: Path) -> None:
     from myocal.reports import fit as fit_report
 
     result = solve(resolve(load_problem(PROBLEM)), verbose=False)
-    fit_report._figures(out, result)  # import and font cache
-    t_default, _ = median_time(lambda: fit_report._figures(out, result))
-    t_all, names = median_time(lambda: fit_report._figures(out, result, everything=True), 1)
-    print(f"report figures: default {t_default:.2f} s (1 figure), --figures all {t_all:.2f} s ({len(names)} figures)")
+    doc = fit_report.fit_dict(result)
+    fit_report._figures(out, result, doc)  # import and font cache
+    t_default, default = median_time(lambda: fit_report._figures(out, result, doc))
+    t_all, names = median_time(lambda: fit_report._figures(out, result, doc, everything=True), 1)
+    print(f"report figures (each in a worker process): default {t_default:.2f} s ({len(default)} figures), "
+          f"--figures all {t_all:.2f} s ({len(names)} figures)")
     target("default fit report figures", "<= 0.5 s", f"{t_default:.2f} s", t_default <= 0.5)
 
 

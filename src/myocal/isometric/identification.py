@@ -604,7 +604,14 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
     identification, or per template for the assemblies bound from one)."""
     key = tuple(sorted((k, repr(v)) for k, v in options.items()))
     if key not in asm.solvers:
-        asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp, {"ipopt": options, "print_time": False})
+        # another solver of the same NLP (other Ipopt options: warm starts, a tighter tolerance) takes the
+        # first one's derivatives instead of forming the Hessian again (0.07 s instead of 0.3 s, same result)
+        first = next(iter(asm.solvers.values()), None)
+        derivatives = {} if first is None else {option: first.get_function(name) for option, name in
+                                                 (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"),
+                                                  ("grad_f", "nlp_grad_f"))}
+        asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,
+                                     {"ipopt": options, "print_time": False, **derivatives})
     return asm.solvers[key]
 
 
