@@ -15,7 +15,6 @@ $(BIN)/.installed: pyproject.toml
 # 1998 paper (problems/width_slack.toml) as one Ipopt NLP, with its report.
 demo: $(BIN)/.installed
 	$(BIN)/myocal fit problems/width_slack.toml --out $(OUT)
-	@echo "open $(OUT)/report.html"
 
 # Moment-angle curves of the published and theoretical (width 0.54) sets, PEE off
 # and parabolic force-length as in the 1998 paper's Fig. 3, with the subjects overlaid.
@@ -99,4 +98,4 @@ subjects: $(BIN)/.installed
 	$(BIN)/python scripts/build_anderson2007_subjects.py --out subjects
 
 clean:
-	rm -rf $(VENV) results build .pytest_cache
+	rm -rf $(VENV) results build .pytest_cache .hypothesis

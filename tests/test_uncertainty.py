@@ -403,3 +403,23 @@ noise_sd_Nm = 2.0
             assert "The calibration on new subjects" in (out / "report.md").read_text()
         else:
             assert doc["calibration"] is None
+
+
+@pytest.mark.parametrize("loading,identifiable", [(1e-7, True), (0.02, False)])
+def test_a_round_off_loading_on_an_undetermined_direction_leaves_a_parameter_determined(loading, identifiable):
+    """The shipped fit: the gastrocnemius pair (insensitive) spans a null direction, and the eigenvector
+    round-off gave the soleus a 1e-7 loading on it, which made it 'not identifiable' although its profile
+    interval is finite. A loading of 0.02 on a truly null direction is a real non-identifiability."""
+    from myocal.isometric.identification import FreeParameter
+    from myocal.isometric.uncertainty import information
+
+    rng = np.random.default_rng(3)
+    J = rng.standard_normal((60, 5))
+    v = np.array([loading, 0.0, 0.93, -0.37, 0.0])
+    v /= np.linalg.norm(v)
+    J -= np.outer(J @ v, v)  # v is now an exact null direction of J' J
+    free = [FreeParameter(n, None, None, 1.0, 0.1, 10.0, 1.0) for n in ("a", "b", "c", "d", "e")]
+    info = information(J, rng.standard_normal(60), free, np.ones(60), [None] * 5, True, 1.0)
+    assert info.reasons[2] and info.reasons[3]  # the pair itself stays undetermined
+    assert bool(np.isfinite(info.se[0]) and not info.reasons[0]) == identifiable, (info.se[0], info.reasons[0])
+    assert np.isfinite(info.se[1]) and np.isfinite(info.se[4])

@@ -39,6 +39,11 @@ NONIDENTIFIABLE = 1e-8
 POORLY_DETERMINED = 1e-5
 #: loadings smaller than this are left out of a direction's combination
 SMALL_LOADING = 0.05
+#: a loading on an undetermined direction below this (scaled units: 0.1 % of the parameter's scale per
+#: unit of movement along it) leaves the parameter determined: such loadings come from the eigenvector
+#: round-off of a nearly singular information (1e-7 beside an insensitive muscle's pair, seen on the
+#: shipped fit), and the parameter would move by a negligible amount along the direction
+NEGLIGIBLE_LOADING = 1e-3
 
 
 @dataclass
@@ -134,7 +139,8 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     # the variance an undetermined direction would add, against the determined part: a small loading
     # on a nearly-null direction can still dominate (its eigenvalue is tiny)
     retained = ((VF[:, good] ** 2) / lamF[good]).sum(axis=1)
-    dropped = ((VF[:, ~good] ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
+    null_loadings = np.where(np.abs(VF[:, ~good]) >= NEGLIGIBLE_LOADING, VF[:, ~good], 0.0)
+    dropped = ((null_loadings ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
         else np.zeros(len(interior))
     undetermined = np.where(dropped > 0.01 * retained, 1.0, 0.0)
     # a parameter the data are insensitive to on its own (a muscle that carries no force at
@@ -148,8 +154,12 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
             continue
         if undetermined[i] > 1e-4:
             k = int(np.argmax(np.abs(VF[i, ~good])))
-            combo = combination_text(_direction(VF[:, ~good][:, k], labels))
+            direction = _direction(VF[:, ~good][:, k], labels)
+            combo = combination_text(direction)
             reasons[j] = f"not identifiable: the data do not determine {combo}"
+            if labels[i] not in direction:
+                # a small loading on a direction of (nearly) no information is still an unbounded variance
+                reasons[j] += f" (its own weight in that direction: {abs(VF[i, ~good][k]):.2g})"
             continue
         se[j] = free[j].scale * float(np.sqrt(max(cov_z[i, i], 0.0)))
         with_se.append(i)

@@ -399,7 +399,8 @@ def fit_summary(doc: dict) -> Summary:
     status = "ok" if ok and not doc["warnings"] else ("warning" if ok else "failed")
     return Summary(title=f"Fit {doc['problem']}",
                    status_text=f"{'converged' if ok else 'NOT converged'}: {doc['status']}, {doc['iterations']} "
-                               f"iterations, {doc['wall_time_s']:.2f} s",
+                               f"Ipopt iterations over {len(doc['multistart']['starts'])} starts, "
+                               f"{doc['wall_time_s']:.2f} s",
                    status=status, facts=facts, tables=[error, params])
 
 
@@ -574,7 +575,7 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     L += [f"- problem file: `{doc['problem_file']}` (resolved copy: `{doc['resolved_problem']}`)",
           f"- model: parameter set `{doc['model']['parameter_set']}`, force-length {doc['model']['force_length']}, "
           f"PEE {'on' if doc['model']['parallel_elastic'] else 'off'}",
-          f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations, {doc['wall_time_s']:.2f} s; "
+          f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations (all starts), {doc['wall_time_s']:.2f} s; "
           f"cost {doc['cost']:.6g}",
           f"- RMS error {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)",
           f"- NLP vs forward-solved moments at the optimum: {doc['equilibrium_mismatch_Nm']:.1e} N m",
