@@ -423,3 +423,24 @@ def test_a_round_off_loading_on_an_undetermined_direction_leaves_a_parameter_det
     assert info.reasons[2] and info.reasons[3]  # the pair itself stays undetermined
     assert bool(np.isfinite(info.se[0]) and not info.reasons[0]) == identifiable, (info.se[0], info.reasons[0])
     assert np.isfinite(info.se[1]) and np.isfinite(info.se[4])
+
+
+def test_a_parameter_spread_thinly_over_a_degenerate_null_space_is_still_undetermined():
+    """Many null directions: small loadings on each eigenvector can add up to a large projection on
+    their span; the rule must not depend on how the degenerate eigenvectors are rotated."""
+    from myocal.isometric.identification import FreeParameter
+    from myocal.isometric.uncertainty import information
+
+    rng = np.random.default_rng(5)
+    n, k = 30, 20
+    # a 20-dimensional null space that parameter 0 reaches by 9e-4 along each of its basis vectors:
+    # 4e-3 in all, above the 1e-3 threshold, while each single loading is below it
+    basis = np.vstack([np.full(k, 9e-4), np.linalg.qr(rng.standard_normal((n - 1, k)))[0]])
+    null = np.linalg.qr(basis)[0]
+    J = rng.standard_normal((200, n))
+    J -= (J @ null) @ null.T
+    free = [FreeParameter(f"p{j}", None, None, 1.0, 0.1, 10.0, 1.0) for j in range(n)]
+    info = information(J, rng.standard_normal(200), free, np.ones(200), [None] * n, True, 1.0)
+    reach = np.linalg.norm(null[0])
+    assert 3e-3 < reach < 5e-3 and np.abs(null[0]).max() < 1e-3
+    assert info.reasons[0] and not np.isfinite(info.se[0]), (reach, info.reasons[0])

@@ -39,10 +39,10 @@ NONIDENTIFIABLE = 1e-8
 POORLY_DETERMINED = 1e-5
 #: loadings smaller than this are left out of a direction's combination
 SMALL_LOADING = 0.05
-#: a loading on an undetermined direction below this (scaled units: 0.1 % of the parameter's scale per
-#: unit of movement along it) leaves the parameter determined: such loadings come from the eigenvector
-#: round-off of a nearly singular information (1e-7 beside an insensitive muscle's pair, seen on the
-#: shipped fit), and the parameter would move by a negligible amount along the direction
+#: a parameter whose projection on the undetermined subspace (the span of the information's nearly null
+#: eigenvectors, scaled units) is shorter than this stays determined: 0.1 % of its scale per unit of
+#: movement in that subspace; such reaches come from the eigenvector round-off of a nearly singular
+#: information (1e-7 beside an insensitive muscle's pair, seen on the shipped fit)
 NEGLIGIBLE_LOADING = 1e-3
 
 
@@ -139,9 +139,12 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     # the variance an undetermined direction would add, against the determined part: a small loading
     # on a nearly-null direction can still dominate (its eigenvalue is tiny)
     retained = ((VF[:, good] ** 2) / lamF[good]).sum(axis=1)
-    null_loadings = np.where(np.abs(VF[:, ~good]) >= NEGLIGIBLE_LOADING, VF[:, ~good], 0.0)
-    dropped = ((null_loadings ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
+    # a parameter's reach into the undetermined subspace: the norm of its unit vector's projection on it,
+    # which does not depend on how a degenerate null space's eigenvectors happen to be rotated
+    reach = np.sqrt((VF[:, ~good] ** 2).sum(axis=1))
+    dropped = ((VF[:, ~good] ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
         else np.zeros(len(interior))
+    dropped[reach < NEGLIGIBLE_LOADING] = 0.0
     undetermined = np.where(dropped > 0.01 * retained, 1.0, 0.0)
     # a parameter the data are insensitive to on its own (a muscle that carries no force at
     # the fitted values, say) spans null directions with any partner: name it as such
