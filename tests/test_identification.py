@@ -1,6 +1,7 @@
 """The identification NLP: recovery, scaling invariance, exact gradients, failure reporting."""
 
 import json
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -10,10 +11,12 @@ from fitting import make_subjects, write_leg_file, write_problem
 from myocal.cli import main
 from myocal.body.leg import load_leg
 from myocal.errors import InputError
-from myocal.isometric.identification import assemble, resolve, solve
+from myocal.isometric.identification import assemble, compiled, nlp_parameters, resolve, solve, start_points
 from myocal.isometric.problem import load_problem
 from myocal.muscle import hill
 from myocal.numerics.equilibrium import solve_isometric
+
+ROOT = Path(__file__).resolve().parents[1]
 
 PUBLISHED = load_leg()
 
@@ -248,3 +251,26 @@ def test_bad_multistart(tmp_path, body, fragment):
     path.write_text(body)
     with pytest.raises(InputError, match=fragment):
         load_problem(path)
+
+
+def test_a_second_solver_of_one_nlp_shares_the_first_ones_derivatives_even_without_a_hessian():
+    """Later solvers of one NLP (warm starts, the profile's tolerance) take the first one's derivative
+    functions; a limited-memory first solver has no Hessian to hand on (found by review: it crashed)."""
+    from myocal.isometric.identification import _ipopt_options, _solver
+
+    ident = resolve(load_problem(ROOT / "problems" / "width_slack.toml"))
+    asm = compiled(ident)
+    lbfgs = _solver(ident, asm, _ipopt_options(ident, {"hessian_approximation": "limited-memory"}, False, False))
+    assert not lbfgs.has_function("nlp_hess_l")
+    exact = _solver(ident, asm, _ipopt_options(ident, None, False, False))
+    warm_options = _ipopt_options(ident, None, False, True)
+    warm = _solver(ident, asm, warm_options)
+    assert exact.has_function("nlp_hess_l") and warm.has_function("nlp_hess_l") and len(asm.solvers) == 3
+    # the warm solver built on the exact one's derivatives solves exactly as one that formed its own
+    fresh = ca.nlpsol("fresh", "ipopt", asm.nlp, {"ipopt": warm_options, "print_time": False})
+    x0 = next(iter(start_points(ident, asm)))
+    p = np.concatenate([nlp_parameters(ident.free, np.ones(asm.measured.size), 1.0, priors=False), asm.data])
+    a = fresh(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
+    b = warm(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
+    assert warm.stats()["iter_count"] == fresh.stats()["iter_count"] > 5
+    assert np.array_equal(np.asarray(a["x"]), np.asarray(b["x"]))

@@ -406,10 +406,10 @@ noise_sd_Nm = 2.0
 
 
 @pytest.mark.parametrize("loading,identifiable", [(1e-7, True), (0.02, False)])
-def test_a_round_off_loading_on_an_undetermined_direction_leaves_a_parameter_determined(loading, identifiable):
-    """The shipped fit: the gastrocnemius pair (insensitive) spans a null direction, and the eigenvector
-    round-off gave the soleus a 1e-7 loading on it, which made it 'not identifiable' although its profile
-    interval is finite. A loading of 0.02 on a truly null direction is a real non-identifiability."""
+def test_a_tiny_reach_into_a_flat_direction_leaves_a_parameter_determined(loading, identifiable):
+    """The shipped fit: the gastrocnemius pair (insensitive) spans a flat direction that the soleus reaches
+    by 1e-7, which made it 'not identifiable' although its profile interval is finite: within the bounds
+    the flat direction moves it by far less than its SE. A loading of 0.02 moves it by more."""
     from myocal.isometric.identification import FreeParameter
     from myocal.isometric.uncertainty import information
 
@@ -444,3 +444,25 @@ def test_a_parameter_spread_thinly_over_a_degenerate_null_space_is_still_undeter
     reach = np.linalg.norm(null[0])
     assert 3e-3 < reach < 5e-3 and np.abs(null[0]).max() < 1e-3
     assert info.reasons[0] and not np.isfinite(info.se[0]), (reach, info.reasons[0])
+
+
+@pytest.mark.parametrize("relative", [1e-10, 1e-12])
+def test_a_weak_but_resolved_direction_is_judged_by_its_variance_not_by_the_bounds(relative):
+    """An eigenvalue 1e-10 of the largest is tiny but real: a 9e-4 loading on it adds a variance far above
+    the parameter's own (SE 90 instead of 0.7), so the parameter is not identifiable (found by review)."""
+    from myocal.isometric.identification import FreeParameter
+    from myocal.isometric.uncertainty import information
+
+    rng = np.random.default_rng(8)
+    n = 6
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    v = np.array([9e-4, 0.0, 0.8, -0.6, 0.0, 0.0])
+    v /= np.linalg.norm(v)
+    Q[:, 0] = v
+    Q = np.linalg.qr(Q)[0]
+    lam = np.array([relative, 1.0, 2.0, 3.0, 4.0, 5.0])
+    F = (Q * lam) @ Q.T
+    J = np.linalg.cholesky(F + 1e-300 * np.eye(n)).T  # J' J = F
+    free = [FreeParameter(f"p{j}", None, None, 1.0, 0.1, 10.0, 1.0) for j in range(n)]
+    info = information(J, np.zeros(n), free, np.ones(n), [None] * n, True, 1.0)
+    assert info.reasons[0] and not np.isfinite(info.se[0]), (info.se[0], info.reasons[0])

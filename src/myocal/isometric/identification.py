@@ -607,9 +607,10 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
         # another solver of the same NLP (other Ipopt options: warm starts, a tighter tolerance) takes the
         # first one's derivatives instead of forming the Hessian again (0.07 s instead of 0.3 s, same result)
         first = next(iter(asm.solvers.values()), None)
+        # (a limited-memory solver forms no Hessian: only what the first one has is handed on)
         derivatives = {} if first is None else {option: first.get_function(name) for option, name in
                                                  (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"),
-                                                  ("grad_f", "nlp_grad_f"))}
+                                                  ("grad_f", "nlp_grad_f")) if first.has_function(name)}
         asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,
                                      {"ipopt": options, "print_time": False, **derivatives})
     return asm.solvers[key]

@@ -39,11 +39,12 @@ NONIDENTIFIABLE = 1e-8
 POORLY_DETERMINED = 1e-5
 #: loadings smaller than this are left out of a direction's combination
 SMALL_LOADING = 0.05
-#: a parameter whose projection on the undetermined subspace (the span of the information's nearly null
-#: eigenvectors, scaled units) is shorter than this stays determined: 0.1 % of its scale per unit of
-#: movement in that subspace; such reaches come from the eigenvector round-off of a nearly singular
-#: information (1e-7 beside an insensitive muscle's pair, seen on the shipped fit)
-NEGLIGIBLE_LOADING = 1e-3
+#: eigenvalues below FLOOR_FACTOR x (parameters) x machine epsilon x the largest cannot be told from 0
+FLOOR_FACTOR = 10.0
+#: at that floor a parameter stays determined if the bounds let the flat subspace shift it by less than
+#: this fraction of its standard error (the shipped fit: the soleus reaches the insensitive gastrocnemius
+#: pair's flat directions by 1e-7, which the bounds turn into a shift 1e-4 of its SE)
+BOX_SHIFT = 0.1
 
 
 @dataclass
@@ -139,12 +140,22 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     # the variance an undetermined direction would add, against the determined part: a small loading
     # on a nearly-null direction can still dominate (its eigenvalue is tiny)
     retained = ((VF[:, good] ** 2) / lamF[good]).sum(axis=1)
-    # a parameter's reach into the undetermined subspace: the norm of its unit vector's projection on it,
-    # which does not depend on how a degenerate null space's eigenvectors happen to be rotated
-    reach = np.sqrt((VF[:, ~good] ** 2).sum(axis=1))
-    dropped = ((VF[:, ~good] ** 2) / np.maximum(lamF[~good], 1e-16 * topF)).sum(axis=1) if (~good).any() \
-        else np.zeros(len(interior))
-    dropped[reach < NEGLIGIBLE_LOADING] = 0.0
+    # Directions whose eigenvalue can be resolved in floating point: the variance they would add.
+    floor = FLOOR_FACTOR * len(interior) * np.finfo(float).eps * topF
+    weak, flat = ~good & (lamF >= floor), ~good & (lamF < floor)
+    dropped = ((VF[:, weak] ** 2) / lamF[weak]).sum(axis=1)
+    if flat.any():
+        # Directions at the floor (no information at all): the variance is unbounded, but the parameter
+        # can only move as far as the bounds let the flat subspace move. Its shift is at most its reach
+        # into that subspace (the projection's length, independent of how the eigenvectors of a degenerate
+        # null space are rotated) times the length of the box (scaled units); a shift far below its
+        # standard error leaves it determined, with that standard error holding the flat combination
+        # at its fitted value (the profile likelihood, --profile, follows the bounds exactly).
+        reach = np.sqrt((VF[:, flat] ** 2).sum(axis=1))
+        width = np.array([(free[j].upper - free[j].lower) / free[j].scale for j in interior])
+        box = float(np.linalg.norm(width)) if np.all(np.isfinite(width)) else np.inf
+        moves = reach * box >= BOX_SHIFT * np.sqrt(retained)
+        dropped = np.where(moves, np.inf, dropped)
     undetermined = np.where(dropped > 0.01 * retained, 1.0, 0.0)
     # a parameter the data are insensitive to on its own (a muscle that carries no force at
     # the fitted values, say) spans null directions with any partner: name it as such
