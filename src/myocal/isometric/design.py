@@ -23,7 +23,7 @@ from ..body.leg import ANGLE_COLUMNS, TASKS, Task
 from ..errors import InputError
 from ..fileio import read_user_json
 from .identification import (Identification, compiled, equilibrium_start, noise_sd_Nm, total_jacobian)
-from .subjects import IsometricData, Subject
+from .subjects import IsometricData
 
 #: Range of each joint a dynamometer can hold it at in a maximal isometric effort, deg.
 REACHABLE_DEG = {"hip": (-20.0, 90.0), "knee": (0.0, 110.0), "ankle": (-30.0, 25.0)}
