@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..fileio import atomic_path, atomic_write_text
-from .html import Summary, Table, write_html
+from ..fileio import atomic_path
+from .html import Summary, Table
+from .html import write_report as write_pages
 
 
 def _fmt(v, spec=".4g"):
@@ -134,16 +135,13 @@ def write_report(out, result) -> None:
     if failed:
         L += ["", "Not converged or failed:", ""]
         L += [f"- `{r['subject']}`: {r['status']}: {r.get('reason')}" for r in failed[:50]]
-    markdown = "\n".join(L) + "\n"
-    atomic_write_text(out / "report.md", markdown)
     html_warnings = ([f"The population prior did not settle (last move {pop['history'][-1]['change_in_sd']:.3g} SD)"]
                      if unsettled else []) + [w["message"] for w in warnings]
     if misfit:
         html_warnings.append(f"{len(misfit)} subjects misfit (squared errors above 4 noise variances per point)")
-    write_html(out, cohort_summary(result), markdown, html_warnings, result.inputs or [state["problem"]],
-               command=" ".join(["myocal"] + sys.argv[1:]),
-               result_files=["cohort.csv", "population.json", "state.json", "report.md"]
-               + (["population.png"] if drawn else []))
+    write_pages(out, "\n".join(L) + "\n", cohort_summary(result), html_warnings,
+                 result.inputs or [state["problem"]], command=" ".join(["myocal"] + sys.argv[1:]),
+                 result_files=["cohort.csv", "population.json", "state.json"] + (["population.png"] if drawn else []))
 
 
 def cohort_summary(result) -> Summary:

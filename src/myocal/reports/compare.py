@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..fileio import atomic_write_json, result_folder
 from ..errors import InputError
 from ..isometric.identification import resolve, solve
 from ..isometric.problem import load_problem
 from . import plots
 from .fit import json_key, write_failure, write_fit
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, write_report
 
 DEFAULT_PROBLEMS = ("theoretical", "width_slack", "lceopt_slack", "phenomenological")
 TABLE_PARAMETERS = ("fiber_width", "optimal_fiber_length", "tendon_slack_length", "max_isometric_force")
@@ -74,10 +74,8 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
         plots.task_errors(out / "errors.png", {n: r["rms_per_task_Nm"] for n, r in rows.items() if r["success"]},
                           title="RMS error per task of each calibration")
         figures.append("errors.png")
-    markdown = comparison_markdown(doc, figures)
-    atomic_write_text(out / "comparison.md", markdown)
-    write_html(out, compare_summary(doc), markdown, warnings, inputs, result_files=["comparison.json", "comparison.md"]
-               + figures)
+    write_report(out, comparison_markdown(doc, figures), compare_summary(doc), warnings, inputs,
+                 markdown_name="comparison.md", result_files=["comparison.json"] + figures)
     return doc
 
 

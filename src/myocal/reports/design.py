@@ -10,7 +10,7 @@ from .. import __version__
 from ..body.leg import ANGLE_COLUMNS
 from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.design import REACHABLE_DEG, Design
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, write_report
 
 DESIGN_HEADER = ("task",) + ANGLE_COLUMNS
 
@@ -67,8 +67,6 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
             after = ("still not identifiable" if p["ci95_halfwidth_with_design"] is None
                      else f"{p['ci95_halfwidth_with_design']:.3g}")
             L.append(f"| {p['label']} | {today} | {after} | {ratio} |")
-        markdown = "\n".join(L) + "\n"
-        atomic_write_text(tmp / "report.md", markdown)
         rows = [[p["label"], "at a bound" if p["at_bound_in_fit"] else fmt(p["ci95_halfwidth_today"], ".3g"),
                  "-" if p["at_bound_in_fit"] else fmt(p["ci95_halfwidth_with_design"], ".3g"), fmt(p["ratio"], ".2f")]
                 for p in doc["parameters"]]
@@ -77,7 +75,7 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
                                  ("noise", str(d.noise)), ("candidates", str(d.candidates))],
                           tables=[Table("Predicted 95 % half-widths", ["parameter", "today", "with the design",
                                                                        "ratio"], rows)])
-        write_html(tmp, summary, markdown, [], inputs, result_files=["design.csv", "design.json", "report.md"])
+        write_report(tmp, "\n".join(L) + "\n", summary, [], inputs, result_files=["design.csv", "design.json"])
     return doc
 
 

@@ -19,7 +19,7 @@ from ..isometric.uncertainty import CHI2_95, combination_text
 from ..numerics.parallel import parallel_map
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, listing, write_report
 
 from ..body.parameter_sets import JSON_KEYS, leg_from_fit  # noqa: F401  (leg_from_fit: re-exported)
 
@@ -339,10 +339,8 @@ def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
         doc = fit_dict(result)
         doc["figures"] = [] if figures == "none" else _figures(tmp, result, doc, everything=figures == "all")
         atomic_write_json(tmp / "fit.json", doc)
-        markdown = report_markdown(doc, result)
-        atomic_write_text(tmp / "report.md", markdown)
-        write_html(tmp, fit_summary(doc), markdown, doc["warnings"], _inputs(result), command=doc["command"],
-                   result_files=["fit.json", "report.md", "problem_resolved.toml"] + doc["figures"])
+        write_report(tmp, report_markdown(doc, result), fit_summary(doc), doc["warnings"], _inputs(result),
+                     command=doc["command"], result_files=["fit.json", "problem_resolved.toml"] + doc["figures"])
     return doc
 
 
@@ -388,7 +386,7 @@ def fit_summary(doc: dict) -> Summary:
     facts = [("problem", f"{doc['problem']} ({doc['problem_file']})"),
              ("fitted", f"{len(doc['parameters'])} free parameters: "
                         + ", ".join(sorted({p['name'] for p in doc['parameters']}))),
-             ("on", f"{len(subjects)} subjects: " + ", ".join(list(subjects)[:6]) + (" ..." if len(subjects) > 6 else "")),
+             ("on", f"{len(subjects)} subjects: {listing(subjects)}"),
              ("model", f"parameter set {model['parameter_set']}, force-length {model['force_length']}, "
                        f"PEE {'on' if model['parallel_elastic'] else 'off'}"),
              ("RMS error", f"{doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)"),

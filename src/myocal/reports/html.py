@@ -207,12 +207,12 @@ def render(folder: Path, summary: Summary, markdown_text: str, warnings=(), inpu
     # the page's header carries the title; the Markdown's own first heading would repeat it
     markdown_text = re.sub(r"\A# [^\n]*\n", "", markdown_text)
     body, used = _embed_images(_markdown_to_html(markdown_text), folder)
-    loose = sorted(p.name for p in folder.glob("*.png") if p.name not in used and not p.name.startswith(".")
-                   and _data_uri(folder, p.name) is not None)
+    loose = [(n, _data_uri(folder, n)) for n in sorted(p.name for p in folder.glob("*.png") if p.name not in used)]
+    loose = [(n, uri) for n, uri in loose if uri is not None]
     if loose:
         body += "<h2>Figures</h2>" + "".join(
-            f'<figure><img alt="{html.escape(n)}" src="{_data_uri(folder, n)}" data-file="{html.escape(n)}">'
-            f"<figcaption>{html.escape(n)}</figcaption></figure>" for n in loose)
+            f'<figure><img alt="{html.escape(n)}" src="{uri}" data-file="{html.escape(n)}">'
+            f"<figcaption>{html.escape(n)}</figcaption></figure>" for n, uri in loose)
     warnings = [t for t in (_warning_text(w) for w in warnings) if t]
     warn_html = ""
     if warnings:
@@ -251,6 +251,21 @@ def write_html(folder: Path, summary: Summary, markdown_text: str, warnings=(), 
     """Write ``folder/name`` (atomically) from the report's Markdown and summary."""
     atomic_write_text(Path(folder) / name, render(folder, summary, markdown_text, warnings, inputs, command,
                                                   result_files))
+
+
+def write_report(folder: Path, markdown_text: str, summary: Summary, warnings=(), inputs=(),
+                 markdown_name: str = "report.md", command: str | None = None, result_files=()) -> None:
+    """A result's two reports, each written atomically: ``folder/markdown_name`` and ``folder/report.html``
+    (the Markdown, headed by ``summary`` and ``warnings``; see :func:`render`)."""
+    atomic_write_text(Path(folder) / markdown_name, markdown_text)
+    files = list(result_files) if markdown_name in result_files else [markdown_name, *result_files]
+    write_html(folder, summary, markdown_text, warnings, inputs, command=command, result_files=files)
+
+
+def listing(names, limit: int = 6) -> str:
+    """``a, b, c ...``: the first ``limit`` of ``names`` (a summary line, not the full table)."""
+    names = list(names)
+    return ", ".join(names[:limit]) + (" ..." if len(names) > limit else "")
 
 
 def fmt(v, spec: str = ".3g") -> str:

@@ -10,12 +10,12 @@ import numpy as np
 
 from .. import __version__
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..fileio import atomic_write_json, result_folder
 from ..isometric import loop
 from ..isometric.loop import LoopResult, task_rms
 from . import plots
 from .fit import fit_dict, parameter_rows, residual_panels
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, listing, write_report
 
 
 def _num(v):
@@ -100,10 +100,8 @@ def write_loop(out: Path, result: LoopResult) -> dict:
         doc["figures"] = ["residual_before.png", "residual_after.png", "residual_postures_before.png",
                           "residual_postures_after.png"]
         atomic_write_json(tmp / "loop.json", doc)
-        markdown = report(doc)
-        atomic_write_text(tmp / "report.md", markdown)
-        write_html(tmp, loop_summary(doc), markdown, doc["warnings"], inputs, command=doc["command"],
-                   result_files=["loop.json", "report.md"] + doc["figures"])
+        write_report(tmp, report(doc), loop_summary(doc), doc["warnings"], inputs, command=doc["command"],
+                     result_files=["loop.json"] + doc["figures"])
     return doc
 
 
@@ -122,8 +120,7 @@ def loop_summary(doc: dict) -> Summary:
     added = ", ".join(doc["effects_added"]) or "none"
     tested = sorted({s["effect"] for s in doc["steps"]})
     facts = [("problem", doc["problem_file"]),
-             ("on", f"{len(doc['subjects'])} subjects: " + ", ".join(list(doc["subjects"])[:6])
-              + (" ..." if len(doc["subjects"]) > 6 else "")),
+             ("on", f"{len(doc['subjects'])} subjects: {listing(doc['subjects'])}"),
              ("effects added", added),
              ("refitted with", ", ".join(tested) or "no candidate passed the score test"),
              ("RMS error", f"{b['rms_Nm']:.2f} -> {f['rms_Nm']:.2f} N m (held-out {b['heldout_rms_Nm']:.2f} -> "

@@ -17,7 +17,7 @@ from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, write_report
 
 #: Posture where the 1998 paper's Fig. 3 claim is checked: neutral hip, straight knee.
 NEUTRAL_DEG = (0.0, 0.0, 0.0)
@@ -89,11 +89,9 @@ def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, 
     summary["wall_time_s"] = time.perf_counter() - start
     warnings = [w for s in subjects for w in s.warnings]
     atomic_write_json(out / "summary.json", summary)
-    markdown = _report(summary, subjects)
-    atomic_write_text(out / "report.md", markdown)
     inputs = list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]
-    write_html(out, _summary(summary, warnings), markdown, warnings, inputs,
-               result_files=["summary.json", "report.md"] + (["predictions.csv"] if rows else []) + summary["figures"])
+    write_report(out, _report(summary, subjects), _summary(summary, warnings), warnings, inputs,
+                 result_files=["summary.json"] + (["predictions.csv"] if rows else []) + summary["figures"])
     return summary
 
 

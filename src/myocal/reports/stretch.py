@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import InputError
-from ..fileio import (atomic_write_json, atomic_write_text, commit_item, open_growing_folder, read_user_json,
+from ..fileio import (atomic_write_json, commit_item, open_growing_folder, read_user_json,
                       result_folder)
 from ..muscle.model import model_for
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
@@ -26,7 +26,7 @@ from ..stretch.simulation import STEP, StretchModel
 from ..stretch.study import STUDY_MODELS, run_study
 from ..stretch.trials import Trial, trial_phases
 from . import plots
-from .html import Summary, Table, fmt, write_html
+from .html import Summary, Table, fmt, write_report
 
 PARAMS_FILE = "params.json"
 #: the top-level keys of a params.json (the model's, then what a fit adds)
@@ -98,8 +98,6 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
     lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value |", "|---|---|"]
     lines += [f"| {k} | {v:.5g} |" for k, v in model.parameters.items()] + [f"| short_length_m | {model.short_length_m:.5g} |"]
     lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
-    markdown = "\n".join(lines) + "\n"
-    atomic_write_text(out / "report.md", markdown)
     atomic_write_json(out / PARAMS_FILE, doc)
     pooled = doc["pooled_errors"]
     facts = [("model", label), ("method", str(info["method"])),
@@ -111,11 +109,12 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
                   + [["short_length_m", fmt(model.short_length_m, ".5g")]])
     errors = Table("RMS error per trial", ["trial", "RMS (N)", "% of peak"],
                    [[n, fmt(e["rms_N"], ".2f"), fmt(e["rms_percent_of_peak"], ".1f")] for n, e in per_trial.items()])
-    write_html(out, Summary(title=f"Stretch fit: {label} model", facts=facts, tables=[errors, table],
-                            status="warning" if doc["warnings"] or info.get("at_bound") else "ok",
-                            status_text=f"converged: {info['status']}, {info['iterations']} iterations, "
-                                        f"{info['wall_time_s']:.1f} s"),
-               markdown, doc["warnings"], [t.path for t in trials], result_files=[PARAMS_FILE, "report.md", "trials.png"])
+    summary = Summary(title=f"Stretch fit: {label} model", facts=facts, tables=[errors, table],
+                      status="warning" if doc["warnings"] or info.get("at_bound") else "ok",
+                      status_text=f"converged: {info['status']}, {info['iterations']} iterations, "
+                                  f"{info['wall_time_s']:.1f} s")
+    write_report(out, "\n".join(lines) + "\n", summary, doc["warnings"], [t.path for t in trials],
+                 result_files=[PARAMS_FILE, "trials.png"])
     return doc
 
 
@@ -212,10 +211,8 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         if entry["converged"]:
             entry["params"] = f"{label.replace('+', '_')}/{PARAMS_FILE}"
     _study_figures(out, calibration, prediction, forces)
-    markdown = study_markdown(doc)
-    atomic_write_text(out / "report.md", markdown)
-    write_html(out, study_summary(doc), markdown, doc["warnings"], [t.path for t in calibration + prediction],
-               result_files=["study.json", "report.md"])
+    write_report(out, study_markdown(doc), study_summary(doc), doc["warnings"],
+                 [t.path for t in calibration + prediction], result_files=["study.json"])
     atomic_write_json(out / "study.json", doc)
     commit_item(out, "study.json")
     return doc
