@@ -253,9 +253,10 @@ def test_bad_multistart(tmp_path, body, fragment):
         load_problem(path)
 
 
-def test_a_second_solver_of_one_nlp_shares_the_first_ones_derivatives_even_without_a_hessian():
-    """Later solvers of one NLP (warm starts, the profile's tolerance) take the first one's derivative
-    functions; a limited-memory first solver has no Hessian to hand on (found by review: it crashed)."""
+def test_every_solver_of_one_nlp_uses_its_structured_derivatives_even_after_a_limited_memory_one():
+    """Solvers of one NLP (warm starts, the profile's tolerance) take the derivatives formed from its
+    structure; a limited-memory solver takes no Hessian (found by review: a later solver crashed), and a
+    solver whose derivatives CasADi forms itself takes the same iterates to the same optimum."""
     from myocal.isometric.identification import _ipopt_options, _solver
 
     ident = resolve(load_problem(ROOT / "problems" / "width_slack.toml"))
@@ -273,4 +274,68 @@ def test_a_second_solver_of_one_nlp_shares_the_first_ones_derivatives_even_witho
     a = fresh(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
     b = warm(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
     assert warm.stats()["iter_count"] == fresh.stats()["iter_count"] > 5
-    assert np.array_equal(np.asarray(a["x"]), np.asarray(b["x"]))
+    assert np.allclose(np.asarray(b["x"]), np.asarray(a["x"]), rtol=1e-9, atol=1e-12)
+    hess = asm.derivatives()["hess_lag"]
+    lam = np.asarray(b["lam_g"]).ravel()
+    assert np.array_equal(np.asarray(exact.get_function("nlp_hess_l")(b["x"], p, 1.0, lam)),
+                          np.asarray(hess(b["x"], p, 1.0, lam)))
+
+
+def _casadis_own_derivatives(asm):
+    """The gradient, constraint Jacobian and Lagrangian Hessian CasADi forms of the same f and g."""
+    x, p, f, g = asm.nlp["x"], asm.nlp["p"], asm.nlp["f"], asm.nlp["g"]
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+    return ca.Function("reference", [x, p, lam_f, lam_g], [
+        ca.gradient(f, x), ca.jacobian(g, x), ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), x)[0])])
+
+
+@pytest.mark.parametrize("problem,effects,template,log_priors", [
+    ("width_slack.toml", (), False, False),
+    ("width_slack.toml", ("activation_deficit", "angle_offset", "passive_joint_moment"), False, False),
+    ("width_slack.toml", ("coactivation", "optimal_length_scale"), False, False),
+    ("width_slack.toml", ("moment_arm_variation",), False, True),
+    ("width_slack_prior.toml", (), False, False),
+    ("width_slack_calibrated_pee.toml", (), False, False),
+    ("width_slack_anatomical.toml", ("activation_deficit",), False, False),
+    ("width_slack.toml", (), True, True),
+])
+def test_structured_derivatives_equal_casadis_own(problem, effects, template, log_priors):
+    """The NLP's gradient, constraint Jacobian and exact Lagrangian Hessian formed per (data point,
+    muscle) pair (with the curvature of effects, priors, and a template's data as parameters) against
+    CasADi's own derivatives of the same f and g, at random points, multipliers and NLP parameters."""
+    from dataclasses import replace
+
+    from myocal.isometric.effects import make_effect
+
+    ident = resolve(load_problem(ROOT / "problems" / problem))
+    for name in effects:
+        ident = ident.with_effect(make_effect(name))
+    if template:
+        ident = replace(ident, subjects=ident.subjects[:1])
+    if log_priors:  # log-normal priors on every positive parameter
+        ident = replace(ident, free=[replace(f, prior_mean=np.log(f.start) if f.start > 0 else f.start,
+                                             prior_sd=0.2, prior_log=f.start > 0) for f in ident.free])
+    asm = assemble(ident, template=template)
+    mine = asm.derivatives()
+    reference = _casadis_own_derivatives(asm)
+    rng = np.random.default_rng(7)
+    n_p = asm.nlp["p"].numel() - asm.data.size
+    for _ in range(2):
+        x = asm.x0 * (1 + 0.05 * rng.standard_normal(asm.x0.size))
+        p = np.concatenate([rng.uniform(0.0, 1.5, n_p), asm.data])
+        sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(asm.n_lce)
+        grad, jac, hess = (np.asarray(ca.densify(v)) for v in reference(x, p, sigma, lam))
+        upper = mine["hess_lag"](x, p, sigma, lam)
+        assert upper.sparsity().is_triu()
+        assert np.allclose(np.asarray(mine["grad_f"](x, p)[1]).ravel(), grad.ravel(), rtol=1e-12, atol=1e-12)
+        assert np.allclose(np.asarray(ca.densify(mine["jac_g"](x, p)[1])), jac, rtol=1e-12, atol=1e-12)
+        assert np.allclose(np.asarray(ca.densify(upper)), hess, rtol=1e-11, atol=1e-11 * np.abs(hess).max())
+        assert np.abs(hess[:asm.n_free, :asm.n_free]).max() > 1e-3  # not a comparison of zeros
+        # the Jacobians of the analysis (errors and equilibria in x)
+        je, jg = (np.asarray(ca.densify(f(x, *([asm.data] if template else [])))) for f in
+                  (asm.template or asm).jacobian_fns)
+        xs = asm.nlp["x"]
+        data = [ca.DM(asm.data)] if template else []
+        ref_e = ca.Function("je", [xs], [ca.jacobian((asm.template or asm).error_fn(xs, *data), xs)])(x)
+        assert np.allclose(je, np.asarray(ca.densify(ref_e)), rtol=1e-12, atol=1e-12)
+        assert np.allclose(jg, jac, rtol=1e-12, atol=1e-12)

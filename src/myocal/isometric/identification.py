@@ -29,6 +29,7 @@ from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
+from ..numerics.structured import LiftedElements, held_hessian
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
@@ -314,6 +315,9 @@ class Assembly:
     solvers: dict = field(default_factory=dict)
     template: "Assembly | None" = None  #: the template this assembly was bound from
     structure: tuple | None = None  #: a template's :func:`structure_key`
+    #: ``() ->`` the NLP's gradient, constraint Jacobian and Lagrangian Hessian as nlpsol takes them
+    #: (``grad_f``, ``jac_g``, ``hess_lag``), formed from its structure on first use; None: CasADi forms them
+    derivatives: "_Once | None" = None
 
 
 class _DataSymbols:
@@ -445,6 +449,48 @@ def _row(values) -> ca.SX:
     return ca.horzcat(*[v if isinstance(v, ca.SX) else ca.SX(v) for v in values])
 
 
+class _Once:
+    """A value made on first call and kept (shared by the assemblies bound from one template)."""
+
+    def __init__(self, make):
+        self._make, self._value = make, None
+
+    def __call__(self):
+        if self._make is not None:
+            self._value, self._make = self._make(), None
+        return self._value
+
+
+def _pair_element(fn: ca.Function) -> ca.Function:
+    """One (data point, muscle) pair, ``y = [lce, a, lm, p, c]`` -> (its force balance, its moment ``c F``)."""
+    y = ca.SX.sym("y", 4 + len(HILL_PARAMETERS))
+    residual, _, force = fn(y[0], y[1], y[2], y[3:-1])
+    return ca.Function("pair", [y], [residual, y[-1] * force])
+
+
+def _nlp_derivatives(nlp: dict, pairs: LiftedElements, J_moment, error, w, mask, extra, prior, pair_point,
+                     data: list) -> dict:
+    """The NLP's gradient, constraint Jacobian and exact Lagrangian Hessian for Ipopt, formed from the
+    pairs' structure (:class:`~myocal.numerics.structured.LiftedElements`) instead of by CasADi's
+    colouring of the whole graph (which grows with the square of the shared parameters' reach).
+
+    With ``e = w (M - measured)``, ``f = 0.5 sum (mask e)^2 + prior`` and ``gamma = mask^2 w e``:
+    ``grad f = J_M' gamma + grad prior``;  ``H = sigma J_M' diag(mask^2 w^2) J_M + sum_k d2 (lam_k g_k +
+    sigma gamma_i(k) c_k F_k) + sigma sum_i gamma_i d2 extra_i + sigma d2 prior``."""
+    x, p = nlp["x"], nlp["p"]
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pairs.count)
+    gamma = mask**2 * w * error
+    gn = ca.mtimes(J_moment.T, ca.mtimes(ca.diag(mask**2 * w**2), J_moment))
+    mu = lam_f * gamma[pair_point.tolist()]
+    H = (lam_f * gn + pairs.hessian(lam_g.T, mu.T) + held_hessian(x, extra, lam_f * gamma, data)
+         + lam_f * ca.hessian(prior, x)[0])
+    grad_f = ca.densify(ca.mtimes(J_moment.T, gamma) + ca.gradient(prior, x))  # Ipopt's interface reads it dense
+    return {"grad_f": ca.Function("nlp_grad_f", [x, p], [nlp["f"], grad_f], ["x", "p"], ["f", "grad_f_x"]),
+            "jac_g": ca.Function("nlp_jac_g", [x, p], [nlp["g"], pairs.J_c], ["x", "p"], ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
+                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])}
+
+
 def assemble(ident: Identification, template: bool = False) -> Assembly:
     """Build the NLP: decision variables ``[z; lce]``; its parameter is ``[mask; prior_weight; prior_mean_z]``
     (:func:`nlp_parameters`): ``mask`` multiplies each point's error (1 = fit it, 0 = hold it out), and the
@@ -469,28 +515,43 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
     lce = ca.SX.sym("lce", K)
     P, a_row, lm_row = ca.horzcat(*pairs.columns), _row(pairs.a), _row(pairs.lm)
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
-    residual, _, force = fn(lce.T, a_row, lm_row, P)
-    moment = [0] * n_points
+    x = ca.vertcat(sym.z, lce)
+    # every pair's moment coefficient (its moment arm, with the task's sign) and each point's extra moment
+    coefficient, extra, pair_point = [0] * K, [0] * n_points, np.zeros(K, dtype=np.int64)
     for i, c, k in pairs.terms:
-        moment[i] = moment[i] + (c * force[k] if k is not None else c)
-    moment = ca.vertcat(*[m if isinstance(m, ca.SX) else ca.SX(m) for m in moment])
+        if k is None:
+            extra[i] = extra[i] + c
+        else:
+            coefficient[k], pair_point[k] = c, i
+    pairs_ = LiftedElements(x, ca.vertcat(lce.T, a_row, lm_row, P, _row(coefficient)), _pair_element(fn),
+                            [] if symbols is None else [symbols.vector])
+    g = pairs_.c
+    to_points = ca.DM(ca.Sparsity.triplet(n_points, K, pair_point.tolist(), list(range(K))), 1.0)
+    extra = ca.vertcat(*[m if isinstance(m, ca.SX) else ca.SX(m) for m in extra])
+    moment = ca.mtimes(to_points, pairs_.q) + extra
     measured, weights = np.array(pairs.measured), np.array(pairs.weights)
-    error = weights * (moment - measured) if symbols is None else symbols.weights * (moment - symbols.measured)
+    w = ca.DM(weights) if symbols is None else symbols.weights
+    error = w * (moment - (measured if symbols is None else symbols.measured))
     mask = ca.SX.sym("mask", n_points)
     prior_weight, prior_mean = ca.SX.sym("prior_weight", len(ident.free)), ca.SX.sym("prior_mean", len(ident.free))
-    x = ca.vertcat(sym.z, lce)
-    g = residual.T
     # log-normal priors act on ln z (= ln value - ln scale); whether a parameter has one is structure
     u = ca.vertcat(*[ca.log(sym.z[j]) if f.prior_log else sym.z[j] for j, f in enumerate(ident.free)])
     data = [] if symbols is None else [symbols.vector]
-    nlp = {"x": x, "f": 0.5 * ca.sumsqr(mask * error) + 0.5 * ca.sumsqr(prior_weight * (u - prior_mean)),
-           "g": g, "p": ca.vertcat(mask, prior_weight, prior_mean, *data)}
+    prior = 0.5 * ca.sumsqr(prior_weight * (u - prior_mean))
+    nlp = {"x": x, "f": 0.5 * ca.sumsqr(mask * error) + prior, "g": g,
+           "p": ca.vertcat(mask, prior_weight, prior_mean, *data)}
+    J_moment = ca.mtimes(to_points, pairs_.J_q) + ca.jacobian(extra, x)
+    J_error = ca.mtimes(ca.diag(w), J_moment)
     functions = {
         "moment_fn": ca.Function("moments", [x, *data], [moment]),
         "error_fn": ca.Function("errors", [x, *data], [error]),
         "constraint_fn": ca.Function("equilibria", [x, *data], [g]),
         "parameter_fn": ca.Function("pair_parameters", [sym.z, *data], [P]),
-        "pair_inputs_fn": ca.Function("pair_inputs", [sym.z, *data], [a_row, lm_row, P])}
+        "pair_inputs_fn": ca.Function("pair_inputs", [sym.z, *data], [a_row, lm_row, P]),
+        "jacobian_fns": (ca.Function("jerr", [x, *data], [J_error]), ca.Function("jg", [x, *data], [pairs_.J_c])),
+        # formed when a solver is first made (a score test needs only the Jacobians)
+        "derivatives": _Once(lambda: _nlp_derivatives(nlp, pairs_, J_moment, error, w, mask, extra, prior,
+                                                      pair_point, data))}
     if symbols is not None:
         shell = Assembly(nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=None, ubx=None, x0=None, measured=None,
                          weights=None, point_subject=None, pair_a=None, pair_lm=None, start_converged=False,
@@ -546,7 +607,7 @@ def bind(template: Assembly, ident: Identification) -> Assembly:
         point_subject=np.zeros(len(subject.data), dtype=int), measured=np.asarray(subject.data.moment_Nm, float),
         weights=task_weights(subject, ident.spec.weighting, ident.spec), pair_a=a0.ravel(), pair_lm=lm0.ravel(),
         start_converged=bool(eq.converged.all()), pair_muscle=template.pair_muscle, data=data,
-        solvers=template.solvers, template=template, **bound)
+        solvers=template.solvers, template=template, derivatives=template.derivatives, **bound)
 
 
 #: templates kept per process by :func:`compiled_from_template` (the oldest dropped beyond this)
@@ -604,13 +665,16 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
     identification, or per template for the assemblies bound from one)."""
     key = tuple(sorted((k, repr(v)) for k, v in options.items()))
     if key not in asm.solvers:
-        # another solver of the same NLP (other Ipopt options: warm starts, a tighter tolerance) takes the
-        # first one's derivatives instead of forming the Hessian again (0.07 s instead of 0.3 s, same result)
+        # the derivatives formed from the NLP's structure; without them, another solver of the same NLP
+        # (other Ipopt options: warm starts, a tighter tolerance) takes the first one's instead of forming
+        # the Hessian again
         first = next(iter(asm.solvers.values()), None)
         # (a limited-memory solver forms no Hessian: only what the first one has is handed on)
-        derivatives = {} if first is None else {option: first.get_function(name) for option, name in
-                                                 (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"),
-                                                  ("grad_f", "nlp_grad_f")) if first.has_function(name)}
+        derivatives = dict(asm.derivatives()) if asm.derivatives is not None else {} if first is None else \
+            {option: first.get_function(name) for option, name in
+             (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f")) if first.has_function(name)}
+        if options.get("hessian_approximation") == "limited-memory":
+            derivatives.pop("hess_lag", None)
         asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,
                                      {"ipopt": options, "print_time": False, **derivatives})
     return asm.solvers[key]

@@ -222,3 +222,98 @@ class StructuredNLP:
 
 
 __all__ = ["ElementGroup", "StructuredNLP"]
+
+
+# ---------------------------------------------------------------------------
+# elements on lifted inputs
+# ---------------------------------------------------------------------------
+
+def _block_diagonal(values: ca.SX, local: ca.Sparsity, count: int) -> ca.SX:
+    """The ``count`` blocks of ``values`` (each of sparsity ``local``, side by side as a map returns them)
+    on a block diagonal; a map's nonzeros are already in that matrix's (column-major) order."""
+    lr, lc = (np.asarray(v, dtype=np.int64) for v in local.get_triplet())
+    n_rows, n_cols = local.size1(), local.size2()
+    k = np.repeat(np.arange(count), lr.size)
+    sp = ca.Sparsity.triplet(int(count * n_rows), int(count * n_cols), (k * n_rows + np.tile(lr, count)).tolist(),
+                             (k * n_cols + np.tile(lc, count)).tolist())
+    if values.sparsity() != ca.Sparsity(n_rows, n_cols * count, *_repeated(local, count)):
+        raise ValueError("element blocks do not have the element's sparsity")
+    return ca.SX(sp, values.nz[:]) if lr.size else ca.SX(sp)
+
+
+def _repeated(local: ca.Sparsity, count: int) -> tuple:
+    """Column pointers and rows of ``count`` copies of ``local`` side by side."""
+    colind, row = np.asarray(local.colind()), np.asarray(local.row(), dtype=np.int64)
+    nnz = row.size
+    cols = np.concatenate([colind[:-1] + k * nnz for k in range(count)] + [[count * nnz]])
+    return cols.astype(np.int64).tolist(), np.tile(row, count).tolist()
+
+
+def held_hessian(x: ca.SX, expressions: ca.SX, weights: ca.SX, inputs: list) -> ca.SX:
+    """``sum_j w_j d2 e_j / dx2`` with the weights held constant (they may depend on ``x``): the
+    curvature of the lifting maps.  ``inputs``: every symbol the expressions depend on besides ``x``."""
+    if expressions.numel() == 0:
+        return ca.SX(x.numel(), x.numel())
+    held = ca.SX.sym("held", expressions.numel())
+    h = ca.hessian(ca.dot(held, ca.vec(expressions)), x)[0]
+    return ca.Function("held_hessian", [x, *inputs, held], [h])(x, *inputs, ca.vec(weights))
+
+
+class LiftedElements:
+    """``count`` elements of one type on inputs that are expressions of the variables:
+    ``c_k, q_k = element(y_k)``, ``y_k = Y[:, k](x)`` (an SX matrix, one column per element).
+
+    A least-squares fit of sums of element outputs (an isometric fit: each (posture, muscle) pair an
+    equilibrium constraint ``c`` and a moment contribution ``q``, with muscle parameters, activations
+    and lengths that are cheap functions of the fitted parameters) has the exact Hessian
+
+        d2/dx2 sum_k (lam_k' c_k + mu_k' q_k) = J_Y' blockdiag(H_k) J_Y + sum_k rho_k' d2 y_k/dx2,
+
+    with ``H_k`` and ``rho_k`` the Hessian and gradient of ``lam_k' c + mu_k' q`` in ``y`` at ``y_k``
+    (formed once, symbolically, for the element type and mapped) and ``J_Y = dY/dx`` (sparse, from the
+    cheap lifting graph alone).  No colouring of the whole graph: the cost is linear in ``count``.
+    Rows of ``Y`` that depend on no variable (constants, or ``inputs`` such as measured data) are the
+    elements' data: they take no derivative.
+    """
+
+    def __init__(self, x: ca.SX, Y: ca.SX, element: ca.Function, inputs: list):
+        self.x, self.inputs = x, list(inputs)
+        n_y, self.count = Y.shape
+        if element.n_in() != 1 or element.n_out() != 2 or element.size1_in(0) != n_y:
+            raise ValueError(f"{element.name()}: an element maps y ({n_y}) to (c, q)")
+        self.n_c, self.n_q = element.size1_out(0), element.size1_out(1)
+        J = ca.jacobian(ca.vec(Y), x)
+        varying = np.unique(np.asarray(J.sparsity().get_triplet()[0], dtype=np.int64) % n_y).tolist()
+        fixed = [r for r in range(n_y) if r not in varying]
+        self.Y, self.D = Y[varying, :], Y[fixed, :]
+        self.n_y = len(varying)
+        y, d = ca.SX.sym("y", self.n_y), ca.SX.sym("d", len(fixed))
+        whole = [None] * n_y
+        for i, r in enumerate(varying):
+            whole[r] = y[i]
+        for i, r in enumerate(fixed):
+            whole[r] = d[i]
+        c, q = element(ca.vertcat(*whole))
+        lam, mu = ca.SX.sym("lam", self.n_c), ca.SX.sym("mu", self.n_q)
+        phi = ca.dot(lam, c) + ca.dot(mu, q)
+        dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
+        hess, grad = ca.hessian(phi, y)
+        self._local = {"dc": dc.sparsity(), "dq": dq.sparsity(), "hess": hess.sparsity()}
+        self._first = ca.Function("element_first", [y, d], [c, q, dc, dq])
+        self._second = ca.Function("element_second", [y, d, lam, mu], [hess, ca.densify(grad)])
+        C, Q, Dc, Dq = self._first.map(self.count)(self.Y, self.D)
+        self.c, self.q = ca.vec(C), ca.vec(Q)  #: element by element
+        self.J_Y = ca.jacobian(ca.vec(self.Y), x)
+        # rows of element k's c (q) in the global Jacobians, by the chain rule through y_k
+        self.J_c = ca.mtimes(_block_diagonal(Dc, self._local["dc"], self.count), self.J_Y)
+        self.J_q = ca.mtimes(_block_diagonal(Dq, self._local["dq"], self.count), self.J_Y)
+
+    def hessian(self, lam: ca.SX, mu: ca.SX) -> ca.SX:
+        """The exact Hessian in ``x`` of ``sum_k lam_k' c_k + mu_k' q_k`` (``lam``: n_c x count, ``mu``:
+        n_q x count, expressions that are held constant)."""
+        H, rho = self._second.map(self.count)(self.Y, self.D, lam, mu)
+        blocks = _block_diagonal(H, self._local["hess"], self.count)
+        return ca.mtimes(self.J_Y.T, ca.mtimes(blocks, self.J_Y)) + held_hessian(self.x, self.Y, rho, self.inputs)
+
+
+__all__ += ["LiftedElements", "held_hessian"]
