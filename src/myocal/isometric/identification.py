@@ -407,42 +407,70 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
     scaled = ident.leg.scaled_to_height(subject.height_m) if symbols is None else ident.leg
     data = subject.data
     offset = len(pairs.measured)
-    for i, task in enumerate(data.tasks):
-        activations = scaled.activations(task)
-        j_axis = task.joint_index
-        q = ca.DM(data.postures_rad[i]) if symbols is None else symbols.q[i, :].T
-        ctx = Context(subject=subject, task=task, joint_ranges=ranges)
-        for e in effects:
-            q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
-        for m, muscle in enumerate(scaled.muscles):
-            agonist = activations[m] > 0
-            if not muscle.spans(j_axis) or not (agonist or antagonists_act):
-                continue
-            mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
-            r0 = ca.DM(muscle.path.moment_arms)
-            lm, r = muscle.path.symbolic(q)
-            if symbols is not None:
-                lm, r = symbols.factor * lm, symbols.factor * r
-            a = activations[m]
-            for e in effects:
-                if e.changes_path():
-                    if muscle.path.polynomial is not None:
-                        raise InputError(ident.spec.path, f"the {e.name} effect varies gait2d's constant moment arms; "
-                                                          f"{muscle.name} has an anatomical (polynomial) path")
-                    lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
-                a = e.activation(a, sym.effect(e.name, subject.id), mctx)
+    # The hooks are evaluated once per task, on a symbol for the measured posture, and the resulting
+    # function is mapped over the task's points: the same expressions as point by point, built with
+    # one Python pass per task instead of one per (point, muscle) pair.
+    inputs = [sym.z] + ([symbols.vector] if symbols is not None else [])
+    per_point = [None] * len(data)
+    for task in dict.fromkeys(data.tasks):
+        points = [i for i, t in enumerate(data.tasks) if t is task]
+        measured_q = ca.SX.sym("q_measured", 3)
+        outputs, muscles = _task_expressions(ident, sym, subject, task, scaled, measured_q, symbols,
+                                             antagonists_act, ranges)
+        Q = ca.DM(data.postures_rad[points].T) if symbols is None else symbols.q[points, :].T
+        values = ca.Function("task", [measured_q, *inputs], outputs).map(len(points))(Q, *inputs)
+        for j, i in enumerate(points):
+            per_point[i] = ([v[0, j] for v in values], muscles)
+    for i, (values, muscles) in enumerate(per_point):  # pairs in the order of the points
+        for n, m in enumerate(muscles):
+            a, lm, coefficient = values[1 + 3 * n:4 + 3 * n]
             pairs.columns.append(columns[m])
-            pairs.muscle.append(muscle.name)
+            pairs.muscle.append(scaled.muscles[m].name)
             pairs.a.append(a)
             pairs.lm.append(lm)
-            pairs.terms.append((offset + i, task.direction * r[j_axis], len(pairs.columns) - 1))
-        extra = 0
-        for e in effects:
-            extra = extra + e.extra_moment(q, sym.effect(e.name, subject.id), ctx)
-        pairs.terms.append((offset + i, extra, None))
+            pairs.terms.append((offset + i, coefficient, len(pairs.columns) - 1))
+        pairs.terms.append((offset + i, values[0], None))
     pairs.measured.extend(data.moment_Nm)
     pairs.weights.extend(task_weights(subject, ident.spec.weighting, ident.spec))
     pairs.point_subject.extend([s_index] * len(data))
+
+
+def _task_expressions(ident: Identification, sym: _Symbols, subject: Subject, task: Task, scaled: Leg, measured_q,
+                      symbols, antagonists_act: bool, ranges: dict) -> tuple[list, list]:
+    """What one data point of ``task`` at measured posture ``measured_q`` contributes, through every
+    effect's hooks: ``[extra moment, then per force-carrying muscle: activation, muscle-tendon length,
+    moment coefficient (moment arm x the task's sign)]``, and the indices of those muscles."""
+    effects = ident.effects
+    activations = scaled.activations(task)
+    j_axis = task.joint_index
+    ctx = Context(subject=subject, task=task, joint_ranges=ranges)
+    q = measured_q
+    for e in effects:
+        q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
+    extra = 0
+    for e in effects:
+        extra = extra + e.extra_moment(q, sym.effect(e.name, subject.id), ctx)
+    outputs, muscles = [ca.SX(extra)], []
+    for m, muscle in enumerate(scaled.muscles):
+        agonist = activations[m] > 0
+        if not muscle.spans(j_axis) or not (agonist or antagonists_act):
+            continue
+        mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
+        r0 = ca.DM(muscle.path.moment_arms)
+        lm, r = muscle.path.symbolic(q)
+        if symbols is not None:
+            lm, r = symbols.factor * lm, symbols.factor * r
+        a = activations[m]
+        for e in effects:
+            if e.changes_path():
+                if muscle.path.polynomial is not None:
+                    raise InputError(ident.spec.path, f"the {e.name} effect varies gait2d's constant moment arms; "
+                                                      f"{muscle.name} has an anatomical (polynomial) path")
+                lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
+            a = e.activation(a, sym.effect(e.name, subject.id), mctx)
+        outputs += [ca.SX(a), ca.SX(lm), ca.SX(task.direction * r[j_axis])]
+        muscles.append(m)
+    return outputs, muscles
 
 
 def _row(values) -> ca.SX:
