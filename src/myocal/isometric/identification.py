@@ -410,15 +410,18 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
     # The hooks are evaluated once per task, on a symbol for the measured posture, and the resulting
     # function is mapped over the task's points: the same expressions as point by point, built with
     # one Python pass per task instead of one per (point, muscle) pair.
-    inputs = [sym.z] + ([symbols.vector] if symbols is not None else [])
     per_point = [None] * len(data)
     for task in dict.fromkeys(data.tasks):
         points = [i for i, t in enumerate(data.tasks) if t is task]
         measured_q = ca.SX.sym("q_measured", 3)
         outputs, muscles = _task_expressions(ident, sym, subject, task, scaled, measured_q, symbols,
                                              antagonists_act, ranges)
+        # only the parameters the task's expressions use are inputs: a map copies its unmapped inputs to
+        # every point, and all of z would make the build quadratic in the subjects (per-subject strengths)
+        used = [v for v in ca.symvar(ca.vertcat(*outputs)) if not any(ca.is_equal(v, measured_q[k]) for k in range(3))]
+        used = ca.vertcat(*used) if used else ca.SX(0, 1)
         Q = ca.DM(data.postures_rad[points].T) if symbols is None else symbols.q[points, :].T
-        values = ca.Function("task", [measured_q, *inputs], outputs).map(len(points))(Q, *inputs)
+        values = ca.Function("task", [measured_q, used], outputs).map(len(points))(Q, used)
         for j, i in enumerate(points):
             per_point[i] = ([v[0, j] for v in values], muscles)
     for i, (values, muscles) in enumerate(per_point):  # pairs in the order of the points
@@ -703,8 +706,11 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
              (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f")) if first.has_function(name)}
         if options.get("hessian_approximation") == "limited-memory":
             derivatives.pop("hess_lag", None)
+        # no gradient of the Lagrangian in x and p: it serves only lam_p, which nothing here reads, and its
+        # reverse sweep over the whole graph was most of the solver's creation (1.5 s of 1.7 s at 64 subjects)
         asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,
-                                     {"ipopt": options, "print_time": False, **derivatives})
+                                     {"ipopt": options, "print_time": False, "no_nlp_grad": True,
+                                      "calc_lam_p": False, **derivatives})
     return asm.solvers[key]
 
 

@@ -217,8 +217,9 @@ class StructuredNLP:
 
     def nlpsol(self, name: str, options: dict) -> ca.Function:
         """An Ipopt solver of this NLP using the assembled derivatives (``options``: nlpsol options)."""
+        # (no gradient of the Lagrangian in x and p: it serves only the multipliers of p, none here)
         return ca.nlpsol(name, "ipopt", {"x": self.w, "f": self.f, "g": self.g},
-                         {**options, **self.functions})
+                         {"no_nlp_grad": True, "calc_lam_p": False, **options, **self.functions})
 
 
 __all__ = ["ElementGroup", "StructuredNLP"]

@@ -13,6 +13,7 @@ from ..body.leg import TASKS
 from ..fileio import atomic_write_json, result_folder
 from ..isometric import loop
 from ..isometric.loop import LoopResult, task_rms
+from ..numerics.parallel import parallel_map
 from . import plots
 from .fit import fit_dict, parameter_rows, residual_panels
 from .html import Summary, Table, fmt, listing, write_report
@@ -88,17 +89,19 @@ def write_loop(out: Path, result: LoopResult) -> dict:
     doc = loop_dict(result)
     ident = result.baseline.ident
     inputs = ident.spec.input_paths() + [s.path for s in ident.subjects]
+    added = ', '.join(result.effects_added) or 'nothing'
     with result_folder(out, "loop", inputs) as tmp:
-        plots.moment_angle_curves(tmp / "residual_before.png", _residual_curves(result.baseline),
-                                  title="residual of the declared model (model - measured), N m")
-        plots.moment_angle_curves(tmp / "residual_after.png", _residual_curves(result.final),
-                                  title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}, N m")
-        plots.residual_postures(tmp / "residual_postures_before.png", residual_panels(result.baseline),
-                                title="residual of the declared model over the postures (model - measured)")
-        plots.residual_postures(tmp / "residual_postures_after.png", residual_panels(result.final),
-                                title=f"residual after adding {', '.join(result.effects_added) or 'nothing'}")
-        doc["figures"] = ["residual_before.png", "residual_after.png", "residual_postures_before.png",
-                          "residual_postures_after.png"]
+        # each figure in a worker process (matplotlib is single-threaded; the four are independent)
+        jobs = [plots.deferred(plots.moment_angle_curves, tmp, "residual_before.png", _residual_curves(result.baseline),
+                         title="residual of the declared model (model - measured), N m"),
+                plots.deferred(plots.moment_angle_curves, tmp, "residual_after.png", _residual_curves(result.final),
+                         title=f"residual after adding {added}, N m"),
+                plots.deferred(plots.residual_postures, tmp, "residual_postures_before.png",
+                         residual_panels(result.baseline),
+                         title="residual of the declared model over the postures (model - measured)"),
+                plots.deferred(plots.residual_postures, tmp, "residual_postures_after.png", residual_panels(result.final),
+                         title=f"residual after adding {added}")]
+        doc["figures"] = parallel_map(lambda i: jobs[i](), len(jobs))
         atomic_write_json(tmp / "loop.json", doc)
         write_report(tmp, report(doc), loop_summary(doc), doc["warnings"], inputs, command=doc["command"],
                      result_files=["loop.json"] + doc["figures"])

@@ -24,6 +24,15 @@ def _figure(figsize, constrained: bool = False) -> Figure:
     return fig
 
 
+def deferred(plot, out, name: str, *args, **kwargs):
+    """A job drawing ``plot(out / name, ...)`` when called, returning ``name`` (figures drawn in worker
+    processes, one per figure: :func:`myocal.numerics.parallel.parallel_map`)."""
+    def draw():
+        plot(out / name, *args, **kwargs)
+        return name
+    return draw
+
+
 def _save(fig, path, dpi: int = 110):
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
