@@ -183,3 +183,17 @@ def test_a_process_with_other_threads_maps_serially():
         release.set()
         helper.join()
     assert os.getpid() not in parallel_map(lambda i: os.getpid(), 2, workers=2)
+
+
+@pytest.mark.parametrize("env,threads", [({}, 1), ({"OPENBLAS_NUM_THREADS": "2"}, 2), ({"OMP_NUM_THREADS": "2"}, 2)])
+def test_mumps_blas_runs_on_one_thread_unless_the_user_says_otherwise(env, threads):
+    """Solves already run one process per core: CasADi's OpenBLAS (MUMPS's) gets one thread, and numpy's
+    BLAS is another library, left alone; a thread count the user sets is kept."""
+    import subprocess
+
+    code = ("import ctypes, os, casadi, myocal.numerics\n"
+            "blas = ctypes.CDLL(os.path.join(os.path.dirname(casadi.__file__), 'libcasadi-tp-openblas.so.0'))\n"
+            "print(blas.openblas_get_num_threads())")
+    clean = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True, check=True)
+    assert int(out.stdout.strip()) == threads
