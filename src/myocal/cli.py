@@ -941,5 +941,20 @@ def main(argv=None) -> int:
     return code
 
 
+def run() -> None:
+    """The ``myocal`` command: :func:`main`, then exit without tearing the interpreter down.
+
+    Everything is written and closed when main returns; what is left is freeing CasADi's expression
+    graphs node by node (0.1 s after the shipped fit, 3 s after a 256-subject one), which no one waits
+    for.  Library callers use :func:`main`, which returns."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

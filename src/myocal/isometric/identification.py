@@ -4,7 +4,11 @@ Decision variables are the free parameters (scaled: value = scale x z) and every
 equilibrium CE length (data point x muscle that carries force in that task); the
 isometric force balance of each such muscle is an equality constraint, so there is
 no nested root finding.  The objective is the weighted sum of squared moment
-errors.  CasADi supplies the exact Jacobian and Hessian.
+errors.  Its exact gradient, constraint Jacobian and Lagrangian Hessian are formed once per
+(data point, muscle) pair type and chained through the cheap map from the fitted parameters to
+each pair's inputs (:class:`~myocal.numerics.structured.LiftedElements`): linear in the number of
+pairs, where CasADi's colouring of the whole graph grew with the square of the shared
+parameters' reach (equal to CasADi's own derivatives to rounding; ``tests/test_identification.py``).
 
 After the solve, the Gauss--Newton approximation ``cov = s^2 (J^T J)^-1`` of the
 parameter covariance uses the total derivative of the residuals with respect to the

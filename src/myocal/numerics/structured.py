@@ -24,6 +24,11 @@ assembled by constant index lists and a sparse summation matrix:
 which is the exact Hessian of ``sigma f + lambda' g`` (f is quadratic in q, so its curvature is
 the Gauss-Newton term plus the outputs' own curvature weighted by mu).  Only the upper triangle
 is kept, as Ipopt takes it.  Numerics only: what the elements mean is the caller's.
+
+:class:`LiftedElements` is the same idea for elements whose inputs are not variables but cheap
+expressions of them (an isometric fit's muscle parameters, activations and lengths as functions
+of the fitted parameters and effects): the chain rule through the lifting map's sparse Jacobian,
+plus that map's own curvature.
 """
 
 from __future__ import annotations
@@ -32,7 +37,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from scipy import sparse
 
 
 @dataclass
@@ -80,6 +84,8 @@ class ElementGroup:
 
 def _dm(matrix) -> ca.DM:
     """A scipy sparse matrix as a CasADi DM with the same (CCS) sparsity."""
+    from scipy import sparse  # here: the isometric fit uses only LiftedElements, and scipy.sparse costs 0.16 s
+
     m = sparse.csc_matrix(matrix)
     m.sort_indices()
     return ca.DM(ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist()), m.data)
@@ -102,6 +108,8 @@ def _placed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
 
 def _summed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
     """The sparse MX matrix of the sums of ``values[k]`` at ``(rows[k], cols[k])``."""
+    from scipy import sparse
+
     target = sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=shape).tocsc()
     target.sort_indices()
     # every triplet's position among the matrix's nonzeros (column-major), duplicates sharing one
@@ -124,6 +132,8 @@ class StructuredNLP:
     def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights):
         self.n = int(n_variables)
         self.groups = list(groups)
+        from scipy import sparse
+
         self.A = sparse.csr_matrix(A)
         self.b = np.asarray(b, dtype=float).ravel()
         self.weights = np.asarray(weights, dtype=float).ravel()
@@ -203,6 +213,8 @@ class StructuredNLP:
             MQ = ca.reshape(mu[s0:s0 + group.count * group.n_outputs], group.n_outputs, group.count)
             values.append(_nonzeros(hfun.map(group.count, "serial")(Y, D, LC, MQ)))
         H_elements = _summed(ca.vertcat(*values), cat(h_r), cat(h_c), (n, n))
+        from scipy import sparse
+
         M = (self.A.T @ sparse.diags(self.weights) @ self.A).tocsc()
         H_gn = 2 * lam_f * ca.triu(ca.mtimes(J_q.T, ca.mtimes(_dm(M), J_q)))
         H = ca.triu(H_elements + H_gn)
@@ -299,6 +311,7 @@ class LiftedElements:
         phi = ca.dot(lam, c) + ca.dot(mu, q)
         dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
         hess, grad = ca.hessian(phi, y)
+        hess, grad = ca.cse([hess, grad])  # forward-over-reverse repeats subexpressions
         self._local = {"dc": dc.sparsity(), "dq": dq.sparsity(), "hess": hess.sparsity()}
         self._first = ca.Function("element_first", [y, d], [c, q, dc, dq])
         self._second = ca.Function("element_second", [y, d, lam, mu], [hess, ca.densify(grad)])
