@@ -946,8 +946,11 @@ def run() -> None:
 
     Everything is written and closed when main returns; what is left is freeing CasADi's expression
     graphs node by node (0.1 s after the shipped fit, 3 s after a 256-subject one), which no one waits
-    for.  Library callers use :func:`main`, which returns."""
+    for.  Under a profiler or a tracer (coverage), which write their results at exit, it exits
+    normally.  Library callers use :func:`main`, which returns."""
     code = main()
+    if sys.getprofile() is not None or sys.gettrace() is not None:
+        sys.exit(code)
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
