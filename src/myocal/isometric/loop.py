@@ -445,6 +445,14 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
                                        "heldout_paired_t": test["t"], "heldout_p_value": test["p_value"]}})
             added.remove(name)
             current, current_cv = reduced, reduced_cv
+        else:  # recorded too: that the removal was tested is part of the evidence for keeping it
+            steps.append({"effect": name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
+                          "rms_after_Nm": reduced.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
+                          "heldout_rms_after_Nm": reduced_cv["rms_Nm"],
+                          "evidence": {"backward_pass": "kept: without it the held-out error is significantly higher"
+                                                        if reduced_cv["converged"] else
+                                                        "kept: a fold of the model without it did not converge",
+                                       "heldout_paired_t": test["t"], "heldout_p_value": test["p_value"]}})
     return current, current_cv
 
 

@@ -108,6 +108,15 @@ def write_loop(out: Path, result: LoopResult) -> dict:
     return doc
 
 
+def _backward_outcome(text: str) -> str:
+    """The backward pass's verdict on an added effect, in a table cell."""
+    if text.startswith("removed"):
+        return "removed"
+    if "did not converge" in text:
+        return "kept, removal untestable"
+    return "kept, its removal raises the held-out error"
+
+
 def loop_summary(doc: dict) -> Summary:
     """The top of the loop's report.html: what was added, the error before and after, the final parameters."""
     b, f = doc["baseline"], doc["final"]
@@ -178,8 +187,7 @@ def report(doc: dict) -> str:
             L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {cell(s['rms_before_Nm'])} | "
                      f"{cell(s['rms_after_Nm'])} | {cell(s['heldout_rms_before_Nm'])} | {cell(s['heldout_rms_after_Nm'])} | "
                      f"{'-' if sp is None else format(sp, '.2g')} | {'-' if hp is None else format(hp, '.2g')} |"
-                     + ((" (backward pass: kept, removal untestable)" if backward.startswith("kept") else
-                         " (backward pass: removed)") if backward else ""))
+                     + (f" (backward pass: {_backward_outcome(backward)})" if backward else ""))
     else:
         L.append("No candidate passed the score test: nothing to add.")
     L += ["", "## Which effect explained it, and why", ""]
