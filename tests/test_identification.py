@@ -263,6 +263,7 @@ def test_every_solver_of_one_nlp_uses_its_structured_derivatives_even_after_a_li
     asm = compiled(ident)
     lbfgs = _solver(ident, asm, _ipopt_options(ident, {"hessian_approximation": "limited-memory"}, False, False))
     assert not lbfgs.has_function("nlp_hess_l")
+    assert asm.derivatives.hessian._make is not None  # and the Hessian is not even formed for it
     exact = _solver(ident, asm, _ipopt_options(ident, None, False, False))
     warm_options = _ipopt_options(ident, None, False, True)
     warm = _solver(ident, asm, warm_options)
@@ -275,10 +276,11 @@ def test_every_solver_of_one_nlp_uses_its_structured_derivatives_even_after_a_li
     b = warm(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
     assert warm.stats()["iter_count"] == fresh.stats()["iter_count"] > 5
     assert np.allclose(np.asarray(b["x"]), np.asarray(a["x"]), rtol=1e-9, atol=1e-12)
-    hess = asm.derivatives()["hess_lag"]
+    # at the optimum, the Hessian the solvers use against the one CasADi formed for the fresh solver
     lam = np.asarray(b["lam_g"]).ravel()
-    assert np.array_equal(np.asarray(exact.get_function("nlp_hess_l")(b["x"], p, 1.0, lam)),
-                          np.asarray(hess(b["x"], p, 1.0, lam)))
+    ours = np.asarray(ca.densify(warm.get_function("nlp_hess_l")(b["x"], p, 1.0, lam)))
+    theirs = np.triu(np.asarray(ca.densify(fresh.get_function("nlp_hess_l")(b["x"], p, 1.0, lam))))
+    assert np.allclose(ours, theirs, rtol=1e-11, atol=1e-11 * np.abs(theirs).max())
 
 
 def _casadis_own_derivatives(asm):
@@ -316,7 +318,7 @@ def test_structured_derivatives_equal_casadis_own(problem, effects, template, lo
         ident = replace(ident, free=[replace(f, prior_mean=np.log(f.start) if f.start > 0 else f.start,
                                              prior_sd=0.2, prior_log=f.start > 0) for f in ident.free])
     asm = assemble(ident, template=template)
-    mine = asm.derivatives()
+    mine = asm.derivatives.for_solver({})
     reference = _casadis_own_derivatives(asm)
     rng = np.random.default_rng(7)
     n_p = asm.nlp["p"].numel() - asm.data.size

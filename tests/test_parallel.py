@@ -3,6 +3,7 @@
 import os
 import pickle
 import sys
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -19,6 +20,7 @@ from myocal.errors import InputError
 from myocal.numerics.parallel import WorkerError, parallel_map, set_default_workers
 
 PUBLISHED = load_leg()
+ROOT = Path(__file__).resolve().parents[1]
 linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="worker processes are forked on Linux only")
 
 
@@ -185,15 +187,24 @@ def test_a_process_with_other_threads_maps_serially():
     assert os.getpid() not in parallel_map(lambda i: os.getpid(), 2, workers=2)
 
 
+_OPENBLAS = os.path.join(os.path.dirname(__import__("casadi").__file__), "libcasadi-tp-openblas.so.0")
+
+
+@pytest.mark.skipif(not os.path.exists(_OPENBLAS), reason="this CasADi build has no bundled OpenBLAS")
 @pytest.mark.parametrize("env,threads", [({}, 1), ({"OPENBLAS_NUM_THREADS": "2"}, 2), ({"OMP_NUM_THREADS": "2"}, 2)])
 def test_mumps_blas_runs_on_one_thread_unless_the_user_says_otherwise(env, threads):
-    """Solves already run one process per core: CasADi's OpenBLAS (MUMPS's) gets one thread, and numpy's
-    BLAS is another library, left alone; a thread count the user sets is kept."""
+    """Solves already run one process per core: creating an identification solver gives CasADi's OpenBLAS
+    (MUMPS's) one thread; numpy's BLAS is another library, left alone; a thread count the user sets is kept
+    (OpenBLAS caps it at the cores this process may use)."""
     import subprocess
 
-    code = ("import ctypes, os, casadi, myocal.numerics\n"
-            "blas = ctypes.CDLL(os.path.join(os.path.dirname(casadi.__file__), 'libcasadi-tp-openblas.so.0'))\n"
-            "print(blas.openblas_get_num_threads())")
-    clean = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    code = ("import ctypes, casadi\n"
+            "from myocal.isometric.identification import _ipopt_options, _solver, compiled, resolve\n"
+            "from myocal.isometric.problem import load_problem\n"
+            f"ident = resolve(load_problem({str(ROOT / 'problems' / 'width_slack.toml')!r}))\n"
+            "_solver(ident, compiled(ident), _ipopt_options(ident, None, False, False))\n"
+            f"print(ctypes.CDLL({_OPENBLAS!r}).openblas_get_num_threads())")
+    clean = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS",
+                                                              "OMP_NUM_THREADS")}
     out = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True, check=True)
-    assert int(out.stdout.strip()) == threads
+    assert int(out.stdout.strip()) == min(threads, len(os.sched_getaffinity(0)))

@@ -19,6 +19,7 @@ of it and flagged: the data do not determine them.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -31,6 +32,7 @@ from ..errors import ConvergenceError, InputError
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.equilibrium import solve_isometric
+from ..numerics.ipopt import single_threaded_blas
 from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from ..numerics.structured import LiftedElements, held_hessian
@@ -311,7 +313,7 @@ class Assembly:
     pair_lm: np.ndarray
     start_converged: bool
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
-    jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx), built on first use
+    jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx); a bound assembly's on first use
     pair_muscle: np.ndarray = None  #: muscle name of each (data point, muscle) pair
     #: the data of a template's subject (:func:`bind`), appended to the NLP parameter; empty otherwise
     data: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -319,9 +321,9 @@ class Assembly:
     solvers: dict = field(default_factory=dict)
     template: "Assembly | None" = None  #: the template this assembly was bound from
     structure: tuple | None = None  #: a template's :func:`structure_key`
-    #: ``() ->`` the NLP's gradient, constraint Jacobian and Lagrangian Hessian as nlpsol takes them
-    #: (``grad_f``, ``jac_g``, ``hess_lag``), formed from its structure on first use; None: CasADi forms them
-    derivatives: "_Once | None" = None
+    #: the NLP's gradient, constraint Jacobian and Lagrangian Hessian as nlpsol takes them (``grad_f``,
+    #: ``jac_g``, ``hess_lag``), formed from its structure on first use
+    derivatives: "_Derivatives | None" = None
 
 
 class _DataSymbols:
@@ -477,6 +479,8 @@ def _task_expressions(ident: Identification, sym: _Symbols, subject: Subject, ta
             a = e.activation(a, sym.effect(e.name, subject.id), mctx)
         outputs += [ca.SX(a), ca.SX(lm), ca.SX(task.direction * r[j_axis])]
         muscles.append(m)
+    if any(o.numel() != 1 for o in outputs):
+        raise ValueError(f"{task.value}: an effect's hook gave a non-scalar activation, length or moment")
     return outputs, muscles
 
 
@@ -485,15 +489,30 @@ def _row(values) -> ca.SX:
 
 
 class _Once:
-    """A value made on first call and kept (shared by the assemblies bound from one template)."""
+    """A value made on first call and kept (shared by the assemblies bound from one template, which
+    threads of one worker may use at once: made under a lock, once)."""
 
     def __init__(self, make):
-        self._make, self._value = make, None
+        self._make, self._value, self._lock = make, None, threading.Lock()
 
     def __call__(self):
         if self._make is not None:
-            self._value, self._make = self._make(), None
+            with self._lock:
+                if self._make is not None:
+                    self._value, self._make = self._make(), None
         return self._value
+
+
+class _Derivatives:
+    """The NLP's derivatives for nlpsol, each formed on first use: ``first()`` the gradient and the
+    constraint Jacobian, ``hessian()`` the Lagrangian Hessian (which a limited-memory solver never needs)."""
+
+    def __init__(self, first, hessian):
+        self.first, self.hessian = _Once(first), _Once(hessian)
+
+    def for_solver(self, options: dict) -> dict:
+        exact = str(options.get("hessian_approximation", "exact")).lower() != "limited-memory"
+        return {**self.first(), **({"hess_lag": self.hessian()} if exact else {})}
 
 
 def _pair_element(fn: ca.Function) -> ca.Function:
@@ -504,7 +523,7 @@ def _pair_element(fn: ca.Function) -> ca.Function:
 
 
 def _nlp_derivatives(nlp: dict, pairs: LiftedElements, J_moment, error, w, mask, extra, prior, pair_point,
-                     data: list) -> dict:
+                     data: list) -> _Derivatives:
     """The NLP's gradient, constraint Jacobian and exact Lagrangian Hessian for Ipopt, formed from the
     pairs' structure (:class:`~myocal.numerics.structured.LiftedElements`) instead of by CasADi's
     colouring of the whole graph (which grows with the square of the shared parameters' reach).
@@ -513,17 +532,23 @@ def _nlp_derivatives(nlp: dict, pairs: LiftedElements, J_moment, error, w, mask,
     ``grad f = J_M' gamma + grad prior``;  ``H = sigma J_M' diag(mask^2 w^2) J_M + sum_k d2 (lam_k g_k +
     sigma gamma_i(k) c_k F_k) + sigma sum_i gamma_i d2 extra_i + sigma d2 prior``."""
     x, p = nlp["x"], nlp["p"]
-    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pairs.count)
     gamma = mask**2 * w * error
-    gn = ca.mtimes(J_moment.T, ca.mtimes(ca.diag(mask**2 * w**2), J_moment))
-    mu = lam_f * gamma[pair_point.tolist()]
-    H = (lam_f * gn + pairs.hessian(lam_g.T, mu.T) + held_hessian(x, extra, lam_f * gamma, data)
-         + lam_f * ca.hessian(prior, x)[0])
-    grad_f = ca.densify(ca.mtimes(J_moment.T, gamma) + ca.gradient(prior, x))  # Ipopt's interface reads it dense
-    return {"grad_f": ca.Function("nlp_grad_f", [x, p], [nlp["f"], grad_f], ["x", "p"], ["f", "grad_f_x"]),
-            "jac_g": ca.Function("nlp_jac_g", [x, p], [nlp["g"], pairs.J_c], ["x", "p"], ["g", "jac_g_x"]),
-            "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)],
-                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])}
+
+    def first():
+        grad_f = ca.densify(ca.mtimes(J_moment.T, gamma) + ca.gradient(prior, x))  # Ipopt's interface reads it dense
+        return {"grad_f": ca.Function("nlp_grad_f", [x, p], [nlp["f"], grad_f], ["x", "p"], ["f", "grad_f_x"]),
+                "jac_g": ca.Function("nlp_jac_g", [x, p], [nlp["g"], pairs.J_c], ["x", "p"], ["g", "jac_g_x"])}
+
+    def hessian():
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pairs.count)
+        gn = ca.mtimes(J_moment.T, ca.mtimes(ca.diag(mask**2 * w**2), J_moment))
+        mu = lam_f * gamma[pair_point.tolist()]
+        H = (lam_f * gn + pairs.hessian(lam_g.T, mu.T) + held_hessian(x, extra, lam_f * gamma, data)
+             + lam_f * ca.hessian(prior, x)[0])
+        return ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"],
+                           ["triu_hess_gamma_x_x"])
+
+    return _Derivatives(first, hessian)
 
 
 def assemble(ident: Identification, template: bool = False) -> Assembly:
@@ -584,9 +609,8 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
         "parameter_fn": ca.Function("pair_parameters", [sym.z, *data], [P]),
         "pair_inputs_fn": ca.Function("pair_inputs", [sym.z, *data], [a_row, lm_row, P]),
         "jacobian_fns": (ca.Function("jerr", [x, *data], [J_error]), ca.Function("jg", [x, *data], [pairs_.J_c])),
-        # formed when a solver is first made (a score test needs only the Jacobians)
-        "derivatives": _Once(lambda: _nlp_derivatives(nlp, pairs_, J_moment, error, w, mask, extra, prior,
-                                                      pair_point, data))}
+        # formed when a solver is first made (a score test needs only the analysis' Jacobians)
+        "derivatives": _nlp_derivatives(nlp, pairs_, J_moment, error, w, mask, extra, prior, pair_point, data)}
     if symbols is not None:
         shell = Assembly(nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=None, ubx=None, x0=None, measured=None,
                          weights=None, point_subject=None, pair_a=None, pair_lm=None, start_converged=False,
@@ -700,16 +724,10 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
     identification, or per template for the assemblies bound from one)."""
     key = tuple(sorted((k, repr(v)) for k, v in options.items()))
     if key not in asm.solvers:
-        # the derivatives formed from the NLP's structure; without them, another solver of the same NLP
-        # (other Ipopt options: warm starts, a tighter tolerance) takes the first one's instead of forming
-        # the Hessian again
-        first = next(iter(asm.solvers.values()), None)
-        # (a limited-memory solver forms no Hessian: only what the first one has is handed on)
-        derivatives = dict(asm.derivatives()) if asm.derivatives is not None else {} if first is None else \
-            {option: first.get_function(name) for option, name in
-             (("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f")) if first.has_function(name)}
-        if options.get("hessian_approximation") == "limited-memory":
-            derivatives.pop("hess_lag", None)
+        single_threaded_blas()
+        # every solver of the NLP (other Ipopt options: warm starts, a tighter tolerance) takes the
+        # derivatives formed once from its structure; a limited-memory one takes no Hessian
+        derivatives = asm.derivatives.for_solver(options)
         # no gradient of the Lagrangian in x and p: it serves only lam_p, which nothing here reads, and its
         # reverse sweep over the whole graph was most of the solver's creation (1.5 s of 1.7 s at 64 subjects)
         asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,

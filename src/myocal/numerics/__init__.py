@@ -5,7 +5,3 @@
 * :mod:`~myocal.numerics.integration` -- implicit (backward Euler) time integration of any
   :class:`~myocal.muscle.model.MuscleModel`, and its resting state.
 """
-
-from .ipopt import single_threaded_blas
-
-single_threaded_blas()

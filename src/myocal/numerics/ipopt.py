@@ -84,26 +84,37 @@ def ipopt_option_error(options: dict) -> str | None:
     return None
 
 
+#: whether :func:`single_threaded_blas` has run in this process (it acts once)
+_BLAS_SET = []
+
+
 def single_threaded_blas() -> bool:
     """Run the OpenBLAS that CasADi ships (the BLAS of MUMPS, Ipopt's linear solver) on one thread,
-    unless ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` say otherwise; True if it was set.
+    unless ``OPENBLAS_NUM_THREADS``, ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` says otherwise; True if
+    it was set.  Called when myocal creates a solver, once per process; never raises.
 
     myocal already runs its solves in one process per core (multistart, folds, refits); MUMPS's BLAS
     threads on top of those only contend for the same cores: a 300-iteration solve of the loop spent
     7.5 of its 9.7 s in system time (thread hand-offs), 6.9 s in all with one thread.  The KKT systems
     here (thousands of rows) are far too small to gain from threaded BLAS.  numpy's own BLAS is
-    another library and is left alone.
+    another library and is left alone; CasADi solvers of the caller's own in the same process share
+    this setting.
     """
-    if "OPENBLAS_NUM_THREADS" in os.environ or "OMP_NUM_THREADS" in os.environ:
-        return False
-    import ctypes
+    if _BLAS_SET:
+        return _BLAS_SET[0]
+    done = False
+    if not any(os.environ.get(k, "").strip() for k in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS",
+                                                       "OMP_NUM_THREADS")):
+        try:
+            import ctypes
 
-    try:
-        blas = ctypes.CDLL(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so.0"))
-        blas.openblas_set_num_threads(1)
-    except (OSError, AttributeError):  # another CasADi build (system BLAS, Windows): nothing to do
-        return False
-    return True
+            blas = ctypes.CDLL(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so.0"))
+            blas.openblas_set_num_threads(1)
+            done = True
+        except Exception:  # another CasADi build (system BLAS, Windows, macOS), no ctypes: nothing to do
+            done = False
+    _BLAS_SET.append(done)
+    return done
 
 
 __all__ = ["ipopt_option_error", "single_threaded_blas"]

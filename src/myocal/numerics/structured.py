@@ -229,6 +229,9 @@ class StructuredNLP:
 
     def nlpsol(self, name: str, options: dict) -> ca.Function:
         """An Ipopt solver of this NLP using the assembled derivatives (``options``: nlpsol options)."""
+        from .ipopt import single_threaded_blas
+
+        single_threaded_blas()
         # (no gradient of the Lagrangian in x and p: it serves only the multipliers of p, none here)
         return ca.nlpsol(name, "ipopt", {"x": self.w, "f": self.f, "g": self.g},
                          {"no_nlp_grad": True, "calc_lam_p": False, **options, **self.functions})
@@ -296,7 +299,8 @@ class LiftedElements:
             raise ValueError(f"{element.name()}: an element maps y ({n_y}) to (c, q)")
         self.n_c, self.n_q = element.size1_out(0), element.size1_out(1)
         J = ca.jacobian(ca.vec(Y), x)
-        varying = np.unique(np.asarray(J.sparsity().get_triplet()[0], dtype=np.int64) % n_y).tolist()
+        rows = np.asarray(J.sparsity().get_triplet()[0], dtype=np.int64)
+        varying = np.unique(rows % n_y).tolist()
         fixed = [r for r in range(n_y) if r not in varying]
         self.Y, self.D = Y[varying, :], Y[fixed, :]
         self.n_y = len(varying)
@@ -317,7 +321,9 @@ class LiftedElements:
         self._second = ca.Function("element_second", [y, d, lam, mu], [hess, ca.densify(grad)])
         C, Q, Dc, Dq = self._first.map(self.count)(self.Y, self.D)
         self.c, self.q = ca.vec(C), ca.vec(Q)  #: element by element
-        self.J_Y = ca.jacobian(ca.vec(self.Y), x)
+        # the varying rows of J, element by element (vec(Y) runs over elements, then rows)
+        self.J_Y = J[(np.arange(self.count)[:, None] * n_y + np.asarray(varying, dtype=np.int64)[None, :]).ravel().tolist(), :] \
+            if varying else ca.SX(0, x.numel())
         # rows of element k's c (q) in the global Jacobians, by the chain rule through y_k
         self.J_c = ca.mtimes(_block_diagonal(Dc, self._local["dc"], self.count), self.J_Y)
         self.J_q = ca.mtimes(_block_diagonal(Dq, self._local["dq"], self.count), self.J_Y)

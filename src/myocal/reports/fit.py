@@ -532,11 +532,11 @@ def _figure_jobs(out: Path, result: FitResult, doc: dict, everything: bool) -> l
             residual_curves[task].append(dict(angle_deg=angle, moment_Nm=result.predicted_Nm[idx] -
                                               result.measured_Nm[idx], kind="model", label=subject.id, color=s_index))
         jobs.append(plots.deferred(plots.moment_angle_curves, out, f"moments_{subject.id}.png", curves,
-                             title=f"{subject.id}: measured, start and fitted"))
+                                   title=f"{subject.id}: measured, start and fitted"))
     jobs.append(plots.deferred(plots.moment_angle_curves, out, "residuals.png", residual_curves,
-                         title="residual (fitted - measured), N m"))
+                               title="residual (fitted - measured), N m"))
     jobs.append(plots.deferred(plots.residual_postures, out, "residual_postures.png", residual_panels(result),
-                         title="residual over the postures, every subject (fitted - measured)"))
+                               title="residual over the postures, every subject (fitted - measured)"))
     options = ident.spec.options
     fitted = result.fitted_leg()
     for label, leg in (("start", ident.leg), ("fitted", fitted)):
@@ -544,10 +544,10 @@ def _figure_jobs(out: Path, result: FitResult, doc: dict, everything: bool) -> l
             jobs.append(_map_drawing(out, leg, options, label, muscle))
     published = load_leg()
     jobs.append(plots.deferred(plots.width_comparison, out, "widths.png", fitted.muscle_names,
-                         [m.parameters.fiber_width for m in ident.leg.muscles],
-                         [m.parameters.fiber_width for m in fitted.muscles],
-                         [published.muscles[published.index(n)].parameters.fiber_width
-                          for n in fitted.muscle_names]))
+                               [m.parameters.fiber_width for m in ident.leg.muscles],
+                               [m.parameters.fiber_width for m in fitted.muscles],
+                               [published.muscles[published.index(n)].parameters.fiber_width
+                                for n in fitted.muscle_names]))
     return jobs
 
 
