@@ -1213,12 +1213,13 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
     return profiles
 
 
-def solve_each(ident: Identification, runs: list[dict], workers: int | None = None) -> list[FitResult]:
+def solve_each(ident: Identification, runs: list[dict], workers: int | None = None, meanwhile=None) -> list[FitResult]:
     """``[solve(ident, verbose=False, **run) for run in runs]`` in parallel worker processes.
 
     Each run is a warm solve (its ``x0`` given; ``mask``, ``analyse``, ``ipopt_options``
     optional).  The NLP, its solvers and the Jacobians of the analysis are built here
-    first, so the workers share them instead of each building its own.
+    first, so the workers share them instead of each building its own.  ``meanwhile()`` runs in
+    this process while the workers solve (:func:`~myocal.numerics.parallel.parallel_map`).
     """
     asm = compiled(ident)
     for run in runs:
@@ -1231,7 +1232,7 @@ def solve_each(ident: Identification, runs: list[dict], workers: int | None = No
         r.ident = r.assembly = None  # the worker's copies; the caller has its own
         return r
 
-    results = parallel_map(one, len(runs), workers)
+    results = parallel_map(one, len(runs), workers, meanwhile=meanwhile)
     for r in results:
         r.ident, r.assembly = ident, asm
     return results

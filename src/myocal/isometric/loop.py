@@ -21,11 +21,12 @@ from scipy import stats
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
+from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
-from .identification import (FitResult, Identification, compiled, equilibrium_start, resolve, solve, solve_each,
-                             total_jacobian)
+from .identification import (FitResult, Identification, _ipopt_options, _jacobian_functions, _solver, compiled,
+                             equilibrium_start, resolve, solve, solve_each, total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
 SCORE_ALPHA = 1e-3
@@ -256,13 +257,23 @@ def aliasing(A: np.ndarray, B: np.ndarray, a_labels: list, b_labels: list, cosin
 EXTRA_STARTS = 4
 
 
-def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
+def prepare_refit(result: FitResult, effect) -> None:
+    """Build what :func:`refit_with` of ``effect`` will need (the NLP, its warm solver, the analysis'
+    Jacobians), kept with the extended identification: the loop does it for the next candidate while
+    the workers solve this one's refits."""
+    ident = result.ident.with_effect(effect, _current_values(result))
+    asm = compiled(ident)
+    _solver(ident, asm, _ipopt_options(ident, None, False, warm=True))
+    _jacobian_functions(asm)
+
+
+def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitResult:
     """The current model plus ``effect``, warm-started from the current optimum.
 
     The effect's parameters start at their neutral values and, because an effect
     may trade off against fitted muscle parameters (a non-convex landscape), also
     at :data:`EXTRA_STARTS` seeded random values inside their bounds; the best
-    converged refit is kept.
+    converged refit is kept.  ``meanwhile()`` runs in this process while the refits are solved.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
     asm = compiled(ident)
@@ -277,7 +288,7 @@ def refit_with(result: FitResult, effect, seed: int = 0) -> FitResult:
         candidates.append(z)
     starts = [x0 for x0 in (equilibrium_start(ident, asm, z) for z in candidates) if x0 is not None]
     best = None
-    for r in solve_each(ident, [{"x0": x0} for x0 in starts]):
+    for r in solve_each(ident, [{"x0": x0} for x0 in starts], meanwhile=meanwhile):
         if best is None or (r.success and (not best.success or r.cost < best.cost)):
             best = r
     return best
@@ -365,10 +376,11 @@ def check_subjects(ident: Identification) -> None:
                                  f"needs at least {FOLDS} per task to hold points out")
 
 
-def _try_candidate(current: FitResult, current_cv: dict, r: dict, log):
-    """Refit with the candidate of score-test result ``r``: ``(passes, t, step entry, refit, its CV)``."""
+def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile=None):
+    """Refit with the candidate of score-test result ``r``: ``(passes, t, step entry, refit, its CV)``;
+    ``meanwhile()`` runs while its refits are solved."""
     effect = make_effect(r["effect"])
-    cand = refit_with(current, effect)
+    cand = refit_with(current, effect, meanwhile=meanwhile)
     entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
              "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
              "heldout_rms_after_Nm": None,
@@ -482,7 +494,9 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         remaining = [n for n in names if n not in added]
         if not remaining:
             break
-        ranked = sorted((score_test(current, make_effect(n)) for n in remaining), key=lambda r: r["p_value"])
+        # the score tests are independent: in worker processes (each builds its candidate's NLP there)
+        tests = parallel_map(lambda i: score_test(current, make_effect(remaining[i])), len(remaining))
+        ranked = sorted(tests, key=lambda r: r["p_value"])
         rankings.append(ranked)
         aliased += [{**a, "round": len(rankings)} for r in ranked for a in r.get("aliased", [])]
         for r in ranked:
@@ -495,8 +509,11 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         trials = []
         with progress(len(to_refit), f"round {len(rankings)}: refits", "candidate") as bar:
             say = bar.write if bar.shown and log is print else log
-            for r in to_refit:
-                trials.append(_try_candidate(current, current_cv, r, say))
+            for k, r in enumerate(to_refit):
+                # the next candidate's NLP and solver are built while this one's refits are solved
+                after = to_refit[k + 1]["effect"] if k + 1 < len(to_refit) else None
+                prepare = None if after is None else (lambda name=after: prepare_refit(current, make_effect(name)))
+                trials.append(_try_candidate(current, current_cv, r, say, prepare))
                 bar.update(1, last=r["effect"], heldout_rms=f"{trials[-1][2]['heldout_rms_after_Nm']:.2f} N m")
         best = _choose(trials, current.ident.leg)
         for _, _, entry, _, _ in trials:
