@@ -88,3 +88,34 @@ def test_element_groups_are_checked():
     group = ElementGroup(fn, np.array([[0, 1], [1, 9]]), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="outside"):
         StructuredNLP(3, [group], sparse.eye(2, 2), np.zeros(2), np.ones(2))
+
+
+def test_lifted_elements_give_casadis_derivatives():
+    """Elements on inputs that are expressions of the variables (two constraints and two outputs each; one
+    input row constant in some elements, one depending only on a data symbol, one nonlinear in the
+    variables): the chained Jacobians and Hessian against CasADi's own of the same expressions."""
+    from myocal.numerics.structured import LiftedElements
+
+    K = 7
+    x, data = ca.SX.sym("x", 3 + K), ca.SX.sym("data", K)
+    z, lce = x[:3], x[3:]
+    rng = np.random.default_rng(5)
+    width = [z[0] * z[1] if k % 2 else ca.SX(0.8) for k in range(K)]  # varies in some elements only
+    Y = ca.vertcat(lce.T, ca.horzcat(*width), data.T, ca.horzcat(*[ca.exp(0.3 * z[2]) * (k + 1) for k in range(K)]))
+    y = ca.SX.sym("y", 4)
+    element = ca.Function("e", [y], [ca.vertcat(y[0] ** 2 * y[1] - y[2], ca.sin(y[0] * y[3])),
+                                     ca.vertcat(y[1] * ca.exp(-y[0]) * y[3], y[0] * y[2])])
+    lifted = LiftedElements(x, Y, element, [data])
+    lam, mu = ca.SX.sym("lam", 2, K), ca.SX.sym("mu", 2, K)
+    c, q = element.map(K)(Y)
+    phi = ca.dot(ca.vec(lam), ca.vec(c)) + ca.dot(ca.vec(mu), ca.vec(q))
+    f = ca.Function("f", [x, data, lam, mu], [lifted.J_c, lifted.J_q, lifted.hessian(lam, mu),
+                                               ca.jacobian(ca.vec(c), x), ca.jacobian(ca.vec(q), x),
+                                               ca.hessian(phi, x)[0]])
+    for _ in range(3):
+        values = [rng.uniform(0.5, 1.5, 3 + K), rng.normal(size=K), rng.normal(size=(2, K)), rng.normal(size=(2, K))]
+        jc, jq, h, jc_ref, jq_ref, h_ref = (np.asarray(ca.densify(v)) for v in f(*values))
+        assert np.allclose(jc, jc_ref, rtol=1e-12, atol=1e-12)
+        assert np.allclose(jq, jq_ref, rtol=1e-12, atol=1e-12)
+        assert np.allclose(h, h_ref, rtol=1e-12, atol=1e-12)
+        assert np.abs(h_ref[:3, :3]).max() > 0.1  # the lifting map's own curvature is in the comparison
