@@ -313,7 +313,7 @@ class Assembly:
     pair_lm: np.ndarray
     start_converged: bool
     pair_inputs_fn: ca.Function = None  #: z -> (a, lm, P) of the pairs
-    jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx); a bound assembly's on first use
+    jacobian_fns: tuple = None  #: x -> (d errors/dx, d equilibria/dx), from the pairs' structure
     pair_muscle: np.ndarray = None  #: muscle name of each (data point, muscle) pair
     #: the data of a template's subject (:func:`bind`), appended to the NLP parameter; empty otherwise
     data: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -653,6 +653,7 @@ def bind(template: Assembly, ident: Identification) -> Assembly:
                          "the template's")
     bound = {name: _Bound(getattr(template, name), data)
              for name in ("moment_fn", "error_fn", "constraint_fn", "parameter_fn", "pair_inputs_fn")}
+    bound["jacobian_fns"] = tuple(_Bound(f, data) for f in template.jacobian_fns)
     z0 = np.array([fr.start / fr.scale for fr in ident.free])
     a0, lm0, P0 = (np.asarray(v) for v in bound["pair_inputs_fn"](z0))
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
@@ -839,22 +840,6 @@ class FitResult:
         return float(np.sqrt(np.mean((pred[mask] - self.measured_Nm[mask]) ** 2)))
 
 
-def _jacobian_functions(asm: Assembly) -> tuple:
-    if asm.jacobian_fns is None and asm.template is not None:
-        t = asm.template
-        if t.jacobian_fns is None:  # once per template, with the data as an input
-            xs, ds = ca.SX.sym("x", asm.lbx.size), ca.SX.sym("data", asm.data.size)
-            t.jacobian_fns = (ca.Function("jerr", [xs, ds], [ca.jacobian(t.error_fn(xs, ds), xs)]),
-                              ca.Function("jg", [xs, ds], [ca.jacobian(t.constraint_fn(xs, ds), xs)]))
-        asm.jacobian_fns = tuple(_Bound(f, asm.data) for f in t.jacobian_fns)
-    if asm.jacobian_fns is None:
-        xs = ca.SX.sym("x", asm.lbx.size)
-        # sparse: each error depends on the few equilibria of its data point
-        asm.jacobian_fns = (ca.Function("jerr", [xs], [ca.jacobian(asm.error_fn(xs), xs)]),
-                            ca.Function("jg", [xs], [ca.jacobian(asm.constraint_fn(xs), xs)]))
-    return asm.jacobian_fns
-
-
 def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.ndarray]:
     """Weighted errors and their total derivative with respect to the physical parameters.
 
@@ -863,7 +848,7 @@ def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.n
     depends only on its own CE length).
     """
     # sparse products in CasADi (not scipy.sparse: its import alone is 70 ms of `myocal fit`)
-    Je, Jg = (fn(x) for fn in _jacobian_functions(asm))
+    Je, Jg = (fn(x) for fn in asm.jacobian_fns)
     nz = asm.n_free
     Jg_z, diag = np.array(Jg[:, :nz]), np.array(ca.diag(Jg[:, nz:])).ravel()
     dl_dz = -Jg_z / diag[:, None]
@@ -1217,15 +1202,13 @@ def solve_each(ident: Identification, runs: list[dict], workers: int | None = No
     """``[solve(ident, verbose=False, **run) for run in runs]`` in parallel worker processes.
 
     Each run is a warm solve (its ``x0`` given; ``mask``, ``analyse``, ``ipopt_options``
-    optional).  The NLP, its solvers and the Jacobians of the analysis are built here
-    first, so the workers share them instead of each building its own.  ``meanwhile()`` runs in
+    optional).  The NLP and its solvers are built here first, so the workers share them
+    instead of each building its own.  ``meanwhile()`` runs in
     this process while the workers solve (:func:`~myocal.numerics.parallel.parallel_map`).
     """
     asm = compiled(ident)
     for run in runs:
         _solver(ident, asm, _ipopt_options(ident, run.get("ipopt_options"), False, warm=run.get("x0") is not None))
-        if run.get("analyse", True):
-            _jacobian_functions(asm)
 
     def one(i):
         r = solve(ident, verbose=False, workers=1, **runs[i])

@@ -25,7 +25,7 @@ from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
-from .identification import (FitResult, Identification, _ipopt_options, _jacobian_functions, _solver, compiled,
+from .identification import (FitResult, Identification, _ipopt_options, _solver, compiled,
                              equilibrium_start, resolve, solve, solve_each, total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
@@ -258,13 +258,12 @@ EXTRA_STARTS = 4
 
 
 def prepare_refit(result: FitResult, effect) -> None:
-    """Build what :func:`refit_with` of ``effect`` will need (the NLP, its warm solver, the analysis'
-    Jacobians), kept with the extended identification: the loop does it for the next candidate while
+    """Build what :func:`refit_with` of ``effect`` will need (the NLP and its warm solver), kept with
+    the extended identification: the loop does it for the next candidate while
     the workers solve this one's refits."""
     ident = result.ident.with_effect(effect, _current_values(result))
     asm = compiled(ident)
     _solver(ident, asm, _ipopt_options(ident, None, False, warm=True))
-    _jacobian_functions(asm)
 
 
 def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitResult:

@@ -8,6 +8,7 @@ options, captures that output, and returns the explanation (or None if the optio
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
@@ -84,10 +85,7 @@ def ipopt_option_error(options: dict) -> str | None:
     return None
 
 
-#: whether :func:`single_threaded_blas` has run in this process (it acts once)
-_BLAS_SET = []
-
-
+@functools.cache
 def single_threaded_blas() -> bool:
     """Run the OpenBLAS that CasADi ships (the BLAS of MUMPS, Ipopt's linear solver) on one thread,
     unless ``OPENBLAS_NUM_THREADS``, ``GOTO_NUM_THREADS`` or ``OMP_NUM_THREADS`` says otherwise; True if
@@ -100,21 +98,16 @@ def single_threaded_blas() -> bool:
     another library and is left alone; CasADi solvers of the caller's own in the same process share
     this setting.
     """
-    if _BLAS_SET:
-        return _BLAS_SET[0]
-    done = False
-    if not any(os.environ.get(k, "").strip() for k in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS",
-                                                       "OMP_NUM_THREADS")):
-        try:
-            import ctypes
+    if any(os.environ.get(k, "").strip() for k in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+        return False
+    try:
+        import ctypes
 
-            blas = ctypes.CDLL(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so.0"))
-            blas.openblas_set_num_threads(1)
-            done = True
-        except Exception:  # another CasADi build (system BLAS, Windows, macOS), no ctypes: nothing to do
-            done = False
-    _BLAS_SET.append(done)
-    return done
+        blas = ctypes.CDLL(os.path.join(os.path.dirname(ca.__file__), "libcasadi-tp-openblas.so.0"))
+        blas.openblas_set_num_threads(1)
+    except Exception:  # another CasADi build (system BLAS, Windows, macOS), no ctypes: nothing to do
+        return False
+    return True
 
 
 __all__ = ["ipopt_option_error", "single_threaded_blas"]

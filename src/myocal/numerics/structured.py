@@ -82,11 +82,17 @@ class ElementGroup:
         return self.function.size1_out(1)
 
 
+def _sparse():
+    """scipy.sparse, imported on first use: only StructuredNLP needs it, and its import is 0.16 s of
+    every isometric fit's start-up otherwise."""
+    from scipy import sparse
+
+    return sparse
+
+
 def _dm(matrix) -> ca.DM:
     """A scipy sparse matrix as a CasADi DM with the same (CCS) sparsity."""
-    from scipy import sparse  # here: the isometric fit uses only LiftedElements, and scipy.sparse costs 0.16 s
-
-    m = sparse.csc_matrix(matrix)
+    m = _sparse().csc_matrix(matrix)
     m.sort_indices()
     return ca.DM(ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist()), m.data)
 
@@ -108,8 +114,7 @@ def _placed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
 
 def _summed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
     """The sparse MX matrix of the sums of ``values[k]`` at ``(rows[k], cols[k])``."""
-    from scipy import sparse
-
+    sparse = _sparse()
     target = sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=shape).tocsc()
     target.sort_indices()
     # every triplet's position among the matrix's nonzeros (column-major), duplicates sharing one
@@ -132,9 +137,7 @@ class StructuredNLP:
     def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights):
         self.n = int(n_variables)
         self.groups = list(groups)
-        from scipy import sparse
-
-        self.A = sparse.csr_matrix(A)
+        self.A = _sparse().csr_matrix(A)
         self.b = np.asarray(b, dtype=float).ravel()
         self.weights = np.asarray(weights, dtype=float).ravel()
         n_q = sum(g.count * g.n_outputs for g in self.groups)
@@ -213,9 +216,7 @@ class StructuredNLP:
             MQ = ca.reshape(mu[s0:s0 + group.count * group.n_outputs], group.n_outputs, group.count)
             values.append(_nonzeros(hfun.map(group.count, "serial")(Y, D, LC, MQ)))
         H_elements = _summed(ca.vertcat(*values), cat(h_r), cat(h_c), (n, n))
-        from scipy import sparse
-
-        M = (self.A.T @ sparse.diags(self.weights) @ self.A).tocsc()
+        M = (self.A.T @ _sparse().diags(self.weights) @ self.A).tocsc()
         H_gn = 2 * lam_f * ca.triu(ca.mtimes(J_q.T, ca.mtimes(_dm(M), J_q)))
         H = ca.triu(H_elements + H_gn)
         self.w, self.f, self.g = w, f, g

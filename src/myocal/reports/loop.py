@@ -92,15 +92,16 @@ def write_loop(out: Path, result: LoopResult) -> dict:
     added = ', '.join(result.effects_added) or 'nothing'
     with result_folder(out, "loop", inputs) as tmp:
         # each figure in a worker process (matplotlib is single-threaded; the four are independent)
-        jobs = [plots.deferred(plots.moment_angle_curves, tmp, "residual_before.png", _residual_curves(result.baseline),
-                         title="residual of the declared model (model - measured), N m"),
+        jobs = [plots.deferred(plots.moment_angle_curves, tmp, "residual_before.png",
+                               _residual_curves(result.baseline),
+                               title="residual of the declared model (model - measured), N m"),
                 plots.deferred(plots.moment_angle_curves, tmp, "residual_after.png", _residual_curves(result.final),
-                         title=f"residual after adding {added}, N m"),
+                               title=f"residual after adding {added}, N m"),
                 plots.deferred(plots.residual_postures, tmp, "residual_postures_before.png",
-                         residual_panels(result.baseline),
-                         title="residual of the declared model over the postures (model - measured)"),
-                plots.deferred(plots.residual_postures, tmp, "residual_postures_after.png", residual_panels(result.final),
-                         title=f"residual after adding {added}")]
+                               residual_panels(result.baseline),
+                               title="residual of the declared model over the postures (model - measured)"),
+                plots.deferred(plots.residual_postures, tmp, "residual_postures_after.png",
+                               residual_panels(result.final), title=f"residual after adding {added}")]
         doc["figures"] = parallel_map(lambda i: jobs[i](), len(jobs))
         atomic_write_json(tmp / "loop.json", doc)
         write_report(tmp, report(doc), loop_summary(doc), doc["warnings"], inputs, command=doc["command"],
