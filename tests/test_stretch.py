@@ -292,7 +292,8 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     seen = in_browser(tmp_path / "study" / "report.html", "stretch_study_report.png")
     assert {i["file"] for i in seen["images"]} >= {"calibration_stretches.png", "prediction_trials.png"}
     marker = json.loads((tmp_path / "study" / ".myocal").read_text())
-    assert marker["kind"] == "stretch-study" and marker["complete"] == ["hill", "hill_titin", "study.json"]
+    # the models are calibrated in parallel: their folders are committed in the order they finish
+    assert marker["kind"] == "stretch-study" and sorted(marker["complete"]) == ["hill", "hill_titin", "study.json"]
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
     assert saved["effect"] == "titin" and saved["fit"]["success"]
     # a second study reuses the converged fits (same model, same calibration files) and reports the same

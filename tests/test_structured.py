@@ -3,8 +3,9 @@
 A small collocation-like NLP (steps coupling consecutive nodes and three shared parameters, a
 rest element, a least-squares objective on interpolated outputs): the assembled gradient,
 constraint Jacobian and upper-triangular Hessian of the Lagrangian must equal CasADi's
-derivatives of the same f and g at random points, and Ipopt must take the same iterates with
-them as with its own.
+derivatives of the same f and g at random points (with the element functions compiled to C, as
+the solver evaluates them, and interpreted), and Ipopt must take the same iterates with them as
+with its own.
 """
 
 import casadi as ca
@@ -17,7 +18,7 @@ from myocal.numerics.structured import ElementGroup, StructuredNLP
 NZ, NX, N = 3, 2, 12
 
 
-def _toy():
+def _toy(compile=True):
     y, d = ca.SX.sym("y", 2 * NX + NZ), ca.SX.sym("d", 2)
     xk, xp, z = y[:NX], y[NX:2 * NX], y[2 * NX:]
     # an implicit step: x_k - x_{k-1} = h f(x_k, z, d), with a force-like output depending on both nodes
@@ -38,11 +39,13 @@ def _toy():
     rows = np.repeat(np.arange(n_q - 1), 2)
     cols = np.ravel(np.column_stack([np.arange(n_q - 1), np.arange(1, n_q)]))
     A = sparse.csr_matrix((rng.uniform(0.2, 1.0, rows.size), (rows, cols)), shape=(n_q - 1, n_q))
-    return StructuredNLP(NZ + NX * (N + 1), groups, A, rng.normal(size=n_q - 1), rng.uniform(0.5, 2.0, n_q - 1))
+    return StructuredNLP(NZ + NX * (N + 1), groups, A, rng.normal(size=n_q - 1), rng.uniform(0.5, 2.0, n_q - 1),
+                         compile=compile)
 
 
-def test_assembled_derivatives_equal_casadis():
-    nlp = _toy()
+@pytest.mark.parametrize("compile", [True, False], ids=["compiled elements", "interpreted elements"])
+def test_assembled_derivatives_equal_casadis(compile):
+    nlp = _toy(compile)
     w, f, g = nlp.w, nlp.f, nlp.g
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
     reference = ca.Function("reference", [w, lam_f, lam_g], [

@@ -551,9 +551,9 @@ def _add_moments(sub) -> None:
 
 def _add_workers_option(p) -> None:
     p.add_argument("--workers", type=_positive(int, 256), default=None, metavar="N",
-                   help="worker processes for independent solves (starts, folds, refits; default: one per core); "
-                        "results do not depend on it. Starts run one after another while Ipopt's output is shown "
-                        "(fit without --quiet), so that its tables stay readable")
+                   help="worker processes for independent solves (starts, folds, refits, a study's models; default: "
+                        "one per core); results do not depend on it. They run one after another while Ipopt's "
+                        "output is shown, so that its tables stay readable")
 
 
 def _add_verbosity(p, verbose: str | None) -> None:
@@ -751,6 +751,7 @@ def _add_stretch(sub) -> None:
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     _add_stretch_fit_options(q)
+    _add_workers_option(q)
     q.set_defaults(func=_cmd_stretch_study)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")
     q.add_argument("--params", required=True, help="params.json of a stretch fit")

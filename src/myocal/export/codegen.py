@@ -32,6 +32,7 @@ from ..fileio import atomic_write_text
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
 from ..numerics import equilibrium
+from ..numerics.compiled import compiler
 
 MODEL_C = "myocal_model.c"
 LIBRARY = "libmyocal_model.so"
@@ -256,13 +257,6 @@ def _renamed(fn: ca.Function, name: str) -> ca.Function:
     """``fn`` under a new C name (an SX function again after expansion)."""
     ins = fn.mx_in()
     return ca.Function(name, ins, fn.call(ins), fn.name_in(), fn.name_out()).expand()
-
-
-def compiler() -> str | None:
-    for cc in ("cc", "gcc", "clang"):
-        if shutil.which(cc):
-            return cc
-    return None
 
 
 def build(out, cflags: str = "-O2 -Wall -Wextra") -> subprocess.CompletedProcess:

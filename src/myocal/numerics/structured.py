@@ -134,8 +134,9 @@ class StructuredNLP:
     element 1, ...).  :meth:`nlpsol` gives an Ipopt solver with these derivatives.
     """
 
-    def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights):
+    def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights, compile: bool = True):
         self.n = int(n_variables)
+        self.compile = compile
         self.groups = list(groups)
         self.A = _sparse().csr_matrix(A)
         self.b = np.asarray(b, dtype=float).ravel()
@@ -150,6 +151,15 @@ class StructuredNLP:
         self.n_constraints = sum(g.count * g.n_constraints for g in self.groups)
         self._build()
 
+    def _element(self, fn: ca.Function) -> ca.Function:
+        """An element function as it is evaluated: compiled to C (:mod:`myocal.numerics.compiled`) unless
+        ``compile`` is off."""
+        if not self.compile:
+            return fn
+        from .compiled import compiled
+
+        return compiled(fn)
+
     def _local(self, w, group):
         flat = group.variables.T.ravel().tolist()
         return ca.reshape(w[flat], group.n_local, group.count)
@@ -160,7 +170,7 @@ class StructuredNLP:
         p = ca.MX.sym("p", 0)
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", self.n_constraints)
-        gs, qs, jc, jq, hs = [], [], [], [], []
+        gs, qs, fast_gs, fast_qs, jc, jq, hs = [], [], [], [], [], [], []
         row0 = q0 = 0
         # constant triplets of the assembled matrices
         jc_r, jc_c, jq_r, jq_c, h_r, h_c = [], [], [], [], [], []
@@ -171,12 +181,16 @@ class StructuredNLP:
             C, Q = group.function.map(group.count, "serial")(Y, D)
             gs.append(ca.vec(C))
             qs.append(ca.vec(Q))
+            fast = self._element(group.function)
+            C, Q = (C, Q) if fast is group.function else fast.map(group.count, "serial")(Y, D)
+            fast_gs.append(ca.vec(C))
+            fast_qs.append(ca.vec(Q))
             y = ca.SX.sym("y", group.n_local)
             d = ca.SX.sym("d", group.function.size1_in(1))
             c, q = group.function(y, d)
             dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
             jac = ca.Function(f"{group.function.name()}_jac", [y, d], [dc, dq])
-            DC, DQ = jac.map(group.count, "serial")(Y, D)
+            DC, DQ = self._element(jac).map(group.count, "serial")(Y, D)
             jc.append(_nonzeros(DC))
             jq.append(_nonzeros(DQ))
             for derivative, rows_out, cols_out, offset, nrow in ((dc, jc_r, jc_c, row0, group.n_constraints),
@@ -199,12 +213,17 @@ class StructuredNLP:
             row0 += group.count * group.n_constraints
             q0 += group.count * group.n_outputs
         cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)  # noqa: E731
-        g = ca.vertcat(*gs) if gs else ca.MX(0, 1)
-        q = ca.vertcat(*qs)
-        A = _dm(self.A)
-        residual = ca.mtimes(A, q) - ca.DM(self.b)
-        W = ca.DM(self.weights)
-        f = ca.sum1(W * residual ** 2)
+        A, W = _dm(self.A), ca.DM(self.weights)
+
+        def assembled(gs, qs):
+            g = ca.vertcat(*gs) if gs else ca.MX(0, 1)
+            q = ca.vertcat(*qs)
+            residual = ca.mtimes(A, q) - ca.DM(self.b)
+            return ca.sum1(W * residual ** 2), g, q, residual
+
+        # f and g as CasADi can differentiate and expand them, and as the solver evaluates them
+        f, g, _, _ = assembled(gs, qs)
+        fast_f, fast_g, fast_q, residual = assembled(fast_gs, fast_qs)
         J_g = _placed(ca.vertcat(*jc), cat(jc_r), cat(jc_c), (self.n_constraints, n))
         J_q = _placed(ca.vertcat(*jq), cat(jq_r), cat(jq_c), (self.n_outputs, n))
         weighted = ca.mtimes(A.T, W * residual)
@@ -214,19 +233,23 @@ class StructuredNLP:
         for (hfun, _, r0, s0), group, (Y, D) in zip(hs, self.groups, locals_):
             LC = ca.reshape(lam_g[r0:r0 + group.count * group.n_constraints], group.n_constraints, group.count)
             MQ = ca.reshape(mu[s0:s0 + group.count * group.n_outputs], group.n_outputs, group.count)
-            values.append(_nonzeros(hfun.map(group.count, "serial")(Y, D, LC, MQ)))
-        H_elements = _summed(ca.vertcat(*values), cat(h_r), cat(h_c), (n, n))
+            values.append(_nonzeros(self._element(hfun).map(group.count, "serial")(Y, D, LC, MQ)))
         M = (self.A.T @ _sparse().diags(self.weights) @ self.A).tocsc()
-        H_gn = 2 * lam_f * ca.triu(ca.mtimes(J_q.T, ca.mtimes(_dm(M), J_q)))
-        H = ca.triu(H_elements + H_gn)
-        self.w, self.f, self.g = w, f, g
+        # the Gauss-Newton term's nonzeros join the elements' in one summation: adding the two
+        # sparse matrices (and taking the upper triangle again) cost more than both
+        gauss_newton = ca.triu(ca.mtimes(J_q.T, ca.mtimes(_dm(M), J_q)))
+        gr, gc = (np.asarray(v, dtype=np.int64) for v in gauss_newton.sparsity().get_triplet())
+        values.append(2 * lam_f * _nonzeros(gauss_newton))
+        H = _summed(ca.vertcat(*values), cat(h_r + [gr]), cat(h_c + [gc]), (n, n))
+        self.w, self.f, self.g = w, f, g  #: (interpreted: CasADi can differentiate and expand them)
+        self._solver_f, self._solver_g = fast_f, fast_g
         self.functions = {
-            "grad_f": ca.Function("nlp_grad_f", [w, p], [f, grad_f], ["x", "p"], ["f", "grad_f_x"]),
-            "jac_g": ca.Function("nlp_jac_g", [w, p], [g, J_g], ["x", "p"], ["g", "jac_g_x"]),
+            "grad_f": ca.Function("nlp_grad_f", [w, p], [fast_f, grad_f], ["x", "p"], ["f", "grad_f_x"]),
+            "jac_g": ca.Function("nlp_jac_g", [w, p], [fast_g, J_g], ["x", "p"], ["g", "jac_g_x"]),
             "hess_lag": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                                     ["triu_hess_gamma_x_x"]),
         }
-        self.outputs = ca.Function("outputs", [w], [q])
+        self.outputs = ca.Function("outputs", [w], [fast_q])
 
     def nlpsol(self, name: str, options: dict) -> ca.Function:
         """An Ipopt solver of this NLP using the assembled derivatives (``options``: nlpsol options)."""
@@ -234,7 +257,7 @@ class StructuredNLP:
 
         single_threaded_blas()
         # (no gradient of the Lagrangian in x and p: it serves only the multipliers of p, none here)
-        return ca.nlpsol(name, "ipopt", {"x": self.w, "f": self.f, "g": self.g},
+        return ca.nlpsol(name, "ipopt", {"x": self.w, "f": self._solver_f, "g": self._solver_g},
                          {"no_nlp_grad": True, "calc_lam_p": False, **options, **self.functions})
 
 

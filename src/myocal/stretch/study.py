@@ -27,16 +27,23 @@ from .trials import Trial
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
 
 
-def _calibrate(kind, effect, calibration, without_effect, max_iter, verbose):
-    """The best converged fit of ``kind`` + ``effect``; a model with an effect must not end worse than
-    the same model without it, so it is refitted from that model's optimum if it does."""
-    results = [fit(kind, calibration, effect=effect, max_iter=max_iter, verbose=verbose)]
-    if effect is not None and without_effect is not None:
-        base, base_info = without_effect
-        if not results[0][1]["success"] or results[0][1]["cost"] > base_info["cost"]:
-            extra = {n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}
-            start = StretchModel(kind, {**base.parameters, **extra}, base.short_length_m, effect)
-            results.append(fit(kind, calibration, effect=effect, start=start, max_iter=max_iter, verbose=verbose))
+def _base(key: tuple, models) -> tuple | None:
+    """The model without ``key``'s effect, where it is in the study too (the effect's fallback start)."""
+    base = (key[0], None)
+    return base if key[1] is not None and base in models else None
+
+
+def _refit_start(key: tuple, base_fit) -> StretchModel:
+    """``key``'s model started from the optimum of the model without its effect (the effect's
+    parameters at their table starts)."""
+    base = base_fit[0]
+    kind, effect = key
+    extra = {n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}
+    return StretchModel(kind, {**base.parameters, **extra}, base.short_length_m, effect)
+
+
+def _with_starts(results: list) -> tuple:
+    """The best converged of a model's calibrations (or the best failed one), with every start's record."""
     converged = [r for r in results if r[1]["success"]]
     model, info = min(converged or results, key=lambda r: r[1]["cost"])
     info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
@@ -75,35 +82,94 @@ def _history_effect(models: dict) -> dict | None:
 
 
 def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MODELS, max_iter: int = 1000,
-              verbose: bool = False, previous: Callable | None = None, on_fitted: Callable | None = None):
+              verbose: bool = False, previous: Callable | None = None, on_fitted: Callable | None = None,
+              workers: int | None = None):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    ``previous(kind, effect)`` may return an earlier converged ``(model, info)`` to use instead of
-    fitting; ``on_fitted(kind, effect, model, info)`` is called after each converged calibration
-    (the report writes the model's folder there, so an interrupted study keeps what it fitted).
-    Returns ``(doc, forces)``: the study record (``study.json`` without file names) and the
-    forces of every converged model by label and trial name.
+    The calibrations are independent and run in worker processes (``workers``, default one per core;
+    one after another when ``verbose`` shows Ipopt's output), longest expected first.  A model with an
+    effect that does not converge, or ends worse than the same model without it, is refitted from
+    that model's optimum (its effect's parameters at their starts), and the better converged fit is
+    kept.  ``previous(kind, effect)`` may return an earlier converged ``(model, info)`` to use instead
+    of fitting; ``on_fitted(kind, effect, model, info)`` is called in this process as soon as a
+    model's converged calibration is final (the report writes the model's folder there, so an
+    interrupted study keeps what it fitted).  Returns ``(doc, forces)``: the study record
+    (``study.json`` without file names) and the forces of every converged model by label and trial
+    name.  The record does not depend on ``workers``.
     """
+    from ..numerics.parallel import parallel_map
+    from ..numerics.progress import progress
+
     t0 = time.perf_counter()
+    models = tuple(models)
     doc = {"calibration_trials": {t.name: str(t.path) for t in calibration},
            "prediction_trials": {t.name: str(t.path) for t in prediction}, "models": {}}
-    forces, fitted = {}, {}
-    for kind, effect in models:
-        label = model_for(kind, effect).name
-        earlier = previous(kind, effect) if previous is not None else None
+    final: dict[tuple, tuple] = {}
+    for key in models:
+        earlier = previous(*key) if previous is not None else None
         if earlier is not None:
-            model, info = earlier
-        else:
-            model, info = _calibrate(kind, effect, calibration, fitted.get((kind, None)), max_iter, verbose)
-        entry = {"model": [kind, effect], "fit": info, "converged": bool(info["success"])}
+            final[key] = earlier
+    first: dict[tuple, tuple] = {}
+    refits: list[tuple] = []
+
+    def settle() -> None:
+        """Make final every first calibration whose fallback is decided (its base is final)."""
+        changed = True
+        while changed:
+            changed = False
+            for key in [k for k in models if k in first and k not in final and k not in refits]:
+                base = _base(key, models)
+                if base is not None and base not in final:
+                    continue
+                base_fit = final.get(base)
+                result = first[key]
+                if base_fit is not None and base_fit[1]["success"] and (
+                        not result[1]["success"] or result[1]["cost"] > base_fit[1]["cost"]):
+                    refits.append(key)
+                else:
+                    final[key] = _with_starts([result])
+                    announce(key)
+                    changed = True
+
+    def announce(key) -> None:
+        if on_fitted is not None and final[key][1]["success"]:
+            on_fitted(*key, *final[key])
+
+    for key in models:  # the reused ones, in the study's order
+        if key in final:
+            announce(key)
+    jobs = sorted((k for k in models if k not in final), key=_expected_cost, reverse=True)
+    workers = 1 if verbose else workers
+    with progress(len(jobs), "stretch calibrations", "model") as bar:
+        def arrived(i, result):
+            first[jobs[i]] = result
+            bar.update(1)
+            settle()
+
+        parallel_map(lambda i: fit(jobs[i][0], calibration, effect=jobs[i][1], max_iter=max_iter, verbose=verbose),
+                     len(jobs), workers=workers, on_result=arrived)
+    settle()
+    pending = list(refits)
+    if pending:
+        again = parallel_map(lambda i: fit(pending[i][0], calibration, effect=pending[i][1], max_iter=max_iter,
+                                           verbose=verbose, start=_refit_start(pending[i], final[_base(pending[i], models)])),
+                             len(pending), workers=workers)
+        for key, result in zip(pending, again):
+            final[key] = _with_starts([first[key], result])
+            announce(key)
+    converged = [k for k in models if final[k][1]["success"]]
+    scores = parallel_map(lambda i: _scores(final[converged[i]][0], calibration, prediction), len(converged),
+                          workers=workers)
+    scored = dict(zip(converged, scores))
+    forces = {}
+    for key in models:
+        model, info = final[key]
+        label = model_for(*key).name
+        entry = {"model": list(key), "fit": info, "converged": bool(info["success"])}
         doc["models"][label] = entry
-        if not info["success"]:
-            continue
-        fitted[(kind, effect)] = (model, info)
-        if on_fitted is not None:
-            on_fitted(kind, effect, model, info)
-        scores, forces[label] = _scores(model, calibration, prediction)
-        entry.update({"short_length_m": model.short_length_m, "parameters": model.parameters, **scores})
+        if key in scored:
+            entry_scores, forces[label] = scored[key]
+            entry.update({"short_length_m": model.short_length_m, "parameters": model.parameters, **entry_scores})
     history = _history_effect(doc["models"])
     if history is not None:
         doc["history_effect"] = history
@@ -111,6 +177,12 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         entry.pop("model")
     doc["wall_time_s"] = time.perf_counter() - t0
     return doc, forces
+
+
+def _expected_cost(key: tuple) -> int:
+    """A rough order of the calibrations' times (states per node x parameters), to start the longest first."""
+    record = model_for(*key)
+    return record.n_states * len(record.parameters)
 
 
 __all__ = ["run_study", "STUDY_MODELS"]
