@@ -27,13 +27,7 @@ from .trials import Trial
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
 
 
-def _base(key: tuple, models) -> tuple | None:
-    """The model without ``key``'s effect, where it is in the study too (the effect's fallback start)."""
-    base = (key[0], None)
-    return base if key[1] is not None and base in models else None
-
-
-def _refit_start(key: tuple, base_fit) -> StretchModel:
+def _effect_start(key: tuple, base_fit) -> StretchModel:
     """``key``'s model started from the optimum of the model without its effect (the effect's
     parameters at their table starts)."""
     base = base_fit[0]
@@ -42,13 +36,43 @@ def _refit_start(key: tuple, base_fit) -> StretchModel:
     return StretchModel(kind, {**base.parameters, **extra}, base.short_length_m, effect)
 
 
+def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose) -> tuple:
+    """The best converged calibration of ``key`` = (family, effect), with every start's record.
+
+    A model with an effect starts from the optimum of the model without it (``base_fit``, when that
+    converged): the nested model's optimum is the natural start of the larger one, and it takes the
+    titin calibration a quarter of the iterations of the default start, to the same optimum.  If
+    that does not converge, or ends worse than the model without the effect, the default start is
+    tried too; a model without an effect (or without a converged base) takes the default start.
+    """
+    kind, effect = key
+    results = []
+    if base_fit is not None and base_fit[1]["success"]:
+        warm = fit(kind, calibration, effect=effect, start=_effect_start(key, base_fit), max_iter=max_iter,
+                   verbose=verbose)
+        results.append(("without the effect's optimum", warm))
+        if warm[1]["success"] and warm[1]["cost"] <= base_fit[1]["cost"]:
+            return _with_starts(results)
+    results.append(("default", fit(kind, calibration, effect=effect, max_iter=max_iter, verbose=verbose)))
+    return _with_starts(results)
+
+
 def _with_starts(results: list) -> tuple:
-    """The best converged of a model's calibrations (or the best failed one), with every start's record."""
-    converged = [r for r in results if r[1]["success"]]
-    model, info = min(converged or results, key=lambda r: r[1]["cost"])
-    info = {**info, "starts": [{"start": "default" if i == 0 else "without the effect's optimum",
-                                "status": r[1]["status"], "cost": r[1]["cost"]} for i, r in enumerate(results)]}
+    """The best converged of ``(start, (model, info))`` (or the best failed one), with every start's record."""
+    converged = [r for _, r in results if r[1]["success"]]
+    model, info = min(converged or [r for _, r in results], key=lambda r: r[1]["cost"])
+    info = {**info, "starts": [{"start": start, "status": r[1]["status"], "cost": r[1]["cost"]}
+                               for start, r in results]}
     return model, info
+
+
+def _chains(todo: list) -> list[list]:
+    """The models to calibrate, grouped per family with the model without an effect first: a chain
+    runs in one worker, each effect model started from its base's optimum."""
+    chains: dict[str, list] = {}
+    for key in todo:
+        chains.setdefault(key[0], []).append(key)
+    return [sorted(chain, key=lambda k: k[1] is not None) for chain in chains.values()]
 
 
 def _scores(model: StretchModel, calibration, prediction) -> tuple[dict, dict]:
@@ -86,11 +110,10 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
               workers: int | None = None):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    The calibrations are independent and run in worker processes (``workers``, default one per core;
-    one after another when ``verbose`` shows Ipopt's output), longest expected first.  A model with an
-    effect that does not converge, or ends worse than the same model without it, is refitted from
-    that model's optimum (its effect's parameters at their starts), and the better converged fit is
-    kept.  ``previous(kind, effect)`` may return an earlier converged ``(model, info)`` to use instead
+    The models of one family are calibrated in turn, the model without an effect first and each
+    model with an effect from its optimum (:func:`_calibrate`); the families run in worker processes
+    (``workers``, default one per core; one after another when ``verbose`` shows Ipopt's output),
+    the longest expected first.  ``previous(kind, effect)`` may return an earlier converged ``(model, info)`` to use instead
     of fitting; ``on_fitted(kind, effect, model, info)`` is called in this process as soon as a
     model's converged calibration is final (the report writes the model's folder there, so an
     interrupted study keeps what it fitted).  Returns ``(doc, forces)``: the study record
@@ -109,27 +132,6 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         earlier = previous(*key) if previous is not None else None
         if earlier is not None:
             final[key] = earlier
-    first: dict[tuple, tuple] = {}
-    refits: list[tuple] = []
-
-    def settle() -> None:
-        """Make final every first calibration whose fallback is decided (its base is final)."""
-        changed = True
-        while changed:
-            changed = False
-            for key in [k for k in models if k in first and k not in final and k not in refits]:
-                base = _base(key, models)
-                if base is not None and base not in final:
-                    continue
-                base_fit = final.get(base)
-                result = first[key]
-                if base_fit is not None and base_fit[1]["success"] and (
-                        not result[1]["success"] or result[1]["cost"] > base_fit[1]["cost"]):
-                    refits.append(key)
-                else:
-                    final[key] = _with_starts([result])
-                    announce(key)
-                    changed = True
 
     def announce(key) -> None:
         if on_fitted is not None and final[key][1]["success"]:
@@ -138,28 +140,27 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     for key in models:  # the reused ones, in the study's order
         if key in final:
             announce(key)
-    jobs = sorted((k for k in models if k not in final), key=_expected_cost, reverse=True)
-    workers = 1 if verbose else workers
-    with progress(len(jobs), "stretch calibrations", "model") as bar:
-        def arrived(i, result):
-            first[jobs[i]] = result
-            bar.update(1)
-            settle()
+    chains = sorted(_chains([k for k in models if k not in final]),
+                    key=lambda chain: sum(_expected_cost(k) for k in chain), reverse=True)
 
-        parallel_map(lambda i: fit(jobs[i][0], calibration, effect=jobs[i][1], max_iter=max_iter, verbose=verbose),
-                     len(jobs), workers=workers, on_result=arrived)
-    settle()
-    pending = list(refits)
-    if pending:
-        again = parallel_map(lambda i: fit(pending[i][0], calibration, effect=pending[i][1], max_iter=max_iter,
-                                           verbose=verbose, start=_refit_start(pending[i], final[_base(pending[i], models)])),
-                             len(pending), workers=workers)
-        for key, result in zip(pending, again):
-            final[key] = _with_starts([first[key], result])
-            announce(key)
+    def calibrate_chain(i):
+        done = {}
+        for key in chains[i]:
+            base = (key[0], None) if key[1] is not None and (key[0], None) in models else None
+            done[key] = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
+        return done
+
+    with progress(sum(map(len, chains)), "stretch calibrations", "model") as bar:
+        def arrived(i, done):
+            for key in chains[i]:
+                final[key] = done[key]
+                announce(key)
+            bar.update(len(chains[i]))
+
+        parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_result=arrived)
     converged = [k for k in models if final[k][1]["success"]]
     scores = parallel_map(lambda i: _scores(final[converged[i]][0], calibration, prediction), len(converged),
-                          workers=workers)
+                          workers=1 if verbose else workers)
     scored = dict(zip(converged, scores))
     forces = {}
     for key in models:
