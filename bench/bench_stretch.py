@@ -3,10 +3,12 @@
 For each model: building the NLP (states on the backward-Euler grid, the derivatives assembled
 per element by :mod:`myocal.numerics.structured`), Ipopt's iterations and their cost, the
 whole calibration, and the simulator check (the calibrated model simulated at the standard
-step reproduces the fitted forces).  Baseline, measured in the same run: CasADi forming the
+step reproduces the fitted forces).  A model with an effect is timed twice: from its default
+start, and from the optimum of the model without the effect, as the study starts it
+(:func:`myocal.stretch.study.run_study`).  Baseline, measured in the same run: CasADi forming the
 same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of the Hessian
 of the Lagrangian), which is what the calibration did before.  Targets of issue 12: Hill <= 20
-s, Hill + titin <= 40 s, DM <= 60 s.  About ten minutes on this machine.  ``--max-iter N`` caps
+s, Hill + titin <= 40 s, DM <= 60 s.  About six minutes on this machine.  ``--max-iter N`` caps
 Ipopt (a quick look at the split; the targets are then not judged); ``--no-baseline`` skips
 CasADi's build.
 """
@@ -14,7 +16,10 @@ CasADi's build.
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,14 +30,32 @@ TRIALS = [next((ROOT / "data" / "herzog_leonard2002").glob(f"trial{n}_*.csv")) f
 MODELS = (("hill", None, 20.0), ("hill", "titin", 40.0), ("dm", None, 60.0))
 
 
+def _study_from_nothing() -> float:
+    """Wall time of `myocal stretch study` on the Makefile's trials, into a new folder with a new
+    compile cache (what `make stretch` does once the venv exists)."""
+    folder = ROOT / "data" / "herzog_leonard2002"
+    calibration = [str(next(folder.glob(f"trial{n}_*.csv"))) for n in (43, 44, 45, 47, 50)]
+    prediction = [str(next(folder.glob(f"trial{n}_*.csv"))) for n in (52, 53, 55, 57)]
+    print("the study from nothing (myocal stretch study, 3 models, 9 trials)...", flush=True)
+    with tempfile.TemporaryDirectory(prefix="myocal_bench_") as tmp:
+        env = {**os.environ, "MYOCAL_CACHE": str(Path(tmp, "cache"))}
+        t0 = time.perf_counter()
+        subprocess.run([str(Path(sys.executable).parent / "myocal"), "stretch", "study", "--quiet",
+                        "--out", str(Path(tmp, "study")), "--calibration", *calibration, "--prediction", *prediction],
+                       check=True, env=env, stdout=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+
 def main(argv=None) -> None:
-    from myocal.numerics import structured
+    from myocal.numerics import compiled, structured
     from myocal.stretch import calibration
+    from myocal.stretch.study import _effect_start
     from myocal.stretch.trials import load_trial
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-iter", type=int, default=1000)
     parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--no-study", action="store_true", help="skip the end-to-end study")
     args = parser.parse_args(argv)
     trials = [load_trial(p) for p in TRIALS]
     built = []
@@ -44,7 +67,7 @@ def main(argv=None) -> None:
         built.append((time.perf_counter() - t0, self))
 
     structured.StructuredNLP.__init__ = timed_init
-    rows = []
+    rows, fitted = [], {}
     try:
         for kind, effect, goal in MODELS:
             label = kind + (f" + {effect}" if effect else "")
@@ -61,26 +84,63 @@ def main(argv=None) -> None:
                           {"expand": True, "print_time": False, "ipopt": {"print_level": 0}})
                 baseline = time.perf_counter() - t1
             rows.append((label, goal, total, build, baseline, info))
+            fitted[(kind, effect)] = (model, info)
             del nlp
             built.clear()
+            if effect is not None and (kind, None) in fitted:
+                # as the study starts it: from the optimum of the model without the effect
+                label += f", from the {kind} optimum"
+                print(f"{label}: calibrating...", flush=True)
+                t0 = time.perf_counter()
+                _, info = calibration.fit(kind, trials, effect=effect, max_iter=args.max_iter,
+                                          start=_effect_start((kind, effect), fitted[(kind, None)]))
+                total = time.perf_counter() - t0
+                rows.append((label, goal, total, built[-1][0], None, info))
+                built.clear()
+        # baseline of the compiled elements (numerics.compiled): the Hill calibration interpreted by CasADi
+        print("hill: calibrating with the element functions interpreted (MYOCAL_COMPILE=0)...", flush=True)
+        previous = os.environ.get(compiled.SWITCH)
+        os.environ[compiled.SWITCH] = "0"
+        try:
+            t0 = time.perf_counter()
+            _, interpreted = calibration.fit("hill", trials, max_iter=args.max_iter)
+            interpreted_s = time.perf_counter() - t0
+        finally:
+            if previous is None:
+                os.environ.pop(compiled.SWITCH)
+            else:
+                os.environ[compiled.SWITCH] = previous
+        built.clear()
     finally:
         structured.StructuredNLP.__init__ = original_init
+    study_s = None if args.no_study else _study_from_nothing()
     print(f"\nstretch calibrations, 5 trials at 3 mm/s ({sum(t.time_s.size for t in trials)} samples):")
-    print("  model          variables  build s  CasADi build s  ratio  iterations  s/iteration  total s  status"
+    print("  model                                 variables  build s  CasADi build s  ratio  iterations  s/iteration  total s  status"
           "                      sim - fit (N)")
     for label, goal, total, build, baseline, info in rows:
         check = info.get("simulation_minus_fit_max_N")
         per = (total - build) / max(info["iterations"], 1)
         base = "-" if baseline is None else f"{baseline:14.1f}"
         ratio = "-" if baseline is None else f"{baseline / build:5.0f}x"
-        print(f"  {label:13s}  {info['n_variables']:9d}  {build:7.2f}  {base:>14s}  {ratio:>5s}  "
+        print(f"  {label:36s}  {info['n_variables']:9d}  {build:7.2f}  {base:>14s}  {ratio:>5s}  "
               f"{info['iterations']:10d}  {per:11.3f}  {total:7.1f}  {info['status']:26s}  "
               f"{'-' if check is None else format(check, '.1e')}")
+    hill = next(r for r in rows if r[0] == "hill")
+    print(f"\n  hill, element functions interpreted: {interpreted_s:.1f} s ({interpreted['iterations']} iterations, "
+          f"{(interpreted_s - hill[3]) / max(interpreted['iterations'], 1):.3f} s/iteration incl. build share); "
+          f"compiled: {hill[2]:.1f} s, {interpreted_s / hill[2]:.2f}x faster, cost difference "
+          f"{abs(interpreted['cost'] - hill[5]['cost']):.1e}")
+    if study_s is not None:
+        print(f"  `myocal stretch study` as `make stretch` runs it, from an empty output folder and compile cache: "
+              f"{study_s:.1f} s")
     if args.max_iter == 1000:
         print("\ntargets (issue 12):")
         for label, goal, total, _, _, info in rows:
-            print(f"  {'met    ' if total <= goal else 'NOT met'}  stretch calibration, {label:12s} <= {goal:4.0f} s   "
+            print(f"  {'met    ' if total <= goal else 'NOT met'}  stretch calibration, {label:36s} <= {goal:4.0f} s   "
                   f"measured {total:.0f} s ({info['iterations']} Ipopt iterations)")
+        if study_s is not None:
+            print(f"  {'met    ' if study_s <= 180 else 'NOT met'}  make stretch from nothing <= 180 s"
+                  f"{'':26s}measured {study_s:.0f} s (the study; the venv exists)")
 
 
 if __name__ == "__main__":
