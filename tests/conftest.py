@@ -1,3 +1,4 @@
+import os
 import shutil
 from pathlib import Path
 
@@ -5,6 +6,19 @@ import numpy as np
 import pytest
 
 from myocal.body.leg import load_leg
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compile_cache(tmp_path_factory):
+    """Element functions compiled by the tests (myocal.numerics.compiled) go to a folder of this run,
+    not to the user's cache: every run builds them from nothing, as a fresh installation does."""
+    previous = os.environ.get("MYOCAL_CACHE")
+    os.environ["MYOCAL_CACHE"] = str(tmp_path_factory.mktemp("compile_cache"))
+    yield
+    if previous is None:
+        os.environ.pop("MYOCAL_CACHE", None)
+    else:
+        os.environ["MYOCAL_CACHE"] = previous
 
 
 @pytest.fixture(scope="session")

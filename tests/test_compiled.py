@@ -21,6 +21,7 @@ def _element(name="toy_element"):
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("MYOCAL_CACHE", str(tmp_path))
     monkeypatch.delenv(cm.SWITCH, raising=False)
+    monkeypatch.setattr(cm, "_FAILED", [])
     return tmp_path / "compiled"
 
 
@@ -34,7 +35,7 @@ def test_the_compiled_element_gives_the_interpreted_values_and_is_built_once(cac
     Y, D = rng.normal(size=(3, 50)), rng.normal(size=(2, 50))
     for a, b in zip(fn.map(50)(Y, D), fast.map(50)(Y, D)):
         assert a.sparsity() == b.sparsity()
-        np.testing.assert_allclose(np.asarray(b.nz[:]), np.asarray(a.nz[:]), rtol=1e-14, atol=1e-14)
+        np.testing.assert_array_equal(np.asarray(b.nz[:]), np.asarray(a.nz[:]))  # to the last bit
     assert np.abs(np.asarray(fn.map(50)(Y, D)[1].nz[:])).max() > 0.1  # not a comparison of zeros
 
     def no_build(*args):
@@ -56,9 +57,36 @@ def test_switched_off_the_function_is_evaluated_as_it_is(cache, monkeypatch):
 
 
 @needs_compiler
-def test_a_failing_build_warns_and_leaves_no_library(cache, monkeypatch):
+def test_a_failing_build_warns_once_and_leaves_no_library(cache, monkeypatch, recwarn):
     monkeypatch.setattr(cm, "FLAGS", ("-fPIC", "-shared", "--no-such-compiler-flag"))
     fn = _element()
     with pytest.warns(RuntimeWarning, match="could not compile toy_element"):
         assert cm.compiled(fn) is fn
     assert not any(cache.rglob("*.so")) and not any(p.is_dir() for p in cache.iterdir())
+    recwarn.clear()
+    other = _element("other_element")
+    assert cm.compiled(other) is other and not cm.enabled()  # the rest of the process: interpreted, silently
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+@needs_compiler
+def test_a_damaged_cached_library_is_built_again(cache):
+    fn = _element()
+    cm.compiled(fn)
+    (library,) = cache.glob("toy_element_*.so")
+    library.write_bytes(b"")  # e.g. a power loss before the file reached the disk
+    again = cm.compiled(_element())
+    assert again.is_a("External") and library.stat().st_size > 0
+    np.testing.assert_allclose(np.asarray(again(np.ones(3), np.ones(2))[0]), np.asarray(fn(np.ones(3), np.ones(2))[0]))
+
+
+def test_the_cache_is_never_relative_to_the_working_folder(monkeypatch, tmp_path):
+    monkeypatch.setenv("MYOCAL_CACHE", "relative/cache")
+    monkeypatch.setenv("XDG_CACHE_HOME", "also/relative")
+    monkeypatch.setenv("HOME", "~")  # what expanduser gives a user without a home
+    folder = cm.cache_dir()
+    assert folder.is_absolute() and folder.name == "compiled"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cm.cache_dir() == tmp_path / "myocal" / "compiled"
+    monkeypatch.setenv("MYOCAL_CACHE", str(tmp_path / "mine"))
+    assert cm.cache_dir() == tmp_path / "mine" / "compiled"

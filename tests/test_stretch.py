@@ -329,3 +329,51 @@ def test_dm_calibration_on_generated_trials_recovers_rate_constants():
     assert info["simulation_minus_fit_max_N"] < 1e-6
     for name in ("max_isometric_force", "f1", "g1", "g3", "tendon_slack_length"):
         assert model.parameters[name] == pytest.approx(truth.parameters[name], rel=1e-3), name
+
+
+def _fake_study(monkeypatch, titin_cost):
+    """run_study with a stand-in calibration: each model's fit is recorded, Hill + titin's as the
+    given cost from the Hill optimum (None: it raises) and 0.5 from the default start."""
+    from myocal.stretch import study
+
+    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False):
+        if effect == "titin" and start is not None:
+            # started from the Hill optimum, the titin parameters at their table starts
+            assert start.parameters["max_isometric_force"] == 30.0 and start.parameters["titin_stiffness"] == 0.5
+            if titin_cost is None:
+                raise RuntimeError("the titin calibration failed")
+            cost = titin_cost
+        else:
+            cost = {None: 1.0, "titin": 0.5}[effect] if kind == "hill" else 0.9
+        model = StretchModel(kind, {"max_isometric_force": 30.0}, SHORT, effect)
+        return model, {"success": True, "cost": cost, "status": "Solve_Succeeded"}
+
+    monkeypatch.setattr(study, "fit", fake_fit)
+    monkeypatch.setattr(study, "_scores", lambda model, cal, pred: ({"calibration_pooled": None, "prediction_pooled": None}, {}))
+    trials = [Trial(name="t", path=Path("t.csv"), time_s=np.zeros(2), length_change_m=np.zeros(2),
+                    force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
+    announced = []
+    run = lambda workers: study.run_study(trials, [], models=(("hill", "titin"), ("hill", None), ("dm", None)),  # noqa: E731
+                                          on_fitted=lambda kind, effect, model, info: announced.append((kind, effect)),
+                                          workers=workers)
+    return run, announced
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_study_keeps_each_converged_model_even_when_a_later_one_fails(monkeypatch, workers):
+    run, announced = _fake_study(monkeypatch, titin_cost=None)
+    with pytest.raises(RuntimeError, match="titin calibration failed"):
+        run(workers)
+    assert sorted(announced) == [("dm", None), ("hill", None)]  # written before the failure
+
+
+@pytest.mark.parametrize("titin_cost, starts, kept", [(0.8, ["without the effect's optimum"], 0.8),
+                                                      (1.2, ["without the effect's optimum", "default"], 0.5)])
+def test_a_study_starts_an_effect_from_its_base_and_tries_the_default_if_that_ends_worse(
+        monkeypatch, titin_cost, starts, kept):
+    run, announced = _fake_study(monkeypatch, titin_cost)
+    doc, _ = run(2)
+    titin_fit = doc["models"]["hill+titin"]["fit"]
+    assert [s["start"] for s in titin_fit["starts"]] == starts and titin_fit["cost"] == kept
+    assert list(doc["models"]) == ["hill+titin", "hill", "dm"]  # the study's order, whatever finished first
+    assert sorted(announced, key=str) == [("dm", None), ("hill", "titin"), ("hill", None)]

@@ -18,7 +18,7 @@ from myocal.numerics.structured import ElementGroup, StructuredNLP
 NZ, NX, N = 3, 2, 12
 
 
-def _toy(compile=True):
+def _toy(compile_elements=True):
     y, d = ca.SX.sym("y", 2 * NX + NZ), ca.SX.sym("d", 2)
     xk, xp, z = y[:NX], y[NX:2 * NX], y[2 * NX:]
     # an implicit step: x_k - x_{k-1} = h f(x_k, z, d), with a force-like output depending on both nodes
@@ -40,12 +40,12 @@ def _toy(compile=True):
     cols = np.ravel(np.column_stack([np.arange(n_q - 1), np.arange(1, n_q)]))
     A = sparse.csr_matrix((rng.uniform(0.2, 1.0, rows.size), (rows, cols)), shape=(n_q - 1, n_q))
     return StructuredNLP(NZ + NX * (N + 1), groups, A, rng.normal(size=n_q - 1), rng.uniform(0.5, 2.0, n_q - 1),
-                         compile=compile)
+                         compile_elements=compile_elements)
 
 
-@pytest.mark.parametrize("compile", [True, False], ids=["compiled elements", "interpreted elements"])
-def test_assembled_derivatives_equal_casadis(compile):
-    nlp = _toy(compile)
+@pytest.mark.parametrize("compile_elements", [True, False], ids=["compiled elements", "interpreted elements"])
+def test_assembled_derivatives_equal_casadis(compile_elements):
+    nlp = _toy(compile_elements)
     w, f, g = nlp.w, nlp.f, nlp.g
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.numel())
     reference = ca.Function("reference", [w, lam_f, lam_g], [

@@ -746,8 +746,9 @@ def _add_stretch(sub) -> None:
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
     q.add_argument("--models", nargs="+", choices=list(models), default=["hill", "dm", "hill+titin"],
-                   help="models of the study (default hill dm hill+titin; a model with an effect that ends worse "
-                        "than the model without it is refitted from that model's optimum)")
+                   help="models of the study (default hill dm hill+titin; a model with an effect starts from the "
+                        "optimum of the model without it when that is in the study, and from its default start too "
+                        "if that fails or ends worse)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     _add_stretch_fit_options(q)

@@ -131,12 +131,14 @@ class StructuredNLP:
 
     ``A`` (scipy sparse, residuals x outputs), ``b`` and ``weights`` (per residual).  Outputs and
     constraints are numbered group by group, element by element (``c`` of element 0, then of
-    element 1, ...).  :meth:`nlpsol` gives an Ipopt solver with these derivatives.
+    element 1, ...).  :meth:`nlpsol` gives an Ipopt solver with these derivatives, evaluating the
+    element functions compiled to C (:mod:`myocal.numerics.compiled`) unless ``compile_elements`` is
+    False; :attr:`f` and :attr:`g` stay interpreted, so that CasADi can differentiate and expand them.
     """
 
-    def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights, compile: bool = True):
+    def __init__(self, n_variables: int, groups: list[ElementGroup], A, b, weights, compile_elements: bool = True):
         self.n = int(n_variables)
-        self.compile = compile
+        self.compile_elements = compile_elements
         self.groups = list(groups)
         self.A = _sparse().csr_matrix(A)
         self.b = np.asarray(b, dtype=float).ravel()
@@ -153,8 +155,8 @@ class StructuredNLP:
 
     def _element(self, fn: ca.Function) -> ca.Function:
         """An element function as it is evaluated: compiled to C (:mod:`myocal.numerics.compiled`) unless
-        ``compile`` is off."""
-        if not self.compile:
+        ``compile_elements`` is off."""
+        if not self.compile_elements:
             return fn
         from .compiled import compiled
 

@@ -187,13 +187,14 @@ def _study_figures(out: Path, calibration, prediction, forces) -> None:
 
 
 def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, models=STUDY_MODELS,
-                max_iter: int = 1000, verbose: bool = False, reuse: bool = False) -> dict:
+                max_iter: int = 1000, verbose: bool = False, reuse: bool = False, workers: int | None = None) -> dict:
     """Run the study (:func:`myocal.stretch.study.run_study`); write ``out/study.json``, report and figures,
     and each converged model's ``out/<model>/params.json`` as soon as it is calibrated.
 
     ``reuse``: take a model's calibration from ``out/<model>/params.json`` when that file holds a
     converged fit of the same model on the same calibration files (written by an earlier study
-    or by ``myocal stretch fit --out out/<model>``) instead of fitting again.
+    or by ``myocal stretch fit --out out/<model>``) instead of fitting again.  ``workers``: worker
+    processes of the calibrations (default one per core; the study's record does not depend on it).
     """
     out = open_growing_folder(out, "stretch-study", [t.path for t in calibration + prediction])
 
@@ -205,7 +206,7 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         write_fit(out / _folder(kind, effect), model, info, calibration)
         commit_item(out, _folder(kind, effect))
 
-    doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted)
+    doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted, workers)
     doc["warnings"] = [w for t in calibration + prediction for w in t.warnings]
     for label, entry in doc["models"].items():
         if entry["converged"]:

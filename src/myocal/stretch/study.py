@@ -36,6 +36,12 @@ def _effect_start(key: tuple, base_fit) -> StretchModel:
     return StretchModel(kind, {**base.parameters, **extra}, base.short_length_m, effect)
 
 
+def _base(key: tuple, models) -> tuple | None:
+    """The model without ``key``'s effect, where it is in the study too."""
+    base = (key[0], None)
+    return base if key[1] is not None and base in models else None
+
+
 def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose) -> tuple:
     """The best converged calibration of ``key`` = (family, effect), with every start's record.
 
@@ -64,15 +70,6 @@ def _with_starts(results: list) -> tuple:
     info = {**info, "starts": [{"start": start, "status": r[1]["status"], "cost": r[1]["cost"]}
                                for start, r in results]}
     return model, info
-
-
-def _chains(todo: list) -> list[list]:
-    """The models to calibrate, grouped per family with the model without an effect first: a chain
-    runs in one worker, each effect model started from its base's optimum."""
-    chains: dict[str, list] = {}
-    for key in todo:
-        chains.setdefault(key[0], []).append(key)
-    return [sorted(chain, key=lambda k: k[1] is not None) for chain in chains.values()]
 
 
 def _scores(model: StretchModel, calibration, prediction) -> tuple[dict, dict]:
@@ -110,15 +107,16 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
               workers: int | None = None):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    The models of one family are calibrated in turn, the model without an effect first and each
-    model with an effect from its optimum (:func:`_calibrate`); the families run in worker processes
-    (``workers``, default one per core; one after another when ``verbose`` shows Ipopt's output),
-    the longest expected first.  ``previous(kind, effect)`` may return an earlier converged ``(model, info)`` to use instead
-    of fitting; ``on_fitted(kind, effect, model, info)`` is called in this process as soon as a
-    model's converged calibration is final (the report writes the model's folder there, so an
-    interrupted study keeps what it fitted).  Returns ``(doc, forces)``: the study record
-    (``study.json`` without file names) and the forces of every converged model by label and trial
-    name.  The record does not depend on ``workers``.
+    The calibrations run in worker processes (``workers``, default one per core; one after another
+    when ``verbose`` shows Ipopt's output), the longest expected first: first every model without an
+    effect (and any whose base model is not fitted here), then each model with an effect, started
+    from its base's optimum (:func:`_calibrate`).  Each converged model is simulated on both trial
+    sets in the worker that fitted it.  ``previous(kind, effect)`` may return an earlier converged
+    ``(model, info)`` to use instead of fitting; ``on_fitted(kind, effect, model, info)`` is called in
+    this process as soon as a model's converged calibration arrives (the report writes the model's
+    folder there, so an interrupted study keeps what it fitted).  Returns ``(doc, forces)``: the
+    study record (``study.json`` without file names) and the forces of every converged model by
+    label and trial name.  The record does not depend on ``workers``.
     """
     from ..numerics.parallel import parallel_map
     from ..numerics.progress import progress
@@ -140,28 +138,30 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     for key in models:  # the reused ones, in the study's order
         if key in final:
             announce(key)
-    chains = sorted(_chains([k for k in models if k not in final]),
-                    key=lambda chain: sum(_expected_cost(k) for k in chain), reverse=True)
+    todo = [k for k in models if k not in final]
+    bases = [k for k in todo if _base(k, models) not in todo]
+    rounds = [sorted(bases, key=_expected_cost, reverse=True), [k for k in todo if k not in bases]]
+    scored: dict[tuple, tuple] = {}
+    workers = 1 if verbose else workers
+    with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
+        for keys in rounds:
+            def job(i, keys=keys):
+                key = keys[i]
+                model, info = _calibrate(key, final.get(_base(key, models)), calibration, max_iter, verbose)
+                return (model, info), (_scores(model, calibration, prediction) if info["success"] else None)
 
-    def calibrate_chain(i):
-        done = {}
-        for key in chains[i]:
-            base = (key[0], None) if key[1] is not None and (key[0], None) in models else None
-            done[key] = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
-        return done
+            def arrived(i, value, keys=keys):
+                final[keys[i]], scores = value
+                if scores is not None:
+                    scored[keys[i]] = scores
+                announce(keys[i])
+                bar.update(1)
 
-    with progress(sum(map(len, chains)), "stretch calibrations", "model") as bar:
-        def arrived(i, done):
-            for key in chains[i]:
-                final[key] = done[key]
-                announce(key)
-            bar.update(len(chains[i]))
-
-        parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_result=arrived)
-    converged = [k for k in models if final[k][1]["success"]]
-    scores = parallel_map(lambda i: _scores(final[converged[i]][0], calibration, prediction), len(converged),
-                          workers=1 if verbose else workers)
-    scored = dict(zip(converged, scores))
+            parallel_map(job, len(keys), workers=workers, on_result=arrived)
+    reused = [k for k in models if k not in scored and final[k][1]["success"]]
+    for key, scores in zip(reused, parallel_map(lambda i: _scores(final[reused[i]][0], calibration, prediction),
+                                                len(reused), workers=workers)):
+        scored[key] = scores
     forces = {}
     for key in models:
         model, info = final[key]
