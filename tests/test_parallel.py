@@ -17,7 +17,7 @@ from myocal.isometric.identification import compiled, resolve, solve, solve_each
 from myocal.isometric.problem import load_problem
 from myocal.numerics import parallel
 from myocal.errors import InputError
-from myocal.numerics.parallel import WorkerError, parallel_map, set_default_workers
+from myocal.numerics.parallel import WorkerError, parallel_map, partial, set_default_workers
 
 PUBLISHED = load_leg()
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +34,30 @@ def test_parallel_map_keeps_the_order_and_equals_the_serial_map():
     assert any(pid != os.getpid() for _, pid in out)  # it really ran elsewhere
     assert [v for v, _ in parallel_map(job, 7, workers=1)] == [v for v, _ in out]
     assert parallel_map(job, 0, workers=2) == []
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_partial_results_arrive_before_their_job_ends_and_survive_its_failure(workers):
+    def job(i):
+        partial(("stage 1", i))
+        parallel_map(lambda k: partial("from a nested map without on_partial: dropped"), 2)
+        partial(("stage 2", i))  # the job's own sink is back after the nested map
+        if i == 2:
+            raise ValueError("job 2 failed after its stages")
+        return i
+
+    seen = []
+    with pytest.raises(ValueError, match="job 2 failed"):
+        parallel_map(job, 3, workers=workers, on_partial=lambda i, v: seen.append((i, v)),
+                     on_result=lambda i, v: seen.append((i, "done")))
+    for i in range(3):
+        mine = [v for j, v in seen if j == i]
+        assert mine[:2] == [("stage 1", i), ("stage 2", i)]  # in order, and before the job's result
+        # a job finishing in the other worker may not have reported when job 2's error ends the map
+        assert mine[2:] == [] if i == 2 else mine[2:] == ["done"] or workers == 2 and mine[2:] == []
+    assert (2, ("stage 2", 2)) in seen  # a failed job's stages still reached the caller
+    assert parallel_map(lambda i: partial("nobody listens") or i, 2, workers=workers) == [0, 1]
+    partial("outside any map: nothing happens")
 
 
 def test_a_worker_runs_nested_maps_serially_and_errors_reach_the_caller():

@@ -364,7 +364,8 @@ def test_a_study_keeps_each_converged_model_even_when_a_later_one_fails(monkeypa
     run, announced = _fake_study(monkeypatch, titin_cost=None)
     with pytest.raises(RuntimeError, match="titin calibration failed"):
         run(workers)
-    assert sorted(announced) == [("dm", None), ("hill", None)]  # written before the failure
+    # Hill's folder is written before Hill + titin (its family's next model) fails
+    assert ("hill", None) in announced and ("hill", "titin") not in announced
 
 
 @pytest.mark.parametrize("titin_cost, starts, kept", [(0.8, ["without the effect's optimum"], 0.8),

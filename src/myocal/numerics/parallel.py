@@ -33,6 +33,8 @@ import time
 
 _IN_WORKER = False
 _DEFAULT_WORKERS: int | None = None
+#: where :func:`partial` sends a running job's intermediate results (None: outside a job that wants them)
+_PARTIAL_SINK = None
 _TOKEN = struct.Struct("<I")
 _FRAME = struct.Struct("<Q")
 _PIPE_TOKENS = 1000  # 4 000 bytes of indices: within one page, the smallest pipe buffer Linux gives
@@ -102,8 +104,23 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[os.write(fd, view):]
 
 
-def _worker(job, n: int, block: int, tasks: int, results: int) -> None:
+def _partial_message(index: int, value) -> bytes:
+    """An intermediate result frame (``ok`` None); a value that cannot travel raises in the job."""
+    body = pickle.dumps((index, None, value, time.perf_counter()), protocol=pickle.HIGHEST_PROTOCOL)
+    return _FRAME.pack(len(body)) + body
+
+
+def partial(value) -> None:
+    """Inside job ``i`` of :func:`parallel_map`: hand ``value`` to the caller's ``on_partial(i, value)``
+    now, before the job ends (a stage of a long job, kept even if a later stage fails).  Elsewhere, or
+    when the caller passed no ``on_partial``, it does nothing."""
+    if _PARTIAL_SINK is not None:
+        _PARTIAL_SINK(value)
+
+
+def _worker(job, n: int, block: int, tasks: int, results: int, wants_partial: bool) -> None:
     """Take blocks of job indices from ``tasks`` until it is empty, send each result to ``results``."""
+    global _PARTIAL_SINK
     _mark_worker()
     while True:
         token = os.read(tasks, _TOKEN.size)
@@ -111,10 +128,14 @@ def _worker(job, n: int, block: int, tasks: int, results: int) -> None:
             return
         first = _TOKEN.unpack(token)[0] * block
         for i in range(first, min(first + block, n)):
+            if wants_partial:
+                _PARTIAL_SINK = lambda value, i=i: _write_all(results, _partial_message(i, value))  # noqa: E731
             try:
                 frame = _message(i, True, job(i))
             except BaseException as exc:
                 frame = _message(i, False, exc)
+            finally:
+                _PARTIAL_SINK = None
             _write_all(results, frame)
 
 
@@ -126,24 +147,33 @@ def _describe(status: int) -> str:
 
 
 def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing: dict | None = None,
-                 on_result=None) -> list:
+                 on_result=None, on_partial=None) -> list:
     """``[job(0), ..., job(n - 1)]``, computed by up to ``workers`` forked processes (default: the cores).
 
     ``job`` may be any callable (a closure over solvers and data); its results must pickle.
     ``meanwhile()`` runs in this process while the workers compute (after the jobs when
     they run serially): work the caller needs next that does not depend on the results.
     ``timing["finished"]`` is set to the ``time.perf_counter()`` when the last job ended.
-    ``on_result(i, value)`` runs in this process as each result arrives (a progress bar).
+    ``on_result(i, value)`` runs in this process as each result arrives (a progress bar), and
+    ``on_partial(i, value)`` as each intermediate result that job ``i`` sends with :func:`partial`
+    arrives (always before that job's own result).
     """
+    global _PARTIAL_SINK
     workers = default_workers() if workers is None else int(workers)
     workers = min(workers, n)
     timing = {} if timing is None else timing
     if workers <= 1 or _serial():
         results = []
-        for i in range(n):
-            results.append(job(i))
-            if on_result is not None:
-                on_result(i, results[-1])
+        outer = _PARTIAL_SINK  # a serial map inside a job: the job's own partial() must still reach its caller
+        try:
+            for i in range(n):
+                _PARTIAL_SINK = (lambda value, i=i: on_partial(i, value)) if on_partial is not None else None
+                results.append(job(i))
+                _PARTIAL_SINK = outer
+                if on_result is not None:
+                    on_result(i, results[-1])
+        finally:
+            _PARTIAL_SINK = outer
         timing["finished"] = time.perf_counter()
         if meanwhile is not None:
             meanwhile()
@@ -174,7 +204,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
                     os.close(read_end)
                     for fd in children:
                         os.close(fd)
-                    _worker(job, n, block, tasks_read, write_end)
+                    _worker(job, n, block, tasks_read, write_end, on_partial is not None)
                 except BaseException:
                     code = 1
                 finally:
@@ -185,7 +215,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
         tasks_read = -1
         if meanwhile is not None:
             meanwhile()
-        return _collect(children, n, timing, on_result)
+        return _collect(children, n, timing, on_result, on_partial)
     finally:
         if tasks_read >= 0:
             os.close(tasks_read)
@@ -205,7 +235,7 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
         children.clear()
 
 
-def _collect(children: dict[int, int], n: int, timing: dict, on_result=None) -> list:
+def _collect(children: dict[int, int], n: int, timing: dict, on_result=None, on_partial=None) -> list:
     """Read every worker's frames until all pipes end; the results in index order."""
     results: dict[int, object] = {}
     buffers = {fd: bytearray() for fd in children}
@@ -219,11 +249,16 @@ def _collect(children: dict[int, int], n: int, timing: dict, on_result=None) -> 
             chunk = os.read(fd, 1 << 20)
             if chunk:
                 buffers[fd] += chunk
-                before = set(results) if on_result is not None else None
-                _unpack(buffers[fd], results, timing)
-                if on_result is not None:
-                    for i in sorted(set(results) - before):
-                        on_result(i, results[i])
+                before = set(results)
+                partials: list = []
+                try:
+                    _unpack(buffers[fd], results, timing, partials)
+                finally:  # what arrived before a failed job's error is still handed over
+                    for i, value in partials if on_partial is not None else ():
+                        on_partial(i, value)
+                    if on_result is not None:
+                        for i in sorted(set(results) - before):
+                            on_result(i, results[i])
                 continue
             open_fds.discard(fd)
             poller.unregister(fd)
@@ -241,17 +276,20 @@ def _collect(children: dict[int, int], n: int, timing: dict, on_result=None) -> 
     return [results[i] for i in range(n)]
 
 
-def _unpack(buffer: bytearray, results: dict, timing: dict) -> None:
+def _unpack(buffer: bytearray, results: dict, timing: dict, partials: list) -> None:
     while len(buffer) >= _FRAME.size:
         size = _FRAME.unpack_from(buffer)[0]
         if len(buffer) < _FRAME.size + size:
             return
         index, ok, value, finished = pickle.loads(bytes(buffer[_FRAME.size:_FRAME.size + size]))
         del buffer[:_FRAME.size + size]
+        if ok is None:
+            partials.append((index, value))
+            continue
         if not ok:
             raise value
         results[index] = value
         timing["finished"] = max(timing.get("finished", finished), finished)
 
 
-__all__ = ["available_workers", "default_workers", "set_default_workers", "parallel_map", "WorkerError"]
+__all__ = ["available_workers", "default_workers", "set_default_workers", "parallel_map", "partial", "WorkerError"]

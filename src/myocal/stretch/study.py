@@ -107,10 +107,10 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
               workers: int | None = None):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    The calibrations run in worker processes (``workers``, default one per core; one after another
-    when ``verbose`` shows Ipopt's output), the longest expected first: first every model without an
-    effect (and any whose base model is not fitted here), then each model with an effect, started
-    from its base's optimum (:func:`_calibrate`).  Each converged model is simulated on both trial
+    The models of one family are calibrated in turn in one worker process, the model without an
+    effect first and each model with an effect from its optimum (:func:`_calibrate`); the families
+    run side by side (``workers``, default one per core; one after another when ``verbose`` shows
+    Ipopt's output), the longest expected first.  Each converged model is simulated on both trial
     sets in the worker that fitted it.  ``previous(kind, effect)`` may return an earlier converged
     ``(model, info)`` to use instead of fitting; ``on_fitted(kind, effect, model, info)`` is called in
     this process as soon as a model's converged calibration arrives (the report writes the model's
@@ -118,7 +118,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     study record (``study.json`` without file names) and the forces of every converged model by
     label and trial name.  The record does not depend on ``workers``.
     """
-    from ..numerics.parallel import parallel_map
+    from ..numerics.parallel import parallel_map, partial
     from ..numerics.progress import progress
 
     t0 = time.perf_counter()
@@ -139,28 +139,34 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         if key in final:
             announce(key)
     todo = [k for k in models if k not in final]
-    bases = [k for k in todo if _base(k, models) not in todo]
-    rounds = [sorted(bases, key=_expected_cost, reverse=True), [k for k in todo if k not in bases]]
+    chains: dict[str, list] = {}  # per family: the model without an effect first
+    for key in sorted(todo, key=lambda k: k[1] is not None):
+        chains.setdefault(key[0], []).append(key)
+    chains = sorted(chains.values(), key=lambda chain: sum(map(_expected_cost, chain)), reverse=True)
     scored: dict[tuple, tuple] = {}
-    workers = 1 if verbose else workers
+
+    def calibrate_chain(i):
+        done = {}
+        for key in chains[i]:
+            base = _base(key, models)
+            model, info = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
+            done[key] = (model, info)
+            # sent now: the model's folder is written even if a later model of the chain fails
+            partial((key, (model, info), _scores(model, calibration, prediction) if info["success"] else None))
+
     with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
-        for keys in rounds:
-            def job(i, keys=keys):
-                key = keys[i]
-                model, info = _calibrate(key, final.get(_base(key, models)), calibration, max_iter, verbose)
-                return (model, info), (_scores(model, calibration, prediction) if info["success"] else None)
+        def arrived(i, value):
+            key, result, scores = value
+            final[key] = result
+            if scores is not None:
+                scored[key] = scores
+            announce(key)
+            bar.update(1)
 
-            def arrived(i, value, keys=keys):
-                final[keys[i]], scores = value
-                if scores is not None:
-                    scored[keys[i]] = scores
-                announce(keys[i])
-                bar.update(1)
-
-            parallel_map(job, len(keys), workers=workers, on_result=arrived)
+        parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_partial=arrived)
     reused = [k for k in models if k not in scored and final[k][1]["success"]]
     for key, scores in zip(reused, parallel_map(lambda i: _scores(final[reused[i]][0], calibration, prediction),
-                                                len(reused), workers=workers)):
+                                                len(reused), workers=1 if verbose else workers)):
         scored[key] = scores
     forces = {}
     for key in models:
