@@ -37,27 +37,51 @@ def test_parallel_map_keeps_the_order_and_equals_the_serial_map():
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_partial_results_arrive_before_their_job_ends_and_survive_its_failure(workers):
+def test_partial_results_arrive_in_order_before_their_job_ends(workers):
     def job(i):
-        partial(("stage 1", i))
-        parallel_map(lambda k: partial("from a nested map without on_partial: dropped"), 2)
-        partial(("stage 2", i))  # the job's own sink is back after the nested map
-        if i == 2:
-            raise ValueError("job 2 failed after its stages")
+        partial(("stage 1", i, os.getpid()))
+        parallel_map(lambda k: partial("from a nested map without on_partial: dropped"), 2, workers=2)
+        partial(("stage 2", i, os.getpid()))  # the job's own sink is back after the nested map
+        return i
+
+    seen, caller = [], os.getpid()
+
+    def record(i, v):
+        assert os.getpid() == caller, "on_partial ran in a worker"  # (the nested map's children have no sink)
+        seen.append((i, v[:2], v[2]))
+
+    assert parallel_map(job, 3, workers=workers, on_partial=record,
+                        on_result=lambda i, v: seen.append((i, "done", None))) == [0, 1, 2]
+    for i in range(3):
+        assert [what for j, what, _ in seen if j == i] == [("stage 1", i), ("stage 2", i), "done"]
+    assert all(pid != os.getpid() for _, what, pid in seen if what != "done") == (workers == 2)
+    assert parallel_map(lambda i: partial("nobody listens") or i, 2, workers=workers) == [0, 1]
+    partial("outside any map: nothing happens")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failed_jobs_earlier_stages_reach_the_caller(workers):
+    def job(i):
+        if i == 1:
+            partial("stage before the failure")
+            raise ValueError("job 1 failed after its stage")
         return i
 
     seen = []
-    with pytest.raises(ValueError, match="job 2 failed"):
-        parallel_map(job, 3, workers=workers, on_partial=lambda i, v: seen.append((i, v)),
-                     on_result=lambda i, v: seen.append((i, "done")))
-    for i in range(3):
-        mine = [v for j, v in seen if j == i]
-        assert mine[:2] == [("stage 1", i), ("stage 2", i)]  # in order, and before the job's result
-        # a job finishing in the other worker may not have reported when job 2's error ends the map
-        assert mine[2:] == [] if i == 2 else mine[2:] == ["done"] or workers == 2 and mine[2:] == []
-    assert (2, ("stage 2", 2)) in seen  # a failed job's stages still reached the caller
-    assert parallel_map(lambda i: partial("nobody listens") or i, 2, workers=workers) == [0, 1]
-    partial("outside any map: nothing happens")
+    with pytest.raises(ValueError, match="job 1 failed"):
+        parallel_map(job, 2, workers=workers, on_partial=lambda i, v: seen.append((i, v)))
+    assert seen == [(1, "stage before the failure")]
+
+
+def test_a_stage_handed_on_from_a_nested_map_reaches_the_outer_caller():
+    # the inner map's on_partial passes its stages up with partial(): no recursion into itself
+    def outer_job(i):
+        parallel_map(lambda k: partial(("inner", k)), 2, workers=1, on_partial=lambda k, v: partial(v))
+        return i
+
+    seen = []
+    parallel_map(outer_job, 1, workers=1, on_partial=lambda i, v: seen.append(v))
+    assert seen == [("inner", 0), ("inner", 1)]
 
 
 def test_a_worker_runs_nested_maps_serially_and_errors_reach_the_caller():

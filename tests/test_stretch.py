@@ -364,8 +364,9 @@ def test_a_study_keeps_each_converged_model_even_when_a_later_one_fails(monkeypa
     run, announced = _fake_study(monkeypatch, titin_cost=None)
     with pytest.raises(RuntimeError, match="titin calibration failed"):
         run(workers)
-    # Hill's folder is written before Hill + titin (its family's next model) fails
-    assert ("hill", None) in announced and ("hill", "titin") not in announced
+    # Hill's folder is written before Hill + titin (its family's next model) fails, and the other
+    # family (DM) still runs to its end, whatever the number of workers
+    assert sorted(announced) == [("dm", None), ("hill", None)]
 
 
 @pytest.mark.parametrize("titin_cost, starts, kept", [(0.8, ["without the effect's optimum"], 0.8),

@@ -1,9 +1,9 @@
 """Independent solves in parallel worker processes: multistart starts, cross-validation folds, refits.
 
 Workers are forked from the calling process, so they inherit every CasADi function and
-Ipopt solver already built there (nothing is pickled but the index and the result) and
-run exactly the computation the caller would have run: results are identical to a serial
-run, in the same order.  Inside a worker, inside any daemonic process, and in a process
+Ipopt solver already built there (nothing is pickled but the index, the result and the stages
+a job hands over with :func:`partial`) and run exactly the computation the caller would have
+run: results are identical to a serial run, in the same order.  Inside a worker, inside any daemonic process, and in a process
 that runs other Python threads (forking those is unsafe), calls run serially.  Only on
 Linux: elsewhere ``fork`` is missing (Windows) or unsafe after threads have started
 (macOS), and everything runs serially.
@@ -33,8 +33,17 @@ import time
 
 _IN_WORKER = False
 _DEFAULT_WORKERS: int | None = None
-#: where :func:`partial` sends a running job's intermediate results (None: outside a job that wants them)
-_PARTIAL_SINK = None
+#: ``.sink``: where :func:`partial` sends this thread's running job's stages (None: outside a job that
+#: wants them); per thread, since a process with threads maps serially in each of them
+_PARTIAL = threading.local()
+
+
+def _sink():
+    return getattr(_PARTIAL, "sink", None)
+
+
+def _set_sink(sink) -> None:
+    _PARTIAL.sink = sink
 _TOKEN = struct.Struct("<I")
 _FRAME = struct.Struct("<Q")
 _PIPE_TOKENS = 1000  # 4 000 bytes of indices: within one page, the smallest pipe buffer Linux gives
@@ -114,28 +123,28 @@ def partial(value) -> None:
     """Inside job ``i`` of :func:`parallel_map`: hand ``value`` to the caller's ``on_partial(i, value)``
     now, before the job ends (a stage of a long job, kept even if a later stage fails).  Elsewhere, or
     when the caller passed no ``on_partial``, it does nothing."""
-    if _PARTIAL_SINK is not None:
-        _PARTIAL_SINK(value)
+    sink = _sink()
+    if sink is not None:
+        sink(value)
 
 
 def _worker(job, n: int, block: int, tasks: int, results: int, wants_partial: bool) -> None:
     """Take blocks of job indices from ``tasks`` until it is empty, send each result to ``results``."""
-    global _PARTIAL_SINK
     _mark_worker()
+    _set_sink(None)  # never the caller's: a job's stages go to its own map's caller or nowhere
     while True:
         token = os.read(tasks, _TOKEN.size)
         if len(token) < _TOKEN.size:
             return
         first = _TOKEN.unpack(token)[0] * block
         for i in range(first, min(first + block, n)):
-            if wants_partial:
-                _PARTIAL_SINK = lambda value, i=i: _write_all(results, _partial_message(i, value))  # noqa: E731
+            _set_sink((lambda value, i=i: _write_all(results, _partial_message(i, value))) if wants_partial else None)
             try:
                 frame = _message(i, True, job(i))
             except BaseException as exc:
                 frame = _message(i, False, exc)
             finally:
-                _PARTIAL_SINK = None
+                _set_sink(None)
             _write_all(results, frame)
 
 
@@ -156,24 +165,33 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
     ``timing["finished"]`` is set to the ``time.perf_counter()`` when the last job ended.
     ``on_result(i, value)`` runs in this process as each result arrives (a progress bar), and
     ``on_partial(i, value)`` as each intermediate result that job ``i`` sends with :func:`partial`
-    arrives (always before that job's own result).
+    arrives (always before that job's own result; when a job fails, the stages of jobs still running
+    in other workers are not waited for).
     """
-    global _PARTIAL_SINK
     workers = default_workers() if workers is None else int(workers)
     workers = min(workers, n)
     timing = {} if timing is None else timing
     if workers <= 1 or _serial():
         results = []
-        outer = _PARTIAL_SINK  # a serial map inside a job: the job's own partial() must still reach its caller
+        outer = _sink()  # a serial map inside a job: the job's own partial() must still reach its caller
+
+        def stage(i, value):
+            inner = _sink()
+            _set_sink(outer)  # on_partial runs as the caller would: its partial() goes to the caller's caller
+            try:
+                on_partial(i, value)
+            finally:
+                _set_sink(inner)
+
         try:
             for i in range(n):
-                _PARTIAL_SINK = (lambda value, i=i: on_partial(i, value)) if on_partial is not None else None
+                _set_sink((lambda value, i=i: stage(i, value)) if on_partial is not None else None)
                 results.append(job(i))
-                _PARTIAL_SINK = outer
+                _set_sink(outer)
                 if on_result is not None:
                     on_result(i, results[-1])
         finally:
-            _PARTIAL_SINK = outer
+            _set_sink(outer)
         timing["finished"] = time.perf_counter()
         if meanwhile is not None:
             meanwhile()

@@ -146,13 +146,19 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     scored: dict[tuple, tuple] = {}
 
     def calibrate_chain(i):
+        """A family's models in turn, each sent as it is fitted (its folder is written even if a later
+        model of the family fails); a failure ends this family only and is returned, not raised, so
+        that the other families run to their end whatever the number of workers."""
         done = {}
-        for key in chains[i]:
-            base = _base(key, models)
-            model, info = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
-            done[key] = (model, info)
-            # sent now: the model's folder is written even if a later model of the chain fails
-            partial((key, (model, info), _scores(model, calibration, prediction) if info["success"] else None))
+        try:
+            for key in chains[i]:
+                base = _base(key, models)
+                model, info = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
+                done[key] = (model, info)
+                partial((key, (model, info), _scores(model, calibration, prediction) if info["success"] else None))
+        except Exception as exc:  # noqa: BLE001 -- re-raised in the caller once every family has ended
+            return exc
+        return None
 
     with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
         def arrived(i, value):
@@ -163,7 +169,10 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
             announce(key)
             bar.update(1)
 
-        parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_partial=arrived)
+        failures = parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_partial=arrived)
+    for failure in failures:  # the first family's failure, in the families' order
+        if failure is not None:
+            raise failure
     reused = [k for k in models if k not in scored and final[k][1]["success"]]
     for key, scores in zip(reused, parallel_map(lambda i: _scores(final[reused[i]][0], calibration, prediction),
                                                 len(reused), workers=1 if verbose else workers)):
