@@ -49,7 +49,6 @@ def _study_from_nothing() -> float:
 def main(argv=None) -> None:
     from myocal.numerics import compiled, structured
     from myocal.stretch import calibration
-    from myocal.stretch.study import _effect_start
     from myocal.stretch.trials import load_trial
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -93,7 +92,7 @@ def main(argv=None) -> None:
                 print(f"{label}: calibrating...", flush=True)
                 t0 = time.perf_counter()
                 _, info = calibration.fit(kind, trials, effect=effect, max_iter=args.max_iter,
-                                          start=_effect_start((kind, effect), fitted[(kind, None)]))
+                                          start=calibration.effect_start(fitted[(kind, None)][0], effect))
                 total = time.perf_counter() - t0
                 rows.append((label, goal, total, built[-1][0], None, info))
                 built.clear()

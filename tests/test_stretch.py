@@ -314,6 +314,20 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
                  "--stimulation", "0.2", "2.2", "--out", str(tmp_path / "fast_pred.csv")]) == 0
     predicted = np.loadtxt(tmp_path / "fast_pred.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(predicted[:, 1], load_trial(fast, 0.2, 2.2).force_N, atol=0.01)
+    # --start from the study's Hill calibration: the same optimum as the default start, from the base's
+    hill_params = tmp_path / "study" / "hill" / "params.json"
+    warm = tmp_path / "cli_warm"
+    assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
+                 "--trials", *map(str, files), "--start", str(hill_params), "--out", str(warm)]) == 0
+    cold_fit = json.loads((out / "params.json").read_text())
+    warm_fit = json.loads((warm / "params.json").read_text())
+    assert warm_fit["fit"]["start_from"] == str(hill_params) and "start_from" not in cold_fit["fit"]
+    # noise-free trials of a model with the element: from either start the fit is exact
+    assert warm_fit["fit"]["cost"] < 1e-8 and cold_fit["fit"]["cost"] < 1e-8 and warm_fit["effect"] == "titin"
+    # a calibration of another model cannot start this one, and nothing is written
+    assert main(["stretch", "fit", "--model", "dm", "--quiet", "--trials", *map(str, files), "--start", str(hill_params),
+                 "--out", str(tmp_path / "cli_wrong")]) == 2
+    assert not (tmp_path / "cli_wrong").exists()
 
 
 @pytest.mark.slow

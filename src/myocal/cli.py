@@ -385,15 +385,18 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch.calibration import fit
     from .stretch.trials import load_trial
 
-    out = check_output_folder(Path(args.out), args.trials, "stretch-fit")
+    out = check_output_folder(Path(args.out), list(args.trials) + ([args.start] if args.start else []), "stretch-fit")
     if len(set(map(str, args.trials))) != len(args.trials):
         raise InputError("--trials", "a trial is given twice")
     if args.free and len(set(args.free)) != len(args.free):
         raise InputError("--free", "a parameter is named twice")
+    start = _stretch_start(args) if args.start else None
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=args.verbose,
-                      step=args.step, free_names=args.free)
+                      step=args.step, free_names=args.free, start=start)
+    if start is not None:
+        info["start_from"] = str(args.start)
     if not info["success"]:
         path = write_failure(out, info, trials)
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
@@ -404,6 +407,23 @@ def _cmd_stretch_fit(args) -> int:
         print(f"{name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak)")
     print(f"wrote {out}/params.json; open {out}/report.html")
     return 0
+
+
+def _stretch_start(args):
+    """``stretch fit --start``: the start model from an earlier params.json (same model, or without the effect)."""
+    from .reports.stretch import read_params
+    from .stretch.calibration import effect_start
+    from .stretch.simulation import StretchModel
+
+    earlier = read_params(args.start)
+    if earlier.kind != args.model or earlier.effect not in (None, args.effect):
+        label = earlier.kind + (f" + {earlier.effect}" if earlier.effect else "")
+        wanted = args.model + (f" + {args.effect}" if args.effect else "")
+        raise InputError(args.start, f"a {label} calibration cannot start a {wanted} one; expected the {wanted} "
+                                     f"model{' or the ' + args.model + ' model without ' + args.effect if args.effect else ''}")
+    if earlier.effect != args.effect:
+        return effect_start(earlier, args.effect)
+    return StretchModel(earlier.kind, earlier.parameters, earlier.short_length_m, earlier.effect)
 
 
 def _cmd_stretch_study(args) -> int:
@@ -739,6 +759,10 @@ def _add_stretch(sub) -> None:
     q.add_argument("--step", type=_step, default=STEP, help=f"integration step, s, 0.0001 to 0.1 (default {STEP})")
     q.add_argument("--free", nargs="+", metavar="PARAM",
                    help="free parameters (default all of the model's; SEE slack is always free)")
+    q.add_argument("--start", metavar="PARAMS.json",
+                   help="start from an earlier calibration's params.json: of the same model, or of the model "
+                        "without --effect (the effect's parameters then at their table starts; much faster than "
+                        "the default start, as the stretch study does)")
     _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")

@@ -68,6 +68,18 @@ def default_parameters(kind: str, effect: str | None = None) -> dict:
     return _start_values(model, free_table(model))
 
 
+def effect_start(base: StretchModel, effect: str) -> StretchModel:
+    """The start of a calibration of ``base``'s model with ``effect`` at the optimum of ``base`` (a
+    calibration without it): ``base``'s parameters and short length, the effect's own parameters
+    at their table starts.  The nested model's optimum is the natural start of the larger one: the
+    Hill + titin calibration of the shipped trials takes 99 iterations from it, 452 from its default
+    start, to the same optimum."""
+    if base.effect is not None:
+        raise InputError("start", f"the start must be a calibration without an effect, not one with {base.effect!r}")
+    extra = {n: v[0] for n, v in free_parameters(base.kind, effect).items() if n not in base.parameters}
+    return StretchModel(base.kind, {**base.parameters, **extra}, base.short_length_m, effect)
+
+
 def _model(kind: str, effect: str | None) -> MuscleModel:
     try:
         return model_for(kind, effect)
@@ -289,4 +301,4 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     return fitted, info
 
 
-__all__ = ["fit", "free_table", "free_parameters", "default_parameters", "CAT_SOLEUS"]
+__all__ = ["fit", "free_table", "free_parameters", "default_parameters", "effect_start", "CAT_SOLEUS"]

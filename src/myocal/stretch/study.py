@@ -18,22 +18,13 @@ import time
 from typing import Callable
 
 from ..muscle.model import model_for
-from .calibration import fit, free_parameters
+from .calibration import effect_start, fit
 from .metrics import pooled_errors, trial_errors
 from .simulation import StretchModel
 from .trials import Trial
 
 #: the models of the study: (family, effect)
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
-
-
-def _effect_start(key: tuple, base_fit) -> StretchModel:
-    """``key``'s model started from the optimum of the model without its effect (the effect's
-    parameters at their table starts)."""
-    base = base_fit[0]
-    kind, effect = key
-    extra = {n: v[0] for n, v in free_parameters(kind, effect).items() if n not in base.parameters}
-    return StretchModel(kind, {**base.parameters, **extra}, base.short_length_m, effect)
 
 
 def _base(key: tuple, models) -> tuple | None:
@@ -54,7 +45,7 @@ def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose) -> tuple:
     kind, effect = key
     results = []
     if base_fit is not None and base_fit[1]["success"]:
-        warm = fit(kind, calibration, effect=effect, start=_effect_start(key, base_fit), max_iter=max_iter,
+        warm = fit(kind, calibration, effect=effect, start=effect_start(base_fit[0], effect), max_iter=max_iter,
                    verbose=verbose)
         results.append(("without the effect's optimum", warm))
         if warm[1]["success"] and warm[1]["cost"] <= base_fit[1]["cost"]:
