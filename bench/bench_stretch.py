@@ -7,10 +7,11 @@ step reproduces the fitted forces).  A model with an effect is timed twice: from
 start, and from the optimum of the model without the effect, as the study starts it
 (:func:`myocal.stretch.study.run_study`).  Baseline, measured in the same run: CasADi forming the
 same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of the Hessian
-of the Lagrangian), which is what the calibration did before.  Targets of issue 12: Hill <= 20
-s, Hill + titin <= 40 s, DM <= 60 s.  About six minutes on this machine.  ``--max-iter N`` caps
-Ipopt (a quick look at the split; the targets are then not judged); ``--no-baseline`` skips
-CasADi's build.
+of the Lagrangian), which is what the calibration did before, and the Hill calibration with
+its element functions interpreted (``MYOCAL_COMPILE=0``), the baseline of compiling them.  Targets of issue 12: Hill <= 20
+s, Hill + titin <= 40 s, DM <= 60 s, `make stretch` from nothing <= 3 min.  About ten minutes
+on this machine, baselines included.  ``--max-iter N`` caps Ipopt (a quick look at the split; the
+targets are then not judged); ``--no-baseline`` skips CasADi's build, ``--no-study`` the study.
 """
 
 from __future__ import annotations
