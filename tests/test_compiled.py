@@ -90,3 +90,20 @@ def test_the_cache_is_never_relative_to_the_working_folder(monkeypatch, tmp_path
     assert cm.cache_dir() == tmp_path / "myocal" / "compiled"
     monkeypatch.setenv("MYOCAL_CACHE", str(tmp_path / "mine"))
     assert cm.cache_dir() == tmp_path / "mine" / "compiled"
+
+
+def test_an_unwritable_cache_is_reported_once_and_the_process_stays_interpreted(tmp_path, monkeypatch, recwarn):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("MYOCAL_CACHE", str(blocker))
+    monkeypatch.delenv(cm.SWITCH, raising=False)
+    monkeypatch.setattr(cm, "_FAILED", [])
+    fn = _element()
+    if cm.compiler() is None:
+        assert cm.compiled(fn) is fn and not cm.usable()
+        return
+    with pytest.warns(cm.CompileWarning, match="compile cache .*a_file.* cannot be written.*MYOCAL_CACHE"):
+        assert cm.compiled(fn) is fn
+    recwarn.clear()
+    assert cm.compiled(_element("another")) is not None and not cm.usable()
+    assert not [w for w in recwarn if issubclass(w.category, cm.CompileWarning)]

@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from . import __version__
@@ -761,8 +762,10 @@ def _add_stretch(sub) -> None:
                    help="free parameters (default all of the model's; SEE slack is always free)")
     q.add_argument("--start", metavar="PARAMS.json",
                    help="start from an earlier calibration's params.json: of the same model, or of the model "
-                        "without --effect (the effect's parameters then at their table starts; much faster than "
-                        "the default start, as the stretch study does)")
+                        "without --effect (the effect's parameters then at their table starts). From the model "
+                        "without the effect this is how the stretch study starts it, and much faster (Hill + "
+                        "titin: 99 instead of 452 iterations on the shipped trials); a start is no promise of "
+                        "speed otherwise (Hill from its own optimum: 416 iterations)")
     _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")
@@ -944,6 +947,15 @@ def main(argv=None) -> int:
 
     previous_workers = set_default_workers(getattr(args, "workers", None))
     terminal.configure(quiet=getattr(args, "quiet", False))
+    previous_show = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if category.__name__ == "CompileWarning":  # (by name: the CLI does not import CasADi to start)
+            print(f"myocal: warning: {message}", file=sys.stderr)
+        else:
+            previous_show(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
     try:
         code = args.func(args)
     except BrokenPipeError:  # the reader of stdout went away (`| head`): the work is done, stop quietly
@@ -962,6 +974,7 @@ def main(argv=None) -> int:
         print("myocal: interrupted; results of the unfinished step were not written", file=sys.stderr)
         return 130
     finally:
+        warnings.showwarning = previous_show
         set_default_workers(previous_workers)
         terminal.configure(quiet=False)
     return code

@@ -41,6 +41,35 @@ TIMEOUT_S = 300
 _FAILED: list = []
 
 
+class CompileWarning(RuntimeWarning):
+    """Element functions are not compiled (no usable cache, or a failed build): this process evaluates
+    them by CasADi's virtual machine, with the same numbers, slower."""
+
+
+def _give_up(reason: str) -> None:
+    _FAILED.append(reason)
+    warnings.warn(f"{reason}; element functions are evaluated by CasADi's virtual machine instead (the same "
+                  "numbers, slower)", CompileWarning, stacklevel=3)
+
+
+def usable() -> bool:
+    """Whether :func:`compiled` will compile: :func:`enabled`, and the cache folder can be created and
+    written (otherwise one :class:`CompileWarning`, and the rest of the process stays interpreted).  A
+    caller about to fork workers checks it first, so that they do not each warn."""
+    if not enabled():
+        return False
+    folder = cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        _give_up(f"the compile cache {folder} cannot be written ({exc.strerror or exc}; set MYOCAL_CACHE to a "
+                 "writable folder, or MYOCAL_COMPILE=0)")
+        return False
+    return True
+
+
 def cache_dir() -> Path:
     """Where compiled libraries are kept: ``$MYOCAL_CACHE``, else ``$XDG_CACHE_HOME/myocal``, else
     ``~/.cache/myocal`` (relative settings are ignored, as the XDG specification says; without a home
@@ -107,7 +136,7 @@ def _build(source: bytes, library: Path, cc: str, name: str) -> ca.Function:
 
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` (an SX function) compiled to C, or ``fn`` itself where that is off or impossible."""
-    if not enabled():
+    if not usable():
         return fn
     cc = _found_compiler()
     try:
@@ -122,10 +151,8 @@ def compiled(fn: ca.Function) -> ca.Function:
                 library.unlink(missing_ok=True)
         return _build(source, library, cc, fn.name())
     except (OSError, RuntimeError) as exc:
-        _FAILED.append(fn.name())
-        warnings.warn(f"could not compile {fn.name()} ({exc}); this process evaluates its element functions by "
-                      "CasADi's virtual machine instead (the same numbers, slower)", RuntimeWarning, stacklevel=2)
+        _give_up(f"could not compile {fn.name()} ({exc})")
         return fn
 
 
-__all__ = ["compiled", "compiler", "enabled", "cache_dir", "SWITCH"]
+__all__ = ["compiled", "compiler", "enabled", "usable", "cache_dir", "CompileWarning", "SWITCH"]

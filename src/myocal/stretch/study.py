@@ -151,6 +151,9 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
             return exc
         return None
 
+    from ..numerics import compiled
+
+    compiled.usable()  # an unusable compile cache is found (and reported) once, not by every worker
     with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
         def arrived(i, value):
             key, result, scores = value
