@@ -404,6 +404,10 @@ def _cmd_stretch_fit(args) -> int:
               f"no parameters written (see {path})", file=sys.stderr)
         return 3
     doc = write_fit(out, model, info, trials)
+    pooled = doc["pooled_errors"]
+    print(f"converged ({info['status']}, {info['iterations']} iterations, {info['wall_time_s']:.1f} s): pooled RMS "
+          f"{pooled['rms_N']:.2f} N ({pooled['rms_percent_of_peak']:.1f} % of peak)"
+          + (f"; at a bound: {', '.join(info['at_bound'])}" if info.get("at_bound") else ""))
     for name, e in doc["errors"].items():
         print(f"{name}: RMS {e['rms_N']:.2f} N ({e['rms_percent_of_peak']:.1f} % of peak)")
     print(f"wrote {out}/params.json; open {out}/report.html")

@@ -71,6 +71,15 @@ def read_params(path) -> StretchModel:
     return model
 
 
+def _start_text(info: dict) -> str:
+    """Where a calibration started (``fit.start_from``: a params.json; ``fit.start``: a study's choice)."""
+    if info.get("start_from"):
+        return f"the calibration in {info['start_from']}"
+    if info.get("start") == "without the effect's optimum":
+        return "the optimum of the model without the effect (calibrated in the same study)"
+    return "the default (the starts of the model's table)"
+
+
 def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
     """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``
     as one unit."""
@@ -90,23 +99,27 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
            "pooled_errors": pooled_errors(curves), "warnings": [w for t in trials for w in t.warnings]}
     plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
     lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
-             f"{info['wall_time_s']:.1f} s; {info['method']}.", "",
+             f"{info['wall_time_s']:.1f} s; {info['method']}.", "", f"Start: {_start_text(info)}.", "",
              f"Simulating the calibrated model reproduces the fitted forces to "
              f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N.", ""]
     if info.get("at_bound"):
         lines += [f"At a bound (the data push beyond the allowed range): {', '.join(info['at_bound'])}.", ""]
-    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value |", "|---|---|"]
-    lines += [f"| {k} | {v:.5g} |" for k, v in model.parameters.items()] + [f"| short_length_m | {model.short_length_m:.5g} |"]
+    units = {p.name: p.unit for p in model.model.parameters}
+    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value | unit |",
+                                                "|---|---|---|"]
+    lines += [f"| {k} | {v:.5g} | {units.get(k, '')} |" for k, v in model.parameters.items()]
+    lines += [f"| short_length_m | {model.short_length_m:.5g} | m |"]
     lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
     atomic_write_json(out / PARAMS_FILE, doc)
     pooled = doc["pooled_errors"]
-    facts = [("model", label), ("method", str(info["method"])),
+    facts = [("model", label), ("method", str(info["method"])), ("start", _start_text(info)),
              ("on", f"{len(trials)} trials: " + ", ".join(t.name for t in trials)),
              ("RMS error (pooled)", f"{pooled['rms_N']:.2f} N ({pooled['rms_percent_of_peak']:.1f} % of peak)"),
              ("simulation vs fit", f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N"),
              ("at a bound", ", ".join(info.get("at_bound", [])) or "none")]
-    table = Table("Parameters", ["parameter", "value"], [[k, fmt(v, ".5g")] for k, v in model.parameters.items()]
-                  + [["short_length_m", fmt(model.short_length_m, ".5g")]])
+    table = Table("Parameters", ["parameter", "value", "unit"],
+                  [[k, fmt(v, ".5g"), units.get(k, "")] for k, v in model.parameters.items()]
+                  + [["short_length_m", fmt(model.short_length_m, ".5g"), "m"]])
     errors = Table("RMS error per trial", ["trial", "RMS (N)", "% of peak"],
                    [[n, fmt(e["rms_N"], ".2f"), fmt(e["rms_percent_of_peak"], ".1f")] for n, e in per_trial.items()])
     summary = Summary(title=f"Stretch fit: {label} model", facts=facts, tables=[errors, table],

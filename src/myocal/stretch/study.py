@@ -56,10 +56,10 @@ def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose) -> tuple:
 
 def _with_starts(results: list) -> tuple:
     """The best converged of ``(start, (model, info))`` (or the best failed one), with every start's record."""
-    converged = [r for _, r in results if r[1]["success"]]
-    model, info = min(converged or [r for _, r in results], key=lambda r: r[1]["cost"])
-    info = {**info, "starts": [{"start": start, "status": r[1]["status"], "cost": r[1]["cost"]}
-                               for start, r in results]}
+    converged = [(start, r) for start, r in results if r[1]["success"]]
+    start, (model, info) = min(converged or results, key=lambda r: r[1][1]["cost"])
+    info = {**info, "start": start, "starts": [{"start": label, "status": r[1]["status"], "cost": r[1]["cost"]}
+                                               for label, r in results]}
     return model, info
 
 
