@@ -418,7 +418,6 @@ def _stretch_start(args):
     """``stretch fit --start``: the start model from an earlier params.json (same model, or without the effect)."""
     from .reports.stretch import read_params
     from .stretch.calibration import effect_start
-    from .stretch.simulation import StretchModel
 
     earlier = read_params(args.start)
     if earlier.kind != args.model or earlier.effect not in (None, args.effect):
@@ -426,9 +425,7 @@ def _stretch_start(args):
         wanted = args.model + (f" + {args.effect}" if args.effect else "")
         raise InputError(args.start, f"a {label} calibration cannot start a {wanted} one; expected the {wanted} "
                                      f"model{' or the ' + args.model + ' model without ' + args.effect if args.effect else ''}")
-    if earlier.effect != args.effect:
-        return effect_start(earlier, args.effect)
-    return StretchModel(earlier.kind, earlier.parameters, earlier.short_length_m, earlier.effect)
+    return effect_start(earlier, args.effect) if earlier.effect != args.effect else earlier
 
 
 def _cmd_stretch_study(args) -> int:

@@ -3,10 +3,10 @@
 Workers are forked from the calling process, so they inherit every CasADi function and
 Ipopt solver already built there (nothing is pickled but the index, the result and the stages
 a job hands over with :func:`partial`) and run exactly the computation the caller would have
-run: results are identical to a serial run, in the same order.  Inside a worker, inside any daemonic process, and in a process
-that runs other Python threads (forking those is unsafe), calls run serially.  Only on
-Linux: elsewhere ``fork`` is missing (Windows) or unsafe after threads have started
-(macOS), and everything runs serially.
+run: results are identical to a serial run, in the same order.  Inside a worker, inside any
+daemonic process, and in a process that runs other Python threads (forking those is unsafe),
+calls run serially.  Only on Linux: elsewhere ``fork`` is missing (Windows) or unsafe after
+threads have started (macOS), and everything runs serially.
 
 The machinery is deliberately small and has no locks: the job indices wait in a pipe that
 the workers read four bytes at a time (Linux reads of a pipe are atomic with respect to
@@ -33,6 +33,9 @@ import time
 
 _IN_WORKER = False
 _DEFAULT_WORKERS: int | None = None
+_TOKEN = struct.Struct("<I")
+_FRAME = struct.Struct("<Q")
+_PIPE_TOKENS = 1000  # 4 000 bytes of indices: within one page, the smallest pipe buffer Linux gives
 #: ``.sink``: where :func:`partial` sends this thread's running job's stages (None: outside a job that
 #: wants them); per thread, since a process with threads maps serially in each of them
 _PARTIAL = threading.local()
@@ -44,9 +47,6 @@ def _sink():
 
 def _set_sink(sink) -> None:
     _PARTIAL.sink = sink
-_TOKEN = struct.Struct("<I")
-_FRAME = struct.Struct("<Q")
-_PIPE_TOKENS = 1000  # 4 000 bytes of indices: within one page, the smallest pipe buffer Linux gives
 
 
 class WorkerError(RuntimeError):

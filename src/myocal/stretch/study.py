@@ -109,6 +109,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     study record (``study.json`` without file names) and the forces of every converged model by
     label and trial name.  The record does not depend on ``workers``.
     """
+    from ..numerics import compiled
     from ..numerics.parallel import parallel_map, partial
     from ..numerics.progress import progress
 
@@ -150,8 +151,6 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         except Exception as exc:  # noqa: BLE001 -- re-raised in the caller once every family has ended
             return exc
         return None
-
-    from ..numerics import compiled
 
     compiled.usable()  # an unusable compile cache is found (and reported) once, not by every worker
     with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
