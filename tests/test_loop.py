@@ -176,3 +176,62 @@ def test_loop_rejects_bad_inputs(tmp_path):
         run_loop(load_problem(write_problem(tmp_path / "q.toml", tmp_path / "one")), log=lambda *_: None)
     assert "isometric.csv" in str(info.value)
     assert main(["loop", str(tmp_path / "q.toml"), "--out", str(tmp_path / "o")]) == 2
+
+
+def _backward_one_at_a_time(baseline, current, current_cv, added):
+    """The backward pass as defined: each added effect tested in turn against the current model, one
+    refit and cross-validation after the other (the reference for the pass that runs them ahead)."""
+    from myocal.isometric.loop import HELDOUT_ALPHA, _current_values, _refit_subset, cross_validate, \
+        paired_improvement
+
+    decisions = []
+    for name in list(added):
+        if len(added) < 2:
+            break
+        reduced = _refit_subset(baseline, [n for n in added if n != name], _current_values(current))
+        if reduced is None or not reduced.success:
+            decisions.append((name, "kept", None))
+            continue
+        reduced_cv = cross_validate(reduced)
+        test = paired_improvement(reduced_cv, current_cv)
+        removed = reduced_cv["converged"] and test["p_value"] >= HELDOUT_ALPHA
+        decisions.append((name, "removed" if removed else "kept", (reduced.rms_Nm(), reduced_cv["rms_Nm"],
+                                                                   test["t"], test["p_value"])))
+        if removed:
+            added.remove(name)
+            current, current_cv = reduced, reduced_cv
+    return decisions, current, current_cv
+
+
+def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_path):
+    # two effects the data do not have and the one they do: the pass must remove an absent one,
+    # after which the later tests are against the smaller model (their run-ahead refits are redone)
+    from myocal.isometric.effects import make_effect
+    from myocal.isometric.loop import _backward_pass, _current_values, _refit_subset, cross_validate
+
+    data = make_data(tmp_path / "subjects", {"coactivation": 1.0}, "coarse", seed=5)
+    baseline = solve(resolve(load_problem(write_problem(tmp_path / "p.toml", data))), verbose=False)
+    order = ["angle_offset", "coactivation", "activation_deficit"]
+    full = _refit_subset(baseline, order, _current_values(baseline))
+    assert full is not None and full.success
+    full_cv = cross_validate(full)
+    expected, expected_current, expected_cv = _backward_one_at_a_time(baseline, full, full_cv, list(order))
+    assert any(d[1] == "removed" for d in expected[:-1]), expected  # a removal with tests after it
+
+    added, steps = list(order), []
+    current, current_cv = _backward_pass(baseline, full, full_cv, added, steps, lambda *_: None)
+    got = [(s["effect"], "removed" if s["evidence"]["backward_pass"].startswith("removed") else "kept",
+            None if s["rms_after_Nm"] is None else (s["rms_after_Nm"], s["heldout_rms_after_Nm"],
+                                                    s["evidence"]["heldout_paired_t"],
+                                                    s["evidence"]["heldout_p_value"]))
+           for s in steps]
+    assert got == expected
+    assert added == [n for n, what, _ in expected if what != "removed"] + \
+        [n for n in order if n not in {d[0] for d in expected}]
+    np.testing.assert_array_equal(current.x, expected_current.x)
+    assert current_cv["rms_Nm"] == expected_cv["rms_Nm"]
+    # the model kept is whole again: it can be solved and reported like any fit
+    assert {e.name for e in current.ident.effects} == set(added)
+    again = solve(current.ident, verbose=False, x0=current.x)
+    assert again.success and again.cost == pytest.approx(current.cost, rel=1e-9)
+    assert make_effect("coactivation").name in added

@@ -17,7 +17,9 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
+# the two tail probabilities the tests need (chi-square and Student's t survival functions, as
+# scipy.stats computes them): scipy.stats itself is 0.4 s of the loop's serial start-up
+from scipy.special import chdtrc, stdtr
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
@@ -198,7 +200,7 @@ def score_test(result: FitResult, effect) -> dict:
     except np.linalg.LinAlgError:
         statistic = 0.0
     df = testable.shape[1]
-    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(stats.chi2.sf(statistic, df)),
+    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(chdtrc(df, statistic)),
             "aliased": aliased}
 
 
@@ -293,11 +295,17 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
     return best
 
 
-def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult | None:
-    """The declared model with ``effect_names`` added, warm-started from ``values`` (by label)."""
+def _subset(baseline: FitResult, effect_names, values: dict) -> Identification:
+    """The declared model with ``effect_names`` added, its parameters starting at ``values`` (by label)."""
     ident = baseline.ident
     for name in effect_names:
         ident = ident.with_effect(make_effect(name), values)
+    return ident
+
+
+def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult | None:
+    """The declared model with ``effect_names`` added, warm-started from ``values`` (by label)."""
+    ident = _subset(baseline, effect_names, values)
     asm = compiled(ident)
     x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
     return None if x0 is None else solve(ident, verbose=False, x0=x0)
@@ -338,7 +346,7 @@ def paired_improvement(before: dict, after: dict) -> dict:
     mean, sd = float(np.mean(d)), float(np.std(d, ddof=1))
     t = mean / (sd / np.sqrt(d.size)) if sd > 0 else (np.inf if mean > 0 else 0.0)
     return {"mean_weighted_improvement": mean, "t": float(t), "n": int(d.size),
-            "p_value": float(stats.t.sf(t, d.size - 1)) if np.isfinite(t) else 0.0}
+            "p_value": float(stdtr(d.size - 1, -t)) if np.isfinite(t) else 0.0}
 
 
 # ---------------------------------------------------------------------------
@@ -426,14 +434,34 @@ def _choose(trials, leg):
     return best
 
 
+def _without(baseline: FitResult, added: list, name: str, values: dict):
+    """The refit of the model without the added effect ``name`` (warm from ``values``) and its
+    cross-validation (None when the refit failed): one job of the backward pass, in a worker."""
+    reduced = _refit_subset(baseline, [n for n in added if n != name], values)
+    reduced_cv = cross_validate(reduced) if reduced is not None and reduced.success else None
+    if reduced is not None:
+        reduced.ident = reduced.assembly = None  # the worker's copies: the caller rebuilds what it keeps
+    return reduced, reduced_cv
+
+
 def _backward_pass(baseline, current, current_cv, added, steps, log):
     """Greedy forward selection can take an effect early that later ones make redundant: drop each
-    added effect whose removal does not raise the held-out error significantly."""
-    for name in list(added):
+    added effect whose removal does not raise the held-out error significantly.
+
+    The effects are tested one after the other, and a removal changes the model the next ones are
+    tested against.  The refits without each remaining effect are therefore computed together in
+    worker processes on the assumption that none is removed, and again for those still to test
+    after a removal: the same tests as one at a time, in the time of the longest.
+    """
+    order, ahead = list(added), {}
+    for k, name in enumerate(order):
         if len(added) < 2:
             break
+        if name not in ahead:  # the refits without this effect and each one after it, for the current model
+            todo, values = [n for n in order[k:] if n in added], _current_values(current)
+            ahead = dict(zip(todo, parallel_map(lambda i: _without(baseline, added, todo[i], values), len(todo))))
         keep = [n for n in added if n != name]
-        reduced = _refit_subset(baseline, keep, _current_values(current))
+        reduced, reduced_cv = ahead.pop(name)
         if reduced is None or not reduced.success:
             log(f"  backward: without {name} the refit did not converge "
                 f"({'no equilibrium at its start' if reduced is None else reduced.status}); {name} kept")
@@ -443,7 +471,6 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
                           "evidence": {"backward_pass": "kept: the model without it did not converge, so its "
                                                         "removal could not be tested"}})
             continue
-        reduced_cv = cross_validate(reduced)
         test = paired_improvement(reduced_cv, current_cv)
         log(f"  backward: without {name} held-out {reduced_cv['rms_Nm']:.2f} vs {current_cv['rms_Nm']:.2f} N m "
             f"(p = {test['p_value']:.2g})")
@@ -455,7 +482,9 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
                                                         f"significantly once {', '.join(keep)} are in the model",
                                        "heldout_paired_t": test["t"], "heldout_p_value": test["p_value"]}})
             added.remove(name)
-            current, current_cv = reduced, reduced_cv
+            reduced.ident = _subset(baseline, keep, values)  # as the worker built it
+            reduced.assembly = compiled(reduced.ident)
+            current, current_cv, ahead = reduced, reduced_cv, {}  # the later tests are against this model
         else:  # recorded too: that the removal was tested is part of the evidence for keeping it
             steps.append({"effect": name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
                           "rms_after_Nm": reduced.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
