@@ -522,8 +522,15 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         remaining = [n for n in names if n not in added]
         if not remaining:
             break
-        # the score tests are independent: in worker processes (each builds its candidate's NLP there)
-        tests = parallel_map(lambda i: score_test(current, make_effect(remaining[i])), len(remaining))
+        # The score tests are independent: in worker processes (each builds its candidate's NLP there),
+        # except the one of the candidate most likely refitted first (the best of the last round), which
+        # this process runs meanwhile: the NLP it builds is the one the refit needs next.
+        lead = next((r["effect"] for r in (rankings[-1] if rankings else []) if r["effect"] in remaining),
+                    remaining[0])
+        others, here = [n for n in remaining if n != lead], {}
+        tests = parallel_map(lambda i: score_test(current, make_effect(others[i])), len(others),
+                             meanwhile=lambda: here.update(test=score_test(current, make_effect(lead))))
+        tests.insert(remaining.index(lead), here["test"])  # in the candidates' order: ties keep it
         ranked = sorted(tests, key=lambda r: r["p_value"])
         rankings.append(ranked)
         aliased += [{**a, "round": len(rankings)} for r in ranked for a in r.get("aliased", [])]
