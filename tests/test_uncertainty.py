@@ -466,3 +466,72 @@ def test_a_weak_but_resolved_direction_is_judged_by_its_variance_not_by_the_boun
     free = [FreeParameter(f"p{j}", None, None, 1.0, 0.1, 10.0, 1.0) for j in range(n)]
     info = information(J, np.zeros(n), free, np.ones(n), [None] * n, True, 1.0)
     assert info.reasons[0] and not np.isfinite(info.se[0]), (info.se[0], info.reasons[0])
+
+
+def test_the_sparse_total_jacobian_and_information_agree_with_the_dense_ones(noisy):
+    """A large shared fit keeps the total derivative sparse (``DENSE_JACOBIAN_LIMIT``): the same numbers as
+    the dense path, at a fit's optimum and at its start, with points held out and parameters at a bound."""
+    import casadi as ca
+    from myocal.isometric.uncertainty import information
+
+    root, subjects, start = noisy
+    result = solve(resolve(_problem(root, start, subjects, "sparse")), verbose=False)
+    ident, asm = result.ident, result.assembly
+    for x in (result.x, asm.x0):
+        dense, e_dense = total_jacobian(asm, x, ident.free)
+        sparse, e_sparse = total_jacobian(asm, x, ident.free, dense=False)
+        assert isinstance(sparse, ca.DM) and sparse.nnz() < dense.size
+        np.testing.assert_array_equal(np.array(sparse), dense)
+        np.testing.assert_array_equal(e_sparse, e_dense)
+        # by the implicit function theorem: the derivative of the errors along the equilibria
+        scales = np.array([f.scale for f in ident.free])
+        assert np.abs(dense).max() > 0 and np.all(np.isfinite(dense))
+        mask = (np.arange(e_dense.size) % 3 != 0).astype(float)
+        at_bound = [None] * len(ident.free)
+        at_bound[0] = "lower"
+        for declared in (True, False):
+            a = information(dense, e_dense, ident.free, mask, at_bound, declared, None, x[:asm.n_free] * scales)
+            b = information(sparse, e_sparse, ident.free, mask, at_bound, declared, None, x[:asm.n_free] * scales)
+            np.testing.assert_allclose(b.se, a.se, rtol=1e-10, equal_nan=True)
+            np.testing.assert_allclose(b.correlation, a.correlation, rtol=1e-10, atol=1e-12)
+            assert b.reasons == a.reasons and b.identifiable == a.identifiable and b.dof == a.dof
+
+
+def test_the_total_jacobian_is_the_derivative_of_the_forward_solved_errors(noisy):
+    """Finite differences of the errors with every equilibrium solved anew (the forward model): the total
+    derivative the analysis uses, here by central differences in each physical parameter."""
+    from myocal.isometric.identification import equilibrium_start
+
+    root, subjects, start = noisy
+    result = solve(resolve(_problem(root, start, subjects, "fd")), verbose=False)
+    ident, asm = result.ident, result.assembly
+    z = result.x[:asm.n_free]
+    J, _ = total_jacobian(asm, result.x, ident.free, dense=False)
+    J = np.array(J)
+    for j, f in enumerate(ident.free):
+        h = 1e-6 * max(abs(z[j]), 1.0)
+        errors = []
+        for sign in (1, -1):
+            zz = z.copy()
+            zz[j] += sign * h
+            x = equilibrium_start(ident, asm, zz)
+            assert x is not None
+            errors.append(np.asarray(asm.error_fn(x)).ravel())
+        fd = (errors[0] - errors[1]) / (2 * h * f.scale)  # d/d(value) = d/dz / scale
+        np.testing.assert_allclose(J[:, j], fd, rtol=1e-5, atol=1e-6 * np.abs(J).max())
+
+
+def test_a_fit_too_large_for_the_dense_analysis_gets_the_same_standard_errors(noisy, monkeypatch):
+    from myocal.isometric import identification
+
+    root, subjects, start = noisy
+    ident = resolve(_problem(root, start, subjects, "limit"))
+    dense = solve(ident, verbose=False)
+    monkeypatch.setattr(identification, "DENSE_JACOBIAN_LIMIT", 0)
+    sparse = solve(ident, verbose=False, x0=dense.x)
+    for a, b in zip(dense.estimates, sparse.estimates):
+        assert b.value == pytest.approx(a.value, rel=1e-8)
+        assert (a.standard_error is None) == (b.standard_error is None)
+        if a.standard_error is not None:
+            assert b.standard_error == pytest.approx(a.standard_error, rel=1e-6)
+    assert sparse.identifiable == dense.identifiable

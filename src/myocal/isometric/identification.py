@@ -840,21 +840,30 @@ class FitResult:
         return float(np.sqrt(np.mean((pred[mask] - self.measured_Nm[mask]) ** 2)))
 
 
-def total_jacobian(asm: Assembly, x: np.ndarray, free) -> tuple[np.ndarray, np.ndarray]:
+def total_jacobian(asm: Assembly, x: np.ndarray, free, dense: bool = True) -> tuple:
     """Weighted errors and their total derivative with respect to the physical parameters.
 
     The equilibrium lengths are eliminated by the implicit function theorem:
     ``dLce/dz = -(dg/dLce)^-1 dg/dz`` with ``dg/dLce`` diagonal (each equilibrium
-    depends only on its own CE length).
+    depends only on its own CE length).  Every product is sparse (a point's errors depend on the
+    shared parameters and its own subject's, an equilibrium on its muscle's): the dense
+    ``dLce/dz`` of a 1 000-subject fit would be 165 000 x 1 016 numbers.  ``dense=False`` returns
+    the derivative as a sparse CasADi matrix, ``dense=True`` as an array (the same numbers).
     """
     # sparse products in CasADi (not scipy.sparse: its import alone is 70 ms of `myocal fit`)
     Je, Jg = (fn(x) for fn in asm.jacobian_fns)
     nz = asm.n_free
-    Jg_z, diag = np.array(Jg[:, :nz]), np.array(ca.diag(Jg[:, nz:])).ravel()
-    dl_dz = -Jg_z / diag[:, None]
-    J = np.array(Je[:, :nz]) + np.array(ca.mtimes(Je[:, nz:], ca.DM(dl_dz)))
-    J = J / np.array([f.scale for f in free])[None, :]
-    return J, np.asarray(asm.error_fn(x)).ravel()
+    diag = np.array(ca.diag(Jg[:, nz:])).ravel()
+    dl_dz = _divided(-Jg[:, :nz], diag, 0)
+    J = Je[:, :nz] + ca.mtimes(Je[:, nz:], dl_dz)
+    J = _divided(J, np.array([f.scale for f in free]), 1)
+    return (np.array(J) if dense else J), np.asarray(asm.error_fn(x)).ravel()
+
+
+def _divided(M: ca.DM, d: np.ndarray, axis: int) -> ca.DM:
+    """The sparse ``M`` with every nonzero divided by ``d`` of its row (``axis`` 0) or column (1)."""
+    index = np.asarray(M.sparsity().get_triplet()[axis], dtype=np.int64)
+    return ca.DM(M.sparsity(), np.asarray(M.nonzeros()) / d[index]) if index.size else M
 
 
 def start_points(ident: Identification, asm: Assembly):
@@ -964,9 +973,16 @@ def _at_bounds(free, values) -> list:
     return out
 
 
+#: Points x free parameters up to which the analysis forms the dense Jacobian and its Gram matrix
+#: with BLAS (16 MB); beyond, both stay sparse: the dense product grows with the cube of the subjects
+#: of a shared fit (90 points and one strength each: 93 GFLOP at 1 000 subjects).
+DENSE_JACOBIAN_LIMIT = 2_000_000
+
+
 def _analysis(ident: Identification, asm: Assembly, x, mask, at_bound, noise_variance=None) -> Information:
     """Covariance, identifiability and noise at ``x`` (:func:`myocal.isometric.uncertainty.information`)."""
-    J, errors = total_jacobian(asm, x, ident.free)
+    dense = asm.measured.size * asm.n_free <= DENSE_JACOBIAN_LIMIT
+    J, errors = total_jacobian(asm, x, ident.free, dense=dense)
     values = x[:asm.n_free] * _scales(ident.free)
     return information(J, errors, ident.free, mask, at_bound, ident.spec.noise_declared, noise_variance, values)
 

@@ -80,11 +80,24 @@ def _direction(vector: np.ndarray, labels: list) -> dict:
     return {labels[i]: round(float(vector[i]), 4) for i in order if abs(vector[i]) >= SMALL_LOADING}
 
 
-def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bound: list,
+def _gram(J, mask: np.ndarray, scale: np.ndarray, interior: list) -> np.ndarray:
+    """``Jz' Jz`` of the interior columns of ``Jz = diag(mask) J diag(scale)``; ``J`` an array, or a
+    sparse CasADi matrix (a large shared fit), whose product then stays sparse."""
+    if isinstance(J, np.ndarray):
+        Jz = (J * mask[:, None]) * scale[None, :]
+        return Jz[:, interior].T @ Jz[:, interior]
+    import casadi as ca
+
+    Jz = ca.mtimes(ca.mtimes(ca.diag(ca.DM(mask)), J[:, interior]), ca.diag(ca.DM(scale[interior])))
+    return np.array(ca.mtimes(Jz.T, Jz))
+
+
+def information(J, errors: np.ndarray, free, mask: np.ndarray, at_bound: list,
                 noise_declared: bool, noise_variance: float | None = None, values=None) -> Information:
     """The Gauss-Newton covariance, identifiability and noise of a solution.
 
-    ``J``: d(weighted errors)/d(physical parameters); ``errors``: the weighted errors.
+    ``J``: d(weighted errors)/d(physical parameters) (an array, or a sparse CasADi matrix);
+    ``errors``: the weighted errors.
     ``noise_variance``: the ``s^2`` to use when the noise is not declared (default: the
     residual's, ``sum e^2 / (points - interior parameters)``).  ``values``: the physical
     parameter values (needed by log-normal priors, whose information depends on the value).
@@ -92,7 +105,6 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     n = len(free)
     scale = np.array([f.scale for f in free])
     e = errors * mask
-    Jz = (J * mask[:, None]) * scale[None, :]
     interior = [j for j, b in enumerate(at_bound) if b is None]
     dof = int(np.count_nonzero(mask)) - len(interior)
     chi2 = float(e @ e)
@@ -108,7 +120,7 @@ def information(J: np.ndarray, errors: np.ndarray, free, mask: np.ndarray, at_bo
     if not interior or not np.isfinite(s2) or s2 <= 0:
         return result
     labels = [free[j].label for j in interior]
-    Fd = Jz[:, interior].T @ Jz[:, interior] / s2
+    Fd = _gram(J, mask, scale, interior) / s2
     if not np.isfinite(Fd).all():
         for j in interior:
             reasons[j] = "no standard error: the information matrix is not finite (a noise SD near 0?)"
