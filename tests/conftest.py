@@ -1,5 +1,7 @@
+import gc
 import os
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +63,14 @@ def _chromium_browser():
         browser = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
         yield browser
         browser.close()
+    # Playwright's event loop leaves threads behind: asyncio's child watcher ("asyncio-waitpid-N", until
+    # its driver process is reaped) and the idle workers of the loop's default executor ("asyncio_N",
+    # until the closed loop's executor is collected).  While they run, parallel_map refuses to fork (a
+    # process with threads) and every later test in this process would map serially.
+    gc.collect()
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and thread.name.startswith("asyncio"):
+            thread.join(timeout=30)
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@
 import os
 import pickle
 import sys
+import threading
 from pathlib import Path
 from dataclasses import replace
 
@@ -29,6 +30,8 @@ def test_parallel_map_keeps_the_order_and_equals_the_serial_map():
     def job(i):
         return i * i, os.getpid()
 
+    # a thread left behind by an earlier test (Playwright's, say) would make every map serial
+    assert threading.active_count() == 1, f"threads still running: {threading.enumerate()}"
     out = parallel_map(job, 7, workers=2)
     assert [v for v, _ in out] == [i * i for i in range(7)]
     assert any(pid != os.getpid() for _, pid in out)  # it really ran elsewhere
