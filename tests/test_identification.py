@@ -341,3 +341,30 @@ def test_structured_derivatives_equal_casadis_own(problem, effects, template, lo
         ref_e = ca.Function("je", [xs], [ca.jacobian((asm.template or asm).error_fn(xs, *data), xs)])(x)
         assert np.allclose(je, np.asarray(ca.densify(ref_e)), rtol=1e-12, atol=1e-12)
         assert np.allclose(jg, jac, rtol=1e-12, atol=1e-12)
+
+
+def test_a_large_fit_has_its_objective_scaled_for_ipopt_to_the_same_optimum(tmp_path, monkeypatch):
+    """Beyond OBJECTIVE_REFERENCE_POINTS data points Ipopt gets obj_scaling_factor = reference / points (a
+    sum over 90 000 points broke its barrier update); the optimum, cost and standard errors stay those of
+    the unscaled NLP, and a problem file's own obj_scaling_factor wins."""
+    from myocal.isometric import identification
+    from myocal.isometric.identification import _ipopt_options
+
+    subjects = make_subjects(tmp_path / "subjects", noise_sd=2.0, seed=3)
+    start = write_leg_file(tmp_path / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)
+    ident = resolve(load_problem(write_problem(tmp_path / "p.toml", start, subjects)))
+    points = sum(len(s.data) for s in ident.subjects)
+    assert "obj_scaling_factor" not in _ipopt_options(ident, None, False, False)
+    plain = solve(ident, verbose=False)
+    monkeypatch.setattr(identification, "OBJECTIVE_REFERENCE_POINTS", points // 10)
+    assert _ipopt_options(ident, None, False, True)["obj_scaling_factor"] == pytest.approx((points // 10) / points)
+    scaled = solve(resolve(load_problem(tmp_path / "p.toml")), verbose=False)
+    assert plain.success and scaled.success
+    assert scaled.ipopt_options["obj_scaling_factor"] == pytest.approx((points // 10) / points)
+    assert scaled.cost == pytest.approx(plain.cost, rel=1e-8)
+    for a, b in zip(plain.estimates, scaled.estimates):
+        assert b.value == pytest.approx(a.value, rel=1e-5, abs=1e-9)
+        if a.standard_error is not None:
+            assert b.standard_error == pytest.approx(a.standard_error, rel=1e-4)
+    own = resolve(load_problem(write_problem(tmp_path / "q.toml", start, subjects, "obj_scaling_factor = 0.5")))
+    assert _ipopt_options(own, None, False, False)["obj_scaling_factor"] == 0.5

@@ -887,8 +887,21 @@ def start_points(ident: Identification, asm: Assembly):
         yield equilibrium_start(ident, asm, z)
 
 
+#: Data points up to which Ipopt sees the objective as written.  The cost is a sum over the points and
+#: grows with them while the equilibrium constraints do not, and Ipopt's tolerances and adaptive barrier
+#: update are absolute: a shared fit of 1 000 generated subjects (90 000 points) ended in
+#: Restoration_Failed after the barrier parameter had fallen to 1e-10 with the dual infeasibility
+#: still at 1e2.  Beyond this many points the objective is scaled by ``OBJECTIVE_REFERENCE_POINTS /
+#: points`` (Ipopt's ``obj_scaling_factor``; a problem's own [ipopt] setting wins), so that Ipopt
+#: meets the problem of a fit of this size: the 1 000 subjects then converge in 17 iterations.
+OBJECTIVE_REFERENCE_POINTS = 2000
+
+
 def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bool) -> dict:
     options = dict(DEFAULT_IPOPT)
+    points = sum(len(s.data) for s in ident.subjects)
+    if points > OBJECTIVE_REFERENCE_POINTS:
+        options["obj_scaling_factor"] = OBJECTIVE_REFERENCE_POINTS / points
     if not verbose:
         options["print_level"] = 0
     options.update(ident.spec.ipopt)
