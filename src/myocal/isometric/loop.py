@@ -323,13 +323,14 @@ def folds_of(ident: Identification, k: int = FOLDS) -> np.ndarray:
     return fold
 
 
-def cross_validate(result: FitResult, k: int = FOLDS) -> dict:
-    """Held-out errors of every point: refit without its fold (warm start), predict it."""
+def cross_validate(result: FitResult, k: int = FOLDS, meanwhile=None) -> dict:
+    """Held-out errors of every point: refit without its fold (warm start), predict it.  ``meanwhile()``
+    runs in this process while the folds are refitted."""
     fold = folds_of(result.ident, k)
     heldout = np.full(fold.size, np.nan)
     statuses = []
     refits = solve_each(result.ident, [{"x0": result.x, "mask": (fold != f).astype(float), "analyse": False}
-                                       for f in range(k)])
+                                       for f in range(k)], meanwhile=meanwhile)
     for f, r in enumerate(refits):
         statuses.append(r.status)
         heldout[fold == f] = (r.predicted_Nm - r.measured_Nm)[fold == f]
@@ -496,6 +497,15 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
     return current, current_cv
 
 
+def _lead_test(current: FitResult, name: str, into: dict) -> None:
+    """The score test of candidate ``name`` in this process, into ``into[name]``; when it passes, the
+    solver of its refit too.  The NLP it builds is the one the refit of the round's first candidate
+    needs next, which would otherwise be built while the workers wait."""
+    into[name] = score_test(current, make_effect(name))
+    if into[name]["p_value"] < SCORE_ALPHA:
+        prepare_refit(current, make_effect(name))
+
+
 def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=print) -> LoopResult:
     """Fit, analyse, add the best candidate effect while it lowers the held-out error; see the module."""
     start = time.perf_counter()
@@ -515,7 +525,9 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     current = solve(ident, verbose=False)
     if not current.success:
         raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
-    baseline, current_cv = current, cross_validate(current)
+    early = {}  # the lead candidate's score test, run ahead in this process (see _lead_test)
+    baseline, current_cv = current, cross_validate(
+        current, meanwhile=(lambda: _lead_test(current, names[0], early)) if names else None)
     baseline_cv, baseline_analysis = current_cv, residual_analysis(current)
     steps, rankings, added, aliased = [], [], [], []
     for _ in range(max_steps):
@@ -523,14 +535,18 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         if not remaining:
             break
         # The score tests are independent: in worker processes (each builds its candidate's NLP there),
-        # except the one of the candidate most likely refitted first (the best of the last round), which
-        # this process runs meanwhile: the NLP it builds is the one the refit needs next.
-        lead = next((r["effect"] for r in (rankings[-1] if rankings else []) if r["effect"] in remaining),
-                    remaining[0])
-        others, here = [n for n in remaining if n != lead], {}
+        # except the lead's (the candidate most likely refitted first: the best of the last round, if it
+        # passed there), which this process runs meanwhile (in the first round: while the baseline's folds
+        # were refitted)
+        best = next((r for r in (rankings[-1] if rankings else []) if r["effect"] in remaining), None)
+        lead = next(iter(early), None) if not rankings else \
+            best["effect"] if best is not None and best["p_value"] < SCORE_ALPHA else None
+        others = [n for n in remaining if n != lead]
         tests = parallel_map(lambda i: score_test(current, make_effect(others[i])), len(others),
-                             meanwhile=lambda: here.update(test=score_test(current, make_effect(lead))))
-        tests.insert(remaining.index(lead), here["test"])  # in the candidates' order: ties keep it
+                             meanwhile=None if lead is None or lead in early else
+                             lambda: _lead_test(current, lead, early))
+        if lead is not None:
+            tests.insert(remaining.index(lead), early.pop(lead))  # in the candidates' order: ties keep it
         ranked = sorted(tests, key=lambda r: r["p_value"])
         rankings.append(ranked)
         aliased += [{**a, "round": len(rankings)} for r in ranked for a in r.get("aliased", [])]
