@@ -2,6 +2,7 @@ import gc
 import os
 import shutil
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,9 @@ def _chromium_browser():
     for thread in threading.enumerate():
         if thread is not threading.main_thread() and thread.name.startswith("asyncio"):
             thread.join(timeout=30)
+            if thread.is_alive():
+                warnings.warn(f"{thread.name} (Playwright's event loop) still runs: later tests in this process "
+                              "will map serially")
 
 
 @pytest.fixture

@@ -203,11 +203,13 @@ def _backward_one_at_a_time(baseline, current, current_cv, added):
     return decisions, current, current_cv
 
 
-def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_path):
+@pytest.mark.parametrize("workers", [2, 1])
+def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_path, workers):
     # two effects the data do not have and the one they do: the pass must remove an absent one,
     # after which the later tests are against the smaller model (their run-ahead refits are redone)
     from myocal.isometric.effects import make_effect
     from myocal.isometric.loop import _backward_pass, _current_values, _refit_subset, cross_validate
+    from myocal.numerics.parallel import set_default_workers
 
     data = make_data(tmp_path / "subjects", {"coactivation": 1.0}, "coarse", seed=5)
     baseline = solve(resolve(load_problem(write_problem(tmp_path / "p.toml", data))), verbose=False)
@@ -217,9 +219,15 @@ def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_pat
     full_cv = cross_validate(full)
     expected, expected_current, expected_cv = _backward_one_at_a_time(baseline, full, full_cv, list(order))
     assert any(d[1] == "removed" for d in expected[:-1]), expected  # a removal with tests after it
+    # from nothing, as in a loop: the reference's NLPs are not there to be inherited by the workers
+    baseline.ident.forget_extensions()
 
     added, steps = list(order), []
-    current, current_cv = _backward_pass(baseline, full, full_cv, added, steps, lambda *_: None)
+    previous = set_default_workers(workers)  # 1: no worker processes, so no refits ahead
+    try:
+        current, current_cv = _backward_pass(baseline, full, full_cv, added, steps, lambda *_: None)
+    finally:
+        set_default_workers(previous)
     got = [(s["effect"], "removed" if s["evidence"]["backward_pass"].startswith("removed") else "kept",
             None if s["rms_after_Nm"] is None else (s["rms_after_Nm"], s["heldout_rms_after_Nm"],
                                                     s["evidence"]["heldout_paired_t"],
@@ -235,3 +243,31 @@ def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_pat
     again = solve(current.ident, verbose=False, x0=current.x)
     assert again.success and again.cost == pytest.approx(current.cost, rel=1e-9)
     assert make_effect("coactivation").name in added
+
+
+def _decisions(result):
+    return ([[(r["effect"], r["statistic"], r["p_value"]) for r in ranked] for ranked in result.rankings],
+            [(s["effect"], s["accepted"], s["rms_after_Nm"], s["heldout_rms_after_Nm"]) for s in result.steps],
+            result.effects_added, result.final.cost)
+
+
+def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
+    # the score test run ahead in this process (the lead candidate's) and the backward pass's refits run
+    # ahead must not change a decision or a number: serial and parallel runs agree exactly, a repeated
+    # candidate is one candidate, and the tests keep the candidates' order
+    from myocal.numerics.parallel import set_default_workers
+
+    data = make_data(tmp_path / "subjects", {"coactivation": 1.0}, "coarse", seed=5)
+    spec = load_problem(write_problem(tmp_path / "p.toml", data))
+    candidates = ["angle_offset", "coactivation", "activation_deficit"]
+    runs = {}
+    for workers, names in ((2, candidates), (1, candidates), (2, candidates + ["coactivation", "angle_offset"])):
+        previous = set_default_workers(workers)
+        try:
+            runs[workers, len(names)] = _decisions(run_loop(spec, candidates=names, max_steps=2, log=lambda *_: None))
+        finally:
+            set_default_workers(previous)
+    reference = runs[2, 3]
+    assert "coactivation" in reference[2]
+    assert runs[1, 3] == reference and runs[2, 5] == reference
+    assert sorted(e for e, _, _ in reference[0][0]) == sorted(candidates)

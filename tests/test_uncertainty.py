@@ -477,15 +477,23 @@ def test_the_sparse_total_jacobian_and_information_agree_with_the_dense_ones(noi
     root, subjects, start = noisy
     result = solve(resolve(_problem(root, start, subjects, "sparse")), verbose=False)
     ident, asm = result.ident, result.assembly
+    scales = np.array([f.scale for f in ident.free])
+
+    def dense_reference(x):  # the implicit function theorem with dense matrices (the form used before)
+        Je, Jg = (fn(x) for fn in asm.jacobian_fns)
+        nz = asm.n_free
+        dl_dz = -np.array(Jg[:, :nz]) / np.array(ca.diag(Jg[:, nz:])).ravel()[:, None]
+        return (np.array(Je[:, :nz]) + np.array(ca.mtimes(Je[:, nz:], ca.DM(dl_dz)))) / scales[None, :]
+
     for x in (result.x, asm.x0):
         dense, e_dense = total_jacobian(asm, x, ident.free)
         sparse, e_sparse = total_jacobian(asm, x, ident.free, dense=False)
         assert isinstance(sparse, ca.DM) and sparse.nnz() < dense.size
-        np.testing.assert_array_equal(np.array(sparse), dense)
+        reference = dense_reference(x)
+        assert np.abs(reference).max() > 0 and np.all(np.isfinite(reference))
+        # the same numbers to the bit (a signed zero aside: + 0.0 and - 0.0 compare equal)
+        assert np.array_equal(dense, reference) and np.array_equal(np.array(sparse), reference)
         np.testing.assert_array_equal(e_sparse, e_dense)
-        # by the implicit function theorem: the derivative of the errors along the equilibria
-        scales = np.array([f.scale for f in ident.free])
-        assert np.abs(dense).max() > 0 and np.all(np.isfinite(dense))
         mask = (np.arange(e_dense.size) % 3 != 0).astype(float)
         at_bound = [None] * len(ident.free)
         at_bound[0] = "lower"

@@ -893,7 +893,9 @@ def start_points(ident: Identification, asm: Assembly):
 #: Restoration_Failed after the barrier parameter had fallen to 1e-10 with the dual infeasibility
 #: still at 1e2.  Beyond this many points the objective is scaled by ``OBJECTIVE_REFERENCE_POINTS /
 #: points`` (Ipopt's ``obj_scaling_factor``; a problem's own [ipopt] setting wins), so that Ipopt
-#: meets the problem of a fit of this size: the 1 000 subjects then converge in 17 iterations.
+#: meets the problem of a fit of this size: the 1 000 subjects then converge in 17 iterations.  The
+#: points counted are the declared ones (a cross-validation fold fits fewer with the same factor), and
+#: Ipopt's ``tol`` then applies to the scaled problem: the unscaled cost is converged to ``tol / factor``.
 OBJECTIVE_REFERENCE_POINTS = 2000
 
 

@@ -17,13 +17,13 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-# the two tail probabilities the tests need (chi-square and Student's t survival functions, as
-# scipy.stats computes them): scipy.stats itself is 0.4 s of the loop's serial start-up
+# the two tail probabilities the tests need (chi-square and Student's t survival functions, which
+# scipy.stats calls): scipy.stats itself is 0.4 s of the loop's serial start-up
 from scipy.special import chdtrc, stdtr
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
-from ..numerics.parallel import parallel_map
+from ..numerics.parallel import parallel_map, runs_in_parallel
 from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
@@ -200,7 +200,8 @@ def score_test(result: FitResult, effect) -> dict:
     except np.linalg.LinAlgError:
         statistic = 0.0
     df = testable.shape[1]
-    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(chdtrc(df, statistic)),
+    # (a statistic of zero can come out a few ulp below it, where chdtrc gives NaN: the survival is 1)
+    return {"effect": effect.name, "statistic": statistic, "df": df, "p_value": float(chdtrc(df, max(statistic, 0.0))),
             "aliased": aliased}
 
 
@@ -450,16 +451,19 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
     added effect whose removal does not raise the held-out error significantly.
 
     The effects are tested one after the other, and a removal changes the model the next ones are
-    tested against.  The refits without each remaining effect are therefore computed together in
-    worker processes on the assumption that none is removed, and again for those still to test
-    after a removal: the same tests as one at a time, in the time of the longest.
+    tested against.  Where worker processes run, the refits without each remaining effect (each with
+    its cross-validation, one job) are therefore computed together on the assumption that none is
+    removed, and again for those still to test after a removal: the same tests as one at a time.
+    With as many cores as effects they take the time of the longest; a removal costs the refits
+    computed ahead of it.
     """
     order, ahead = list(added), {}
     for k, name in enumerate(order):
         if len(added) < 2:
             break
-        if name not in ahead:  # the refits without this effect and each one after it, for the current model
-            todo, values = [n for n in order[k:] if n in added], _current_values(current)
+        if name not in ahead:  # the refits without this effect (and, in parallel, each one after it)
+            todo = [n for n in order[k:] if n in added] if runs_in_parallel() else [name]
+            values = _current_values(current)
             ahead = dict(zip(todo, parallel_map(lambda i: _without(baseline, added, todo[i], values), len(todo))))
         keep = [n for n in added if n != name]
         reduced, reduced_cv = ahead.pop(name)
@@ -513,7 +517,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     check_subjects(ident)
     for w in (w for s in ident.subjects for w in s.warnings):
         log(f"  warning: {w['file']}: {w['message']}")
-    names = list(candidates or CANDIDATES)
+    names = list(dict.fromkeys(candidates or CANDIDATES))  # each candidate once
     if ident.leg.polynomial_paths() is not None:
         # anatomical paths already vary their moment arms with the angles; an effect that varies gait2d's
         # constant arms has nothing to act on
@@ -527,7 +531,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         raise ConvergenceError(f"the declared model did not converge ({current.status}); nothing to analyse")
     early = {}  # the lead candidate's score test, run ahead in this process (see _lead_test)
     baseline, current_cv = current, cross_validate(
-        current, meanwhile=(lambda: _lead_test(current, names[0], early)) if names else None)
+        current, meanwhile=(lambda: _lead_test(current, names[0], early)) if names and max_steps > 0 else None)
     baseline_cv, baseline_analysis = current_cv, residual_analysis(current)
     steps, rankings, added, aliased = [], [], [], []
     for _ in range(max_steps):

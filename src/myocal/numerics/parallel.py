@@ -75,6 +75,12 @@ def default_workers() -> int:
     return _DEFAULT_WORKERS if _DEFAULT_WORKERS is not None else available_workers()
 
 
+def runs_in_parallel(workers: int | None = None) -> bool:
+    """Whether :func:`parallel_map` with ``workers`` (default: :func:`default_workers`) would use worker
+    processes here, rather than run its jobs one after the other in this process."""
+    return (default_workers() if workers is None else int(workers)) > 1 and not _serial()
+
+
 def _serial() -> bool:
     return (_IN_WORKER or not sys.platform.startswith("linux") or mp.current_process().daemon
             or threading.active_count() > 1)
