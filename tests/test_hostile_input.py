@@ -342,7 +342,7 @@ def test_stretch_predict_out_under_a_file_and_unwritable_places(tmp_path, capsys
     (tmp_path / "afile.txt").write_text("x")
     fails_clearly(capsys, ["stretch", "predict", "--params", str(params), "--trial", str(TRIAL), "--out",
                            str(tmp_path / "afile.txt" / "x.csv")], "is a file, not a folder")
-    fails_clearly(capsys, ["moments", "--out", "/proc/myocal-test"], "cannot be written")
+    fails_clearly(capsys, ["moments", "--out", "/proc/myocal-test"], "cannot be written: no folder can be made in /proc")
 
 
 @pytest.mark.parametrize("doc, fragment", [

@@ -281,6 +281,8 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     doc = write_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study",
                     models=(("hill", None), ("hill", "titin")))
     assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"]
+    saved_study = json.loads((tmp_path / "study" / "study.json").read_text())
+    assert saved_study["myocal_version"] and saved_study["command"]  # provenance, as in every result file
     effect = doc["history_effect"]
     # the data contain the element: adding it must help on both sets, and nearly remove the error
     assert effect["calibration"]["with_N"] < 0.5 * effect["calibration"]["without_N"]

@@ -235,7 +235,8 @@ def check_output_folder(out, inputs=(), kind: str | None = None) -> Path:
     try:  # os.access says yes to root even on read-only or virtual file systems: try it
         os.rmdir(tempfile.mkdtemp(prefix=".myocal-probe.", dir=base))
     except OSError as exc:
-        raise InputError(out, f"cannot be written: {base}: {exc.strerror}") from None
+        raise InputError(out, f"cannot be written: no folder can be made in {base} ({exc.strerror}; a read-only "
+                              "or virtual file system?)") from None
     return out
 
 

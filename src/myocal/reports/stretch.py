@@ -14,6 +14,7 @@ parameter keys are that record's names.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from .. import __version__
@@ -220,6 +221,7 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         commit_item(out, _folder(kind, effect))
 
     doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted, workers)
+    doc = {"myocal_version": __version__, "command": " ".join(sys.argv), **doc}  # as every result file
     doc["warnings"] = [w for t in calibration + prediction for w in t.warnings]
     for label, entry in doc["models"].items():
         if entry["converged"]:
