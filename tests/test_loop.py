@@ -8,6 +8,7 @@ test_angle_offset_is_absorbed_by_free_slack_lengths).
 
 import json
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from myocal.isometric.problem import load_problem
 from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
 
 LEG = load_leg()
+ROOT = Path(__file__).resolve().parents[1]
 OPTIONS = ModelOptions(parallel_elastic=False)
 GRIDS = {
     "coarse": lambda t: posture_grid(t, 5),
@@ -271,3 +273,19 @@ def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
     assert "coactivation" in reference[2]
     assert runs[1, 3] == reference and runs[2, 5] == reference
     assert sorted(e for e, _, _ in reference[0][0]) == sorted(candidates)
+
+
+def test_a_one_candidate_loop_on_the_shipped_subjects_ends_with_the_accepted_model():
+    # the accepted refit's re-solve from its own optimum ends Infeasible_Problem_Detected here (its optimum
+    # lies a few 1e-8 outside a bound): the final model must stay the converged, accepted one
+    from myocal.isometric.loop import LoopResult
+
+    logged = []
+    result: LoopResult = run_loop(load_problem(ROOT / "problems" / "width_slack.toml"), candidates=["angle_offset"],
+                                  log=logged.append)
+    assert result.effects_added == ["angle_offset"]
+    accepted = [s for s in result.steps if s["accepted"]][0]
+    assert result.final.success, result.final.status
+    assert result.final.rms_Nm() == pytest.approx(accepted["rms_after_Nm"], rel=1e-6)
+    assert result.final.rms_Nm() < result.baseline.rms_Nm()
+    assert result.final.information is not None and any(e.standard_error for e in result.final.estimates)

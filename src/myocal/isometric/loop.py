@@ -478,7 +478,8 @@ def _backward_pass(baseline, current, current_cv, added, steps, log):
             continue
         test = paired_improvement(reduced_cv, current_cv)
         log(f"  backward: without {name} held-out {reduced_cv['rms_Nm']:.2f} vs {current_cv['rms_Nm']:.2f} N m "
-            f"(p = {test['p_value']:.2g})")
+            f"(p = {test['p_value']:.2g})" + ("" if reduced_cv["converged"] else
+                                             f"; a fold did not converge: its removal is untestable, {name} kept"))
         if reduced_cv["converged"] and test["p_value"] >= HELDOUT_ALPHA:
             steps.append({"effect": name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
                           "rms_after_Nm": reduced.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
@@ -583,8 +584,14 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         log(f"  accepted {entry['effect']}")
     current, current_cv = _backward_pass(baseline, current, current_cv, added, steps, log)
     if added:
-        # the final model gets the uncertainty analysis of a full fit
-        current = solve(current.ident, verbose=False, x0=current.x)
+        # the final model gets the uncertainty analysis of a full fit, solved again from its optimum; should
+        # that solve fail (an optimum a few 1e-8 outside a bound has sent Ipopt to Infeasible_Problem_Detected),
+        # the accepted refit stays the final model: it converged, and its analysis was made with it
+        again = solve(current.ident, verbose=False, x0=current.x)
+        if again.success:
+            current = again
+        else:
+            log(f"  the final model's re-solve from its optimum ended {again.status}; the accepted refit is kept")
     return LoopResult(baseline, current, baseline_cv, current_cv, baseline_analysis, residual_analysis(current),
                       steps, rankings, added, time.perf_counter() - start, aliased)
 

@@ -166,7 +166,7 @@ def report(doc: dict) -> str:
               f"{loop.ALIAS_COSINE}); they were left out of the score test, the rest was tested:", ""]
         seen = set()
         for a in doc["aliased"]:
-            key = (a["effect"], tuple(sorted(a["direction"])), a["round"])
+            key = (a["effect"], tuple(sorted(a["direction"].items())), a["round"])  # names and loadings
             if key in seen:
                 continue
             seen.add(key)
