@@ -289,3 +289,14 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_ends_with_the_accepted_mod
     assert result.final.rms_Nm() == pytest.approx(accepted["rms_after_Nm"], rel=1e-6)
     assert result.final.rms_Nm() < result.baseline.rms_Nm()
     assert result.final.information is not None and any(e.standard_error for e in result.final.estimates)
+    # the report lists every aliased direction: two of one effect naming the same parameters with other
+    # loadings are two directions
+    from myocal.reports.loop import loop_dict, report
+
+    doc = loop_dict(result)
+    base = {"effect": "optimal_length_scale", "cosine": 0.999, "with": ["fiber_width[soleus]"], "hint": "h", "round": 1}
+    doc["aliased"] = [{**base, "direction": {"a_scale": 1.0, "b_scale": -0.07}},
+                      {**base, "direction": {"b_scale": 1.0, "a_scale": 0.09}},
+                      {**base, "direction": {"a_scale": 1.0, "b_scale": -0.07}}]  # the first again: listed once
+    listed = [line for line in report(doc).splitlines() if line.startswith("- round 1, `optimal_length_scale`")]
+    assert len(listed) == 2, listed
