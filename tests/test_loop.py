@@ -276,8 +276,8 @@ def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
 
 
 def test_a_one_candidate_loop_on_the_shipped_subjects_ends_with_the_accepted_model():
-    # the accepted refit's re-solve from its own optimum ends Infeasible_Problem_Detected here (its optimum
-    # lies a few 1e-8 outside a bound): the final model must stay the converged, accepted one
+    # the accepted refit's re-solve from its own optimum (8 parameters at their bounds) ends
+    # Infeasible_Problem_Detected here: the final model must stay the converged, accepted one
     from myocal.isometric.loop import LoopResult
 
     logged = []

@@ -585,8 +585,10 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     current, current_cv = _backward_pass(baseline, current, current_cv, added, steps, log)
     if added:
         # the final model gets the uncertainty analysis of a full fit, solved again from its optimum; should
-        # that solve fail (an optimum a few 1e-8 outside a bound has sent Ipopt to Infeasible_Problem_Detected),
-        # the accepted refit stays the final model: it converged, and its analysis was made with it
+        # that solve fail, the accepted refit stays the final model: it converged, and its analysis was made
+        # with it.  (From the optimum of a one-candidate loop on the shipped subjects, 8 parameters at their
+        # bounds, the warm solve ends Infeasible_Problem_Detected; from it clipped into the bounds, at its
+        # iteration limit.)
         again = solve(current.ident, verbose=False, x0=current.x)
         if again.success:
             current = again
