@@ -543,9 +543,11 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         # except the lead's (the candidate most likely refitted first: the best of the last round, if it
         # passed there), which this process runs meanwhile (in the first round: while the baseline's folds
         # were refitted)
-        best = next((r for r in (rankings[-1] if rankings else []) if r["effect"] in remaining), None)
-        lead = next(iter(early), None) if not rankings else \
-            best["effect"] if best is not None and best["p_value"] < SCORE_ALPHA else None
+        if rankings:
+            best = next((r for r in rankings[-1] if r["effect"] in remaining), None)
+            lead = best["effect"] if best is not None and best["p_value"] < SCORE_ALPHA else None
+        else:
+            lead = next(iter(early), None)  # tested while the baseline's folds were refitted
         others = [n for n in remaining if n != lead]
         tests = parallel_map(lambda i: score_test(current, make_effect(others[i])), len(others),
                              meanwhile=None if lead is None or lead in early else

@@ -174,10 +174,9 @@ def parallel_map(job, n: int, workers: int | None = None, meanwhile=None, timing
     arrives (always before that job's own result; when a job fails, the stages of jobs still running
     in other workers are not waited for).
     """
-    workers = default_workers() if workers is None else int(workers)
-    workers = min(workers, n)
+    workers = min(default_workers() if workers is None else int(workers), n)
     timing = {} if timing is None else timing
-    if workers <= 1 or _serial():
+    if not runs_in_parallel(workers):
         results = []
         outer = _sink()  # a serial map inside a job: the job's own partial() must still reach its caller
 
