@@ -715,7 +715,9 @@ def compiled(ident: Identification) -> Assembly:
     if "fingerprint" in cache and cache["fingerprint"] != fingerprint:
         cache.clear()  # changed since: its solvers and remembered extensions are stale too
     if cache.get("fingerprint") != fingerprint:
-        cache["assembly"] = assemble(ident)
+        from . import mapped  # (imports this module)
+
+        cache["assembly"] = mapped.assemble_mapped(ident) if mapped.applies(ident) else assemble(ident)
         cache["fingerprint"] = fingerprint
     return cache["assembly"]
 
