@@ -130,8 +130,11 @@ def growth(tmp: Path, sizes) -> None:
     ill-conditioned region (MUMPS reallocating, hundreds of iterations).
     """
     spec = replace(load_problem(PROBLEM), starts=1, ipopt={"tol": 1e-10, "max_iter": 300, "mu_strategy": "adaptive"})
-    print("\ngrowth with subjects (generated, 90 points each; build = assemble + Ipopt solver; one start):")
-    print("  subjects  equilibria   build s  solve s  iterations  status              s/subject  vs 4")
+    from myocal.isometric import mapped
+
+    print("\ngrowth with subjects (generated, 90 points each; build = assemble + Ipopt solver; one start; NLP: "
+          f"one graph of every pair below {mapped.MAPPED_MIN_SUBJECTS} subjects, a template mapped over them from there):")
+    print("  subjects  NLP       equilibria   build s  solve s  iterations  status              s/subject  vs 4")
     base = None
     rows = []
     for n in sizes:
@@ -146,7 +149,8 @@ def growth(tmp: Path, sizes) -> None:
         per = (t_build + t_solve) / n
         base = base or per
         rows.append((n, per / base))
-        print(f"  {n:8d}  {asm.n_lce:10d}  {t_build:8.2f}  {t_solve:7.2f}  {r.iterations:10d}  {r.status:18s}  "
+        kind = "mapped" if mapped.applies(ident) else "expanded"
+        print(f"  {n:8d}  {kind:8s}  {asm.n_lce:10d}  {t_build:8.2f}  {t_solve:7.2f}  {r.iterations:10d}  {r.status:18s}  "
               f"{per:9.4f}  {per / base:4.1f}x", flush=True)
     worst = max(ratio for _, ratio in rows)
     target("time per subject, 4 -> %d subjects" % sizes[-1], "constant (ratio ~1)", f"up to {worst:.1f}x the 4-subject "

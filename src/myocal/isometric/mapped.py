@@ -93,25 +93,27 @@ class _Group:
         return fn.map(len(self.members), "serial")
 
 
-def _in_order(parts: list, index: list, size: int) -> ca.MX:
-    """Rows given group by group (``parts``, each with the global row of each entry) in global order."""
+def _inverse(index: list, size: int) -> list | None:
+    """Where each global row (or column) is among entries given group by group (``index``: each group's
+    global row of each entry, local rows x subjects), or None when they are already in order."""
     order = np.concatenate([np.asarray(i).ravel(order="F") for i in index])
-    stacked = ca.vertcat(*[ca.vec(p) for p in parts])
     if np.array_equal(order, np.arange(size)):
-        return stacked
+        return None
     inverse = np.empty(size, dtype=np.int64)
     inverse[order] = np.arange(size)
-    return stacked[inverse.tolist()]
+    return inverse.tolist()
+
+
+def _in_order(parts: list, index: list, size: int) -> ca.MX:
+    """Rows given group by group (a (local rows x subjects) matrix each) in the fit's order."""
+    stacked, inverse = ca.vertcat(*[ca.vec(p) for p in parts]), _inverse(index, size)
+    return stacked if inverse is None else stacked[inverse]
 
 
 def _columns_in_order(parts: list, index: list, size: int) -> ca.MX:
-    order = np.concatenate([np.asarray(i).ravel(order="F") for i in index])
-    stacked = ca.horzcat(*parts)
-    if np.array_equal(order, np.arange(size)):
-        return stacked
-    inverse = np.empty(size, dtype=np.int64)
-    inverse[order] = np.arange(size)
-    return stacked[:, inverse.tolist()]
+    """Columns given group by group (subject after subject) in the fit's order."""
+    stacked, inverse = ca.horzcat(*parts), _inverse(index, size)
+    return stacked if inverse is None else stacked[:, inverse]
 
 
 def assemble_mapped(ident: Identification) -> Assembly:
