@@ -36,6 +36,7 @@ def _close(a, b, rtol=1e-12):
     ("width_slack_prior.toml", False, True, 2),  # a subject measured in two tasks: two templates
     ("phenomenological.toml", False, False, 2),  # the reference subject has no strength scale of its own
     ("width_slack_calibrated_pee.toml", False, False, 1),  # PEE: antagonists carry force too
+    ("width_slack_anatomical.toml", False, False, 1),  # polynomial muscle paths, scaled to each height
 ])
 def test_mapped_nlp_equals_the_expanded_one(problem, log_priors, mixed, designs):
     ident = resolve(load_problem(ROOT / "problems" / problem))
