@@ -35,9 +35,11 @@ from ..numerics.equilibrium import solve_isometric
 from ..numerics.structured import _nonzeros, _placed, _summed
 from .identification import (Assembly, Identification, _Derivatives, assemble, subject_data, task_weights)
 
-#: Subjects from which a fit without effects is built by :func:`assemble_mapped`.  Below, the
-#: expanded graph is as fast to build (4 subjects: 0.21 s), and the shipped fit and loop keep the
-#: numbers they had (the two NLPs agree to rounding, not to the bit).
+#: Subjects from which a fit without effects is built by :func:`assemble_mapped`.  Below, the expanded
+#: graph builds in a fraction of a second (4 subjects: 0.21 s), and the shipped fit and loop keep their
+#: numbers to the bit: the two NLPs agree to rounding, not to the bit, and built mapped the shipped
+#: fit's optimum agreed to 1e-11 while one random start ended at its iteration limit instead of
+#: converging, and the loop's later rounds went another way.
 MAPPED_MIN_SUBJECTS = 8
 
 
