@@ -31,15 +31,22 @@ def _close(a, b, rtol=1e-12):
     assert np.allclose(a, b, rtol=rtol, atol=rtol * max(np.abs(a).max(initial=0.0), 1e-300)), np.abs(a - b).max()
 
 
-@pytest.mark.parametrize("problem,log_priors,mixed,designs", [
-    ("width_slack.toml", True, False, 1),  # log-normal priors on every positive parameter, shared ones too
-    ("width_slack_prior.toml", False, True, 2),  # a subject measured in two tasks: two templates
-    ("phenomenological.toml", False, False, 2),  # the reference subject has no strength scale of its own
-    ("width_slack_calibrated_pee.toml", False, False, 1),  # PEE: antagonists carry force too
-    ("width_slack_anatomical.toml", False, False, 1),  # polynomial muscle paths, scaled to each height
+@pytest.mark.parametrize("problem,effects,log_priors,mixed,designs", [
+    ("width_slack.toml", (), True, False, 1),  # log-normal priors on every positive parameter, shared ones too
+    ("width_slack_prior.toml", (), False, True, 2),  # a subject measured in two tasks: two templates
+    ("phenomenological.toml", (), False, False, 2),  # the reference subject has no strength scale of its own
+    ("width_slack_calibrated_pee.toml", (), False, False, 1),  # PEE: antagonists carry force too
+    ("width_slack_anatomical.toml", (), False, False, 1),  # polynomial muscle paths, scaled to each height
+    # every candidate effect: per-subject parameters (angle_offset), hooks on the joint ranges
+    ("width_slack.toml", ("activation_deficit", "angle_offset", "passive_joint_moment"), False, True, 2),
+    ("width_slack.toml", ("coactivation", "optimal_length_scale"), True, False, 1),
+    ("width_slack.toml", ("moment_arm_variation",), False, True, 2),  # the path itself, scaled to each height
+    ("width_slack_anatomical.toml", ("activation_deficit",), False, False, 1),
 ])
-def test_mapped_nlp_equals_the_expanded_one(problem, log_priors, mixed, designs):
+def test_mapped_nlp_equals_the_expanded_one(problem, effects, log_priors, mixed, designs):
     ident = resolve(load_problem(ROOT / "problems" / problem))
+    for name in effects:
+        ident = ident.with_effect(make_effect(name))
     if mixed:
         ident = replace(ident, subjects=[ident.subjects[0], _two_tasks(ident.subjects[1]), *ident.subjects[2:]])
     if log_priors:
@@ -66,7 +73,11 @@ def test_mapped_nlp_equals_the_expanded_one(problem, log_priors, mixed, designs)
             for a, b in zip(ours[key](x, p), reference[key](x, p)):
                 _close(a, b)
         J_ours, J_ref = ours["jac_g"](x, p)[1], reference["jac_g"](x, p)[1]
-        assert J_ours.sparsity() == J_ref.sparsity()
+        # the same nonzeros; entries that vanish at a constant posture of the expanded graph (a
+        # (q - mid)^2 - mid^2 at q = 0) are structural in a template, whose postures are data
+        assert J_ref.sparsity().is_subset(J_ours.sparsity())
+        if not effects:
+            assert J_ours.sparsity() == J_ref.sparsity()
         H_ours, H_ref = ours["hess_lag"](x, p, sigma, lam), reference["hess_lag"](x, p, sigma, lam)
         assert H_ours.sparsity().is_triu()
         _close(H_ours, H_ref, rtol=1e-11)
@@ -123,12 +134,28 @@ def test_the_mapped_fit_finds_the_expanded_fits_optimum(generated, monkeypatch):
 
 def test_which_fits_are_mapped(generated, monkeypatch):
     ident = resolve(generated)
-    assert len(ident.subjects) < mapped.MAPPED_MIN_SUBJECTS and not mapped.applies(ident)
-    assert isinstance(compiled(ident).nlp["x"], ca.SX)
-    monkeypatch.setattr(mapped, "MAPPED_MIN_SUBJECTS", 2)
-    assert mapped.applies(ident)
-    # an effect's hooks see the subject and every subject's joint ranges: not one subject's function
     with_effect = ident.with_effect(make_effect("angle_offset"))
-    assert not mapped.applies(with_effect) and isinstance(compiled(with_effect).nlp["x"], ca.SX)
-    with pytest.raises(ValueError, match="without effects"):
-        mapped.assemble_mapped(with_effect)
+    assert len(ident.subjects) < mapped.MAPPED_MIN_SUBJECTS and not mapped.applies(ident)
+    assert isinstance(compiled(ident).nlp["x"], ca.SX) and isinstance(compiled(with_effect).nlp["x"], ca.SX)
+    monkeypatch.setattr(mapped, "MAPPED_MIN_SUBJECTS", 2)
+    again, with_effect = resolve(generated), resolve(generated).with_effect(make_effect("angle_offset"))
+    assert mapped.applies(again) and isinstance(compiled(again).nlp["x"], ca.MX)
+    assert mapped.applies(with_effect) and isinstance(compiled(with_effect).nlp["x"], ca.MX)
+
+
+def test_a_template_with_effects_names_them_and_its_joint_ranges_in_its_structure():
+    """A cohort binds a template to every subject of the same structure: a template with effects (whose
+    hooks see the joint ranges) must not serve a subject of other effects or ranges."""
+    from myocal.isometric.identification import Identification, structure_key
+
+    ident = resolve(load_problem(ROOT / "problems" / "width_slack.toml"))
+    one = replace(ident, subjects=ident.subjects[:1], free=[f for f in ident.free if f.subject in
+                                                           (None, ident.subjects[0].id)])
+    plain = structure_key(one)
+    effect = one.with_effect(make_effect("activation_deficit"))
+    assert structure_key(effect) != plain
+    wider = {j: (lo - 0.1, hi) for j, (lo, hi) in effect.joint_ranges().items()}
+    assert structure_key(replace(effect, ranges=wider)) != structure_key(effect)
+    assert structure_key(replace(one, ranges=wider)) == plain  # no effect: the ranges change nothing
+    assert isinstance(Identification(ident.spec, ident.leg, ident.subjects[:1], one.free, ranges=wider)
+                      .joint_ranges(), dict)

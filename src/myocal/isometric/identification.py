@@ -100,6 +100,9 @@ class Identification:
     subjects: list[Subject]
     free: list[FreeParameter]
     effects: list = field(default_factory=list)  #: candidate effects added to the model
+    #: the joint ranges the effects' hooks see, per joint (lo, hi), rad; None: those of ``subjects``' data
+    #: (a one-subject NLP of a larger fit sees the fit's: :mod:`myocal.isometric.mapped`)
+    ranges: dict | None = None
     #: the assembled NLP and its solvers, built once and reused by every solve of this
     #: identification (starts, folds, warm refits); a ``replace``d copy starts empty
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -136,7 +139,9 @@ class Identification:
         return replace(self, free=free, effects=list(self.effects) + [effect])
 
     def joint_ranges(self) -> dict:
-        """Per joint, the (min, max) joint angle over all data points, rad."""
+        """Per joint, the (min, max) joint angle over all data points, rad (or the ranges given)."""
+        if self.ranges is not None:
+            return dict(self.ranges)
         q = np.vstack([s.data.postures_rad for s in self.subjects])
         return {j: (float(q[:, i].min()), float(q[:, i].max())) for i, j in enumerate(("hip", "knee", "ankle"))}
 
@@ -384,6 +389,7 @@ class _Pairs:
 def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject, factor=None) -> list:
     """The Hill parameter column (CasADi) of every muscle for ``subject``: free values, effects,
     lengths scaled to the subject's height, Fmax by its strength scale."""
+    template = factor is not None
     factor = subject.height_m / ident.leg.height_m if factor is None else factor
     strength = sym.value(STRENGTH_SCALE, None, subject.id, 1.0)
     ranges = ident.joint_ranges()
@@ -391,7 +397,7 @@ def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject, fact
     for muscle in ident.leg.muscles:
         base = muscle.parameters.to_vector()
         values = {n: sym.value(n, muscle.name, subject.id, base[k]) for k, n in enumerate(HILL_PARAMETERS)}
-        ctx = Context(subject=subject, muscle=muscle.name, joint_ranges=ranges)
+        ctx = Context(subject=None if template else subject, muscle=muscle.name, joint_ranges=ranges)
         for e in ident.effects:
             values = e.muscle_parameters(values, sym.effect(e.name, subject.id), ctx)
         for name in LENGTH_PARAMETERS:
@@ -452,7 +458,9 @@ def _task_expressions(ident: Identification, sym: _Symbols, subject: Subject, ta
     effects = ident.effects
     activations = scaled.activations(task)
     j_axis = task.joint_index
-    ctx = Context(subject=subject, task=task, joint_ranges=ranges)
+    # a template's hooks see no subject: its expressions must be every subject's, through the data alone
+    who = None if symbols is not None else subject
+    ctx = Context(subject=who, task=task, joint_ranges=ranges)
     q = measured_q
     for e in effects:
         q = e.true_posture(q, sym.effect(e.name, subject.id), ctx)
@@ -464,7 +472,7 @@ def _task_expressions(ident: Identification, sym: _Symbols, subject: Subject, ta
         agonist = activations[m] > 0
         if not muscle.spans(j_axis) or not (agonist or antagonists_act):
             continue
-        mctx = Context(subject=subject, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
+        mctx = Context(subject=who, task=task, muscle=muscle.name, agonist=agonist, joint_ranges=ranges, q=q)
         r0 = ca.DM(muscle.path.moment_arms)
         lm, r = muscle.path.symbolic(q)
         if symbols is not None:
@@ -475,7 +483,10 @@ def _task_expressions(ident: Identification, sym: _Symbols, subject: Subject, ta
                 if muscle.path.polynomial is not None:
                     raise InputError(ident.spec.path, f"the {e.name} effect varies gait2d's constant moment arms; "
                                                       f"{muscle.name} has an anatomical (polynomial) path")
-                lm, r = e.path(muscle.path.muscle_tendon_length_neutral, r0, q, sym.effect(e.name, subject.id), mctx)
+                L0 = muscle.path.muscle_tendon_length_neutral
+                # a template's leg is at the reference height: its lengths scale with the height factor
+                L0, R0 = (L0, r0) if symbols is None else (symbols.factor * L0, symbols.factor * r0)
+                lm, r = e.path(L0, R0, q, sym.effect(e.name, subject.id), mctx)
             a = e.activation(a, sym.effect(e.name, subject.id), mctx)
         outputs += [ca.SX(a), ca.SX(lm), ca.SX(task.direction * r[j_axis])]
         muscles.append(m)
@@ -557,15 +568,16 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
     prior terms add ``0.5 sum (prior_weight (u - prior_mean_z))^2`` with ``u = z``, or ``u = ln z`` for a
     log-normal prior (``prior_log``).
 
-    ``template=True`` (one subject, no effects): the subject's data (height, postures, moments,
-    weights) are symbols appended to the NLP parameter, so that the same NLP and its solvers serve
-    every subject measured in the same tasks (:func:`bind`); the assembly returned is the one bound
-    to this subject.
+    ``template=True`` (one subject): the subject's data (height, postures, moments, weights) are
+    symbols appended to the NLP parameter, so that the same NLP and its solvers serve every subject
+    measured in the same tasks (:func:`bind`); the assembly returned is the one bound to this subject.
+    Effects' hooks then see no subject (``Context.subject`` is None) and the identification's joint
+    ranges (``Identification.ranges`` for a subject of a larger fit).
     """
     symbols = None
     if template:
-        if len(ident.subjects) != 1 or ident.effects:
-            raise ValueError("a template NLP is built for one subject without effects")
+        if len(ident.subjects) != 1:
+            raise ValueError("a template NLP is built for one subject")
         symbols = _DataSymbols(len(ident.subjects[0].data))
     sym = _Symbols(ident)
     pairs = _Pairs()
@@ -676,13 +688,16 @@ MAX_TEMPLATES = 64
 
 def structure_key(ident: Identification) -> tuple:
     """What a template NLP of a one-subject identification depends on besides the subject's data: the
-    leg and model options, the tasks of its points in order, the free parameters' kind and scale."""
+    leg and model options, the tasks of its points in order, the free parameters' kind and scale, and
+    the effects with the joint ranges their hooks see."""
     import hashlib
 
     subject = ident.subjects[0]
     leg = hashlib.sha256(repr((ident.leg, ident.spec.options)).encode()).hexdigest()
+    effects = (tuple((type(e).__name__, e.name) for e in ident.effects), sorted(ident.joint_ranges().items())) \
+        if ident.effects else ()
     return (leg, tuple((type(t).__name__, t.value) for t in subject.data.tasks),
-            tuple((f.name, f.muscle, f.prior_log, f.scale) for f in ident.free))
+            tuple((f.effect, f.name, f.muscle, f.prior_log, f.scale) for f in ident.free), effects)
 
 
 def compiled_from_template(ident: Identification, templates: dict) -> Assembly:

@@ -17,12 +17,14 @@ derivative Ipopt needs is the template's, formed once (SX, exact) and mapped ove
 
 with ``H_s`` the template's exact Lagrangian Hessian; the selections become constant index lists
 and one sparse summation.  A shared parameter's prior is counted once (at the first subject: its
-weight is zero in the others' copies).  The build is one template per design plus index
-arithmetic, where one expanded graph of every (point, muscle) pair grew faster than the subjects
-(88.8 s to build 1 000 subjects, 0.21 s for 4).  Mathematically the same NLP as the expanded one
-(tested to rounding: ``tests/test_identification.py``); used from :data:`MAPPED_MIN_SUBJECTS`
-subjects on, for fits without effects (an effect's hooks see the subject and every subject's
-joint ranges, so its expressions are not one subject's function of its data).
+weight is zero in the others' copies).  Effects (the loop's candidates) enter every template as in
+the expanded NLP: their shared and per-subject parameters are among each subject's own variables, and
+their hooks see the whole fit's joint ranges (``Identification.ranges``) and no subject (a hook's
+expressions must be every subject's, through its data).  The build is one template per design plus
+index arithmetic, where one expanded graph of every (point, muscle) pair grew faster than the
+subjects (88.8 s to build 1 000 subjects, 0.21 s for 4).  Mathematically the same NLP as the
+expanded one (tested to rounding: ``tests/test_mapped.py``); used from :data:`MAPPED_MIN_SUBJECTS`
+subjects on.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from ..numerics.equilibrium import solve_isometric
 from ..numerics.structured import _nonzeros, _placed, _summed
 from .identification import (Assembly, Identification, _Derivatives, assemble, subject_data, task_weights)
 
-#: Subjects from which a fit without effects is built by :func:`assemble_mapped`.  Below, the expanded
+#: Subjects from which a fit is built by :func:`assemble_mapped`.  Below, the expanded
 #: graph builds in a fraction of a second (4 subjects: 0.21 s), and the shipped fit and loop keep their
 #: numbers to the bit: the two NLPs agree to rounding, not to the bit, and built mapped the shipped
 #: fit's optimum agreed to 1e-11 while one random start ended at its iteration limit instead of
@@ -45,13 +47,14 @@ MAPPED_MIN_SUBJECTS = 8
 
 def applies(ident: Identification) -> bool:
     """Whether ``ident`` is built by :func:`assemble_mapped`."""
-    return not ident.effects and len(ident.subjects) >= MAPPED_MIN_SUBJECTS
+    return len(ident.subjects) >= MAPPED_MIN_SUBJECTS
 
 
 def _design(ident: Identification, subject) -> tuple:
-    """What one subject's template NLP depends on besides its data (the leg and options are the fit's):
-    its tasks in order and the kind and scale of its free parameters."""
-    own = tuple((f.name, f.muscle, f.prior_log, f.scale) for f in ident.free if f.subject in (None, subject.id))
+    """What one subject's template NLP depends on besides its data (the leg, options, effects and joint
+    ranges are the fit's): its tasks in order and the kind and scale of its free parameters."""
+    own = tuple((f.effect, f.name, f.muscle, f.prior_log, f.scale) for f in ident.free
+                if f.subject in (None, subject.id))
     return tuple((type(t).__name__, t.value) for t in subject.data.tasks), own
 
 
@@ -63,7 +66,9 @@ class _Group:
         subjects = [ident.subjects[s] for s in members]
         free_index = {id(f): j for j, f in enumerate(ident.free)}
         own = [[f for f in ident.free if f.subject in (None, s.id)] for s in subjects]
-        one = Identification(ident.spec, ident.leg, [subjects[0]], own[0])
+        # the effects see the whole fit's joint ranges, as in the expanded NLP
+        one = Identification(ident.spec, ident.leg, [subjects[0]], own[0], list(ident.effects),
+                             ranges=ident.joint_ranges())
         self.template = assemble(one, template=True).template
         self.n_local, self.n_pairs = len(own[0]), self.template.n_lce
         self.n_points = len(subjects[0].data)
@@ -122,8 +127,6 @@ def assemble_mapped(ident: Identification) -> Assembly:
     """The identification's NLP and its functions from one template per design, mapped over the
     subjects (module docstring): the same :class:`~myocal.isometric.identification.Assembly` as
     :func:`~myocal.isometric.identification.assemble` gives, variables and rows in the same order."""
-    if ident.effects:
-        raise ValueError("a mapped NLP is built for a fit without effects")
     subjects, n_free = ident.subjects, len(ident.free)
     designs: dict = {}
     for s, subject in enumerate(subjects):
