@@ -137,21 +137,34 @@ def growth(tmp: Path, sizes) -> None:
     print("  subjects  NLP       equilibria   build s  solve s  iterations  status              s/subject  vs 4")
     base = None
     rows = []
-    for n in sizes:
-        folder = synthetic(tmp / f"n{n}", n)
+
+    def one(n, folder):
         t0 = time.perf_counter()
         ident = resolve(spec, [folder])
         asm = compiled(ident)
         _solver(ident, asm, _ipopt_options(ident, None, False, False))
         t_build = time.perf_counter() - t0
         r = solve(ident, verbose=False, workers=1)
-        t_solve = r.wall_time_s
-        per = (t_build + t_solve) / n
+        kind = "mapped" if mapped.applies(ident) else "expanded"
+        return kind, asm.n_lce, t_build, r, (t_build + r.wall_time_s) / n
+
+    for n in sizes:
+        folder = synthetic(tmp / f"n{n}", n)
+        kind, equilibria, t_build, r, per = one(n, folder)
         base = base or per
         rows.append((n, per / base))
-        kind = "mapped" if mapped.applies(ident) else "expanded"
-        print(f"  {n:8d}  {kind:8s}  {asm.n_lce:10d}  {t_build:8.2f}  {t_solve:7.2f}  {r.iterations:10d}  {r.status:18s}  "
-              f"{per:9.4f}  {per / base:4.1f}x", flush=True)
+        print(f"  {n:8d}  {kind:8s}  {equilibria:10d}  {t_build:8.2f}  {r.wall_time_s:7.2f}  {r.iterations:10d}  "
+              f"{r.status:18s}  {per:9.4f}  {per / base:4.1f}x", flush=True)
+    # the smallest set built mapped too (below MAPPED_MIN_SUBJECTS it is not, by default): the mapped build's
+    # own curve, whose fixed cost (one template) weighs most at the fewest subjects
+    smallest, minimum = sizes[0], mapped.MAPPED_MIN_SUBJECTS
+    mapped.MAPPED_MIN_SUBJECTS = 1
+    try:
+        kind, equilibria, t_build, r, per = one(smallest, tmp / f"n{smallest}")
+    finally:
+        mapped.MAPPED_MIN_SUBJECTS = minimum
+    print(f"  {smallest:8d}  {kind:8s}  {equilibria:10d}  {t_build:8.2f}  {r.wall_time_s:7.2f}  {r.iterations:10d}  "
+          f"{r.status:18s}  {per:9.4f}  {per / base:4.1f}x  (built mapped)", flush=True)
     worst = max(ratio for _, ratio in rows)
     target("time per subject, 4 -> %d subjects" % sizes[-1], "constant (ratio ~1)", f"up to {worst:.1f}x the 4-subject "
            "time per subject", worst <= 1.25)
