@@ -65,6 +65,10 @@ def test_mapped_nlp_equals_the_expanded_one(problem, effects, log_priors, mixed,
     rng = np.random.default_rng(3)
     for _ in range(2):
         x = expanded.x0 * (1 + 0.05 * rng.standard_normal(expanded.x0.size))
+        for j, f in enumerate(ident.free):  # effect parameters off neutral, each subject's its own
+            if f.effect:
+                span = f.upper - f.lower if np.isfinite(f.upper - f.lower) else 1.0
+                x[j] = (f.start + rng.uniform(0.05, 0.3) * span) / f.scale
         p = rng.uniform(0.0, 1.5, expanded.nlp["p"].numel())  # the mask, prior weights and means
         sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(expanded.n_lce)
         for a, b in zip(f_ours(x, p), f_ref(x, p)):
@@ -154,8 +158,14 @@ def test_a_template_with_effects_names_them_and_its_joint_ranges_in_its_structur
     plain = structure_key(one)
     effect = one.with_effect(make_effect("activation_deficit"))
     assert structure_key(effect) != plain
+    assert len({structure_key(effect): 1, plain: 2}) == 2  # keys of a dict of templates (the cohort's)
     wider = {j: (lo - 0.1, hi) for j, (lo, hi) in effect.joint_ranges().items()}
     assert structure_key(replace(effect, ranges=wider)) != structure_key(effect)
     assert structure_key(replace(one, ranges=wider)) == plain  # no effect: the ranges change nothing
-    assert isinstance(Identification(ident.spec, ident.leg, ident.subjects[:1], one.free, ranges=wider)
-                      .joint_ranges(), dict)
+    given = Identification(ident.spec, ident.leg, ident.subjects[:1], one.free, ranges=wider)
+    assert given.joint_ranges() == wider
+    # the ranges are part of what the NLP depends on: changed, the NLP is built anew
+    moved = given.with_effect(make_effect("passive_joint_moment"))
+    built = compiled(moved)
+    moved.ranges = effect.joint_ranges()
+    assert compiled(moved) is not built

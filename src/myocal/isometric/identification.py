@@ -694,7 +694,7 @@ def structure_key(ident: Identification) -> tuple:
 
     subject = ident.subjects[0]
     leg = hashlib.sha256(repr((ident.leg, ident.spec.options)).encode()).hexdigest()
-    effects = (tuple((type(e).__name__, e.name) for e in ident.effects), sorted(ident.joint_ranges().items())) \
+    effects = (tuple((type(e).__name__, e.name) for e in ident.effects), tuple(sorted(ident.joint_ranges().items()))) \
         if ident.effects else ()
     return (leg, tuple((type(t).__name__, t.value) for t in subject.data.tasks),
             tuple((f.effect, f.name, f.muscle, f.prior_log, f.scale) for f in ident.free), effects)
@@ -718,7 +718,8 @@ def compiled_from_template(ident: Identification, templates: dict) -> Assembly:
 def _fingerprint(ident: Identification) -> tuple:
     """What the assembled NLP depends on: a change (the object mutated) rebuilds it."""
     spec = ident.spec
-    return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects),
+    ranges = None if ident.ranges is None else tuple(sorted(ident.ranges.items()))
+    return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects), ranges,
             id(ident.leg), spec.options, spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative,
             spec.noise_sd_from_data,
             repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
