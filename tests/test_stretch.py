@@ -395,3 +395,17 @@ def test_a_study_starts_an_effect_from_its_base_and_tries_the_default_if_that_en
     assert [s["start"] for s in titin_fit["starts"]] == starts and titin_fit["cost"] == kept
     assert list(doc["models"]) == ["hill+titin", "hill", "dm"]  # the study's order, whatever finished first
     assert sorted(announced, key=str) == [("dm", None), ("hill", "titin"), ("hill", None)]
+
+
+def test_the_error_table_keeps_one_cell_per_column_whatever_a_trial_file_is_called():
+    """A trial is named after its file; a ``|`` or a line break in that name must not split or end the
+    markdown table's row (noticed in an earlier review: the row got one column too many)."""
+    import re
+
+    from myocal.reports.stretch import error_table
+
+    errors = {"rms_N": 1.0, "rms_percent_of_peak": 2.0, "phases": {}, "stretch_peak": None}
+    lines = error_table({"hill|titin": {"trial|43\nx": errors, "plain": errors}})
+    columns = [len(re.split(r"(?<!\\)\|", line)) for line in lines]
+    assert len(lines) == 4 and len(set(columns)) == 1, lines
+    assert "trial\\|43 x" in lines[2] and "hill\\|titin" in lines[2]

@@ -140,6 +140,12 @@ def write_failure(out: Path, info: dict, trials=()) -> Path:
     return Path(out) / "failure.json"
 
 
+def _cell(text) -> str:
+    """``text`` as one markdown table cell: a trial is named after its file, whose name may hold a ``|``
+    (which would split the cell) or a line break."""
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ").replace("\r", " ")
+
+
 def error_table(per_model: dict) -> list[str]:
     """Markdown rows: per model and trial, RMS (N, % of peak), RMS per phase (N), peaks (N)."""
     lines = ["| model | trial | RMS (N) | % of peak | before stretch | during | after stretch | after deactivation "
@@ -149,7 +155,7 @@ def error_table(per_model: dict) -> list[str]:
             ph, sp = e["phases"], e.get("stretch_peak")
             cells = [f"{ph[k]:.2f}" if k in ph else "-" for k in PHASES]
             peaks = [f"{sp['measured_N']:.2f}", f"{sp['model_N']:.2f}"] if sp else ["-", "-"]
-            lines.append(f"| {label} | {name} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
+            lines.append(f"| {_cell(label)} | {_cell(name)} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
                          + " | ".join(cells + peaks) + " |")
     return lines
 
