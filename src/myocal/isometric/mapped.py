@@ -97,6 +97,7 @@ class _Group:
         return ca.reshape(vector[index.ravel(order="F").tolist()], index.shape[0], index.shape[1])
 
     def mapped(self, fn: ca.Function) -> ca.Function:
+        """A template function evaluated for every subject of the group, one column each."""
         return fn.map(len(self.members), "serial")
 
 
@@ -184,15 +185,15 @@ def assemble_mapped(ident: Identification) -> Assembly:
 
     def hessian():
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", K)
-        values, rows, cols = [], [], []
+        values, upper_rows, upper_cols = [], [], []
         for g, Xg, Pg in zip(groups, X, P):
             hess = g.template.derivatives.hessian()
             gr, gc = _triplets(hess.sparsity_out(0), g.variables, g.variables)
             values.append(_nonzeros(g.mapped(hess)(Xg, Pg, lam_f, g.columns(lam_g, g.pairs))))
-            rows.append(np.minimum(gr, gc))  # the upper triangle, whatever the local order
-            cols.append(np.maximum(gr, gc))
+            upper_rows.append(np.minimum(gr, gc))  # the upper triangle, whatever the local order
+            upper_cols.append(np.maximum(gr, gc))
         # shared parameters' entries (every subject has them) are added
-        H = _summed(ca.vertcat(*values), np.concatenate(rows), np.concatenate(cols), (N, N))
+        H = _summed(ca.vertcat(*values), np.concatenate(upper_rows), np.concatenate(upper_cols), (N, N))
         return ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                            ["triu_hess_gamma_x_x"])
 
