@@ -68,3 +68,13 @@ def test_bad_arguments_fail_clearly(args, tmp_path):
     out = run(*args, "--out", str(tmp_path / "o"))
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
+
+
+def test_loop_help_lists_the_candidate_effects():
+    """`myocal loop --help` names what --candidates takes (the list is made only when the help is shown)."""
+    from myocal.isometric.effects import CANDIDATES
+
+    out = run("loop", "--help")
+    assert out.returncode == 0, out.stderr
+    listed = out.stdout.split("candidate effects (--candidates):")[1]
+    assert all(name in listed for name in CANDIDATES) and len(CANDIDATES) >= 6

@@ -684,7 +684,9 @@ def _add_loop(sub) -> None:
     p.add_argument("problem", help="problem file (problems/*.toml)")
     p.add_argument("--subjects", nargs="+", metavar="DIR", help="override the problem's subjects")
     p.add_argument("--out", help="output folder (default results/<problem name>_loop/)")
-    p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects")
+    p.add_argument("--candidates", nargs="+", metavar="EFFECT", help="restrict the candidate effects (listed "
+                                                                       "below)")
+    p.epilog_from = _candidate_list
     _add_workers_option(p)
     _add_verbosity(p, None)
     p.set_defaults(func=_cmd_loop)
@@ -921,8 +923,26 @@ def _add_params(sub) -> None:
     p.set_defaults(func=_cmd_params)
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose epilog can be made when its help is shown (``epilog_from``): a list that
+    needs a heavy import (the candidate effects import CasADi) then costs the other commands nothing."""
+
+    epilog_from = None
+
+    def format_help(self) -> str:
+        if self.epilog_from is not None:
+            self.epilog = self.epilog_from()
+        return super().format_help()
+
+
+def _candidate_list() -> str:
+    from .isometric.effects import CANDIDATES
+
+    return f"candidate effects (--candidates): {', '.join(CANDIDATES)}"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="myocal",
         description="Build, calibrate and check Hill-type and cross-bridge models of muscle (CasADi, exact "
                     "derivatives).")
