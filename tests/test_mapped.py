@@ -13,7 +13,7 @@ from fitting import make_subjects, write_leg_file, write_problem
 from myocal.body.leg import load_leg
 from myocal.isometric import mapped
 from myocal.isometric.effects import make_effect
-from myocal.isometric.identification import assemble, compiled, resolve, solve
+from myocal.isometric.identification import assemble, compiled, resolve, solve, structure_key
 from myocal.isometric.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +52,8 @@ def test_mapped_nlp_equals_the_expanded_one(problem, effects, log_priors, mixed,
     if log_priors:
         ident = replace(ident, free=[replace(f, prior_mean=np.log(f.start) if f.start > 0 else f.start,
                                              prior_sd=0.2, prior_log=f.start > 0) for f in ident.free])
-    assert len({mapped._design(ident, s) for s in ident.subjects}) == designs
+    ranges = ident.joint_ranges()
+    assert len({structure_key(mapped._one(ident, s, ranges)) for s in ident.subjects}) == designs
     expanded, mine = assemble(ident), mapped.assemble_mapped(ident)
     assert mine.n_lce == expanded.n_lce and mine.n_free == expanded.n_free
     for name in ("lbx", "ubx", "measured", "weights", "point_subject", "pair_muscle"):
@@ -150,7 +151,7 @@ def test_which_fits_are_mapped(generated, monkeypatch):
 def test_a_template_with_effects_names_them_and_its_joint_ranges_in_its_structure():
     """A cohort binds a template to every subject of the same structure: a template with effects (whose
     hooks see the joint ranges) must not serve a subject of other effects or ranges."""
-    from myocal.isometric.identification import Identification, structure_key
+    from myocal.isometric.identification import Identification
 
     ident = resolve(load_problem(ROOT / "problems" / "width_slack.toml"))
     one = replace(ident, subjects=ident.subjects[:1], free=[f for f in ident.free if f.subject in

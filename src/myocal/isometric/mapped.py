@@ -34,8 +34,9 @@ import numpy as np
 
 from ..muscle import hill
 from ..numerics.equilibrium import solve_isometric
-from ..numerics.structured import _nonzeros, _placed, _summed
-from .identification import (Assembly, Identification, _Derivatives, assemble, subject_data, task_weights)
+from ..numerics.structured import _nonzeros, _placed, _summed, _triplets
+from .identification import (Assembly, Identification, _Derivatives, assemble, structure_key, subject_data,
+                             task_weights)
 
 #: Subjects from which a fit is built by :func:`assemble_mapped`.  Below, the expanded
 #: graph builds in a fraction of a second (4 subjects: 0.21 s), and the shipped fit and loop keep their
@@ -50,31 +51,27 @@ def applies(ident: Identification) -> bool:
     return len(ident.subjects) >= MAPPED_MIN_SUBJECTS
 
 
-def _design(ident: Identification, subject) -> tuple:
-    """What one subject's template NLP depends on besides its data (the leg, options, effects and joint
-    ranges are the fit's): its tasks in order and the kind and scale of its free parameters."""
-    own = tuple((f.effect, f.name, f.muscle, f.prior_log, f.scale) for f in ident.free
-                if f.subject in (None, subject.id))
-    return tuple((type(t).__name__, t.value) for t in subject.data.tasks), own
+def _one(ident: Identification, subject, ranges: dict) -> Identification:
+    """``subject``'s part of the fit as a one-subject identification: the shared and its own free
+    parameters, the fit's effects, and the fit's joint ranges for their hooks (as in the expanded NLP).
+    Subjects whose parts have one :func:`~myocal.isometric.identification.structure_key` share a template."""
+    own = [f for f in ident.free if f.subject in (None, subject.id)]
+    return Identification(ident.spec, ident.leg, [subject], own, list(ident.effects), ranges=ranges)
 
 
 class _Group:
     """The subjects of one design: their template and where their variables, parameters and rows are."""
 
-    def __init__(self, ident: Identification, members: list, n_points: int):
+    def __init__(self, ident: Identification, members: list, parts: list, n_points: int):
         self.members = members  #: subject indices, in the fit's order
-        subjects = [ident.subjects[s] for s in members]
         free_index = {id(f): j for j, f in enumerate(ident.free)}
-        own = [[f for f in ident.free if f.subject in (None, s.id)] for s in subjects]
-        # the effects see the whole fit's joint ranges, as in the expanded NLP
-        one = Identification(ident.spec, ident.leg, [subjects[0]], own[0], list(ident.effects),
-                             ranges=ident.joint_ranges())
-        self.template = assemble(one, template=True).template
-        self.n_local, self.n_pairs = len(own[0]), self.template.n_lce
-        self.n_points = len(subjects[0].data)
-        self.free = np.array([[free_index[id(f)] for f in fs] for fs in own], dtype=np.int64).T  # n_local x n
-        self.shared_prior = [f.subject is None for f in own[0]]
-        self.data = np.column_stack([subject_data(one, s) for s in subjects])
+        self.template = assemble(parts[0], template=True).template
+        self.n_local, self.n_pairs = len(parts[0].free), self.template.n_lce
+        self.n_points = len(parts[0].subjects[0].data)
+        # n_local x n
+        self.free = np.array([[free_index[id(f)] for f in part.free] for part in parts], dtype=np.int64).T
+        self.shared_prior = [f.subject is None for f in parts[0].free]
+        self.data = np.column_stack([subject_data(part, part.subjects[0]) for part in parts])
         self.n_points_total = n_points
 
     def place(self, point_offset: np.ndarray, pair_offset: np.ndarray, n_free: int) -> None:
@@ -129,11 +126,13 @@ def assemble_mapped(ident: Identification) -> Assembly:
     subjects (module docstring): the same :class:`~myocal.isometric.identification.Assembly` as
     :func:`~myocal.isometric.identification.assemble` gives, variables and rows in the same order."""
     subjects, n_free = ident.subjects, len(ident.free)
+    ranges = ident.joint_ranges()
+    parts = [_one(ident, subject, ranges) for subject in subjects]
     designs: dict = {}
-    for s, subject in enumerate(subjects):
-        designs.setdefault(_design(ident, subject), []).append(s)
+    for s, part in enumerate(parts):
+        designs.setdefault(structure_key(part), []).append(s)
     n_points = sum(len(s.data) for s in subjects)
-    groups = [_Group(ident, members, n_points) for members in designs.values()]
+    groups = [_Group(ident, members, [parts[s] for s in members], n_points) for members in designs.values()]
     pairs_of = np.zeros(len(subjects), dtype=np.int64)
     for g in groups:
         pairs_of[g.members] = g.n_pairs
@@ -250,12 +249,3 @@ def _joined(parts: list, shape) -> ca.MX:
         gc.append(c)
     return _placed(ca.vertcat(*values), np.concatenate(gr), np.concatenate(gc), shape)
 
-
-def _triplets(sparsity: ca.Sparsity, rows: np.ndarray, cols: np.ndarray) -> tuple:
-    """Global (row, column) of every nonzero of a mapped local matrix (``count`` blocks of ``sparsity``
-    side by side, nonzeros block by block): block ``k``'s local row ``r`` is ``rows[r, k]``, its local
-    column ``c`` is ``cols[c, k]``."""
-    lr, lc = (np.asarray(v, dtype=np.int64) for v in sparsity.get_triplet())
-    count = rows.shape[1]
-    k = np.repeat(np.arange(count), lr.size)
-    return rows[np.tile(lr, count), k], cols[np.tile(lc, count), k]

@@ -112,6 +112,16 @@ def _placed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
     return ca.MX(sp, values[order.tolist()]) if r.size else ca.MX(sp)
 
 
+def _triplets(sparsity: ca.Sparsity, rows: np.ndarray, cols: np.ndarray) -> tuple:
+    """Global (row, column) of every nonzero of a mapped local matrix (``count`` blocks of ``sparsity``
+    side by side, nonzeros block by block, as ``Function.map`` returns them): block ``k``'s local row
+    ``r`` is ``rows[r, k]``, its local column ``c`` is ``cols[c, k]``."""
+    lr, lc = (np.asarray(v, dtype=np.int64) for v in sparsity.get_triplet())
+    count = rows.shape[1]
+    k = np.repeat(np.arange(count), lr.size)
+    return rows[np.tile(lr, count), k], cols[np.tile(lc, count), k]
+
+
 def _summed(values: ca.MX, rows: np.ndarray, cols: np.ndarray, shape) -> ca.MX:
     """The sparse MX matrix of the sums of ``values[k]`` at ``(rows[k], cols[k])``."""
     sparse = _sparse()
@@ -197,19 +207,16 @@ class StructuredNLP:
             jq.append(_nonzeros(DQ))
             for derivative, rows_out, cols_out, offset, nrow in ((dc, jc_r, jc_c, row0, group.n_constraints),
                                                                   (dq, jq_r, jq_c, q0, group.n_outputs)):
-                lr, lc = (np.asarray(v, dtype=np.int64) for v in derivative.sparsity().get_triplet())
-                e = np.arange(group.count)
-                rows_out.append((offset + e[:, None] * nrow + lr[None, :]).ravel())
-                cols_out.append(group.variables[lc[None, :].repeat(group.count, 0), e[:, None]].ravel())
+                rows = offset + nrow * np.arange(group.count)[None, :] + np.arange(nrow)[:, None]
+                global_rows, global_cols = _triplets(derivative.sparsity(), rows, group.variables)
+                rows_out.append(global_rows)
+                cols_out.append(global_cols)
             lc_ = ca.SX.sym("lam_c", group.n_constraints)
             mq = ca.SX.sym("mu_q", group.n_outputs)
             hess = ca.tril(ca.hessian(ca.dot(lc_, c) + ca.dot(mq, q), y)[0])
             hfun = ca.Function(f"{group.function.name()}_hess", [y, d, lc_, mq], [hess])
             hs.append((hfun, hess.sparsity(), row0, q0))
-            hr, hc = (np.asarray(v, dtype=np.int64) for v in hess.sparsity().get_triplet())
-            e = np.arange(group.count)
-            gi = group.variables[hr[None, :].repeat(group.count, 0), e[:, None]].ravel()
-            gj = group.variables[hc[None, :].repeat(group.count, 0), e[:, None]].ravel()
+            gi, gj = _triplets(hess.sparsity(), group.variables, group.variables)
             h_r.append(np.minimum(gi, gj))
             h_c.append(np.maximum(gi, gj))
             row0 += group.count * group.n_constraints
