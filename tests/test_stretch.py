@@ -207,6 +207,9 @@ def test_hill_calibration_on_generated_trials_recovers_known_parameters():
     assert info["status"] == "Solve_Succeeded"
     assert info["simulation_minus_fit_max_N"] < 1e-6  # the simulator reproduces what was fitted
     assert info["cost"] < 1e-10  # noise-free data from the same discrete model
+    # the Hill family's own Ipopt option, recorded with the result
+    assert info["ipopt_options"]["watchdog_shortened_iter_trigger"] == 3
+    assert info["ipopt_options"]["max_iter"] == 500 and info["ipopt_options"]["tol"] == 1e-8
     for name in ("max_isometric_force", "fiber_width", "tendon_slack_length", "max_contraction_velocity",
                  "activation_time", "deactivation_time"):
         assert model.parameters[name] == pytest.approx(truth.parameters[name], rel=1e-3), name
@@ -343,6 +346,7 @@ def test_dm_calibration_on_generated_trials_recovers_rate_constants():
     model, info = fit("dm", trials, start=start, free_names=["max_isometric_force", "f1", "g1", "g3"])
     assert info["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert info["simulation_minus_fit_max_N"] < 1e-6
+    assert "watchdog_shortened_iter_trigger" not in info["ipopt_options"]  # DM keeps Ipopt's default
     for name in ("max_isometric_force", "f1", "g1", "g3", "tendon_slack_length"):
         assert model.parameters[name] == pytest.approx(truth.parameters[name], rel=1e-3), name
 

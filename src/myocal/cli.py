@@ -1007,7 +1007,12 @@ def run() -> None:
     Everything is written and closed when main returns; what is left is freeing CasADi's expression
     graphs node by node (0.1 s after the shipped fit, 3 s after a 256-subject one), which no one waits
     for.  Under a profiler or a tracer (coverage), which write their results at exit, it exits
-    normally.  Library callers use :func:`main`, which returns."""
+    normally.  Library callers use :func:`main`, which returns.  The
+    command keeps freed memory in its heap (:func:`myocal.numerics.memory.keep_freed_memory`: no page
+    faults for MUMPS's work arrays, which it allocates afresh for every factorisation)."""
+    from .numerics.memory import keep_freed_memory
+
+    keep_freed_memory()
     code = main()
     if sys.getprofile() is not None or sys.gettrace() is not None:
         sys.exit(code)

@@ -37,6 +37,7 @@ from scipy import sparse
 from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
+from ..numerics.memory import kept_heap
 from ..numerics.structured import ElementGroup, StructuredNLP
 from ..numerics.progress import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
@@ -235,6 +236,14 @@ IPOPT = {"tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10, "acceptable
 #: MUMPS with the QAMD ordering, which sets the shared parameters' dense rows and columns aside:
 #: the default ordering spends 2 s on the analysis and twice as long per factorization.
 IPOPT["mumps_pivot_order"] = 6
+#: Options of one model family on top of :data:`IPOPT`.  Hill (and Hill + titin): the watchdog
+#: (Ipopt's tentative full step after shortened line-search steps) after 3 shortened steps instead
+#: of 10.  In the flat valley near the optimum the filter rejects the full Newton step time after
+#: time (alpha 1/32-1/128), and the watchdog's full step is what gets through: on the shipped trials
+#: Hill takes 158 iterations instead of 224 to the same optimum (cost equal to 1e-12, parameters to
+#: 1e-8 relative), Hill + titin from Hill's optimum 114.  DM keeps Ipopt's default: it takes 314
+#: iterations instead of 273 with it (its line search rarely shortens a step).
+FAMILY_IPOPT = {"hill": {"watchdog_shortened_iter_trigger": 3}}
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
@@ -274,11 +283,12 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
                 [free[n][2] / s for n, s in zip(names, scale)] + [5.0])
     z_start = [base[n] / s for n, s in zip(names, scale)] + [1.0]
     nlp, lbw, ubw, w0, where = _collocation(model, trials, parameters, start_model, step, z_bounds, z_start)
+    options = {**IPOPT, **FAMILY_IPOPT.get(model.family, {}), "max_iter": max_iter}
     with progress(0 if verbose else max_iter, f"{model.name} calibration", "iteration") as bar:
         solver = nlp.nlpsol("stretch_fit", {"print_time": False, **ipopt_progress(bar, nlp.n, nlp.n_constraints, 0),
-                                            "ipopt": {**IPOPT, "max_iter": max_iter,
-                                                      "print_level": 5 if verbose else 0}})
-        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
+                                            "ipopt": {**options, "print_level": 5 if verbose else 0}})
+        with kept_heap():
+            sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
@@ -289,6 +299,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
             "free": names + ["short_length_m"],
             "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
             "n_variables": nlp.n, "n_constraints": nlp.n_constraints,
+            "ipopt_options": {k: v for k, v in options.items() if k != "sb"},
             "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
                          <= 1e-4 * (free[n][2] - free[n][1])]}
     if info["success"]:
