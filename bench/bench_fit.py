@@ -8,7 +8,8 @@ same run where there is one:
   baseline of ``baseline_scipy.py`` (least_squares + vectorised root finding + 2-point
   finite differences, one start from the declared start);
 - ``myocal fit`` end to end (a new process, report included), the default report figures,
-  ``myocal loop`` on the shipped subjects;
+  ``myocal loop`` on the shipped subjects (three runs, alternating with the same command with freed
+  memory returned to the system, ``MYOCAL_KEEP_HEAP=0``: the baseline of ``myocal.numerics.memory``);
 - time per subject from 4 to 1 000 generated subjects (shared widths and slacks, one
   strength per subject, 90 points each): NLP build and one solve from the declared start.
 
@@ -19,6 +20,8 @@ same run where there is one:
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
 import subprocess
 import sys
@@ -112,13 +115,36 @@ def fit_command(out: Path) -> None:
     target("default fit report figures", "<= 0.5 s", f"{t_default:.2f} s", t_default <= 0.5)
 
 
-def loop_command(out: Path) -> None:
-    t0 = time.perf_counter()
-    run = subprocess.run([MYOCAL, "loop", str(PROBLEM), "--out", str(out / "loop")], check=True,
-                         capture_output=True, text=True)
-    t = time.perf_counter() - t0
-    print(f"\n`myocal loop problems/width_slack.toml` on the shipped subjects: {t:.1f} s")
+def _without_times(value):
+    """A result file's content without its timings (which differ from run to run)."""
+    if isinstance(value, dict):
+        return {k: _without_times(v) for k, v in value.items() if "time" not in k}
+    if isinstance(value, list):
+        return [_without_times(v) for v in value]
+    return value
+
+
+def loop_command(out: Path, runs: int = 3) -> None:
+    """``myocal loop`` on the shipped subjects, ``runs`` times, alternating with the same command with
+    freed memory returned to the system (``MYOCAL_KEEP_HEAP=0``, the baseline of
+    :mod:`myocal.numerics.memory`): medians, and whether loop.json is the same."""
+    times = {"kept": [], "returned": []}
+    documents = {}
+    for _ in range(runs):
+        for label, keep in (("kept", "1"), ("returned", "0")):
+            folder = out / f"loop_{label}"
+            t0 = time.perf_counter()
+            run = subprocess.run([MYOCAL, "loop", str(PROBLEM), "--out", str(folder)], check=True,
+                                 capture_output=True, text=True, env={**os.environ, "MYOCAL_KEEP_HEAP": keep})
+            times[label].append(time.perf_counter() - t0)
+            documents[label] = _without_times(json.loads((folder / "loop.json").read_text()))
+    t, before = statistics.median(times["kept"]), statistics.median(times["returned"])
+    print(f"\n`myocal loop problems/width_slack.toml` on the shipped subjects: {t:.1f} s (median of {runs}; "
+          f"{', '.join(f'{v:.1f}' for v in times['kept'])} s)")
     print("  " + run.stdout.strip().splitlines()[-1])
+    print(f"  with freed memory returned to the system (MYOCAL_KEEP_HEAP=0): {before:.1f} s (median; "
+          f"{', '.join(f'{v:.1f}' for v in times['returned'])} s): {before / t:.2f}x; loop.json "
+          f"{'identical' if documents['kept'] == documents['returned'] else 'DIFFERENT'} apart from timings")
     target("myocal loop, shipped subjects", "<= 20 s wall", f"{t:.1f} s", t <= 20.0)
 
 

@@ -1,17 +1,20 @@
 """Speed of the stretch calibrations (Hill, Hill + titin, DM) on the five 3 mm/s trials.
 
-For each model: building the NLP (states on the backward-Euler grid, the derivatives assembled
-per element by :mod:`myocal.numerics.structured`), Ipopt's iterations and their cost, the
-whole calibration, and the simulator check (the calibrated model simulated at the standard
-step reproduces the fitted forces).  A model with an effect is timed twice: from its default
-start, and from the optimum of the model without the effect, as the study starts it
-(:func:`myocal.stretch.study.run_study`).  Baseline, measured in the same run: CasADi forming the
-same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of the Hessian
-of the Lagrangian), which is what the calibration did before, and the Hill calibration with
-its element functions interpreted (``MYOCAL_COMPILE=0``), the baseline of compiling them.  Targets of issue 12: Hill <= 20
-s, Hill + titin <= 40 s, DM <= 60 s, `make stretch` from nothing <= 3 min.  About ten minutes
-on this machine, baselines included.  ``--max-iter N`` caps Ipopt (a quick look at the split; the
-targets are then not judged); ``--no-baseline`` skips CasADi's build, ``--no-study`` the study.
+For each model: building the NLP (states on the backward-Euler grid, the derivatives assembled per
+element by :mod:`myocal.numerics.structured`), Ipopt's iterations and their cost, the whole
+calibration, and the simulator check (the calibrated model simulated at the standard step
+reproduces the fitted forces). A model with an effect is timed twice: from its default start, and
+from the optimum of the model without the effect, as the study starts it
+(:func:`myocal.stretch.study.run_study`). Baseline, measured in the same run: CasADi forming the
+same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of the Hessian of the
+Lagrangian), which is what the calibration did before, and the Hill calibration with its element
+functions interpreted (``MYOCAL_COMPILE=0``), the baseline of compiling them, and Hill and DM as
+they ran before the Hill family's watchdog option and the kept heap
+(:mod:`myocal.numerics.memory`). Targets of issue 12: Hill <= 20 s, Hill + titin <= 40 s, DM <= 60
+s, `make stretch` from nothing <= 3 min. About fifteen minutes on this machine, baselines included.
+``--max-iter N`` caps Ipopt (a quick look at the split; the targets are then not judged);
+``--no-baseline`` skips CasADi's build, ``--no-study`` the study, ``--no-previous`` the
+calibrations as before.
 """
 
 from __future__ import annotations
@@ -56,6 +59,8 @@ def main(argv=None) -> None:
     parser.add_argument("--max-iter", type=int, default=1000)
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--no-study", action="store_true", help="skip the end-to-end study")
+    parser.add_argument("--no-previous", action="store_true",
+                        help="skip the calibrations as they ran before the Hill option and the kept heap")
     args = parser.parse_args(argv)
     trials = [load_trial(p) for p in TRIALS]
     built = []
@@ -111,6 +116,25 @@ def main(argv=None) -> None:
             else:
                 os.environ[compiled.SWITCH] = previous
         built.clear()
+        # baseline of the Hill family's Ipopt option and of the kept heap, measured in the same run: the
+        # calibrations as they ran before both (Ipopt's default watchdog, freed memory returned)
+        previous_rows = []
+        if not args.no_previous:
+            import contextlib
+
+            family, kept = dict(calibration.FAMILY_IPOPT), calibration.kept_heap
+            calibration.FAMILY_IPOPT.clear()
+            calibration.kept_heap = contextlib.nullcontext
+            try:
+                for kind in ("hill", "dm"):
+                    print(f"{kind}: calibrating as before (default watchdog, freed memory returned)...", flush=True)
+                    t0 = time.perf_counter()
+                    _, info = calibration.fit(kind, trials, max_iter=args.max_iter)
+                    previous_rows.append((kind, time.perf_counter() - t0, info))
+                    built.clear()
+            finally:
+                calibration.FAMILY_IPOPT.update(family)
+                calibration.kept_heap = kept
     finally:
         structured.StructuredNLP.__init__ = original_init
     study_s = None if args.no_study else _study_from_nothing()
@@ -130,6 +154,11 @@ def main(argv=None) -> None:
           f"{(interpreted_s - hill[3]) / max(interpreted['iterations'], 1):.3f} s/iteration incl. build share); "
           f"compiled: {hill[2]:.1f} s, {interpreted_s / hill[2]:.2f}x faster, cost difference "
           f"{abs(interpreted['cost'] - hill[5]['cost']):.1e}")
+    for kind, seconds, info in previous_rows:
+        now = next(r for r in rows if r[0] == kind)
+        print(f"  {kind} as before (Ipopt's default watchdog, freed memory returned to the system): {seconds:.1f} s, "
+              f"{info['iterations']} iterations; now {now[2]:.1f} s, {now[5]['iterations']} iterations: "
+              f"{seconds / now[2]:.2f}x; cost difference {abs(info['cost'] - now[5]['cost']):.1e}")
     if study_s is not None:
         print(f"  `myocal stretch study` as `make stretch` runs it, from an empty output folder and compile cache: "
               f"{study_s:.1f} s")

@@ -65,3 +65,13 @@ def test_keep_freed_memory_lasts_for_the_process_through_kept_heap_blocks():
     """)
     held = float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
     assert held > 150
+
+
+@glibc
+def test_myocal_keep_heap_0_turns_it_off(monkeypatch):
+    monkeypatch.setenv(memory.SWITCH, "0")
+    with memory.kept_heap():
+        assert not memory.kept()
+        assert _freed_block_stays_mb() < 50
+    assert not memory.keep_freed_memory()
+    assert not memory.kept()

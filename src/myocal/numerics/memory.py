@@ -9,19 +9,24 @@ alternated).  Where the memory comes from does not change the arithmetic: the it
 same to the last digit.
 
 Only glibc's allocator is tuned (``mallopt``: no ``mmap`` for large blocks, the heap trimmed only
-beyond :data:`TRIM_THRESHOLD`); with another C library (macOS, Windows, musl) nothing changes.
+beyond :data:`TRIM_THRESHOLD`); with another C library (macOS, Windows, musl) nothing changes,
+nor with ``MYOCAL_KEEP_HEAP=0`` in the environment (:data:`SWITCH`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import os
 
 #: glibc's mallopt parameters (malloc.h) and their defaults
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
 _DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_MAX = 128 * 1024, 65536
 #: free memory at the top of the heap beyond this is returned to the system even while kept (bytes)
 TRIM_THRESHOLD = 1 << 30
+
+#: the environment variable that turns it off ("0")
+SWITCH = "MYOCAL_KEEP_HEAP"
 
 _depth = 0  #: kept_heap blocks entered and not left (keep_freed_memory: one that is never left)
 
@@ -42,7 +47,7 @@ def _glibc():
 def _enter() -> bool:
     global _depth
     libc = _glibc()
-    if libc is None:
+    if libc is None or os.environ.get(SWITCH, "").strip() == "0":
         return False
     if _depth == 0:
         libc.mallopt(_M_MMAP_MAX, 0)
@@ -84,4 +89,4 @@ def kept() -> bool:
     return _depth > 0
 
 
-__all__ = ["kept_heap", "keep_freed_memory", "kept", "TRIM_THRESHOLD"]
+__all__ = ["kept_heap", "keep_freed_memory", "kept", "TRIM_THRESHOLD", "SWITCH"]
