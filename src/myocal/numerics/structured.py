@@ -193,16 +193,21 @@ class StructuredNLP:
             C, Q = group.function.map(group.count, "serial")(Y, D)
             gs.append(ca.vec(C))
             qs.append(ca.vec(Q))
-            fast = self._element(group.function)
-            C, Q = (C, Q) if fast is group.function else fast.map(group.count, "serial")(Y, D)
-            fast_gs.append(ca.vec(C))
-            fast_qs.append(ca.vec(Q))
             y = ca.SX.sym("y", group.n_local)
             d = ca.SX.sym("d", group.function.size1_in(1))
             c, q = group.function(y, d)
             dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
-            jac = ca.Function(f"{group.function.name()}_jac", [y, d], [dc, dq])
-            DC, DQ = self._element(jac).map(group.count, "serial")(Y, D)
+            name = group.function.name()
+            # one function per output, as the solver evaluates them: a call computes every output of its
+            # function, and the objective needs only the outputs, the constraints only c, the gradient
+            # only dq, the constraint Jacobian only dc (each output the same operations as before, so
+            # the same numbers to the bit)
+            fast_c, fast_q, jac_c, jac_q = (
+                self._element(ca.Function(f"{name}{suffix}", [y, d], [expression])).map(group.count, "serial")(Y, D)
+                for suffix, expression in (("_c", c), ("_q", q), ("_jac_c", dc), ("_jac_q", dq)))
+            fast_gs.append(ca.vec(fast_c))
+            fast_qs.append(ca.vec(fast_q))
+            DC, DQ = jac_c, jac_q
             jc.append(_nonzeros(DC))
             jq.append(_nonzeros(DQ))
             for derivative, rows_out, cols_out, offset, nrow in ((dc, jc_r, jc_c, row0, group.n_constraints),
