@@ -73,7 +73,7 @@ def effect_start(base: StretchModel, effect: str) -> StretchModel:
     """The start of a calibration of ``base``'s model with ``effect`` at the optimum of ``base`` (a
     calibration without it): ``base``'s parameters and short length, the effect's own parameters
     at their table starts.  The nested model's optimum is the natural start of the larger one: the
-    Hill + titin calibration of the shipped trials takes 99 iterations from it, 452 from its default
+    Hill + titin calibration of the shipped trials takes 114-167 iterations from it, 439 from its default
     start, to the same optimum."""
     if base.effect is not None:
         raise InputError("start", f"the start must be a calibration without an effect, not one with {base.effect!r}")
