@@ -116,9 +116,10 @@ def fit_command(out: Path) -> None:
 
 
 def _without_times(value):
-    """A result file's content without its timings (which differ from run to run)."""
+    """A result file's content without its timings (which differ from run to run) and its command line
+    (which names the output folder)."""
     if isinstance(value, dict):
-        return {k: _without_times(v) for k, v in value.items() if "time" not in k}
+        return {k: _without_times(v) for k, v in value.items() if "time" not in k and k != "command"}
     if isinstance(value, list):
         return [_without_times(v) for v in value]
     return value
