@@ -20,6 +20,7 @@ calibrations as before.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -50,10 +51,39 @@ def _study_from_nothing() -> float:
         return time.perf_counter() - t0
 
 
+#: the calibrations as they ran before the Hill family's watchdog option and the kept heap, in a new
+#: process whose allocator is left as glibc sets it (the setting cannot be undone in this one)
+AS_BEFORE = """
+import json, sys, time
+from myocal.stretch import calibration
+from myocal.stretch.trials import load_trial
+trials = [load_trial(p) for p in sys.argv[2:]]
+calibration.FAMILY_IPOPT.clear()
+fitted = {}
+for kind, effect in (("hill", None), ("hill", "titin"), ("dm", None)):
+    start = calibration.effect_start(fitted["hill"], effect) if effect else None
+    t0 = time.perf_counter()
+    model, info = calibration.fit(kind, trials, effect=effect, start=start, max_iter=int(sys.argv[1]))
+    fitted.setdefault(kind, model)
+    label = kind + (f" + {effect}, from the {kind} optimum" if effect else "")
+    print(json.dumps([label, time.perf_counter() - t0, info["iterations"], info["cost"]]), flush=True)
+"""
+
+
+def _as_before(max_iter: int) -> list:
+    """(label, seconds, iterations, cost) of Hill, Hill + titin from its optimum and DM as they ran before."""
+    print("hill, hill + titin, dm: calibrating as before (default watchdog, freed memory returned)...", flush=True)
+    run = subprocess.run([sys.executable, "-c", AS_BEFORE, str(max_iter), *map(str, TRIALS)], check=True,
+                         capture_output=True, text=True, env={**os.environ, "MYOCAL_KEEP_HEAP": "0"})
+    return [json.loads(line) for line in run.stdout.splitlines() if line.startswith("[")]
+
+
 def main(argv=None) -> None:
-    from myocal.numerics import compiled, structured
+    from myocal.numerics import compiled, memory, structured
     from myocal.stretch import calibration
     from myocal.stretch.trials import load_trial
+
+    memory.keep_freed_memory()  # as the myocal command runs
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-iter", type=int, default=1000)
@@ -116,27 +146,9 @@ def main(argv=None) -> None:
             else:
                 os.environ[compiled.SWITCH] = previous
         built.clear()
-        # baseline of the Hill family's Ipopt option and of the kept heap, measured in the same run: the
-        # calibrations as they ran before both (Ipopt's default watchdog, freed memory returned)
-        previous_rows = []
-        if not args.no_previous:
-            import contextlib
-
-            family, kept = dict(calibration.FAMILY_IPOPT), calibration.kept_heap
-            calibration.FAMILY_IPOPT.clear()
-            calibration.kept_heap = contextlib.nullcontext
-            try:
-                for kind in ("hill", "dm"):
-                    print(f"{kind}: calibrating as before (default watchdog, freed memory returned)...", flush=True)
-                    t0 = time.perf_counter()
-                    _, info = calibration.fit(kind, trials, max_iter=args.max_iter)
-                    previous_rows.append((kind, time.perf_counter() - t0, info))
-                    built.clear()
-            finally:
-                calibration.FAMILY_IPOPT.update(family)
-                calibration.kept_heap = kept
     finally:
         structured.StructuredNLP.__init__ = original_init
+    previous_rows = [] if args.no_previous else _as_before(args.max_iter)
     study_s = None if args.no_study else _study_from_nothing()
     print(f"\nstretch calibrations, 5 trials at 3 mm/s ({sum(t.time_s.size for t in trials)} samples):")
     print("  model                                 variables  build s  CasADi build s  ratio  iterations  s/iteration  total s  status"
@@ -154,11 +166,11 @@ def main(argv=None) -> None:
           f"{(interpreted_s - hill[3]) / max(interpreted['iterations'], 1):.3f} s/iteration incl. build share); "
           f"compiled: {hill[2]:.1f} s, {interpreted_s / hill[2]:.2f}x faster, cost difference "
           f"{abs(interpreted['cost'] - hill[5]['cost']):.1e}")
-    for kind, seconds, info in previous_rows:
-        now = next(r for r in rows if r[0] == kind)
-        print(f"  {kind} as before (Ipopt's default watchdog, freed memory returned to the system): {seconds:.1f} s, "
-              f"{info['iterations']} iterations; now {now[2]:.1f} s, {now[5]['iterations']} iterations: "
-              f"{seconds / now[2]:.2f}x; cost difference {abs(info['cost'] - now[5]['cost']):.1e}")
+    for label, seconds, iterations, cost in previous_rows:
+        now = next(r for r in rows if r[0] == label)
+        print(f"  {label} as before (Ipopt's default watchdog, freed memory returned to the system): {seconds:.1f} s, "
+              f"{iterations} iterations; now {now[2]:.1f} s, {now[5]['iterations']} iterations: "
+              f"{seconds / now[2]:.2f}x; cost difference {abs(cost - now[5]['cost']):.1e}")
     if study_s is not None:
         print(f"  `myocal stretch study` as `make stretch` runs it, from an empty output folder and compile cache: "
               f"{study_s:.1f} s")

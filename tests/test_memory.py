@@ -1,77 +1,77 @@
-"""Freed memory kept in the heap while large NLPs are solved (myocal.numerics.memory).
+"""glibc's allocator tuned to keep freed memory in the heap (myocal.numerics.memory).
 
-What it must do is observable in the process's resident memory: a large block freed inside
-``kept_heap`` stays resident (the next factorisation reuses it), and is returned once the block is
-left.  glibc only; elsewhere the functions do nothing, and these tests are skipped.
+What it must do is observable in a process's resident memory: a large block written and freed
+stays resident once :func:`keep_freed_memory` has run (the next factorisation reuses it), and is
+returned to the system otherwise.  The setting is for the whole process, so each test runs in a
+new one.  glibc on Linux only; elsewhere the function does nothing, and these tests are skipped.
 """
 
+import os
 import subprocess
 import sys
 import textwrap
 
-import numpy as np
 import pytest
 
 from myocal.numerics import memory
 
-glibc = pytest.mark.skipif(memory._glibc() is None or not sys.platform.startswith("linux"),
-                           reason="glibc's allocator (mallopt) on Linux only")
+pytestmark = pytest.mark.skipif(memory._glibc() is None or not sys.platform.startswith("linux"),
+                                reason="glibc's allocator (mallopt) on Linux only")
 
+CHILD = """
+    import os, sys
+    sys.path[:0] = {path!r}
+    import numpy as np
+    from myocal.numerics import memory
 
-def _resident_mb() -> float:
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * 4096 / 2 ** 20
-
-
-def _freed_block_stays_mb() -> float:
-    """Resident memory still held after a 200 MB block is written and freed."""
-    before = _resident_mb()
-    block = np.ones(25_000_000)
-    del block
-    return _resident_mb() - before
-
-
-@glibc
-def test_a_freed_block_stays_resident_inside_kept_heap_and_is_returned_after():
-    assert _freed_block_stays_mb() < 50  # glibc's default: a block this large is unmapped when freed
-    with memory.kept_heap():
-        assert memory.kept()
-        assert _freed_block_stays_mb() > 150
-        with memory.kept_heap():  # nested: leaving the inner block keeps the memory
-            pass
-        assert memory.kept()
-    assert not memory.kept()
-    assert _freed_block_stays_mb() < 50
-
-
-@glibc
-def test_keep_freed_memory_lasts_for_the_process_through_kept_heap_blocks():
-    # in a child process: the setting is for the rest of the process (what the myocal command does)
-    code = textwrap.dedent(f"""
-        import sys
-        sys.path[:0] = {sys.path!r}
-        import numpy as np
-        from myocal.numerics import memory
-        def resident():
-            return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2 ** 20
-        assert memory.keep_freed_memory()
-        with memory.kept_heap():
-            pass
-        assert memory.kept()
+    def held_mb():
+        # resident memory still held after a 200 MB block is written and freed
+        page = os.sysconf("SC_PAGE_SIZE")
+        resident = lambda: int(open("/proc/self/statm").read().split()[1]) * page / 2 ** 20
         before = resident()
         block = np.ones(25_000_000)
         del block
-        print(resident() - before)
+        return resident() - before
+
+"""
+
+
+def _child(body: str, **env) -> str:
+    code = textwrap.dedent(CHILD.format(path=sys.path)) + textwrap.dedent(body)
+    environment = {k: v for k, v in os.environ.items() if k not in memory.USER_SETTINGS + (memory.SWITCH,)}
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**environment, **env})
+    assert run.returncode == 0, run.stderr
+    return run.stdout.split()
+
+
+def test_a_freed_block_is_returned_by_default_and_stays_resident_once_tuned():
+    before, tuned, kept, after, again = _child("""
+        before = held_mb()
+        print(before, memory.keep_freed_memory(), memory.kept(), held_mb(), memory.keep_freed_memory())
     """)
-    held = float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout)
-    assert held > 150
+    assert float(before) < 50  # glibc's default: a block this large is unmapped when freed
+    assert (tuned, kept, again) == ("True", "True", "True")
+    assert float(after) > 150
 
 
-@glibc
-def test_myocal_keep_heap_0_turns_it_off(monkeypatch):
-    monkeypatch.setenv(memory.SWITCH, "0")
-    with memory.kept_heap():
-        assert not memory.kept()
-        assert _freed_block_stays_mb() < 50
-    assert not memory.keep_freed_memory()
-    assert not memory.kept()
+@pytest.mark.parametrize("env", [{memory.SWITCH: "0"}, {"MALLOC_ARENA_MAX": "2"},
+                                 {"GLIBC_TUNABLES": "glibc.malloc.mmap_max=8"}])
+def test_the_switch_and_the_users_own_settings_leave_the_allocator_alone(env):
+    tuned, kept, held = _child("print(memory.keep_freed_memory(), memory.kept(), held_mb())", **env)
+    assert (tuned, kept) == ("False", "False")
+    if memory.SWITCH in env:
+        assert float(held) < 50
+
+
+def test_the_myocal_command_tunes_it_before_it_runs():
+    # cli.run() tunes the allocator, then runs main() (replaced here by one that reports what it sees)
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path[:0] = {sys.path!r}
+        from myocal import cli
+        from myocal.numerics import memory
+        cli.main = lambda: 10 + memory.kept()
+        cli.run()
+    """)
+    environment = {k: v for k, v in os.environ.items() if k not in memory.USER_SETTINGS + (memory.SWITCH,)}
+    assert subprocess.run([sys.executable, "-c", code], env=environment).returncode == 11

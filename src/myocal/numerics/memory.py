@@ -1,4 +1,4 @@
-"""Freed memory kept in the process for the next allocation, while large NLPs are solved.
+"""Freed memory kept in the process for the next allocation: glibc's allocator tuned for MUMPS.
 
 MUMPS (Ipopt's linear solver) allocates its work arrays afresh for every factorisation.  glibc
 serves blocks that large with ``mmap`` and returns them with ``munmap``, so every factorisation
@@ -8,27 +8,35 @@ the memory kept; the shipped loop went from 20.6 / 20.1 / 21.7 s to 20.0 / 19.7 
 alternated).  Where the memory comes from does not change the arithmetic: the iterates are the
 same to the last digit.
 
-Only glibc's allocator is tuned (``mallopt``: no ``mmap`` for large blocks, the heap trimmed only
-beyond :data:`TRIM_THRESHOLD`); with another C library (macOS, Windows, musl) nothing changes,
-nor with ``MYOCAL_KEEP_HEAP=0`` in the environment (:data:`SWITCH`).
+:func:`keep_freed_memory` tunes glibc's allocator (``mallopt``: no ``mmap`` for large blocks, the
+heap trimmed only beyond :data:`TRIM_THRESHOLD`) for the rest of the process.  The ``myocal``
+command calls it when it starts (its worker processes inherit it); a library caller may call it
+too.  It is for the whole process because glibc cannot be put back as it was: any ``mallopt`` of
+these parameters also ends glibc's self-adjusting mmap threshold for good, so a tuning undone after
+one solve would leave the allocator worse than before it.  Nothing is changed with another C
+library (macOS, Windows, musl), with ``MYOCAL_KEEP_HEAP=0`` (:data:`SWITCH`), or when the user has
+tuned glibc's allocator already (a ``MALLOC_*_`` environment variable or ``glibc.malloc`` in
+``GLIBC_TUNABLES``).  Blocks freed by threads other than the main one may still be unmapped (glibc
+serves large blocks of a thread's arena with ``mmap`` regardless); the solves here run in the main
+thread of each process.
 """
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 
-#: glibc's mallopt parameters (malloc.h) and their defaults
+#: glibc's mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
-_DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_MAX = 128 * 1024, 65536
-#: free memory at the top of the heap beyond this is returned to the system even while kept (bytes)
+#: free memory at the top of the heap beyond this is still returned to the system (bytes)
 TRIM_THRESHOLD = 1 << 30
-
 #: the environment variable that turns it off ("0")
 SWITCH = "MYOCAL_KEEP_HEAP"
+#: environment variables by which a user tunes glibc's allocator (then left as the user set it)
+USER_SETTINGS = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_",
+                 "MALLOC_ARENA_MAX", "MALLOC_PERTURB_")
 
-_depth = 0  #: kept_heap blocks entered and not left (keep_freed_memory: one that is never left)
+_tuned: list = []  #: [True] once keep_freed_memory has tuned the allocator in this process
 
 
 @functools.cache
@@ -40,53 +48,32 @@ def _glibc():
         libc = ctypes.CDLL(None)
         libc.gnu_get_libc_version  # glibc only  # noqa: B018
         return libc
-    except (AttributeError, OSError, ImportError):
+    except Exception:  # not glibc (AttributeError), Windows (CDLL(None) is a TypeError there), no ctypes
         return None
 
 
-def _enter() -> bool:
-    global _depth
-    libc = _glibc()
-    if libc is None or os.environ.get(SWITCH, "").strip() == "0":
-        return False
-    if _depth == 0:
-        libc.mallopt(_M_MMAP_MAX, 0)
-        libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
-    _depth += 1
-    return True
-
-
-def _leave() -> None:
-    global _depth
-    _depth -= 1
-    if _depth == 0:
-        libc = _glibc()
-        libc.mallopt(_M_MMAP_MAX, _DEFAULT_MMAP_MAX)
-        libc.mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
-        libc.malloc_trim(0)
-
-
-@contextlib.contextmanager
-def kept_heap():
-    """Keep freed memory in the heap while the block runs; afterwards glibc's defaults are restored and
-    the heap is trimmed (unless an enclosing block, or :func:`keep_freed_memory`, still keeps it)."""
-    entered = _enter()
-    try:
-        yield
-    finally:
-        if entered:
-            _leave()
+def _user_tuned() -> bool:
+    return any(os.environ.get(name) for name in USER_SETTINGS) or \
+        "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "")
 
 
 def keep_freed_memory() -> bool:
-    """Keep freed memory in the heap for the rest of the process (the ``myocal`` command, whose
-    worker processes inherit it); True if the allocator is glibc's and so was tuned."""
-    return _enter()
+    """Keep freed memory in the heap for the rest of the process; True if the allocator is (now) tuned.
+    Calling it again does nothing more."""
+    if _tuned:
+        return True
+    libc = _glibc()
+    if libc is None or os.environ.get(SWITCH, "").strip() == "0" or _user_tuned():
+        return False
+    if libc.mallopt(_M_MMAP_MAX, 0) != 1 or libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) != 1:
+        return False  # (mallopt returns 1 on success)
+    _tuned.append(True)
+    return True
 
 
 def kept() -> bool:
-    """Whether freed memory is being kept now."""
-    return _depth > 0
+    """Whether :func:`keep_freed_memory` has tuned glibc's allocator in this process."""
+    return bool(_tuned)
 
 
-__all__ = ["kept_heap", "keep_freed_memory", "kept", "TRIM_THRESHOLD", "SWITCH"]
+__all__ = ["keep_freed_memory", "kept", "TRIM_THRESHOLD", "SWITCH", "USER_SETTINGS"]

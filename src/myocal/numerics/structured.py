@@ -199,15 +199,14 @@ class StructuredNLP:
             dc, dq = ca.jacobian(c, y), ca.jacobian(q, y)
             name = group.function.name()
             # one function per output, as the solver evaluates them: a call computes every output of its
-            # function, and the objective needs only the outputs, the constraints only c, the gradient
-            # only dq, the constraint Jacobian only dc (each output the same operations as before, so
-            # the same numbers to the bit)
-            fast_c, fast_q, jac_c, jac_q = (
+            # function, and the objective needs only q, the constraints only c, the gradient q and dq,
+            # the constraint Jacobian only dc (each output the same operations as before, so the same
+            # numbers to the bit)
+            fast_c, fast_q, DC, DQ = (
                 self._element(ca.Function(f"{name}{suffix}", [y, d], [expression])).map(group.count, "serial")(Y, D)
                 for suffix, expression in (("_c", c), ("_q", q), ("_jac_c", dc), ("_jac_q", dq)))
             fast_gs.append(ca.vec(fast_c))
             fast_qs.append(ca.vec(fast_q))
-            DC, DQ = jac_c, jac_q
             jc.append(_nonzeros(DC))
             jq.append(_nonzeros(DQ))
             for derivative, rows_out, cols_out, offset, nrow in ((dc, jc_r, jc_c, row0, group.n_constraints),

@@ -37,7 +37,6 @@ from scipy import sparse
 from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
-from ..numerics.memory import kept_heap
 from ..numerics.structured import ElementGroup, StructuredNLP
 from ..numerics.progress import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
@@ -241,7 +240,7 @@ IPOPT["mumps_pivot_order"] = 6
 #: of 10.  In the flat valley near the optimum the filter rejects the full Newton step time after
 #: time (alpha 1/32-1/128), and the watchdog's full step is what gets through: on the shipped trials
 #: Hill takes 158 iterations instead of 224 to the same optimum (cost equal to 1e-12, parameters to
-#: 1e-8 relative), Hill + titin from Hill's optimum 114.  DM keeps Ipopt's default: it takes 314
+#: 1e-8 relative), Hill + titin from Hill's optimum 114-167 (with the last digits of that optimum).  DM keeps Ipopt's default: it takes 314
 #: iterations instead of 273 with it (its line search rarely shortens a step).
 FAMILY_IPOPT = {"hill": {"watchdog_shortened_iter_trigger": 3}}
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -287,8 +286,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     with progress(0 if verbose else max_iter, f"{model.name} calibration", "iteration") as bar:
         solver = nlp.nlpsol("stretch_fit", {"print_time": False, **ipopt_progress(bar, nlp.n, nlp.n_constraints, 0),
                                             "ipopt": {**options, "print_level": 5 if verbose else 0}})
-        with kept_heap():
-            sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
     stats = solver.stats()
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
