@@ -4,9 +4,10 @@ MUMPS (Ipopt's linear solver) allocates its work arrays afresh for every factori
 serves blocks that large with ``mmap`` and returns them with ``munmap``, so every factorisation
 pays page faults on fresh pages.  Measured with Ipopt's timing statistics on the shipped trials:
 the DM stretch calibration spent 10 s of its 86 s in system time doing that, and took 76 s with
-the memory kept; the shipped loop went from 20.6 / 20.1 / 21.7 s to 20.0 / 19.7 / 20.4 s (runs
-alternated).  Where the memory comes from does not change the arithmetic: the iterates are the
-same to the last digit.
+the memory kept (82 -> 76 s, and 98 -> 83 s on a slower day, each against the same run's baseline,
+which also has Ipopt's default options for Hill).  The shipped loop's small NLPs gain little: 3 %
+in one comparison of alternated runs, within the noise in two benchmarks (0.96x, 1.03x).  Where the
+memory comes from does not change the arithmetic: the iterates are the same to the last digit.
 
 :func:`keep_freed_memory` tunes glibc's allocator (``mallopt``: no ``mmap`` for large blocks, the
 heap trimmed only beyond :data:`TRIM_THRESHOLD`) for the rest of the process.  The ``myocal``
