@@ -54,7 +54,8 @@ def test_a_freed_block_is_returned_by_default_and_stays_resident_once_tuned():
     assert float(after) > 150
 
 
-@pytest.mark.parametrize("env", [{memory.SWITCH: "0"}, {"MALLOC_ARENA_MAX": "2"},
+@pytest.mark.parametrize("env", [{memory.SWITCH: "0"}, {memory.SWITCH: " False"}, {memory.SWITCH: "OFF"},
+                                 {"MALLOC_ARENA_MAX": "2"},
                                  {"GLIBC_TUNABLES": "glibc.malloc.mmap_max=8"}])
 def test_the_switch_and_the_users_own_settings_leave_the_allocator_alone(env):
     tuned, kept, held = _child("print(memory.keep_freed_memory(), memory.kept(), held_mb())", **env)

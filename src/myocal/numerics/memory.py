@@ -15,9 +15,9 @@ command calls it when it starts (its worker processes inherit it); a library cal
 too.  It is for the whole process because glibc cannot be put back as it was: any ``mallopt`` of
 these parameters also ends glibc's self-adjusting mmap threshold for good, so a tuning undone after
 one solve would leave the allocator worse than before it.  Nothing is changed with another C
-library (macOS, Windows, musl), with ``MYOCAL_KEEP_HEAP=0`` (:data:`SWITCH`), or when the user has
-tuned glibc's allocator already (a ``MALLOC_*_`` environment variable or ``glibc.malloc`` in
-``GLIBC_TUNABLES``).  Blocks freed by threads other than the main one may still be unmapped (glibc
+library (macOS, Windows, musl), with ``MYOCAL_KEEP_HEAP=0`` (or ``false``, ``off``, ``no``:
+:data:`SWITCH`), or when the user has tuned glibc's allocator already (one of
+:data:`USER_SETTINGS` set, or ``glibc.malloc`` tunables in ``GLIBC_TUNABLES``).  Blocks freed by threads other than the main one may still be unmapped (glibc
 serves large blocks of a thread's arena with ``mmap`` regardless); the solves here run in the main
 thread of each process.
 """
@@ -31,8 +31,9 @@ import os
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
 #: free memory at the top of the heap beyond this is still returned to the system (bytes)
 TRIM_THRESHOLD = 1 << 30
-#: the environment variable that turns it off ("0")
+#: the environment variable that turns it off ("0", "false", "off" or "no", in any case)
 SWITCH = "MYOCAL_KEEP_HEAP"
+_OFF = ("0", "false", "off", "no")
 #: environment variables by which a user tunes glibc's allocator (then left as the user set it)
 USER_SETTINGS = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_",
                  "MALLOC_ARENA_MAX", "MALLOC_PERTURB_")
@@ -64,7 +65,7 @@ def keep_freed_memory() -> bool:
     if _tuned:
         return True
     libc = _glibc()
-    if libc is None or os.environ.get(SWITCH, "").strip() == "0" or _user_tuned():
+    if libc is None or os.environ.get(SWITCH, "").strip().lower() in _OFF or _user_tuned():
         return False
     if libc.mallopt(_M_MMAP_MAX, 0) != 1 or libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) != 1:
         return False  # (mallopt returns 1 on success)
