@@ -76,3 +76,23 @@ def test_the_myocal_command_tunes_it_before_it_runs():
     """)
     environment = {k: v for k, v in os.environ.items() if k not in memory.USER_SETTINGS + (memory.SWITCH,)}
     assert subprocess.run([sys.executable, "-c", code], env=environment).returncode == 11
+
+
+def test_a_switch_value_that_means_nothing_is_named_in_one_warning_line():
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path[:0] = {sys.path!r}
+        from myocal import cli
+        cli.main = lambda: 0
+        cli.run()
+    """)
+    environment = {k: v for k, v in os.environ.items() if k not in memory.USER_SETTINGS}
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**environment, memory.SWITCH: "maybe"})
+    assert run.returncode == 0
+    assert run.stderr.splitlines() == ["myocal: warning: MYOCAL_KEEP_HEAP='maybe' is neither 0/false/off/no nor "
+                                       "1/true/on/yes; freed memory is kept (the default)"]
+    for value in ("0", "1", " Yes ", ""):
+        quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               env={**environment, memory.SWITCH: value})
+        assert quiet.stderr == "", value

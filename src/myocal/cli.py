@@ -1010,9 +1010,12 @@ def run() -> None:
     normally.  Library callers use :func:`main`, which returns.  The
     command keeps freed memory in its heap (:func:`myocal.numerics.memory.keep_freed_memory`: no page
     faults for MUMPS's work arrays, which it allocates afresh for every factorisation)."""
-    from .numerics.memory import keep_freed_memory
+    from .numerics import memory
 
-    keep_freed_memory()
+    problem = memory.switch_problem()
+    if problem is not None:
+        print(f"myocal: warning: {problem}", file=sys.stderr)
+    memory.keep_freed_memory()
     code = main()
     if sys.getprofile() is not None or sys.gettrace() is not None:
         sys.exit(code)

@@ -218,7 +218,7 @@ class StructuredNLP:
             lc_ = ca.SX.sym("lam_c", group.n_constraints)
             mq = ca.SX.sym("mu_q", group.n_outputs)
             hess = ca.tril(ca.hessian(ca.dot(lc_, c) + ca.dot(mq, q), y)[0])
-            hfun = ca.Function(f"{group.function.name()}_hess", [y, d, lc_, mq], [hess])
+            hfun = ca.Function(f"{name}_hess", [y, d, lc_, mq], [hess])
             hs.append((hfun, hess.sparsity(), row0, q0))
             gi, gj = _triplets(hess.sparsity(), group.variables, group.variables)
             h_r.append(np.minimum(gi, gj))

@@ -240,8 +240,9 @@ IPOPT["mumps_pivot_order"] = 6
 #: of 10.  In the flat valley near the optimum the filter rejects the full Newton step time after
 #: time (alpha 1/32-1/128), and the watchdog's full step is what gets through: on the shipped trials
 #: Hill takes 158 iterations instead of 224 to the same optimum (cost equal to 1e-12, parameters to
-#: 1e-8 relative), Hill + titin from Hill's optimum 114-167 (with the last digits of that optimum).  DM keeps Ipopt's default: it takes 314
-#: iterations instead of 273 with it (its line search rarely shortens a step).
+#: 1e-8 relative), Hill + titin from Hill's optimum 114-167 (with the last digits of that optimum).
+#: DM keeps Ipopt's default: it takes 314 iterations instead of 273 with it (its line search rarely
+#: shortens a step).
 FAMILY_IPOPT = {"hill": {"watchdog_shortened_iter_trigger": 3}}
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
