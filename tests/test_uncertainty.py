@@ -491,17 +491,25 @@ def test_the_sparse_total_jacobian_and_information_agree_with_the_dense_ones(noi
         assert isinstance(sparse, ca.DM) and sparse.nnz() < dense.size
         reference = dense_reference(x)
         assert np.abs(reference).max() > 0 and np.all(np.isfinite(reference))
-        # the same numbers to the bit (a signed zero aside: + 0.0 and - 0.0 compare equal)
-        assert np.array_equal(dense, reference) and np.array_equal(np.array(sparse), reference)
-        np.testing.assert_array_equal(e_sparse, e_dense)
+        # the same numbers within rounding: sparse and dense products may sum in another order (and a BLAS
+        # of another CPU make in another one again), so each entry agrees to a few ulps of its row's scale
+        row_scale = np.abs(reference).max(axis=1, keepdims=True) + np.finfo(float).tiny
+        ulps = 64 * np.finfo(float).eps
+        assert np.all(np.abs(dense - reference) <= ulps * row_scale)
+        assert np.all(np.abs(np.array(sparse) - reference) <= ulps * row_scale)
+        np.testing.assert_allclose(e_sparse, e_dense, rtol=ulps, atol=ulps * np.abs(e_dense).max())
         mask = (np.arange(e_dense.size) % 3 != 0).astype(float)
         at_bound = [None] * len(ident.free)
         at_bound[0] = "lower"
         for declared in (True, False):
             a = information(dense, e_dense, ident.free, mask, at_bound, declared, None, x[:asm.n_free] * scales)
             b = information(sparse, e_sparse, ident.free, mask, at_bound, declared, None, x[:asm.n_free] * scales)
-            np.testing.assert_allclose(b.se, a.se, rtol=1e-10, equal_nan=True)
-            np.testing.assert_allclose(b.correlation, a.correlation, rtol=1e-10, atol=1e-12)
+            # the inverse of the information matrix amplifies rounding by its condition number: the
+            # tolerance the numbers can carry (a fixed 1e-12 failed on an AMD EPYC by 1.05e-12)
+            carried = 1e3 * np.finfo(float).eps * max(a.condition_number, 1.0)
+            assert carried < 1e-3, f"condition number {a.condition_number:.3g}: the comparison would say nothing"
+            np.testing.assert_allclose(b.se, a.se, rtol=carried, equal_nan=True)
+            np.testing.assert_allclose(b.correlation, a.correlation, rtol=0, atol=carried)
             assert b.reasons == a.reasons and b.identifiable == a.identifiable and b.dof == a.dof
 
 
