@@ -46,8 +46,20 @@ def make_subjects(folder: Path, noise_sd=0.0, n_subjects=2, points=7, seed=0, le
     return folder
 
 
+#: The [constraints] of the problems below unless a test gives its own.  Their truth is the published
+#: (gait2d) set, whose equilibria on these posture grids leave any physiological range (hamstrings
+#: -0.37..1.41 Lceopt, rectus femoris 0.08..1.85, soleus 0.06..0.91): a fit bounded to 0.5..1.8 cannot
+#: recover it, so these tests of the NLP itself fit the extrapolating model.
+EXTRAPOLATING = """
+[constraints]
+active_fiber_length = "none"
+passive_fiber_length = "none"
+max_passive_force = "none"
+"""
+
+
 def write_problem(path: Path, parameters: str, subjects: Path, extra: str = "", scale_width=None,
-                  scale_slack=None, pee=False) -> Path:
+                  scale_slack=None, pee=False, constraints: str = EXTRAPOLATING) -> Path:
     sw = f"scale = {scale_width}\n" if scale_width else ""
     ss = f"scale = {scale_slack}\n" if scale_slack else ""
     path.write_text(f"""
@@ -73,6 +85,7 @@ relative_upper = 1.3
 sharing = "per_subject"
 lower = 0.1
 upper = 5.0
+{constraints}
 [ipopt]
 tol = 1e-12
 {extra}

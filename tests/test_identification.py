@@ -268,14 +268,20 @@ def test_every_solver_of_one_nlp_uses_its_structured_derivatives_even_after_a_li
     warm_options = _ipopt_options(ident, None, False, True)
     warm = _solver(ident, asm, warm_options)
     assert exact.has_function("nlp_hess_l") and warm.has_function("nlp_hess_l") and len(asm.solvers) == 3
-    # the warm solver built on the exact one's derivatives solves exactly as one that formed its own
-    fresh = ca.nlpsol("fresh", "ipopt", asm.nlp, {"ipopt": warm_options, "print_time": False})
+    assert asm.nlp["g"].numel() == 2 * asm.n_lce  # force balances, then the stable branch (no PEE)
+    # the warm solver built on the exact one's derivatives takes the iterates of one that formed its own:
+    # the same derivatives to rounding, so the first iterations agree far beyond the solver's tolerance (a
+    # whole run of this non-convex NLP with its operating-range inequalities may part at a bifurcation)
+    fresh_options = {**warm_options, "max_iter": 15}
+    fresh = ca.nlpsol("fresh", "ipopt", asm.nlp, {"ipopt": fresh_options, "print_time": False})
+    short = _solver(ident, asm, fresh_options)
     x0 = next(iter(start_points(ident, asm)))
     p = np.concatenate([nlp_parameters(ident.free, np.ones(asm.measured.size), 1.0, priors=False), asm.data])
-    a = fresh(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
-    b = warm(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
-    assert warm.stats()["iter_count"] == fresh.stats()["iter_count"] > 5
-    assert np.allclose(np.asarray(b["x"]), np.asarray(a["x"]), rtol=1e-9, atol=1e-12)
+    a = fresh(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+    b = short(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+    assert short.stats()["iter_count"] == fresh.stats()["iter_count"] == 15
+    assert np.allclose(np.asarray(b["x"]), np.asarray(a["x"]), rtol=1e-6, atol=1e-9)
+    warm = short
     # at the optimum, the Hessian the solvers use against the one CasADi formed for the fresh solver
     lam = np.asarray(b["lam_g"]).ravel()
     ours = np.asarray(ca.densify(warm.get_function("nlp_hess_l")(b["x"], p, 1.0, lam)))
@@ -325,12 +331,15 @@ def test_structured_derivatives_equal_casadis_own(problem, effects, template, lo
     for _ in range(2):
         x = asm.x0 * (1 + 0.05 * rng.standard_normal(asm.x0.size))
         p = np.concatenate([rng.uniform(0.0, 1.5, n_p), asm.data])
-        sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(asm.n_lce)
+        sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(asm.nlp["g"].numel())
         grad, jac, hess = (np.asarray(ca.densify(v)) for v in reference(x, p, sigma, lam))
         upper = mine["hess_lag"](x, p, sigma, lam)
         assert upper.sparsity().is_triu()
-        assert np.allclose(np.asarray(mine["grad_f"](x, p)[1]).ravel(), grad.ravel(), rtol=1e-12, atol=1e-12)
-        assert np.allclose(np.asarray(ca.densify(mine["jac_g"](x, p)[1])), jac, rtol=1e-12, atol=1e-12)
+        # two sums of the same terms in another order: agreement to rounding of the largest term, not to the bit
+        assert np.allclose(np.asarray(mine["grad_f"](x, p)[1]).ravel(), grad.ravel(), rtol=1e-10,
+                           atol=1e-10 * max(1.0, np.abs(grad).max()))
+        assert np.allclose(np.asarray(ca.densify(mine["jac_g"](x, p)[1])), jac, rtol=1e-10,
+                           atol=1e-10 * max(1.0, np.abs(jac).max()))
         assert np.allclose(np.asarray(ca.densify(upper)), hess, rtol=1e-11, atol=1e-11 * np.abs(hess).max())
         assert np.abs(hess[:asm.n_free, :asm.n_free]).max() > 1e-3  # not a comparison of zeros
         # the Jacobians of the analysis (errors and equilibria in x)
@@ -339,8 +348,9 @@ def test_structured_derivatives_equal_casadis_own(problem, effects, template, lo
         xs = asm.nlp["x"]
         data = [ca.DM(asm.data)] if template else []
         ref_e = ca.Function("je", [xs], [ca.jacobian((asm.template or asm).error_fn(xs, *data), xs)])(x)
-        assert np.allclose(je, np.asarray(ca.densify(ref_e)), rtol=1e-12, atol=1e-12)
-        assert np.allclose(jg, jac, rtol=1e-12, atol=1e-12)
+        ref_e = np.asarray(ca.densify(ref_e))
+        assert np.allclose(je, ref_e, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(ref_e).max()))
+        assert np.allclose(jg, jac[:asm.n_lce], rtol=1e-10, atol=1e-10 * max(1.0, np.abs(jac).max()))
 
 
 def test_a_large_fit_has_its_objective_scaled_for_ipopt_to_the_same_optimum(tmp_path, monkeypatch):

@@ -71,7 +71,7 @@ def test_mapped_nlp_equals_the_expanded_one(problem, effects, log_priors, mixed,
                 span = f.upper - f.lower if np.isfinite(f.upper - f.lower) else 1.0
                 x[j] = (f.start + rng.uniform(0.05, 0.3) * span) / f.scale
         p = rng.uniform(0.0, 1.5, expanded.nlp["p"].numel())  # the mask, prior weights and means
-        sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(expanded.n_lce)
+        sigma, lam = rng.uniform(0.1, 2.0), rng.standard_normal(expanded.nlp["g"].numel())
         for a, b in zip(f_ours(x, p), f_ref(x, p)):
             _close(a, b)
         for key in ("grad_f", "jac_g"):

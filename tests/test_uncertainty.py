@@ -186,7 +186,7 @@ def test_profile_interval_ends_are_where_the_cost_rises_by_the_chi_square_quanti
             for end in (pr.ci95_lower, pr.ci95_upper):
                 lbx, ubx, x0 = asm.lbx.copy(), asm.ubx.copy(), result.x.copy()
                 lbx[j] = ubx[j] = x0[j] = end / e.parameter.scale
-                sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=0, ubg=0, p=p)
+                sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
                 assert str(solver.stats()["return_status"]) == "Solve_Succeeded"
                 rise = 2 * (float(sol["f"]) - result.cost) / result.information.noise_variance
                 assert rise == pytest.approx(CHI2_95, rel=0.05), e.parameter.label

@@ -440,7 +440,7 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
             for _ in range(EXTRA_STARTS):
                 z = np.clip(asm.x0[:n] * np.exp(EXTRA_START_SPREAD * rng.standard_normal(n)), asm.lbx[:n],
                             asm.ubx[:n])
-                x0 = equilibrium_start(ident, asm, z)
+                x0 = equilibrium_start(ident, asm, z, projected=True)
                 if x0 is None:
                     continue
                 starts += 1

@@ -329,6 +329,11 @@ class Assembly:
     #: the NLP's gradient, constraint Jacobian and Lagrangian Hessian as nlpsol takes them (``grad_f``,
     #: ``jac_g``, ``hess_lag``), formed from its structure on first use
     derivatives: "_Derivatives | None" = None
+    pair_active: np.ndarray = None  #: whether each pair's muscle is active in its task
+    #: bounds of the NLP's constraint vector (force balances = 0, then the operating range's rows)
+    lbg: np.ndarray | float = 0.0
+    ubg: np.ndarray | float = 0.0
+    nlp_g_fn: ca.Function = None  #: x -> the NLP's whole constraint vector
 
 
 class _DataSymbols:
@@ -384,6 +389,7 @@ class _Pairs:
     weights: list = field(default_factory=list)
     point_subject: list = field(default_factory=list)
     muscle: list = field(default_factory=list)  #: muscle name of each pair
+    active: list = field(default_factory=list)  #: whether the pair's muscle is active in its task (an agonist)
 
 
 def _muscle_columns(ident: Identification, sym: _Symbols, subject: Subject, factor=None) -> list:
@@ -434,13 +440,15 @@ def _add_subject(pairs: _Pairs, ident: Identification, sym: _Symbols, s_index: i
         used = ca.vertcat(*used) if used else ca.SX(0, 1)
         Q = ca.DM(data.postures_rad[points].T) if symbols is None else symbols.q[points, :].T
         values = ca.Function("task", [measured_q, used], outputs).map(len(points))(Q, used)
+        active = scaled.activations(task) > 0
         for j, i in enumerate(points):
-            per_point[i] = ([v[0, j] for v in values], muscles)
-    for i, (values, muscles) in enumerate(per_point):  # pairs in the order of the points
+            per_point[i] = ([v[0, j] for v in values], muscles, active)
+    for i, (values, muscles, active) in enumerate(per_point):  # pairs in the order of the points
         for n, m in enumerate(muscles):
             a, lm, coefficient = values[1 + 3 * n:4 + 3 * n]
             pairs.columns.append(columns[m])
             pairs.muscle.append(scaled.muscles[m].name)
+            pairs.active.append(bool(active[m]))
             pairs.a.append(a)
             pairs.lm.append(lm)
             pairs.terms.append((offset + i, coefficient, len(pairs.columns) - 1))
@@ -526,35 +534,46 @@ class _Derivatives:
         return {**self.first(), **({"hess_lag": self.hessian()} if exact else {})}
 
 
-def _pair_element(fn: ca.Function) -> ca.Function:
-    """One (data point, muscle) pair, ``y = [lce, a, lm, p, c]`` -> (its force balance, its moment ``c F``)."""
+def _pair_element(fn: ca.Function, rows: tuple, shape) -> ca.Function:
+    """One (data point, muscle) pair, ``y = [lce, a, lm, p, c]`` -> (its constraint rows, its moment ``c F``).
+
+    The rows (:meth:`~myocal.isometric.operating_range.OperatingRange.rows`): the force balance ``g``
+    (imposed = 0), its slope ``dg/dLce`` (held <= 0: the stable branch) and the PEE force in Fmax (held
+    below the declared limit)."""
     y = ca.SX.sym("y", 4 + len(HILL_PARAMETERS))
-    residual, _, force = fn(y[0], y[1], y[2], y[3:-1])
-    return ca.Function("pair", [y], [residual, y[-1] * force])
+    residual, slope, force = fn(y[0], y[1], y[2], y[3:-1])
+    values = {"force_balance": residual, "stable_branch": slope,
+              "passive_force": ("passive_force" in rows) and hill.fiber_force(y[0], 0, 0, hill.unpack(y[3:-1]),
+                                                                              shape, parallel_elastic=True)}
+    return ca.Function("pair", [y], [ca.vertcat(*[values[r] for r in rows]), y[-1] * force])
 
 
 def _nlp_derivatives(nlp: dict, pairs: LiftedElements, J_moment, error, w, mask, extra, prior, pair_point,
-                     data: list) -> _Derivatives:
+                     data: list, order: list) -> _Derivatives:
     """The NLP's gradient, constraint Jacobian and exact Lagrangian Hessian for Ipopt, formed from the
     pairs' structure (:class:`~myocal.numerics.structured.LiftedElements`) instead of by CasADi's
     colouring of the whole graph (which grows with the square of the shared parameters' reach).
 
     With ``e = w (M - measured)``, ``f = 0.5 sum (mask e)^2 + prior`` and ``gamma = mask^2 w e``:
     ``grad f = J_M' gamma + grad prior``;  ``H = sigma J_M' diag(mask^2 w^2) J_M + sum_k d2 (lam_k g_k +
-    sigma gamma_i(k) c_k F_k) + sigma sum_i gamma_i d2 extra_i + sigma d2 prior``."""
+    sigma gamma_i(k) c_k F_k) + sigma sum_i gamma_i d2 extra_i + sigma d2 prior``.  ``order``: the rows of
+    the elements' constraints (element by element) as the NLP lists them (row block by row block)."""
     x, p = nlp["x"], nlp["p"]
     gamma = mask**2 * w * error
 
     def first():
         grad_f = ca.densify(ca.mtimes(J_moment.T, gamma) + ca.gradient(prior, x))  # Ipopt's interface reads it dense
         return {"grad_f": ca.Function("nlp_grad_f", [x, p], [nlp["f"], grad_f], ["x", "p"], ["f", "grad_f_x"]),
-                "jac_g": ca.Function("nlp_jac_g", [x, p], [nlp["g"], pairs.J_c], ["x", "p"], ["g", "jac_g_x"])}
+                "jac_g": ca.Function("nlp_jac_g", [x, p], [nlp["g"], pairs.J_c[order, :]], ["x", "p"],
+                                     ["g", "jac_g_x"])}
 
     def hessian():
-        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pairs.count)
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", pairs.count * pairs.n_c)
         gn = ca.mtimes(J_moment.T, ca.mtimes(ca.diag(mask**2 * w**2), J_moment))
         mu = lam_f * gamma[pair_point.tolist()]
-        H = (lam_f * gn + pairs.hessian(lam_g.T, mu.T) + held_hessian(x, extra, lam_f * gamma, data)
+        # the multipliers element by element (n_c x count), as the elements' rows are
+        lam = ca.reshape(lam_g, pairs.count, pairs.n_c).T
+        H = (lam_f * gn + pairs.hessian(lam, mu.T) + held_hessian(x, extra, lam_f * gamma, data)
              + lam_f * ca.hessian(prior, x)[0])
         return ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"],
                            ["triu_hess_gamma_x_x"])
@@ -586,7 +605,9 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
     n_points, K = len(pairs.measured), len(pairs.columns)
     lce = ca.SX.sym("lce", K)
     P, a_row, lm_row = ca.horzcat(*pairs.columns), _row(pairs.a), _row(pairs.lm)
-    fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
+    options, limits = ident.spec.options, ident.spec.constraints
+    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
+    rows = limits.rows(options.parallel_elastic)
     x = ca.vertcat(sym.z, lce)
     # every pair's moment coefficient (its moment arm, with the task's sign) and each point's extra moment
     coefficient, extra, pair_point = [0] * K, [0] * n_points, np.zeros(K, dtype=np.int64)
@@ -595,9 +616,13 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
             extra[i] = extra[i] + c
         else:
             coefficient[k], pair_point[k] = c, i
-    pairs_ = LiftedElements(x, ca.vertcat(lce.T, a_row, lm_row, P, _row(coefficient)), _pair_element(fn),
-                            [] if symbols is None else [symbols.vector])
-    g = pairs_.c
+    pairs_ = LiftedElements(x, ca.vertcat(lce.T, a_row, lm_row, P, _row(coefficient)),
+                            _pair_element(fn, rows, options.force_length), [] if symbols is None else [symbols.vector])
+    # the NLP's constraints row block by row block (all force balances first): the equilibria keep the
+    # pairs' order, which the analysis' implicit function theorem reads
+    order = [k * len(rows) + r for r in range(len(rows)) for k in range(K)]
+    g = pairs_.c[order]
+    balances = pairs_.c[order[:K]]
     to_points = ca.DM(ca.Sparsity.triplet(n_points, K, pair_point.tolist(), list(range(K))), 1.0)
     extra = ca.vertcat(*[m if isinstance(m, ca.SX) else ca.SX(m) for m in extra])
     moment = ca.mtimes(to_points, pairs_.q) + extra
@@ -617,29 +642,47 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
     functions = {
         "moment_fn": ca.Function("moments", [x, *data], [moment]),
         "error_fn": ca.Function("errors", [x, *data], [error]),
-        "constraint_fn": ca.Function("equilibria", [x, *data], [g]),
+        "constraint_fn": ca.Function("equilibria", [x, *data], [balances]),
+        "nlp_g_fn": ca.Function("constraints", [x, *data], [g]),
         "parameter_fn": ca.Function("pair_parameters", [sym.z, *data], [P]),
         "pair_inputs_fn": ca.Function("pair_inputs", [sym.z, *data], [a_row, lm_row, P]),
-        "jacobian_fns": (ca.Function("jerr", [x, *data], [J_error]), ca.Function("jg", [x, *data], [pairs_.J_c])),
+        "jacobian_fns": (ca.Function("jerr", [x, *data], [J_error]),
+                         ca.Function("jg", [x, *data], [pairs_.J_c[order[:K], :]])),
         # formed when a solver is first made (a score test needs only the analysis' Jacobians)
-        "derivatives": _nlp_derivatives(nlp, pairs_, J_moment, error, w, mask, extra, prior, pair_point, data)}
+        "derivatives": _nlp_derivatives(nlp, pairs_, J_moment, error, w, mask, extra, prior, pair_point, data,
+                                        order)}
+    pair_active = np.array(pairs.active, dtype=bool)
+    lbg, ubg = limits.constraint_bounds(pair_active, options.parallel_elastic)
     if symbols is not None:
         shell = Assembly(nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=None, ubx=None, x0=None, measured=None,
                          weights=None, point_subject=None, pair_a=None, pair_lm=None, start_converged=False,
-                         pair_muscle=np.array(pairs.muscle), data=subject_data(ident, ident.subjects[0]),
+                         pair_muscle=np.array(pairs.muscle), pair_active=pair_active, lbg=lbg, ubg=ubg,
+                         data=subject_data(ident, ident.subjects[0]),
                          structure=structure_key(ident), **functions)
         return bind(shell, ident)
     z0 = np.array([fr.start / fr.scale for fr in ident.free])
     a0, lm0, P0 = (np.asarray(v) for v in functions["pair_inputs_fn"](z0))
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
+    lbx, ubx = variable_bounds(ident, pair_active)
     return Assembly(
-        nlp=nlp, n_free=len(ident.free), n_lce=K,
-        lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
-        ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
-        x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
+        nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=lbx, ubx=ubx,
+        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[len(z0):], ubx[len(z0):])]),
         point_subject=np.array(pairs.point_subject), measured=measured, weights=weights,
         pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
-        pair_muscle=np.array(pairs.muscle), **functions)
+        pair_muscle=np.array(pairs.muscle), pair_active=pair_active, lbg=lbg, ubg=ubg, **functions)
+
+
+def variable_bounds(ident: Identification, pair_active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``lbx, ubx`` of ``[z; lce]``: the free parameters' bounds (scaled) and each pair's operating range."""
+    lo, hi = ident.spec.constraints.fiber_bounds(pair_active)
+    return (np.concatenate([[fr.lower / fr.scale for fr in ident.free], lo]),
+            np.concatenate([[fr.upper / fr.scale for fr in ident.free], hi]))
+
+
+def _projected(fiber_length: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Forward-solved start equilibria moved into their operating range (the nearest feasible length of
+    each: Ipopt restores the force balance from there)."""
+    return np.clip(fiber_length, lower, upper)
 
 
 class _Bound:
@@ -665,20 +708,20 @@ def bind(template: Assembly, ident: Identification) -> Assembly:
                          "the template's")
     bound = {name: _Bound(getattr(template, name), data)
              for name in ("moment_fn", "error_fn", "constraint_fn", "parameter_fn", "pair_inputs_fn")}
+    bound["nlp_g_fn"] = _Bound(template.nlp_g_fn, data)
     bound["jacobian_fns"] = tuple(_Bound(f, data) for f in template.jacobian_fns)
     z0 = np.array([fr.start / fr.scale for fr in ident.free])
     a0, lm0, P0 = (np.asarray(v) for v in bound["pair_inputs_fn"](z0))
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
-    K = template.n_lce
+    lbx, ubx = variable_bounds(ident, template.pair_active)
     return Assembly(
-        nlp=template.nlp, n_free=template.n_free, n_lce=K,
-        lbx=np.concatenate([[fr.lower / fr.scale for fr in ident.free], np.full(K, -np.inf)]),
-        ubx=np.concatenate([[fr.upper / fr.scale for fr in ident.free], np.full(K, np.inf)]),
-        x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
+        nlp=template.nlp, n_free=template.n_free, n_lce=template.n_lce, lbx=lbx, ubx=ubx,
+        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[len(z0):], ubx[len(z0):])]),
         point_subject=np.zeros(len(subject.data), dtype=int), measured=np.asarray(subject.data.moment_Nm, float),
         weights=task_weights(subject, ident.spec.weighting, ident.spec), pair_a=a0.ravel(), pair_lm=lm0.ravel(),
         start_converged=bool(eq.converged.all()), pair_muscle=template.pair_muscle, data=data,
+        pair_active=template.pair_active, lbg=template.lbg, ubg=template.ubg,
         solvers=template.solvers, template=template, derivatives=template.derivatives, **bound)
 
 
@@ -693,7 +736,7 @@ def structure_key(ident: Identification) -> tuple:
     import hashlib
 
     subject = ident.subjects[0]
-    leg = hashlib.sha256(repr((ident.leg, ident.spec.options)).encode()).hexdigest()
+    leg = hashlib.sha256(repr((ident.leg, ident.spec.options, ident.spec.constraints)).encode()).hexdigest()
     effects = (tuple((type(e).__name__, e.name) for e in ident.effects), tuple(sorted(ident.joint_ranges().items()))) \
         if ident.effects else ()
     return (leg, tuple((type(t).__name__, t.value) for t in subject.data.tasks),
@@ -720,7 +763,7 @@ def _fingerprint(ident: Identification) -> tuple:
     spec = ident.spec
     ranges = None if ident.ranges is None else tuple(sorted(ident.ranges.items()))
     return (tuple(ident.free), tuple(id(e) for e in ident.effects), tuple(id(s) for s in ident.subjects), ranges,
-            id(ident.leg), spec.options, spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative,
+            id(ident.leg), spec.options, spec.constraints, spec.weighting, spec.noise_sd_Nm, spec.noise_sd_relative,
             spec.noise_sd_from_data,
             repr(sorted(spec.ipopt.items())), spec.starts, spec.seed)
 
@@ -755,12 +798,16 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
     return asm.solvers[key]
 
 
-def equilibrium_start(ident: Identification, asm: Assembly, z) -> np.ndarray | None:
-    """``[z; lce]`` with every equilibrium solved by the forward solver, or None if one fails."""
+def equilibrium_start(ident: Identification, asm: Assembly, z, projected: bool = False) -> np.ndarray | None:
+    """``[z; lce]`` with every equilibrium solved by the forward solver, or None if one fails; ``projected``:
+    each length moved into its operating range (a start for the NLP, no longer the forward model's)."""
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
     a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z))
     eq = solve_isometric(fn, a.ravel(), lm.ravel(), P)
-    return np.concatenate([z, eq.fiber_length]) if eq.converged.all() else None
+    if not eq.converged.all():
+        return None
+    n = asm.n_free
+    return np.concatenate([z, _projected(eq.fiber_length, asm.lbx[n:], asm.ubx[n:]) if projected else eq.fiber_length])
 
 
 @dataclass
@@ -902,7 +949,7 @@ def start_points(ident: Identification, asm: Assembly):
             else:
                 values.append(np.clip(f.start * np.exp(0.3 * rng.standard_normal()), f.lower, f.upper))
         z = np.array(values) / np.array([f.scale for f in ident.free])
-        yield equilibrium_start(ident, asm, z)
+        yield equilibrium_start(ident, asm, z, projected=True)
 
 
 #: Data points up to which Ipopt sees the objective as written.  The cost is a sum over the points and
@@ -961,7 +1008,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         k = feasible[i]
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
-        sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=p)
+        sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
         stats = solver.stats()
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
                 np.asarray(sol["x"]).ravel())
@@ -1071,7 +1118,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         prior_stage = {"status": best_entry["status"], "cost": best_entry["cost"],
                        "noise_sd_weighted": float(np.sqrt(noise_variance))}
         warm = _solver(ident, asm, _ipopt_options(ident, ipopt_options, verbose, warm=True))
-        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=0, ubg=0, p=np.concatenate([nlp_parameters(free, mask, noise_variance), asm.data]))
+        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg,
+                   p=np.concatenate([nlp_parameters(free, mask, noise_variance), asm.data]))
         stats = warm.stats()
         x = np.asarray(sol["x"]).ravel()
         best_entry = {**best_entry, "status": str(stats.get("return_status", "unknown")), "cost": float(sol["f"]),
@@ -1173,7 +1221,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
         def solve_from(zj, x0):
             lbx, ubx, start = asm.lbx.copy(), asm.ubx.copy(), np.array(x0, float)
             lbx[j] = ubx[j] = start[j] = zj
-            sol = solver(x0=start, lbx=lbx, ubx=ubx, lbg=0, ubg=0, p=p)
+            sol = solver(x0=start, lbx=lbx, ubx=ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
             ok = str(solver.stats().get("return_status")) in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
             return ok, 2.0 * (float(sol["f"]) - best) / s2, np.asarray(sol["x"]).ravel()
 
@@ -1186,7 +1234,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
                 return ok, delta, x
             z_alt = np.array(x_opt[:asm.n_free], float)
             z_alt[j] = zj
-            alternatives = [x_opt, equilibrium_start(ident, asm, z_alt)]
+            alternatives = [x_opt, equilibrium_start(ident, asm, z_alt, projected=True)]
             for alt in alternatives:
                 if alt is None:
                     continue
@@ -1200,7 +1248,7 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
                     z_p = np.clip(z_alt * (1 + 0.1 * rng.standard_normal(z_alt.size)), asm.lbx[:asm.n_free],
                                   asm.ubx[:asm.n_free])
                     z_p[j] = zj
-                    start = equilibrium_start(ident, asm, z_p)
+                    start = equilibrium_start(ident, asm, z_p, projected=True)
                     if start is None:
                         continue
                     ok_a, delta_a, x_a = solve_from(zj, start)

@@ -35,8 +35,8 @@ import numpy as np
 from ..muscle import hill
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.structured import _nonzeros, _placed, _summed, _triplets
-from .identification import (Assembly, Identification, _Derivatives, assemble, structure_key, subject_data,
-                             task_weights)
+from .identification import (Assembly, Identification, _Derivatives, _projected, assemble, structure_key,
+                             subject_data, task_weights, variable_bounds)
 
 #: Subjects from which a fit is built by :func:`assemble_mapped`.  Below, the expanded
 #: graph builds in a fraction of a second (4 subjects: 0.21 s), and the shipped fit and loop keep their
@@ -161,7 +161,11 @@ def assemble_mapped(ident: Identification) -> Assembly:
     for g, Xg, Pg in zip(groups, X, P):
         nlp = g.template.nlp
         f = f + ca.sum2(g.mapped(ca.Function("subject_f", [nlp["x"], nlp["p"]], [nlp["f"]]))(Xg, Pg))
-    g_all = rows("constraint_fn", pairs, K)
+    # the constraints row block by row block over all pairs, as the expanded NLP has them: a template's
+    # local rows are its blocks over its own pairs, placed at block b x K + the pair's global index
+    n_blocks = len(ident.spec.constraints.rows(ident.spec.options.parallel_elastic))
+    constraint_rows = [np.vstack([b * K + g.pairs for b in range(n_blocks)]) for g in groups]
+    g_all = rows("nlp_g_fn", constraint_rows, n_blocks * K)
     nlp = {"x": x, "f": f, "g": g_all, "p": p}
 
     def jacobian(which: int, rows: list, n_rows: int) -> ca.MX:
@@ -171,24 +175,24 @@ def assemble_mapped(ident: Identification) -> Assembly:
 
     def first():
         grads, jacs = [], []
-        for g, Xg, Pg in zip(groups, X, P):
+        for g, Xg, Pg, rows_g in zip(groups, X, P, constraint_rows):
             d = g.template.derivatives.first()
             _, grad = g.mapped(d["grad_f"])(Xg, Pg)
             grads.append((grad, g.variables))
             _, J = g.mapped(d["jac_g"])(Xg, Pg)
-            jacs.append((J, d["jac_g"].sparsity_out(1), g.pairs, g.variables))
+            jacs.append((J, d["jac_g"].sparsity_out(1), rows_g, g.variables))
         grad_f = ca.densify(_gathered_sum(grads, N))
         return {"grad_f": ca.Function("nlp_grad_f", [x, p], [f, grad_f], ["x", "p"], ["f", "grad_f_x"]),
-                "jac_g": ca.Function("nlp_jac_g", [x, p], [g_all, _joined(jacs, (K, N))], ["x", "p"],
+                "jac_g": ca.Function("nlp_jac_g", [x, p], [g_all, _joined(jacs, (n_blocks * K, N))], ["x", "p"],
                                      ["g", "jac_g_x"])}
 
     def hessian():
-        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", K)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_blocks * K)
         values, upper_rows, upper_cols = [], [], []
-        for g, Xg, Pg in zip(groups, X, P):
+        for g, Xg, Pg, rows_g in zip(groups, X, P, constraint_rows):
             hess = g.template.derivatives.hessian()
             gr, gc = _triplets(hess.sparsity_out(0), g.variables, g.variables)
-            values.append(_nonzeros(g.mapped(hess)(Xg, Pg, lam_f, g.columns(lam_g, g.pairs))))
+            values.append(_nonzeros(g.mapped(hess)(Xg, Pg, lam_f, g.columns(lam_g, rows_g))))
             upper_rows.append(np.minimum(gr, gc))  # the upper triangle, whatever the local order
             upper_cols.append(np.maximum(gr, gc))
         # shared parameters' entries (every subject has them) are added
@@ -206,7 +210,8 @@ def assemble_mapped(ident: Identification) -> Assembly:
     functions = {
         "moment_fn": ca.Function("moments", [x], [moment]),
         "error_fn": ca.Function("errors", [x], [error]),
-        "constraint_fn": ca.Function("equilibria", [x], [g_all]),
+        "constraint_fn": ca.Function("equilibria", [x], [rows("constraint_fn", pairs, K)]),
+        "nlp_g_fn": ca.Function("constraints", [x], [g_all]),
         "parameter_fn": ca.Function("pair_parameters", [z], [P_pairs]),
         "pair_inputs_fn": ca.Function("pair_inputs", [z], [a_row, lm_row, P_pairs]),
         "jacobian_fns": (ca.Function("jerr", [x], [J_error]), ca.Function("jg", [x], [J_g])),
@@ -216,14 +221,15 @@ def assemble_mapped(ident: Identification) -> Assembly:
     a0, lm0, P0 = (np.asarray(v) for v in functions["pair_inputs_fn"](z0))
     fn = hill.isometric_function(ident.spec.options.force_length, ident.spec.options.parallel_elastic)
     eq = solve_isometric(fn, a0.ravel(), lm0.ravel(), P0)
-    muscle = np.empty(K, dtype=object)
+    muscle, active = np.empty(K, dtype=object), np.zeros(K, dtype=bool)
     for g in groups:
         muscle[g.pairs.ravel(order="F")] = np.tile(g.template.pair_muscle, len(g.members))
+        active[g.pairs.ravel(order="F")] = np.tile(g.template.pair_active, len(g.members))
+    lbx, ubx = variable_bounds(ident, active)
+    lbg, ubg = ident.spec.constraints.constraint_bounds(active, ident.spec.options.parallel_elastic)
     return Assembly(
-        nlp=nlp, n_free=n_free, n_lce=K,
-        lbx=np.concatenate([[fr.lower / fr.scale for fr in free], np.full(K, -np.inf)]),
-        ubx=np.concatenate([[fr.upper / fr.scale for fr in free], np.full(K, np.inf)]),
-        x0=np.concatenate([z0, np.where(eq.converged, eq.fiber_length, 1.0)]),
+        nlp=nlp, n_free=n_free, n_lce=K, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, pair_active=active,
+        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[n_free:], ubx[n_free:])]),
         point_subject=np.repeat(np.arange(len(subjects)), [len(s.data) for s in subjects]),
         measured=np.concatenate([np.asarray(s.data.moment_Nm, float) for s in subjects]),
         weights=np.concatenate([task_weights(s, ident.spec.weighting, ident.spec) for s in subjects]),

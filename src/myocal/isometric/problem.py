@@ -55,6 +55,11 @@ morphology (the hybrid approach), the objective weighting and Ipopt options::
     # prior = "published"           # mean from the published parameter set (or "start":
     # prior_relative_sd = 0.3       # the start value), sd = prior_relative_sd x mean
 
+    [constraints]                   # the physiological operating range (myocal.isometric.operating_range)
+    active_fiber_length = [0.5, 1.8]   # Lce / Lceopt of every active (data point, muscle) pair
+    passive_fiber_length = [0.5, 2.0]  # of every pair carrying passive force only
+    max_passive_force = 1.0         # PEE force of any pair, Fmax; each may be "none" (extrapolate)
+
     [multistart]                    # the NLP is not convex: solve from several starts
     starts = 8                      # the declared start + 7 seeded random ones in the bounds
     seed = 0
@@ -88,6 +93,7 @@ from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.ipopt import ipopt_option_error
+from .operating_range import OperatingRange
 
 STRENGTH_SCALE = "strength_scale"
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
@@ -102,6 +108,7 @@ _SECTIONS = {
     "objective": {"weighting", "noise_sd_Nm", "noise_sd_relative", "noise_sd_from_data"},
     "multistart": {"starts", "seed"},
     "cohort": {"population_subjects", "rounds", "tolerance", "initial_spread"},
+    "constraints": {"active_fiber_length", "passive_fiber_length", "max_passive_force"},
     "ipopt": None,  # passed to Ipopt
 }
 _PARAMETER_KEYS = {"muscles", "sharing", "start", "lower", "upper", "relative_lower", "relative_upper", "scale",
@@ -170,6 +177,8 @@ class ProblemSpec:
     noise_sd_relative: float | None = None  #: declared noise as a fraction of each (subject, task) peak
     noise_sd_from_data: bool = False  #: each point's moment_sd_Nm column of isometric.csv
     cohort: CohortSettings = field(default_factory=CohortSettings)
+    #: the physiological operating range every pair is held in (``[constraints]``)
+    constraints: OperatingRange = field(default_factory=OperatingRange)
 
     @property
     def noise_declared(self) -> bool:
@@ -386,6 +395,35 @@ class _Reader:
             self.fail("multistart.seed must be a non-negative integer", "seed", "multistart")
         return starts, seed
 
+    def constraints(self) -> OperatingRange:
+        table = self.doc.get("constraints", {})
+        default = OperatingRange()
+        values = {}
+        for key in ("active_fiber_length", "passive_fiber_length"):
+            value = table.get(key, getattr(default, key))
+            if value == "none":
+                values[key] = None
+                continue
+            if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+                    and 0 < value[0] < value[1]):
+                self.fail(f"[constraints] {key} must be [LOW, HIGH] in Lceopt with 0 < LOW < HIGH (e.g. "
+                          f"{list(getattr(default, key))}), or \"none\"; got {value!r}", key, "constraints")
+            if not (0.05 <= value[0] <= 1.0 <= value[1] <= 4.0):
+                self.fail(f"[constraints] {key} = {list(value)} must contain the optimal length 1 and lie within "
+                          "0.05..4 Lceopt (no fibre works outside)", key, "constraints")
+            values[key] = (float(value[0]), float(value[1]))
+        force = table.get("max_passive_force", default.max_passive_force)
+        if force == "none":
+            values["max_passive_force"] = None
+        else:
+            if isinstance(force, bool) or not isinstance(force, (int, float)) or not math.isfinite(force) or \
+                    not 0 < force <= 10:
+                self.fail(f"[constraints] max_passive_force must be a number of Fmax in (0, 10], or \"none\"; "
+                          f"got {force!r}", "max_passive_force", "constraints")
+            values["max_passive_force"] = float(force)
+        return OperatingRange(**values)
+
     def cohort(self) -> CohortSettings:
         table = self.doc.get("cohort", {})
         if not isinstance(table, dict):
@@ -442,7 +480,8 @@ def load_problem(path) -> ProblemSpec:
             r.fail(f"[ipopt] {error}", key, "ipopt")
     return ProblemSpec(path.resolve(), name, doc.get("problem", {}).get("description", ""), parameter_set, options,
                        tuple((path.parent / f).resolve() for f in folders), specs, morphology, weighting, ipopt,
-                       starts, seed, doc, noise_sd_Nm, noise_sd_relative, noise_sd_from_data, r.cohort())
+                       starts, seed, doc, noise_sd_Nm, noise_sd_relative, noise_sd_from_data, r.cohort(),
+                       r.constraints())
 
 
 def validate_against_leg(spec: ProblemSpec, leg: Leg, subject_ids) -> None:
@@ -499,6 +538,11 @@ def resolved_toml(spec: ProblemSpec, subject_folders) -> str:
     lines += [f"{k} = {value(getattr(spec, k))}" for k in ("noise_sd_Nm", "noise_sd_relative")
               if getattr(spec, k) is not None]
     lines += ["noise_sd_from_data = true"] if spec.noise_sd_from_data else []
+    c = spec.constraints
+    lines += ["", "[constraints]"] + [f"{k} = {value('none' if v is None else list(v))}" for k, v in
+                                      (("active_fiber_length", c.active_fiber_length),
+                                       ("passive_fiber_length", c.passive_fiber_length))]
+    lines += [f"max_passive_force = {value('none' if c.max_passive_force is None else c.max_passive_force)}"]
     lines += ["",
               "[multistart]", f"starts = {spec.starts}", f"seed = {spec.seed}", "", "[ipopt]"]
     lines += [f"{k} = {value(v)}" for k, v in spec.ipopt.items()]
