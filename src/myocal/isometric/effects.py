@@ -35,6 +35,7 @@ class EffectParameter:
     #: one value per subject (the physics differs between subjects, e.g. a dynamometer re-aligned for
     #: each), not one shared by all
     per_subject: bool = False
+    muscle: str | None = None  #: the muscle the parameter belongs to (a per-muscle effect)
 
 
 class Effect:
@@ -242,9 +243,50 @@ class ActivationDeficit(Effect):
         return a * (1 - theta[f"{j}_deficit"] - theta[f"{j}_deficit_slope_per_rad"] * (ctx.q[ctx.task.joint_index] - mid))
 
 
+class MuscleStrength(Effect):
+    """``muscle_strength``: the distribution of strength over the muscles differs from morphology.
+
+    Physiology: Fmax = sigma_max x PCSA takes one maximal stress for every muscle and PCSAs from a few
+    cadavers, while specific tension varies between muscles (fibre-type mix, architecture) and PCSAs
+    vary between people by muscle, not by one factor (Ward et al. 2009, Clin Orthop Relat Res 467:1074;
+    Handsfield et al. 2014, J Biomech 47:631).  Measured task peaks over the model's summed Fmax x
+    moment arm differ by task (1.51 for hip flexion, 0.39-0.61 for the others on the shipped subjects):
+    one strength scale per subject cannot serve both.  ``Fmax_m = s_m Fmax_m,morphology`` per muscle,
+    shared by the subjects (whose own strength scales multiply it).
+
+    A factor common to every muscle is each subject's strength scale: the muscle with the largest Fmax
+    (the vasti in gait2d) is the reference, its scale fixed at 1, so that the other scales are the
+    ratios the data can show.
+    """
+
+    name = "muscle_strength"
+    predicts = "the tasks a muscle serves too strong or too weak by that muscle's share of their moment"
+    aliasing_hint = ("a factor common to every muscle's Fmax is each subject's strength scale; only the ratios "
+                     "between muscles (relative to the reference muscle) are identifiable")
+
+    @staticmethod
+    def reference_muscle(leg) -> str:
+        forces = [m.parameters.max_isometric_force for m in leg.muscles]
+        return leg.muscles[int(np.argmax(forces))].name
+
+    def parameters(self, leg):
+        reference = self.reference_muscle(leg)
+        return [EffectParameter(f"fmax_scale[{m}]", 1.0, 0.25, 4.0, 1.0, "1", muscle=m)
+                for m in leg.muscle_names if m != reference]
+
+    def muscle_parameters(self, p, theta, ctx):
+        key = f"fmax_scale[{ctx.muscle}]"
+        if key not in theta:  # the reference muscle
+            return p
+        p = dict(p)
+        p["max_isometric_force"] = p["max_isometric_force"] * theta[key]
+        return p
+
+
 #: The candidate effects of the residual loop, by name (add a class above and list it here).
 CANDIDATES: dict[str, type[Effect]] = {cls.name: cls for cls in (
-    PassiveJointMoment, AngleOffset, Coactivation, OptimalLengthScale, MomentArmVariation, ActivationDeficit)}
+    PassiveJointMoment, AngleOffset, Coactivation, OptimalLengthScale, MomentArmVariation, ActivationDeficit,
+    MuscleStrength)}
 
 
 def make_effect(name: str) -> Effect:
@@ -268,6 +310,7 @@ TYPICAL = {
                              "ankle_relative_slope_per_rad": 0.3},
     "activation_deficit": {"hip_deficit": 0.08, "knee_deficit": 0.12, "ankle_deficit": 0.06,
                            "knee_deficit_slope_per_rad": -0.1},
+    "muscle_strength": {"fmax_scale[glutei]": 1.4, "fmax_scale[hamstrings]": 0.75},
 }
 
 

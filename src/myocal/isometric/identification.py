@@ -36,6 +36,7 @@ from ..numerics.ipopt import single_threaded_blas
 from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from ..numerics.structured import LiftedElements, held_hessian
+from . import operating_range
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
@@ -132,7 +133,8 @@ class Identification:
         for ep in effect.parameters(self.leg):
             shared = f"{effect.name}.{ep.name}"
             for owner in ([s.id for s in self.subjects] if ep.per_subject else [None]):
-                fp = FreeParameter(ep.name, None, owner, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name, ep.unit)
+                fp = FreeParameter(ep.name, ep.muscle, owner, ep.neutral, ep.lower, ep.upper, ep.scale, effect.name,
+                                   ep.unit)
                 # a per-subject parameter starts from its own value, else from the shared one
                 start = start_values.get(fp.label, start_values.get(shared, ep.neutral))
                 free.append(replace(fp, start=float(start)))
@@ -1150,40 +1152,48 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
 
 
-#: normalised fibre lengths (Lceopt) outside which a fitted model that still carries force is
-#: extrapolating beyond any muscle: thick filaments abut the Z-discs near 0.46 Lceopt (1.27 of
-#: 2.76 um, van den Bogert et al. 1998), so a fibre at a quarter of its optimum (or negative, when
-#: the SEE slack exceeds the muscle-tendon length) does not exist; beyond 2 Lceopt (5.5 um) the
-#: filaments no longer overlap and fibres are near rupture.
-FIBER_LENGTH_RANGE = (0.25, 2.0)
-#: a pair counts as carrying force from this fraction of its Fmax on
-LOADED_FRACTION = 0.01
-
-
-def fiber_length_warnings(result: "FitResult") -> list[dict]:
-    """Warnings (``code``, ``message``, ``file``) for muscles whose fitted equilibria carry force at fibre
-    lengths outside :data:`FIBER_LENGTH_RANGE`: numbers a user should not trust, however well they fit."""
+def pair_state(result: "FitResult") -> dict | None:
+    """At the fitted optimum, per (data point, muscle) pair: ``fiber_length`` (Lceopt), ``force`` (N),
+    ``fmax`` (N), ``passive_force`` (PEE force, Fmax), ``muscle``, ``active``; None without pairs."""
     asm = result.assembly
-    if asm is None or asm.pair_muscle is None or asm.n_lce == 0:
-        return []
-    fn = hill.isometric_function(result.ident.spec.options.force_length, result.ident.spec.options.parallel_elastic)
+    if asm is None or asm.pair_muscle is None or asm.n_lce == 0 or result.x is None:
+        return None
+    options = result.ident.spec.options
+    fn = hill.isometric_function(options.force_length, options.parallel_elastic)
     z, lce = result.x[:asm.n_free], result.x[asm.n_free:]
     a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z))
     force = np.asarray(fn(lce[None, :], a, lm, P)[2]).ravel()
-    fmax = P[hill.HILL_PARAMETERS.index("max_isometric_force"), :]
-    low, high = FIBER_LENGTH_RANGE
-    bad = ((lce < low) | (lce > high)) & (force > LOADED_FRACTION * fmax)
-    out = []
-    for muscle in dict.fromkeys(asm.pair_muscle[bad]):
-        sel = bad & (asm.pair_muscle == muscle)
-        out.append({"code": "fiber_length_outside_range", "file": str(result.ident.spec.path), "muscle": muscle,
-                    "message": f"{muscle}: the fitted model carries force at fibre lengths no muscle reaches "
-                               f"({lce[sel].min():.2f} to {lce[sel].max():.2f} Lceopt, outside {low}..{high}) at "
-                               f"{int(sel.sum())} of {int((asm.pair_muscle == muscle).sum())} of its data points, "
-                               f"up to {force[sel].max():.0f} N; its parameters fit the moments through an "
-                               "extrapolated curve (a SEE slack length near or above the muscle-tendon length "
-                               "does this)"})
-    return out
+    if options.parallel_elastic:
+        y, p = ca.SX.sym("lce"), ca.SX.sym("p", len(hill.HILL_PARAMETERS))
+        pee = ca.Function("pee", [y, p], [hill.fiber_force(y, 0, 0, hill.unpack(p), options.force_length, True)])
+        passive = np.asarray(pee.map(lce.size)(lce[None, :], P)).ravel()
+    else:
+        passive = np.zeros(lce.size)
+    active = asm.pair_active if asm.pair_active is not None else np.asarray(asm.pair_a).ravel() > 0
+    return {"fiber_length": lce, "force": force, "fmax": P[hill.HILL_PARAMETERS.index("max_isometric_force"), :],
+            "passive_force": passive, "muscle": asm.pair_muscle, "active": np.asarray(active, dtype=bool)}
+
+
+def fiber_length_warnings(result: "FitResult") -> list[dict]:
+    """Warnings (``code``, ``message``, ``file``) for muscles whose fitted equilibria carry force outside the
+    physiological range (:mod:`myocal.isometric.operating_range`'s defaults: 0.5..1.8 Lceopt active,
+    0.5..2.0 passive): numbers a user should not trust, however well they fit.  A fit held in the default
+    range has none; one declared ``"none"`` (or wider) says here where it extrapolates."""
+    state = pair_state(result)
+    return [] if state is None else operating_range.outside_warnings(state, str(result.ident.spec.path))
+
+
+def operating_summary(result: "FitResult") -> tuple[dict, dict]:
+    """fit.json's ``constraints`` (the declared range, and per muscle how many pairs sit at each end) and
+    per muscle ``{fiber_length_at_data: [min, max] over its active pairs, passive_force_max_fmax}``."""
+    limits = result.ident.spec.constraints
+    state = pair_state(result)
+    constraints = limits.as_dict()
+    if state is None:
+        return {**constraints, "at_bound": {}}, {}
+    constraints["at_bound"] = operating_range.at_bounds(state["fiber_length"], state["active"], state["muscle"],
+                                                        limits)
+    return constraints, operating_range.per_muscle(state)
 
 
 def profile_likelihood(result: FitResult, workers: int | None = None, max_steps: int = 14) -> list[Profile]:

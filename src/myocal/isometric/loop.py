@@ -28,7 +28,7 @@ from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
 from .identification import (FitResult, Identification, _ipopt_options, _solver, compiled,
-                             equilibrium_start, resolve, solve, solve_each, total_jacobian)
+                             equilibrium_start, fiber_length_warnings, resolve, solve, solve_each, total_jacobian)
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
 SCORE_ALPHA = 1e-3
@@ -288,7 +288,7 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
             if f.effect == effect.name:
                 z[j] = rng.uniform(f.lower, f.upper) / f.scale
         candidates.append(z)
-    starts = [x0 for x0 in (equilibrium_start(ident, asm, z) for z in candidates) if x0 is not None]
+    starts = [x0 for x0 in (equilibrium_start(ident, asm, z, projected=True) for z in candidates) if x0 is not None]
     best = None
     for r in solve_each(ident, [{"x0": x0} for x0 in starts], meanwhile=meanwhile):
         if best is None or (r.success and (not best.success or r.cost < best.cost)):
@@ -308,7 +308,7 @@ def _refit_subset(baseline: FitResult, effect_names, values: dict) -> FitResult 
     """The declared model with ``effect_names`` added, warm-started from ``values`` (by label)."""
     ident = _subset(baseline, effect_names, values)
     asm = compiled(ident)
-    x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
+    x0 = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]), projected=True)
     return None if x0 is None else solve(ident, verbose=False, x0=x0)
 
 
@@ -368,6 +368,9 @@ class LoopResult:
     effects_added: list = field(default_factory=list)
     wall_time_s: float = 0.0
     aliased: list = field(default_factory=list)  #: aliased directions met in the score tests, with their round
+    #: candidates whose refit lowered the cost but could not be defended (:func:`indefensible`):
+    #: ``{effect, round, reason}``
+    rejected: list = field(default_factory=list)
 
 
 def check_subjects(ident: Identification) -> None:
@@ -385,6 +388,30 @@ def check_subjects(ident: Identification) -> None:
                                  f"needs at least {FOLDS} per task to hold points out")
 
 
+def indefensible(result: FitResult, effect_name: str) -> str | None:
+    """Why the refit ``result`` cannot be defended as a finding about the effect ``effect_name`` (None: it
+    can): a parameter of the effect at a bound (the data push it beyond what the effect allows), one
+    without a finite 95 % interval (the data do not determine it), or a model that carries force outside
+    the physiological operating range (:func:`~myocal.isometric.identification.fiber_length_warnings`)."""
+    own = [e for e in result.estimates if e.parameter.effect == effect_name]
+    at_bound = [f"{e.parameter.label} = {e.value:.4g} at its {e.at_bound} bound" for e in own if e.at_bound]
+    if at_bound:
+        return "refitted, " + "; ".join(at_bound[:4]) + (f" (and {len(at_bound) - 4} more)" if len(at_bound) > 4
+                                                         else "") + ": the data ask for more than the effect allows"
+    open_ = [e.parameter.label for e in own
+             if not all(np.isfinite(v) for v in (e.interval()["ci95_lower"], e.interval()["ci95_upper"])
+                        if v is not None) or e.interval()["ci95_lower"] is None]
+    if open_:
+        return (f"refitted, {', '.join(open_[:4])}{' ...' if len(open_) > 4 else ''} without a finite 95 % interval "
+                "(" + (result.estimates[[e.parameter.label for e in result.estimates].index(open_[0])].reason
+                       or "not determined by the data") + ")")
+    outside = fiber_length_warnings(result)
+    if outside:
+        return ("refitted, the model carries force outside the physiological range: "
+                + "; ".join(w["muscle"] for w in outside))
+    return None
+
+
 def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile=None):
     """Refit with the candidate of score-test result ``r``: ``(passes, t, step entry, refit, its CV)``;
     ``meanwhile()`` runs while its refits are solved."""
@@ -395,7 +422,15 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile
              "heldout_rms_after_Nm": None,
              "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
                           "refit_status": cand.status, "predicts": effect.predicts}}
-    if cand.success and cand.cost < current.cost:
+    why = indefensible(cand, effect.name) if cand.success and cand.cost < current.cost else None
+    if why is not None:
+        entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
+        entry["rejected_reason"] = why
+        entry["evidence"]["note"] = "rejected: " + why
+        entry["evidence"]["effect_parameters"] = {e.parameter.label.split(".", 1)[1]: e.value for e in cand.estimates
+                                                  if e.parameter.effect == effect.name}
+        trial = (False, -np.inf, entry, cand, None)
+    elif cand.success and cand.cost < current.cost:
         cv = cross_validate(cand)
         test = paired_improvement(current_cv, cv)
         entry["heldout_rms_after_Nm"] = cv["rms_Nm"]
@@ -411,7 +446,8 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile
         entry["evidence"]["note"] = "refit did not converge to a lower cost"
         trial = (False, -np.inf, entry, cand, None)
     log(f"  {effect.name}: RMS {entry['rms_before_Nm']:.2f} -> {entry['rms_after_Nm']:.2f} N m, held-out "
-        f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m")
+        f"{entry['heldout_rms_before_Nm']:.2f} -> {entry['heldout_rms_after_Nm']:.2f} N m"
+        + (f"; rejected: {why}" if why else ""))
     return trial
 
 
@@ -534,7 +570,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     baseline, current_cv = current, cross_validate(
         current, meanwhile=(lambda: _lead_test(current, names[0], early)) if names and max_steps > 0 else None)
     baseline_cv, baseline_analysis = current_cv, residual_analysis(current)
-    steps, rankings, added, aliased = [], [], [], []
+    steps, rankings, added, aliased, rejected = [], [], [], [], []
     for _ in range(max_steps):
         remaining = [n for n in names if n not in added]
         if not remaining:
@@ -577,6 +613,8 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         for _, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]
             steps.append(entry)
+            if "rejected_reason" in entry:
+                rejected.append({"effect": entry["effect"], "round": len(rankings), "reason": entry["rejected_reason"]})
         # the candidates not taken (and their NLPs) are not needed again
         current.ident.forget_extensions(keep=None if best is None else best[3].ident)
         if best is None:
@@ -597,7 +635,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
         else:
             log(f"  the final model's re-solve from its optimum ended {again.status}; the accepted refit is kept")
     return LoopResult(baseline, current, baseline_cv, current_cv, baseline_analysis, residual_analysis(current),
-                      steps, rankings, added, time.perf_counter() - start, aliased)
+                      steps, rankings, added, time.perf_counter() - start, aliased, rejected)
 
 
 def task_rms(result: FitResult, errors=None) -> dict:

@@ -114,5 +114,44 @@ def at_bounds(fiber_length: np.ndarray, pair_active: np.ndarray, pair_muscle: np
     return out
 
 
-__all__ = ["OperatingRange", "at_bounds", "DEFAULT_ACTIVE_FIBER_LENGTH", "DEFAULT_PASSIVE_FIBER_LENGTH",
+#: a pair counts as carrying force from this fraction of its Fmax on
+LOADED_FRACTION = 0.01
+
+
+def per_muscle(state: dict) -> dict:
+    """Per muscle: ``fiber_length_at_data`` ([min, max] Lceopt over its active pairs; None if it is never
+    active) and ``passive_force_max_fmax`` (its largest PEE force over all its pairs, Fmax)."""
+    out = {}
+    for muscle in dict.fromkeys(state["muscle"]):
+        sel = state["muscle"] == muscle
+        act = sel & state["active"]
+        lengths = state["fiber_length"][act]
+        out[str(muscle)] = {
+            "fiber_length_at_data": [float(lengths.min()), float(lengths.max())] if lengths.size else None,
+            "passive_force_max_fmax": float(max(state["passive_force"][sel].max(), 0.0))}
+    return out
+
+
+def outside_warnings(state: dict, file: str) -> list[dict]:
+    """``fiber_length_outside_range`` warnings: muscles carrying force (above :data:`LOADED_FRACTION` Fmax) at
+    fibre lengths outside the default physiological range of their pairs."""
+    lower, upper = OperatingRange().fiber_bounds(state["active"])
+    lce, force = state["fiber_length"], state["force"]
+    bad = ((lce < lower - AT_BOUND_TOLERANCE) | (lce > upper + AT_BOUND_TOLERANCE)) & \
+        (force > LOADED_FRACTION * state["fmax"])
+    out = []
+    for muscle in dict.fromkeys(state["muscle"][bad]):
+        sel = bad & (state["muscle"] == muscle)
+        ranges = sorted({f"{lo:g}..{hi:g}" for lo, hi in zip(lower[sel], upper[sel])})
+        out.append({"code": "fiber_length_outside_range", "file": file, "muscle": str(muscle),
+                    "message": f"{muscle}: the fitted model carries force at fibre lengths outside the "
+                               f"physiological range ({lce[sel].min():.2f} to {lce[sel].max():.2f} Lceopt, outside "
+                               f"{' / '.join(ranges)}) at {int(sel.sum())} of {int((state['muscle'] == muscle).sum())}"
+                               f" of its data points, up to {force[sel].max():.0f} N; its parameters fit the moments "
+                               "through an extrapolated curve (a SEE slack length near or above the muscle-tendon "
+                               "length does this); fit it with the default [constraints]"})
+    return out
+
+
+__all__ = ["OperatingRange", "at_bounds", "per_muscle", "outside_warnings", "DEFAULT_ACTIVE_FIBER_LENGTH", "DEFAULT_PASSIVE_FIBER_LENGTH",
            "DEFAULT_MAX_PASSIVE_FORCE"]

@@ -11,7 +11,7 @@ import numpy as np
 from .. import __version__
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
 from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
-from ..isometric.identification import FitResult, fiber_length_warnings
+from ..isometric.identification import FitResult, fiber_length_warnings, operating_summary
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
@@ -273,6 +273,10 @@ def calibration_dict(spec) -> dict | None:
 def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
     """The content of ``fit.json``."""
     spec, leg = result.ident.spec, result.ident.leg
+    constraints, operating = operating_summary(result)
+    muscles = _muscles_dict(result)
+    for name, entry in operating.items():
+        muscles.setdefault(name, {}).update(entry)
     return {
         "myocal_version": __version__,
         "command": " ".join(sys.argv),
@@ -289,7 +293,8 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
                   "source": leg.source, "fixed_from_morphology": list(spec.from_morphology)},
         "rms_Nm": _num(result.rms_Nm()),
         "start_rms_Nm": _num(result.rms_Nm(start=True)),
-        "muscles": _muscles_dict(result),
+        "muscles": muscles,
+        "constraints": constraints,
         "subjects": _subjects_dict(result),
         "parameters": _parameters_list(result),
         "correlation": {"labels": result.correlation_labels,

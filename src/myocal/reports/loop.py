@@ -12,6 +12,7 @@ from .. import __version__
 from ..body.leg import TASKS
 from ..fileio import atomic_write_json, result_folder
 from ..isometric import loop
+from ..isometric.identification import fiber_length_warnings
 from ..isometric.loop import LoopResult, task_rms
 from ..numerics.parallel import parallel_map
 from . import plots
@@ -55,20 +56,26 @@ def loop_dict(result: LoopResult) -> dict:
         "score_tests": result.rankings,
         "aliased": result.aliased,
         "effects_added": result.effects_added,
+        "rejected": result.rejected,
         "final": {"rms_Nm": final.rms_Nm(), "heldout_rms_Nm": result.final_cv["rms_Nm"],
                   "rms_per_task_Nm": task_rms(final),
                   "heldout_rms_per_task_Nm": task_rms(final, result.final_cv["errors_Nm"]),
                   "status": final.status, "success": final.success,
                   "parameters": final_fit["parameters"], "muscles": final_fit["muscles"],
+                  "constraints": final_fit["constraints"],
+                  "fiber_length_at_data": {m: e.get("fiber_length_at_data") for m, e in final_fit["muscles"].items()},
                   "strength_scale": {sid: s["strength_scale"] for sid, s in final_fit["subjects"].items()},
                   "residual_analysis": result.final_analysis},
         "method": {"score_alpha": loop.SCORE_ALPHA, "heldout_alpha": loop.HELDOUT_ALPHA, "folds": loop.FOLDS,
                    "heldout": f"leave-one-posture-out: every {loop.FOLDS}th point of each sweep held out in turn, "
                               "model refitted",
-                   "acceptance": "score test p < alpha, refit converges to a lower cost, and held-out weighted "
-                                 "squared errors fall (one-sided paired t-test p < heldout_alpha)"},
+                   "acceptance": "score test p < alpha, refit converges to a lower cost with none of the effect's "
+                                 "parameters at a bound, each with a finite 95 % interval and the model inside the "
+                                 "physiological range, and held-out weighted squared errors fall (one-sided paired "
+                                 "t-test p < heldout_alpha)"},
         "wall_time_s": result.wall_time_s,
-        "warnings": [w for s in base.ident.subjects for w in s.warnings],
+        # the final model's own: a fit in the extrapolating range ("none") says where it carries force outside
+        "warnings": [w for s in base.ident.subjects for w in s.warnings] + fiber_length_warnings(final),
     })
 
 
@@ -191,6 +198,9 @@ def report(doc: dict) -> str:
                      + (f" (backward pass: {_backward_outcome(backward)})" if backward else ""))
     else:
         L.append("No candidate passed the score test: nothing to add.")
+    if doc.get("rejected"):
+        L += ["", "Rejected although their refit lowered the cost (a finding must be defensible):", ""]
+        L += [f"- round {r['round']}, `{r['effect']}`: {r['reason']}" for r in doc["rejected"]]
     L += ["", "## Which effect explained it, and why", ""]
     if doc["effects_added"]:
         for s in doc["steps"]:
