@@ -37,6 +37,8 @@ MYOCAL = [sys.executable, "-m", "myocal.cli"]
 def _problem(tmp: Path, noise_sd: float, rounds: int = 10, tolerance: float = 0.01, population=None) -> Path:
     text = (ROOT / "problems" / "cohort.toml").read_text()
     text = text.replace('folders = ["../results/synth_cohort"]', "folders = []")
+    leg = ROOT / "problems" / "legs" / "leg8_synthetic_physiological.toml"
+    text = text.replace('parameters = "legs/leg8_synthetic_physiological.toml"', f'parameters = "{leg}"')
     text = text.replace("noise_sd_Nm = 2.0", f"noise_sd_Nm = {noise_sd}")
     text = text.replace("rounds = 10", f"rounds = {rounds}").replace("tolerance = 0.01", f"tolerance = {tolerance}")
     if population is not None:

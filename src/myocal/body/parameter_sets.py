@@ -72,8 +72,8 @@ def leg_from_fit(path, _depth: int = 0) -> Leg:
     per_parameter: dict[str, dict] = {}
     for muscle, entry in doc["muscles"].items():
         for key, value in entry.items():
-            if key in ("published", "fitted"):
-                continue
+            if key in ("published", "fitted", "fiber_length_at_data", "passive_force_max_fmax"):
+                continue  # what the fit reports about the muscle, not its parameters
             name = inverse.get(key, key)
             if name not in hill.HILL_PARAMETERS:
                 raise InputError(path, f"muscles.{muscle}: unknown parameter {key!r}")

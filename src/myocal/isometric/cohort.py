@@ -801,7 +801,8 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
             progress.close()
             return [records[s.id] for s in subjects]
 
-        previous_change = None
+        # a resumed run damps its next step as the uninterrupted one would: from the last change on record
+        previous_change = rounds[-1]["change_in_sd"] if rounds else None
         while not finished:
             r = len(rounds)
             ordered = fit_round(r, prior)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+from ..body.parameter_sets import BUILTIN_PARAMETER_SETS
 from ..errors import InputError
 from ..fileio import read_user_toml
 from ..muscle import hill
@@ -129,6 +130,10 @@ def load_population(path, leg_for=None) -> Population:
     if parameter_set is not None and not isinstance(parameter_set, str):
         fail("[population] parameter_set must be a name (published, theoretical) or a leg file", "parameter_set",
              "population")
+    if parameter_set is not None and parameter_set not in BUILTIN_PARAMETER_SETS:
+        beside = (Path(path).parent / parameter_set).resolve()
+        if beside.is_file():  # a leg file named relative to the population file, as a problem's is
+            parameter_set = str(beside)
     tables = doc.get("parameters", {})
     if not isinstance(tables, dict) or not tables:
         fail("a population needs at least one [parameters.NAME] table with mean and sd")

@@ -43,6 +43,42 @@ def posture_grid(task: Task, points_per_sweep: int = 9, sweep_deg=None, other_de
     return np.column_stack([columns[c] for c in ANGLE_COLUMNS])
 
 
+def physiological_truth(leg: Leg, points_per_sweep: int = 7, span: float = 0.7, centre: float = 1.1,
+                        sweep_deg=None, other_deg=None) -> Leg:
+    """A truth for generated data that a physiological fit can recover: ``leg`` with each muscle's optimal
+    CE length and SEE slack length moved so that, fully active at every agonist posture of the grid
+    (:func:`posture_grid`), its fibre stays inside the default operating range
+    (:mod:`myocal.isometric.operating_range`).
+
+    The gait2d leg's constant moment arms sweep the muscle-tendon length of a bi-articular muscle over more
+    than its optimal length on this grid (hamstrings 0.19 m, 1.85 Lceopt), so its published values put
+    fibres at negative lengths there (hamstrings -0.37..1.41 Lceopt).  Here ``Lceopt = max(Lceopt, span of
+    Lm / span)`` and ``SEEslack (1 + umax) = mid-range Lm - centre Lceopt`` (a stiff tendon near Fmax),
+    which puts every active fibre of the grid near ``centre +- span / 2`` (0.75..1.45 Lceopt for the
+    defaults; a margin for the between-subject spread of a generated cohort).  Widths, Fmax and paths stay as
+    given.  A truth for generated data, not a measured set.
+    """
+    lengths: dict = {m.name: [] for m in leg.muscles}
+    for task in ALL_TASKS:
+        if task.passive:
+            continue
+        q = np.radians(posture_grid(task, points_per_sweep, sweep_deg, other_deg))
+        lm = leg.muscle_tendon_lengths(q)
+        active = leg.activations(task)
+        for i, m in enumerate(leg.muscles):
+            if active[i] > 0 and m.spans(task.joint_index):
+                lengths[m.name].append(lm[:, i])
+    optimal, slack = {}, {}
+    for m in leg.muscles:
+        if not lengths[m.name]:
+            continue
+        lm = np.concatenate(lengths[m.name])
+        p = m.parameters
+        optimal[m.name] = max(p.optimal_fiber_length, float(np.ptp(lm)) / span)
+        slack[m.name] = (float(lm.min() + lm.max()) / 2 - centre * optimal[m.name]) / (1 + p.tendon_strain_at_max_force)
+    return leg.with_muscle_parameters(optimal_fiber_length=optimal, tendon_slack_length=slack)
+
+
 @dataclass
 class SyntheticSubject:
     id: str
