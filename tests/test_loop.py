@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fitting import EXTRAPOLATING
 from myocal.cli import main
 from myocal.body.leg import TASKS, ModelOptions, load_leg
 from myocal.errors import InputError
@@ -22,6 +23,9 @@ from myocal.isometric.loop import run_loop, score_test
 from myocal.isometric.problem import load_problem
 from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
 
+#: the truth of these generated data: the published set, whose equilibria leave the physiological range on
+#: synth's grid, so these tests of the loop's machinery fit the extrapolating model (tests/test_operating_range.py
+#: has loops in the physiological range)
 LEG = load_leg()
 ROOT = Path(__file__).resolve().parents[1]
 OPTIONS = ModelOptions(parallel_elastic=False)
@@ -58,7 +62,7 @@ upper = 5.0
 """
     if slack:
         text += "[parameters.tendon_slack_length]\nrelative_lower = 0.7\nrelative_upper = 1.3\n"
-    path.write_text(text)
+    path.write_text(text + EXTRAPOLATING)
     return path
 
 
@@ -134,9 +138,12 @@ def test_angle_offset_is_absorbed_by_free_slack_lengths(tmp_path):
 
 
 @pytest.mark.slow
-def test_offsets_that_differ_between_subjects_are_found_despite_free_slack_lengths(tmp_path):
-    # a dynamometer re-aligned for every subject: the knee offsets differ between the subjects,
-    # which the shared slack lengths cannot absorb
+def test_offsets_that_differ_between_subjects_are_seen_but_not_accepted_with_free_slack_lengths(tmp_path):
+    # a dynamometer re-aligned for every subject: the knee offsets differ between the subjects, which the
+    # shared slack lengths cannot absorb, so the score test sees them; but the offsets' common part is
+    # aliased with the slack lengths, so no offset of the refit has a finite interval (only differences
+    # are determined): a refit whose parameters the data do not determine is not a finding, and the loop
+    # says why instead of accepting it
     deg = np.pi / 180
     planted = {"angle_offset": {"knee_offset_rad[s1]": 9 * deg, "knee_offset_rad[s2]": -7 * deg,
                                 "hip_offset_rad": 0.0, "ankle_offset_rad": 0.0}}
@@ -152,12 +159,17 @@ def test_offsets_that_differ_between_subjects_are_found_despite_free_slack_lengt
     assert test["p_value"] < 1e-6 and len(test["aliased"]) == 3
     result = run_loop(spec, max_steps=1, candidates=["angle_offset", "coactivation", "activation_deficit"],
                       log=lambda *_: None)
-    assert result.effects_added == ["angle_offset"]
+    assert result.effects_added == []
+    assert [r["effect"] for r in result.rejected] == ["angle_offset"] and result.rejected[0]["round"] == 1
+    assert "without a finite 95 % interval" in result.rejected[0]["reason"]
+    assert "not identifiable" in result.rejected[0]["reason"]
+    # without free slack lengths nothing is aliased: the same offsets are accepted, each determined
+    spec = load_problem(write_problem(tmp_path / "fixed.toml", folder, slack=False))
+    result = run_loop(spec, max_steps=1, candidates=["angle_offset", "coactivation"], log=lambda *_: None)
+    assert result.effects_added == ["angle_offset"], result.rejected
     values = {e.parameter.label: e.value for e in result.final.estimates}
-    # the difference between the subjects is what the data determine
-    diff = values["angle_offset.knee_offset_rad[s1]"] - values["angle_offset.knee_offset_rad[s2]"]
-    assert diff == pytest.approx(16 * deg, abs=2 * deg)
-    assert result.aliased and all(a["round"] == 1 for a in result.aliased)
+    assert values["angle_offset.knee_offset_rad[s1]"] == pytest.approx(9 * deg, abs=2 * deg)
+    assert values["angle_offset.knee_offset_rad[s2]"] == pytest.approx(-7 * deg, abs=2 * deg)
 
 
 def test_loop_rejects_bad_inputs(tmp_path):
@@ -275,25 +287,28 @@ def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
     assert sorted(e for e, _, _ in reference[0][0]) == sorted(candidates)
 
 
-def test_a_one_candidate_loop_on_the_shipped_subjects_ends_with_the_accepted_model():
-    # the accepted refit's re-solve from its own optimum (8 parameters at their bounds) ends
-    # Infeasible_Problem_Detected here: the final model must stay the converged, accepted one
+def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_bounds():
+    # on the shipped subjects the physiological fit's refit with angle offsets puts the hip offsets at their
+    # 25 deg bound (the loop of earlier versions accepted such a model): the loop records why it rejects it
+    # and ends with the declared model
     from myocal.isometric.loop import LoopResult
 
     logged = []
     result: LoopResult = run_loop(load_problem(ROOT / "problems" / "width_slack.toml"), candidates=["angle_offset"],
                                   log=logged.append)
-    assert result.effects_added == ["angle_offset"]
-    accepted = [s for s in result.steps if s["accepted"]][0]
-    assert result.final.success, result.final.status
-    assert result.final.rms_Nm() == pytest.approx(accepted["rms_after_Nm"], rel=1e-6)
-    assert result.final.rms_Nm() < result.baseline.rms_Nm()
-    assert result.final.information is not None and any(e.standard_error for e in result.final.estimates)
+    assert result.effects_added == []
+    assert [r["effect"] for r in result.rejected] == ["angle_offset"]
+    assert "at its upper bound" in result.rejected[0]["reason"] and "hip_offset_rad" in result.rejected[0]["reason"]
+    assert any("rejected: refitted" in line for line in logged)
+    assert result.final is result.baseline and result.final.success
     # the report lists every aliased direction: two of one effect naming the same parameters with other
     # loadings are two directions
     from myocal.reports.loop import loop_dict, report
 
     doc = loop_dict(result)
+    assert doc["rejected"] == result.rejected and "Rejected although" in report(doc)
+    assert doc["final"]["constraints"]["active_fiber_length"] == [0.5, 1.8]
+    assert all(0.5 - 1e-6 <= v[0] <= v[1] <= 1.8 + 1e-6 for v in doc["final"]["fiber_length_at_data"].values())
     base = {"effect": "optimal_length_scale", "cosine": 0.999, "with": ["fiber_width[soleus]"], "hint": "h", "round": 1}
     doc["aliased"] = [{**base, "direction": {"a_scale": 1.0, "b_scale": -0.07}},
                       {**base, "direction": {"b_scale": 1.0, "a_scale": 0.09}},

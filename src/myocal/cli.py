@@ -45,7 +45,8 @@ def _print_warnings(warnings) -> None:
 def _cmd_moments(args) -> int:
     from .reports.moments import run_moments
 
-    run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
+    summary = run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
+    _print_warnings(summary["warnings"])
     print(f"wrote {args.out}/report.md; open {args.out}/report.html")
     return 0
 
@@ -55,6 +56,7 @@ def _cmd_params(args) -> int:
     from .muscle.hill import HILL_PARAMETER_UNITS
 
     name, leg = parameter_set(args.params)
+    _print_warnings(leg.warnings)
     if args.out is not None:
         from .body.leg import leg_toml, load_leg
         from .fileio import atomic_write_text
@@ -81,6 +83,8 @@ def _cmd_params(args) -> int:
                        f"{', '.join(fit.get('subjects') or {})}, on the parameter set {leg.source}")
         elif leg.source:
             source += f" ({leg.source})"
+        if leg.warnings:
+            source += "; WARNING: " + " ".join(w["message"] for w in leg.warnings)
         text = leg_toml(leg, source, name=out.stem)
         atomic_write_text(out, text)
         load_leg(out)  # what was written reads back
@@ -120,7 +124,7 @@ def _cmd_fit(args) -> int:
     if error is not None:
         raise InputError("--ipopt", error)
     ident = resolve(spec, args.subjects)
-    _print_warnings(w for s in ident.subjects for w in s.warnings)
+    _print_warnings((*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings))
     if not args.quiet:
         print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
               f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
@@ -142,7 +146,8 @@ def _cmd_fit(args) -> int:
         print(f"profile likelihood: {len(profiles)} parameters, {sum(p.solves for p in profiles)} solves, "
               f"{time.perf_counter() - started:.1f} s", flush=True)
     doc = write_fit(out, result, figures=args.figures)
-    _print_warnings(w for w in doc["warnings"] if w.get("code") == "fiber_length_outside_range")
+    _print_warnings(w for w in doc["warnings"] if w.get("code") == "fiber_length_outside_range"
+                    and w not in ident.leg.warnings)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json; open {out}/report.html")
     return 0
@@ -163,6 +168,7 @@ def _cmd_cohort(args) -> int:
 
     write_report(out, result)
     pop = result.population
+    _print_warnings(pop.get("warnings", []))
     failed = pop["subjects"]["failed"]
     print(f"cohort {spec.name}: {len(result.records)} subjects, {len(failed)} not converged or failed; population "
           f"{'settled' if pop['settled'] else 'NOT settled'} after {pop['rounds']} rounds; wrote {out}/cohort.csv, "
@@ -193,6 +199,7 @@ def _cmd_codegen(args) -> int:
     from .reports.fit import leg_from_fit
 
     leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
+    _print_warnings(leg.warnings)
     if args.muscles and len(set(args.muscles)) != len(args.muscles):
         raise InputError("--muscles", "a muscle is named twice")
     for name in args.muscles or []:
@@ -294,6 +301,7 @@ def _cmd_design(args) -> int:
         tasks = [names[t] for t in dict.fromkeys(args.tasks)]  # each once, in the order given
     ident = resolve(spec, args.subjects)
     d = design(ident, fit, args.points, tasks)
+    _print_warnings(d.warnings)
     write_design(out, d, spec.path, fit.resolve(), [s.id for s in ident.subjects], inputs)
     shrunk = [b / a for a, b in zip(d.ci95_halfwidth_today, d.ci95_halfwidth_with_design) if a > 0]
     print(f"design: {len(d.points)} postures of {d.candidates} candidates (D-optimal, greedy); predicted 95 % "
@@ -813,6 +821,7 @@ def _cmd_osim_export(args) -> int:
         options = ModelOptions(ForceLengthShape(args.force_length or "gaussian"), (args.pee or "on") == "on")
     check_output_folder(args.out, [args.params] if Path(args.params).exists() else [], "osim")
     source = export_source(args.params, args.subject, args.body_mass_kg, options)
+    _print_warnings(source.leg.warnings)
     record = export(args.out, source, args.muscle_model, _command_line())
     worst = max((m["active_force_length"].get("residual_Fmax") or {}).get("max_abs_Fmax", 0.0)
                 for m in record["muscles"])

@@ -20,7 +20,7 @@ Bogert 2010), section on the muscle paths.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from functools import lru_cache
 from importlib import resources
@@ -214,6 +214,9 @@ class Leg:
     reference_height_m: float
     height_m: float
     source: str
+    #: warnings that travel with the parameters: a leg baked from a fit that extrapolates (its
+    #: ``fiber_length_outside_range`` warnings, naming the fit), repeated by every command that uses it
+    warnings: tuple = field(default=(), compare=False, repr=False)
 
     @property
     def muscle_names(self) -> tuple[str, ...]:

@@ -13,6 +13,7 @@ To add a named set, add an entry to :data:`BUILTIN`.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError
@@ -82,11 +83,27 @@ def leg_from_fit(path, _depth: int = 0) -> Leg:
                 raise InputError(path, f"muscles.{muscle}.{key}: {error}; refusing to bake it")
             per_parameter.setdefault(name, {})[muscle] = value
     try:
-        return leg.with_muscle_parameters(**per_parameter)
+        baked = leg.with_muscle_parameters(**per_parameter)
     except KeyError as exc:
         raise InputError(path, str(exc.args[0])) from None
+    return replace(baked, warnings=tuple(leg.warnings) + fit_warnings(path, doc))
+
+
+#: the warnings of a fit that travel with its parameters (a model no physiologist would accept)
+TRAVELLING_WARNINGS = ("fiber_length_outside_range",)
+
+
+def fit_warnings(path: Path, doc: dict) -> tuple:
+    """The ``fiber_length_outside_range`` warnings of the fit.json ``doc`` at ``path``, each saying that it
+    comes from that fit: whoever uses its parameters uses a model that carries force where no muscle can."""
+    out = []
+    for w in doc.get("warnings") or ():
+        if isinstance(w, dict) and w.get("code") in TRAVELLING_WARNINGS and isinstance(w.get("message"), str):
+            out.append({"code": w["code"], "file": str(path), "muscle": w.get("muscle"),
+                        "message": f"these parameters come from a fit that extrapolates: {w['message']}"})
+    return tuple(out)
 
 
 
 
-__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set", "leg_from_fit", "JSON_KEYS"]
+__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set", "leg_from_fit", "fit_warnings", "JSON_KEYS"]

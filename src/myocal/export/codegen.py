@@ -248,7 +248,8 @@ def generate(out, leg: Leg | None = None, options: ModelOptions = ModelOptions()
             "force_length": options.force_length.value, "parallel_elastic": options.parallel_elastic,
             "muscles": list(leg.muscle_names), "library": LIBRARY,
             "optimal_pennation_angles_rad": sorted({m.parameters.optimal_pennation_angle for m in leg.muscles}),
-            "parameter_vector": [float(v) for v in leg.parameter_vector()]}
+            "parameter_vector": [float(v) for v in leg.parameter_vector()],
+            "warnings": list(leg.warnings)}
     atomic_write_text(out / "myocal_codegen.json", json.dumps(meta, indent=2) + "\n")
     return Generated(out, meta["functions"], leg, options)
 

@@ -829,6 +829,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
         if runner is not None:
             runner.close()
     population = population_summary(spec, state, tmpl)
+    population["warnings"] = list(tmpl.leg.warnings)  # a calibration that extrapolates, as its prior
     population["subjects"]["misfit"] = [{"subject": r["subject"], "chi2_per_point": r["chi2_per_point"]}
                                         for r in ordered if (r.get("chi2_per_point") or 0) > MISFIT_CHI2]
     atomic_write_json(out / "population.json", population)

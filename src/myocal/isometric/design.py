@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..body.leg import ANGLE_COLUMNS, TASKS, Task
+from ..body.parameter_sets import fit_warnings
 from ..errors import InputError
 from ..fileio import read_user_json
 from .identification import (Identification, compiled, equilibrium_start, noise_sd_Nm, total_jacobian)
@@ -164,6 +165,8 @@ class Design:
     identifiable_today: bool
     gains: list = field(default_factory=list)  #: log det gain of each chosen point
     at_bound: list = field(default_factory=list)  #: parameters at a bound in the fit: held there
+    #: the fit's warnings that travel with its parameters (a fit that extrapolates)
+    warnings: list = field(default_factory=list)
 
 
 def _information_today(ident: Identification, values: dict, rms: dict) -> tuple[np.ndarray, str]:
@@ -253,7 +256,8 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
                   ci95_halfwidth_with_design=half(np.where(undetermined_after, np.nan, width(cov_after))),
                   log_det_gain=float(sum(gains)),
                   at_bound=sorted(at_bound),
-                  candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains)
+                  candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains,
+                  warnings=list(fit_warnings(Path(fit_path), doc)))
 
 
 __all__ = ["design", "Design", "candidate_postures", "fitted_values", "REACHABLE_DEG"]

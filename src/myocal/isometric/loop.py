@@ -388,24 +388,37 @@ def check_subjects(ident: Identification) -> None:
                                  f"needs at least {FOLDS} per task to hold points out")
 
 
-def indefensible(result: FitResult, effect_name: str) -> str | None:
+def indefensible(result: FitResult, effect_name: str, current: FitResult | None = None) -> str | None:
     """Why the refit ``result`` cannot be defended as a finding about the effect ``effect_name`` (None: it
     can): a parameter of the effect at a bound (the data push it beyond what the effect allows), one
     without a finite 95 % interval (the data do not determine it), or a model that carries force outside
-    the physiological operating range (:func:`~myocal.isometric.identification.fiber_length_warnings`)."""
+    the physiological operating range (:func:`~myocal.isometric.identification.fiber_length_warnings`) with
+    a muscle that the ``current`` model kept inside, where the problem declares a range (one declared
+    ``"none"`` asks for the extrapolating model, whose warnings say where it leaves the range)."""
     own = [e for e in result.estimates if e.parameter.effect == effect_name]
-    at_bound = [f"{e.parameter.label} = {e.value:.4g} at its {e.at_bound} bound" for e in own if e.at_bound]
+    # a parameter at the bound that is its neutral value (a deficit of 0) says that part of the effect is
+    # absent, which is a finding; one at any other bound says the data ask for more than the effect allows
+    neutral_value = {p.name: p.neutral for p in make_effect(effect_name).parameters(result.ident.leg)}
+    neutral = {e.parameter.label for e in own
+               if e.at_bound and neutral_value.get(e.parameter.name) == getattr(e.parameter, e.at_bound)}
+    at_bound = [f"{e.parameter.label} = {e.value:.4g} at its {e.at_bound} bound" for e in own
+                if e.at_bound and e.parameter.label not in neutral]
     if at_bound:
         return "refitted, " + "; ".join(at_bound[:4]) + (f" (and {len(at_bound) - 4} more)" if len(at_bound) > 4
                                                          else "") + ": the data ask for more than the effect allows"
-    open_ = [e.parameter.label for e in own
-             if not all(np.isfinite(v) for v in (e.interval()["ci95_lower"], e.interval()["ci95_upper"])
-                        if v is not None) or e.interval()["ci95_lower"] is None]
+    def finite(e) -> bool:
+        ends = e.interval()["ci95_lower"], e.interval()["ci95_upper"]
+        return all(v is not None and np.isfinite(v) for v in ends)
+
+    open_ = [e.parameter.label for e in own if e.parameter.label not in neutral and not finite(e)]
     if open_:
         return (f"refitted, {', '.join(open_[:4])}{' ...' if len(open_) > 4 else ''} without a finite 95 % interval "
                 "(" + (result.estimates[[e.parameter.label for e in result.estimates].index(open_[0])].reason
                        or "not determined by the data") + ")")
-    outside = fiber_length_warnings(result)
+    if not result.ident.spec.constraints.bounded:
+        return None  # the extrapolating model was asked for ("none"): its warnings say where it leaves the range
+    before = {w["muscle"] for w in fiber_length_warnings(current)} if current is not None else set()
+    outside = [w for w in fiber_length_warnings(result) if w["muscle"] not in before]
     if outside:
         return ("refitted, the model carries force outside the physiological range: "
                 + "; ".join(w["muscle"] for w in outside))
@@ -422,7 +435,7 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile
              "heldout_rms_after_Nm": None,
              "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
                           "refit_status": cand.status, "predicts": effect.predicts}}
-    why = indefensible(cand, effect.name) if cand.success and cand.cost < current.cost else None
+    why = indefensible(cand, effect.name, current) if cand.success and cand.cost < current.cost else None
     if why is not None:
         entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
         entry["rejected_reason"] = why
@@ -552,7 +565,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     start = time.perf_counter()
     ident = resolve(spec, subject_paths)
     check_subjects(ident)
-    for w in (w for s in ident.subjects for w in s.warnings):
+    for w in (*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings):
         log(f"  warning: {w['file']}: {w['message']}")
     names = list(dict.fromkeys(candidates or CANDIDATES))  # each candidate once
     if ident.leg.polynomial_paths() is not None:

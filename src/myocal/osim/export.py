@@ -278,7 +278,7 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
                              "length_fit_max_abs_m": pth["length_fit_max_abs_m"]} for pth in built["paths"]],
                   "muscles": mapping,
                   "segments": "Winter (2009) Table 4.1 for the height and body mass; they do not enter the muscles",
-                  "joints": list(JOINTS)}
+                  "joints": list(JOINTS), "warnings": list(leg.warnings)}
         atomic_write_json(tmp / "export.json", record)
     return record
 

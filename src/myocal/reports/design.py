@@ -33,6 +33,7 @@ def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
         "candidates": d.candidates,
         "reachable_deg": REACHABLE_DEG,
         "identifiable_today": d.identifiable_today,
+        "warnings": d.warnings,
         "log_det_gain": d.log_det_gain,
         "points": [{"task": t.value, **{c: float(q[i]) for i, c in enumerate(ANGLE_COLUMNS)}, "log_det_gain": g}
                    for (t, q), g in zip(d.points, d.gains)],

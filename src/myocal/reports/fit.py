@@ -310,7 +310,8 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
-        "warnings": [w for s in result.ident.subjects for w in s.warnings] + fiber_length_warnings(result),
+        "warnings": [w for s in result.ident.subjects for w in s.warnings] + list(leg.warnings)
+        + fiber_length_warnings(result),
     }
 
 

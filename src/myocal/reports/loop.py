@@ -75,7 +75,8 @@ def loop_dict(result: LoopResult) -> dict:
                                  "t-test p < heldout_alpha)"},
         "wall_time_s": result.wall_time_s,
         # the final model's own: a fit in the extrapolating range ("none") says where it carries force outside
-        "warnings": [w for s in base.ident.subjects for w in s.warnings] + fiber_length_warnings(final),
+        "warnings": [w for s in base.ident.subjects for w in s.warnings] + list(base.ident.leg.warnings)
+        + fiber_length_warnings(final),
     })
 
 

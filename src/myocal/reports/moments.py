@@ -40,6 +40,7 @@ def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, 
         "parameter_sets": {name: leg.source for name, leg in sets},
         "subjects": {s.id: {"folder": str(s.path), "source": s.source} for s in subjects},
         "rms_Nm": {},
+        "warnings": [w for _, leg in sets for w in leg.warnings],
         "hamstrings_hip_extension_at_neutral_Nm": {},
         "figures": [],
     }

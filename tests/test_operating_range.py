@@ -1,0 +1,201 @@
+"""The physiological operating range of a fit (``[constraints]``): bounded equilibria on the stable branch,
+what fit.json reports about where each muscle works, and warnings that travel with an extrapolating fit."""
+
+import json
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from fitting import make_subjects, write_leg_file, write_problem
+from myocal.body.leg import load_leg
+from myocal.cli import main
+from myocal.errors import InputError
+from myocal.isometric.identification import (_pair_element, compiled, equilibrium_start, fiber_length_warnings,
+                                             resolve, solve)
+from myocal.isometric.operating_range import OperatingRange
+from myocal.isometric.problem import load_problem
+from myocal.isometric.synth import physiological_truth
+from myocal.muscle import hill
+from myocal.muscle.force_length import ForceLengthShape
+from myocal.numerics.equilibrium import solve_isometric
+from myocal.reports.fit import fit_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+PHYSIOLOGICAL = physiological_truth(load_leg())
+DEFAULT = ""  # no [constraints] table: the default range
+NONE = """
+[constraints]
+active_fiber_length = "none"
+passive_fiber_length = "none"
+max_passive_force = "none"
+"""
+
+
+def _active_lengths(result):
+    asm = result.assembly
+    lce = result.x[asm.n_free:]
+    return lce[asm.pair_active], asm.pair_muscle[asm.pair_active]
+
+
+@pytest.fixture(scope="module")
+def physiological(tmp_path_factory):
+    """Noiseless data of two subjects from a truth whose every active fibre lies in 0.6..1.6 Lceopt."""
+    root = tmp_path_factory.mktemp("physiological")
+    subjects = make_subjects(root / "subjects", noise_sd=0.0, leg=PHYSIOLOGICAL)
+    start = write_leg_file(root / "start.toml", PHYSIOLOGICAL, widths=0.54, slack_factor=1.04)
+    return root, subjects, start
+
+
+def test_the_truth_of_the_generated_case_lies_inside_the_range(physiological):
+    root, subjects, _ = physiological
+    truth = write_leg_file(root / "truth.toml", PHYSIOLOGICAL)
+    ident = resolve(load_problem(write_problem(root / "truth.toml.problem.toml", truth, subjects, constraints=DEFAULT)))
+    asm = compiled(ident)
+    x = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
+    lce = x[asm.n_free:][asm.pair_active]
+    assert 0.6 <= lce.min() and lce.max() <= 1.6, (lce.min(), lce.max())
+
+
+@pytest.mark.slow
+def test_default_fit_recovers_the_widths_and_keeps_every_pair_inside_the_range(physiological):
+    root, subjects, start = physiological
+    result = solve(resolve(load_problem(write_problem(root / "default.toml", start, subjects, constraints=DEFAULT))),
+                   verbose=False)
+    assert result.success, result.status
+    for e in result.estimates:
+        if e.parameter.name == "fiber_width":
+            truth = PHYSIOLOGICAL.muscles[PHYSIOLOGICAL.index(e.parameter.muscle)].parameters.fiber_width
+            assert e.value == pytest.approx(truth, rel=0.05), e.parameter.label
+    lce, _ = _active_lengths(result)
+    assert lce.min() >= 0.5 - 1e-6 and lce.max() <= 1.8 + 1e-6
+    doc = fit_dict(result)
+    assert doc["constraints"]["active_fiber_length"] == [0.5, 1.8] and doc["constraints"]["stable_branch"]
+    assert set(doc["constraints"]["at_bound"]) == set(PHYSIOLOGICAL.muscle_names)
+    for name, entry in doc["muscles"].items():
+        low, high = entry["fiber_length_at_data"]
+        assert 0.5 - 1e-6 <= low <= high <= 1.8 + 1e-6, name
+        assert entry["passive_force_max_fmax"] == 0.0  # PEE off
+    assert not [w for w in doc["warnings"] if w["code"] == "fiber_length_outside_range"]
+
+
+@pytest.mark.slow
+def test_none_reproduces_the_extrapolating_fit_and_keeps_its_warnings(tmp_path):
+    """Data from the published set, whose equilibria leave the range: "none" recovers it exactly (and warns
+    where it extrapolates), the default range cannot and keeps every pair inside."""
+    published = load_leg()
+    subjects = make_subjects(tmp_path / "subjects", noise_sd=0.0)
+    start = write_leg_file(tmp_path / "start.toml", published, widths=0.54, slack_factor=1.04)
+    free = solve(resolve(load_problem(write_problem(tmp_path / "none.toml", start, subjects, constraints=NONE))),
+                 verbose=False)
+    assert free.success and free.rms_Nm() < 1e-3
+    assert free.assembly.nlp["g"].numel() == free.assembly.n_lce  # the force balances alone
+    warned = {w["muscle"] for w in fiber_length_warnings(free)}
+    assert {"hamstrings", "rectus_femoris"} <= warned
+    bounded = solve(resolve(load_problem(write_problem(tmp_path / "default.toml", start, subjects,
+                                                       constraints=DEFAULT))), verbose=False)
+    lce, _ = _active_lengths(bounded)
+    assert bounded.success and lce.min() >= 0.5 - 1e-6 and lce.max() <= 1.8 + 1e-6
+    assert bounded.rms_Nm() > 1.0  # the truth is out of its reach
+    assert not fiber_length_warnings(bounded)
+
+
+def test_a_three_root_force_balance_is_held_on_a_stable_root():
+    """With a parabolic force-length curve of width 0.3 the rectus femoris at Lm = 0.4978 m has three
+    equilibria (0.986, 1.299, 1.316 Lceopt): started on the middle (unstable) one, the NLP's pair leaves
+    it for a root with dg/dLce < 0, which it keeps without the operating range."""
+    leg = load_leg()
+    p = np.asarray(leg.muscles[leg.index("rectus_femoris")].parameters.to_vector(), float)
+    p[hill.HILL_PARAMETERS.index("fiber_width")] = 0.3
+    shape = ForceLengthShape.PARABOLA
+    fn = hill.isometric_function(shape, True)
+    lm = 0.4978
+    grid = np.linspace(0.5, 1.8, 13001)
+    g = np.asarray(fn.map(grid.size)(grid[None, :], 1.0, lm, p)[0]).ravel()
+    crossings = grid[np.flatnonzero(np.diff(np.sign(g)) != 0)]
+    assert crossings.size == 3
+    middle = float(crossings[1])
+    forward = solve_isometric(fn, np.array([1.0]), np.array([lm]), p)
+    assert forward.converged.all() and abs(forward.fiber_length[0] - crossings[0]) < 1e-3
+    for limits, stays in ((OperatingRange(), False), (OperatingRange(None, None, None), True)):
+        rows = limits.rows(True)
+        element = _pair_element(fn, rows, shape)
+        lce = ca.SX.sym("lce")
+        c, _ = element(ca.vertcat(lce, 1.0, lm, p, 1.0))
+        lbg, ubg = limits.constraint_bounds(np.array([True]), True)
+        lo, hi = limits.fiber_bounds(np.array([True]))
+        solver = ca.nlpsol("s", "ipopt", {"x": lce, "f": 0, "g": c},
+                           {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-12}, "print_time": False})
+        sol = solver(x0=middle, lbx=lo, ubx=hi, lbg=lbg, ubg=ubg)
+        assert solver.stats()["success"]
+        x = float(sol["x"])
+        residual, slope, _ = (float(v) for v in fn(x, 1.0, lm, p))
+        assert abs(residual) < 1e-8
+        if stays:
+            assert x == pytest.approx(middle, abs=1e-3) and slope > 0  # the unstable root is feasible there
+        else:
+            assert slope < 0 and min(abs(x - crossings[0]), abs(x - crossings[2])) < 1e-3
+
+
+@pytest.mark.parametrize("text,message", [
+    ("active_fiber_length = [1.2, 0.8]", "0 < LOW < HIGH"),
+    ("active_fiber_length = [0.5]", "[LOW, HIGH]"),
+    ("passive_fiber_length = [1.1, 2.0]", "must contain the optimal length 1"),
+    ("max_passive_force = -1", "max_passive_force"),
+    ("active_fiber_length = \"off\"", "\"none\""),
+    ("stable = true", "unknown key"),
+])
+def test_a_bad_constraints_table_names_its_line(tmp_path, text, message):
+    path = write_problem(tmp_path / "bad.toml", "published", tmp_path, constraints=f"[constraints]\n{text}\n")
+    with pytest.raises(InputError) as info:
+        load_problem(path)
+    assert message in str(info.value) and f"{path}:" in str(info.value)
+    line = [i for i, raw in enumerate(path.read_text().splitlines(), 1) if raw.startswith(text.split(" ")[0])][0]
+    assert f":{line}:" in str(info.value)
+
+
+def test_the_declared_range_is_resolved_and_read_back(tmp_path):
+    from myocal.isometric.problem import resolved_toml
+
+    path = write_problem(tmp_path / "p.toml", "published", tmp_path,
+                         constraints='[constraints]\nactive_fiber_length = [0.6, 1.6]\nmax_passive_force = "none"\n')
+    spec = load_problem(path)
+    assert spec.constraints == OperatingRange((0.6, 1.6), (0.5, 2.0), None)
+    again = tmp_path / "again.toml"
+    again.write_text(resolved_toml(spec, []))
+    assert load_problem(again).constraints == spec.constraints
+
+
+@pytest.mark.slow
+def test_commands_that_use_an_extrapolating_fit_repeat_its_warnings(tmp_path, capsys):
+    """``params``, ``codegen --params``, ``moments --params`` and ``[model] parameters = FIT.json`` of a fit
+    in the extrapolating range say so on the terminal and in their own result files."""
+    subjects = make_subjects(tmp_path / "subjects", noise_sd=0.0)
+    start = write_leg_file(tmp_path / "start.toml", load_leg(), widths=0.54, slack_factor=1.04)
+    fit = tmp_path / "fit"
+    assert main(["fit", str(write_problem(tmp_path / "none.toml", start, subjects, constraints=NONE)), "--out",
+                 str(fit), "--quiet", "--figures", "none"]) == 0
+    fit_json = fit / "fit.json"
+    assert any(w["code"] == "fiber_length_outside_range" for w in json.loads(fit_json.read_text())["warnings"])
+    capsys.readouterr()
+    assert main(["params", str(fit_json), "--out", str(tmp_path / "leg.toml")]) == 0
+    assert "come from a fit that extrapolates" in capsys.readouterr().err
+    assert "WARNING" in (tmp_path / "leg.toml").read_text()
+    assert main(["codegen", "--params", str(fit_json), "--out", str(tmp_path / "c"), "--no-build"]) == 0
+    assert "come from a fit that extrapolates" in capsys.readouterr().err
+    assert json.loads((tmp_path / "c" / "myocal_codegen.json").read_text())["warnings"]
+    assert main(["moments", "--params", str(fit_json), "--subjects", str(subjects), "--out",
+                 str(tmp_path / "m")]) == 0
+    assert "come from a fit that extrapolates" in capsys.readouterr().err
+    assert json.loads((tmp_path / "m" / "summary.json").read_text())["warnings"]
+    # a calibration applied to the same subjects
+    applied = write_problem(tmp_path / "applied.toml", str(fit_json), subjects, constraints=NONE)
+    text = applied.read_text().replace("[parameters.fiber_width]", "[parameters.unused_fiber_width]")
+    text = text.split("[parameters.unused_fiber_width]")[0] + "[parameters.strength_scale]\nsharing = \"per_subject\"\n" \
+        + "lower = 0.1\nupper = 5.0\n" + NONE
+    applied.write_text(text)
+    assert main(["fit", str(applied), "--out", str(tmp_path / "applied"), "--quiet", "--figures", "none"]) == 0
+    assert "come from a fit that extrapolates" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "applied" / "fit.json").read_text())
+    assert any("come from a fit that extrapolates" in w["message"] for w in doc["warnings"])
