@@ -113,6 +113,7 @@ def _parse_ipopt(text: str):
 def _cmd_fit(args) -> int:
     import importlib
 
+    from .body.parameter_sets import TRAVELLING_WARNINGS
     from .isometric.identification import resolve, solve
     from .isometric.problem import load_problem
     from .numerics.ipopt import ipopt_option_error
@@ -146,7 +147,7 @@ def _cmd_fit(args) -> int:
         print(f"profile likelihood: {len(profiles)} parameters, {sum(p.solves for p in profiles)} solves, "
               f"{time.perf_counter() - started:.1f} s", flush=True)
     doc = write_fit(out, result, figures=args.figures)
-    _print_warnings(w for w in doc["warnings"] if w.get("code") == "fiber_length_outside_range"
+    _print_warnings(w for w in doc["warnings"] if w.get("code") in TRAVELLING_WARNINGS
                     and w not in ident.leg.warnings)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json; open {out}/report.html")

@@ -90,11 +90,11 @@ def leg_from_fit(path, _depth: int = 0) -> Leg:
 
 
 #: the warnings of a fit that travel with its parameters (a model no physiologist would accept)
-TRAVELLING_WARNINGS = ("fiber_length_outside_range",)
+TRAVELLING_WARNINGS = ("fiber_length_outside_range", "passive_force_above_range")
 
 
 def fit_warnings(path: Path, doc: dict) -> tuple:
-    """The ``fiber_length_outside_range`` warnings of the fit.json ``doc`` at ``path``, each saying that it
+    """The operating-range warnings (:data:`TRAVELLING_WARNINGS`) of the fit.json ``doc`` at ``path``, each saying that it
     comes from that fit: whoever uses its parameters uses a model that carries force where no muscle can."""
     out = []
     for w in doc.get("warnings") or ():

@@ -1095,6 +1095,14 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     """
     start_time = time.perf_counter()
     asm = compiled(ident)
+    if x0 is None:
+        unreachable = unreachable_ranges(ident, asm)
+        if unreachable:
+            text = ident.spec.path.read_text(encoding="utf-8-sig")
+            raise InputError(ident.spec.path, "the physiological operating range cannot be reached within the declared "
+                             "bounds: " + "; ".join(unreachable) + ". Widen the bounds, or declare another [constraints] range "
+                             "(\"none\": the extrapolating fit)",
+                             line=line_of(text, "tendon_slack_length", "parameters") or line_of(text, "constraints"))
     mask = np.ones(asm.measured.size) if mask is None else np.asarray(mask, dtype=float)
     options = _ipopt_options(ident, ipopt_options, verbose, warm=x0 is not None)
     solver = _solver(ident, asm, options)
@@ -1150,6 +1158,79 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         noise_sd_weighted=float(np.sqrt(info.noise_variance)) if info else float("nan"),
         identifiable=info.identifiable if info else True, information=info, prior_stage=prior_stage,
         ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+
+
+def unreachable_ranges(ident: Identification, asm: Assembly) -> list[str]:
+    """Muscles whose declared operating range no parameter inside the problem's bounds can reach: why a
+    bounded fit is infeasible, said before it is tried.
+
+    At each active pair ``Lce = (Lm - SEEslack (1 + e)) / Lceopt`` with the tendon strain ``e`` between 0 and
+    ``umax sqrt(1 + max passive force)`` (the SEE's force is at most the fibre's, a F1 + F_PEE).  Keeping
+    every pair in ``[LOW, HIGH]`` needs a SEE slack length, as a multiple ``r`` of its start, with
+    ``max (Lm - HIGH Lceopt) / ((1 + e_max) s) <= r <= min (Lm - LOW Lceopt) / s`` over the pairs: when
+    that interval is empty (the muscle-tendon length varies more than the fibre can), or misses the slack
+    length's bounds (or its fixed value), no fit can be physiological.  A necessary condition only, checked
+    where nothing else moves the lengths: muscles with a free optimal length or pennation, and fits with
+    effects, are not checked."""
+    limits = ident.spec.constraints
+    if not limits.bounded or ident.effects or asm.pair_active is None:
+        return []
+    low, high = limits.active_fiber_length or (-np.inf, np.inf)
+    z0 = np.array([f.start / f.scale for f in ident.free])
+    a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z0))
+    lm = lm.ravel()
+    index = {n: HILL_PARAMETERS.index(n) for n in ("optimal_fiber_length", "tendon_slack_length",
+                                                      "tendon_strain_at_max_force", "optimal_pennation_angle")}
+    pee, passive = ident.spec.options.parallel_elastic, limits.max_passive_force
+    # the largest force along a fibre, Fmax: the CE's 1 and the PEE's limit (none: unbounded)
+    largest = 1.0 + (0.0 if not pee else passive if passive is not None else np.inf)
+    umax = P[index["tendon_strain_at_max_force"]]
+    stretch = 1 + umax * np.sqrt(largest)
+    out = []
+    passive_high = limits.passive_fiber_length[1] if limits.passive_fiber_length is not None and pee \
+        and passive is not None else None
+    passive_stretch = 1 + umax * np.sqrt(passive if passive is not None else np.inf)
+    for muscle in dict.fromkeys(asm.pair_muscle):
+        own = [f for f in ident.free if f.muscle == muscle and f.effect is None]
+        if any(f.name in ("optimal_fiber_length", "optimal_pennation_angle") for f in own):
+            continue
+        mine = asm.pair_muscle == muscle
+        if np.any(P[index["optimal_pennation_angle"], mine] != 0):
+            continue
+        free = [f for f in own if f.name == "tendon_slack_length"]
+        if free and any(f.subject is not None for f in free):
+            continue  # per-subject slack lengths: each subject its own interval
+        if free:
+            f = free[0]
+            allowed, what = (f.lower / f.start, f.upper / f.start), (f"its SEE slack length between {f.lower:.4g} "
+                                                                     f"and {f.upper:.4g} m")
+        else:
+            allowed, what = (1.0, 1.0), "its SEE slack length fixed"
+        L, slack = P[index["optimal_fiber_length"]], P[index["tendon_slack_length"]]
+        need_lo, need_hi, why = -np.inf, np.inf, []
+        active = mine & asm.pair_active
+        if active.any() and limits.active_fiber_length is not None:
+            need_lo = float(np.max((lm[active] - high * L[active]) / (stretch[active] * slack[active])))
+            need_hi = float(np.min((lm[active] - low * L[active]) / slack[active]))
+            why.append(f"every active fibre within {low:g}..{high:g} Lceopt")
+        inactive = mine & ~asm.pair_active
+        if inactive.any() and passive_high is not None:
+            # the tendon of a passive pair carries at most the PEE's force limit
+            need_lo = max(need_lo, float(np.max((lm[inactive] - passive_high * L[inactive])
+                                                / (passive_stretch[inactive] * slack[inactive]))))
+            why.append(f"every passive fibre at most {passive_high:g} Lceopt with at most {passive:g} Fmax")
+        if not why:
+            continue
+        start = free[0].start if free else float(slack[mine][0])
+        if need_lo > need_hi:
+            out.append(f"{muscle}: its muscle-tendon length varies over the data by more than its fibres can: no SEE "
+                       f"slack length keeps {' and '.join(why)}")
+        elif need_hi < allowed[0] or need_lo > allowed[1]:
+            needed = f"{need_lo * start:.4g}..{need_hi * start:.4g} m" if np.isfinite(need_hi) else \
+                f"at least {need_lo * start:.4g} m"
+            out.append(f"{muscle}: keeping {' and '.join(why)} needs a SEE slack length of {needed} at the reference "
+                       f"height, outside {what}")
+    return out
 
 
 def pair_state(result: "FitResult") -> dict | None:

@@ -417,8 +417,8 @@ def indefensible(result: FitResult, effect_name: str, current: FitResult | None 
                        or "not determined by the data") + ")")
     if not result.ident.spec.constraints.bounded:
         return None  # the extrapolating model was asked for ("none"): its warnings say where it leaves the range
-    before = {w["muscle"] for w in fiber_length_warnings(current)} if current is not None else set()
-    outside = [w for w in fiber_length_warnings(result) if w["muscle"] not in before]
+    before = {(w["code"], w["muscle"]) for w in fiber_length_warnings(current)} if current is not None else set()
+    outside = [w for w in fiber_length_warnings(result) if (w["code"], w["muscle"]) not in before]
     if outside:
         return ("refitted, the model carries force outside the physiological range: "
                 + "; ".join(w["muscle"] for w in outside))

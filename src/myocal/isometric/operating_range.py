@@ -14,7 +14,10 @@ the fibre at a negative length, and the force there comes from an extrapolated c
   135:021005) ends (1.8 Lceopt): beyond it a fibre produces no active force.
 - ``passive_fiber_length`` (default 0.5..2.0) for pairs whose muscle is inactive and carries force
   through its PEE only (antagonists, passive trials); 2 Lceopt (5.5 um) is where the filaments no
-  longer overlap.
+  longer overlap.  Only its upper end bounds the NLP: an inactive muscle shorter than its slack lengths
+  carries no force, and its "fibre length" is then where the slack elements' small linear stiffnesses
+  balance (:mod:`myocal.muscle.elastic`), not a length the fibre has; a passive pair below the lower
+  end that carries force is reported (``fiber_length_outside_range``), as an active one would be.
 - ``max_passive_force`` (default 1.0 Fmax): the PEE force of any pair at most this (the PEE of
   gait2d reaches 1 Fmax at 1 Lceopt beyond its slack length, the end of the physiological range
   of passive tension; Zajac 1989).
@@ -65,9 +68,18 @@ class OperatingRange:
         """Lower and upper bounds of every pair's normalised fibre length (``-inf``/``inf`` where free)."""
         active = np.asarray(pair_active, dtype=bool)
         lower, upper = np.full(active.size, -np.inf), np.full(active.size, np.inf)
-        for flag, bounds in ((True, self.active_fiber_length), (False, self.passive_fiber_length)):
-            if bounds is not None:
-                lower[active == flag], upper[active == flag] = bounds
+        if self.active_fiber_length is not None:
+            lower[active], upper[active] = self.active_fiber_length
+        if self.passive_fiber_length is not None:  # the upper end only (module docstring)
+            upper[~active] = self.passive_fiber_length[1]
+        return lower, upper
+
+    def declared_bounds(self, pair_active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each pair's declared range (both ends, ``-inf``/``inf`` where ``"none"``): what warnings check."""
+        active = np.asarray(pair_active, dtype=bool)
+        lower, upper = self.fiber_bounds(active)
+        if self.passive_fiber_length is not None:
+            lower[~active] = self.passive_fiber_length[0]
         return lower, upper
 
     def rows(self, parallel_elastic: bool) -> tuple[str, ...]:
@@ -135,7 +147,7 @@ def per_muscle(state: dict) -> dict:
 def outside_warnings(state: dict, file: str) -> list[dict]:
     """``fiber_length_outside_range`` warnings: muscles carrying force (above :data:`LOADED_FRACTION` Fmax) at
     fibre lengths outside the default physiological range of their pairs."""
-    lower, upper = OperatingRange().fiber_bounds(state["active"])
+    lower, upper = OperatingRange().declared_bounds(state["active"])
     lce, force = state["fiber_length"], state["force"]
     bad = ((lce < lower - AT_BOUND_TOLERANCE) | (lce > upper + AT_BOUND_TOLERANCE)) & \
         (force > LOADED_FRACTION * state["fmax"])
@@ -143,13 +155,22 @@ def outside_warnings(state: dict, file: str) -> list[dict]:
     for muscle in dict.fromkeys(state["muscle"][bad]):
         sel = bad & (state["muscle"] == muscle)
         ranges = sorted({f"{lo:g}..{hi:g}" for lo, hi in zip(lower[sel], upper[sel])})
+        cause = ("a SEE slack length near or above the muscle-tendon length does this" if np.any(lce[sel] < lower[sel])
+                 else "a fibre stretched beyond the end of its force-length curve")
         out.append({"code": "fiber_length_outside_range", "file": file, "muscle": str(muscle),
                     "message": f"{muscle}: the fitted model carries force at fibre lengths outside the "
                                f"physiological range ({lce[sel].min():.2f} to {lce[sel].max():.2f} Lceopt, outside "
                                f"{' / '.join(ranges)}) at {int(sel.sum())} of {int((state['muscle'] == muscle).sum())}"
                                f" of its data points, up to {force[sel].max():.0f} N; its parameters fit the moments "
-                               "through an extrapolated curve (a SEE slack length near or above the muscle-tendon "
-                               "length does this); fit it with the default [constraints]"})
+                               f"through an extrapolated curve ({cause}); fit it with the default [constraints]"})
+    heavy = state["passive_force"] > DEFAULT_MAX_PASSIVE_FORCE * (1 + 1e-6)
+    for muscle in dict.fromkeys(state["muscle"][heavy]):
+        sel = heavy & (state["muscle"] == muscle)
+        out.append({"code": "passive_force_above_range", "file": file, "muscle": str(muscle),
+                    "message": f"{muscle}: its PEE carries up to {state['passive_force'][sel].max():.2f} Fmax at "
+                               f"{int(sel.sum())} of its data points, beyond the {DEFAULT_MAX_PASSIVE_FORCE:g} Fmax of "
+                               "a physiological passive muscle: the fit asks the PEE for what other structures (or a "
+                               "stiffer tendon) carry; fit it with the default [constraints]"})
     return out
 
 
