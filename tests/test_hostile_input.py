@@ -396,12 +396,24 @@ def test_a_task_whose_moments_are_all_zero_is_named(tmp_path):
 
 
 def test_a_fit_that_carries_force_at_impossible_fibre_lengths_says_so(tmp_path, capsys):
-    # the shipped width_slack fit: SEE slack lengths above the muscle-tendon length put loaded fibres
-    # at negative lengths (tibialis anterior at all 48 of its points); the fit.json says so by muscle
-    assert main(["fit", "problems/width_slack.toml", "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    # the shipped width_slack fit with its range declared "none" (the fit of earlier versions): SEE slack
+    # lengths above the muscle-tendon length put loaded fibres at negative lengths (tibialis anterior at
+    # all 48 of its points); the fit.json says so by muscle.  The default range keeps every one inside.
+    problem = tmp_path / "extrapolating.toml"
+    problem.write_text((ROOT / "problems" / "width_slack.toml").read_text().replace(
+        'folders = ["../subjects"]', f'folders = ["{ROOT / "subjects"}"]') + '\n[constraints]\n'
+        'active_fiber_length = "none"\npassive_fiber_length = "none"\nmax_passive_force = "none"\n')
+    assert main(["fit", str(problem), "--out", str(tmp_path / "out"), "--quiet"]) == 0
     err = capsys.readouterr().err
     doc = json.loads((tmp_path / "out" / "fit.json").read_text())
     flagged = {w["muscle"]: w for w in doc["warnings"] if w["code"] == "fiber_length_outside_range"}
-    assert "tibialis_anterior" in flagged and "iliopsoas" not in flagged
-    assert "tibialis_anterior: the fitted model carries force at fibre lengths no muscle reaches" in err
+    assert {"tibialis_anterior", "soleus", "hamstrings", "vasti"} <= set(flagged)
+    assert "rectus_femoris" not in flagged  # 0.55..1.69 Lceopt: inside
+    assert "tibialis_anterior: the fitted model carries force at fibre lengths outside the physiological range" in err
     assert "at 48 of 48 of its data points" in flagged["tibialis_anterior"]["message"]
+    assert doc["constraints"]["active_fiber_length"] is None and not doc["constraints"]["stable_branch"]
+    low, high = doc["muscles"]["tibialis_anterior"]["fiber_length_at_data"]
+    assert low < high < 0  # negative fibre lengths, as the warning says
+    assert main(["fit", "problems/width_slack.toml", "--out", str(tmp_path / "default"), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "default" / "fit.json").read_text())
+    assert not [w for w in doc["warnings"] if w["code"] == "fiber_length_outside_range"]

@@ -51,7 +51,7 @@ def physiological(tmp_path_factory):
 def test_the_truth_of_the_generated_case_lies_inside_the_range(physiological):
     root, subjects, _ = physiological
     truth = write_leg_file(root / "truth.toml", PHYSIOLOGICAL)
-    ident = resolve(load_problem(write_problem(root / "truth.toml.problem.toml", truth, subjects, constraints=DEFAULT)))
+    ident = resolve(load_problem(write_problem(root / "truth_problem.toml", truth, subjects, constraints=DEFAULT)))
     asm = compiled(ident)
     x = equilibrium_start(ident, asm, np.array([f.start / f.scale for f in ident.free]))
     lce = x[asm.n_free:][asm.pair_active]
@@ -83,7 +83,7 @@ def test_default_fit_recovers_the_widths_and_keeps_every_pair_inside_the_range(p
 @pytest.mark.slow
 def test_none_reproduces_the_extrapolating_fit_and_keeps_its_warnings(tmp_path):
     """Data from the published set, whose equilibria leave the range: "none" recovers it exactly (and warns
-    where it extrapolates), the default range cannot and keeps every pair inside."""
+    where it extrapolates); the default range cannot, and says so."""
     published = load_leg()
     subjects = make_subjects(tmp_path / "subjects", noise_sd=0.0)
     start = write_leg_file(tmp_path / "start.toml", published, widths=0.54, slack_factor=1.04)
@@ -93,12 +93,12 @@ def test_none_reproduces_the_extrapolating_fit_and_keeps_its_warnings(tmp_path):
     assert free.assembly.nlp["g"].numel() == free.assembly.n_lce  # the force balances alone
     warned = {w["muscle"] for w in fiber_length_warnings(free)}
     assert {"hamstrings", "rectus_femoris"} <= warned
-    bounded = solve(resolve(load_problem(write_problem(tmp_path / "default.toml", start, subjects,
-                                                       constraints=DEFAULT))), verbose=False)
-    lce, _ = _active_lengths(bounded)
-    assert bounded.success and lce.min() >= 0.5 - 1e-6 and lce.max() <= 1.8 + 1e-6
-    assert bounded.rms_Nm() > 1.0  # the truth is out of its reach
-    assert not fiber_length_warnings(bounded)
+    # the default range is out of reach on these postures: refused before it is tried, naming the muscles
+    # whose muscle-tendon length varies more than their fibres can (0.19 m for the hamstrings, 1.85 Lceopt)
+    with pytest.raises(InputError, match="cannot be reached") as info:
+        solve(resolve(load_problem(write_problem(tmp_path / "default.toml", start, subjects, constraints=DEFAULT))),
+              verbose=False)
+    assert "hamstrings: its muscle-tendon length varies over the data by more than its fibres can" in str(info.value)
 
 
 def test_a_three_root_force_balance_is_held_on_a_stable_root():

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fitting import EXTRAPOLATING
 from myocal.body.leg import PASSIVE_TASKS, TASKS, ModelOptions, PassiveTask, load_leg
 from myocal.cli import main
 from myocal.errors import InputError
@@ -78,7 +79,7 @@ upper = 1.1
 noise_sd_Nm = 0.05
 [ipopt]
 tol = 1e-10
-""")
+{EXTRAPOLATING}""")
     return path
 
 
@@ -137,6 +138,7 @@ def test_the_shipped_calibrated_pee_leg_is_what_the_passive_fit_gives_and_helps_
         for name in ("pee_slack_length", "pee_stiffness"):
             assert getattr(a.parameters, name) == pytest.approx(getattr(b.parameters, name), rel=1e-5, abs=1e-6)
     # with that PEE on, the width/slack fit of the shipped subjects (whose curves contain passive
-    # moments) leaves less than the PEE-off fit of problems/width_slack.toml (19.0 N m)
+    # moments) leaves less than the PEE-off fit of problems/width_slack.toml, both physiological
     result = solve(resolve(load_problem(ROOT / "problems" / "width_slack_calibrated_pee.toml")), verbose=False)
-    assert result.success and result.rms_Nm() < 16.0
+    without = solve(resolve(load_problem(ROOT / "problems" / "width_slack.toml")), verbose=False)
+    assert result.success and without.success and result.rms_Nm() < 0.9 * without.rms_Nm()

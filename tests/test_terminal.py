@@ -58,7 +58,8 @@ def drawn_bars():
 def test_fit_shows_its_starts_as_they_finish_with_the_best_cost(tmp_path, drawn_bars):
     assert main(["fit", PROBLEM, "--out", str(tmp_path / "f"), "--figures", "none"]) == 0
     shown = drawn_bars.getvalue()
-    assert "starts" in shown and "8/8" in shown and "best=0.175" in shown
+    # the best cost so far (1.252 for the physiological fit of the shipped subjects), to its printed digits
+    assert "starts" in shown and "8/8" in shown and "best=1.25" in shown
 
 
 def test_quiet_draws_no_bar_even_on_a_terminal(tmp_path, drawn_bars):

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from fitting import make_subjects, write_leg_file, write_problem
+from fitting import EXTRAPOLATING, make_subjects, write_leg_file, write_problem
 from myocal.body.leg import load_leg
 from myocal.cli import main
 from myocal.errors import InputError
@@ -120,7 +120,7 @@ lower = 0.2
 upper = 5.0
 [objective]
 noise_sd_Nm = 2.0
-""")
+{EXTRAPOLATING}""")
     result = solve(resolve(load_problem(problem)), verbose=False)
     assert result.success
     info = result.information
@@ -393,7 +393,7 @@ lower = 0.1
 upper = 5.0
 [objective]
 noise_sd_Nm = 2.0
-""")
+{EXTRAPOLATING}""")
         out = tmp_path / f"val_{params.suffix[1:]}"
         assert main(["fit", str(problem), "--out", str(out), "--quiet", "--figures", "none"]) == 0
         doc = json.loads((out / "fit.json").read_text())

@@ -37,6 +37,7 @@ from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from ..numerics.structured import LiftedElements, held_hessian
 from . import operating_range
+from .operating_range import OperatingRange
 from .effects import Context
 from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
 from .subjects import Subject, load_subjects
@@ -937,13 +938,17 @@ def start_points(ident: Identification, asm: Assembly):
     """The declared start, then ``starts - 1`` seeded random starts inside the bounds.
 
     Random parameters are uniform between finite bounds (log-normal around the start
-    where a bound is infinite); each start's equilibrium lengths come from the
-    forward solver, so every start is feasible.  ``None`` marks a start without an
+    where a bound is infinite), the SEE slack lengths then moved to the nearest that can keep their
+    muscles in the operating range (:func:`_nearest_feasible`); each start's equilibrium lengths come
+    from the forward solver, moved into the range.  ``None`` marks a start without an
     equilibrium (skipped).
     """
     yield asm.x0 if asm.start_converged else None
     rng = np.random.default_rng(ident.spec.seed)
-    for _ in range(ident.spec.starts - 1):
+    intervals = slack_intervals(ident, asm)
+    # a bounded fit's last start is the range continuation (:func:`_continuation`)
+    continued = ident.spec.constraints.bounded and ident.spec.starts >= 2 and asm.start_converged
+    for _ in range(ident.spec.starts - 1 - int(continued)):
         values = []
         for f in ident.free:
             if np.isfinite(f.lower) and np.isfinite(f.upper):
@@ -951,7 +956,25 @@ def start_points(ident: Identification, asm: Assembly):
             else:
                 values.append(np.clip(f.start * np.exp(0.3 * rng.standard_normal()), f.lower, f.upper))
         z = np.array(values) / np.array([f.scale for f in ident.free])
-        yield equilibrium_start(ident, asm, z, projected=True)
+        yield equilibrium_start(ident, asm, _nearest_feasible(ident, z, intervals), projected=True)
+    if continued:
+        yield CONTINUATION
+
+
+def _nearest_feasible(ident: Identification, z: np.ndarray, intervals: dict) -> np.ndarray:
+    """A random start with each free SEE slack length moved to the nearest one that can keep its muscle in
+    the operating range (:func:`slack_intervals`; inside its bounds): a start whose equilibria the range
+    does not cut off, so that Ipopt begins near the feasible set instead of restoring it."""
+    z = np.array(z, float)
+    for n in intervals.values():
+        j = n["index"]
+        if j is None:
+            continue
+        f = ident.free[j]
+        lo, hi = max(n["low"], n["allowed"][0]), min(n["high"], n["allowed"][1])
+        if lo <= hi:
+            z[j] = float(np.clip(z[j] * f.scale / f.start, lo, hi)) * f.start / f.scale
+    return z
 
 
 #: Data points up to which Ipopt sees the objective as written.  The cost is a sum over the points and
@@ -999,10 +1022,53 @@ def nlp_parameters(free, mask: np.ndarray, noise_variance: float = 1.0, priors: 
     return np.concatenate([np.asarray(mask, float), weight, mean])
 
 
+#: stages of the range continuation start (:func:`_continuation`)
+CONTINUATION_STAGES = 7
+#: iterations each stage may take at least (a stage starts far from its optimum)
+CONTINUATION_MAX_ITER = 1000
+#: marks the continuation start among the start points
+CONTINUATION = "continuation"
+
+
+def _continuation(ident: Identification, asm: Assembly, p, options: dict) -> tuple:
+    """The range continuation start: the extrapolating fit (no operating range) from the declared start, then
+    the bounded NLP solved in :data:`CONTINUATION_STAGES` stages whose fibre-length bounds close from the
+    extrapolating optimum's lengths onto the declared range (``1 - (1 - k/S)^2`` of the way at stage ``k``:
+    long steps first, short ones near the end), each stage warm from the last.  The fit's random starts
+    land in one of the bounded NLP's many local optima (which pairs sit at a bound); this path follows the
+    unbounded optimum into the range.  ``(status, cost, iterations, x)`` of the last stage."""
+    free = replace(ident, spec=replace(ident.spec, constraints=OperatingRange(None, None, None), starts=1))
+    asm_free = compiled(free)
+    options = {**options, "max_iter": max(int(options.get("max_iter", 0)), CONTINUATION_MAX_ITER)}
+    unbounded = _solver(free, asm_free, options)
+    sol = unbounded(x0=asm_free.x0, lbx=asm_free.lbx, ubx=asm_free.ubx, lbg=asm_free.lbg, ubg=asm_free.ubg, p=p)
+    iterations = int(unbounded.stats().get("iter_count", 0))
+    x, n = np.asarray(sol["x"]).ravel(), asm.n_free
+    lower, upper = asm.lbx[n:], asm.ubx[n:]
+    start_lower = np.minimum(lower, np.where(np.isfinite(lower), x[n:].min() - 1e-3, -np.inf))
+    start_upper = np.maximum(upper, np.where(np.isfinite(upper), x[n:].max() + 1e-3, np.inf))
+    # each stage starts near its optimum: warm-start options (no push off the bounds the last stage reached)
+    solver = _solver(ident, asm, {**options, "bound_push": 1e-9, "bound_frac": 1e-9, "mu_init": 1e-5})
+    status, cost = "not run", float("nan")
+    for k in range(1, CONTINUATION_STAGES + 1):
+        f = 1 - (1 - k / CONTINUATION_STAGES) ** 2
+        lbx, ubx = asm.lbx.copy(), asm.ubx.copy()
+        with np.errstate(invalid="ignore"):  # inf - inf where a side is free
+            lbx[n:] = np.where(np.isfinite(lower), start_lower + f * (lower - start_lower), -np.inf)
+            ubx[n:] = np.where(np.isfinite(upper), start_upper + f * (upper - start_upper), np.inf)
+        x[n:] = np.clip(x[n:], lbx[n:], ubx[n:])
+        sol = solver(x0=x, lbx=lbx, ubx=ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+        stats = solver.stats()
+        x, cost = np.asarray(sol["x"]).ravel(), float(sol["f"])
+        status, iterations = str(stats.get("return_status", "unknown")), iterations + int(stats.get("iter_count", 0))
+    return status, cost, iterations, x
+
+
 def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose: bool, workers=None,
-                meanwhile=None, timing=None):
+                meanwhile=None, timing=None, options: dict | None = None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
-    interleave); the record of each, and the best ``(converged, entry, x)``."""
+    interleave); the record of each, and the best ``(converged, entry, x)``.  A start point
+    :data:`CONTINUATION` is the range continuation (:func:`_continuation`)."""
     points = list(points)
     feasible = [k for k, x0 in enumerate(points) if x0 is not None]
 
@@ -1010,6 +1076,8 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         k = feasible[i]
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
+        if isinstance(points[k], str):
+            return _continuation(ident, asm, p, options or {})
         sol = solver(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
         stats = solver.stats()
         return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
@@ -1032,6 +1100,8 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             continue
         status, cost, iterations, x = solved[k]
         entry = {"start": k, "status": status, "cost": cost, "iterations": iterations}
+        if isinstance(points[k], str):
+            entry["method"] = "range continuation from the extrapolating fit"
         starts.append(entry)
         ok = status == "Solve_Succeeded"
         # Prefer converged starts; among them the lowest cost (the NLP is not convex).
@@ -1116,7 +1186,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     p = np.concatenate([nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known),
                         asm.data])
     starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, p, verbose, workers, meanwhile,
-                                                   timing)
+                                                   timing, options)
     # the time of the identification, not of the caller's ``meanwhile`` work
     waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
     prior_stage = None
@@ -1160,21 +1230,22 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
 
 
-def unreachable_ranges(ident: Identification, asm: Assembly) -> list[str]:
-    """Muscles whose declared operating range no parameter inside the problem's bounds can reach: why a
-    bounded fit is infeasible, said before it is tried.
+def slack_intervals(ident: Identification, asm: Assembly) -> dict:
+    """Per muscle, the SEE slack lengths that can keep its fibres in the declared operating range, as
+    multiples ``(low, high)`` of the start value, with what the problem allows, ``allowed`` (the bounds of a
+    free shared slack length as multiples of its start, or ``(1, 1)`` where it is fixed), its free
+    parameter's index (None where fixed) and ``why`` (the conditions, in words).
 
     At each active pair ``Lce = (Lm - SEEslack (1 + e)) / Lceopt`` with the tendon strain ``e`` between 0 and
-    ``umax sqrt(1 + max passive force)`` (the SEE's force is at most the fibre's, a F1 + F_PEE).  Keeping
-    every pair in ``[LOW, HIGH]`` needs a SEE slack length, as a multiple ``r`` of its start, with
-    ``max (Lm - HIGH Lceopt) / ((1 + e_max) s) <= r <= min (Lm - LOW Lceopt) / s`` over the pairs: when
-    that interval is empty (the muscle-tendon length varies more than the fibre can), or misses the slack
-    length's bounds (or its fixed value), no fit can be physiological.  A necessary condition only, checked
-    where nothing else moves the lengths: muscles with a free optimal length or pennation, and fits with
-    effects, are not checked."""
+    ``umax sqrt(F)``, ``F`` the largest force along the fibre (the CE's 1 Fmax and the PEE's limit), so
+    every pair in ``[LOW, HIGH]`` needs ``max (Lm - HIGH Lceopt) / ((1 + e_max) s) <= r <= min (Lm - LOW
+    Lceopt) / s``; a passive pair at most ``HIGH_passive`` with its tendon carrying at most the PEE's limit
+    needs ``r >= (Lm - HIGH_passive Lceopt) / ((1 + umax sqrt(F_passive)) s)``.  A necessary condition,
+    evaluated where nothing else moves the lengths: muscles with a free optimal length or pennation, a
+    per-subject slack length, and fits with effects are left out."""
     limits = ident.spec.constraints
     if not limits.bounded or ident.effects or asm.pair_active is None:
-        return []
+        return {}
     low, high = limits.active_fiber_length or (-np.inf, np.inf)
     z0 = np.array([f.start / f.scale for f in ident.free])
     a, lm, P = (np.asarray(v) for v in asm.pair_inputs_fn(z0))
@@ -1186,27 +1257,20 @@ def unreachable_ranges(ident: Identification, asm: Assembly) -> list[str]:
     largest = 1.0 + (0.0 if not pee else passive if passive is not None else np.inf)
     umax = P[index["tendon_strain_at_max_force"]]
     stretch = 1 + umax * np.sqrt(largest)
-    out = []
     passive_high = limits.passive_fiber_length[1] if limits.passive_fiber_length is not None and pee \
         and passive is not None else None
     passive_stretch = 1 + umax * np.sqrt(passive if passive is not None else np.inf)
+    L, slack = P[index["optimal_fiber_length"]], P[index["tendon_slack_length"]]
+    out = {}
     for muscle in dict.fromkeys(asm.pair_muscle):
-        own = [f for f in ident.free if f.muscle == muscle and f.effect is None]
-        if any(f.name in ("optimal_fiber_length", "optimal_pennation_angle") for f in own):
+        own = [j for j, f in enumerate(ident.free) if f.muscle == muscle and f.effect is None]
+        if any(ident.free[j].name in ("optimal_fiber_length", "optimal_pennation_angle") for j in own):
             continue
         mine = asm.pair_muscle == muscle
-        if np.any(P[index["optimal_pennation_angle"], mine] != 0):
+        free = [j for j in own if ident.free[j].name == "tendon_slack_length"]
+        if np.any(P[index["optimal_pennation_angle"], mine] != 0) or any(ident.free[j].subject is not None
+                                                                       for j in free):
             continue
-        free = [f for f in own if f.name == "tendon_slack_length"]
-        if free and any(f.subject is not None for f in free):
-            continue  # per-subject slack lengths: each subject its own interval
-        if free:
-            f = free[0]
-            allowed, what = (f.lower / f.start, f.upper / f.start), (f"its SEE slack length between {f.lower:.4g} "
-                                                                     f"and {f.upper:.4g} m")
-        else:
-            allowed, what = (1.0, 1.0), "its SEE slack length fixed"
-        L, slack = P[index["optimal_fiber_length"]], P[index["tendon_slack_length"]]
         need_lo, need_hi, why = -np.inf, np.inf, []
         active = mine & asm.pair_active
         if active.any() and limits.active_fiber_length is not None:
@@ -1215,21 +1279,34 @@ def unreachable_ranges(ident: Identification, asm: Assembly) -> list[str]:
             why.append(f"every active fibre within {low:g}..{high:g} Lceopt")
         inactive = mine & ~asm.pair_active
         if inactive.any() and passive_high is not None:
-            # the tendon of a passive pair carries at most the PEE's force limit
             need_lo = max(need_lo, float(np.max((lm[inactive] - passive_high * L[inactive])
                                                 / (passive_stretch[inactive] * slack[inactive]))))
             why.append(f"every passive fibre at most {passive_high:g} Lceopt with at most {passive:g} Fmax")
         if not why:
             continue
-        start = free[0].start if free else float(slack[mine][0])
-        if need_lo > need_hi:
+        f = ident.free[free[0]] if free else None
+        out[muscle] = {"low": need_lo, "high": need_hi, "why": " and ".join(why), "index": free[0] if free else None,
+                       "allowed": (f.lower / f.start, f.upper / f.start) if f else (1.0, 1.0),
+                       "start_m": f.start if f else float(slack[mine][0]),
+                       "what": (f"its SEE slack length between {f.lower:.4g} and {f.upper:.4g} m" if f
+                                else "its SEE slack length fixed")}
+    return out
+
+
+def unreachable_ranges(ident: Identification, asm: Assembly) -> list[str]:
+    """Muscles whose declared operating range no parameter inside the problem's bounds can reach
+    (:func:`slack_intervals`): why a bounded fit is infeasible, said before it is tried."""
+    out = []
+    for muscle, n in slack_intervals(ident, asm).items():
+        if n["low"] > n["high"]:
             out.append(f"{muscle}: its muscle-tendon length varies over the data by more than its fibres can: no SEE "
-                       f"slack length keeps {' and '.join(why)}")
-        elif need_hi < allowed[0] or need_lo > allowed[1]:
-            needed = f"{need_lo * start:.4g}..{need_hi * start:.4g} m" if np.isfinite(need_hi) else \
-                f"at least {need_lo * start:.4g} m"
-            out.append(f"{muscle}: keeping {' and '.join(why)} needs a SEE slack length of {needed} at the reference "
-                       f"height, outside {what}")
+                       f"slack length keeps {n['why']}")
+        elif n["high"] < n["allowed"][0] or n["low"] > n["allowed"][1]:
+            start = n["start_m"]
+            needed = f"{n['low'] * start:.4g}..{n['high'] * start:.4g} m" if np.isfinite(n["high"]) else \
+                f"at least {n['low'] * start:.4g} m"
+            out.append(f"{muscle}: keeping {n['why']} needs a SEE slack length of {needed} at the reference height, "
+                       f"outside {n['what']}")
     return out
 
 
