@@ -7,6 +7,7 @@ test_angle_offset_is_absorbed_by_free_slack_lengths).
 """
 
 import json
+import re
 import zlib
 from pathlib import Path
 
@@ -288,8 +289,8 @@ def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
 
 
 def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_bounds():
-    # on the shipped subjects the physiological fit's refit with angle offsets puts the hip offsets at their
-    # 25 deg bound (the loop of earlier versions accepted such a model): the loop records why it rejects it
+    # on the shipped subjects the physiological fit's refit with angle offsets puts offsets at their
+    # 25 deg bounds (the loop of earlier versions accepted such a model): the loop records why it rejects it
     # and ends with the declared model
     from myocal.isometric.loop import LoopResult
 
@@ -298,7 +299,7 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_b
                                   log=logged.append)
     assert result.effects_added == []
     assert [r["effect"] for r in result.rejected] == ["angle_offset"]
-    assert "at its upper bound" in result.rejected[0]["reason"] and "hip_offset_rad" in result.rejected[0]["reason"]
+    assert re.search(r"angle_offset\.\w+_offset_rad\[\w+\] = -?0\.4363 at its (lower|upper) bound", result.rejected[0]["reason"])
     assert any("rejected: refitted" in line for line in logged)
     assert result.final is result.baseline and result.final.success
     # the report lists every aliased direction: two of one effect naming the same parameters with other

@@ -199,3 +199,73 @@ def test_commands_that_use_an_extrapolating_fit_repeat_its_warnings(tmp_path, ca
     assert "come from a fit that extrapolates" in capsys.readouterr().err
     doc = json.loads((tmp_path / "applied" / "fit.json").read_text())
     assert any("come from a fit that extrapolates" in w["message"] for w in doc["warnings"])
+
+
+def _physiological_loop_data(folder, planted: dict, seed: int):
+    """Two generated subjects (noise 2 N m) from the physiological truth with ``planted`` effect values."""
+    from myocal.body.leg import TASKS, ModelOptions
+    from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
+
+    subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, 2.0), SyntheticSubject("s2", 1.66, 60.0, 0.8, 2.0)]
+    write_with_effects(folder, PHYSIOLOGICAL, subjects, ModelOptions(parallel_elastic=False),
+                       {t: posture_grid(t, 5) for t in TASKS}, planted, np.random.default_rng(seed))
+    return folder
+
+
+def _loop_problem(path, subjects, leg_file):
+    path.write_text(f"""[model]
+parameters = "{leg_file}"
+parallel_elastic = false
+[subjects]
+folders = ["{subjects}"]
+[parameters.fiber_width]
+lower = 0.2
+upper = 3.0
+[parameters.strength_scale]
+lower = 0.1
+upper = 5.0
+""")
+    return path
+
+
+@pytest.mark.slow
+def test_the_loop_finds_a_planted_distribution_of_strength_over_the_muscles(tmp_path):
+    """Glutei x1.4 and hamstrings x0.75 of their morphological Fmax (the vasti, the strongest, the
+    reference): the physiological loop adds muscle_strength and recovers both ratios within 10 %."""
+    from myocal.isometric.loop import run_loop
+
+    leg_file = write_leg_file(tmp_path / "truth.toml", PHYSIOLOGICAL)
+    planted = {"muscle_strength": {"fmax_scale[glutei]": 1.4, "fmax_scale[hamstrings]": 0.75}}
+    data = _physiological_loop_data(tmp_path / "subjects", planted, seed=3)
+    result = run_loop(load_problem(_loop_problem(tmp_path / "p.toml", data, leg_file)), max_steps=1,
+                      candidates=["muscle_strength", "activation_deficit", "angle_offset"], log=lambda *_: None)
+    assert result.effects_added == ["muscle_strength"], (result.steps, result.rejected)
+    values = {e.parameter.label: e for e in result.final.estimates}
+    assert values["muscle_strength.fmax_scale[glutei]"].value == pytest.approx(1.4, rel=0.1)
+    assert values["muscle_strength.fmax_scale[hamstrings]"].value == pytest.approx(0.75, rel=0.1)
+    strength = values["muscle_strength.fmax_scale[glutei]"]
+    assert strength.parameter.muscle == "glutei" and strength.parameter.effect == "muscle_strength"
+    assert "muscle_strength.fmax_scale[vasti]" not in values  # the reference muscle
+    assert all(e.at_bound is None and e.standard_error is not None for e in result.final.estimates
+               if e.parameter.effect == "muscle_strength")
+
+
+@pytest.mark.slow
+def test_the_loop_rejects_an_effect_whose_refit_sits_at_a_bound_and_says_why(tmp_path):
+    """An ankle activation deficit of 0.75, beyond the effect's 0.6: its refit sits at the bound, so the loop
+    records it in ``rejected`` with the reason and does not accept it."""
+    from myocal.isometric.loop import run_loop
+    from myocal.reports.loop import loop_dict
+
+    leg_file = write_leg_file(tmp_path / "truth.toml", PHYSIOLOGICAL)
+    planted = {"activation_deficit": {"hip_deficit": 0.0, "knee_deficit": 0.0, "ankle_deficit": 0.75,
+                                      "hip_deficit_slope_per_rad": 0.0, "knee_deficit_slope_per_rad": 0.0,
+                                      "ankle_deficit_slope_per_rad": 0.0}}
+    data = _physiological_loop_data(tmp_path / "subjects", planted, seed=4)
+    result = run_loop(load_problem(_loop_problem(tmp_path / "p.toml", data, leg_file)), max_steps=1,
+                      candidates=["activation_deficit"], log=lambda *_: None)
+    assert "activation_deficit" not in result.effects_added
+    assert [r["effect"] for r in result.rejected] == ["activation_deficit"]
+    assert "activation_deficit.ankle_deficit = 0.6 at its upper bound" in result.rejected[0]["reason"]
+    doc = loop_dict(result)
+    assert doc["rejected"] == result.rejected and doc["final"]["constraints"]["stable_branch"]

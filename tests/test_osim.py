@@ -122,9 +122,12 @@ def test_dgf_export_of_a_fit_for_a_subject_states_the_width_scale_bound(tmp_path
     assert doc["height_m"] == pytest.approx(fitted["height_m"]) and doc["strength_scale"] == pytest.approx(
         fitted["strength_scale"])
     assert doc["muscles"][0]["class_properties"]["ignore_passive_fiber_force"] is True  # the fit has no PEE
-    narrow = [m for m in doc["muscles"] if "active_force_width_scale" in
-              m["active_force_length"]["residual_Fmax"]["at_bound"]]
-    assert narrow and all(m["curve_parameters"]["active_force_width_scale"] == pytest.approx(1.0) for m in narrow)
+    # the physiological fit's widths at 3.0 (and 0.2) leave DeGrooteFregly2016's width scale (1..5) at a bound:
+    # the export says which, and the scale sits there
+    at_bound = [m for m in doc["muscles"] if "active_force_width_scale" in
+                m["active_force_length"]["residual_Fmax"]["at_bound"]]
+    assert at_bound and all(min(abs(m["curve_parameters"]["active_force_width_scale"] - b) for b in (1.0, 5.0)) < 1e-3
+                            for m in at_bound)
 
 
 def test_import_of_an_exported_model_gives_the_leg_back(thelen_export, tmp_path):

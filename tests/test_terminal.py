@@ -37,7 +37,10 @@ def test_fit_verbose_shows_ipopt_tables(tmp_path, capsys):
                  "--ipopt", "max_iter=2"])
     assert code == 3  # two iterations do not converge: reported as such
     out = capsys.readouterr().out
-    assert out.count("iter    objective") == 8 and "--- start 8 of 8 ---" in out
+    # 7 starts, then the range continuation: the extrapolating fit and its stages, each a table
+    from myocal.isometric.identification import CONTINUATION_STAGES
+
+    assert out.count("iter    objective") == 7 + 1 + CONTINUATION_STAGES and "--- start 8 of 8 ---" in out
 
 
 def test_no_progress_bar_when_the_output_is_not_a_terminal(tmp_path, capsys):

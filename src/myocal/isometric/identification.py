@@ -1024,8 +1024,6 @@ def nlp_parameters(free, mask: np.ndarray, noise_variance: float = 1.0, priors: 
 
 #: stages of the range continuation start (:func:`_continuation`)
 CONTINUATION_STAGES = 7
-#: iterations each stage may take at least (a stage starts far from its optimum)
-CONTINUATION_MAX_ITER = 1000
 #: marks the continuation start among the start points
 CONTINUATION = "continuation"
 
@@ -1039,7 +1037,6 @@ def _continuation(ident: Identification, asm: Assembly, p, options: dict) -> tup
     unbounded optimum into the range.  ``(status, cost, iterations, x)`` of the last stage."""
     free = replace(ident, spec=replace(ident.spec, constraints=OperatingRange(None, None, None), starts=1))
     asm_free = compiled(free)
-    options = {**options, "max_iter": max(int(options.get("max_iter", 0)), CONTINUATION_MAX_ITER)}
     unbounded = _solver(free, asm_free, options)
     sol = unbounded(x0=asm_free.x0, lbx=asm_free.lbx, ubx=asm_free.ubx, lbg=asm_free.lbg, ubg=asm_free.ubg, p=p)
     iterations = int(unbounded.stats().get("iter_count", 0))
@@ -1109,7 +1106,10 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             best = (ok, entry, x)
     if best is None:
         raise ConvergenceError("no start point had an isometric equilibrium")
-    return starts, best
+    # the converged starts by cost: where the best one's equilibria are not the forward solver's, the next
+    ranked = sorted(((entry, solved[entry["start"]][3]) for entry in starts
+                     if entry["status"] == "Solve_Succeeded"), key=lambda t: t[0]["cost"])
+    return starts, best, ranked
 
 
 def _scales(free) -> np.ndarray:
@@ -1137,6 +1137,48 @@ def _analysis(ident: Identification, asm: Assembly, x, mask, at_bound, noise_var
     J, errors = total_jacobian(asm, x, ident.free, dense=dense)
     values = x[:asm.n_free] * _scales(ident.free)
     return information(J, errors, ident.free, mask, at_bound, ident.spec.noise_declared, noise_variance, values)
+
+
+#: largest difference (Lceopt) of an NLP equilibrium and the forward solver's at the same parameters that
+#: counts as the same root
+BRANCH_TOLERANCE = 1e-6
+#: warm re-solves from the forward solver's equilibria (:func:`_onto_forward_branch`)
+BRANCH_REPAIRS = 3
+
+
+def _onto_forward_branch(ident: Identification, asm: Assembly, x, p, warm_options: dict, entry: dict):
+    """The optimum moved onto the forward solver's equilibria where the NLP's differ.
+
+    A force balance can have two stable roots (a narrow force-length curve with a PEE: 1.087 and 1.225
+    Lceopt for the gastrocnemius of the calibrated-PEE fit, with an unstable one between them that the
+    stable-branch rows exclude).  The NLP may hold a pair on either; the forward solver, and every model
+    made from the fit (moments, C code, OpenSim), takes the shortest (:mod:`myocal.numerics.equilibrium`).
+    From the forward solver's equilibria at the NLP's parameters, the NLP is solved again (warm), at most
+    :data:`BRANCH_REPAIRS` times, until both agree; ``entry`` records how often (``branch_repairs``).
+    Where a re-solve fails, the last optimum stays (the fit then reports the mismatch)."""
+    n = asm.n_free
+    solver = _solver(ident, asm, warm_options)
+    for k in range(1, BRANCH_REPAIRS + 1):
+        forward = equilibrium_start(ident, asm, x[:n])
+        if forward is None or np.max(np.abs(forward[n:] - x[n:])) <= BRANCH_TOLERANCE:
+            break
+        start = np.clip(forward, asm.lbx, asm.ubx)
+        sol = solver(x0=start, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+        stats = solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        if status != "Solve_Succeeded":
+            break
+        x = np.asarray(sol["x"]).ravel()
+        entry = {**entry, "cost": float(sol["f"]), "iterations": entry["iterations"] + int(stats.get("iter_count", 0)),
+                 "branch_repairs": k}
+    return x, entry
+
+
+def _on_forward_branch(ident: Identification, asm: Assembly, x) -> bool:
+    """Whether every equilibrium of ``x`` is the forward solver's at its parameters."""
+    n = asm.n_free
+    forward = equilibrium_start(ident, asm, x[:n])
+    return forward is not None and float(np.max(np.abs(forward[n:] - x[n:]), initial=0.0)) <= BRANCH_TOLERANCE
 
 
 def _forward_mismatch(ident: Identification, asm: Assembly, z, predicted) -> float:
@@ -1185,8 +1227,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     known = noise_variance is not None and not declared
     p = np.concatenate([nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known),
                         asm.data])
-    starts, (success, best_entry, x) = _run_starts(ident, asm, solver, points, p, verbose, workers, meanwhile,
-                                                   timing, options)
+    starts, (success, best_entry, x), ranked = _run_starts(ident, asm, solver, points, p, verbose, workers,
+                                                           meanwhile, timing, options)
     # the time of the identification, not of the caller's ``meanwhile`` work
     waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
     prior_stage = None
@@ -1198,13 +1240,28 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         prior_stage = {"status": best_entry["status"], "cost": best_entry["cost"],
                        "noise_sd_weighted": float(np.sqrt(noise_variance))}
         warm = _solver(ident, asm, _ipopt_options(ident, ipopt_options, verbose, warm=True))
-        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg,
-                   p=np.concatenate([nlp_parameters(free, mask, noise_variance), asm.data]))
+        p = np.concatenate([nlp_parameters(free, mask, noise_variance), asm.data])
+        sol = warm(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
         stats = warm.stats()
         x = np.asarray(sol["x"]).ravel()
         best_entry = {**best_entry, "status": str(stats.get("return_status", "unknown")), "cost": float(sol["f"]),
                       "iterations": best_entry["iterations"] + int(stats.get("iter_count", 0))}
         success = success and best_entry["status"] == "Solve_Succeeded"
+    if success and ident.spec.constraints.bounded:
+        warm_options = _ipopt_options(ident, ipopt_options, verbose, warm=True)
+        x, best_entry = _onto_forward_branch(ident, asm, x, p, warm_options, best_entry)
+        if not _on_forward_branch(ident, asm, x) and prior_stage is None:
+            # the optimum keeps a pair on another stable root than the forward solver's: the next converged
+            # start whose optimum (moved onto the forward roots) is the forward model's is the result
+            for entry, x_k in ranked:
+                if entry["start"] == best_entry["start"]:
+                    continue
+                x_r, entry_r = _onto_forward_branch(ident, asm, x_k, p, warm_options, entry)
+                if entry_r["status"] == "Solve_Succeeded" and _on_forward_branch(ident, asm, x_r):
+                    x, best_entry = x_r, {**entry_r, "chosen": "the best start whose equilibria are the forward "
+                                                               "solver's (a lower one held a pair on another root)"}
+                    break
+        success = best_entry["status"] == "Solve_Succeeded"
     z = x[:asm.n_free]
     values = z * _scales(free)
     predicted = np.asarray(asm.moment_fn(x)).ravel()
@@ -1459,6 +1516,12 @@ def profile_likelihood(result: FitResult, workers: int | None = None, max_steps:
         sides = list(pr.open_reasons)
         pr.open_at = None if not sides else sides[0] if len(sides) == 1 else "both"
         result.estimates[j].profile = pr
+        if pr.lower_cost_found is not None and pr.ci95_lower is None and pr.ci95_upper is None \
+                and result.estimates[j].reason is None:
+            # no interval, and the walk met a lower cost: the fit is not at the optimum along this parameter
+            result.estimates[j].reason = (f"its profile found a cost {-pr.lower_cost_found:.3g} chi-square units below "
+                                          "the fit's: the multistart missed a better optimum along it (more [multistart] "
+                                          "starts)")
         profiles.append(pr)
     return profiles
 

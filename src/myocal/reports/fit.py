@@ -641,10 +641,33 @@ def report_markdown(doc: dict, result: FitResult) -> str:
                     pub = m.get("published", {}).get(k)
                     cells.append("-" if pub is None else f"{pub:.4g}")
             L.append("| " + " | ".join(cells) + " |")
+    L += _operating_section(doc)
     L += _uncertainty_section(doc, result)
     if doc.get("figures"):
         L += ["", "## Figures", ""] + [f"![{f}]({f})" for f in doc["figures"]]
     return "\n".join(L) + "\n"
+
+
+def _operating_section(doc: dict) -> list[str]:
+    """Where each muscle works: its fibre lengths at its active data points against the declared range, the
+    pairs held at each end of it, and the largest PEE force."""
+    c = doc["constraints"]
+    rng = c["active_fiber_length"]
+    L = ["", "## Operating range", "",
+         ("Every (data point, muscle) pair is held in the declared range, on the stable branch of its force balance: "
+          f"active fibres {rng[0]:g}..{rng[1]:g} Lceopt" if rng else "No operating range declared (\"none\"): the "
+          "fit may extrapolate, and its warnings say where")
+         + (f", passive ones at most {c['passive_fiber_length'][1]:g} Lceopt" if c["passive_fiber_length"] else "")
+         + (f", PEE force at most {c['max_passive_force']:g} Fmax" if c["max_passive_force"] is not None else "")
+         + ". Pairs at an end of the range are where the data push the muscle out of it.", "",
+         "| muscle | active fibre length at the data (Lceopt) | pairs at the lower / upper end | largest PEE force (Fmax) |",
+         "|---|---|---|---|"]
+    for name, m in doc["muscles"].items():
+        at = c.get("at_bound", {}).get(name, {})
+        lengths = m.get("fiber_length_at_data")
+        L.append(f"| {name} | {'-' if lengths is None else f'{lengths[0]:.2f} .. {lengths[1]:.2f}'} | "
+                 f"{at.get('lower', 0)} / {at.get('upper', 0)} | {m.get('passive_force_max_fmax', 0.0):.2f} |")
+    return L
 
 
 def _fmt(v, spec=".4g"):
