@@ -201,14 +201,14 @@ def test_commands_that_use_an_extrapolating_fit_repeat_its_warnings(tmp_path, ca
     assert any("come from a fit that extrapolates" in w["message"] for w in doc["warnings"])
 
 
-def _physiological_loop_data(folder, planted: dict, seed: int):
-    """Two generated subjects (noise 2 N m) from the physiological truth with ``planted`` effect values."""
+def _physiological_loop_data(folder, planted: dict, seed: int, points: int = 5, noise: float = 2.0):
+    """Two generated subjects from the physiological truth with ``planted`` effect values."""
     from myocal.body.leg import TASKS, ModelOptions
     from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
 
-    subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, 2.0), SyntheticSubject("s2", 1.66, 60.0, 0.8, 2.0)]
+    subjects = [SyntheticSubject("s1", 1.80, 75.0, 1.0, noise), SyntheticSubject("s2", 1.66, 60.0, 0.8, noise)]
     write_with_effects(folder, PHYSIOLOGICAL, subjects, ModelOptions(parallel_elastic=False),
-                       {t: posture_grid(t, 5) for t in TASKS}, planted, np.random.default_rng(seed))
+                       {t: posture_grid(t, points) for t in TASKS}, planted, np.random.default_rng(seed))
     return folder
 
 
@@ -231,18 +231,22 @@ upper = 5.0
 @pytest.mark.slow
 def test_the_loop_finds_a_planted_distribution_of_strength_over_the_muscles(tmp_path):
     """Glutei x1.4 and hamstrings x0.75 of their morphological Fmax (the vasti, the strongest, the
-    reference): the physiological loop adds muscle_strength and recovers both ratios within 10 %."""
+    reference): the physiological loop adds muscle_strength and recovers both ratios within 10 % and two
+    standard errors.  With every width free the ratios of the muscles that share a task are weakly
+    determined (SE 0.3 at 1 N m noise and 9 points per sweep; at 2 N m and 5 points the refit found an
+    iliopsoas at its bound and was rejected): these data have 0.25 N m noise (SE 0.1)."""
     from myocal.isometric.loop import run_loop
 
     leg_file = write_leg_file(tmp_path / "truth.toml", PHYSIOLOGICAL)
     planted = {"muscle_strength": {"fmax_scale[glutei]": 1.4, "fmax_scale[hamstrings]": 0.75}}
-    data = _physiological_loop_data(tmp_path / "subjects", planted, seed=3)
+    data = _physiological_loop_data(tmp_path / "subjects", planted, seed=3, points=9, noise=0.25)
     result = run_loop(load_problem(_loop_problem(tmp_path / "p.toml", data, leg_file)), max_steps=1,
                       candidates=["muscle_strength", "activation_deficit", "angle_offset"], log=lambda *_: None)
     assert result.effects_added == ["muscle_strength"], (result.steps, result.rejected)
     values = {e.parameter.label: e for e in result.final.estimates}
-    assert values["muscle_strength.fmax_scale[glutei]"].value == pytest.approx(1.4, rel=0.1)
-    assert values["muscle_strength.fmax_scale[hamstrings]"].value == pytest.approx(0.75, rel=0.1)
+    for muscle, truth in (("glutei", 1.4), ("hamstrings", 0.75)):
+        e = values[f"muscle_strength.fmax_scale[{muscle}]"]
+        assert e.value == pytest.approx(truth, rel=0.1) and abs(e.value - truth) < 2 * e.standard_error, muscle
     strength = values["muscle_strength.fmax_scale[glutei]"]
     assert strength.parameter.muscle == "glutei" and strength.parameter.effect == "muscle_strength"
     assert "muscle_strength.fmax_scale[vasti]" not in values  # the reference muscle
