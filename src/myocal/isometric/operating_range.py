@@ -22,10 +22,15 @@ the fibre at a negative length, and the force there comes from an extrapolated c
   gait2d reaches 1 Fmax at 1 Lceopt beyond its slack length, the end of the physiological range
   of passive tension; Zajac 1989).
 
-The stable branch: ``dg/dLce < 0`` (at most ``-STABILITY_MARGIN`` for an active pair), with ``g = F_SEE - cos(phi) (a F1 + F_PEE)`` the force balance
+The stable branch: ``dg/dLce <= 0``, with ``g = F_SEE - cos(phi) (a F1 + F_PEE)`` the force balance
 (:func:`myocal.muscle.hill.force_balance`).  A force balance with three roots has two on its stable
 branch and one between them on which a perturbation of the fibre grows; the forward solver
-(:mod:`myocal.numerics.equilibrium`) never finds that one, so the NLP may not use it either.
+(:mod:`myocal.numerics.equilibrium`) never finds that one, so the NLP may not use it either.  Of the two
+stable roots the forward solver takes one; where the NLP's optimum holds a pair on the other, the fit
+moves it onto the forward solver's (:func:`myocal.isometric.identification._onto_forward_branch`).  A
+margin (``dg/dLce <= -0.01`` or ``-0.1`` Fmax/Lceopt for active pairs) was tried and left out: the
+shipped fit's optimum has slopes of -0.47 Fmax/Lceopt or steeper anyway, but the margin led its starts
+to worse optima (cost 1.25 instead of 0.817).
 
 Each bound may be ``"none"`` (the extrapolating fit of earlier versions, whose results then carry the
 ``fiber_length_outside_range`` warnings).  Physics-free numerics: the bounds on the NLP's
@@ -44,12 +49,6 @@ DEFAULT_ACTIVE_FIBER_LENGTH = (0.5, 1.8)
 DEFAULT_PASSIVE_FIBER_LENGTH = (0.5, 2.0)
 #: largest PEE force of any pair, Fmax
 DEFAULT_MAX_PASSIVE_FORCE = 1.0
-#: slope of the force balance an active pair must at least have, Fmax per Lceopt (``dg/dLce <= -margin``): a
-#: fibre displaced by 0.1 Lceopt meets a restoring imbalance of at least 0.01 Fmax.  Without it an optimum
-#: can sit at the fold where a stable and an unstable root merge (seen: the gastrocnemius of the calibrated-PEE
-#: fit at 1.132 / 1.134 Lceopt), which no forward solver resolves.  A taut tendon alone gives an active
-#: pair several Fmax per Lceopt; inactive pairs, whose slack springs give 1e-3, are held at 0.
-STABILITY_MARGIN = 0.1
 #: a pair counts as sitting at a bound of its range within this many Lceopt of it
 AT_BOUND_TOLERANCE = 1e-4
 
@@ -106,7 +105,7 @@ class OperatingRange:
         if self.bounded:
             held = np.array([self.pair_range(bool(a)) is not None for a in active], dtype=bool)
             lower.append(np.full(K, -np.inf))
-            upper.append(np.where(held, np.where(active, -STABILITY_MARGIN, 0.0), np.inf))
+            upper.append(np.where(held, 0.0, np.inf))
         if parallel_elastic and self.max_passive_force is not None:
             lower.append(np.full(K, -np.inf))
             upper.append(np.full(K, self.max_passive_force))
