@@ -612,17 +612,22 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
                     f"{', '.join(sorted({w for a in r['aliased'] for w in a['with']})[:4])}...; tested the other "
                     f"{r['df']}")
         log("  score tests: " + ", ".join(f"{r['effect']} p={r['p_value']:.2g}" for r in ranked))
-        to_refit = [r for r in ranked if r["p_value"] < SCORE_ALPHA][:REFIT_TOP]
-        trials = []
-        with progress(len(to_refit), f"round {len(rankings)}: refits", "candidate") as bar:
-            say = bar.write if bar.shown and log is print else log
-            for k, r in enumerate(to_refit):
-                # the next candidate's NLP and solver are built while this one's refits are solved
-                after = to_refit[k + 1]["effect"] if k + 1 < len(to_refit) else None
-                prepare = None if after is None else (lambda name=after: prepare_refit(current, make_effect(name)))
-                trials.append(_try_candidate(current, current_cv, r, say, prepare))
-                bar.update(1, last=r["effect"], heldout_rms=f"{trials[-1][2]['heldout_rms_after_Nm']:.2f} N m")
-        best = _choose(trials, current.ident.leg)
+        passing = [r for r in ranked if r["p_value"] < SCORE_ALPHA]
+        trials, best = [], None
+        # the best REFIT_TOP candidates; where none of them can be accepted (a rejected refit, say), the next ones
+        for batch in range(0, len(passing), REFIT_TOP):
+            to_refit = passing[batch:batch + REFIT_TOP]
+            with progress(len(to_refit), f"round {len(rankings)}: refits", "candidate") as bar:
+                say = bar.write if bar.shown and log is print else log
+                for k, r in enumerate(to_refit):
+                    # the next candidate's NLP and solver are built while this one's refits are solved
+                    after = to_refit[k + 1]["effect"] if k + 1 < len(to_refit) else None
+                    prepare = None if after is None else (lambda name=after: prepare_refit(current, make_effect(name)))
+                    trials.append(_try_candidate(current, current_cv, r, say, prepare))
+                    bar.update(1, last=r["effect"], heldout_rms=f"{trials[-1][2]['heldout_rms_after_Nm']:.2f} N m")
+            best = _choose(trials, current.ident.leg)
+            if best is not None:
+                break
         for _, _, entry, _, _ in trials:
             entry["accepted"] = best is not None and entry is best[2]
             steps.append(entry)
