@@ -58,6 +58,27 @@ max_passive_force = "none"
 """
 
 
+def write_loop_problem(path: Path, subjects: Path, parameters: str = "published", slack: bool = False,
+                       constraints: str = EXTRAPOLATING) -> Path:
+    """The loop tests' problem: widths free (and SEE slack lengths with ``slack``), a strength per subject."""
+    text = f"""[model]
+parameters = "{parameters}"
+parallel_elastic = false
+[subjects]
+folders = ["{subjects}"]
+[parameters.fiber_width]
+lower = 0.2
+upper = 3.0
+[parameters.strength_scale]
+lower = 0.1
+upper = 5.0
+"""
+    if slack:
+        text += "[parameters.tendon_slack_length]\nrelative_lower = 0.7\nrelative_upper = 1.3\n"
+    path.write_text(text + constraints)
+    return path
+
+
 def write_problem(path: Path, parameters: str, subjects: Path, extra: str = "", scale_width=None,
                   scale_slack=None, pee=False, constraints: str = EXTRAPOLATING) -> Path:
     sw = f"scale = {scale_width}\n" if scale_width else ""

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fitting import EXTRAPOLATING
+from fitting import write_loop_problem
 from myocal.cli import main
 from myocal.body.leg import TASKS, ModelOptions, load_leg
 from myocal.errors import InputError
@@ -49,22 +49,7 @@ def make_data(folder, effects, grid="coarse", noise=2.0, seed=0):
 
 
 def write_problem(path, subjects, slack=False):
-    text = f"""[model]
-parameters = "published"
-parallel_elastic = false
-[subjects]
-folders = ["{subjects}"]
-[parameters.fiber_width]
-lower = 0.2
-upper = 3.0
-[parameters.strength_scale]
-lower = 0.1
-upper = 5.0
-"""
-    if slack:
-        text += "[parameters.tendon_slack_length]\nrelative_lower = 0.7\nrelative_upper = 1.3\n"
-    path.write_text(text + EXTRAPOLATING)
-    return path
+    return write_loop_problem(path, subjects, slack=slack)
 
 
 CASES = [(name, mag, grid) for name in CANDIDATES for mag, grid in ((0.7, "coarse"), (1.5, "shifted"))]

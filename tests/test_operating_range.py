@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fitting import make_subjects, write_leg_file, write_problem
+from fitting import make_subjects, write_leg_file, write_loop_problem, write_problem
 from myocal.body.leg import load_leg
 from myocal.cli import main
 from myocal.errors import InputError
@@ -213,19 +213,7 @@ def _physiological_loop_data(folder, planted: dict, seed: int, points: int = 5, 
 
 
 def _loop_problem(path, subjects, leg_file):
-    path.write_text(f"""[model]
-parameters = "{leg_file}"
-parallel_elastic = false
-[subjects]
-folders = ["{subjects}"]
-[parameters.fiber_width]
-lower = 0.2
-upper = 3.0
-[parameters.strength_scale]
-lower = 0.1
-upper = 5.0
-""")
-    return path
+    return write_loop_problem(path, subjects, str(leg_file), constraints=DEFAULT)
 
 
 @pytest.mark.slow
