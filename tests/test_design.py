@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
+from fitting import EXTRAPOLATING
 from myocal.body.leg import ANGLE_COLUMNS, TASKS, ModelOptions, load_leg
 from myocal.cli import main
 from myocal.isometric.design import candidate_postures
@@ -41,7 +42,7 @@ upper = 5.0
 noise_sd_Nm = 2.0
 [ipopt]
 tol = 1e-10
-"""
+""" + EXTRAPOLATING  # the truth is the published set, whose equilibria leave the physiological range
 
 
 def _subjects_with(folder, base, postures, seed):
