@@ -669,7 +669,7 @@ def assemble(ident: Identification, template: bool = False) -> Assembly:
     lbx, ubx = variable_bounds(ident, pair_active)
     return Assembly(
         nlp=nlp, n_free=len(ident.free), n_lce=K, lbx=lbx, ubx=ubx,
-        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[len(z0):], ubx[len(z0):])]),
+        x0=declared_start(z0, eq, lbx, ubx),
         point_subject=np.array(pairs.point_subject), measured=measured, weights=weights,
         pair_a=a0.ravel(), pair_lm=lm0.ravel(), start_converged=bool(eq.converged.all()),
         pair_muscle=np.array(pairs.muscle), pair_active=pair_active, lbg=lbg, ubg=ubg, **functions)
@@ -686,6 +686,13 @@ def _projected(fiber_length: np.ndarray, lower: np.ndarray, upper: np.ndarray) -
     """Forward-solved start equilibria moved into their operating range (the nearest feasible length of
     each: Ipopt restores the force balance from there)."""
     return np.clip(fiber_length, lower, upper)
+
+
+def declared_start(z0: np.ndarray, eq, lbx: np.ndarray, ubx: np.ndarray) -> np.ndarray:
+    """``[z0; lce]`` of an assembly: the forward-solved equilibria (1 Lceopt where none was found) moved into
+    their operating range."""
+    n = len(z0)
+    return np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[n:], ubx[n:])])
 
 
 class _Bound:
@@ -720,7 +727,7 @@ def bind(template: Assembly, ident: Identification) -> Assembly:
     lbx, ubx = variable_bounds(ident, template.pair_active)
     return Assembly(
         nlp=template.nlp, n_free=template.n_free, n_lce=template.n_lce, lbx=lbx, ubx=ubx,
-        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[len(z0):], ubx[len(z0):])]),
+        x0=declared_start(z0, eq, lbx, ubx),
         point_subject=np.zeros(len(subject.data), dtype=int), measured=np.asarray(subject.data.moment_Nm, float),
         weights=task_weights(subject, ident.spec.weighting, ident.spec), pair_a=a0.ravel(), pair_lm=lm0.ravel(),
         start_converged=bool(eq.converged.all()), pair_muscle=template.pair_muscle, data=data,

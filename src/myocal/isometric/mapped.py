@@ -35,7 +35,7 @@ import numpy as np
 from ..muscle import hill
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.structured import _nonzeros, _placed, _summed, _triplets
-from .identification import (Assembly, Identification, _Derivatives, _projected, assemble, structure_key,
+from .identification import (Assembly, Identification, _Derivatives, assemble, declared_start, structure_key,
                              subject_data, task_weights, variable_bounds)
 
 #: Subjects from which a fit is built by :func:`assemble_mapped`.  Below, the expanded
@@ -229,7 +229,7 @@ def assemble_mapped(ident: Identification) -> Assembly:
     lbg, ubg = ident.spec.constraints.constraint_bounds(active, ident.spec.options.parallel_elastic)
     return Assembly(
         nlp=nlp, n_free=n_free, n_lce=K, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, pair_active=active,
-        x0=np.concatenate([z0, _projected(np.where(eq.converged, eq.fiber_length, 1.0), lbx[n_free:], ubx[n_free:])]),
+        x0=declared_start(z0, eq, lbx, ubx),
         point_subject=np.repeat(np.arange(len(subjects)), [len(s.data) for s in subjects]),
         measured=np.concatenate([np.asarray(s.data.moment_Nm, float) for s in subjects]),
         weights=np.concatenate([task_weights(s, ident.spec.weighting, ident.spec) for s in subjects]),
