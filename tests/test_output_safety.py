@@ -69,10 +69,22 @@ def test_synth_does_not_add_to_a_folder_of_measured_subjects(tmp_path):
     assert sorted(p.name for p in own.iterdir() if p.is_dir()) == ["synth00"]
 
 
-def test_a_failing_fit_leaves_only_failure_json_where_an_older_fit_was(problem, tmp_path):
+def test_a_failing_rerun_keeps_the_earlier_fit_and_writes_its_failure_beside_it(problem, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
-    assert (out / "fit.json").is_file() and (out / "moments.png").is_file()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["fit", str(problem), "--out", str(out), "--quiet", "--ipopt", "max_iter=1"]) == 3
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(os.listdir(tmp_path / "out.failed")) == sorted([MARKER, "failure.json"])
+    assert "earlier results in" in capsys.readouterr().err
+    assert siblings(out) == {"out", "out.failed"}
+    # a later success into out removes the failure record, which no longer describes it
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+    assert siblings(out) == {"out"}
+
+
+def test_a_failing_first_run_writes_only_failure_json(problem, tmp_path):
+    out = tmp_path / "out"
     assert main(["fit", str(problem), "--out", str(out), "--quiet", "--ipopt", "max_iter=1"]) == 3
     assert sorted(os.listdir(out)) == sorted([MARKER, "failure.json"])
     assert siblings(out) == {"out"}
@@ -143,3 +155,98 @@ def test_an_output_folder_may_not_contain_an_input(tmp_path):
     (tmp_path / "data").mkdir()
     with pytest.raises(InputError, match="contains the input"):
         check_output_folder(tmp_path, [tmp_path / "data" / "trial.csv"])
+
+
+# ---------------------------------------------------------------------------
+# one writer per output folder (issue 29, item 4)
+# ---------------------------------------------------------------------------
+
+def _hold_lock(out: Path):
+    """Another process that takes ``out``'s lock and keeps it until killed."""
+    import subprocess
+    import sys
+
+    code = ("import sys, time; from myocal.fileio import acquire_output_lock; acquire_output_lock(sys.argv[1]); "
+            "print('held', flush=True); time.sleep(120)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_second_run_into_a_folder_being_written_refuses_before_any_work(problem, tmp_path, capsys):
+    from myocal.fileio import lock_path
+
+    out = tmp_path / "out"
+    holder = _hold_lock(out)
+    try:
+        assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "being written by another myocal run" in err and f"pid {holder.pid}" in err
+        assert not out.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # its owner died: the lock is stale and taken over; released at the end of the command
+    assert lock_path(out).exists()
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+    assert (out / "fit.json").is_file() and not lock_path(out).exists()
+
+
+def test_a_lock_of_another_host_is_respected_and_an_empty_old_one_is_not(problem, tmp_path, capsys):
+    from myocal.fileio import lock_path
+
+    out = tmp_path / "out"
+    lock_path(out).write_text(json.dumps({"pid": 1, "host": "another-machine", "started": "now"}))
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 2
+    assert "another-machine" in capsys.readouterr().err
+    lock_path(out).write_text("")  # a kill while the lock was written, long ago
+    os.utime(lock_path(out), (1e9, 1e9))
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+
+
+def test_a_symlinked_out_is_followed_and_kept(problem, tmp_path):
+    target = tmp_path / "target"
+    assert main(["fit", str(problem), "--out", str(target), "--quiet"]) == 0
+    old = (target / "fit.json").read_bytes()
+    link = tmp_path / "link"
+    link.symlink_to(target, target_is_directory=True)
+    assert main(["fit", str(problem), "--out", str(link), "--quiet", "--ipopt", "tol=1e-6"]) == 0
+    assert link.is_symlink() and os.path.realpath(link) == str(target)
+    assert (target / "fit.json").read_bytes() != old  # the new fit is in the target
+    assert siblings(target) == {"target", "link"}
+
+
+def test_temporary_folders_a_killed_run_left_are_removed_by_the_next_run(problem, tmp_path):
+    out = tmp_path / "out"
+    for name in (".out.k1ll3d_x.tmp", ".out.abcdefgh.old"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "report.md").write_text("half")
+    (tmp_path / ".out.b.abcdefgh.tmp").mkdir()  # another folder's ("out.b"): not ours to remove
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 0
+    assert siblings(out) == {"out", ".out.b.abcdefgh.tmp"}
+
+
+def test_params_into_an_unwritable_folder_is_an_error_not_a_traceback(tmp_path, capsys):
+    if os.geteuid() == 0:  # root writes anywhere: make the folder vanish under it instead
+        target = tmp_path / "gone" / "leg.toml"
+        (tmp_path / "gone").mkdir()
+        from myocal import fileio
+
+        real = fileio.tempfile.mkstemp
+
+        def refuse(*a, **k):
+            raise PermissionError(13, "Permission denied")
+
+        fileio.tempfile.mkstemp = refuse
+        try:
+            assert main(["params", "published", "--out", str(target)]) == 2
+        finally:
+            fileio.tempfile.mkstemp = real
+    else:
+        folder = tmp_path / "ro"
+        folder.mkdir()
+        folder.chmod(0o500)
+        target = folder / "leg.toml"
+        assert main(["params", "published", "--out", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot be written" in err and "Traceback" not in err

@@ -110,6 +110,11 @@ def _parse_ipopt(text: str):
     return key, value
 
 
+def _kept(out: Path, failure: Path) -> str:
+    """What a failed rerun says of the earlier results it did not replace."""
+    return "" if failure.parent == Path(out) else f"; the earlier results in {out} are kept"
+
+
 def _cmd_fit(args) -> int:
     import importlib
 
@@ -137,7 +142,7 @@ def _cmd_fit(args) -> int:
     if not result.success:
         path = write_failure(out, result)
         print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "
-              f"no result written (see {path})", file=sys.stderr)
+              f"no result written (see {path}{_kept(out, path)})", file=sys.stderr)
         return 3
     if args.profile:
         from .isometric.identification import profile_likelihood
@@ -410,7 +415,7 @@ def _cmd_stretch_fit(args) -> int:
     if not info["success"]:
         path = write_failure(out, info, trials)
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
-              f"no parameters written (see {path})", file=sys.stderr)
+              f"no parameters written (see {path}{_kept(out, path)})", file=sys.stderr)
         return 3
     doc = write_fit(out, model, info, trials)
     pooled = doc["pooled_errors"]
@@ -1005,6 +1010,9 @@ def main(argv=None) -> int:
         print("myocal: interrupted; results of the unfinished step were not written", file=sys.stderr)
         return 130
     finally:
+        from .fileio import release_output_locks
+
+        release_output_locks()
         warnings.showwarning = previous_show
         set_default_workers(previous_workers)
         terminal.configure(quiet=False)

@@ -3,6 +3,7 @@ rename), and myocal writes only into folders that are new, empty or its own."""
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import re
@@ -22,9 +23,14 @@ def _umask() -> int:
 @contextmanager
 def atomic_path(path):
     """Yield a temporary path next to ``path``; rename it to ``path`` on success."""
+    from .errors import InputError
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=path.parent)
+    except OSError as exc:  # an unwritable or vanished folder is the user's to fix, not a traceback
+        raise InputError(path, f"cannot be written: {exc.strerror} (in {path.parent})") from None
     os.close(fd)
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; results are ordinary files
     try:
@@ -166,10 +172,11 @@ def _is_item(path: Path) -> bool:
 
 
 def _is_own_temporary(name: str, items: bool) -> bool:
-    """A temporary file of :func:`atomic_path` (``.<result name>.<random><suffix>``) a kill left behind."""
+    """A temporary file of :func:`atomic_path` (``.<result name>.<random><suffix>``) a kill left behind,
+    or the lock of a folder being written inside this one."""
     rest = name[1:]
     return name.startswith(".") and (any(rest.startswith(r + ".") for r in RESULT_NAMES) or ".png." in rest
-                                     or (items and ".json." in rest))
+                                     or (items and ".json." in rest) or name.endswith(LOCK_SUFFIX))
 
 
 def _has_result(folder: Path) -> bool:
@@ -200,15 +207,151 @@ def _kind(folder: Path) -> str | None:
         return None
 
 
+# ---------------------------------------------------------------------------
+# one writer per output folder
+# ---------------------------------------------------------------------------
+
+#: the lock beside an output folder ``<parent>/.<name>.lock`` (JSON: pid, host, started, command)
+LOCK_SUFFIX = ".lock"
+#: an empty lock older than this (s) is the remains of a run killed while it wrote the lock
+_EMPTY_LOCK_AGE_S = 30.0
+#: locks this process holds: resolved output folder -> lock file
+_HELD: dict[Path, Path] = {}
+
+
+def lock_path(out) -> Path:
+    out = Path(os.path.abspath(out))
+    return out.parent / f".{out.name}{LOCK_SUFFIX}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _lock_owner(path: Path) -> dict | None:
+    """The owner recorded in a lock, or None where the lock is stale (its process is gone on this host,
+    or it is an empty lock left by a kill while it was written)."""
+    import socket
+    import time
+
+    try:
+        text = path.read_text(encoding="utf-8")
+        age = time.time() - path.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    except OSError:
+        return {"pid": "?", "host": "?", "started": "?"}
+    try:
+        owner = json.loads(text)
+    except ValueError:
+        return None if age > _EMPTY_LOCK_AGE_S else {"pid": "?", "host": "?", "started": "(being written)"}
+    if not isinstance(owner, dict):
+        return None
+    if owner.get("host") == socket.gethostname() and isinstance(owner.get("pid"), int) \
+            and (owner["pid"] == os.getpid() or not _pid_alive(owner["pid"])):
+        return None  # our own from an earlier call that was not released, or its process died
+    return owner
+
+
+def acquire_output_lock(out) -> bool:
+    """Take the lock of output folder ``out`` for this process; True if newly taken, False if it already
+    holds it.  A lock of a live run (on this host, or any run on another host) is an
+    :class:`~myocal.errors.InputError` naming its owner; a stale one is taken over."""
+    import socket
+    import sys
+    import time
+
+    from .errors import InputError
+
+    key = Path(os.path.abspath(out))
+    if key in _HELD:
+        return False
+    path = lock_path(key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": sys.argv[:8]})
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _lock_owner(path)
+            if owner is not None:
+                raise InputError(out, f"is being written by another myocal run (pid {owner.get('pid')} on host "
+                                      f"{owner.get('host')}, since {owner.get('started')}); wait for it to end or "
+                                      f"choose another --out (if that run is gone, delete {path})") from None
+            try:
+                os.unlink(path)
+            except FileNotFoundError:
+                pass
+            continue
+        except OSError as exc:
+            raise InputError(out, f"cannot be written: no lock can be made in {path.parent} ({exc.strerror})") \
+                from None
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(record)
+        _HELD[key] = path
+        _remove_leftovers(key)
+        return True
+    raise InputError(out, f"its lock {path} keeps changing; another run is starting: try again")
+
+
+def release_output_lock(out) -> None:
+    path = _HELD.pop(Path(os.path.abspath(out)), None)
+    if path is not None:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
+def release_output_locks() -> None:
+    """Release every lock this process holds (the CLI at the end of a command; at exit)."""
+    for key in list(_HELD):
+        release_output_lock(key)
+
+
+atexit.register(release_output_locks)
+
+
+def _leftover_pattern(name: str) -> re.Pattern:
+    """Sibling folders that :func:`result_folder` makes (``.<name>.<8 random>.tmp|.old``)."""
+    return re.compile(rf"^\.{re.escape(name)}\.[a-z0-9_]{{8}}\.(tmp|old)$")
+
+
+def _remove_leftovers(out: Path) -> list[str]:
+    """Remove the temporary siblings of ``out`` that a killed run left (called with the lock held, so no
+    live run owns them)."""
+    pattern, removed = _leftover_pattern(out.name), []
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        if pattern.match(entry.name) and entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry.name)
+    return removed
+
+
 def check_output_folder(out, inputs=(), kind: str | None = None) -> Path:
     """Refuse ``out`` unless it is new, empty or holds myocal results only (of the same ``kind``, where
-    the marker says), no input lies inside it nor it inside an input folder, and its parent can be
-    written.  Call it before any long computation, so that a bad ``--out`` fails first."""
+    the marker says), no input lies inside it nor it inside an input folder, its parent can be written
+    and no other run writes it (:func:`acquire_output_lock`).  Call it before any long computation, so
+    that a bad ``--out`` fails first.  A symbolic link is followed: the folder returned is its target,
+    where the results are written (the link stays)."""
     from .errors import InputError
 
     out = Path(out)
     if not str(out).strip():
         raise InputError("--out", "is empty; expected a folder")
+    if out.is_symlink():
+        out = Path(os.path.realpath(out))
     resolved = out.resolve()
     for path in inputs:
         p = Path(path).resolve()
@@ -237,6 +380,7 @@ def check_output_folder(out, inputs=(), kind: str | None = None) -> Path:
     except OSError as exc:
         raise InputError(out, f"cannot be written: no folder can be made in {base} ({exc.strerror}; a read-only "
                               "or virtual file system?)") from None
+    acquire_output_lock(out)
     return out
 
 
@@ -263,17 +407,45 @@ def result_folder(out, kind: str, inputs=()):
     """Yield a temporary sibling folder of ``out``; when the block ends without error, mark it as
     myocal's and rename it to ``out`` (replacing an earlier result set as a whole).  On an error or
     Ctrl-C the temporary folder is removed and ``out`` is left as it was."""
+    held = Path(os.path.abspath(out)) in _HELD or Path(os.path.realpath(out)) in _HELD
     out = check_output_folder(out, inputs, kind)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~_umask())
     try:
-        yield tmp
-        (tmp / MARKER).write_text(_marker(kind), encoding="utf-8")
-        _swap_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+        os.chmod(tmp, 0o777 & ~_umask())
+        try:
+            yield tmp
+            (tmp / MARKER).write_text(_marker(kind), encoding="utf-8")
+            _swap_into_place(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    finally:
+        if not held:  # taken here: released here (a command's own lock lasts to its end)
+            release_output_lock(out)
+
+
+def holds_results(out) -> bool:
+    """Does ``out`` hold results other than a failure record (which a failed rerun must not replace)?"""
+    out = Path(out)
+    return out.is_dir() and any(e.name not in (MARKER, "failure.json") and not e.name.startswith(".")
+                                for e in out.iterdir())
+
+
+def clear_failure_record(out) -> None:
+    """After a successful run into ``out``: remove the failure record of an earlier failed rerun beside it
+    (``<out>.failed`` holding only ``failure.json``), which no longer describes ``out``."""
+    out = Path(os.path.realpath(out))
+    failed = out.with_name(out.name + ".failed")
+    if failed.is_dir() and not failed.is_symlink() and {e.name for e in failed.iterdir()} <= {MARKER, "failure.json"}:
+        shutil.rmtree(failed, ignore_errors=True)
+
+
+def failure_folder(out) -> Path:
+    """Where a failed run writes its ``failure.json``: ``out`` itself, unless ``out`` holds earlier results,
+    which are kept; then the sibling ``<out>.failed``."""
+    out = Path(os.path.realpath(out)) if Path(out).is_symlink() else Path(out)
+    return out.with_name(out.name + ".failed") if holds_results(out) else out
 
 
 def open_growing_folder(out, kind: str, inputs=()) -> Path:

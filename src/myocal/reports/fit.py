@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import __version__
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
-from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
+from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder
 from ..isometric.identification import FitResult, fiber_length_warnings, operating_summary
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
@@ -320,7 +320,9 @@ def _inputs(result: FitResult) -> list:
 
 
 def write_failure(out: Path, result: FitResult) -> Path:
-    """A failed fit: the folder holds only ``failure.json`` (an earlier result set is replaced whole)."""
+    """A failed fit: a folder that holds only ``failure.json``; ``out`` itself, or beside it where ``out``
+    holds earlier results, which a failure does not replace (:func:`~myocal.fileio.failure_folder`)."""
+    out = failure_folder(out)
     with result_folder(out, "fit", _inputs(result)) as tmp:
         atomic_write_json(tmp / "failure.json", {
             "success": False, "status": result.status, "iterations": result.iterations,
@@ -347,6 +349,7 @@ def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
         atomic_write_json(tmp / "fit.json", doc)
         write_report(tmp, report_markdown(doc, result), fit_summary(doc), doc["warnings"], _inputs(result),
                      command=doc["command"], result_files=["fit.json", "problem_resolved.toml"] + doc["figures"])
+    clear_failure_record(out)
     return doc
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import InputError
-from ..fileio import (atomic_write_json, commit_item, open_growing_folder, read_user_json,
+from ..fileio import (atomic_write_json, clear_failure_record, commit_item, failure_folder, open_growing_folder, read_user_json,
                       result_folder)
 from ..muscle.model import model_for
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
@@ -85,7 +85,9 @@ def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -
     """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``
     as one unit."""
     with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
-        return _write_fit(tmp, model, info, trials)
+        doc = _write_fit(tmp, model, info, trials)
+    clear_failure_record(out)
+    return doc
 
 
 def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
@@ -133,7 +135,9 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
 
 
 def write_failure(out: Path, info: dict, trials=()) -> Path:
-    """A calibration that did not converge: the folder holds only ``failure.json`` (nothing stale)."""
+    """A calibration that did not converge: a folder that holds only ``failure.json`` (nothing stale):
+    ``out``, or beside it where ``out`` holds earlier results (:func:`~myocal.fileio.failure_folder`)."""
+    out = failure_folder(out)
     with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
         atomic_write_json(tmp / "failure.json", {"success": False, **info,
                                                  "warnings": [w for t in trials for w in t.warnings]})
