@@ -118,7 +118,6 @@ def _kept(out: Path, failure: Path) -> str:
 def _cmd_fit(args) -> int:
     import importlib
 
-    from .body.parameter_sets import TRAVELLING_WARNINGS
     from .isometric.identification import resolve, solve
     from .isometric.problem import load_problem
     from .numerics.ipopt import ipopt_option_error
@@ -130,7 +129,8 @@ def _cmd_fit(args) -> int:
     if error is not None:
         raise InputError("--ipopt", error)
     ident = resolve(spec, args.subjects)
-    _print_warnings((*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings))
+    printed = [*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings, *ident.warnings]
+    _print_warnings(printed)
     if not args.quiet:
         print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
               f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
@@ -152,8 +152,7 @@ def _cmd_fit(args) -> int:
         print(f"profile likelihood: {len(profiles)} parameters, {sum(p.solves for p in profiles)} solves, "
               f"{time.perf_counter() - started:.1f} s", flush=True)
     doc = write_fit(out, result, figures=args.figures)
-    _print_warnings(w for w in doc["warnings"] if w.get("code") in TRAVELLING_WARNINGS
-                    and w not in ident.leg.warnings)
+    _print_warnings(w for w in doc["warnings"] if w not in printed)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json; open {out}/report.html")
     return 0

@@ -50,7 +50,7 @@ from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
 from ..numerics import progress
 from ..numerics.parallel import available_workers
 from .identification import (FreeParameter, Identification, compiled_from_template, equilibrium_start,
-                             fiber_length_warnings, resolve, solve)
+                             resolve, result_warnings, solve)
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, load_subjects
 
@@ -169,7 +169,7 @@ def run_population_stage(spec: ProblemSpec, subjects: list[Subject], workers=Non
         "status": result.status, "iterations": result.iterations, "wall_time_s": result.wall_time_s,
         "cost": result.cost, "subjects": [s.id for s in pop], "noise_variance": noise_variance,
         "subject_paths": [str(s.path) for s in pop],  # in the stage's order: its labels follow it
-        "n_starts_at_best": result.n_starts_at_best, "warnings": fiber_length_warnings(result),
+        "n_starts_at_best": result.n_starts_at_best, "warnings": result_warnings(result),
         "parameters": [{"label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
                         "subject": e.parameter.subject, "value": e.value, "standard_error": e.standard_error,
                         "at_bound": e.at_bound, "reason": e.reason, **{k: v for k, v in e.interval().items()}}

@@ -105,6 +105,8 @@ class Identification:
     #: the joint ranges the effects' hooks see, per joint (lo, hi), rad; None: those of ``subjects``' data
     #: (a one-subject NLP of a larger fit sees the fit's: :mod:`myocal.isometric.mapped`)
     ranges: dict | None = None
+    #: what resolving the problem found odd, for the terminal and the result (``{code, file, message}``)
+    warnings: list = field(default_factory=list)
     #: the assembled NLP and its solvers, built once and reused by every solve of this
     #: identification (starts, folds, warm refits); a ``replace``d copy starts empty
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -247,7 +249,58 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
     if n_points <= len(free):
         raise InputError(spec.path, f"{len(free)} free parameters but only {n_points} data points: the fit would be "
                                     "determined by its bounds, not by the data; free fewer parameters or add data")
-    return Identification(spec, leg, subjects, free)
+    ident = Identification(spec, leg, subjects, free)
+    ident.warnings = declared_noise_warnings(ident, text)
+    return ident
+
+
+#: a declared noise SD below this fraction of a (subject, task) peak moment is no measurement's: a unit slip
+#: (kN m for N m); torque dynamometers resolve about 0.1-1 N m on peaks of 30-300 N m
+MIN_NOISE_PER_PEAK = 1e-3
+#: above this multiple of the largest task peak a declared noise SD is no measurement's either
+MAX_NOISE_PER_PEAK = 10.0
+
+
+def declared_noise_warnings(ident: Identification, text: str) -> list[dict]:
+    """The declared noise SD against the data's own scale, before anything is solved.
+
+    An SD below :data:`MIN_NOISE_PER_PEAK` of a (subject, task) peak, or above
+    :data:`MAX_NOISE_PER_PEAK` times every task's peak, is refused (an InputError at the declaring
+    line); an SD above a task's peak (noise larger than the signal) is a warning
+    (``noise_above_signal``), since every interval then comes from a noise the data cannot show."""
+    spec = ident.spec
+    if not spec.noise_declared:
+        return []
+    key = ("noise_sd_Nm" if spec.noise_sd_Nm is not None else "noise_sd_relative" if spec.noise_sd_relative is not None
+           else "noise_sd_from_data")
+    line = line_of(text, key, "objective")
+    low, above, smallest_over_largest = None, [], np.inf
+    for subject in ident.subjects:
+        sd, data = noise_sd_Nm(subject, spec), subject.data
+        smallest_over_largest = min(smallest_over_largest, float(sd.min() / np.abs(data.moment_Nm).max()))
+        for task in data.task_set:
+            idx = np.array([t is task for t in data.tasks])
+            peak = float(np.abs(data.moment_Nm[idx]).max())
+            ratio = sd[idx] / peak
+            k = int(np.argmin(ratio))
+            if low is None or ratio[k] < low[0]:
+                low = (float(ratio[k]), float(sd[idx][k]), peak, subject.id, task.value)
+            if ratio.max() > 1:
+                above.append(f"{subject.id} {task.value} (peak {peak:.3g} N m, SD up to {float(sd[idx].max()):.3g})")
+    if low is not None and low[0] < MIN_NOISE_PER_PEAK:
+        raise InputError(spec.path, f"[objective] {key}: a noise SD of {low[1]:.3g} N m is {low[0]:.2g} of the peak "
+                         f"moment of {low[3]} {low[4]} ({low[2]:.4g} N m); a measured moment scatters by 0.1-20 % of "
+                         f"its peak (at least {MIN_NOISE_PER_PEAK:g} x): a unit slip (kN m for N m)?", line=line)
+    if smallest_over_largest > MAX_NOISE_PER_PEAK:
+        raise InputError(spec.path, f"[objective] {key}: the declared noise SD is more than {MAX_NOISE_PER_PEAK:g} x "
+                         "every subject's largest moment: no measurement scatters by that much (a unit slip, or "
+                         "a variance for an SD?)", line=line)
+    if not above:
+        return []
+    return [{"code": "noise_above_signal", "file": str(spec.path), "message":
+             f"the declared noise ({key}) is larger than the peak moment of {len(above)} (subject, task) curve(s): "
+             f"{'; '.join(above[:4])}{' ...' if len(above) > 4 else ''}; noise larger than the signal: the standard "
+             "errors and intervals come from a scatter these data cannot show"}]
 
 
 def noise_sd_Nm(subject: Subject, spec: ProblemSpec) -> np.ndarray:
@@ -1068,6 +1121,27 @@ def _continuation(ident: Identification, asm: Assembly, p, options: dict) -> tup
     return status, cost, iterations, x
 
 
+#: Ipopt's status of a solution to its acceptable tolerances only (acceptable_tol, for acceptable_iter
+#: iterations): a result, with that status
+ACCEPTABLE = "Solved_To_Acceptable_Level"
+#: the statuses of a converged start
+CONVERGED = ("Solve_Succeeded", ACCEPTABLE)
+
+
+def _polished(ident: Identification, asm: Assembly, x, p, warm_options: dict, entry: dict):
+    """A start that reached only the acceptable level, re-solved warm to Ipopt's full tolerance; the
+    re-solve is kept if it converges fully at a cost no higher."""
+    solver = _solver(ident, asm, warm_options)
+    sol = solver(x0=x, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+    stats = solver.stats()
+    status, cost = str(stats.get("return_status", "unknown")), float(sol["f"])
+    iterations = entry["iterations"] + int(stats.get("iter_count", 0))
+    if status == "Solve_Succeeded" and cost <= entry["cost"] + 1e-9 * max(abs(entry["cost"]), 1.0):
+        return np.asarray(sol["x"]).ravel(), {**entry, "status": status, "cost": cost, "iterations": iterations,
+                                              "polished": "re-solved warm from the acceptable level"}
+    return x, {**entry, "iterations": iterations}
+
+
 def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose: bool, workers=None,
                 meanwhile=None, timing=None, options: dict | None = None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
@@ -1090,7 +1164,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
     best_cost = []
 
     def tick(i, value):
-        if value[0] == "Solve_Succeeded":
+        if value[0] in CONVERGED:
             best_cost.append(value[1])
         bar.update(1, best=f"{min(best_cost):.6g}" if best_cost else "-")
 
@@ -1107,15 +1181,17 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         if isinstance(points[k], str):
             entry["method"] = "range continuation from the extrapolating fit"
         starts.append(entry)
-        ok = status == "Solve_Succeeded"
-        # Prefer converged starts; among them the lowest cost (the NLP is not convex).
+        ok = status in CONVERGED
+        # Prefer converged starts (to Ipopt's tol or its acceptable level); among them the lowest cost (the
+        # NLP is not convex): an acceptable start better than every fully converged one is the result, with
+        # its status, never dropped for a worse one
         if best is None or (ok and (not best[0] or entry["cost"] < best[1]["cost"])):
             best = (ok, entry, x)
     if best is None:
         raise ConvergenceError("no start point had an isometric equilibrium")
     # the converged starts by cost: where the best one's equilibria are not the forward solver's, the next
     ranked = sorted(((entry, solved[entry["start"]][3]) for entry in starts
-                     if entry["status"] == "Solve_Succeeded"), key=lambda t: t[0]["cost"])
+                     if entry["status"] in CONVERGED), key=lambda t: t[0]["cost"])
     return starts, best, ranked
 
 
@@ -1173,10 +1249,10 @@ def _onto_forward_branch(ident: Identification, asm: Assembly, x, p, warm_option
         sol = solver(x0=start, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
         stats = solver.stats()
         status = str(stats.get("return_status", "unknown"))
-        if status != "Solve_Succeeded":
+        if status not in CONVERGED:
             break
         x = np.asarray(sol["x"]).ravel()
-        entry = {**entry, "cost": float(sol["f"]), "iterations": entry["iterations"] + int(stats.get("iter_count", 0)),
+        entry = {**entry, "status": status, "cost": float(sol["f"]), "iterations": entry["iterations"] + int(stats.get("iter_count", 0)),
                  "branch_repairs": k}
     return x, entry
 
@@ -1236,6 +1312,9 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
                         asm.data])
     starts, (success, best_entry, x), ranked = _run_starts(ident, asm, solver, points, p, verbose, workers,
                                                            meanwhile, timing, options)
+    if best_entry["status"] == ACCEPTABLE:
+        x, best_entry = _polished(ident, asm, x, p, _ipopt_options(ident, ipopt_options, verbose, warm=True),
+                                  best_entry)
     # the time of the identification, not of the caller's ``meanwhile`` work
     waited = max(time.perf_counter() - timing.get("finished", time.perf_counter()), 0.0)
     prior_stage = None
@@ -1253,7 +1332,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         x = np.asarray(sol["x"]).ravel()
         best_entry = {**best_entry, "status": str(stats.get("return_status", "unknown")), "cost": float(sol["f"]),
                       "iterations": best_entry["iterations"] + int(stats.get("iter_count", 0))}
-        success = success and best_entry["status"] == "Solve_Succeeded"
+        success = success and best_entry["status"] in CONVERGED
     if success and ident.spec.constraints.bounded:
         warm_options = _ipopt_options(ident, ipopt_options, verbose, warm=True)
         x, best_entry = _onto_forward_branch(ident, asm, x, p, warm_options, best_entry)
@@ -1264,11 +1343,11 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
                 if entry["start"] == best_entry["start"]:
                     continue
                 x_r, entry_r = _onto_forward_branch(ident, asm, x_k, p, warm_options, entry)
-                if entry_r["status"] == "Solve_Succeeded" and _on_forward_branch(ident, asm, x_r):
+                if entry_r["status"] in CONVERGED and _on_forward_branch(ident, asm, x_r):
                     x, best_entry = x_r, {**entry_r, "chosen": "the best start whose equilibria are the forward "
                                                                "solver's (a lower one held a pair on another root)"}
                     break
-        success = best_entry["status"] == "Solve_Succeeded"
+        success = best_entry["status"] in CONVERGED
     z = x[:asm.n_free]
     values = z * _scales(free)
     predicted = np.asarray(asm.moment_fn(x)).ravel()
@@ -1403,6 +1482,38 @@ def fiber_length_warnings(result: "FitResult") -> list[dict]:
     range has none; one declared ``"none"`` (or wider) says here where it extrapolates."""
     state = pair_state(result)
     return [] if state is None else operating_range.outside_warnings(state, str(result.ident.spec.path))
+
+
+#: chi-square per degree of freedom outside which a declared noise and the residual disagree by more than
+#: a factor sqrt(10) ~ 3 in SD (with hundreds of points its sampling spread is a few per cent)
+NOISE_CONSISTENCY = (0.1, 10.0)
+
+
+def result_warnings(result: "FitResult") -> list[dict]:
+    """What the solve found that a reader must know beside the numbers: the problem's own warnings
+    (:attr:`Identification.warnings`), a result that reached only Ipopt's acceptable level, a declared
+    noise the residual contradicts (:data:`NOISE_CONSISTENCY`), and the fibre lengths outside the range
+    (:func:`fiber_length_warnings`)."""
+    ident, path = result.ident, str(result.ident.spec.path)
+    out = list(ident.warnings)
+    if result.status.startswith(ACCEPTABLE):
+        out.append({"code": "acceptable_level", "file": path, "message":
+                    f"the best start (start {result.best_start + 1}, cost {result.cost:.6g}) reached only Ipopt's "
+                    "acceptable level: its optimality is Ipopt's acceptable_tol, not tol; a warm re-solve did not "
+                    "tighten it (kept, as it is better than every start that converged fully)"})
+    info = result.information
+    if ident.spec.noise_declared and info is not None and info.dof > 0:
+        c = info.chi2 / info.dof
+        low, high = NOISE_CONSISTENCY
+        if not low <= c <= high:
+            why = ("the residual is larger than the declared noise: the model misses something, or the noise is "
+                   "understated (a unit?); intervals from it are too narrow" if c > high else
+                   "the residual is much smaller than the declared noise: the declared SD overstates these data's "
+                   "scatter; intervals from it are too wide")
+            out.append({"code": "declared_noise_inconsistent", "file": path, "message":
+                        f"chi-square per degree of freedom {c:.3g} (expected about 1 with the declared noise, "
+                        f"accepted {low:g}..{high:g}): {why}"})
+    return out + fiber_length_warnings(result)
 
 
 def operating_summary(result: "FitResult") -> tuple[dict, dict]:

@@ -207,6 +207,10 @@ def line_of(text: str, key: str, section: str | None = None) -> int | None:
     return None
 
 
+#: largest relative prior SD accepted: beyond it a normal prior puts a sixth of its mass below zero
+MAX_PRIOR_RELATIVE_SD = 1.0
+
+
 class _Reader:
     """One problem file being read: its text and document, and errors that name its lines."""
 
@@ -325,6 +329,7 @@ class _Reader:
             if rel < 1e-9:
                 self.fail(f"[{section}] a prior SD this small fixes the parameter; fix it instead", "prior_relative_sd",
                           section)
+            self._informative(rel, "prior_relative_sd", section)
             return (prior, None, None, rel)
         if not isinstance(prior, dict):
             self.fail(f"[{section}] prior must be \"published\", \"start\" or a table {{mean = ..., sd = ...}}",
@@ -349,7 +354,18 @@ class _Reader:
                       "[parameters])", "prior", section)
         if rel is not None and mean == 0:
             self.fail(f"[{section}] a relative prior SD needs a mean other than 0", "prior", section)
+        if rel is not None:
+            self._informative(rel, "prior relative_sd", section, key="prior")
         return ("value", float(mean), sd, rel)
+
+    def _informative(self, rel: float, what: str, section: str, key: str = "prior_relative_sd") -> None:
+        """A relative prior SD above :data:`MAX_PRIOR_RELATIVE_SD` spreads the prior over several times its
+        mean (and over the sign): such a prior cannot inform the fit, and a 30 meant as 30 % is the usual
+        slip."""
+        if rel > MAX_PRIOR_RELATIVE_SD:
+            self.fail(f"[{section}] {what} = {rel:g} is an SD of {rel:g} x the prior mean: a prior that wide "
+                      f"carries no information (a fraction is meant: 0.3 = 30 %; at most {MAX_PRIOR_RELATIVE_SD:g}); "
+                      "or leave the prior out", key, section)
 
     def objective(self) -> tuple[str, float | None, float | None]:
         objective = self.doc.get("objective", {})

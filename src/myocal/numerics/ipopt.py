@@ -76,13 +76,32 @@ def _one_error(key, value) -> str | None:
     return f"{key} = {value!r}: {reason}"
 
 
+#: loosest convergence tolerances that still describe an optimum (Ipopt's defaults: tol 1e-8,
+#: acceptable_tol 1e-6, constr_viol_tol 1e-4, dual_inf_tol 1, compl_inf_tol 1e-4, all on the
+#: scaled problem): a looser value lets Ipopt stop at or near its start and call that solved
+LOOSEST_TOLERANCES = {"tol": 1e-3, "acceptable_tol": 1e-2, "constr_viol_tol": 1e-2, "acceptable_constr_viol_tol": 1e-1,
+                      "compl_inf_tol": 1e-2, "acceptable_compl_inf_tol": 1e-1, "dual_inf_tol": 1e3,
+                      "acceptable_dual_inf_tol": 1e10}
+
+
 def ipopt_option_error(options: dict) -> str | None:
-    """Why Ipopt rejects ``options`` (the first offending one), or None if it accepts them."""
+    """Why Ipopt rejects ``options`` (the first offending one), or None if it accepts them; also a
+    tolerance too loose for the result to be an optimum (:data:`LOOSEST_TOLERANCES`)."""
     for key, value in options.items():
         error = _one_error(key, value)
         if error is not None:
             return error
+        loosest = LOOSEST_TOLERANCES.get(key)
+        if loosest is not None and isinstance(value, (int, float)) and value > loosest:
+            return (f"{key} = {value!r}: a tolerance this loose lets Ipopt stop near its start and call it solved; "
+                    f"at most {loosest:g} gives an optimum (Ipopt's default is "
+                    f"{_DEFAULTS.get(key, 'smaller')})")
     return None
+
+
+_DEFAULTS = {"tol": 1e-8, "acceptable_tol": 1e-6, "constr_viol_tol": 1e-4, "acceptable_constr_viol_tol": 1e-2,
+             "compl_inf_tol": 1e-4, "acceptable_compl_inf_tol": 1e-2, "dual_inf_tol": 1.0,
+             "acceptable_dual_inf_tol": 1e10}
 
 
 @functools.cache

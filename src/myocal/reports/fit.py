@@ -11,7 +11,7 @@ import numpy as np
 from .. import __version__
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
 from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder
-from ..isometric.identification import FitResult, fiber_length_warnings, operating_summary
+from ..isometric.identification import FitResult, operating_summary, result_warnings
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
@@ -311,7 +311,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
         "warnings": [w for s in result.ident.subjects for w in s.warnings] + list(leg.warnings)
-        + fiber_length_warnings(result),
+        + result_warnings(result),
     }
 
 

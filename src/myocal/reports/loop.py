@@ -12,7 +12,7 @@ from .. import __version__
 from ..body.leg import TASKS
 from ..fileio import atomic_write_json, result_folder
 from ..isometric import loop
-from ..isometric.identification import fiber_length_warnings
+from ..isometric.identification import result_warnings
 from ..isometric.loop import LoopResult, task_rms
 from ..numerics.parallel import parallel_map
 from . import plots
@@ -76,7 +76,7 @@ def loop_dict(result: LoopResult) -> dict:
         "wall_time_s": result.wall_time_s,
         # the final model's own: a fit in the extrapolating range ("none") says where it carries force outside
         "warnings": [w for s in base.ident.subjects for w in s.warnings] + list(base.ident.leg.warnings)
-        + fiber_length_warnings(final),
+        + result_warnings(final),
     })
 
 
