@@ -386,11 +386,22 @@ def load_leg(path=None) -> Leg:
     muscles = tuple(_muscle(label, name, entry, common, knee_sign) for name, entry in muscles_doc.items())
     if not muscles:
         raise InputError(label, "[muscles] is empty")
-    leg = Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")))
+    leg = Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")),
+              warnings=_warnings(label, doc.get("warnings", [])))
     idle = [task.value for task in TASKS if not leg.agonists(task)]
     if idle:
         raise InputError(label, f"no muscle of the leg acts in {', '.join(idle)} (every task needs an agonist)")
     return leg
+
+
+def _warnings(label: str, entries) -> tuple:
+    """A leg file's ``[[warnings]]`` (``code``, ``message``, optional ``muscle``): what the fit it was baked
+    from warned of, repeated by every command that uses the leg (:attr:`Leg.warnings`)."""
+    if not isinstance(entries, list) or not all(isinstance(w, dict) and isinstance(w.get("code"), str)
+                                                and isinstance(w.get("message"), str) for w in entries):
+        raise InputError(label, "[[warnings]] must be tables with a code and a message (text)")
+    return tuple({"code": w["code"], "file": label, "muscle": w.get("muscle"), "message": w["message"]}
+                 for w in entries)
 
 
 def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
@@ -412,7 +423,15 @@ def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
             lines.append("path_polynomial = [" + ", ".join(f"[{i}, {j}, {k}, {number(c)}]"
                                                           for i, j, k, c in m.path.polynomial) + "]")
         lines.append("")
+    for w in leg.warnings:  # they travel with the parameters
+        lines += ["[[warnings]]", f"code = {_toml_string(w['code'])}", f"message = {_toml_string(w['message'])}"]
+        lines += [f"muscle = {_toml_string(w['muscle'])}"] if w.get("muscle") else []
+        lines.append("")
     return "\n".join(lines)
+
+
+def _toml_string(text: str) -> str:
+    return '"' + str(text).replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
 
 
 # ---------------------------------------------------------------------------

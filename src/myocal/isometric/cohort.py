@@ -52,7 +52,7 @@ from ..numerics.parallel import available_workers
 from .identification import (FreeParameter, Identification, compiled_from_template, equilibrium_start,
                              resolve, result_warnings, solve)
 from .problem import ProblemSpec, is_positive, line_of
-from .subjects import Subject, load_subjects
+from .subjects import Subject, file_digest, load_subjects, subject_digest
 
 Z95 = 1.959963984540054  #: the personal (Wald) intervals
 COHORT_KIND = "cohort"
@@ -66,19 +66,6 @@ def _key(f: FreeParameter) -> tuple:
 def _label(f: FreeParameter) -> str:
     """A parameter's label without its subject (``tendon_slack_length[soleus]``, ``strength_scale``)."""
     return replace(f, subject=None).label
-
-
-def _file_digest(paths) -> str:
-    h = hashlib.sha256()
-    for p in paths:
-        h.update(Path(p).name.encode())
-        h.update(Path(p).read_bytes())
-    return h.hexdigest()
-
-
-def subject_digest(subject: Subject) -> str:
-    """sha256 of a subject's files: a resumed run must see the same data."""
-    return _file_digest(sorted(f for f in Path(subject.path).iterdir() if f.is_file() and not f.name.startswith(".")))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -737,7 +724,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
     out = Path(out)
     leg_file = [Path(spec.parameter_set)] if Path(spec.parameter_set).is_file() else []
     identity = {"format": STATE_FORMAT, "problem": str(spec.path),
-                "problem_sha256": _file_digest([spec.path, *leg_file]),
+                "problem_sha256": file_digest([spec.path, *leg_file]),
                 "subjects": {s.id: subject_digest(s) for s in subjects}}
     state = None
     if resume and (out / STATE_FILE).is_file():

@@ -24,7 +24,7 @@ from ..body.parameter_sets import fit_warnings
 from ..errors import InputError
 from ..fileio import read_user_json
 from .identification import (Identification, compiled, equilibrium_start, noise_sd_Nm, total_jacobian)
-from .subjects import IsometricData
+from .subjects import IsometricData, subject_digest
 
 #: Range of each joint a dynamometer can hold it at in a maximal isometric effort, deg.
 REACHABLE_DEG = {"hip": (-20.0, 90.0), "knee": (0.0, 110.0), "ankle": (-30.0, 25.0)}
@@ -193,11 +193,30 @@ def _information_today(ident: Identification, values: dict, rms: dict) -> tuple[
     return F, noise
 
 
+def same_data(fit_path: Path, doc: dict, ident: Identification) -> None:
+    """Refuse a fit made on other data than ``ident``'s subjects: a design computes the information of the
+    data measured so far from the fit's parameters and residuals, which describe the fit's own subjects
+    (fit.json records each subject's ``data_sha256``)."""
+    recorded = doc.get("subjects") if isinstance(doc.get("subjects"), dict) else {}
+    missing = [s.id for s in ident.subjects if s.id not in recorded]
+    if missing:
+        raise InputError(fit_path, f"was fitted on the subjects {', '.join(recorded) or '(none)'}, not on "
+                                   f"{', '.join(missing)}: a design needs the fit of these subjects' data (give their "
+                                   "fit, or --subjects the fit's own)")
+    changed = [s.id for s in ident.subjects if isinstance(recorded[s.id], dict)
+               and recorded[s.id].get("data_sha256") not in (None, subject_digest(s))]
+    if changed:
+        raise InputError(fit_path, f"was fitted on other data of {', '.join(changed)} than the files given (their "
+                                   "sha256 differ from the fit's data_sha256): refit these data first, or give "
+                                   "--subjects the fit's own")
+
+
 def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> Design:
     """The ``n_points`` postures (each measured on every subject) that maximise ``log det F``, greedily."""
     if n_points < 1:
         raise InputError("--points", "the design needs at least one point")
     doc = read_user_json(fit_path, "fit result")
+    same_data(fit_path, doc, ident)
     values = fitted_values(fit_path, ident, doc)
     if not any(not t.passive for s in ident.subjects for t in s.data.tasks):
         raise InputError(ident.spec.path, "the design proposes maximal isometric postures, but these subjects have "

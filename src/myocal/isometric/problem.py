@@ -252,7 +252,30 @@ class _Reader:
         pee = model.get("parallel_elastic", False)
         if not isinstance(pee, bool):
             self.fail("model.parallel_elastic must be true or false", "parallel_elastic", "model")
+        if Path(parameter_set).suffix.lower() == ".json":
+            self._same_model_as_calibration(Path(parameter_set), shape, pee)
         return parameter_set, ModelOptions(shape, pee)
+
+    def _same_model_as_calibration(self, fit_path: Path, shape, pee: bool) -> None:
+        """A calibration (``parameters = "FIT.json"``) is a muscle model's parameters: its widths and slack
+        lengths belong to the force-length shape and PEE setting they were fitted with; read under another
+        they describe another muscle (a Gaussian width as a parabola's is a third narrower at half force)."""
+        from ..fileio import read_user_json
+
+        fit = read_user_json(fit_path, "fit.json")
+        model = fit.get("model") if isinstance(fit, dict) else None
+        if not isinstance(model, dict):
+            return  # parameter_set() names what is wrong with it
+        for key, mine, label in (("force_length", shape.value, "force-length shape"),
+                                 ("parallel_elastic", pee, "parallel elastic element setting")):
+            theirs = model.get(key)
+            if theirs is not None and theirs != mine:
+                shown = (lambda v: str(v).lower() if isinstance(v, bool) else repr(v))
+                self.fail(f"[model] {key} = {shown(mine)}, but the calibration {fit_path.name} was fitted with "
+                          f"{key} = {shown(theirs)}: its parameters belong to that {label} (under another they "
+                          f"describe another muscle); declare {key} = {shown(theirs)}, or fit anew from its parameter "
+                          f"set {model.get('parameter_set')!r}", key if key in self.doc.get("model", {}) else
+                          "parameters", "model")
 
     def _muscles(self, pname, entry, section) -> tuple[str, ...]:
         muscles = entry.get("muscles", "all" if pname != STRENGTH_SCALE else None)

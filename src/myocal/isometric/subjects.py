@@ -167,7 +167,8 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
                                    f"against {magnitude.max():.3g} N m elsewhere): missing data? leave the task out")
     warnings = []
     for task in data.task_set:
-        if task.passive:  # a passive moment's sign is physics, not a convention
+        if task.passive:
+            warnings += _passive_sign(data, task, path)
             continue
         m = data.select(task).moment_Nm
         negative = int(np.count_nonzero(m < 0))
@@ -181,6 +182,32 @@ def check_plausibility(data: IsometricData, body_mass_kg: float, path: Path) -> 
 def read_isometric_csv(path) -> IsometricData:
     """Read and validate an ``isometric.csv`` file."""
     return _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, "isometric data file")
+
+
+#: joint angle column of each passive sweep's moving joint
+_MOVING_COLUMN = {"passive_hip": 0, "passive_knee": 1, "passive_ankle": 2}
+_ANGLE_NAME = {"passive_hip": "hip flexion", "passive_knee": "knee flexion", "passive_ankle": "ankle dorsiflexion"}
+
+
+def _passive_sign(data: IsometricData, task, path: Path) -> list[dict]:
+    """A passive moment resists the joint's deviation, so along a sweep it falls as the moving joint flexes
+    (positive at the extended end, negative at the flexed one; Silder et al. 2007: Spearman rho -0.90 to
+    -0.97 over their sweeps).  A sweep whose moment *rises* with the flexion angle has the opposite sign
+    convention (extension positive), or another joint's angle in the moving joint's column."""
+    from scipy.stats import spearmanr
+
+    sweep = data.select(task)
+    angle = sweep.angles_deg[:, _MOVING_COLUMN[task.value]]
+    if sweep.moment_Nm.size < 5 or np.unique(angle).size < 3 or np.ptp(sweep.moment_Nm) == 0:
+        return []
+    rho = float(spearmanr(angle, sweep.moment_Nm)[0])
+    if not rho > 0.5:
+        return []
+    return [{"code": "passive_moment_sign", "file": str(path), "message":
+             f"the passive moment of {task.value} rises with the {_ANGLE_NAME[task.value]} angle (Spearman "
+             f"rho {rho:.2f} over {sweep.moment_Nm.size} points): a passive moment resists the deviation and falls "
+             "as the joint flexes; is it positive in the extension direction here? (passive.csv moments are "
+             "positive in the flexion / dorsiflexion direction)"}]
 
 
 def read_passive_csv(path) -> IsometricData:
@@ -399,3 +426,20 @@ def write_isometric_csv(path, tasks, angles_deg, moment_Nm, moment_sd_Nm=None) -
         name = t.value if isinstance(t, Task) else str(t)
         lines.append(f"{name},{ang[0]:.6g},{ang[1]:.6g},{ang[2]:.6g},{m:.6f}" + (f",{sd:.6f}" if sd is not None else ""))
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def file_digest(paths) -> str:
+    """sha256 of the names and bytes of ``paths``, in the order given."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(Path(p).name.encode())
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()
+
+
+def subject_digest(subject: Subject) -> str:
+    """sha256 of a subject's files (recorded in fit.json, checked by a resumed cohort and by ``design``: the
+    same data)."""
+    return file_digest(sorted(f for f in Path(subject.path).iterdir() if f.is_file() and not f.name.startswith(".")))

@@ -13,7 +13,7 @@ from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
 from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder
 from ..isometric.identification import FitResult, operating_summary, result_warnings
 from ..isometric.moments import hip_extension_map
-from ..isometric.subjects import sweeps
+from ..isometric.subjects import subject_digest, sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
 from ..isometric.uncertainty import CHI2_95, combination_text
 from ..numerics.parallel import parallel_map
@@ -82,6 +82,7 @@ def _subjects_dict(result: FitResult) -> dict:
             "body_mass_kg": subject.body_mass_kg,
             "folder": str(subject.path),
             "data_file": str(subject.path / "isometric.csv") if any(not t.passive for t in tasks) else None,
+            "data_sha256": subject_digest(subject),
         }
         if passive:
             entry["passive_file"] = str(subject.path / "passive.csv")
