@@ -172,8 +172,10 @@ def _cmd_cohort(args) -> int:
     from .reports.cohort import write_report
 
     write_report(out, result)
+    from .isometric.subjects import DATA_WARNING_CODES
+
     pop = result.population
-    _print_warnings(pop.get("warnings", []))
+    _print_warnings(w for w in pop.get("warnings", []) if w.get("code") not in DATA_WARNING_CODES)  # those came first
     failed = pop["subjects"]["failed"]
     print(f"cohort {spec.name}: {len(result.records)} subjects, {len(failed)} not converged or failed; population "
           f"{'settled' if pop['settled'] else 'NOT settled'} after {pop['rounds']} rounds; wrote {out}/cohort.csv, "
@@ -353,6 +355,12 @@ def _cmd_synth(args) -> int:
     for s, values in drawn:
         s.parameters = {(p.name, p.muscle): values[p.label] for p in population.parameters if p.muscle is not None}
         subjects.append(s)
+    if args.points < 2:
+        raise InputError("--points", f"{args.points} point per sweep is no sweep: every point of a task would be at "
+                                     "one angle of its joint; give 2 at least (7 by default)")
+    if args.points == 2:
+        print("myocal: warning: --points 2: each sweep is two angles, a line; the force-length curvature (the "
+              "widths) shows only through the other joints' grid", file=sys.stderr)
     postures = {t: posture_grid(t, args.points) for t in TASKS}
     provenance = f"seed {args.seed}; population {population.name} ({population.path.name})"
     # in chunks: one NLP of every subject grows superlinearly (a thousand subjects)
@@ -733,7 +741,8 @@ def _add_synth(sub) -> None:
     p.add_argument("--noise-sd", type=_non_negative, default=2.0,
                    help="noise standard deviation, N m, 0 to 100 (default 2)")
     p.add_argument("--n-subjects", type=_positive(int, 1000), default=3, help="number of subjects (default 3)")
-    p.add_argument("--points", type=_positive(int, 200), default=7, help="points per sweep (default 7)")
+    p.add_argument("--points", type=_positive(int, 200), default=7,
+                   help="points per sweep, 2 to 200 (default 7; with 2 a sweep is a line and shows no curvature)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--population", metavar="POP.toml", default=None,
                    help="draw each subject's parameters from this population (per parameter a mean and an SD; "

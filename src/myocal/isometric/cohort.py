@@ -721,6 +721,9 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
     if len(subjects) < 2:
         raise InputError(spec.path, f"a cohort needs at least 2 subjects, found {len(subjects)}")
     chosen = population_subjects(spec, subjects)
+    data_warnings = [w for s in subjects for w in s.warnings]
+    for w in data_warnings:  # as `fit` does, before the long work (also with --quiet)
+        print(f"myocal: warning: {w['file']}: {w['message']}", file=sys.stderr, flush=True)
     out = Path(out)
     leg_file = [Path(spec.parameter_set)] if Path(spec.parameter_set).is_file() else []
     identity = {"format": STATE_FORMAT, "problem": str(spec.path),
@@ -816,9 +819,15 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
         if runner is not None:
             runner.close()
     population = population_summary(spec, state, tmpl)
-    population["warnings"] = list(tmpl.leg.warnings)  # a calibration that extrapolates, as its prior
     population["subjects"]["misfit"] = [{"subject": r["subject"], "chi2_per_point": r["chi2_per_point"]}
                                         for r in ordered if (r.get("chi2_per_point") or 0) > MISFIT_CHI2]
+    misfit = [{"code": "subject_misfit", "file": str(next(s.path for s in subjects if s.id == m["subject"])),
+               "subject": m["subject"], "message": f"subject {m['subject']} misfits the population model: its squared "
+               f"errors average {m['chi2_per_point']:.3g} noise variances per point (more than {MISFIT_CHI2:g}); "
+               "its data may be in another sign or unit, or the model misses something in it"}
+              for m in population["subjects"]["misfit"]]
+    # a calibration that extrapolates (as its prior), the subjects' data, and the subjects that misfit
+    population["warnings"] = list(tmpl.leg.warnings) + data_warnings + misfit
     atomic_write_json(out / "population.json", population)
     atomic_write_text(out / "cohort.csv", cohort_csv(tmpl, subjects, ordered))
     return CohortResult(out, state, ordered, population, [spec.path, *leg_file, *[s.path for s in subjects]])

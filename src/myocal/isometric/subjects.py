@@ -184,6 +184,9 @@ def read_isometric_csv(path) -> IsometricData:
     return _read_points(path, ISOMETRIC_HEADER, _TASK_NAMES, "isometric data file")
 
 
+#: the codes of the warnings a subject's data raise on loading (:attr:`Subject.warnings`)
+DATA_WARNING_CODES = ("moment_sign", "passive_moment_sign", "subject_key")
+
 #: joint angle column of each passive sweep's moving joint
 _MOVING_COLUMN = {"passive_hip": 0, "passive_knee": 1, "passive_ankle": 2}
 _ANGLE_NAME = {"passive_hip": "hip flexion", "passive_knee": "knee flexion", "passive_ankle": "ankle dorsiflexion"}
