@@ -170,6 +170,58 @@ def test_stimulation_detection_generalises_over_the_range_a_lab_records():
         assert off == pytest.approx(true_off, abs=0.010), k
 
 
+def transient_trial(rng, release=False):
+    """A fast stretch (15-50 mm/s, 4-12 mm) early in a long stimulation (2.5-5 s after the stretch), with
+    the force the stretch adds decaying after it (30-100 % of the plateau, time constant 10-40 ms: steeper
+    than the deactivation, as in Herzog & Leonard's 27 mm/s trials); ``release``: the muscle is shortened
+    back at the end of stimulation."""
+    fs = float(rng.choice([100, 250, 500, 1000]))
+    on = rng.uniform(0.5, 2.0)
+    speed, amplitude = float(np.exp(rng.uniform(np.log(15.0), np.log(50.0)))), rng.uniform(4.0, 12.0)
+    start = on + rng.uniform(0.3, 0.8)
+    end = start + amplitude / speed
+    off = end + rng.uniform(2.5, 5.0)
+    t = np.arange(0.0, off + rng.uniform(1.5, 3.0), 1 / fs)
+    dl = np.clip((t - start) * speed, 0, amplitude) * 1e-3
+    if release:
+        dl = np.where(t > off - 0.02, np.clip(amplitude - (t - off + 0.02) * speed, 0, amplitude) * 1e-3, dl)
+    trial = Trial("transient", Path("transient.csv"), t, dl, np.zeros(t.size), on, off)
+    tact = rng.uniform(0.01, 0.05)
+    params = {**HILL.as_dict(), "activation_time": tact, "deactivation_time": rng.uniform(tact, 0.12)}
+    force = StretchModel("hill", params, SHORT).simulate(trial)
+    plateau = float(np.median(force[(t > on + 0.2) & (t < start)]))
+    added, tau = rng.uniform(0.3, 1.0) * plateau, rng.uniform(0.01, 0.04)
+    force = force + np.where(t < start, 0.0, np.where(t < end, added * (t - start) / (end - start),
+                                                      added * np.exp(-(t - end) / tau)))
+    return t, force + rng.normal(0, 0.1, t.size), dl + rng.normal(0, 0.04e-3, t.size), on, off
+
+
+def test_the_force_drop_after_a_fast_stretch_is_not_taken_for_the_end_of_stimulation():
+    """Issue 29: on 27 mm/s trials the detector took the decay after the stretch for the end of stimulation
+    (2.70 s where it lasts to 7.5 s).  Today's detector finds the end within 10 ms on drawn trials of that
+    kind (the earlier one, the steepest fall's, missed 10 of 12 of these by seconds)."""
+    from myocal.stretch.trials import detect_stimulation
+
+    rng = np.random.default_rng(29)
+    for k in range(8):
+        t, force, dl, on, off = transient_trial(rng)
+        warnings = []
+        found_on, found_off = detect_stimulation(t, force, "transient", dl, warnings)
+        assert found_on == pytest.approx(on, abs=0.010), k
+        assert found_off == pytest.approx(off, abs=0.010), k
+        assert warnings == [], k
+
+
+def test_an_end_of_stimulation_with_a_release_is_flagged_as_ambiguous():
+    from myocal.stretch.trials import detect_stimulation
+
+    t, force, dl, on, off = transient_trial(np.random.default_rng(5), release=True)
+    warnings = []
+    detect_stimulation(t, force, "transient", dl, warnings)
+    assert [w["code"] for w in warnings] == ["stimulation_ambiguous"]
+    assert "--stimulation" in warnings[0]["message"]
+
+
 @pytest.mark.parametrize("text,fragment", [
     ("time_s,force_N\n0,1\n", "missing column(s) length_change_mm"),
     ("time_s,length_change_mm,force_N\n" + "".join(f"{t},0,1\n" for t in (0, 0.02, 0.01)) * 4, "time_s must increase"),

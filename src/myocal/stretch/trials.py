@@ -128,19 +128,40 @@ def _onset(t, force, path, length_m):
     return on, rest, rise
 
 
-def _offset(t, force, path, on, rest, rise):
+#: the deactivation is the fall after which the force stays below this fraction of its active range
+#: (above the level it ends at): a fall after a stretch (the eccentric force's decay) ends on a plateau
+#: of active force far above it
+DEACTIVATED_FRACTION = 0.25
+#: a length change of more than this (m) from 0.1 s before the end of stimulation to 0.05 s after makes the
+#: detected end ambiguous: a release also drops the force
+AMBIGUOUS_LENGTH_CHANGE_M = 0.3e-3
+
+
+def _offset(t, force, path, on, rest, rise, length_m=None, warnings=None):
     """End of the stimulation: the sample before the force first falls by a threshold (4 noise sd, at
-    least 1 % of the rise) below the level it held 0.5 .. 0.2 s before its steepest fall."""
+    least 1 % of the rise) below the level it held 0.5 .. 0.2 s before its steepest fall, where that fall
+    is the deactivation's: the last one through :data:`DEACTIVATED_FRACTION` of the way from the level the
+    recording ends at to the force's maximum (not the steepest of all, which after a fast stretch can be
+    the decay of the force the stretch added).  A length change at the detected end is a warning
+    (``stimulation_ambiguous``): a release would drop the force there too."""
     f = np.convolve(force, np.ones(5) / 5, mode="same")
     slope = np.gradient(f, t)
     slope[:5] = slope[-5:] = 0.0  # the smoothing window runs off the ends there
     resting = t < on - 0.05
     noise = float(np.std(np.diff(force[resting])) / np.sqrt(2)) if resting.sum() > 3 else 0.0
     threshold = max(4 * noise, 0.01 * rise)
-    peak_i = int(np.argmax(f))
-    fall_i = peak_i + int(np.argmin(slope[peak_i:max(f.size - 2, peak_i + 1)]))
     dt = float(np.median(np.diff(t)))
     on_i = int(np.searchsorted(t, on))
+    tail = t > t[-1] - 0.2
+    final = float(np.median(force[tail])) if tail.sum() >= 5 else float(f[-1])
+    top = float(np.max(f[on_i:])) if on_i < f.size else final
+    high = np.flatnonzero(f[on_i:] > final + DEACTIVATED_FRACTION * (top - final))
+    if high.size == 0 or on_i + int(high[-1]) >= f.size - 2:
+        raise InputError(path, "no stimulation found: the force does not return towards rest before the recording "
+                               "ends (the end of the contraction is not recorded); give --stimulation ON_S OFF_S")
+    cross = on_i + int(high[-1])
+    lo_fall = max(on_i + 1, cross - int(round(0.5 / dt)))
+    fall_i = lo_fall + int(np.argmin(slope[lo_fall:cross + 2]))
     lo = max(on_i + 1, fall_i - int(round(0.5 / dt)))
     hi = max(lo + 1, fall_i - int(round(0.2 / dt)))
     level = float(np.median(force[lo:hi]))  # the force held before the fall
@@ -149,10 +170,19 @@ def _offset(t, force, path, on, rest, rise):
     if off_i <= on_i or level - rest < 0.3 * rise:
         raise InputError(path, "no stimulation found: could not locate the end of the contraction; give "
                                "--stimulation ON_S OFF_S")
-    return float(t[off_i - 1])
+    off = float(t[off_i - 1])
+    if length_m is not None and warnings is not None:
+        length = _moving_average(np.asarray(length_m, dtype=float), max(1, int(round(0.02 / dt))))
+        near = (t >= off - 0.1) & (t <= off + 0.05)
+        if near.any() and float(np.ptp(length[near])) > AMBIGUOUS_LENGTH_CHANGE_M:
+            warnings.append({"code": "stimulation_ambiguous", "file": str(path), "message":
+                             f"the force falls at {off:.3f} s while the length changes ({1e3 * float(np.ptp(length[near])):.2g} "
+                             "mm within 0.1 s): the end of stimulation detected there may be a release's force drop; "
+                             "give --stimulation ON_S OFF_S if it is not"})
+    return off
 
 
-def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[float, float]:
+def detect_stimulation(time_s, force_N, path="trial", length_m=None, warnings: list | None = None) -> tuple[float, float]:
     """On/off times of the stimulation from the recorded force.
 
     On: where the force starts to rise, extrapolated back from the times it passes 1, 3 and 9
@@ -160,7 +190,8 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
     through a 5 ms moving average (:func:`_power_law_origin`): the models' activation
     dynamics start at the stimulation, so the onset, not a threshold crossing, is the
     stimulation time.  Off: the sample before the force first falls below the level held before
-    its steepest fall (:func:`_offset`).  On trials simulated by the models over 100-2000 Hz,
+    the deactivation's fall, the last one that brings it most of the way back (:func:`_offset`), not a
+    stretch's transient.  On trials simulated by the models over 100-2000 Hz,
     1-50 mm/s stretches of 2-12 mm and stimulation from 0.5 to 3 s, both are recovered within
     10 ms (a test).  A trial whose force never rises clearly above rest, rises too soon to see
     rest, or rises only with a length change (a passive stretch) is refused, with the reason.
@@ -168,7 +199,7 @@ def detect_stimulation(time_s, force_N, path="trial", length_m=None) -> tuple[fl
     t = np.asarray(time_s, dtype=float)
     force = np.asarray(force_N, dtype=float)
     on, rest, rise = _onset(t, force, path, length_m)
-    return on, _offset(t, force, path, on, rest, rise)
+    return on, _offset(t, force, path, on, rest, rise, length_m, warnings)
 
 
 #: a change of the length between two samples above this (mm) is not a movement of the servo
@@ -298,7 +329,7 @@ def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
     data = _first_recording(path, data, lines, j, warnings)
     t, dl, force = data[:, 0], data[:, 1] * 1e-3, data[:, 2]
     if stim_on_s is None or stim_off_s is None:
-        stim_on_s, stim_off_s = detect_stimulation(t, force, path, dl)
+        stim_on_s, stim_off_s = detect_stimulation(t, force, path, dl, warnings)
     elif not (t[0] <= stim_on_s < stim_off_s <= t[-1]):
         raise InputError(path, f"--stimulation {stim_on_s:g} {stim_off_s:g} s is not inside the recording "
                                f"({t[0]:g} to {t[-1]:g} s)")
