@@ -255,8 +255,10 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
 
 
 #: a declared noise SD below this fraction of a (subject, task) peak moment is no measurement's: a unit slip
-#: (kN m for N m); torque dynamometers resolve about 0.1-1 N m on peaks of 30-300 N m
-MIN_NOISE_PER_PEAK = 1e-3
+#: (kN m for N m gives 1e-5..1e-6); torque dynamometers resolve about 0.1-1 N m on peaks of 30-300 N m
+MIN_NOISE_PER_PEAK = 1e-4
+#: below this fraction it is a warning (``noise_below_resolution``): finer than a dynamometer resolves
+WARN_NOISE_PER_PEAK = 1e-3
 #: above this multiple of the largest task peak a declared noise SD is no measurement's either
 MAX_NOISE_PER_PEAK = 10.0
 
@@ -265,9 +267,10 @@ def declared_noise_warnings(ident: Identification, text: str) -> list[dict]:
     """The declared noise SD against the data's own scale, before anything is solved.
 
     An SD below :data:`MIN_NOISE_PER_PEAK` of a (subject, task) peak, or above
-    :data:`MAX_NOISE_PER_PEAK` times every task's peak, is refused (an InputError at the declaring
-    line); an SD above a task's peak (noise larger than the signal) is a warning
-    (``noise_above_signal``), since every interval then comes from a noise the data cannot show."""
+    :data:`MAX_NOISE_PER_PEAK` times every subject's largest moment, is refused (an InputError at the
+    declaring line); one below :data:`WARN_NOISE_PER_PEAK` is a warning (``noise_below_resolution``), and
+    so is one above a task's peak (``noise_above_signal``: noise larger than the signal), since every
+    interval then comes from a noise the data cannot show."""
     spec = ident.spec
     if not spec.noise_declared:
         return []
@@ -295,9 +298,15 @@ def declared_noise_warnings(ident: Identification, text: str) -> list[dict]:
         raise InputError(spec.path, f"[objective] {key}: the declared noise SD is more than {MAX_NOISE_PER_PEAK:g} x "
                          "every subject's largest moment: no measurement scatters by that much (a unit slip, or "
                          "a variance for an SD?)", line=line)
+    warnings = []
+    if low is not None and low[0] < WARN_NOISE_PER_PEAK:
+        warnings.append({"code": "noise_below_resolution", "file": str(spec.path), "message":
+                         f"the declared noise ({key}) of {low[1]:.3g} N m is {low[0]:.2g} of the peak moment of "
+                         f"{low[3]} {low[4]} ({low[2]:.4g} N m), finer than a dynamometer resolves (about "
+                         f"{WARN_NOISE_PER_PEAK:g} of the peak): the intervals from it are too narrow unless it is right"})
     if not above:
-        return []
-    return [{"code": "noise_above_signal", "file": str(spec.path), "message":
+        return warnings
+    return warnings + [{"code": "noise_above_signal", "file": str(spec.path), "message":
              f"the declared noise ({key}) is larger than the peak moment of {len(above)} (subject, task) curve(s): "
              f"{'; '.join(above[:4])}{' ...' if len(above) > 4 else ''}; noise larger than the signal: the standard "
              "errors and intervals come from a scatter these data cannot show"}]

@@ -1,0 +1,223 @@
+"""Nothing wrong passes silently (issue 29): each case a hostile-input review found accepted without a word
+is now refused with a clear error or recorded as a warning.  The output-folder cases (a second writer, a
+symlinked --out, a killed run's leftovers, a failed rerun, an unwritable --out) are in
+test_output_safety.py, the stimulation detector's in test_stretch.py."""
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fitting import make_subjects, write_leg_file, write_problem
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from myocal.body.leg import load_leg
+from myocal.cli import main
+from myocal.errors import InputError
+from myocal.isometric.identification import resolve, result_warnings, solve
+from myocal.isometric.problem import load_problem
+from myocal.isometric.subjects import load_subject
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def subjects(tmp_path_factory):
+    return make_subjects(tmp_path_factory.mktemp("silent") / "subjects", noise_sd=2.0, n_subjects=1, points=5)
+
+
+def _problem(tmp_path, subjects, objective="", extra_parameters="", ipopt=""):
+    path = write_problem(tmp_path / "p.toml", "published", subjects, extra=ipopt)
+    text = path.read_text()
+    if extra_parameters:
+        text = text.replace("[parameters.strength_scale]", extra_parameters + "\n[parameters.strength_scale]")
+    path.write_text(text + ("\n[objective]\n" + objective + "\n" if objective else ""))
+    return path
+
+
+def _refusal(path, capsys, *args) -> str:
+    assert main(["fit", str(path), "--out", str(path.parent / "out"), "--quiet", "--figures", "none", *args]) == 2
+    assert not (path.parent / "out").exists()
+    return capsys.readouterr().err
+
+
+# --- declared numbers checked for sense --------------------------------------------------------------------
+
+def test_a_noise_sd_in_kilonewton_metres_is_refused_at_its_line(tmp_path, subjects, capsys):
+    err = _refusal(_problem(tmp_path, subjects, "noise_sd_Nm = 0.002"), capsys)
+    assert "unit slip" in err and "noise_sd_Nm" in err
+    line = next(i for i, t in enumerate((tmp_path / "p.toml").read_text().splitlines(), 1) if "noise_sd_Nm" in t)
+    assert f"p.toml:{line}:" in err
+
+
+def test_a_noise_sd_above_the_signal_is_warned_on_the_terminal_and_in_fit_json(tmp_path, subjects, capsys):
+    path = _problem(tmp_path, subjects, "noise_sd_Nm = 2000")
+    assert main(["fit", str(path), "--out", str(tmp_path / "out"), "--quiet", "--figures", "none"]) == 0
+    err = capsys.readouterr().err
+    codes = {w["code"] for w in json.loads((tmp_path / "out" / "fit.json").read_text())["warnings"]}
+    assert {"noise_above_signal", "declared_noise_inconsistent"} <= codes
+    assert "larger than the peak moment" in err and "chi-square per degree of freedom" in err
+
+
+def test_a_noise_sd_far_above_every_moment_is_refused(tmp_path, subjects, capsys):
+    assert "every subject's largest moment" in _refusal(_problem(tmp_path, subjects, "noise_sd_Nm = 9000"), capsys)
+
+
+def test_a_relative_prior_sd_of_thirty_is_refused(tmp_path, subjects, capsys):
+    path = _problem(tmp_path, subjects)
+    path.write_text(path.read_text().replace('relative_upper = 1.3\n', 'relative_upper = 1.3\nprior = "published"\n'
+                                             'prior_relative_sd = 30\n', 1))
+    err = _refusal(path, capsys)
+    assert "carries no information" in err and "0.3 = 30 %" in err
+
+
+@pytest.mark.parametrize("option", ["tol=1e10", "constr_viol_tol=5", "acceptable_tol=0.5"])
+def test_a_tolerance_that_makes_the_fit_meaningless_is_refused(tmp_path, subjects, capsys, option):
+    assert "this loose" in _refusal(_problem(tmp_path, subjects), capsys, "--ipopt", option)
+
+
+def test_tol_1e10_in_the_problem_file_is_refused_at_its_line(tmp_path, subjects, capsys):
+    path = _problem(tmp_path, subjects)
+    path.write_text(path.read_text().replace("tol = 1e-12", "tol = 1e10"))
+    err = _refusal(path, capsys)
+    assert "this loose" in err and "p.toml:" in err
+
+
+def test_a_best_start_at_the_acceptable_level_is_the_result_with_its_status(tmp_path, subjects, monkeypatch):
+    """An acceptable-level start better than every fully converged one is kept (polished if it can be), never
+    dropped for a worse converged one."""
+    from myocal.isometric import identification as idf
+
+    ident = resolve(load_problem(_problem(tmp_path, subjects, ipopt="[multistart]\nstarts = 3\n")))
+    real = idf._run_starts
+
+    def acceptable_best(*args, **kwargs):
+        starts, best, ranked = real(*args, **kwargs)
+        worse = {**best[1], "start": 99, "cost": best[1]["cost"] * 2.2}
+        best_entry = {**best[1], "status": idf.ACCEPTABLE}
+        return starts, (True, best_entry, best[2]), [(worse, best[2])]
+
+    monkeypatch.setattr(idf, "_run_starts", acceptable_best)
+    monkeypatch.setattr(idf, "_polished", lambda ident, asm, x, p, options, entry: (x, entry))  # cannot tighten
+    result = solve(ident, verbose=False)
+    assert result.success and result.status == idf.ACCEPTABLE
+    assert "acceptable_level" in {w["code"] for w in result_warnings(result)}
+    monkeypatch.undo()
+    polished = solve(ident, verbose=False)  # the real polish from a converged optimum converges at once
+    assert polished.status == "Solve_Succeeded"
+
+
+# --- a calibration used elsewhere is checked against its use -----------------------------------------------
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory, subjects):
+    tmp = tmp_path_factory.mktemp("calibration")
+    start = write_leg_file(tmp / "start.toml", load_leg(), widths=0.54, slack_factor=1.04)
+    out = tmp / "fit"
+    assert main(["fit", str(write_problem(tmp / "gauss.toml", start, subjects)),
+                 "--out", str(out), "--quiet", "--figures", "none"]) == 0
+    return out / "fit.json"
+
+
+@pytest.mark.parametrize("change,key", [('force_length = "gaussian"', "force_length"),
+                                        ("parallel_elastic = false", "parallel_elastic")])
+def test_a_calibration_under_another_model_is_refused(tmp_path, subjects, calibration, capsys, change, key):
+    path = write_problem(tmp_path / "applied.toml", str(calibration), subjects)
+    replacement = {"force_length": 'force_length = "parabola"', "parallel_elastic": "parallel_elastic = true"}[key]
+    path.write_text(path.read_text().replace(change, replacement))
+    err = _refusal(path, capsys)
+    assert f"was fitted with {key}" in err and "describe another muscle" in err
+
+
+def test_design_refuses_a_fit_made_on_other_data(tmp_path, subjects, calibration, capsys):
+    fit_problem = calibration.parent / "problem_resolved.toml"
+    other = tmp_path / "other"
+    shutil.copytree(subjects, other)
+    for f in other.glob("*/isometric.csv"):
+        rows = list(csv.reader(f.open()))
+        rows[1:] = [r[:-1] + [repr(1.6 * float(r[-1]))] for r in rows[1:]]
+        with f.open("w", newline="") as fh:
+            csv.writer(fh, lineterminator="\n").writerows(rows)
+    assert main(["design", str(fit_problem), "--fit", str(calibration), "--subjects", str(other), "--points", "3",
+                 "--out", str(tmp_path / "d")]) == 2
+    assert "fitted on other data" in capsys.readouterr().err
+    assert main(["design", str(fit_problem), "--fit", str(calibration), "--subjects", str(subjects), "--points",
+                 "3", "--out", str(tmp_path / "d")]) == 0
+
+
+# --- flags travel ---------------------------------------------------------------------------------------------
+
+def test_a_leg_written_from_an_extrapolating_fit_carries_its_warnings_to_moments(tmp_path, subjects, calibration,
+                                                                                   capsys):
+    assert any(w["code"] == "fiber_length_outside_range" for w in json.loads(calibration.read_text())["warnings"])
+    leg = tmp_path / "leg.toml"
+    assert main(["params", str(calibration), "--out", str(leg)]) == 0
+    assert len(load_leg(leg).warnings) >= 1
+    capsys.readouterr()
+    assert main(["moments", "--params", str(leg), "--subjects", str(subjects), "--out", str(tmp_path / "m")]) == 0
+    assert "come from a fit that extrapolates" in capsys.readouterr().err
+    assert json.loads((tmp_path / "m" / "summary.json").read_text())["warnings"]
+
+
+def test_passive_moments_of_the_wrong_sign_are_warned(tmp_path):
+    source = ROOT / "subjects_passive" / "silder2007_young_adults"
+    flipped = tmp_path / "flipped" / source.name
+    shutil.copytree(source, flipped)
+    rows = list(csv.reader((flipped / "passive.csv").open()))
+    rows[1:] = [r[:4] + [repr(-float(r[4]))] + r[5:] for r in rows[1:]]
+    with (flipped / "passive.csv").open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerows(rows)
+    assert not [w for w in load_subject(source).warnings if w["code"] == "passive_moment_sign"]
+    warned = [w for w in load_subject(flipped).warnings if w["code"] == "passive_moment_sign"]
+    assert len(warned) == 3 and "passive.csv" in warned[0]["file"]
+
+
+def test_synth_refuses_a_sweep_of_one_point(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "s"), "--points", "1"]) == 2
+    assert "no sweep" in capsys.readouterr().err and not (tmp_path / "s").exists()
+
+
+# --- declared values across their whole range: refused, or stated in the result ----------------------------
+
+def _log_uniform(lo, hi):
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: 10.0 ** e)
+
+
+@settings(max_examples=24, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["noise_sd_Nm", "prior_relative_sd", "tol"]), value=_log_uniform(1e-6, 1e6))
+def test_declared_values_are_refused_or_stated_in_the_result(tmp_path_factory, subjects, kind, value):
+    """One declared number drawn over 1e-6..1e6 (the others sensible): refused at its line, or the fit's
+    result states it, with a warning where it contradicts the data."""
+    noise, prior_sd, tol = (value if kind == k else d for k, d in (("noise_sd_Nm", 2.0), ("prior_relative_sd", 0.3),
+                                                                    ("tol", 1e-10)))
+    tmp = tmp_path_factory.mktemp("drawn")
+    path = _problem(tmp, subjects, f"noise_sd_Nm = {noise!r}")
+    path.write_text(path.read_text().replace("relative_upper = 1.3\n", "relative_upper = 1.3\nprior = \"start\"\n"
+                                             f"prior_relative_sd = {prior_sd!r}\n", 1)
+                    .replace("tol = 1e-12", f"tol = {tol!r}"))
+    try:
+        ident = resolve(load_problem(path))
+    except InputError as exc:
+        assert str(path) in str(exc) and kind in str(exc) and exc.line is not None  # refused where declared
+        return
+    from myocal.reports.fit import fit_dict
+
+    result = solve(ident, verbose=False)
+    if not result.success:  # reported as such (failure.json), never as a result: nothing more to state
+        assert result.status != "Solve_Succeeded"
+        return
+    doc = fit_dict(result)
+    assert doc["noise"]["noise_sd_Nm"] == noise and "declared noise" in doc["noise"]["statement"]
+    slack = [p for p in doc["parameters"] if p["label"].startswith("tendon_slack")]
+    assert slack and all(p["prior"]["sd"] == pytest.approx(prior_sd * abs(p["prior"]["mean"])) for p in slack)
+    assert doc["ipopt_options"]["tol"] == tol
+    codes = {w["code"] for w in doc["warnings"]}
+    peaks = [float(np.abs(s.data.select(t).moment_Nm).max()) for s in ident.subjects for t in s.data.task_set]
+    assert ("noise_above_signal" in codes) == (noise > min(peaks))
+    assert ("noise_below_resolution" in codes) == (noise < 1e-3 * max(peaks))
+    info = result.information
+    assert ("declared_noise_inconsistent" in codes) == (not 0.1 <= info.chi2 / info.dof <= 10)
