@@ -196,6 +196,7 @@ def _cmd_compare(args) -> int:
     for name, r in doc["problems"].items():
         rms = f"RMS {r['rms_Nm']:.2f} N m" if r["success"] else "NOT CONVERGED"
         print(f"{name:18s} {r['status']:28s} {rms}")
+    _print_warnings(doc.get("warnings", []))  # each fit's, named by its problem
     print(f"wrote {args.out}/comparison.md; open {args.out}/report.html")
     return 0 if all(r["success"] for r in doc["problems"].values()) else 3
 

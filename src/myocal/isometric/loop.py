@@ -565,7 +565,7 @@ def run_loop(spec, subject_paths=None, candidates=None, max_steps: int = 4, log=
     start = time.perf_counter()
     ident = resolve(spec, subject_paths)
     check_subjects(ident)
-    for w in (*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings):
+    for w in (*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings, *ident.warnings):
         log(f"  warning: {w['file']}: {w['message']}")
     names = list(dict.fromkeys(candidates or CANDIDATES))  # each candidate once
     if ident.leg.polynomial_paths() is not None:
