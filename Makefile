@@ -85,6 +85,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_coverage.py
 	$(BIN)/python bench/bench_stretch.py
 	$(BIN)/python bench/bench_cohort.py
+	$(BIN)/python bench/bench_precision.py
 
 # A generated cohort of 200 subjects (problems/populations/strength_and_slack.toml) calibrated with problems/cohort.toml on a
 # local Dask cluster: about 30 s on 2 cores.

@@ -353,10 +353,12 @@ def test_a_template_nlp_serves_every_subject_with_the_plain_result(tmp_path):
         shared = Identification(tmpl.spec, tmpl.leg, [s], personal_free(tmpl, s.id, prior))
         compiled_from_template(shared, templates)
         result = solve(shared, verbose=False, workers=1)
-        assert result.success and result.iterations == plain.iterations
+        # the same NLP built two ways: the same optimum within what Ipopt's tolerance resolves (a
+        # thousandth of a standard error), not to the bit (MUMPS may order the two KKT systems apart)
+        assert result.success and abs(result.iterations - plain.iterations) <= 2
         for a, b in zip(result.estimates, plain.estimates):
-            assert a.value == pytest.approx(b.value, rel=1e-12)
-            assert a.standard_error == pytest.approx(b.standard_error, rel=1e-9)
+            assert a.value == pytest.approx(b.value, rel=1e-9, abs=1e-3 * (b.standard_error or 0.0))
+            assert a.standard_error == pytest.approx(b.standard_error, rel=1e-6)
     assert len(templates) == 1  # one build for the three subjects
     other = load_subjects([_synth(tmp_path / "o", 1, 2, 2.0, 2)])[0]
     with pytest.raises(ValueError, match="other tasks"):

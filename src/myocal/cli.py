@@ -15,17 +15,23 @@ from .fileio import check_output_folder, result_folder
 
 
 def _add_model_options(parser):
-    parser.add_argument("--force-length", choices=["gaussian", "parabola"], default="gaussian",
-                        help="CE force-length shape (default gaussian, as gait2d; parabola as the 1998 paper)")
-    parser.add_argument("--pee", choices=["on", "off"], default="on",
-                        help="parallel elastic element on or off (off reproduces the 1998 paper's Fig. 3a)")
+    parser.add_argument("--force-length", choices=["gaussian", "parabola"], default=None,
+                        help="CE force-length shape (default gaussian, as gait2d; parabola as the 1998 paper; a fit's "
+                             "parameters use the fit's own)")
+    parser.add_argument("--pee", choices=["on", "off"], default=None,
+                        help="parallel elastic element on or off (default on; off reproduces the 1998 paper's Fig. 3a; "
+                             "a fit's parameters use the fit's own)")
 
 
-def _model_options(args):
-    from .body.leg import ModelOptions
-    from .muscle.force_length import ForceLengthShape
+def _model_options(args, leg=None):
+    """``--force-length`` / ``--pee``, or the options ``leg``'s parameters were fitted with
+    (:func:`~myocal.body.leg.options_for`)."""
+    from .body.leg import Leg, options_for
 
-    return ModelOptions(ForceLengthShape(args.force_length), args.pee == "on")
+    pee = None if args.pee is None else args.pee == "on"
+    if leg is None:
+        leg = Leg("", (), 1.0, 1.0, "")
+    return options_for(leg, args.force_length, pee)
 
 
 def _check_candidates(names) -> None:
@@ -45,7 +51,8 @@ def _print_warnings(warnings) -> None:
 def _cmd_moments(args) -> int:
     from .reports.moments import run_moments
 
-    summary = run_moments(args.params, args.subjects, Path(args.out), _model_options(args), args.posture)
+    summary = run_moments(args.params, args.subjects, Path(args.out),
+                          (args.force_length, None if args.pee is None else args.pee == "on"), args.posture)
     _print_warnings(summary["warnings"])
     print(f"wrote {args.out}/report.md; open {args.out}/report.html")
     return 0
@@ -222,7 +229,7 @@ def _cmd_codegen(args) -> int:
     inputs = [args.params] if Path(args.params).exists() else []
     # sources, library and verification are built aside and renamed into place together
     with result_folder(out, "codegen", inputs) as tmp:
-        generated = generate(tmp, leg, _model_options(args), args.muscles)
+        generated = generate(tmp, leg, _model_options(args, leg), args.muscles)
         status = 0 if args.no_build else _build_and_verify(tmp, leg, args)
     print(f"wrote {len(generated.functions)} generated functions to {out}/myocal_model.c (documented in myocal.h)")
     return status
@@ -245,7 +252,7 @@ def _verify(out: Path, leg, args) -> int:
     from .export.verify import verify
     from .fileio import atomic_write_json
 
-    doc = verify(out, leg, _model_options(args))
+    doc = verify(out, leg, _model_options(args, leg))
     atomic_write_json(out / "verify.json", doc)
     def number(v):
         return "n/a" if v is None else f"{v:.2g}"
@@ -824,20 +831,17 @@ def _command_line() -> str:
 
 
 def _cmd_osim_export(args) -> int:
-    from .body.leg import ModelOptions
-    from .muscle.force_length import ForceLengthShape
     from .osim.export import export, export_source
 
-    options = None
-    if args.pee is not None or args.force_length is not None:
-        if Path(args.params).suffix.lower() == ".json":
-            raise InputError("--pee/--force-length", "a fit.json states its own model options; these apply to a "
-                                                     "parameter set or leg TOML only")
-        options = ModelOptions(ForceLengthShape(args.force_length or "gaussian"), (args.pee or "on") == "on")
+    if (args.pee is not None or args.force_length is not None) and Path(args.params).suffix.lower() == ".json":
+        raise InputError("--pee/--force-length", "a fit.json states its own model options; these apply to a "
+                                                 "parameter set or leg TOML only")
+    options = (args.force_length, None if args.pee is None else args.pee == "on")
     check_output_folder(args.out, [args.params] if Path(args.params).exists() else [], "osim")
     source = export_source(args.params, args.subject, args.body_mass_kg, options)
     _print_warnings(source.leg.warnings)
     record = export(args.out, source, args.muscle_model, _command_line())
+    _print_warnings(w for w in record["warnings"] if w not in source.leg.warnings)
     worst = max((m["active_force_length"].get("residual_Fmax") or {}).get("max_abs_Fmax", 0.0)
                 for m in record["muscles"])
     print(f"osim export: {record['opensim_class']} leg at {record['height_m']:.2f} m"
@@ -864,10 +868,16 @@ def _cmd_osim_verify(args) -> int:
             raise InputError(args.params, "names no subject folders; give --subjects")
     record, rows = verify(args.model, args.params, subjects, _command_line())
     write_verify(args.out, record, rows)
-    print(f"osim verify: {record['opensim_class']} vs myocal on {record['points']} points: largest difference "
-          f"{record['max_diff_pct_of_peak']:.2f} % of a task's peak ({record['max_diff_pct_of_peak_in_domain']:.2f} % "
-          f"where every loaded fibre is within 0.4..1.8 Lceopt); OpenSim equilibrium failures "
-          f"{record['opensim_equilibrium_failures']}; wrote {args.out}/osim_verify.json")
+    _print_warnings(record["warnings"])
+    compared = sum(e["compared"] for e in record["tasks"].values())
+    largest = (f"largest difference {record['max_diff_pct_of_peak']:.2f} % of a task's peak "
+               f"({record['max_diff_pct_of_peak_in_domain']:.2f} % where every loaded fibre is within 0.4..1.8 Lceopt)"
+               if compared else "nothing compared")
+    print(f"osim verify: {record['opensim_class']} vs myocal on {compared} of {record['points']} points: {largest}; "
+          f"OpenSim equilibrium failures {record['opensim_equilibrium_failures']}; wrote {args.out}/osim_verify.json")
+    if not record["passed"]:
+        print("myocal: OPENSIM VERIFICATION FAILED: " + "; ".join(record["problems"]), file=sys.stderr)
+        return 3
     return 0
 
 

@@ -217,6 +217,10 @@ class Leg:
     #: warnings that travel with the parameters: a leg baked from a fit that extrapolates (its
     #: ``fiber_length_outside_range`` warnings, naming the fit), repeated by every command that uses it
     warnings: tuple = field(default=(), compare=False, repr=False)
+    #: the model options its parameters were fitted with (a leg baked from a fit.json, or a leg TOML that
+    #: says so): its widths and slack lengths belong to that force-length shape and PEE setting, and
+    #: every command that uses the leg takes them (another one is refused); None: any
+    options: ModelOptions | None = field(default=None, compare=False, repr=False)
 
     @property
     def muscle_names(self) -> tuple[str, ...]:
@@ -387,11 +391,47 @@ def load_leg(path=None) -> Leg:
     if not muscles:
         raise InputError(label, "[muscles] is empty")
     leg = Leg(str(model.get("name", source.stem)), muscles, ref, ref, str(model.get("source", "")),
-              warnings=_warnings(label, doc.get("warnings", [])))
+              warnings=_warnings(label, doc.get("warnings", [])), options=_declared_options(label, model))
     idle = [task.value for task in TASKS if not leg.agonists(task)]
     if idle:
         raise InputError(label, f"no muscle of the leg acts in {', '.join(idle)} (every task needs an agonist)")
     return leg
+
+
+def _declared_options(label: str, model: dict) -> ModelOptions | None:
+    """``[model] force_length`` and ``parallel_elastic`` of a leg file: the options its parameters were
+    fitted with (both, or neither)."""
+    declared = [k for k in ("force_length", "parallel_elastic") if k in model]
+    if not declared:
+        return None
+    if len(declared) == 1:
+        raise InputError(label, "[model] declares the options its parameters were fitted with: give both "
+                                "force_length and parallel_elastic")
+    try:
+        shape = ForceLengthShape(model["force_length"])
+    except ValueError:
+        raise InputError(label, f"[model] force_length must be one of {', '.join(s.value for s in ForceLengthShape)}") \
+            from None
+    if not isinstance(model["parallel_elastic"], bool):
+        raise InputError(label, "[model] parallel_elastic must be true or false")
+    return ModelOptions(shape, model["parallel_elastic"])
+
+
+def options_for(leg: Leg, force_length: str | None = None, parallel_elastic: bool | None = None,
+                where: str = "--force-length/--pee") -> ModelOptions:
+    """The model options to evaluate ``leg`` with: those its parameters were fitted with
+    (:attr:`Leg.options`), where it has them (an explicit other choice is an InputError), else the
+    choices given, else the defaults (Gaussian, PEE on)."""
+    if leg.options is not None:
+        mine = leg.options
+        if (force_length is not None and force_length != mine.force_length.value) or \
+                (parallel_elastic is not None and parallel_elastic != mine.parallel_elastic):
+            raise InputError(where, f"the parameters of {leg.name} were fitted with force_length = "
+                                    f"{mine.force_length.value!r} and the PEE {'on' if mine.parallel_elastic else 'off'}: "
+                                    "under other options they describe another muscle (leave the options out)")
+        return mine
+    return ModelOptions(ForceLengthShape(force_length or "gaussian"),
+                        True if parallel_elastic is None else parallel_elastic)
 
 
 def _warnings(label: str, entries) -> tuple:
@@ -412,7 +452,11 @@ def leg_toml(leg: Leg, source: str, name: str | None = None) -> str:
 
     lines = [f"# {source}", "[model]", f'name = "{name or leg.name}"', 'geometry_convention = "myocal"',
              f"reference_height_m = {number(leg.height_m)}",  # the height its lengths describe
-             'source = "' + source.replace("\\", "\\\\").replace('"', '\\"') + '"', ""]
+             'source = "' + source.replace("\\", "\\\\").replace('"', '\\"') + '"']
+    if leg.options is not None:  # the options its parameters were fitted with travel with them
+        lines += [f'force_length = "{leg.options.force_length.value}"',
+                  f"parallel_elastic = {'true' if leg.options.parallel_elastic else 'false'}"]
+    lines.append("")
     for m in leg.muscles:
         lines.append(f"[muscles.{m.name}]")
         lines += [f"{key} = {number(value)}" for key, value in m.parameters.as_dict().items()]

@@ -86,7 +86,21 @@ def leg_from_fit(path, _depth: int = 0) -> Leg:
         baked = leg.with_muscle_parameters(**per_parameter)
     except KeyError as exc:
         raise InputError(path, str(exc.args[0])) from None
-    return replace(baked, warnings=tuple(leg.warnings) + fit_warnings(path, doc))
+    return replace(baked, warnings=tuple(leg.warnings) + fit_warnings(path, doc), options=_fitted_options(path, doc))
+
+
+def _fitted_options(path: Path, doc: dict):
+    """The model options a fit.json's parameters were fitted with (its ``model`` table)."""
+    from .leg import ModelOptions
+    from ..muscle.force_length import ForceLengthShape
+
+    model = doc["model"]
+    try:
+        return ModelOptions(ForceLengthShape(model.get("force_length", "gaussian")),
+                            bool(model.get("parallel_elastic", True)))
+    except ValueError:
+        raise InputError(path, f"model.force_length {model.get('force_length')!r} is not a force-length shape") \
+            from None
 
 
 #: the warnings of a fit that travel with its parameters (a model no physiologist would accept)

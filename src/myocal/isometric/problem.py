@@ -252,7 +252,7 @@ class _Reader:
         pee = model.get("parallel_elastic", False)
         if not isinstance(pee, bool):
             self.fail("model.parallel_elastic must be true or false", "parallel_elastic", "model")
-        if Path(parameter_set).suffix.lower() == ".json":
+        if parameter_set not in ("published", "theoretical"):
             self._same_model_as_calibration(Path(parameter_set), shape, pee)
         return parameter_set, ModelOptions(shape, pee)
 
@@ -260,10 +260,13 @@ class _Reader:
         """A calibration (``parameters = "FIT.json"``) is a muscle model's parameters: its widths and slack
         lengths belong to the force-length shape and PEE setting they were fitted with; read under another
         they describe another muscle (a Gaussian width as a parabola's is a third narrower at half force)."""
-        from ..fileio import read_user_json
+        from ..fileio import read_user_json, read_user_toml
 
-        fit = read_user_json(fit_path, "fit.json")
-        model = fit.get("model") if isinstance(fit, dict) else None
+        if fit_path.suffix.lower() == ".json":
+            fit = read_user_json(fit_path, "fit.json")
+            model = fit.get("model") if isinstance(fit, dict) else None
+        else:  # a leg file says so only when its parameters were fitted (`myocal params FIT.json --out`)
+            model = read_user_toml(fit_path, "leg file")[0].get("model")
         if not isinstance(model, dict):
             return  # parameter_set() names what is wrong with it
         for key, mine, label in (("force_length", shape.value, "force-length shape"),
@@ -273,8 +276,9 @@ class _Reader:
                 shown = (lambda v: str(v).lower() if isinstance(v, bool) else repr(v))
                 self.fail(f"[model] {key} = {shown(mine)}, but the calibration {fit_path.name} was fitted with "
                           f"{key} = {shown(theirs)}: its parameters belong to that {label} (under another they "
-                          f"describe another muscle); declare {key} = {shown(theirs)}, or fit anew from its parameter "
-                          f"set {model.get('parameter_set')!r}", key if key in self.doc.get("model", {}) else
+                          f"describe another muscle); declare {key} = {shown(theirs)}, or fit anew from "
+                          + (f"its parameter set {model['parameter_set']!r}" if model.get("parameter_set") else
+                             "the parameter set it was fitted on"), key if key in self.doc.get("model", {}) else
                           "parameters", "model")
 
     def _muscles(self, pname, entry, section) -> tuple[str, ...]:

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..body.leg import ANGLE_COLUMNS, JOINTS, Leg, ModelOptions
+from ..body.leg import ANGLE_COLUMNS, JOINTS, Leg, ModelOptions, options_for
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
 from ..fileio import atomic_write_json, read_user_json, result_folder
@@ -73,18 +73,17 @@ class ExportSource:
 
 
 def export_source(params: str, subject: str | None = None, body_mass_kg: float | None = None,
-                  options: ModelOptions | None = None) -> ExportSource:
+                  options: ModelOptions | tuple | None = None) -> ExportSource:
     """The leg of ``params`` (``published``, ``theoretical``, a leg TOML or a fit.json), at its own
     reference height, or scaled to ``subject`` of the fit.json with its strength scale applied to every Fmax."""
     name, leg = parameter_set(params)
-    fit_options, subjects = None, {}
+    subjects = {}
     if Path(params).suffix.lower() == ".json":
-        doc = read_user_json(Path(params), "fit.json")
-        model = doc.get("model", {})
-        fit_options = ModelOptions(ForceLengthShape(model.get("force_length", "gaussian")),
-                                   bool(model.get("parallel_elastic", True)))
-        subjects = doc.get("subjects") or {}
-    options = options or fit_options or ModelOptions()
+        subjects = read_user_json(Path(params), "fit.json").get("subjects") or {}
+    # a fit's (or a leg file's declared) options, or those asked for, or the defaults
+    if isinstance(options, ModelOptions):
+        options = (options.force_length.value, options.parallel_elastic)
+    options = options_for(leg, *(options or (None, None)), "--pee/--force-length")
     height, mass, strength = leg.height_m, body_mass_kg or DEFAULT_BODY_MASS_KG, 1.0
     if subject is not None:
         if not subjects:
@@ -259,7 +258,7 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
                "path_postures_rad": postures.tolist(), "path_order": path_order(leg), "muscles": muscles}
     out = Path(out)
     with result_folder(out, "osim", [source.params] if Path(source.params).exists() else []) as tmp:
-        request["out"] = str(tmp / "leg8.osim")
+        request["out"] = str((tmp / "leg8.osim").resolve())  # the worker runs in its own folder
         built = run("build", request)
         model_file = tmp / "leg8.osim"
         record = {"command": command, **params_identity(source.params), "subject": source.subject,
@@ -278,9 +277,28 @@ def export(out, source: ExportSource, kind: str, command: str = "") -> dict:
                              "length_fit_max_abs_m": pth["length_fit_max_abs_m"]} for pth in built["paths"]],
                   "muscles": mapping,
                   "segments": "Winter (2009) Table 4.1 for the height and body mass; they do not enter the muscles",
-                  "joints": list(JOINTS), "warnings": list(leg.warnings)}
+                  "joints": list(JOINTS), "warnings": list(leg.warnings) + mapping_warnings(mapping, source.params)}
         atomic_write_json(tmp / "export.json", record)
     return record
+
+
+#: largest difference (Fmax) of an OpenSim class's active force-length curve from myocal's that passes
+#: without a warning: above it the exported muscle is another muscle where its curves part
+MAPPING_WARNING_FMAX = 0.05
+
+
+def mapping_warnings(mapping: list, params) -> list[dict]:
+    """A warning per muscle whose active force-length curve the OpenSim class cannot follow to within
+    :data:`MAPPING_WARNING_FMAX` (narrow fitted widths against a class's fixed curve shape)."""
+    out = []
+    for m in mapping:
+        worst = (m["active_force_length"].get("residual_Fmax") or {}).get("max_abs_Fmax") or 0.0
+        if worst > MAPPING_WARNING_FMAX:
+            out.append({"code": "osim_curve_mismatch", "file": str(params), "muscle": m.get("muscle"), "message":
+                        f"{m.get('muscle')}: the OpenSim class's active force-length curve differs from myocal's by "
+                        f"up to {worst:.3f} Fmax (more than {MAPPING_WARNING_FMAX:g}): its moments in OpenSim differ "
+                        "where the curves part (see `myocal osim verify`)"})
+    return out
 
 
 def load_export(path) -> dict:

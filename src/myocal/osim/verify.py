@@ -143,7 +143,37 @@ def verify(model_path, params: str, subject_dirs, command: str = "") -> tuple[di
                              "where a loaded muscle spanning the joint has a myocal fibre length outside "
                              f"{FIBER_DOMAIN[0]}..{FIBER_DOMAIN[1]} Lceopt, where the classes' own limits "
                              "(minimum fibre length, curve ends) decide instead of the mapped curves"}
+    record.update(verdict(record, str(model_path)))
     return record, rows
+
+
+def verdict(record: dict, model: str) -> dict:
+    """``passed``, ``problems`` and ``warnings`` of a verification record.
+
+    Failed: no point compared at all (every equilibrium failed), or a task whose difference where every
+    loaded fibre is inside the curves' domain exceeds the first-order effect of the export's curve
+    mappings (``expected_max_diff_pct_of_peak``), the bound the classes are tested against.  Warned:
+    OpenSim equilibria that failed (those points are not compared), tasks with no compared point."""
+    tasks = record["tasks"]
+    compared = sum(e["compared"] for e in tasks.values())
+    problems, warnings = [], []
+    if compared == 0:
+        problems.append(f"no point was compared: every one of the {record['points']} OpenSim equilibria failed")
+    for task, e in tasks.items():
+        inside, bound = e.get("max_diff_pct_of_peak_in_domain"), e.get("expected_max_diff_pct_of_peak")
+        if inside is not None and bound is not None and inside > bound:
+            problems.append(f"{task}: {inside:.2f} % of the task's peak where every loaded fibre is in the "
+                            f"curves' domain, above the {bound:.2f} % the curve mappings explain")
+        if e["points"] and not e["compared"] and compared:
+            warnings.append({"code": "osim_task_not_compared", "file": model, "message":
+                             f"{task}: none of its {e['points']} points was compared (OpenSim's equilibrium failed "
+                             "at each): the model is not verified there"})
+    if record["opensim_equilibrium_failures"] and compared:
+        warnings.append({"code": "osim_equilibrium_failures", "file": model, "message":
+                         f"OpenSim's equilibrium failed at {record['opensim_equilibrium_failures']} of "
+                         f"{record['points']} points (not compared): a simulation in OpenSim will fail there too "
+                         "(narrow force-length curves or slack tendons at those postures)"})
+    return {"passed": not problems, "problems": problems, "warnings": warnings}
 
 
 def _first_order_estimate(exported, leg, options, activations, lce, postures):

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..body.leg import TASKS, ModelOptions
+from ..body.leg import TASKS, options_for
 from ..body.parameter_sets import parameter_set
-from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
@@ -23,33 +23,58 @@ from .html import Summary, Table, fmt, write_report
 NEUTRAL_DEG = (0.0, 0.0, 0.0)
 
 
-def run_moments(param_sets, subject_paths, out: Path, options: ModelOptions, posture_deg=(0.0, 0.0, 0.0)) -> dict:
-    """Curves, maps, ``predictions.csv``, ``summary.json`` and ``report.md`` in ``out``, written as one unit."""
+def run_moments(param_sets, subject_paths, out: Path, choices=(None, None), posture_deg=(0.0, 0.0, 0.0)) -> dict:
+    """Curves, maps, ``predictions.csv``, ``summary.json`` and ``report.md`` in ``out``, written as one unit.
+
+    ``choices``: the force-length shape and PEE setting asked for (None: each set's own where its
+    parameters were fitted with one, :func:`~myocal.body.leg.options_for`, else Gaussian with the PEE)."""
+    sets = [parameter_set(p) for p in param_sets]
+    options = {name: options_for(leg, *choices) for name, leg in sets}  # a mismatch fails before any work
     with result_folder(out, "moments", list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]) as tmp:
-        return _write_moments(param_sets, subject_paths, tmp, options, posture_deg)
+        return _write_moments(param_sets, sets, subject_paths, tmp, options, posture_deg)
 
 
-def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, posture_deg) -> dict:
+def _strength_warnings(param_sets, subjects) -> list[dict]:
+    """A fit.json's per-subject strength scales are not part of its parameter set: predicting its subjects
+    without them gives other errors than the fit's."""
+    out = []
+    for path in param_sets:
+        if Path(path).suffix.lower() != ".json" or not subjects:
+            continue
+        scales = [v.get("strength_scale") for v in (read_user_json(Path(path), "fit.json").get("subjects") or {}).values()
+                  if isinstance(v, dict) and isinstance(v.get("strength_scale"), (int, float))]
+        if scales and (min(scales) < 0.99 or max(scales) > 1.01):
+            out.append({"code": "strength_not_applied", "file": str(path), "message":
+                        f"the fit's per-subject strength scales ({min(scales):.2f}..{max(scales):.2f}) are not part of "
+                        "its parameter set: these predictions use strength 1 (scaled to each subject's height), so "
+                        "their errors are not the fit's"})
+    return out
+
+
+def _write_moments(param_sets, sets, subject_paths, out: Path, options: dict, posture_deg) -> dict:
     start = time.perf_counter()
     subjects = load_subjects(subject_paths) if subject_paths else []
-    sets = [parameter_set(p) for p in param_sets]
+    first = next(iter(options.values()))
     summary = {
         "myocal_version": __version__,
         "command": " ".join(sys.argv),
-        "options": {"force_length": options.force_length.value, "parallel_elastic": options.parallel_elastic},
+        "options": {"force_length": first.force_length.value, "parallel_elastic": first.parallel_elastic},
         "parameter_sets": {name: leg.source for name, leg in sets},
+        "parameter_set_options": {name: {"force_length": o.force_length.value, "parallel_elastic": o.parallel_elastic}
+                                  for name, o in options.items()},
         "subjects": {s.id: {"folder": str(s.path), "source": s.source} for s in subjects},
         "rms_Nm": {},
-        "warnings": [w for _, leg in sets for w in leg.warnings],
+        "warnings": [w for _, leg in sets for w in leg.warnings] + _strength_warnings(param_sets, subjects),
         "hamstrings_hip_extension_at_neutral_Nm": {},
         "figures": [],
     }
     rows = []
     for k, (name, leg) in enumerate(sets):
+        set_options = options[name]
         curves = {t: [] for t in TASKS}
         rms = {}
         for j, subject in enumerate(subjects):
-            pred = predict_subject(leg, subject, options)
+            pred = predict_subject(leg, subject, set_options)
             rms[subject.id] = {"all": pred.rms_Nm(), **{t.value: pred.rms_Nm(t) for t in subject.data.task_set}}
             for task in subject.data.task_set:
                 idx = np.array([t is task for t in pred.tasks])
@@ -63,22 +88,22 @@ def _write_moments(param_sets, subject_paths, out: Path, options: ModelOptions, 
                              pred.measured_Nm[i], pred.predicted_Nm[i]])
         if not subjects:
             for task in TASKS:
-                angle, moment = task_curve(leg, task, posture_deg, options)
+                angle, moment = task_curve(leg, task, posture_deg, set_options)
                 curves[task].append(dict(angle_deg=angle, moment_Nm=moment, kind="model", label=name, color=k))
         summary["rms_Nm"][name] = rms
         fig = f"moments_{name}.png"
-        plots.moment_angle_curves(out / fig, curves, title=f"{name} parameters ({options.force_length.value}, "
-                                                              f"PEE {'on' if options.parallel_elastic else 'off'})")
-        H, K, M = hip_extension_map(leg, options)
+        plots.moment_angle_curves(out / fig, curves, title=f"{name} parameters ({set_options.force_length.value}, "
+                                                              f"PEE {'on' if set_options.parallel_elastic else 'off'})")
+        H, K, M = hip_extension_map(leg, set_options)
         mapfig = f"hip_extension_map_{name}.png"
         plots.hip_knee_map(out / mapfig, H, K, M, title=f"hip extension moment, {name} (ankle 0 deg)")
-        H, K, M = hip_extension_map(leg, options, muscle="hamstrings")
+        H, K, M = hip_extension_map(leg, set_options, muscle="hamstrings")
         hamfig = f"hamstrings_hip_extension_map_{name}.png"
         plots.hip_knee_map(out / hamfig, H, K, M, title=f"hamstrings' hip extension moment, {name}",
                            label="hamstrings hip extension moment (N m)")
         summary["figures"] += [fig, mapfig, hamfig]
         summary["hamstrings_hip_extension_at_neutral_Nm"][name] = muscle_moment_at(
-            leg, TASKS[1], "hamstrings", NEUTRAL_DEG, options)
+            leg, TASKS[1], "hamstrings", NEUTRAL_DEG, set_options)
     if rows:
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
