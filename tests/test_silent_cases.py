@@ -221,3 +221,103 @@ def test_declared_values_are_refused_or_stated_in_the_result(tmp_path_factory, s
     assert ("noise_below_resolution" in codes) == (noise < 1e-3 * max(peaks))
     info = result.information
     assert ("declared_noise_inconsistent" in codes) == (not 0.1 <= info.chi2 / info.dof <= 10)
+
+
+# --- found by the fresh-clone hostile pass of this change --------------------------------------------------
+
+def test_a_calibrations_model_options_travel_with_its_parameters(tmp_path, subjects, calibration, capsys):
+    """A fit's widths belong to its force-length shape and PEE setting: codegen, moments and a leg TOML
+    made from it use them, and another choice is refused."""
+    fitted = json.loads(calibration.read_text())["model"]
+    assert main(["codegen", "--params", str(calibration), "--no-build", "--out", str(tmp_path / "c"),
+                 "--pee", "on" if not fitted["parallel_elastic"] else "off"]) == 2
+    assert "describe another muscle" in capsys.readouterr().err
+    assert main(["codegen", "--params", str(calibration), "--no-build", "--out", str(tmp_path / "c")]) == 0
+    assert json.loads((tmp_path / "c" / "myocal_codegen.json").read_text())["parallel_elastic"] \
+        == fitted["parallel_elastic"]
+    leg = tmp_path / "leg.toml"
+    assert main(["params", str(calibration), "--out", str(leg)]) == 0
+    assert load_leg(leg).options.parallel_elastic == fitted["parallel_elastic"]
+    path = write_problem(tmp_path / "p.toml", str(leg), subjects, pee=not fitted["parallel_elastic"])
+    assert "describe another muscle" in _refusal(path, capsys)
+
+
+def test_moments_of_a_fit_say_its_strength_scales_are_not_applied(tmp_path, subjects, calibration, capsys):
+    assert main(["moments", "--params", str(calibration), "--subjects", str(subjects), "--out",
+                 str(tmp_path / "m")]) == 0
+    codes = {w["code"] for w in json.loads((tmp_path / "m" / "summary.json").read_text())["warnings"]}
+    scales = [s["strength_scale"] for s in json.loads(calibration.read_text())["subjects"].values()]
+    assert ("strength_not_applied" in codes) == any(abs(v - 1) > 0.01 for v in scales)
+
+
+@pytest.mark.parametrize("table,fragment", [
+    ("[parameters.strength_scale]\nsharing = \"per_subject\"\nlower = 1.0\nupper = 1.0\nstart = 1.0\n",
+     "leaves nothing to fit"),
+    ("[parameters.strength_scale]\nsharing = \"per_subject\"\nlower = 0.1\nupper = 5.0\nscale = 1e-9\n",
+     "scale = 1e-09"),
+])
+def test_degenerate_parameter_declarations_are_refused(tmp_path, subjects, capsys, table, fragment):
+    path = _problem(tmp_path, subjects)
+    text = path.read_text()
+    head, rest = text.split("[parameters.strength_scale]")
+    path.write_text(head + table + rest.split("\n", 4)[-1])
+    assert fragment in _refusal(path, capsys)
+
+
+def test_an_absolute_prior_sd_wider_than_its_mean_is_refused(tmp_path, subjects, capsys):
+    path = _problem(tmp_path, subjects)
+    path.write_text(path.read_text().replace("upper = 3.0\n", "upper = 3.0\nprior = {mean = 0.5, sd = 30}\n", 1))
+    assert "carries no information" in _refusal(path, capsys)
+
+
+def test_a_subject_copied_under_another_id_is_warned(tmp_path, subjects, capsys):
+    twins = tmp_path / "twins"
+    shutil.copytree(subjects, twins)
+    original = next(p for p in twins.iterdir() if p.is_dir())
+    twin = twins / "twin"
+    shutil.copytree(original, twin)
+    meta = twin / "subject.toml"
+    meta.write_text(meta.read_text().replace(f'id = "{original.name}"', 'id = "twin"'))
+    ident = resolve(load_problem(write_problem(tmp_path / "p.toml", "published", twins)))
+    assert [w["code"] for w in ident.warnings] == ["duplicate_subject_data"]
+
+
+def test_ipopt_overrides_are_part_of_the_resolved_problem(tmp_path, subjects):
+    out = tmp_path / "out"
+    assert main(["fit", str(_problem(tmp_path, subjects)), "--out", str(out), "--quiet", "--figures", "none",
+                 "--ipopt", "max_iter=777"]) == 0
+    assert "max_iter = 777" in (out / "problem_resolved.toml").read_text()
+    assert json.loads((out / "fit.json").read_text())["ipopt_options"]["max_iter"] == 777
+
+
+def test_design_refuses_a_fit_weighted_otherwise(tmp_path, subjects, calibration, capsys):
+    problem = calibration.parent / "problem_resolved.toml"
+    other = tmp_path / "noise.toml"
+    other.write_text(problem.read_text().replace('weighting = "task_peak"', "noise_sd_Nm = 2.0"))
+    assert "noise_sd_Nm" in other.read_text()
+    assert main(["design", str(other), "--fit", str(calibration), "--points", "2", "--out", str(tmp_path / "d")]) == 2
+    assert "weighs the data as the fit did" in capsys.readouterr().err
+
+
+def test_a_stretch_step_longer_than_a_fitted_time_constant_is_warned():
+    from myocal.stretch.calibration import step_warnings
+
+    assert step_warnings({"activation_time": 0.04, "deactivation_time": 0.08}, 0.005) == []
+    warned = step_warnings({"activation_time": 0.0128, "deactivation_time": 0.08}, 0.1)
+    assert [w["code"] for w in warned] == ["step_too_long", "step_too_long"] and "activation_time" in warned[0]["message"]
+
+
+def test_an_osim_verification_that_compared_nothing_fails():
+    from myocal.osim.verify import verdict
+
+    task = {"points": 16, "compared": 0, "max_diff_pct_of_peak_in_domain": None, "expected_max_diff_pct_of_peak": None}
+    none = verdict({"tasks": {"hip_flexion": task}, "points": 16, "opensim_equilibrium_failures": 16}, "m.osim")
+    assert not none["passed"] and "no point was compared" in none["problems"][0]
+    good = {**task, "compared": 12, "max_diff_pct_of_peak_in_domain": 1.2, "expected_max_diff_pct_of_peak": 2.0}
+    some = verdict({"tasks": {"hip_flexion": good, "knee_flexion": task}, "points": 32,
+                    "opensim_equilibrium_failures": 20}, "m.osim")
+    assert some["passed"] and {w["code"] for w in some["warnings"]} == {"osim_task_not_compared",
+                                                                         "osim_equilibrium_failures"}
+    worse = verdict({"tasks": {"hip_flexion": {**good, "max_diff_pct_of_peak_in_domain": 9.0}}, "points": 16,
+                     "opensim_equilibrium_failures": 4}, "m.osim")
+    assert not worse["passed"] and "above the 2.00 %" in worse["problems"][0]

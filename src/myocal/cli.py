@@ -135,6 +135,10 @@ def _cmd_fit(args) -> int:
     error = ipopt_option_error(dict(args.ipopt or []))
     if error is not None:
         raise InputError("--ipopt", error)
+    if args.ipopt:  # part of the problem from here on: problem_resolved.toml redoes this run
+        import dataclasses
+
+        spec = dataclasses.replace(spec, ipopt={**spec.ipopt, **dict(args.ipopt)})
     ident = resolve(spec, args.subjects)
     printed = [*(w for s in ident.subjects for w in s.warnings), *ident.leg.warnings, *ident.warnings]
     _print_warnings(printed)
@@ -142,7 +146,7 @@ def _cmd_fit(args) -> int:
         print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
               f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
     # the report's plotting stack (0.4 s of matplotlib) loads while the starts are solved
-    result = solve(ident, dict(args.ipopt or []), verbose=args.verbose,
+    result = solve(ident, None, verbose=args.verbose,
                    meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
     from .reports.fit import write_failure, write_fit
 
@@ -433,6 +437,7 @@ def _cmd_stretch_fit(args) -> int:
               f"no parameters written (see {path}{_kept(out, path)})", file=sys.stderr)
         return 3
     doc = write_fit(out, model, info, trials)
+    _print_warnings(info.get("warnings") or [])
     pooled = doc["pooled_errors"]
     print(f"converged ({info['status']}, {info['iterations']} iterations, {info['wall_time_s']:.1f} s): pooled RMS "
           f"{pooled['rms_N']:.2f} N ({pooled['rms_percent_of_peak']:.1f} % of peak)"

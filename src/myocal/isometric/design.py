@@ -203,6 +203,14 @@ def same_data(fit_path: Path, doc: dict, ident: Identification) -> None:
         raise InputError(fit_path, f"was fitted on the subjects {', '.join(recorded) or '(none)'}, not on "
                                    f"{', '.join(missing)}: a design needs the fit of these subjects' data (give their "
                                    "fit, or --subjects the fit's own)")
+    noise = doc.get("noise") if isinstance(doc.get("noise"), dict) else {}
+    spec = ident.spec
+    for key, mine in (("weighting", spec.weighting), ("noise_sd_Nm", spec.noise_sd_Nm),
+                      ("noise_sd_relative", spec.noise_sd_relative)):
+        if key in noise and noise[key] != mine:
+            raise InputError(fit_path, f"was fitted with {key} = {noise[key]!r}, but {spec.path.name} declares "
+                                       f"{mine!r}: the design weighs the data as the fit did; give the problem the "
+                                       "fit was made with (its problem_resolved.toml)")
     changed = [s.id for s in ident.subjects if isinstance(recorded[s.id], dict)
                and recorded[s.id].get("data_sha256") not in (None, subject_digest(s))]
     if changed:
@@ -276,7 +284,7 @@ def design(ident: Identification, fit_path: Path, n_points: int, tasks=None) -> 
                   log_det_gain=float(sum(gains)),
                   at_bound=sorted(at_bound),
                   candidates=len(postures), noise=noise, identifiable_today=identifiable, gains=gains,
-                  warnings=list(fit_warnings(Path(fit_path), doc)))
+                  warnings=list(fit_warnings(Path(fit_path), doc)) + list(ident.warnings))
 
 
 __all__ = ["design", "Design", "candidate_postures", "fitted_values", "REACHABLE_DEG"]

@@ -167,9 +167,22 @@ def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[fl
         raise InputError(spec.path, f"{where}: {p.name} must stay positive, but the start is {start:g} and the lower "
                                     f"bound {lower:g}; give a positive lower bound (e.g. {abs(start) * 0.1:g})",
                          line=line_of(text, p.name))
+    if lower > upper:
+        raise InputError(spec.path, f"{where}: the lower bound {lower:g} is above the upper bound {upper:g}",
+                         line=line_of(text, p.name))
+    if not lower < upper:
+        raise InputError(spec.path, f"{where}: lower = upper = {lower:g} leaves nothing to fit; fix the parameter "
+                                    "instead (leave it out of [parameters], or set it in the leg file)",
+                         line=line_of(text, p.name))
     if not lower <= start <= upper:
         raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} exclude the start value {start:g}",
                          line=line_of(text, p.name))
+    if p.scale is not None and start != 0 and not 1e-3 <= p.scale / abs(start) <= 1e3:
+        raise InputError(spec.path, f"{where}: scale = {p.scale:g} is {p.scale / abs(start):.2g} x the start value "
+                                    f"{start:g}; the NLP's variable is value / scale, so a scale this far from the "
+                                    "value makes Ipopt's steps and tolerances meaningless for it (give a scale within "
+                                    "1e-3..1e3 x the value, or leave it out: the start value)",
+                         line=line_of(text, "scale", f"parameters.{p.name}") or line_of(text, p.name))
     limits = (0.0, 100.0) if p.name == STRENGTH_SCALE else hill.MODEL.parameter(p.name).limits
     if limits is not None and (lower < limits[0] or upper > limits[1]):
         raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} reach outside the physical range "
@@ -196,6 +209,13 @@ def _prior(spec: ProblemSpec, text: str, p, muscle, start: float, published: Leg
     elif centre == "start":
         mean = start
     sd = sd if sd is not None else rel * abs(mean)
+    from .problem import MAX_PRIOR_RELATIVE_SD
+
+    if mean != 0 and sd > MAX_PRIOR_RELATIVE_SD * abs(mean):
+        raise InputError(spec.path, f"{where}: a prior SD of {sd:g} is {sd / abs(mean):.3g} x its mean {mean:g}: a "
+                                    "prior that wide carries no information (or spreads over the sign); give an SD "
+                                    f"of at most {MAX_PRIOR_RELATIVE_SD:g} x the mean, or leave the prior out",
+                         line=line)
     if not sd > 0:
         raise InputError(spec.path, f"{where}: the prior mean is 0, so a relative prior SD is 0 too; give an absolute "
                                     "sd", line=line)
@@ -250,8 +270,27 @@ def resolve(spec: ProblemSpec, subject_paths=None) -> Identification:
         raise InputError(spec.path, f"{len(free)} free parameters but only {n_points} data points: the fit would be "
                                     "determined by its bounds, not by the data; free fewer parameters or add data")
     ident = Identification(spec, leg, subjects, free)
-    ident.warnings = declared_noise_warnings(ident, text)
+    ident.warnings = declared_noise_warnings(ident, text) + duplicate_data_warnings(subjects)
     return ident
+
+
+def duplicate_data_warnings(subjects) -> list[dict]:
+    """Subjects whose data are the same numbers (a folder copied under another id): they would count the
+    same measurements twice, and every standard error would be too small by sqrt(2)."""
+    import hashlib
+
+    seen, out = {}, []
+    for s in subjects:
+        d = s.data
+        key = hashlib.sha256(b"".join([np.ascontiguousarray(d.angles_deg).tobytes(), d.moment_Nm.tobytes(),
+                                       "".join(t.value for t in d.tasks).encode()])).hexdigest()
+        if key in seen:
+            out.append({"code": "duplicate_subject_data", "file": str(s.path), "message":
+                        f"subject {s.id} has the same data as {seen[key]} (every angle and moment): the same "
+                        "measurements would count twice (a copied folder?); leave one out"})
+        else:
+            seen[key] = s.id
+    return out
 
 
 #: a declared noise SD below this fraction of a (subject, task) peak moment is no measurement's: a unit slip

@@ -67,6 +67,12 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
         entry["muscles"] = {m.name: {json_key(p): result.value(p, m.name) for p in TABLE_PARAMETERS}
                             for m in ident.leg.muscles}
         rows[spec.name] = entry
+    subject_sets = {ident.spec.name: sorted(s.id for s in ident.subjects) for ident in idents}
+    if len({tuple(v) for v in subject_sets.values()}) > 1:
+        warnings.append({"code": "different_subjects", "file": str(idents[0].spec.path), "message":
+                         "the problems are fitted to different subjects ("
+                         + "; ".join(f"{n}: {len(v)}" for n, v in subject_sets.items())
+                         + "): their errors are not comparable side by side (give --subjects for one set)"})
     doc = {"problems": rows, "warnings": warnings}
     atomic_write_json(out / "comparison.json", doc)
     figures = []

@@ -99,7 +99,8 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
     label = model.label
     doc = {**params_dict(model), "myocal_version": __version__, "fit": info,
            "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
-           "pooled_errors": pooled_errors(curves), "warnings": [w for t in trials for w in t.warnings]}
+           "pooled_errors": pooled_errors(curves),
+           "warnings": [w for t in trials for w in t.warnings] + list(info.get("warnings") or [])}
     plots.stretch_trials(out / "trials.png", [(t.name, t.time_s, t.force_N, {label: f}) for t, f in curves])
     lines = [f"# Stretch fit: {label} model", "", f"Ipopt: {info['status']}, {info['iterations']} iterations, "
              f"{info['wall_time_s']:.1f} s; {info['method']}.", "", f"Start: {_start_text(info)}.", "",

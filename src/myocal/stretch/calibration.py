@@ -307,8 +307,29 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
         nlp_forces = np.concatenate([outputs[index] for index in where])
         sim_forces = np.concatenate([fitted.simulate(trial, states=True)[3] for trial in trials])
         info["simulation_minus_fit_max_N"] = float(np.max(np.abs(sim_forces - nlp_forces)))
+    info["warnings"] = step_warnings(params, step)
     info["wall_time_s"] = time.perf_counter() - t0
     return fitted, info
+
+
+#: the integration step should resolve the fastest time constant a calibration fits: at most this fraction
+#: of it (backward Euler's error in a first-order lag is about step / (2 tau) of the change)
+STEP_PER_TIME_CONSTANT = 0.5
+
+
+def step_warnings(params: dict, step: float) -> list[dict]:
+    """A warning where the step is too long for a fitted time constant (activation, deactivation, titin
+    release): backward Euler then smears the response it is fitted to, and the fitted constant absorbs the
+    discretisation (it describes the grid, not the muscle)."""
+    out = []
+    for name in ("activation_time", "deactivation_time", "titin_release_time"):
+        tau = params.get(name)
+        if isinstance(tau, (int, float)) and tau > 0 and step > STEP_PER_TIME_CONSTANT * tau:
+            out.append({"code": "step_too_long", "file": "--step", "message":
+                        f"the integration step {step:g} s is {step / tau:.2g} x the fitted {name} ({tau:.3g} s): "
+                        f"the grid cannot resolve it (at most {STEP_PER_TIME_CONSTANT:g} x); the fitted value "
+                        "describes the discretisation; use a smaller --step"})
+    return out
 
 
 __all__ = ["fit", "free_table", "free_parameters", "default_parameters", "effect_start", "CAT_SOLEUS"]
