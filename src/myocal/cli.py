@@ -374,7 +374,9 @@ def _cmd_synth(args) -> int:
         print("myocal: warning: --points 2: each sweep is two angles, a line; the force-length curvature (the "
               "widths) shows only through the other joints' grid", file=sys.stderr)
     postures = {t: posture_grid(t, args.points) for t in TASKS}
-    provenance = f"seed {args.seed}; population {population.name} ({population.path.name})"
+    provenance = (f"seed {args.seed}; population {population.name} ({population.path.name})"
+                  + (f"; parameters {population.parameter_set or args.params}"
+                     if (population.parameter_set or args.params) not in (None, "published", "theoretical") else ""))
     # in chunks: one NLP of every subject grows superlinearly (a thousand subjects)
     chunk = 50
     with result_folder(args.out, "synth") as tmp:
@@ -540,6 +542,19 @@ def _positive(kind, upper=None):
         if not value > 0 or (upper is not None and value > upper):
             raise argparse.ArgumentTypeError(f"expected a number in (0, {upper}]" if upper else
                                              f"expected a positive number, got {text}")
+        return value
+    return parse
+
+
+def _in_range(kind, lower, upper):
+    """An argparse type: a number of ``kind`` from ``lower`` to ``upper`` (as subject files are checked)."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lower <= value <= upper:
+            raise argparse.ArgumentTypeError(f"expected a number from {lower:g} to {upper:g}, got {text}")
         return value
     return parse
 
@@ -754,7 +769,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--noise-sd", type=_non_negative, default=2.0,
                    help="noise standard deviation, N m, 0 to 100 (default 2)")
     p.add_argument("--n-subjects", type=_positive(int, 1000), default=3, help="number of subjects (default 3)")
-    p.add_argument("--points", type=_positive(int, 200), default=7,
+    p.add_argument("--points", type=_in_range(int, 1, 200), default=7,
                    help="points per sweep, 2 to 200 (default 7; with 2 a sweep is a line and shows no curvature)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--population", metavar="POP.toml", default=None,
@@ -916,7 +931,7 @@ def _add_osim(sub) -> None:
     q.add_argument("--muscle-model", choices=MUSCLE_MODELS, default="dgf",
                    help="OpenSim muscle class: dgf (DeGrooteFregly2016Muscle, default), millard "
                         "(Millard2012EquilibriumMuscle), thelen (Thelen2003Muscle)")
-    q.add_argument("--body-mass-kg", type=_positive(float, 500.0), default=None,
+    q.add_argument("--body-mass-kg", type=_in_range(float, 20.0, 250.0), default=None,
                    help="body mass for the segments (default the subject's, else 75 kg)")
     q.add_argument("--pee", choices=("on", "off"), help="parameter sets only: PEE on (default) or off")
     q.add_argument("--force-length", choices=("gaussian", "parabola"), help="parameter sets only (default gaussian)")
