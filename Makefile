@@ -60,7 +60,7 @@ anatomical-leg: $(BIN)/.installed
 
 # The whole suite, slow tests included.
 test: $(BIN)/.installed browser
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -m "not study"
 
 # Debian's Chromium for the browser test of report.html (tests/test_report_html.py); where it cannot be
 # installed (no root, no registry) that test skips and says why.
@@ -72,13 +72,14 @@ browser:
 	  echo "chromium could not be installed: the browser test of report.html will skip"; }
 
 test-fast: $(BIN)/.installed
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -m "not slow and not study"
 
 # Speed against baselines measured in the same run, each issue-12 target printed with its
 # measured value (bench/README.md); about an hour, most of it the scipy baselines, the
 # 1000-subject growth point and the stretch calibrations.
 bench: $(BIN)/.installed
 	MYOCAL_FUZZ_EXAMPLES=3000 $(BIN)/python -m pytest -q tests/test_fuzz.py
+	$(BIN)/python -m pytest -q -m study
 	$(BIN)/python bench/bench_equilibrium.py
 	$(BIN)/python bench/bench_codegen.py
 	$(BIN)/python bench/bench_fit.py

@@ -339,7 +339,7 @@ def test_the_data_files_sd_column_is_read_checked_and_required_when_declared(noi
         compiled(resolve(spec))
 
 
-@pytest.mark.slow
+@pytest.mark.study  # 4-5 min: 2 x 20 profile walks of the bounded shipped fits; `make bench` runs it
 def test_shipped_subjects_every_parameter_has_an_interval_or_a_reason():
     # the 'done when' of the trust issue, on problems/width_slack_prior.toml (published priors,
     # 30 % SD; noise: the between-subject SD of Anderson et al. 2007) and width_slack.toml
