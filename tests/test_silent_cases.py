@@ -321,3 +321,58 @@ def test_an_osim_verification_that_compared_nothing_fails():
     worse = verdict({"tasks": {"hip_flexion": {**good, "max_diff_pct_of_peak_in_domain": 9.0}}, "points": 16,
                      "opensim_equilibrium_failures": 4}, "m.osim")
     assert not worse["passed"] and "above the 2.00 %" in worse["problems"][0]
+
+
+# --- found by the second hostile pass -----------------------------------------------------------------------
+
+def test_a_leg_baked_from_a_fit_keeps_the_fits_bounds_and_says_what_it_does_not_hold(tmp_path, subjects,
+                                                                                       calibration, capsys):
+    """A width the fit left at its upper bound (3 + 2e-8) reads back inside the same bounds; a fit's
+    per-subject strength scales are said not to be part of its parameter set."""
+    leg = tmp_path / "leg.toml"
+    assert main(["params", str(calibration), "--out", str(leg)]) == 0
+    ident = resolve(load_problem(write_problem(tmp_path / "again.toml", str(leg), subjects)))
+    assert all(f.lower <= f.start <= f.upper for f in ident.free)
+    assert main(["codegen", "--params", str(calibration), "--no-build", "--out", str(tmp_path / "c")]) == 0
+    scales = [s["strength_scale"] for s in json.loads(calibration.read_text())["subjects"].values()]
+    if any(abs(v - 1) > 0.01 for v in scales):
+        assert "strength_not_applied" in {w["code"] for w in
+                                          json.loads((tmp_path / "c" / "myocal_codegen.json").read_text())["warnings"]}
+
+
+def test_a_fit_with_per_subject_muscle_parameters_says_its_set_holds_the_shared_ones(tmp_path, subjects):
+    from myocal.body.parameter_sets import leg_from_fit
+
+    path = write_problem(tmp_path / "ps.toml", "published", subjects)
+    path.write_text(path.read_text().replace("[parameters.fiber_width]\nmuscles = \"all\"",
+                                             "[parameters.fiber_width]\nmuscles = \"all\"\nsharing = \"per_subject\""))
+    out = tmp_path / "ps"
+    assert main(["fit", str(path), "--out", str(out), "--quiet", "--figures", "none"]) == 0
+    assert "per_subject_parameters_not_baked" in {w["code"] for w in leg_from_fit(out / "fit.json").warnings}
+
+
+def test_moments_refuses_two_sets_of_one_name(tmp_path, calibration, capsys):
+    copy = tmp_path / "other" / "fit.json"
+    copy.parent.mkdir()
+    shutil.copy(calibration, copy)
+    assert main(["moments", "--params", str(calibration), str(copy), "--out", str(tmp_path / "m")]) == 2
+    assert "one name" in capsys.readouterr().err
+
+
+def test_design_refuses_a_fit_made_without_the_declared_priors(tmp_path, calibration, capsys):
+    problem = (calibration.parent / "problem_resolved.toml").read_text()
+    other = tmp_path / "priors.toml"
+    other.write_text(problem.replace("[parameters.tendon_slack_length]\n",
+                                     "[parameters.tendon_slack_length]\nprior = \"start\"\nprior_relative_sd = 0.3\n", 1))
+    assert "prior = " in other.read_text()
+    assert main(["design", str(other), "--fit", str(calibration), "--points", "2", "--out", str(tmp_path / "d")]) == 2
+    assert "priors" in capsys.readouterr().err
+
+
+def test_a_fit_json_with_an_untyped_pee_setting_is_refused(tmp_path, calibration, capsys):
+    doc = json.loads(calibration.read_text())
+    doc["model"]["parallel_elastic"] = "yes"
+    bad = tmp_path / "fit.json"
+    bad.write_text(json.dumps(doc))
+    assert main(["params", str(bad)]) == 2
+    assert "parallel_elastic must be true or false" in capsys.readouterr().err

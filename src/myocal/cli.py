@@ -218,6 +218,9 @@ def _cmd_codegen(args) -> int:
     from .reports.fit import leg_from_fit
 
     leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
+    from .body.parameter_sets import strength_warnings
+
+    leg = __import__("dataclasses").replace(leg, warnings=tuple(leg.warnings) + tuple(strength_warnings(args.params)))
     _print_warnings(leg.warnings)
     if args.muscles and len(set(args.muscles)) != len(args.muscles):
         raise InputError("--muscles", "a muscle is named twice")
@@ -383,7 +386,7 @@ def _cmd_synth(args) -> int:
         written = []
         for k in range(0, len(subjects), chunk):
             try:
-                written += write_with_effects(tmp, leg, subjects[k:k + chunk], _model_options(args), postures,
+                written += write_with_effects(tmp, leg, subjects[k:k + chunk], _model_options(args, leg), postures,
                                               effects, rng, provenance=provenance)
             except RuntimeError as exc:  # no equilibrium: parameters no muscle has
                 raise InputError(population.path, f"{exc} (a subject drawn from this population); check its means "

@@ -86,7 +86,35 @@ def leg_from_fit(path, _depth: int = 0) -> Leg:
         baked = leg.with_muscle_parameters(**per_parameter)
     except KeyError as exc:
         raise InputError(path, str(exc.args[0])) from None
-    return replace(baked, warnings=tuple(leg.warnings) + fit_warnings(path, doc), options=_fitted_options(path, doc))
+    return replace(baked, warnings=tuple(leg.warnings) + fit_warnings(path, doc) + _per_subject_warnings(path, doc),
+                   options=_fitted_options(path, doc))
+
+
+def _per_subject_warnings(path: Path, doc: dict) -> tuple:
+    """A fit whose muscle parameters are per subject: its parameter set holds the shared ones only."""
+    own = sorted({p.get("name") for p in doc.get("parameters") or () if isinstance(p, dict) and p.get("subject")
+                  and p.get("muscle") and not p.get("effect")})
+    if not own:
+        return ()
+    return ({"code": "per_subject_parameters_not_baked", "file": str(path), "message":
+             f"the fit's per-subject {', '.join(own)} are not part of its parameter set: these parameters are the "
+             "shared values and the start values of the per-subject ones, a muscle no subject of the fit has"},)
+
+
+def strength_warnings(path) -> list[dict]:
+    """A fit.json's per-subject strength scales are not part of its parameter set: what is evaluated at
+    strength 1 (scaled to a height) has other forces than the fit's subjects."""
+    if Path(str(path)).suffix.lower() != ".json" or not Path(str(path)).is_file():
+        return []
+    subjects = read_user_json(Path(path), "fit.json").get("subjects") or {}
+    scales = [v.get("strength_scale") for v in subjects.values()
+              if isinstance(v, dict) and isinstance(v.get("strength_scale"), (int, float))]
+    if not scales or (min(scales) >= 0.99 and max(scales) <= 1.01):
+        return []
+    return [{"code": "strength_not_applied", "file": str(path), "message":
+             f"the fit's per-subject strength scales ({min(scales):.2f}..{max(scales):.2f}) are not part of its "
+             "parameter set: these use strength 1 (scaled to a height), so their forces and moments are not those "
+             "of the fit's subjects"}]
 
 
 def _fitted_options(path: Path, doc: dict):
@@ -95,9 +123,10 @@ def _fitted_options(path: Path, doc: dict):
     from ..muscle.force_length import ForceLengthShape
 
     model = doc["model"]
+    if not isinstance(model.get("parallel_elastic"), bool):
+        raise InputError(path, f"model.parallel_elastic must be true or false, not {model.get('parallel_elastic')!r}")
     try:
-        return ModelOptions(ForceLengthShape(model.get("force_length", "gaussian")),
-                            bool(model.get("parallel_elastic", True)))
+        return ModelOptions(ForceLengthShape(model.get("force_length")), model["parallel_elastic"])
     except ValueError:
         raise InputError(path, f"model.force_length {model.get('force_length')!r} is not a force-length shape") \
             from None
@@ -120,4 +149,5 @@ def fit_warnings(path: Path, doc: dict) -> tuple:
 
 
 
-__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set", "leg_from_fit", "fit_warnings", "JSON_KEYS"]
+__all__ = ["BUILTIN", "BUILTIN_PARAMETER_SETS", "parameter_set", "leg_from_fit", "fit_warnings", "strength_warnings",
+           "JSON_KEYS"]

@@ -211,6 +211,12 @@ def same_data(fit_path: Path, doc: dict, ident: Identification) -> None:
             raise InputError(fit_path, f"was fitted with {key} = {noise[key]!r}, but {spec.path.name} declares "
                                        f"{mine!r}: the design weighs the data as the fit did; give the problem the "
                                        "fit was made with (its problem_resolved.toml)")
+    fitted_priors = {q.get("label") for q in doc.get("parameters") or () if isinstance(q, dict) and q.get("prior")}
+    declared_priors = {f.label for f in ident.free if f.has_prior}
+    if fitted_priors != declared_priors:
+        raise InputError(fit_path, f"was fitted with priors on {len(fitted_priors)} parameters, but "
+                                   f"{spec.path.name} declares them on {len(declared_priors)}: priors are part of the "
+                                   "information a design adds to; give the problem the fit was made with")
     changed = [s.id for s in ident.subjects if isinstance(recorded[s.id], dict)
                and recorded[s.id].get("data_sha256") not in (None, subject_digest(s))]
     if changed:

@@ -174,6 +174,9 @@ def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[fl
         raise InputError(spec.path, f"{where}: lower = upper = {lower:g} leaves nothing to fit; fix the parameter "
                                     "instead (leave it out of [parameters], or set it in the leg file)",
                          line=line_of(text, p.name))
+    if not lower <= start <= upper and min(abs(start - lower), abs(start - upper)) <= 1e-6 * (upper - lower):
+        # a value a fit left at its bound (Ipopt stops within ~1e-8 of it): the same bound
+        start = min(max(start, lower), upper)
     if not lower <= start <= upper:
         raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} exclude the start value {start:g}",
                          line=line_of(text, p.name))

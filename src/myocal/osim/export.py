@@ -95,6 +95,12 @@ def export_source(params: str, subject: str | None = None, body_mass_kg: float |
         height = float(entry["height_m"])
         mass = body_mass_kg or float(entry.get("body_mass_kg", DEFAULT_BODY_MASS_KG))
         strength = float(entry.get("strength_scale", 1.0))
+    if subject is None:  # a fit's subjects' strengths are not in its parameter set: say so
+        from dataclasses import replace
+
+        from ..body.parameter_sets import strength_warnings
+
+        leg = replace(leg, warnings=tuple(leg.warnings) + tuple(strength_warnings(params)))
     leg = leg.scaled_to_height(height) if abs(height - leg.height_m) > 1e-12 else leg
     if strength != 1.0:
         leg = leg.with_muscle_parameters(max_isometric_force={m.name: m.parameters.max_isometric_force * strength

@@ -12,8 +12,9 @@ import numpy as np
 
 from .. import __version__
 from ..body.leg import TASKS, options_for
-from ..body.parameter_sets import parameter_set
-from ..fileio import atomic_write_json, atomic_write_text, read_user_json, result_folder
+from ..body.parameter_sets import parameter_set, strength_warnings
+from ..errors import InputError
+from ..fileio import atomic_write_json, atomic_write_text, result_folder
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
@@ -29,26 +30,17 @@ def run_moments(param_sets, subject_paths, out: Path, choices=(None, None), post
     ``choices``: the force-length shape and PEE setting asked for (None: each set's own where its
     parameters were fitted with one, :func:`~myocal.body.leg.options_for`, else Gaussian with the PEE)."""
     sets = [parameter_set(p) for p in param_sets]
+    names = [name for name, _ in sets]
+    if len(set(names)) != len(names):
+        raise InputError("--params", f"two parameter sets have one name ({', '.join(names)}): their figures and rows "
+                                     "would overwrite each other; give them files of different names")
     options = {name: options_for(leg, *choices) for name, leg in sets}  # a mismatch fails before any work
     with result_folder(out, "moments", list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]) as tmp:
         return _write_moments(param_sets, sets, subject_paths, tmp, options, posture_deg)
 
 
 def _strength_warnings(param_sets, subjects) -> list[dict]:
-    """A fit.json's per-subject strength scales are not part of its parameter set: predicting its subjects
-    without them gives other errors than the fit's."""
-    out = []
-    for path in param_sets:
-        if Path(path).suffix.lower() != ".json" or not subjects:
-            continue
-        scales = [v.get("strength_scale") for v in (read_user_json(Path(path), "fit.json").get("subjects") or {}).values()
-                  if isinstance(v, dict) and isinstance(v.get("strength_scale"), (int, float))]
-        if scales and (min(scales) < 0.99 or max(scales) > 1.01):
-            out.append({"code": "strength_not_applied", "file": str(path), "message":
-                        f"the fit's per-subject strength scales ({min(scales):.2f}..{max(scales):.2f}) are not part of "
-                        "its parameter set: these predictions use strength 1 (scaled to each subject's height), so "
-                        "their errors are not the fit's"})
-    return out
+    return [w for path in param_sets for w in strength_warnings(path)] if subjects else []
 
 
 def _write_moments(param_sets, sets, subject_paths, out: Path, options: dict, posture_deg) -> dict:
