@@ -376,3 +376,35 @@ def test_a_fit_json_with_an_untyped_pee_setting_is_refused(tmp_path, calibration
     bad.write_text(json.dumps(doc))
     assert main(["params", str(bad)]) == 2
     assert "parallel_elastic must be true or false" in capsys.readouterr().err
+
+
+def _trial_rows(transform):
+    source = ROOT / "data" / "herzog_leonard2002" / "trial45_active_stretch_3mmps.csv"
+    lines = source.read_text().splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("time_s"))
+    return "\n".join(lines[:header + 1] + [r for r in (transform(line) for line in lines[header + 1:]) if r]) + "\n"
+
+
+def test_a_trial_cut_while_still_stimulated_is_refused(tmp_path):
+    from myocal.stretch.trials import load_trial
+
+    cut = tmp_path / "cut.csv"
+    cut.write_text(_trial_rows(lambda line: line if float(line.split(",")[0]) < 4.6 else None))
+    with pytest.raises(InputError, match="end of the contraction is not recorded"):
+        load_trial(cut)
+
+
+def test_a_trial_force_in_millinewtons_is_warned(tmp_path):
+    from myocal.stretch.trials import load_trial
+
+    def milli(line):
+        t, dl, f = line.split(",")[:3]
+        return f"{t},{dl},{float(f) * 1000!r}"
+
+    trial = load_trial(_write(tmp_path / "mN.csv", _trial_rows(milli)))
+    assert "force_unit" in {w["code"] for w in trial.warnings}
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path

@@ -118,11 +118,14 @@ def strength_warnings(path) -> list[dict]:
 
 
 def _fitted_options(path: Path, doc: dict):
-    """The model options a fit.json's parameters were fitted with (its ``model`` table)."""
+    """The model options a fit.json's parameters were fitted with (its ``model`` table; None where it names
+    neither; one of them missing or mistyped is an error)."""
     from .leg import ModelOptions
     from ..muscle.force_length import ForceLengthShape
 
     model = doc["model"]
+    if "force_length" not in model and "parallel_elastic" not in model:
+        return None  # a fit.json that does not say (written by hand, or by another tool): no options of its own
     if not isinstance(model.get("parallel_elastic"), bool):
         raise InputError(path, f"model.parallel_elastic must be true or false, not {model.get('parallel_elastic')!r}")
     try:

@@ -159,6 +159,10 @@ def _offset(t, force, path, on, rest, rise, length_m=None, warnings=None):
     if high.size == 0 or on_i + int(high[-1]) >= f.size - 2:
         raise InputError(path, "no stimulation found: the force does not return towards rest before the recording "
                                "ends (the end of the contraction is not recorded); give --stimulation ON_S OFF_S")
+    if final - rest > 0.5 * rise:
+        raise InputError(path, f"no stimulation found: the recording ends at a force {final:.3g} N, more than half-way "
+                               f"up from rest ({rest:.3g} N) to the contraction's ({rest + rise:.3g} N): the end of the "
+                               "contraction is not recorded; give --stimulation ON_S OFF_S")
     cross = on_i + int(high[-1])
     lo_fall = max(on_i + 1, cross - int(round(0.5 / dt)))
     fall_i = lo_fall + int(np.argmin(slope[lo_fall:cross + 2]))
@@ -308,6 +312,14 @@ def _check_recording(path: Path, data, lines, warnings: list) -> None:
     if 0 < float(np.ptp(force)) < 0.1:
         warnings.append({"code": "force_unit", "file": str(path), "message":
                          f"force_N varies by only {np.ptp(force):.3g} N; was it written in kN?"})
+    if float(np.abs(force).max()) > MAX_MUSCLE_FORCE_N:
+        warnings.append({"code": "force_unit", "file": str(path), "message":
+                         f"force_N reaches {np.abs(force).max():.3g} N, more than any single muscle produces "
+                         f"(about {MAX_MUSCLE_FORCE_N:g} N for the strongest human ones); was it written in mN?"})
+
+
+#: largest force a single muscle produces, N (human soleus or quadriceps: Fmax about 3-8 kN)
+MAX_MUSCLE_FORCE_N = 1.0e4
 
 
 def load_trial(path, stim_on_s=None, stim_off_s=None) -> Trial:
