@@ -127,6 +127,7 @@ def main() -> int:
 
 def stretch_precision(tmp: Path, rng) -> list:
     """The Hill calibration on three 3 mm/s trials: reference, forces x (1 + 1e-12 z), AMD ordering."""
+    from myocal.isometric.precision import COST_RTOL, VALUE_RTOL
     from myocal.stretch import calibration
     from myocal.stretch.trials import load_trial
 
@@ -161,8 +162,6 @@ def stretch_precision(tmp: Path, rng) -> list:
         if info["success"] != ref[2]["success"]:
             diff.append(f"success {info['success']} vs {ref[2]['success']}")
         rel = abs(info["cost"] - ref[2]["cost"]) / abs(ref[2]["cost"])
-        from myocal.isometric.precision import COST_RTOL, VALUE_RTOL
-
         if rel > COST_RTOL:
             diff.append(f"cost relative {rel:.2g}")
         a, b = ref[1].parameters, model.parameters

@@ -408,3 +408,22 @@ def test_a_trial_force_in_millinewtons_is_warned(tmp_path):
 def _write(path, text):
     path.write_text(text)
     return path
+
+
+def test_the_stated_precision_separates_rounding_from_a_different_result():
+    from myocal.isometric.precision import fit_differences, loop_differences, moment_differences
+
+    doc = {"success": True, "cost": 0.8165770489, "warnings": [{"code": "w", "muscle": "soleus"}],
+           "parameters": [{"label": "fiber_width[soleus]", "value": 0.5, "standard_error": 0.02, "at_bound": None}]}
+    rounding = {**doc, "cost": doc["cost"] * (1 + 3.7e-13),
+                "parameters": [{**doc["parameters"][0], "value": 0.5 + 1e-5}]}
+    assert fit_differences(doc, rounding) == []
+    moved = {**doc, "parameters": [{**doc["parameters"][0], "value": 0.5 + 0.1 * 0.02}]}
+    assert "fiber_width[soleus]" in fit_differences(doc, moved)[0]
+    assert "at bound" in fit_differences(doc, {**doc, "parameters": [{**doc["parameters"][0], "at_bound": "upper"}]})[0]
+    assert "cost" in fit_differences(doc, {**doc, "cost": doc["cost"] * 1.01})[0]
+    assert moment_differences([10.0, 20.0], [10.0 + 1e-9, 20.0]) == []
+    assert moment_differences([10.0], [10.01]) != []
+    loop = {"effects_added": ["coactivation"], "rejected": [], "baseline": {"rms_Nm": 41.378}, "final": {"rms_Nm": 40.426}}
+    assert loop_differences(loop, {**loop, "final": {"rms_Nm": 40.426 + 1e-6}}) == []
+    assert loop_differences(loop, {**loop, "effects_added": []}) != []

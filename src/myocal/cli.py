@@ -26,12 +26,9 @@ def _add_model_options(parser):
 def _model_options(args, leg=None):
     """``--force-length`` / ``--pee``, or the options ``leg``'s parameters were fitted with
     (:func:`~myocal.body.leg.options_for`)."""
-    from .body.leg import Leg, options_for
+    from .body.leg import options_for
 
-    pee = None if args.pee is None else args.pee == "on"
-    if leg is None:
-        leg = Leg("", (), 1.0, 1.0, "")
-    return options_for(leg, args.force_length, pee)
+    return options_for(leg, args.force_length, None if args.pee is None else args.pee == "on")
 
 
 def _check_candidates(names) -> None:
@@ -218,9 +215,11 @@ def _cmd_codegen(args) -> int:
     from .reports.fit import leg_from_fit
 
     leg = leg_from_fit(args.params) if args.params.endswith(".json") else parameter_set(args.params)[1]
+    from dataclasses import replace
+
     from .body.parameter_sets import strength_warnings
 
-    leg = __import__("dataclasses").replace(leg, warnings=tuple(leg.warnings) + tuple(strength_warnings(args.params)))
+    leg = replace(leg, warnings=tuple(leg.warnings) + tuple(strength_warnings(args.params)))
     _print_warnings(leg.warnings)
     if args.muscles and len(set(args.muscles)) != len(args.muscles):
         raise InputError("--muscles", "a muscle is named twice")

@@ -417,12 +417,12 @@ def _declared_options(label: str, model: dict) -> ModelOptions | None:
     return ModelOptions(shape, model["parallel_elastic"])
 
 
-def options_for(leg: Leg, force_length: str | None = None, parallel_elastic: bool | None = None,
+def options_for(leg: Leg | None, force_length: str | None = None, parallel_elastic: bool | None = None,
                 where: str = "--force-length/--pee") -> ModelOptions:
     """The model options to evaluate ``leg`` with: those its parameters were fitted with
     (:attr:`Leg.options`), where it has them (an explicit other choice is an InputError), else the
     choices given, else the defaults (Gaussian, PEE on)."""
-    if leg.options is not None:
+    if leg is not None and leg.options is not None:
         mine = leg.options
         if (force_length is not None and force_length != mine.force_length.value) or \
                 (parallel_elastic is not None and parallel_elastic != mine.parallel_elastic):

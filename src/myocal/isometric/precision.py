@@ -58,7 +58,7 @@ def fit_differences(a: dict, b: dict) -> list[str]:
         out.append(f"parameters {sorted(set(pa) ^ set(pb))} in one only")
     for label in sorted(set(pa) & set(pb)):
         x, y = pa[label], pb[label]
-        if bool(x.get("at_bound")) != bool(y.get("at_bound")) or x.get("at_bound") != y.get("at_bound"):
+        if x.get("at_bound") != y.get("at_bound"):
             out.append(f"{label}: at bound {x.get('at_bound')!r} vs {y.get('at_bound')!r}")
         se = [s for s in (x.get("standard_error"), y.get("standard_error")) if isinstance(s, (int, float))
               and math.isfinite(s) and s > 0]
@@ -73,9 +73,9 @@ def fit_differences(a: dict, b: dict) -> list[str]:
 
 def moment_differences(a, b) -> list[str]:
     """Predicted moments (N m, the same points) that differ by more than :data:`MOMENT_ATOL_NM`."""
-    worst = max((abs(x - y) for x, y in zip(a, b)), default=0.0)
     if len(a) != len(b):
         return [f"{len(a)} vs {len(b)} points"]
+    worst = max((abs(x - y) for x, y in zip(a, b)), default=0.0)
     return [] if worst <= MOMENT_ATOL_NM else [f"moments differ by up to {worst:.3g} N m (allowed {MOMENT_ATOL_NM:g})"]
 
 
