@@ -10,8 +10,10 @@ same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of
 Lagrangian), which is what the calibration did before, and the Hill calibration with its element
 functions interpreted (``MYOCAL_COMPILE=0``), the baseline of compiling them, and Hill and DM as
 they ran before the Hill family's watchdog option and the kept heap
-(:mod:`myocal.numerics.memory`). Targets of issue 12: Hill <= 20 s, Hill + titin <= 40 s, DM <= 60
-s, `make stretch` from nothing <= 3 min. About fifteen minutes on this machine, baselines included.
+(:mod:`myocal.numerics.memory`). Then the DM calibration as the study runs it: its seeded starts side by
+side (:data:`myocal.stretch.study.STUDY_STARTS`), with the best cost and the spread of the converged ones.
+Targets of issue 30: Hill <= 20 s, Hill + titin (from Hill's optimum) <= 40 s, DM with all its starts
+<= 120 s, `make stretch` from nothing <= 4 min. About twenty minutes on this machine, baselines included.
 ``--max-iter N`` caps Ipopt (a quick look at the split; the targets are then not judged);
 ``--no-baseline`` skips CasADi's build, ``--no-study`` the study, ``--no-previous`` the
 calibrations as before.
@@ -32,7 +34,18 @@ import casadi as ca
 
 ROOT = Path(__file__).resolve().parents[1]
 TRIALS = [next((ROOT / "data" / "herzog_leonard2002").glob(f"trial{n}_*.csv")) for n in (43, 44, 45, 47, 50)]
-MODELS = (("hill", None, 20.0), ("hill", "titin", 40.0), ("dm", None, 60.0))
+MODELS = (("hill", None, 20.0), ("hill", "titin", 40.0), ("dm", None, None))
+#: targets of issue 30, s: DM with all its seeded starts, the study from nothing
+DM_STARTS_TARGET_S, STUDY_TARGET_S = 120.0, 240.0
+
+
+def _dm_starts(trials) -> dict:
+    """The DM calibration as the study runs it: every seeded start, side by side on the cores."""
+    from myocal.stretch.study import run_study
+
+    print("dm: the study's seeded starts side by side...", flush=True)
+    doc, _ = run_study(trials, [], models=(("dm", None),))
+    return doc
 
 
 def _study_from_nothing() -> float:
@@ -149,6 +162,7 @@ def main(argv=None) -> None:
     finally:
         structured.StructuredNLP.__init__ = original_init
     previous_rows = [] if args.no_previous else _as_before(args.max_iter)
+    dm_study = _dm_starts(trials)
     study_s = None if args.no_study else _study_from_nothing()
     print(f"\nstretch calibrations, 5 trials at 3 mm/s ({sum(t.time_s.size for t in trials)} samples):")
     print("  model                                 variables  build s  CasADi build s  ratio  iterations  s/iteration  total s  status"
@@ -174,14 +188,27 @@ def main(argv=None) -> None:
     if study_s is not None:
         print(f"  `myocal stretch study` as `make stretch` runs it, from an empty output folder and compile cache: "
               f"{study_s:.1f} s")
+    starts = dm_study["models"]["dm"]["starts"]
+    print(f"\n  dm, {starts['n']} seeded starts side by side (at most {dm_study['limits']['max_iter_per_start']} "
+          f"iterations and {dm_study['limits']['max_wall_time_s_per_start']:g} s each): {dm_study['wall_time_s']:.1f} s; "
+          f"{starts['converged']} converged, {starts.get('at_best', 0)} at the best cost {starts.get('best_cost', float('nan')):.6g}")
+    for r in starts["list"]:
+        print(f"    start {r['seed']}: {r['status']:28s} {r['iterations']:4d} iterations  {r['wall_time_s']:6.1f} s  "
+              f"cost {r['cost']:.6g}  calibration RMS {r.get('calibration_rms_N') or float('nan'):.3f} N")
+    if "spread" in starts:
+        print(f"    spread over the converged starts: cost {starts['spread']['cost']}, calibration RMS "
+              f"{starts['spread'].get('calibration_rms_N')}")
     if args.max_iter == 1000:
-        print("\ntargets (issue 12):")
+        print("\ntargets (issue 30):")
         for label, goal, total, _, _, info in rows:
-            print(f"  {'met    ' if total <= goal else 'NOT met'}  stretch calibration, {label:36s} <= {goal:4.0f} s   "
-                  f"measured {total:.0f} s ({info['iterations']} Ipopt iterations)")
+            if goal is not None and ("+" not in label or "from the" in label):  # titin as the study starts it
+                print(f"  {'met    ' if total <= goal else 'NOT met'}  stretch calibration, {label:36s} <= {goal:4.0f} s   "
+                      f"measured {total:.0f} s ({info['iterations']} Ipopt iterations)")
+        print(f"  {'met    ' if dm_study['wall_time_s'] <= DM_STARTS_TARGET_S else 'NOT met'}  DM calibration, all "
+              f"{starts['n']} starts{'':19s}<= {DM_STARTS_TARGET_S:4.0f} s   measured {dm_study['wall_time_s']:.0f} s")
         if study_s is not None:
-            print(f"  {'met    ' if study_s <= 180 else 'NOT met'}  make stretch from nothing <= 180 s"
-                  f"{'':26s}measured {study_s:.0f} s (the study; the venv exists)")
+            print(f"  {'met    ' if study_s <= STUDY_TARGET_S else 'NOT met'}  make stretch from nothing"
+                  f"{'':24s}<= {STUDY_TARGET_S:4.0f} s   measured {study_s:.0f} s (the study; the venv exists)")
 
 
 if __name__ == "__main__":

@@ -335,8 +335,10 @@ def test_a_template_nlp_serves_every_subject_with_the_plain_result(tmp_path):
     """The workers' NLP built once (the subject's data as NLP parameters) gives each subject the result of
     its own NLP, and refuses a subject measured in other tasks."""
     from myocal.isometric.cohort import initial_prior, personal_free, population_spec
-    from myocal.isometric.identification import (Identification, bind, compiled_from_template, resolve,
-                                                 solve)
+    from myocal.isometric.assembly import bind
+    from myocal.isometric.nlp import compiled_from_template
+    from myocal.isometric.resolution import Identification, resolve
+    from myocal.isometric.solve import solve
 
     _synth(tmp_path / "s", 3, 2, 2.0, 3)
     spec = load_problem(_problem(tmp_path, 2.0))

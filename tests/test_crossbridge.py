@@ -123,3 +123,23 @@ def test_dm_force_under_a_slow_stretch_approaches_the_steady_state_force_velocit
     np.testing.assert_allclose(grid_force, expected, rtol=0.01)
     # and it is the eccentric branch: clearly above the isometric steady state
     assert q1_ss > 1.1 * steady_state_q1(0.0)
+
+
+def test_the_closure_variance_of_newly_attached_bridges_is_one_eighteenth_and_trajectories_keep_it_positive():
+    """``closure_variance``: fresh bridges (``f1 x`` on [0, 1], density 2x) have mean 2/3 and E[x^2] = 1/2, so
+    the variance 1/2 - 4/9 = 1/18; the ghost alone (rest) has exactly that.  Every state of simulated stretches
+    (slow and fast, two rate-constant sets) stays above the floor the calibration holds its iterates to."""
+    x = ca.SX.sym("x", 5)
+    variance = ca.Function("v", [x], [crossbridge.closure_variance(x) + crossbridge.VARIANCE_FLOOR])
+    assert float(variance([0, 0, 0, 0, 0.038])) == pytest.approx(1 / 18, rel=1e-12)
+    assert float(variance([0, 0.6, 0.4, 0.3, 0.038])) == pytest.approx((0.3 + 5e-4) / 0.601
+                                                                         - ((0.4 + 2e-3 / 3) / 0.601) ** 2, rel=1e-12)
+    from myocal.muscle.crossbridge import MODEL
+    for params in (DMParameters(max_isometric_force=20.0, tendon_slack_length=0.06, pee_slack_length=1.2),
+                   DMParameters(max_isometric_force=20.0, f1=60.0, g1=4.0, g2=400.0, g3=10.0,
+                                tendon_slack_length=0.06, pee_slack_length=1.2)):
+        for speed in (3.0, 50.0):
+            trial = ramp_trial(6.0, speed)
+            states = simulate(MODEL, params.to_vector(), trial, 0.06 * 1.02 + 0.038, states=True)[2]
+            margins = np.array(variance.map(states.shape[1])(states)).ravel() - crossbridge.VARIANCE_FLOOR
+            assert margins.min() > 100 * crossbridge.VARIANCE_FLOOR, (speed, margins.min())

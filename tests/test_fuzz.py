@@ -13,7 +13,6 @@ import tempfile
 from importlib import resources
 from pathlib import Path
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 

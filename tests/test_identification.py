@@ -11,7 +11,10 @@ from fitting import make_subjects, write_leg_file, write_problem
 from myocal.cli import main
 from myocal.body.leg import load_leg
 from myocal.errors import InputError
-from myocal.isometric.identification import assemble, compiled, nlp_parameters, resolve, solve, start_points
+from myocal.isometric.assembly import assemble
+from myocal.isometric.nlp import compiled
+from myocal.isometric.resolution import resolve
+from myocal.isometric.solve import nlp_parameters, solve, start_points
 from myocal.isometric.problem import load_problem
 from myocal.muscle import hill
 from myocal.numerics.equilibrium import solve_isometric
@@ -241,6 +244,22 @@ def test_multistart_keeps_the_best_converged_start(noiseless, tmp_path):
     assert result.success and result.cost == pytest.approx(min(converged), rel=1e-12)
     assert result.starts[result.best_start]["cost"] == pytest.approx(result.cost, rel=1e-12)
     assert 1 <= result.n_starts_at_best <= 3
+    # each seeded random start has its own, stated iteration limit (the problem's 300 is below the default cap)
+    assert "max_iter" not in result.starts[0] and [s["max_iter"] for s in result.starts[1:]] == [300, 300]
+
+
+def test_a_random_start_stops_at_its_own_limit_and_the_declared_start_does_not(noiseless, tmp_path, monkeypatch):
+    from myocal.isometric import solve as solving
+
+    root, subjects, start = noiseless
+    monkeypatch.setattr(solving, "RANDOM_START_MAX_ITER", 3)
+    problem = write_problem(tmp_path / "cap.toml", start, subjects, "max_iter = 300")
+    problem.write_text(problem.read_text() + "\n[multistart]\nstarts = 3\nseed = 5\n")
+    result = solve(resolve(load_problem(problem)), verbose=False, workers=1)
+    assert result.starts[0]["status"] == "Solve_Succeeded" and result.starts[0]["iterations"] > 3
+    for entry in result.starts[1:]:
+        assert entry["max_iter"] == 3 and entry["iterations"] <= 3 and entry["status"] == "Maximum_Iterations_Exceeded"
+    assert result.success and result.best_start == 0
 
 
 @pytest.mark.parametrize("body,fragment", [("[multistart]\nstarts = 0\n", "multistart.starts"),
@@ -257,7 +276,8 @@ def test_every_solver_of_one_nlp_uses_its_structured_derivatives_even_after_a_li
     """Solvers of one NLP (warm starts, the profile's tolerance) take the derivatives formed from its
     structure; a limited-memory solver takes no Hessian (found by review: a later solver crashed), and a
     solver whose derivatives CasADi forms itself takes the same iterates to the same optimum."""
-    from myocal.isometric.identification import _ipopt_options, _solver
+    from myocal.isometric.nlp import _solver
+    from myocal.isometric.solve import _ipopt_options
 
     ident = resolve(load_problem(ROOT / "problems" / "width_slack.toml"))
     asm = compiled(ident)
@@ -357,8 +377,8 @@ def test_a_large_fit_has_its_objective_scaled_for_ipopt_to_the_same_optimum(tmp_
     """Beyond OBJECTIVE_REFERENCE_POINTS data points Ipopt gets obj_scaling_factor = reference / points (a
     sum over 90 000 points broke its barrier update); the optimum, cost and standard errors stay those of
     the unscaled NLP, and a problem file's own obj_scaling_factor wins."""
-    from myocal.isometric import identification
-    from myocal.isometric.identification import _ipopt_options
+    from myocal.isometric import solve as identification
+    from myocal.isometric.solve import _ipopt_options
 
     subjects = make_subjects(tmp_path / "subjects", noise_sd=2.0, seed=3)
     start = write_leg_file(tmp_path / "start.toml", PUBLISHED, widths=0.54, slack_factor=1.04)

@@ -119,3 +119,62 @@ def test_old_module_names_say_where_they_went():
         myocal.leg.no_such_name
     messages = [str(w.message) for w in caught if issubclass(w.category, FutureWarning)]
     assert any("myocal.leg moved to myocal.body.leg" in m for m in messages)
+
+
+def _module_graph() -> dict:
+    """Module -> the myocal modules it imports (at any depth), packages' ``__init__`` left out: a package
+    re-exports its rooms, which import each other's rooms, not the package."""
+    names = {module_name(p): p for p in MODULES}
+    packages = {module_name(p) for p in MODULES if p.name == "__init__.py"}
+    graph = {}
+    for name, path in names.items():
+        if name in packages:
+            continue
+        graph[name] = {t for t in imports(path) if t in names and t not in packages and t != name}
+    return graph
+
+
+def import_cycles(graph: dict) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_two_modules_import_each_other_even_inside_a_function():
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # the judge works
+    assert import_cycles(_module_graph()) == []
+
+
+#: the largest a room may grow (lines): beyond it, it holds more than one job
+MAX_MODULE_LINES = 1500
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: module_name(p))
+def test_no_room_is_over_the_size_of_one_job(path):
+    lines = len(path.read_text(encoding="utf-8").splitlines())
+    assert lines <= MAX_MODULE_LINES, f"{module_name(path)}: {lines} lines; split it along its jobs"

@@ -13,7 +13,10 @@ from fitting import make_subjects, write_leg_file, write_problem
 from myocal.body.leg import load_leg
 from myocal.isometric import mapped
 from myocal.isometric.effects import make_effect
-from myocal.isometric.identification import assemble, compiled, resolve, solve, structure_key
+from myocal.isometric.assembly import assemble, structure_key
+from myocal.isometric.nlp import compiled
+from myocal.isometric.resolution import resolve
+from myocal.isometric.solve import solve
 from myocal.isometric.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]

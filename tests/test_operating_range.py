@@ -12,8 +12,10 @@ from fitting import make_subjects, write_leg_file, write_loop_problem, write_pro
 from myocal.body.leg import load_leg
 from myocal.cli import main
 from myocal.errors import InputError
-from myocal.isometric.identification import (_pair_element, compiled, equilibrium_start, fiber_length_warnings,
-                                             resolve, solve)
+from myocal.isometric.assembly import _pair_element
+from myocal.isometric.nlp import compiled, equilibrium_start
+from myocal.isometric.resolution import resolve
+from myocal.isometric.solve import fiber_length_warnings, solve
 from myocal.isometric.operating_range import OperatingRange
 from myocal.isometric.problem import load_problem
 from myocal.isometric.synth import physiological_truth

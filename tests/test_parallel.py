@@ -250,7 +250,9 @@ def test_mumps_blas_runs_on_one_thread_unless_the_user_says_otherwise(env, threa
     import subprocess
 
     code = ("import ctypes, casadi\n"
-            "from myocal.isometric.identification import _ipopt_options, _solver, compiled, resolve\n"
+            "from myocal.isometric.identification import compiled, resolve\n"
+            "from myocal.isometric.nlp import _solver\n"
+            "from myocal.isometric.solve import _ipopt_options\n"
             "from myocal.isometric.problem import load_problem\n"
             f"ident = resolve(load_problem({str(ROOT / 'problems' / 'width_slack.toml')!r}))\n"
             "_solver(ident, compiled(ident), _ipopt_options(ident, None, False, False))\n"

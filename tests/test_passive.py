@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from fitting import EXTRAPOLATING
-from myocal.body.leg import PASSIVE_TASKS, TASKS, ModelOptions, PassiveTask, load_leg
+from myocal.body.leg import PASSIVE_TASKS, ModelOptions, PassiveTask, load_leg
 from myocal.cli import main
 from myocal.errors import InputError
 from myocal.isometric.identification import resolve, solve
 from myocal.isometric.problem import load_problem
 from myocal.isometric.subjects import load_subject, read_passive_csv
-from myocal.isometric.synth import SyntheticSubject, posture_grid, write_with_effects
+from myocal.isometric.synth import SyntheticSubject, write_with_effects
 
 ROOT = Path(__file__).resolve().parents[1]
 LEG = load_leg()

@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 from myocal.body.leg import load_leg
 from myocal.cli import main
 from myocal.errors import InputError
-from myocal.isometric.identification import resolve, result_warnings, solve
+from myocal.isometric.resolution import resolve
+from myocal.isometric.solve import result_warnings, solve
 from myocal.isometric.problem import load_problem
 from myocal.isometric.subjects import load_subject
 

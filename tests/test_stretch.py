@@ -11,7 +11,7 @@ from myocal.errors import InputError
 from myocal.muscle.crossbridge import DMParameters
 from myocal.muscle.hill import HillParameters
 from myocal.muscle import hill, titin
-from myocal.reports.stretch import read_params, write_study
+from myocal.reports.stretch import write_study
 from myocal.stretch import StretchModel, Trial, load_trial, simulate, simulate_dm, simulate_hill
 from myocal.stretch.calibration import fit
 from myocal.stretch.metrics import trial_errors
@@ -408,7 +408,7 @@ def _fake_study(monkeypatch, titin_cost):
     given cost from the Hill optimum (None: it raises) and 0.5 from the default start."""
     from myocal.stretch import study
 
-    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False):
+    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
         if effect == "titin" and start is not None:
             # started from the Hill optimum, the titin parameters at their table starts
             assert start.parameters["max_isometric_force"] == 30.0 and start.parameters["titin_stiffness"] == 0.5
@@ -418,7 +418,7 @@ def _fake_study(monkeypatch, titin_cost):
         else:
             cost = {None: 1.0, "titin": 0.5}[effect] if kind == "hill" else 0.9
         model = StretchModel(kind, {"max_isometric_force": 30.0}, SHORT, effect)
-        return model, {"success": True, "cost": cost, "status": "Solve_Succeeded"}
+        return model, {"success": True, "cost": cost, "status": "Solve_Succeeded", "iterations": 1, "wall_time_s": 0.0}
 
     monkeypatch.setattr(study, "fit", fake_fit)
     monkeypatch.setattr(study, "_scores", lambda model, cal, pred: ({"calibration_pooled": None, "prediction_pooled": None}, {}))
@@ -465,3 +465,79 @@ def test_the_error_table_keeps_one_cell_per_column_whatever_a_trial_file_is_call
     columns = [len(re.split(r"(?<!\\)\|", line)) for line in lines]
     assert len(lines) == 4 and len(set(columns)) == 1, lines
     assert "trial\\|43 x" in lines[2] and "hill\\|titin" in lines[2]
+
+
+def test_seeded_starts_are_reproducible_inside_the_bounds_and_start_0_is_the_table():
+    from myocal.muscle.model import model_for
+    from myocal.stretch.calibration import START_SPREAD, free_table, seeded_start
+
+    table = free_table(model_for("dm"))
+    default = seeded_start("dm", None, 0)
+    assert all(default.parameters[n] == v[0] for n, v in table.items())
+    drawn = [seeded_start("dm", None, seed) for seed in (1, 2, 3)]
+    assert seeded_start("dm", None, 2).parameters == drawn[1].parameters  # the same start on every run
+    assert len({tuple(m.parameters.values()) for m in drawn}) == 3
+    for m in drawn:
+        for name, (start, lower, upper) in table.items():
+            value = m.parameters[name]
+            assert lower <= value <= upper and start / START_SPREAD <= value <= start * START_SPREAD, name
+        assert m.short_length_m == pytest.approx(m.parameters["tendon_slack_length"] * 1.02
+                                                 + m.parameters["optimal_fiber_length"] * 0.95)
+
+
+def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of_all(monkeypatch):
+    """Seeded starts of a model: the lowest converged cost wins (a lower one that did not converge does not),
+    every start is in ``models.<label>.starts`` with its errors, and the spread is over the converged ones."""
+    from myocal.stretch import study
+
+    costs = {0: (0.30, True), 1: (0.20, True), 2: (0.10, False), 3: (0.20 * (1 + 1e-6), True)}
+    seen = []
+
+    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
+        seed = 0 if start is None else next(k for k in (1, 2, 3) if start.parameters == study.seeded_start(
+            kind, None, k).parameters)
+        seen.append((seed, max_iter, max_wall_time_s))
+        cost, ok = costs[seed]
+        model = StretchModel(kind, {"max_isometric_force": 10.0 + seed}, SHORT, effect)
+        return model, {"success": ok, "cost": cost, "iterations": 10 * seed, "wall_time_s": 1.0,
+                       "status": "Solve_Succeeded" if ok else "Maximum_Iterations_Exceeded"}
+
+    def fake_scores(model, cal, pred):
+        f = model.parameters["max_isometric_force"]
+        pooled = lambda rms: {"rms_N": rms, "rms_percent_of_peak": 10 * rms}  # noqa: E731
+        errors = {"rms_N": f / 10, "rms_percent_of_peak": f, "phases": {}, "stretch_peak": {"model_N": f, "measured_N": 1.0}}
+        return ({"calibration_pooled": pooled(f / 10), "prediction_pooled": pooled(f / 5),
+                 "calibration": {"t": errors}, "prediction": {}}, {"t": f})
+
+    monkeypatch.setattr(study, "fit", fake_fit)
+    monkeypatch.setattr(study, "_scores", fake_scores)
+    trials = [Trial(name="t", path=Path("t.csv"), time_s=np.zeros(2), length_change_m=np.zeros(2),
+                    force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
+    announced = []
+    run = lambda workers: study.run_study(  # noqa: E731
+        trials, [], models=(("dm", None),), starts={"dm": 4}, max_iter=77, max_wall_time_s=9.0, workers=workers,
+        on_fitted=lambda kind, effect, model, info: announced.append(model))
+    doc, forces = run(1)
+    assert sorted(seen) == [(k, 77, 9.0) for k in range(4)]  # every start, each with the stated limits
+    parallel = run(2)[0]
+    assert {**parallel, "wall_time_s": 0} == {**doc, "wall_time_s": 0}  # the same record from 2 workers
+    announced.pop()
+    entry = doc["models"]["dm"]
+    assert entry["fit"]["start"] == "seed 1" and entry["fit"]["cost"] == 0.20  # not seed 2: not converged
+    assert entry["parameters"]["max_isometric_force"] == 11.0 and forces["dm"] == {"t": 11.0}
+    assert [m.parameters["max_isometric_force"] for m in announced] == [11.0]  # decided once, when all are in
+    st = entry["starts"]
+    assert (st["n"], st["converged"], st["best_seed"], st["at_best"]) == (4, 3, 1, 2)
+    assert [r["seed"] for r in st["list"]] == [0, 1, 2, 3] and "calibration_rms_N" not in st["list"][2]
+    assert st["spread"]["cost"] == [0.20, 0.30] and st["spread"]["calibration_rms_N"] == [1.0, 1.3]
+    assert st["spread"]["stretch_peak_model_N"] == {"t": [10.0, 13.0]}
+    assert doc["limits"] == {"max_iter_per_start": 77, "max_wall_time_s_per_start": 9.0, "starts": {"dm": 4},
+                             "agreeing_starts": 2}
+    # two starts that agree end a model's starts: seeds 0 and 1 at one cost, no third
+    costs.update({0: (0.20, True), 1: (0.20 * (1 + 1e-6), True)})
+    seen.clear()
+    agreed = run(1)[0]["models"]["dm"]["starts"]
+    assert sorted(seen) == [(0, 77, 9.0), (1, 77, 9.0)] and (agreed["n"], agreed["at_best"]) == (2, 2)
+    text = __import__("myocal.reports.stretch", fromlist=["study_markdown"]).study_markdown(
+        {**doc, "calibration_trials": {"t": "t.csv"}, "prediction_trials": {}})
+    assert "| dm | 1 (best) | Solve_Succeeded |" in text and "3 of 4 starts converged, 2 at the best cost" in text

@@ -38,7 +38,7 @@ def test_fit_verbose_shows_ipopt_tables(tmp_path, capsys):
     assert code == 3  # two iterations do not converge: reported as such
     out = capsys.readouterr().out
     # 7 starts, then the range continuation: the extrapolating fit and its stages, each a table
-    from myocal.isometric.identification import CONTINUATION_STAGES
+    from myocal.isometric.solve import CONTINUATION_STAGES
 
     assert out.count("iter    objective") == 7 + 1 + CONTINUATION_STAGES and "--- start 8 of 8 ---" in out
 

@@ -9,8 +9,10 @@ from fitting import EXTRAPOLATING, make_subjects, write_leg_file, write_problem
 from myocal.body.leg import load_leg
 from myocal.cli import main
 from myocal.errors import InputError
-from myocal.isometric.identification import (compiled, nlp_parameters, noise_sd_Nm, profile_likelihood, resolve,
-                                             solve, total_jacobian)
+from myocal.isometric.nlp import compiled
+from myocal.isometric.profile import profile_likelihood
+from myocal.isometric.resolution import noise_sd_Nm, resolve
+from myocal.isometric.solve import nlp_parameters, solve, total_jacobian
 from myocal.isometric.problem import load_problem, resolved_toml
 from myocal.isometric.uncertainty import CHI2_95, combination_text
 
@@ -170,7 +172,8 @@ def test_profile_interval_ends_are_where_the_cost_rises_by_the_chi_square_quanti
     profiles = profile_likelihood(result)
     assert len(profiles) == len(result.estimates)
     asm, ident = result.assembly, result.ident
-    from myocal.isometric.identification import _ipopt_options, _solver
+    from myocal.isometric.nlp import _solver
+    from myocal.isometric.solve import _ipopt_options
 
     solver = _solver(ident, asm, _ipopt_options(ident, {"tol": 1e-8}, False, warm=True))
     p = nlp_parameters(ident.free, result.mask)
@@ -516,7 +519,7 @@ def test_the_sparse_total_jacobian_and_information_agree_with_the_dense_ones(noi
 def test_the_total_jacobian_is_the_derivative_of_the_forward_solved_errors(noisy):
     """Finite differences of the errors with every equilibrium solved anew (the forward model): the total
     derivative the analysis uses, here by central differences in each physical parameter."""
-    from myocal.isometric.identification import equilibrium_start
+    from myocal.isometric.nlp import equilibrium_start
 
     root, subjects, start = noisy
     result = solve(resolve(_problem(root, start, subjects, "fd")), verbose=False)
@@ -538,7 +541,7 @@ def test_the_total_jacobian_is_the_derivative_of_the_forward_solved_errors(noisy
 
 
 def test_a_fit_too_large_for_the_dense_analysis_gets_the_same_standard_errors(noisy, monkeypatch):
-    from myocal.isometric import identification
+    from myocal.isometric import solve as identification
 
     root, subjects, start = noisy
     ident = resolve(_problem(root, start, subjects, "limit"))

@@ -432,7 +432,7 @@ def _cmd_stretch_fit(args) -> int:
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
     model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=args.verbose,
-                      step=args.step, free_names=args.free, start=start)
+                      step=args.step, free_names=args.free, start=start, max_wall_time_s=args.max_time)
     if start is not None:
         info["start_from"] = str(args.start)
     if not info["success"]:
@@ -476,7 +476,7 @@ def _cmd_stretch_study(args) -> int:
     _print_warnings(w for t in calibration + prediction for w in t.warnings)
     models = tuple((registered()[label].family, registered()[label].effect) for label in args.models)
     doc = write_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
-                      verbose=args.verbose, reuse=args.reuse)
+                      verbose=args.verbose, reuse=args.reuse, starts=args.starts, max_wall_time_s=args.max_time)
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -787,10 +787,13 @@ def _add_stimulation_option(q) -> None:
                    help="stimulation on and off times (s) of every trial (default: detected from the force)")
 
 
-def _add_stretch_fit_options(q) -> None:
+def _add_stretch_fit_options(q, max_iter: int = 1000, max_time: float | None = None, per: str = "fit") -> None:
     """Options shared by ``stretch fit`` and ``stretch study``."""
-    q.add_argument("--max-iter", type=_positive(int, 100000), default=1000,
-                   help="Ipopt iteration limit per fit (default 1000)")
+    q.add_argument("--max-iter", type=_positive(int, 100000), default=max_iter,
+                   help=f"Ipopt iteration limit per {per} (default {max_iter}); one that reaches it is not converged")
+    q.add_argument("--max-time", type=_positive(float, 86400.0), default=max_time, metavar="SECONDS",
+                   help=f"wall-time guard per {per} (Ipopt's max_wall_time; default {max_time or 'none'}): one that "
+                        "reaches it is not converged; where it is reached, the result depends on the machine's speed")
     _add_verbosity(q, "Ipopt's iteration tables (by default a progress bar on a terminal)")
     _add_stimulation_option(q)
 
@@ -798,6 +801,7 @@ def _add_stretch_fit_options(q) -> None:
 def _add_stretch(sub) -> None:
     from .muscle.model import registered
     from .stretch.simulation import STEP
+    from .stretch.study import STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, STUDY_STARTS
 
     models = registered()
     families = sorted({m.family for m in models.values()})
@@ -833,7 +837,11 @@ def _add_stretch(sub) -> None:
                         "if that fails or ends worse)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
-    _add_stretch_fit_options(q)
+    q.add_argument("--starts", type=_positive(int, 1000), default=None, metavar="N",
+                   help="seeded starts of each model without an effect (default: "
+                        + ", ".join(f"{k} {v}" for k, v in STUDY_STARTS.items()) + "; start 0 is the table's): "
+                        "the best converged one is the model, the report gives the spread of all")
+    _add_stretch_fit_options(q, STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, "start")
     _add_workers_option(q)
     q.set_defaults(func=_cmd_stretch_study)
     q = ssub.add_parser("predict", help="simulate a trial with calibrated parameters")

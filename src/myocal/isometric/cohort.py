@@ -49,8 +49,9 @@ from ..errors import ConvergenceError, InputError
 from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
 from ..numerics import progress
 from ..numerics.parallel import available_workers
-from .identification import (FreeParameter, Identification, compiled_from_template, equilibrium_start,
-                             resolve, result_warnings, solve)
+from .nlp import compiled_from_template, equilibrium_start
+from .resolution import FreeParameter, Identification, resolve
+from .solve import result_warnings, solve
 from .problem import ProblemSpec, is_positive, line_of
 from .subjects import Subject, file_digest, load_subjects, subject_digest
 

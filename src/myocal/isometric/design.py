@@ -23,7 +23,9 @@ from ..body.leg import ANGLE_COLUMNS, TASKS, Task
 from ..body.parameter_sets import fit_warnings
 from ..errors import InputError
 from ..fileio import read_user_json
-from .identification import (Identification, compiled, equilibrium_start, noise_sd_Nm, total_jacobian)
+from .nlp import compiled, equilibrium_start
+from .resolution import Identification, noise_sd_Nm
+from .solve import total_jacobian
 from .subjects import IsometricData, subject_digest
 
 #: Range of each joint a dynamometer can hold it at in a maximal isometric effort, deg.

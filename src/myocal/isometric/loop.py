@@ -27,8 +27,9 @@ from ..numerics.parallel import parallel_map, runs_in_parallel
 from ..numerics.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
-from .identification import (FitResult, Identification, _ipopt_options, _solver, compiled,
-                             equilibrium_start, fiber_length_warnings, resolve, solve, solve_each, total_jacobian)
+from .nlp import _solver, compiled, equilibrium_start
+from .resolution import Identification, resolve
+from .solve import FitResult, _ipopt_options, fiber_length_warnings, solve, solve_each, total_jacobian
 
 #: Significance of the score test that lets a candidate be refitted (6 candidates: ~Bonferroni 0.01).
 SCORE_ALPHA = 1e-3
@@ -392,7 +393,7 @@ def indefensible(result: FitResult, effect_name: str, current: FitResult | None 
     """Why the refit ``result`` cannot be defended as a finding about the effect ``effect_name`` (None: it
     can): a parameter of the effect at a bound (the data push it beyond what the effect allows), one
     without a finite 95 % interval (the data do not determine it), or a model that carries force outside
-    the physiological operating range (:func:`~myocal.isometric.identification.fiber_length_warnings`) with
+    the physiological operating range (:func:`~myocal.isometric.solve.fiber_length_warnings`) with
     a muscle that the ``current`` model kept inside, where the problem declares a range (one declared
     ``"none"`` asks for the extrapolating model, whose warnings say where it leaves the range)."""
     own = [e for e in result.estimates if e.parameter.effect == effect_name]

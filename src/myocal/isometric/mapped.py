@@ -9,7 +9,7 @@ factor, postures, measured moments, weights) alone:
 
 Subjects measured in the same tasks, with the same kind of free parameters, have the same
 ``f_s`` and ``g_s`` up to their data, which is what a cohort's one-subject template NLP
-(:func:`~myocal.isometric.identification.assemble` with ``template=True``) already is.  So every
+(:func:`~myocal.isometric.assembly.assemble` with ``template=True``) already is.  So every
 derivative Ipopt needs is the template's, formed once (SX, exact) and mapped over the subjects:
 
     grad f = sum_s E_s' grad f_s,   J_g = [dg_s/dx_s E_s]_s,
@@ -35,8 +35,9 @@ import numpy as np
 from ..muscle import hill
 from ..numerics.equilibrium import solve_isometric
 from ..numerics.structured import _nonzeros, _placed, _summed, _triplets
-from .identification import (Assembly, Identification, _Derivatives, assemble, declared_start, structure_key,
-                             subject_data, task_weights, variable_bounds)
+from .assembly import (Assembly, _Derivatives, assemble, declared_start, structure_key, subject_data,
+                       variable_bounds)
+from .resolution import Identification, task_weights
 
 #: Subjects from which a fit is built by :func:`assemble_mapped`.  Below, the expanded
 #: graph builds in a fraction of a second (4 subjects: 0.21 s), and the shipped fit and loop keep their
@@ -54,7 +55,7 @@ def applies(ident: Identification) -> bool:
 def _one(ident: Identification, subject, ranges: dict) -> Identification:
     """``subject``'s part of the fit as a one-subject identification: the shared and its own free
     parameters, the fit's effects, and the fit's joint ranges for their hooks (as in the expanded NLP).
-    Subjects whose parts have one :func:`~myocal.isometric.identification.structure_key` share a template."""
+    Subjects whose parts have one :func:`~myocal.isometric.assembly.structure_key` share a template."""
     own = [f for f in ident.free if f.subject in (None, subject.id)]
     return Identification(ident.spec, ident.leg, [subject], own, list(ident.effects), ranges=ranges)
 
@@ -123,8 +124,8 @@ def _columns_in_order(parts: list, index: list, size: int) -> ca.MX:
 
 def assemble_mapped(ident: Identification) -> Assembly:
     """The identification's NLP and its functions from one template per design, mapped over the
-    subjects (module docstring): the same :class:`~myocal.isometric.identification.Assembly` as
-    :func:`~myocal.isometric.identification.assemble` gives, variables and rows in the same order."""
+    subjects (module docstring): the same :class:`~myocal.isometric.assembly.Assembly` as
+    :func:`~myocal.isometric.assembly.assemble` gives, variables and rows in the same order."""
     subjects, n_free = ident.subjects, len(ident.free)
     ranges = ident.joint_ranges()
     parts = [_one(ident, subject, ranges) for subject in subjects]

@@ -27,7 +27,7 @@ The stable branch: ``dg/dLce <= 0``, with ``g = F_SEE - cos(phi) (a F1 + F_PEE)`
 branch and one between them on which a perturbation of the fibre grows; the forward solver
 (:mod:`myocal.numerics.equilibrium`) never finds that one, so the NLP may not use it either.  Of the two
 stable roots the forward solver takes one; where the NLP's optimum holds a pair on the other, the fit
-moves it onto the forward solver's (:func:`myocal.isometric.identification._onto_forward_branch`).  A
+moves it onto the forward solver's (:func:`myocal.isometric.solve._onto_forward_branch`).  A
 margin (``dg/dLce <= -0.01`` or ``-0.1`` Fmax/Lceopt for active pairs) was tried and left out: the
 shipped fit's optimum has slopes of -0.47 Fmax/Lceopt or steeper anyway, but the margin led its starts
 to worse optima (cost 1.25 instead of 0.817).

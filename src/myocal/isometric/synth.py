@@ -15,7 +15,9 @@ import numpy as np
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, Leg, ModelOptions, Task
 from ..fileio import atomic_write_text, result_folder
 from .effects import make_effect
-from .identification import FreeParameter, Identification, assemble, equilibrium_start
+from .assembly import assemble
+from .nlp import equilibrium_start
+from .resolution import FreeParameter, Identification
 from .problem import ProblemSpec
 from .subjects import IsometricData, Subject, write_isometric_csv, write_passive_csv
 

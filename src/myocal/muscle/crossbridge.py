@@ -108,6 +108,22 @@ def phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
     return out
 
 
+#: least variance ``q^2`` (h^2) of the attached bridges' displacement that a calibration's iterates may take
+#: (:func:`closure_variance`).  Newly attached bridges have 1/18 = 0.056 (``f1 x`` on [0, 1]); the simulated
+#: trials of the cat soleus calibration stay at 0.054-0.20 from every start; the closure's curvature grows
+#: as 1/q^3 towards 0, where an unconstrained Ipopt iterate drove it (and then the Hessian regularisation
+#: to 1e3 and the barrier parameter back up from 1e-11).  A floor of 1e-4 (q = 0.01 h) binds no trajectory
+#: of the equations seen, and keeps the optimiser where the Gaussian closure means something.
+VARIANCE_FLOOR = 1e-4
+
+
+def closure_variance(x):
+    """``q^2 - VARIANCE_FLOOR`` of the guarded closure (the ghost population added, as the equations see it)
+    at the states ``x = [c, Q0, Q1, Q2, lm]``: >= 0 on every trajectory of the equations."""
+    Q0, Q1, Q2 = (x[i] + GHOST * m for i, m in zip((1, 2, 3), GHOST_MOMENTS))
+    return Q2 / Q0 - (Q1 / Q0) ** 2 - VARIANCE_FLOOR
+
+
 def guarded_phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
     """:func:`phi_integrals` with the ghost-population guard (see :data:`GHOST`): finite and exactly
     zero at ``Q = 0``, smooth for all moments an integrator or optimiser may try."""
@@ -239,4 +255,4 @@ def dm_function(name="dm_muscle") -> ca.Function:
 #: Zahalak's distribution-moment model in series with an elastic tendon, as a registered record.
 MODEL = register(MuscleModel(
     "dm", "dm", None, "Zahalak's distribution-moment cross-bridge model with an elastic tendon",
-    PARAMETERS, STATES, dm_state_equation))
+    PARAMETERS, STATES, dm_state_equation, closure_variance))

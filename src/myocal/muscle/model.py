@@ -91,6 +91,10 @@ class MuscleModel:
     parameters: tuple[Parameter, ...]
     states: tuple[State, ...]
     state_equation: Callable = field(repr=False, compare=False)
+    #: ``state_inequalities(x)``: expressions that are >= 0 at every state the equations can reach from
+    #: rest (None: no such rows).  An optimiser, whose iterates are not trajectories, is held to them where
+    #: the equations lose their meaning outside (the DM closure at a negative variance)
+    state_inequalities: Callable | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         names = self.parameter_names

@@ -11,7 +11,7 @@ import numpy as np
 from .. import __version__
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
 from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder
-from ..isometric.identification import FitResult, operating_summary, result_warnings
+from ..isometric.solve import FitResult, operating_summary, result_warnings
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import subject_digest, sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml

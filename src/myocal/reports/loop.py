@@ -12,7 +12,7 @@ from .. import __version__
 from ..body.leg import TASKS
 from ..fileio import atomic_write_json, result_folder
 from ..isometric import loop
-from ..isometric.identification import result_warnings
+from ..isometric.solve import result_warnings
 from ..isometric.loop import LoopResult, task_rms
 from ..numerics.parallel import parallel_map
 from . import plots

@@ -24,7 +24,7 @@ from ..fileio import (atomic_write_json, clear_failure_record, commit_item, fail
 from ..muscle.model import model_for
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
 from ..stretch.simulation import STEP, StretchModel
-from ..stretch.study import STUDY_MODELS, run_study
+from ..stretch.study import SAME_OPTIMUM_RTOL, STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, STUDY_MODELS, run_study
 from ..stretch.trials import Trial, trial_phases
 from . import plots
 from .html import Summary, Table, fmt, write_report
@@ -165,6 +165,24 @@ def error_table(per_model: dict) -> list[str]:
     return lines
 
 
+def _range(values, spec: str) -> str:
+    low, high = values
+    return f"{low:{spec}}" if f"{low:{spec}}" == f"{high:{spec}}" else f"{low:{spec}}..{high:{spec}}"
+
+
+def starts_table(seeded: dict) -> list[str]:
+    """Markdown rows: per model and seeded start, its Ipopt status, iterations, time, cost and errors."""
+    lines = ["| model | start | Ipopt status | iterations | time (s) | cost | calibration RMS (N) | prediction RMS (N) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, st in seeded.items():
+        for r in st["list"]:
+            rms = [f"{r[k]:.2f}" if r.get(k) is not None else "-" for k in ("calibration_rms_N", "prediction_rms_N")]
+            best = " (best)" if r["seed"] == st.get("best_seed") else ""
+            lines.append(f"| {_cell(label)} | {r['seed']}{best} | {r['status']} | {r['iterations']} | "
+                         f"{r['wall_time_s']:.0f} | {r['cost']:.6g} | {rms[0]} | {rms[1]} |")
+    return lines
+
+
 def _folder(kind: str, effect) -> str:
     return model_for(kind, effect).name.replace("+", "_")
 
@@ -212,7 +230,8 @@ def _study_figures(out: Path, calibration, prediction, forces) -> None:
 
 
 def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, models=STUDY_MODELS,
-                max_iter: int = 1000, verbose: bool = False, reuse: bool = False, workers: int | None = None) -> dict:
+                max_iter: int = STUDY_MAX_ITER, verbose: bool = False, reuse: bool = False, workers: int | None = None,
+                starts: dict | int | None = None, max_wall_time_s: float | None = STUDY_MAX_WALL_TIME_S) -> dict:
     """Run the study (:func:`myocal.stretch.study.run_study`); write ``out/study.json``, report and figures,
     and each converged model's ``out/<model>/params.json`` as soon as it is calibrated.
 
@@ -231,7 +250,8 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
         write_fit(out / _folder(kind, effect), model, info, calibration)
         commit_item(out, _folder(kind, effect))
 
-    doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted, workers)
+    doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted, workers,
+                            starts, max_wall_time_s)
     doc = {"myocal_version": __version__, "command": " ".join(sys.argv), **doc}  # as every result file
     doc["warnings"] = [w for t in calibration + prediction for w in t.warnings]
     for label, entry in doc["models"].items():
@@ -262,8 +282,15 @@ def study_summary(doc: dict) -> Summary:
                                                  f"{h['with_N']:.2f} N"))
     table = Table("Errors pooled over trials", ["model", "Ipopt status", "calibration RMS (N)", "%",
                                                 "prediction RMS (N)", "%"], rows)
+    start_rows = [[label, str(r["seed"]) + (" (best)" if r["seed"] == m["starts"].get("best_seed") else ""),
+                   r["status"], str(r["iterations"]), fmt(r["wall_time_s"], ".0f"), fmt(r["cost"], ".6g"),
+                   fmt(r.get("calibration_rms_N"), ".2f"), fmt(r.get("prediction_rms_N"), ".2f")]
+                  for label, m in doc["models"].items() if m.get("starts") for r in m["starts"]["list"]]
+    tables = [table] + ([Table("Seeded starts", ["model", "start", "Ipopt status", "iterations", "time (s)", "cost",
+                                                  "calibration RMS (N)", "prediction RMS (N)"], start_rows)]
+                        if start_rows else [])
     n = len(doc["models"])
-    return Summary(title="Stretch study", facts=facts, tables=[table],
+    return Summary(title="Stretch study", facts=facts, tables=tables,
                    status="failed" if failed else ("warning" if doc["warnings"] else "ok"),
                    status_text=f"{n - len(failed)} of {n} models calibrated"
                                + (f" (NOT converged: {', '.join(failed)})" if failed else ""))
@@ -282,6 +309,32 @@ def study_markdown(doc: dict) -> str:
     failed = [label for label, m in doc["models"].items() if not m["converged"]]
     if failed:
         lines += ["", f"Not converged (no parameters, no predictions): {', '.join(failed)}."]
+    limits = doc.get("limits", {})
+    seeded = {label: m["starts"] for label, m in doc["models"].items() if m.get("starts")}
+    if seeded:
+        cap = f"at most {limits.get('max_iter_per_start')} Ipopt iterations" + (
+            f" and {limits['max_wall_time_s_per_start']:g} s" if limits.get("max_wall_time_s_per_start") else "")
+        lines += ["", "## Starts", "", f"Each model without an effect is calibrated from seeded starts (start 0: the "
+                  f"table's; the others draw every free parameter within a factor 2 of it), each {cap}, until "
+                  f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "
+                  f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The best "
+                  "converged start is the model; the spread over the converged starts says how unique it is.", ""]
+        lines += starts_table(seeded)
+        for label, st in seeded.items():
+            sp = st.get("spread")
+            if not sp:
+                lines += ["", f"- {label}: no start converged (of {st['n']})."]
+                continue
+            text = (f"{label}: {st['converged']} of {st['n']} starts converged, {st['at_best']} at the best cost "
+                    f"{st['best_cost']:.6g} (within {SAME_OPTIMUM_RTOL:g} relative); cost {_range(sp['cost'], '.4g')}")
+            for role, name in (("calibration_rms_N", "calibration RMS"), ("prediction_rms_N", "prediction RMS")):
+                if role in sp:
+                    text += f", {name} {_range(sp[role], '.2f')} N"
+            peaks = sp.get("stretch_peak_model_N", {})
+            if peaks:
+                text += "; stretch peak per trial (N): " + ", ".join(f"{_cell(t)} {_range(v, '.2f')}"
+                                                                      for t, v in peaks.items())
+            lines += ["", f"- {text}."]
     lines += ["", "## Errors (pooled over trials; % of the mean peak force)", "",
               "| model | calibration RMS (N) | % | prediction RMS (N) | % |", "|---|---|---|---|---|"]
     for label, m in doc["models"].items():

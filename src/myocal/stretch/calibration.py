@@ -80,6 +80,39 @@ def effect_start(base: StretchModel, effect: str) -> StretchModel:
     return StretchModel(base.kind, {**base.parameters, **extra}, base.short_length_m, effect)
 
 
+def guessed_short_length(model: MuscleModel, values: dict) -> float:
+    """The muscle--tendon length of the short position guessed from the parameters: a slightly stretched
+    tendon and a fibre a little below its optimum."""
+    if SLACK not in values or "optimal_fiber_length" not in values:
+        raise InputError("start", f"the {model.name} model has no tendon_slack_length and optimal_fiber_length "
+                                  "to guess the short length from: give a start model (short_length_m)")
+    return values[SLACK] * 1.02 + values["optimal_fiber_length"] * 0.95
+
+
+#: a seeded start draws each free parameter log-uniformly within this factor of its table start (inside its
+#: bounds): far enough to leave the default start's basin where the NLP has several optima, near enough to
+#: stay among physiological values (a rate constant drawn over its whole 5..2000 range mostly lands where no
+#: trial's force can be simulated)
+START_SPREAD = 2.0
+
+
+def seeded_start(kind: str, effect: str | None, seed: int, free: dict | None = None) -> StretchModel:
+    """Start ``seed`` of a calibration: 0 is the table's start; ``seed`` >= 1 draws every free parameter
+    log-uniformly within :data:`START_SPREAD` of its table start and its bounds (numpy's default generator
+    seeded with ``seed``: the same starts on every machine), the short length guessed from the drawn
+    parameters (:func:`guessed_short_length`)."""
+    model = _model(kind, effect)
+    free = dict(free) if free is not None else free_table(model)
+    values = _start_values(model, free)
+    if seed:
+        rng = np.random.default_rng(seed)
+        for name, (start, lower, upper) in free.items():
+            if start > 0:
+                lo, hi = max(lower, start / START_SPREAD), min(upper, start * START_SPREAD)
+                values[name] = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if lo > 0 else start
+    return StretchModel(kind, values, guessed_short_length(model, values), effect)
+
+
 def _model(kind: str, effect: str | None) -> MuscleModel:
     try:
         return model_for(kind, effect)
@@ -126,29 +159,59 @@ def _interpolation(grid, times):
     return j, weight
 
 
-def _elements(model: MuscleModel, step: float, parameters):
+def state_scales(model: MuscleModel, guesses) -> np.ndarray:
+    """Per state, the scale of its NLP variable: 1, or in a family of :data:`SCALED_FAMILIES` its largest
+    magnitude over the start trajectories ``guesses`` (n_states x nodes each), at least
+    :data:`STATE_SCALE_FLOOR` of its bounds' span."""
+    if model.family not in SCALED_FAMILIES:
+        return np.ones(model.n_states)
+    largest = np.max(np.abs(np.hstack([np.asarray(g, float) for g in guesses])), axis=1)
+    return np.maximum(largest, STATE_SCALE_FLOOR * (model.state_upper - model.state_lower))
+
+
+#: Model families whose states the calibration scales by their magnitude on the start (:func:`state_scales`).
+#: DM: its states differ by an order of magnitude (a fibre length of 0.04 m beside moments Q of 0.3-0.7);
+#: on the shipped trials 2 of 3 seeded starts converge scaled, 0 of 2 with only the fibre length scaled and
+#: 1 of 2 unscaled.  Not Hill: its states are normalised already (activation, fibre length in optimal
+#: lengths); scaled, Hill reaches the same optimum (144 instead of 159 iterations), but Hill + titin from
+#: Hill's optimum (its titin stretch of ~0.2 scaled up five-fold) does not converge in 300 s instead of
+#: 96 iterations.
+SCALED_FAMILIES = ("dm",)
+#: smallest state scale, as a fraction of the state's bounds' span (a state that stays at 0 on the start)
+STATE_SCALE_FLOOR = 0.01
+
+
+def _elements(model: MuscleModel, step: float, parameters, scale: np.ndarray):
     """The NLP's two element types as SX functions of their local variables and data.
 
     ``parameters(z)`` and ``parameters.short(z)`` give the model's parameter vector and the short length
-    from the scaled free variables ``z``.  A step: ``y = (x_k, x_{k-1}, z)``, ``d = (u_k,
-    length change_k)``, its backward-Euler equations (ODE rows scaled by ``h``) and the force at
-    node ``k``; the rest: ``y = (x_0, z)``, ``d = (length change_0)``, the resting-state
-    equations and the resting force.
+    from the scaled free variables ``z``; the states are ``scale`` times their NLP variables
+    (:func:`state_scales`).  A step: ``y = (x_k, x_{k-1}, z)``, ``d = (u_k, length change_k)``, its
+    backward-Euler equations (ODE rows scaled by ``h`` / the state's scale, so that a row is the change
+    of its scaled variable over the step) and the force at node ``k``; the rest: ``y = (x_0, z)``,
+    ``d = (length change_0)``, the resting-state equations and the resting force.
     """
     nx = model.n_states
-    row_scale = ca.DM([1.0 if r in model.algebraic_rows else step for r in range(nx)])
+    S = ca.DM(scale)
+    row_scale = ca.DM([1.0 if r in model.algebraic_rows else step / scale[r] for r in range(nx)])
     one_step = backward_euler_residual(model, step)
     y = ca.SX.sym("y", 2 * nx + parameters.n_z)
     d = ca.SX.sym("d", 2)
     z = y[2 * nx:]
-    residual, force = one_step(y[:nx], y[nx:2 * nx], d[0], parameters.short(z) + d[1], parameters(z))
-    step_element = ca.Function("collocation_step", [y, d], [residual * row_scale, force])
+    residual, force = one_step(y[:nx] * S, y[nx:2 * nx] * S, d[0], parameters.short(z) + d[1], parameters(z))
+    rows = residual * row_scale
+    if model.state_inequalities is not None:  # rows >= 0 after the equations' rows (see :func:`_row_bounds`)
+        rows = ca.vertcat(rows, model.state_inequalities(y[:nx] * S))
+    step_element = ca.Function("collocation_step", [y, d], [rows, force])
     y0 = ca.SX.sym("y0", nx + parameters.n_z)
     d0 = ca.SX.sym("d0", 1)
     z0 = y0[nx:]
+    x0 = y0[:nx] * S
     lm0 = parameters.short(z0) + d0[0]
-    rest_force = model.function()(y0[:nx], ca.DM.zeros(nx), 0.0, parameters(z0), lm0)[1]
-    rest_element = ca.Function("rest_state", [y0, d0], [model.rest_equations(y0[:nx], parameters(z0), lm0),
+    rest_force = model.function()(x0, ca.DM.zeros(nx), 0.0, parameters(z0), lm0)[1]
+    rest_rows = ca.DM([1.0 if s.rest is None or s.rest_by_equation else 1.0 / scale[i]
+                       for i, s in enumerate(model.states)])
+    rest_element = ca.Function("rest_state", [y0, d0], [model.rest_equations(x0, parameters(z0), lm0) * rest_rows,
                                                          rest_force])
     return step_element, rest_element
 
@@ -174,8 +237,17 @@ def _collocation(model: MuscleModel, trials: list[Trial], parameters: _Parameter
                  step: float, z_bounds, z_start):
     """The calibration NLP (:class:`~myocal.numerics.structured.StructuredNLP`), its bounds and start,
     and where each trial's grid forces sit among its outputs."""
-    step_element, rest_element = _elements(model, step, parameters)
     nx, nz = model.n_states, parameters.n_z
+    guesses = []
+    for trial in trials:
+        dl = simulation_grid(trial, step)[1]
+        try:
+            guess = start.simulate(trial, states=True)[2]
+        except ConvergenceError:
+            guess = np.tile(rest_state(model, start.vector(), start.short_length_m + dl[0])[:, None], (1, dl.size))
+        guesses.append(np.clip(guess, model.state_lower[:, None], model.state_upper[:, None]))
+    scale = state_scales(model, guesses)
+    step_element, rest_element = _elements(model, step, parameters, scale)
     lbw, ubw, w0 = [list(z_bounds[0])], [list(z_bounds[1])], [list(z_start)]
     step_vars, step_data, rest_vars, rest_data = [], [], [], []
     rows, cols, values, b, weights, grids = [], [], [], [], [], []
@@ -184,13 +256,9 @@ def _collocation(model: MuscleModel, trials: list[Trial], parameters: _Parameter
     for t, trial in enumerate(trials):
         tg, dl, u = simulation_grid(trial, step)
         n = tg.size - 1
-        try:
-            guess = start.simulate(trial, states=True)[2]
-        except ConvergenceError:
-            guess = np.tile(rest_state(model, start.vector(), start.short_length_m + dl[0])[:, None], (1, n + 1))
-        lbw.append(np.tile(model.state_lower, n + 1))
-        ubw.append(np.tile(model.state_upper, n + 1))
-        w0.append(np.clip(guess, model.state_lower[:, None], model.state_upper[:, None]).T.ravel())
+        lbw.append(np.tile(model.state_lower / scale, n + 1))
+        ubw.append(np.tile(model.state_upper / scale, n + 1))
+        w0.append((guesses[t] / scale[:, None]).T.ravel())
         node = offset + nx * np.arange(n + 1)[None, :] + np.arange(nx)[:, None]  # nx x (n + 1)
         rest_vars.append(np.concatenate([node[:, 0], z_index]))
         rest_data.append([dl[0]])
@@ -223,7 +291,19 @@ def _collocation(model: MuscleModel, trials: list[Trial], parameters: _Parameter
               ElementGroup(step_element, np.hstack(step_vars), np.hstack(step_data))]
     nlp = StructuredNLP(offset, groups, A, np.concatenate(b), np.concatenate(weights))
     where = [np.concatenate([[t], n_trials + first + np.arange(n)]) for t, first, n in grids]
-    return nlp, np.concatenate(lbw), np.concatenate(ubw), np.concatenate(w0), where
+    return nlp, np.concatenate(lbw), np.concatenate(ubw), np.concatenate(w0), where, _row_bounds(model, groups)
+
+
+def _row_bounds(model: MuscleModel, groups) -> tuple[np.ndarray, np.ndarray]:
+    """``lbg, ubg`` of the NLP's rows (element by element, group by group): the equations = 0, a step's
+    :attr:`~myocal.muscle.model.MuscleModel.state_inequalities` rows (after its equations) >= 0."""
+    lower, upper = [], []
+    for group in groups:
+        upper_rows = np.zeros(group.n_constraints)
+        upper_rows[model.n_states:] = np.inf  # only a step element has rows beyond its equations
+        lower.append(np.zeros(group.n_constraints * group.count))
+        upper.append(np.tile(upper_rows, group.count))
+    return np.concatenate(lower), np.concatenate(upper)
 
 
 #: Ipopt's tolerance 1e-8, or its "acceptable" level (KKT error 1e-5, objective changing by
@@ -249,12 +329,14 @@ CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
         max_iter: int = 500, verbose: bool = False, step: float = STEP, free_names=None,
-        free: dict | None = None) -> tuple[StretchModel, dict]:
+        free: dict | None = None, max_wall_time_s: float | None = None) -> tuple[StretchModel, dict]:
     """Calibrate the model ``kind`` (a family such as "hill" or "dm", with an optional ``effect``) on ``trials``.
 
     ``free``: the free parameters, name -> (start, lower, upper) (default: the model's table in
     :data:`CAT_SOLEUS`); ``free_names`` restricts them (the tendon slack length stays free, the
-    short position being expressed relative to it).  Returns the model and a record (Ipopt
+    short position being expressed relative to it).  ``max_iter`` and ``max_wall_time_s`` (Ipopt's
+    ``max_wall_time``; none by default) cap the solve: a fit that reaches either is not converged, and
+    the record says which limit it met (``limits``).  Returns the model and a record (Ipopt
     status, iterations, cost, time, the check that the simulator reproduces the fitted forces).
     The caller must not use a model whose record says ``success: False``.
     """
@@ -267,14 +349,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
         free = _restricted(free, free_names, model)
     names = list(free)
     relative = SLACK in names
-    if start is not None:
-        short0 = start.short_length_m
-    elif SLACK in base and "optimal_fiber_length" in base:
-        # a slightly stretched tendon and a fibre a little below its optimum: the short position
-        short0 = base[SLACK] * 1.02 + base["optimal_fiber_length"] * 0.95
-    else:
-        raise InputError("start", f"the {model.name} model has no tendon_slack_length and optimal_fiber_length "
-                                  "to guess the short length from: give a start model (short_length_m)")
+    short0 = start.short_length_m if start is not None else guessed_short_length(model, base)
     offset0 = short0 - (base[SLACK] if relative else 0.0)
     scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [offset0])
     parameters = _Parameters(model, names, base, scale, relative)
@@ -282,12 +357,15 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     z_bounds = ([free[n][1] / s for n, s in zip(names, scale)] + [0.2],
                 [free[n][2] / s for n, s in zip(names, scale)] + [5.0])
     z_start = [base[n] / s for n, s in zip(names, scale)] + [1.0]
-    nlp, lbw, ubw, w0, where = _collocation(model, trials, parameters, start_model, step, z_bounds, z_start)
+    nlp, lbw, ubw, w0, where, (lbg, ubg) = _collocation(model, trials, parameters, start_model, step, z_bounds,
+                                                        z_start)
     options = {**IPOPT, **FAMILY_IPOPT.get(model.family, {}), "max_iter": max_iter}
+    if max_wall_time_s is not None:
+        options["max_wall_time"] = float(max_wall_time_s)
     with progress(0 if verbose else max_iter, f"{model.name} calibration", "iteration") as bar:
         solver = nlp.nlpsol("stretch_fit", {"print_time": False, **ipopt_progress(bar, nlp.n, nlp.n_constraints, 0),
                                             "ipopt": {**options, "print_level": 5 if verbose else 0}})
-        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0, ubg=0)
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
     stats = solver.stats()
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
@@ -298,6 +376,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
             "free": names + ["short_length_m"],
             "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
             "n_variables": nlp.n, "n_constraints": nlp.n_constraints,
+            "limits": {"max_iter": max_iter, "max_wall_time_s": max_wall_time_s},
             "ipopt_options": {k: v for k, v in options.items() if k != "sb"},
             "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
                          <= 1e-4 * (free[n][2] - free[n][1])]}

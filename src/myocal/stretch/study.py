@@ -18,7 +18,7 @@ import time
 from typing import Callable
 
 from ..muscle.model import model_for
-from .calibration import effect_start, fit
+from .calibration import CONVERGED, effect_start, fit, seeded_start
 from .metrics import pooled_errors, trial_errors
 from .simulation import StretchModel
 from .trials import Trial
@@ -33,24 +33,24 @@ def _base(key: tuple, models) -> tuple | None:
     return base if key[1] is not None and base in models else None
 
 
-def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose) -> tuple:
-    """The best converged calibration of ``key`` = (family, effect), with every start's record.
+def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose, max_wall_time_s=None) -> tuple:
+    """The best converged calibration of ``key`` = (family, effect) with an effect, with every start's record.
 
     A model with an effect starts from the optimum of the model without it (``base_fit``, when that
     converged): the nested model's optimum is the natural start of the larger one, and it takes the
     titin calibration a quarter of the iterations of the default start, to the same optimum.  If
     that does not converge, or ends worse than the model without the effect, the default start is
-    tried too; a model without an effect (or without a converged base) takes the default start.
+    tried too; without a converged base, the default start is the only one.
     """
     kind, effect = key
+    limits = {"max_iter": max_iter, "verbose": verbose, "max_wall_time_s": max_wall_time_s}
     results = []
     if base_fit is not None and base_fit[1]["success"]:
-        warm = fit(kind, calibration, effect=effect, start=effect_start(base_fit[0], effect), max_iter=max_iter,
-                   verbose=verbose)
+        warm = fit(kind, calibration, effect=effect, start=effect_start(base_fit[0], effect), **limits)
         results.append(("without the effect's optimum", warm))
         if warm[1]["success"] and warm[1]["cost"] <= base_fit[1]["cost"]:
             return _with_starts(results)
-    results.append(("default", fit(kind, calibration, effect=effect, max_iter=max_iter, verbose=verbose)))
+    results.append(("default", fit(kind, calibration, effect=effect, **limits)))
     return _with_starts(results)
 
 
@@ -61,6 +61,68 @@ def _with_starts(results: list) -> tuple:
     info = {**info, "start": start, "starts": [{"start": label, "status": r[1]["status"], "cost": r[1]["cost"]}
                                                for label, r in results]}
     return model, info
+
+
+#: the most seeded starts per model without an effect (:func:`myocal.stretch.calibration.seeded_start`;
+#: start 0 is the table's).  A model takes :data:`AGREEING_STARTS` first, then one more at a time until that
+#: many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
+#: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within the
+#: iteration limit), so it may take more
+STUDY_STARTS = {"dm": 4, "hill": 3}
+#: converged starts that must reach the same best cost before a model's starts end: two agreeing optima from
+#: different starts are the evidence that the best one is not one start's accident
+AGREEING_STARTS = 2
+#: Ipopt's iteration limit of each start of the study (a start that reaches it is reported, not converged):
+#: the converged starts of the shipped trials took 49-177 (DM), 144-159 (Hill)
+STUDY_MAX_ITER = 300
+#: wall-time guard of each start, s (Ipopt's max_wall_time): a start whose iterations grind (MUMPS
+#: refactorising a badly conditioned system, seconds per iteration) ends as not converged instead of holding
+#: the study; converged starts of the shipped trials took 20-90 s, one that did not converge 144 iterations
+#: in 330 s.  Only a grinding start meets it, so the study's decisions do not depend on the machine's speed
+#: otherwise
+STUDY_MAX_WALL_TIME_S = 180.0
+#: two converged starts with costs within this relative difference reached the same optimum: the cost is
+#: converged to Ipopt's acceptable level (objective change below 1e-6 relative over 10 iterations)
+SAME_OPTIMUM_RTOL = 1e-4
+
+
+def starts_summary(records: list, best_seed: int | None) -> dict:
+    """``models.<label>.starts`` of study.json: every seeded start's record, the best cost, how many starts
+    reached it (:data:`SAME_OPTIMUM_RTOL`), and the spread (min, max) over the converged starts of the
+    calibration and prediction RMS and of the model's stretch peak per trial."""
+    converged = [r for r in records if r["status"] in CONVERGED]
+    out = {"n": len(records), "converged": len(converged), "best_seed": best_seed, "list": records}
+    if not converged:
+        return out
+    best = min(r["cost"] for r in converged)
+    out["best_cost"] = best
+    out["at_best"] = sum(1 for r in converged if r["cost"] <= best + SAME_OPTIMUM_RTOL * abs(best))
+    spread = {"cost": [min(r["cost"] for r in converged), max(r["cost"] for r in converged)]}
+    for role in ("calibration_rms_N", "prediction_rms_N"):
+        values = [r[role] for r in converged if r.get(role) is not None]
+        if values:
+            spread[role] = [min(values), max(values)]
+    trials = sorted({t for r in converged for t in r.get("stretch_peak_model_N", {})})
+    spread["stretch_peak_model_N"] = {t: [min(v), max(v)] for t in trials
+                                      if (v := [r["stretch_peak_model_N"][t] for r in converged
+                                                if t in r.get("stretch_peak_model_N", {})])}
+    out["spread"] = spread
+    return out
+
+
+def _start_record(seed: int, info: dict, scores) -> dict:
+    """One seeded start in ``models.<label>.starts.list``: its solve, and its errors where it converged."""
+    record = {"seed": seed, "status": info["status"], "iterations": info["iterations"], "cost": info["cost"],
+              "wall_time_s": info["wall_time_s"], "at_bound": info.get("at_bound", [])}
+    if scores is not None:
+        entry = scores[0]
+        for role in ("calibration", "prediction"):
+            pooled = entry.get(f"{role}_pooled")
+            record[f"{role}_rms_N"] = pooled["rms_N"] if pooled else None
+        record["stretch_peak_model_N"] = {name: e["stretch_peak"]["model_N"]
+                                          for role in ("calibration", "prediction")
+                                          for name, e in (entry.get(role) or {}).items() if e.get("stretch_peak")}
+    return record
 
 
 def _scores(model: StretchModel, calibration, prediction) -> tuple[dict, dict]:
@@ -93,20 +155,52 @@ def _history_effect(models: dict) -> dict | None:
     return None
 
 
-def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MODELS, max_iter: int = 1000,
+def _jobs(todo: list, models, n_starts: dict) -> list[list]:
+    """The study's work as jobs of steps ``(key, seed)``: every seeded start of a model without an effect is
+    a job; the models with an effect follow their base's start 0 in its job (``seed`` None: started from
+    it, :func:`_calibrate`), or make a job of their own where the base is not calibrated here.  The longest
+    expected first."""
+    jobs = []
+    for key in (k for k in todo if k[1] is None):
+        dependents = [(k, None) for k in todo if k[1] is not None and _base(k, models) == key]
+        jobs += [[(key, seed)] + (dependents if seed == 0 else []) for seed in range(n_starts[key])]
+    jobs += [[(k, None)] for k in todo if k[1] is not None and _base(k, models) not in todo]
+    return sorted(jobs, key=lambda job: -sum(_expected_cost(key) for key, _ in job))
+
+
+def _agreed(results: dict) -> bool:
+    """Whether :data:`AGREEING_STARTS` converged starts reached the best converged cost (:data:`SAME_OPTIMUM_RTOL`)."""
+    costs = [r[1]["cost"] for r, _ in results.values() if r[1]["success"]]
+    return bool(costs) and sum(c <= min(costs) + SAME_OPTIMUM_RTOL * abs(min(costs)) for c in costs) >= AGREEING_STARTS
+
+
+def _best_start(results: dict) -> tuple[int, tuple]:
+    """The seed and ``(model, info)`` of the best converged start (lowest cost, then lowest seed), or of the
+    best failed one where none converged."""
+    converged = [seed for seed, (r, _) in results.items() if r[1]["success"]]
+    seed = min(converged or results, key=lambda k: (results[k][0][1]["cost"], k))
+    return seed, results[seed][0]
+
+
+def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MODELS, max_iter: int = STUDY_MAX_ITER,
               verbose: bool = False, previous: Callable | None = None, on_fitted: Callable | None = None,
-              workers: int | None = None):
+              workers: int | None = None, starts: dict | int | None = None,
+              max_wall_time_s: float | None = STUDY_MAX_WALL_TIME_S):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    The models of one family are calibrated in turn in one worker process, the model without an
-    effect first and each model with an effect from its optimum (:func:`_calibrate`); the families
-    run side by side (``workers``, default one per core; one after another when ``verbose`` shows
-    Ipopt's output), the longest expected first.  Each converged model is simulated on both trial
-    sets in the worker that fitted it.  ``previous(kind, effect)`` may return an earlier converged
-    ``(model, info)`` to use instead of fitting; ``on_fitted(kind, effect, model, info)`` is called in
-    this process as soon as a model's converged calibration arrives (the report writes the model's
-    folder there, so an interrupted study keeps what it fitted).  Returns ``(doc, forces)``: the
-    study record (``study.json`` without file names) and the forces of every converged model by
+    Every model without an effect is calibrated from up to ``starts`` seeded starts (per family, default
+    :data:`STUDY_STARTS`; start 0 is the table's), until :data:`AGREEING_STARTS` converged ones agree on
+    the best cost, each capped at ``max_iter`` Ipopt iterations (and ``max_wall_time_s`` seconds where
+    given); the best converged start is the model, and
+    ``models.<label>.starts`` records every start and the spread of the converged ones
+    (:func:`starts_summary`).  A model with an effect starts from its base's start-0 optimum
+    (:func:`_calibrate`).  The starts run side by side (``workers``, default one per core; one after
+    another when ``verbose`` shows Ipopt's output), the longest expected first, and each converged start
+    is simulated on both trial sets in the worker that fitted it.  ``previous(kind, effect)`` may return
+    an earlier converged ``(model, info)`` to use instead of fitting; ``on_fitted(kind, effect, model,
+    info)`` is called in this process as soon as a model is decided (its starts done: the report writes
+    the model's folder there, so an interrupted study keeps what it fitted).  Returns ``(doc, forces)``:
+    the study record (``study.json`` without file names) and the forces of every converged model by
     label and trial name.  The record does not depend on ``workers``.
     """
     from ..numerics import compiled
@@ -131,39 +225,80 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         if key in final:
             announce(key)
     todo = [k for k in models if k not in final]
-    chains: dict[str, list] = {}  # per family: the model without an effect first
-    for key in sorted(todo, key=lambda k: k[1] is not None):
-        chains.setdefault(key[0], []).append(key)
-    chains = sorted(chains.values(), key=lambda chain: sum(map(_expected_cost, chain)), reverse=True)
+    per_family = STUDY_STARTS if starts is None else starts
+    n_starts = {k: int(per_family.get(k[0], 1) if isinstance(per_family, dict) else per_family)
+                for k in todo if k[1] is None}
+    if any(n < 1 for n in n_starts.values()):
+        raise ValueError(f"a model needs at least one start, got {n_starts}")
+    jobs = _jobs(todo, models, {k: min(n, AGREEING_STARTS) for k, n in n_starts.items()})
+    limits = {"max_iter": max_iter, "verbose": verbose, "max_wall_time_s": max_wall_time_s}
     scored: dict[tuple, tuple] = {}
+    seeded: dict[tuple, dict] = {k: {} for k in n_starts}
+    summaries: dict[tuple, dict] = {}
 
-    def calibrate_chain(i):
-        """A family's models in turn, each sent as it is fitted (its folder is written even if a later
-        model of the family fails); a failure ends this family only and is returned, not raised, so
-        that the other families run to their end whatever the number of workers."""
+    def run_job(i):
+        """A job's steps in turn, each sent as it is fitted (a model's folder is written even if a later
+        step fails); a failure ends this job only and is returned, not raised, so that the other jobs run
+        to their end whatever the number of workers."""
         done = {}
         try:
-            for key in chains[i]:
-                base = _base(key, models)
-                model, info = _calibrate(key, done.get(base, final.get(base)), calibration, max_iter, verbose)
-                done[key] = (model, info)
-                partial((key, (model, info), _scores(model, calibration, prediction) if info["success"] else None))
-        except Exception as exc:  # noqa: BLE001 -- re-raised in the caller once every family has ended
+            for key, seed in jobs[i]:
+                if seed is None:
+                    result = _calibrate(key, done.get(_base(key, models), final.get(_base(key, models))),
+                                        calibration, **limits)
+                else:
+                    start = seeded_start(key[0], None, seed) if seed else None
+                    model, info = fit(key[0], calibration, start=start, **limits)
+                    result = (model, {**info, "start": f"seed {seed}" if seed else "default"})
+                    done[key] = result
+                scores = _scores(result[0], calibration, prediction) if result[1]["success"] else None
+                partial((key, seed, result, scores))
+        except Exception as exc:  # noqa: BLE001 -- re-raised in the caller once every job has ended
             return exc
         return None
 
-    compiled.usable()  # an unusable compile cache is found (and reported) once, not by every worker
-    with progress(0 if verbose else len(todo), "stretch calibrations", "model") as bar:
-        def arrived(i, value):
-            key, result, scores = value
+    def decide(key) -> None:
+        """A model without an effect, once its starts are in: the best one, and the record of all."""
+        seed, final[key] = _best_start(seeded[key])
+        if seeded[key][seed][1] is not None:
+            scored[key] = seeded[key][seed][1]
+        summaries[key] = starts_summary([_start_record(k, r[1], sc) for k, (r, sc) in sorted(seeded[key].items())],
+                                        seed if final[key][1]["success"] else None)
+        announce(key)
+
+    def arrived(i, value):
+        key, seed, result, scores = value
+        bar.update(1)
+        if seed is None:
             final[key] = result
             if scores is not None:
                 scored[key] = scores
             announce(key)
-            bar.update(1)
+        else:
+            seeded[key][seed] = (result, scores)
 
-        failures = parallel_map(calibrate_chain, len(chains), workers=1 if verbose else workers, on_partial=arrived)
-    for failure in failures:  # the first family's failure, in the families' order
+    compiled.usable()  # an unusable compile cache is found (and reported) once, not by every worker
+    failures = []
+    with progress(0 if verbose else sum(n_starts.values()) + len(todo) - len(n_starts), "stretch calibrations",
+                  "start") as bar:
+        # in waves: each model's first AGREEING_STARTS starts (and the models with an effect), then one more
+        # start of each model whose converged starts do not yet agree, until they do or its starts are spent
+        while jobs:
+            failures += parallel_map(run_job, len(jobs), workers=1 if verbose else workers, on_partial=arrived)
+            if any(f is not None for f in failures):
+                break
+            jobs = []
+            for key in n_starts:
+                if key in final:
+                    continue
+                if _agreed(seeded[key]) or len(seeded[key]) >= n_starts[key]:
+                    decide(key)
+                else:
+                    jobs.append([(key, len(seeded[key]))])
+    for key in seeded:  # a failed job's other starts: the model is what the starts that ran found
+        if key not in final and seeded[key]:
+            decide(key)
+    for failure in failures:  # the first job's failure, in the jobs' order
         if failure is not None:
             raise failure
     reused = [k for k in models if k not in scored and final[k][1]["success"]]
@@ -175,6 +310,8 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         model, info = final[key]
         label = model_for(*key).name
         entry = {"model": list(key), "fit": info, "converged": bool(info["success"])}
+        if key in summaries:
+            entry["starts"] = summaries[key]
         doc["models"][label] = entry
         if key in scored:
             entry_scores, forces[label] = scored[key]
@@ -184,6 +321,8 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         doc["history_effect"] = history
     for entry in doc["models"].values():
         entry.pop("model")
+    doc["limits"] = {"max_iter_per_start": max_iter, "max_wall_time_s_per_start": max_wall_time_s,
+                     "starts": {model_for(*k).name: n for k, n in n_starts.items()}, "agreeing_starts": AGREEING_STARTS}
     doc["wall_time_s"] = time.perf_counter() - t0
     return doc, forces
 
@@ -194,4 +333,4 @@ def _expected_cost(key: tuple) -> int:
     return record.n_states * len(record.parameters)
 
 
-__all__ = ["run_study", "STUDY_MODELS"]
+__all__ = ["run_study", "starts_summary", "AGREEING_STARTS", "STUDY_MODELS", "STUDY_STARTS", "STUDY_MAX_ITER", "STUDY_MAX_WALL_TIME_S"]
