@@ -68,7 +68,7 @@ def _with_starts(results: list) -> tuple:
 #: many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
 #: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within the
 #: iteration limit), so it may take more
-STUDY_STARTS = {"dm": 4, "hill": 3}
+STUDY_STARTS = {"dm": 4, "hill": 2}
 #: converged starts that must reach the same best cost before a model's starts end: two agreeing optima from
 #: different starts are the evidence that the best one is not one start's accident
 AGREEING_STARTS = 2
