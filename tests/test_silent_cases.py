@@ -91,7 +91,7 @@ def test_tol_1e10_in_the_problem_file_is_refused_at_its_line(tmp_path, subjects,
 def test_a_best_start_at_the_acceptable_level_is_the_result_with_its_status(tmp_path, subjects, monkeypatch):
     """An acceptable-level start better than every fully converged one is kept (polished if it can be), never
     dropped for a worse converged one."""
-    from myocal.isometric import identification as idf
+    from myocal.isometric import solve as idf
 
     ident = resolve(load_problem(_problem(tmp_path, subjects, ipopt="[multistart]\nstarts = 3\n")))
     real = idf._run_starts

@@ -335,7 +335,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     trials = [load_trial(f, 0.2, 2.2) for f in files]
     doc = write_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study",
                     models=(("hill", None), ("hill", "titin")))
-    assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"]
+    assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"], {k: (m["fit"]["status"], m["fit"]["iterations"], m.get("starts", {}).get("list")) for k, m in doc["models"].items()}
     saved_study = json.loads((tmp_path / "study" / "study.json").read_text())
     assert saved_study["myocal_version"] and saved_study["command"]  # provenance, as in every result file
     effect = doc["history_effect"]

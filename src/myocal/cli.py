@@ -822,9 +822,8 @@ def _add_stretch(sub) -> None:
     q.add_argument("--start", metavar="PARAMS.json",
                    help="start from an earlier calibration's params.json: of the same model, or of the model "
                         "without --effect (the effect's parameters then at their table starts). From the model "
-                        "without the effect this is how the stretch study starts it, and much faster (Hill + "
-                        "titin: 114-167 instead of 439 iterations on the shipped trials); a start is no promise of "
-                        "speed otherwise (Hill from its own optimum: 291 iterations, 158 from its default)")
+                        "without the effect this is how the stretch study starts it: the nested model's optimum "
+                        "is the natural start of the larger one (bench/README.md has the iterations)")
     _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_fit)
     q = ssub.add_parser("study", help="calibrate Hill, DM and Hill + titin on some trials and predict others")

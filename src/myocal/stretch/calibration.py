@@ -71,9 +71,9 @@ def default_parameters(kind: str, effect: str | None = None) -> dict:
 def effect_start(base: StretchModel, effect: str) -> StretchModel:
     """The start of a calibration of ``base``'s model with ``effect`` at the optimum of ``base`` (a
     calibration without it): ``base``'s parameters and short length, the effect's own parameters
-    at their table starts.  The nested model's optimum is the natural start of the larger one: the
-    Hill + titin calibration of the shipped trials takes 114-167 iterations from it, 439 from its default
-    start, to the same optimum."""
+    at their table starts.  The nested model's optimum is the natural start of the larger one: on the
+    shipped trials it takes the Hill + titin calibration to the same optimum in a fraction of the
+    iterations of its default start (``bench/bench_stretch.py``)."""
     if base.effect is not None:
         raise InputError("start", f"the start must be a calibration without an effect, not one with {base.effect!r}")
     extra = {n: v[0] for n, v in free_parameters(base.kind, effect).items() if n not in base.parameters}

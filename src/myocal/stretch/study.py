@@ -73,8 +73,9 @@ STUDY_STARTS = {"dm": 4, "hill": 2}
 #: different starts are the evidence that the best one is not one start's accident
 AGREEING_STARTS = 2
 #: Ipopt's iteration limit of each start of the study (a start that reaches it is reported, not converged):
-#: the converged starts of the shipped trials took 49-177 (DM), 144-159 (Hill)
-STUDY_MAX_ITER = 300
+#: the converged starts of the shipped trials took 49-177 iterations (DM), 159 (Hill), but a misfitting model
+#: (Hill on trials with a history effect) takes more than 300; the wall-time guard bounds the time
+STUDY_MAX_ITER = 1000
 #: wall-time guard of each start, s (Ipopt's max_wall_time): a start whose iterations grind (MUMPS
 #: refactorising a badly conditioned system, seconds per iteration) ends as not converged instead of holding
 #: the study; converged starts of the shipped trials took 20-90 s, one that did not converge 144 iterations
