@@ -534,10 +534,12 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     assert doc["limits"] == {"max_iter_per_start": 77, "max_wall_time_s_per_start": 9.0, "starts": {"dm": 4},
                              "agreeing_starts": 2}
     # two starts that agree end a model's starts: seeds 0 and 1 at one cost, no third
-    costs.update({0: (0.20, True), 1: (0.20 * (1 + 1e-6), True)})
+    costs.update({0: (0.20 * (1 + 1e-6), True), 1: (0.20, True)})
     seen.clear()
-    agreed = run(1)[0]["models"]["dm"]["starts"]
-    assert sorted(seen) == [(0, 77, 9.0), (1, 77, 9.0)] and (agreed["n"], agreed["at_best"]) == (2, 2)
+    agreed = run(1)[0]["models"]["dm"]
+    assert sorted(seen) == [(0, 77, 9.0), (1, 77, 9.0)] and (agreed["starts"]["n"], agreed["starts"]["at_best"]) == (2, 2)
+    # of two starts at one optimum the lower seed is the model, whichever cost is lower in its last digits
+    assert agreed["fit"]["start"] == "default" and agreed["starts"]["best_seed"] == 0
     text = __import__("myocal.reports.stretch", fromlist=["study_markdown"]).study_markdown(
         {**doc, "calibration_trials": {"t": "t.csv"}, "prediction_trials": {}})
     assert "| dm | 1 (best) | Solve_Succeeded |" in text and "3 of 4 starts converged, 2 at the best cost" in text

@@ -176,10 +176,15 @@ def _agreed(results: dict) -> bool:
 
 
 def _best_start(results: dict) -> tuple[int, tuple]:
-    """The seed and ``(model, info)`` of the best converged start (lowest cost, then lowest seed), or of the
-    best failed one where none converged."""
+    """The seed and ``(model, info)`` of the best converged start: the lowest seed among those within
+    :data:`SAME_OPTIMUM_RTOL` of the lowest cost (which of several starts at one optimum is taken must not
+    depend on the last digits of their costs), or the best failed one where none converged."""
     converged = [seed for seed, (r, _) in results.items() if r[1]["success"]]
-    seed = min(converged or results, key=lambda k: (results[k][0][1]["cost"], k))
+    if not converged:
+        seed = min(results, key=lambda k: (results[k][0][1]["cost"], k))
+        return seed, results[seed][0]
+    best = min(results[k][0][1]["cost"] for k in converged)
+    seed = min(k for k in converged if results[k][0][1]["cost"] <= best + SAME_OPTIMUM_RTOL * abs(best))
     return seed, results[seed][0]
 
 
