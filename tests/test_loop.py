@@ -302,15 +302,3 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_b
     listed = [line for line in report(doc).splitlines() if line.startswith("- round 1, `optimal_length_scale`")]
     assert len(listed) == 2, listed
 
-
-def test_a_refits_random_starts_stop_at_a_multiple_of_the_neutral_starts_iterations():
-    from types import SimpleNamespace
-
-    from myocal.isometric.loop import REFIT_ITER_FACTOR, REFIT_MIN_ITER, random_refit_limit
-
-    converged = lambda iterations: SimpleNamespace(success=True, iterations=iterations)  # noqa: E731
-    assert random_refit_limit(converged(60), 300) == REFIT_ITER_FACTOR * 60 == 180
-    assert random_refit_limit(converged(10), 300) == REFIT_MIN_ITER  # a quick neutral start: still room to search
-    assert random_refit_limit(converged(250), 300) == 300  # never above the problem's own limit
-    assert random_refit_limit(SimpleNamespace(success=False, iterations=300), 300) == 300
-    assert random_refit_limit(None, 1000) == 1000  # no neutral start: the problem's limit

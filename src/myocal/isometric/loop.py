@@ -275,10 +275,8 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
 
     The effect's parameters start at their neutral values and, because an effect
     may trade off against fitted muscle parameters (a non-convex landscape), also
-    at :data:`EXTRA_STARTS` seeded random values inside their bounds, solved after the neutral
-    start and each capped by :func:`random_refit_limit` (recorded as ``max_iter`` of its start);
-    the best converged refit is kept.  ``meanwhile()`` runs in this process while the random refits
-    are solved.
+    at :data:`EXTRA_STARTS` seeded random values inside their bounds; the best
+    converged refit is kept.  ``meanwhile()`` runs in this process while the refits are solved.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
     asm = compiled(ident)
@@ -291,33 +289,12 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
             if f.effect == effect.name:
                 z[j] = rng.uniform(f.lower, f.upper) / f.scale
         candidates.append(z)
-    neutral, *others = [equilibrium_start(ident, asm, z, projected=True) for z in candidates]
-    # the neutral start first (the current optimum, the effect absent): it sets the random starts' limit
-    best = solve(ident, verbose=False, x0=neutral) if neutral is not None else None
-    limit = random_refit_limit(best, _ipopt_options(ident, None, False, warm=True)["max_iter"])
-    for r in solve_each(ident, [{"x0": x0, "ipopt_options": {"max_iter": limit}} for x0 in others if x0 is not None],
-                        meanwhile=meanwhile):
-        r.starts = [{**entry, "max_iter": limit} for entry in r.starts]
+    starts = [x0 for x0 in (equilibrium_start(ident, asm, z, projected=True) for z in candidates) if x0 is not None]
+    best = None
+    for r in solve_each(ident, [{"x0": x0} for x0 in starts], meanwhile=meanwhile):
         if best is None or (r.success and (not best.success or r.cost < best.cost)):
             best = r
     return best
-
-
-#: the random starts of a refit stop at this multiple of the neutral start's iterations (at least
-#: :data:`REFIT_MIN_ITER`) where the neutral start converged: a random start still searching by then is
-#: far from an optimum the neutral start found quickly, and on the shipped loop most such starts ran to the
-#: problem's limit (300) without beating it
-REFIT_ITER_FACTOR = 3
-REFIT_MIN_ITER = 100
-
-
-def random_refit_limit(neutral: FitResult | None, problem_limit: int) -> int:
-    """The iteration limit of a refit's random starts: :data:`REFIT_ITER_FACTOR` times the neutral start's
-    iterations (at least :data:`REFIT_MIN_ITER`), the problem's own limit where the neutral start did not
-    converge or that is lower."""
-    if neutral is None or not neutral.success:
-        return int(problem_limit)
-    return int(min(problem_limit, max(REFIT_MIN_ITER, REFIT_ITER_FACTOR * neutral.iterations)))
 
 
 def _subset(baseline: FitResult, effect_names, values: dict) -> Identification:
