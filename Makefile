@@ -30,7 +30,8 @@ loop: $(BIN)/.installed
 	$(BIN)/myocal loop problems/width_slack.toml
 
 # The stretch study (issue 6): Hill, DM and Hill + titin calibrated on the 3 mm/s trials of
-# Herzog & Leonard (2002), predicting the 9 mm/s ones (results/stretch/report.md; ~1.5 min).
+# Herzog & Leonard (2002), predicting the 9 mm/s ones (results/stretch/report.md; ~2.5 min: seeded starts
+# per model until two agree, study.json models.<model>.starts).
 # Passive trials (49, 58) have no stimulation to model; trial 51 is left out because its
 # length column reads +9 mm while its passive force says it is the short-length trial.
 HL = data/herzog_leonard2002
