@@ -39,8 +39,8 @@ import baseline_scipy  # noqa: E402
 
 from myocal.body.leg import TASKS, ModelOptions  # noqa: E402
 from myocal.body.parameter_sets import parameter_set  # noqa: E402
-from myocal.isometric.nlp import _solver, compiled
-from myocal.isometric.resolution import resolve
+from myocal.isometric.nlp import _solver, compiled  # noqa: E402
+from myocal.isometric.resolution import resolve  # noqa: E402
 from myocal.isometric.solve import _ipopt_options, solve  # noqa: E402
 from myocal.isometric.problem import load_problem  # noqa: E402
 from myocal.isometric.synth import posture_grid, random_subjects, write_with_effects  # noqa: E402

@@ -121,6 +121,24 @@ def test_old_module_names_say_where_they_went():
     assert any("myocal.leg moved to myocal.body.leg" in m for m in messages)
 
 
+def imported_modules(path: Path, names: set) -> set:
+    """The modules among ``names`` that ``path`` imports, at any depth: ``from ..pkg import x`` counts as
+    importing ``pkg.x`` where that is a module (else ``pkg``), unlike :func:`imports`, which names the
+    package for the layer check."""
+    name = module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
+            target = ".".join(base + ([node.module] if node.module else []))
+            for a in node.names:
+                out.add(f"{target}.{a.name}" if f"{target}.{a.name}" in names else target)
+    return out & names
+
+
 def _module_graph() -> dict:
     """Module -> the myocal modules it imports (at any depth), packages' ``__init__`` left out: a package
     re-exports its rooms, which import each other's rooms, not the package."""
@@ -130,7 +148,7 @@ def _module_graph() -> dict:
     for name, path in names.items():
         if name in packages:
             continue
-        graph[name] = {t for t in imports(path) if t in names and t not in packages and t != name}
+        graph[name] = {t for t in imported_modules(path, set(names)) if t not in packages and t != name}
     return graph
 
 
@@ -167,7 +185,10 @@ def import_cycles(graph: dict) -> list[list[str]]:
 
 def test_no_two_modules_import_each_other_even_inside_a_function():
     assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # the judge works
-    assert import_cycles(_module_graph()) == []
+    graph = _module_graph()
+    # an import spelled "from ..package import module" is an edge to that module (the judge sees it)
+    assert "myocal.muscle.hill" in graph["myocal.isometric.assembly"]
+    assert import_cycles(graph) == []
 
 
 #: the largest a room may grow (lines): beyond it, it holds more than one job

@@ -543,3 +543,21 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     text = __import__("myocal.reports.stretch", fromlist=["study_markdown"]).study_markdown(
         {**doc, "calibration_trials": {"t": "t.csv"}, "prediction_trials": {}})
     assert "| dm | 1 (best) | Solve_Succeeded |" in text and "3 of 4 starts converged, 2 at the best cost" in text
+
+
+def test_a_fit_reports_the_seeded_start_it_came_from_and_an_older_formulation_is_not_reused(tmp_path):
+    from myocal.reports.stretch import _start_text, reusable
+    from myocal.stretch.calibration import FORMULATION
+
+    assert _start_text({"start": "seed 3"}).startswith("seed 3 of the study's seeded starts")
+    assert _start_text({"start": "default"}).startswith("the default")
+    trials = [Trial(name="t", path=Path("t.csv"), time_s=np.zeros(2), length_change_m=np.zeros(2),
+                    force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
+    from myocal import __version__
+    doc = {"myocal_version": __version__, "model": "hill", "effect": None, "short_length_m": SHORT,
+           "parameters": HILL.as_dict(), "step_s": 0.005, "trials": {"t": "t.csv"},
+           "fit": {"success": True, "formulation": FORMULATION}}
+    (tmp_path / "params.json").write_text(json.dumps(doc))
+    assert reusable(tmp_path, "hill", None, trials) is not None
+    (tmp_path / "params.json").write_text(json.dumps({**doc, "fit": {"success": True}}))  # before formulation 2
+    assert reusable(tmp_path, "hill", None, trials) is None

@@ -22,6 +22,7 @@ from ..errors import InputError
 from ..fileio import (atomic_write_json, clear_failure_record, commit_item, failure_folder, open_growing_folder, read_user_json,
                       result_folder)
 from ..muscle.model import model_for
+from ..stretch.calibration import FORMULATION, START_SPREAD
 from ..stretch.metrics import PHASES, pooled_errors, trial_errors
 from ..stretch.simulation import STEP, StretchModel
 from ..stretch.study import SAME_OPTIMUM_RTOL, STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, STUDY_MODELS, run_study
@@ -78,6 +79,9 @@ def _start_text(info: dict) -> str:
         return f"the calibration in {info['start_from']}"
     if info.get("start") == "without the effect's optimum":
         return "the optimum of the model without the effect (calibrated in the same study)"
+    if str(info.get("start", "")).startswith("seed "):
+        return (f"{info['start']} of the study's seeded starts (every free parameter drawn within a factor "
+                f"{START_SPREAD:g} of the model's table)")
     return "the default (the starts of the model's table)"
 
 
@@ -188,8 +192,8 @@ def _folder(kind: str, effect) -> str:
 
 
 def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
-    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, written by
-    this myocal version (another version's physics may differ: 0.2 changed the PEE's linear term), or None."""
+    """A converged fit in ``folder/params.json`` of the same model on the same calibration files, of the same
+    NLP formulation (:data:`~myocal.stretch.calibration.FORMULATION`), written by this myocal version (another version's physics may differ: 0.2 changed the PEE's linear term), or None."""
     path = folder / PARAMS_FILE
     if not path.is_file():
         return None
@@ -201,7 +205,7 @@ def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
     if not isinstance(doc.get("fit"), dict):
         return None
     same = (doc.get("myocal_version") == __version__ and doc.get("model") == kind and doc.get("effect") == effect
-            and doc.get("fit", {}).get("success")
+            and doc.get("fit", {}).get("success") and doc.get("fit", {}).get("formulation") == FORMULATION
             and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)
     return (model, {**doc["fit"], "reused_from": str(path)}) if same else None
 
@@ -315,7 +319,7 @@ def study_markdown(doc: dict) -> str:
         cap = f"at most {limits.get('max_iter_per_start')} Ipopt iterations" + (
             f" and {limits['max_wall_time_s_per_start']:g} s" if limits.get("max_wall_time_s_per_start") else "")
         lines += ["", "## Starts", "", f"Each model without an effect is calibrated from seeded starts (start 0: the "
-                  f"table's; the others draw every free parameter within a factor 2 of it), each {cap}, until "
+                  f"table's; the others draw every free parameter within a factor {START_SPREAD:g} of it), each {cap}, until "
                   f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "
                   f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The best "
                   "converged start is the model; the spread over the converged starts says how unique it is.", ""]

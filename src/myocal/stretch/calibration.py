@@ -325,6 +325,10 @@ IPOPT["mumps_pivot_order"] = 6
 #: shortens a step).
 FAMILY_IPOPT = {"hill": {"watchdog_shortened_iter_trigger": 3}}
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: the calibration NLP's formulation, recorded in every fit (``fit.formulation``): 2 added the models'
+#: state inequalities (DM's closure variance) and DM's state scaling; a study reuses (``--reuse``) only
+#: fits of the same formulation
+FORMULATION = 2
 
 
 def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
@@ -376,7 +380,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
             "free": names + ["short_length_m"],
             "method": f"direct collocation on the backward-Euler grid (step {step} s), exact Hessian",
             "n_variables": nlp.n, "n_constraints": nlp.n_constraints,
-            "limits": {"max_iter": max_iter, "max_wall_time_s": max_wall_time_s},
+            "limits": {"max_iter": max_iter, "max_wall_time_s": max_wall_time_s}, "formulation": FORMULATION,
             "ipopt_options": {k: v for k, v in options.items() if k != "sb"},
             "at_bound": [n for i, n in enumerate(names) if min(zsol[i] - free[n][1], free[n][2] - zsol[i])
                          <= 1e-4 * (free[n][2] - free[n][1])]}

@@ -37,8 +37,9 @@ def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose, max_wall_ti
     """The best converged calibration of ``key`` = (family, effect) with an effect, with every start's record.
 
     A model with an effect starts from the optimum of the model without it (``base_fit``, when that
-    converged): the nested model's optimum is the natural start of the larger one, and it takes the
-    titin calibration a quarter of the iterations of the default start, to the same optimum.  If
+    converged; in the study, the base's start 0): the nested model's optimum is the natural start of the
+    larger one, and on the shipped trials it takes the titin calibration to the same optimum in a fraction of
+    the default start's iterations.  If
     that does not converge, or ends worse than the model without the effect, the default start is
     tried too; without a converged base, the default start is the only one.
     """
@@ -66,8 +67,8 @@ def _with_starts(results: list) -> tuple:
 #: the most seeded starts per model without an effect (:func:`myocal.stretch.calibration.seeded_start`;
 #: start 0 is the table's).  A model takes :data:`AGREEING_STARTS` first, then one more at a time until that
 #: many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
-#: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within the
-#: iteration limit), so it may take more
+#: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within 300
+#: iterations), so it may take more
 STUDY_STARTS = {"dm": 4, "hill": 2}
 #: converged starts that must reach the same best cost before a model's starts end: two agreeing optima from
 #: different starts are the evidence that the best one is not one start's accident
