@@ -174,17 +174,24 @@ def _range(values, spec: str) -> str:
     return f"{low:{spec}}" if f"{low:{spec}}" == f"{high:{spec}}" else f"{low:{spec}}..{high:{spec}}"
 
 
+#: the columns of the seeded starts' table (report.md and report.html)
+STARTS_COLUMNS = ["model", "start", "Ipopt status", "iterations", "time (s)", "cost", "calibration RMS (N)",
+                  "prediction RMS (N)"]
+
+
+def starts_rows(seeded: dict) -> list[list[str]]:
+    """Per model and seeded start (``seeded``: label -> ``models.<label>.starts``), the cells of
+    :data:`STARTS_COLUMNS`: its Ipopt status, iterations, time, cost and errors."""
+    return [[label, str(r["seed"]) + (" (best)" if r["seed"] == st.get("best_seed") else ""), r["status"],
+             str(r["iterations"]), fmt(r["wall_time_s"], ".0f"), fmt(r["cost"], ".6g"),
+             fmt(r.get("calibration_rms_N"), ".2f"), fmt(r.get("prediction_rms_N"), ".2f")]
+            for label, st in seeded.items() for r in st["list"]]
+
+
 def starts_table(seeded: dict) -> list[str]:
-    """Markdown rows: per model and seeded start, its Ipopt status, iterations, time, cost and errors."""
-    lines = ["| model | start | Ipopt status | iterations | time (s) | cost | calibration RMS (N) | prediction RMS (N) |",
-             "|---|---|---|---|---|---|---|---|"]
-    for label, st in seeded.items():
-        for r in st["list"]:
-            rms = [f"{r[k]:.2f}" if r.get(k) is not None else "-" for k in ("calibration_rms_N", "prediction_rms_N")]
-            best = " (best)" if r["seed"] == st.get("best_seed") else ""
-            lines.append(f"| {_cell(label)} | {r['seed']}{best} | {r['status']} | {r['iterations']} | "
-                         f"{r['wall_time_s']:.0f} | {r['cost']:.6g} | {rms[0]} | {rms[1]} |")
-    return lines
+    """Markdown rows of :func:`starts_rows`."""
+    return (["| " + " | ".join(STARTS_COLUMNS) + " |", "|" + "---|" * len(STARTS_COLUMNS)]
+            + ["| " + " | ".join(_cell(c) for c in row) + " |" for row in starts_rows(seeded)])
 
 
 def _folder(kind: str, effect) -> str:
@@ -286,13 +293,8 @@ def study_summary(doc: dict) -> Summary:
                                                  f"{h['with_N']:.2f} N"))
     table = Table("Errors pooled over trials", ["model", "Ipopt status", "calibration RMS (N)", "%",
                                                 "prediction RMS (N)", "%"], rows)
-    start_rows = [[label, str(r["seed"]) + (" (best)" if r["seed"] == m["starts"].get("best_seed") else ""),
-                   r["status"], str(r["iterations"]), fmt(r["wall_time_s"], ".0f"), fmt(r["cost"], ".6g"),
-                   fmt(r.get("calibration_rms_N"), ".2f"), fmt(r.get("prediction_rms_N"), ".2f")]
-                  for label, m in doc["models"].items() if m.get("starts") for r in m["starts"]["list"]]
-    tables = [table] + ([Table("Seeded starts", ["model", "start", "Ipopt status", "iterations", "time (s)", "cost",
-                                                  "calibration RMS (N)", "prediction RMS (N)"], start_rows)]
-                        if start_rows else [])
+    start_rows = starts_rows({label: m["starts"] for label, m in doc["models"].items() if m.get("starts")})
+    tables = [table] + ([Table("Seeded starts", STARTS_COLUMNS, start_rows)] if start_rows else [])
     n = len(doc["models"])
     return Summary(title="Stretch study", facts=facts, tables=tables,
                    status="failed" if failed else ("warning" if doc["warnings"] else "ok"),
@@ -321,8 +323,9 @@ def study_markdown(doc: dict) -> str:
         lines += ["", "## Starts", "", f"Each model without an effect is calibrated from seeded starts (start 0: the "
                   f"table's; the others draw every free parameter within a factor {START_SPREAD:g} of it), each {cap}, until "
                   f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "
-                  f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The best "
-                  "converged start is the model; the spread over the converged starts says how unique it is.", ""]
+                  f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The start at the best "
+                  "converged cost (the lowest seed among those at it) is the model; the spread over the converged "
+                  "starts says how unique it is.", ""]
         lines += starts_table(seeded)
         for label, st in seeded.items():
             sp = st.get("spread")
