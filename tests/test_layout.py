@@ -1,8 +1,8 @@
 """The folders are the architecture: no module imports from a layer above it (README, "Architecture")."""
 
 import ast
+import importlib
 import sys
-import warnings
 from pathlib import Path
 
 import pytest
@@ -30,7 +30,7 @@ def layer(module: str) -> str:
     parts = module.split(".")
     if parts[0] != "myocal":
         raise ValueError(module)
-    if len(parts) == 1 or parts[1] in ("errors", "fileio", "_moved"):
+    if len(parts) == 1 or parts[1] in ("errors", "fileio"):
         return "base"
     return parts[1]
 
@@ -83,7 +83,7 @@ def test_the_tree_is_the_architecture():
     packages = {p.name for p in SRC.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert packages == set(ALLOWED) - {"base", "cli"}
     loose = {p.stem for p in SRC.glob("*.py")}
-    assert loose == {"__init__", "_moved", "errors", "fileio", "cli"}
+    assert loose == {"__init__", "errors", "fileio", "cli"}
 
 
 def test_the_layer_check_sees_relative_and_function_level_imports():
@@ -100,25 +100,15 @@ def test_the_layer_check_sees_relative_and_function_level_imports():
         assert not all(layer(t) in ALLOWED["muscle"] | {"muscle"} for t in targets)
 
 
-def test_old_module_names_say_where_they_went():
-    for old in ("myocal.leg", "myocal.equilibrium", "myocal.stretch_study", "myocal.stretch_fit"):
+def test_old_module_names_are_gone():
+    """0.3.0 removed the 0.1 names (CHANGELOG.md says where each went): no import hook is left."""
+    import myocal
+    assert not any(type(f).__name__ == "MovedFinder" for f in sys.meta_path)
+    for old in ("myocal.leg", "myocal.equilibrium", "myocal.stretch_fit"):
         sys.modules.pop(old, None)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        import myocal.leg
-        from myocal.equilibrium import solve_isometric
-        from myocal.stretch_fit import errors
-        from myocal.stretch_study import run_study
-    from myocal.isometric.moments import isometric_moments
-    from myocal.numerics.equilibrium import solve_isometric as new
-    from myocal.reports.stretch import write_study
-    from myocal.stretch.metrics import trial_errors
-    assert solve_isometric is new and errors is trial_errors and run_study is write_study
-    assert myocal.leg.isometric_moments is isometric_moments and myocal.leg.load_leg is not None
-    with pytest.raises(AttributeError, match="is gone; look in myocal.body.leg"):
-        myocal.leg.no_such_name
-    messages = [str(w.message) for w in caught if issubclass(w.category, FutureWarning)]
-    assert any("myocal.leg moved to myocal.body.leg" in m for m in messages)
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(old)
+    assert myocal.__version__ == "0.3.0"
 
 
 def imported_modules(path: Path, names: set) -> set:

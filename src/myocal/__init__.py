@@ -1,6 +1,6 @@
 """myocal: build, calibrate and check models of human muscle.
 
-The folders are the architecture (README, "Architecture"); each layer imports only from
+The folders are the architecture (the documentation's "Architecture" page); each layer imports only from
 the layers below it:
 
 * :mod:`myocal.muscle` -- physics: muscle elements and the muscle-model records;
@@ -12,8 +12,4 @@ the layers below it:
 * :mod:`myocal.cli` -- the command line.
 """
 
-__version__ = "0.2.0"
-
-from . import _moved
-
-_moved.install()
+__version__ = "0.3.0"
