@@ -4,11 +4,20 @@ VENV   ?= .venv
 BIN     = $(VENV)/bin
 OUT    ?= results/demo
 
-.PHONY: browser demo moments calibrations loop stretch pee-leg anatomical-leg cohort test test-fast bench subjects clean
+# The documentation site (docs/, examples/) into build/docs/, warnings as errors; the examples run
+# as part of the build. The sources are copied to build/docs_src/ first so that the gallery's
+# generated pages stay out of the repository.
+docs: $(BIN)/.installed
+	rm -rf build/docs_src build/docs build/docs_doctrees
+	mkdir -p build && cp -r docs build/docs_src
+	MPLBACKEND=Agg $(BIN)/sphinx-build -W --keep-going -q -b html -d build/docs_doctrees build/docs_src build/docs
+	@echo "open build/docs/index.html"
+
+.PHONY: docs browser demo moments calibrations loop stretch pee-leg anatomical-leg cohort test test-fast bench subjects clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,opensim]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,opensim,docs]'
 	touch $@
 
 # Main job on the shipped subjects: the width / SEE-slack identification of the
@@ -59,9 +68,9 @@ anatomical-leg: $(BIN)/.installed
 	$(BIN)/myocal osim import data/opensim/LaiUhlrich2022.osim --muscles $(LAI) --height-m 1.70 --path-order 3 \
 	  --paths-only --base theoretical --out problems/legs/leg8_theoretical_laiuhlrich2022_paths.toml
 
-# The whole suite, slow tests included.
-test: $(BIN)/.installed browser
-	$(BIN)/python -m pytest -m "not study"
+# The documentation (its examples run), then the whole suite, slow tests included.
+test: $(BIN)/.installed browser docs
+	MYOCAL_DOCS_BUILT=1 $(BIN)/python -m pytest -m "not study"
 
 # Debian's Chromium for the browser test of report.html (tests/test_report_html.py); where it cannot be
 # installed (no root, no registry) that test skips and says why.

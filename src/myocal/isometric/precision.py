@@ -9,7 +9,7 @@ therefore compared, never to the bit, as:
   muscle) are raised; for the loop, which effects were added and which rejected;
 * **costs** within :data:`COST_RTOL` relative: Ipopt stops at a scaled KKT error of ``tol`` (1e-10 in
   the shipped problems), where the cost is stationary, so two optima of one basin differ in cost by
-  O(tol x |gradient| x step), far below 1e-6; distinct local optima of the shipped problems differ by
+  ``O(tol x |gradient| x step)``, far below 1e-6; distinct local optima of the shipped problems differ by
   5-50 % (0.8166 against 1.252 on the shipped subjects);
 * **parameters** within :data:`SE_FRACTION` of their standard error (a difference no statistic could
   see), or :data:`VALUE_RTOL` relative where no standard error exists (at a bound, not identifiable);

@@ -135,7 +135,7 @@ class ParameterSpec:
     upper: float | None
     relative_lower: float | None
     relative_upper: float | None
-    scale: float | None  #: None: |start| (or 1 where start is 0)
+    scale: float | None  #: None: ``|start|`` (or 1 where start is 0)
     reference_subject: str | None = None
     #: None, or ``(centre, mean, sd, relative_sd)``: centre "value" (mean given), "published" or
     #: "start" (mean per muscle); exactly one of sd / relative_sd is set

@@ -91,8 +91,11 @@ def closure(Q0, Q1, Q2):
 def phi_integrals(Q0, Q1, Q2, f1, g1, g2, g3):
     """``phi_lambda = int x^lambda (f + g) n dx`` for lambda = 0, 1, 2 under the Gaussian closure.
 
-    ``phi_l = Q0 [ g2 J_l(a) + (f1 + g1)(J_{l+1}(b) - J_{l+1}(a)) + g1 (m_{l+1} - J_{l+1}(b))
-                   + g3 (m_{l+1} - J_{l+1}(b) - m_l + J_l(b)) ]``, ``a = -p/q``, ``b = (1 - p)/q``
+    ::
+
+        phi_l = Q0 [ g2 J_l(a) + (f1 + g1)(J_{l+1}(b) - J_{l+1}(a)) + g1 (m_{l+1} - J_{l+1}(b))
+                     + g3 (m_{l+1} - J_{l+1}(b) - m_l + J_l(b)) ],   a = -p/q,   b = (1 - p)/q
+
     (Zahalak 1981).  Needs ``Q0 > 0``; the model uses :func:`guarded_phi_integrals`.
     """
     p, q = closure(Q0, Q1, Q2)

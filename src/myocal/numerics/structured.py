@@ -2,11 +2,11 @@
 
 A collocation or equilibrium NLP is a sum of small pieces: one backward-Euler step, one posture's
 force balance.  Each piece (an *element*) is a small function of its own local variables ``y``
-(a few nodes' states and the shared model parameters) and constant data ``d``:
+(a few nodes' states and the shared model parameters) and constant data ``d``::
 
     c_e = c(y_e, d_e)   (constraint rows, imposed = 0),     q_e = q(y_e, d_e)   (outputs),
 
-and the objective is a weighted least-squares fit of linear combinations of the outputs:
+and the objective is a weighted least-squares fit of linear combinations of the outputs::
 
     f = sum_i W_i (A q - b)_i^2.
 
@@ -14,7 +14,7 @@ Given the assembled graph, CasADi forms the Hessian of the Lagrangian by star co
 is quadratic in the number of nodes that share the parameters: the dense parameter rows make it
 36 s of a 38 s build for 15 000 steps sharing 11 parameters.  Here every derivative is formed
 once per element *type* (SX, exact) and mapped over its elements, and the global matrices are
-assembled by constant index lists and a sparse summation matrix:
+assembled by constant index lists and a sparse summation matrix::
 
     J_g  = the element Jacobians dc_e/dy_e, placed (each row of g belongs to one element);
     grad f = 2 J_q' A' W (A q - b);
