@@ -128,6 +128,7 @@ def main() -> int:
 def stretch_precision(tmp: Path, rng) -> list:
     """The Hill calibration on three 3 mm/s trials: reference, forces x (1 + 1e-12 z), AMD ordering."""
     from myocal.isometric.precision import COST_RTOL, VALUE_RTOL
+    from myocal.numerics.ipopt import IPOPT_DEFAULTS
     from myocal.stretch import calibration
     from myocal.stretch.trials import load_trial
 
@@ -141,16 +142,16 @@ def stretch_precision(tmp: Path, rng) -> list:
     runs = {}
     for name, data, ordering in (("reference", trials, None), ("forces x (1 + 1e-12 z)", perturbed, None),
                                  ("MUMPS AMD ordering", trials, ORDERING)):
-        saved = dict(calibration.IPOPT)
+        saved = dict(IPOPT_DEFAULTS["stretch"])
         if ordering is not None:
-            calibration.IPOPT["mumps_pivot_order"] = ordering
+            IPOPT_DEFAULTS["stretch"]["mumps_pivot_order"] = ordering
         try:
             t0 = time.perf_counter()
             model, info = calibration.fit("hill", data)
             runs[name] = (time.perf_counter() - t0, model, info)
         finally:
-            calibration.IPOPT.clear()
-            calibration.IPOPT.update(saved)
+            IPOPT_DEFAULTS["stretch"].clear()
+            IPOPT_DEFAULTS["stretch"].update(saved)
     ref = runs["reference"]
     print(f"stretch Hill calibration: reference cost {ref[2]['cost']:.10g}, {ref[2]['iterations']} iterations, "
           f"{ref[0]:.1f} s")

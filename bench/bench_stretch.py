@@ -3,8 +3,8 @@
 For each model: building the NLP (states on the backward-Euler grid, the derivatives assembled per
 element by :mod:`myocal.numerics.structured`), Ipopt's iterations and their cost, the whole
 calibration, and the simulator check (the calibrated model simulated at the standard step
-reproduces the fitted forces). A model with an effect is timed twice: from its default start, and
-from the optimum of the model without the effect, as the study starts it
+reproduces the fitted forces). A model with an element is timed twice: from its default start, and
+from the optimum of the model without the element, as the study starts it
 (:func:`myocal.stretch.study.run_study`). Baseline, measured in the same run: CasADi forming the
 same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of the Hessian of the
 Lagrangian), which is what the calibration did before, and the Hill calibration with its element
@@ -68,17 +68,18 @@ def _study_from_nothing() -> float:
 #: process whose allocator is left as glibc sets it (the setting cannot be undone in this one)
 AS_BEFORE = """
 import json, sys, time
+from myocal.numerics.ipopt import IPOPT_DEFAULTS
 from myocal.stretch import calibration
 from myocal.stretch.trials import load_trial
 trials = [load_trial(p) for p in sys.argv[2:]]
-calibration.FAMILY_IPOPT.clear()
+IPOPT_DEFAULTS.pop("stretch:hill")
 fitted = {}
-for kind, effect in (("hill", None), ("hill", "titin"), ("dm", None)):
-    start = calibration.effect_start(fitted["hill"], effect) if effect else None
+for kind, element in (("hill", None), ("hill", "titin"), ("dm", None)):
+    start = calibration.element_start(fitted["hill"], element) if element else None
     t0 = time.perf_counter()
-    model, info = calibration.fit(kind, trials, effect=effect, start=start, max_iter=int(sys.argv[1]))
+    model, info = calibration.fit(kind, trials, element=element, start=start, max_iter=int(sys.argv[1]))
     fitted.setdefault(kind, model)
-    label = kind + (f" + {effect}, from the {kind} optimum" if effect else "")
+    label = kind + (f" + {element}, from the {kind} optimum" if element else "")
     print(json.dumps([label, time.perf_counter() - t0, info["iterations"], info["cost"]]), flush=True)
 """
 
@@ -117,11 +118,11 @@ def main(argv=None) -> None:
     structured.StructuredNLP.__init__ = timed_init
     rows, fitted = [], {}
     try:
-        for kind, effect, goal in MODELS:
-            label = kind + (f" + {effect}" if effect else "")
+        for kind, element, goal in MODELS:
+            label = kind + (f" + {element}" if element else "")
             print(f"{label}: calibrating...", flush=True)
             t0 = time.perf_counter()
-            model, info = calibration.fit(kind, trials, effect=effect, max_iter=args.max_iter)
+            model, info = calibration.fit(kind, trials, element=element, max_iter=args.max_iter)
             total = time.perf_counter() - t0
             build, nlp = built[-1]
             baseline = None
@@ -132,16 +133,16 @@ def main(argv=None) -> None:
                           {"expand": True, "print_time": False, "ipopt": {"print_level": 0}})
                 baseline = time.perf_counter() - t1
             rows.append((label, goal, total, build, baseline, info))
-            fitted[(kind, effect)] = (model, info)
+            fitted[(kind, element)] = (model, info)
             del nlp
             built.clear()
-            if effect is not None and (kind, None) in fitted:
-                # as the study starts it: from the optimum of the model without the effect
+            if element is not None and (kind, None) in fitted:
+                # as the study starts it: from the optimum of the model without the element
                 label += f", from the {kind} optimum"
                 print(f"{label}: calibrating...", flush=True)
                 t0 = time.perf_counter()
-                _, info = calibration.fit(kind, trials, effect=effect, max_iter=args.max_iter,
-                                          start=calibration.effect_start(fitted[(kind, None)][0], effect))
+                _, info = calibration.fit(kind, trials, element=element, max_iter=args.max_iter,
+                                          start=calibration.element_start(fitted[(kind, None)][0], element))
                 total = time.perf_counter() - t0
                 rows.append((label, goal, total, built[-1][0], None, info))
                 built.clear()

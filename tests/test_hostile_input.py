@@ -106,7 +106,7 @@ def test_fit_json_values_are_checked_before_they_are_baked_into_c(tmp_path, caps
     ({"model": "hill", "short_length_m": None, "parameters": HILL}, "short_length_m must be a number"),
     ({"model": "hill", "short_length_m": 0.0975, "step_s": 0, "parameters": HILL}, "step_s must be a number"),
     ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "fiber_width": -1}}, "must be positive"),
-    ({"model": "hill", "effect": ["titin"], "short_length_m": 0.1, "parameters": HILL}, "effect must be a name"),
+    ({"model": "hill", "effect": ["titin"], "short_length_m": 0.1, "parameters": HILL}, "element must be a name"),
     ({"model": "hill", "short_length_m": 0.0975, "parameters": {**HILL, "fibre_width": 1}}, "no parameter(s) fibre"),
     ({"model": "hill", "short_length_m": 0.0975, "parameters": HILL, "step": 0.01}, "unknown key(s) step"),
 ])

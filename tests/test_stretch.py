@@ -271,11 +271,11 @@ def test_hill_calibration_on_generated_trials_recovers_known_parameters():
 @pytest.mark.slow
 def test_titin_calibration_on_generated_trials_recovers_the_element():
     params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
-    truth = StretchModel("hill", params, SHORT, effect="titin")
+    truth = StretchModel("hill", params, SHORT, element="titin")
     trials = [synthetic_trial(truth, 6.0, 6.0), synthetic_trial(truth, 0.0, 1.0, "iso")]
     start = StretchModel("hill", {**params, "titin_stiffness": 0.3, "titin_release_time": 3.0,
-                                  "max_isometric_force": 20.0}, SHORT, effect="titin")
-    model, info = fit("hill", trials, effect="titin", start=start,
+                                  "max_isometric_force": 20.0}, SHORT, element="titin")
+    model, info = fit("hill", trials, element="titin", start=start,
                       free_names=["max_isometric_force", "titin_stiffness", "titin_release_time"])
     assert info["status"] == "Solve_Succeeded"
     for name in ("max_isometric_force", "titin_stiffness", "titin_release_time"):
@@ -308,7 +308,7 @@ def test_stretch_cli_predict_writes_time_and_force(tmp_path):
     expected = simulate_hill(load_trial(trial_file), HILL, 0.0975)
     np.testing.assert_allclose([float(line.split(",")[1]) for line in lines[1:]], expected, rtol=1e-5, atol=1e-5)
     for bad in ("{}", json.dumps({"model": "hill", "short_length_m": 0.1, "parameters": {"fiber_width": 1}}),
-                json.dumps({"model": "hill", "effect": "titin", "short_length_m": 0.1, "parameters": HILL.as_dict()})):
+                json.dumps({"model": "hill", "element": "titin", "short_length_m": 0.1, "parameters": HILL.as_dict()})):
         params.write_text(bad)
         assert main(["stretch", "predict", "--params", str(params), "--trial", trial_file, "--out",
                      str(tmp_path / "other.csv")]) == 2
@@ -327,7 +327,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     from myocal.cli import main
 
     params = {**HILL.as_dict(), "titin_stiffness": 0.8, "titin_release_time": 1.5}
-    truth = StretchModel("hill", params, SHORT, effect="titin")
+    truth = StretchModel("hill", params, SHORT, element="titin")
     files = [write_trial_csv(tmp_path / "slow.csv", synthetic_trial(truth, 3.0, 3.0)),
              write_trial_csv(tmp_path / "iso.csv", synthetic_trial(truth, 0.0, 1.0, "iso"))]
     fast = write_trial_csv(tmp_path / "fast.csv", synthetic_trial(truth, 3.0, 9.0, "fast"))
@@ -338,11 +338,11 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     assert doc["models"]["hill"]["converged"] and doc["models"]["hill+titin"]["converged"], {k: (m["fit"]["status"], m["fit"]["iterations"], m.get("starts", {}).get("list")) for k, m in doc["models"].items()}
     saved_study = json.loads((tmp_path / "study" / "study.json").read_text())
     assert saved_study["myocal_version"] and saved_study["command"]  # provenance, as in every result file
-    effect = doc["history_effect"]
+    element = doc["history_effect"]
     # the data contain the element: adding it must help on both sets, and nearly remove the error
-    assert effect["calibration"]["with_N"] < 0.5 * effect["calibration"]["without_N"]
-    assert effect["prediction"]["with_N"] < 0.5 * effect["prediction"]["without_N"]
-    assert effect["calibration"]["with_N"] < 0.05
+    assert element["calibration"]["with_N"] < 0.5 * element["calibration"]["without_N"]
+    assert element["prediction"]["with_N"] < 0.5 * element["prediction"]["without_N"]
+    assert element["calibration"]["with_N"] < 0.05
     for name in ("study.json", "report.md", "calibration_stretches.png", "prediction_trials.png",
                  "hill/params.json", "hill_titin/params.json"):
         assert (tmp_path / "study" / name).is_file(), name
@@ -352,7 +352,7 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     # the models are calibrated in parallel: their folders are committed in the order they finish
     assert marker["kind"] == "stretch-study" and sorted(marker["complete"]) == ["hill", "hill_titin", "study.json"]
     saved = json.loads((tmp_path / "study" / "hill_titin" / "params.json").read_text())
-    assert saved["effect"] == "titin" and saved["fit"]["success"]
+    assert saved["element"] == "titin" and saved["fit"]["success"]
     # a second study reuses the converged fits (same model, same calibration files) and reports the same
     again = write_study(trials, [load_trial(fast, 0.2, 2.2)], tmp_path / "study", reuse=True,
                       models=(("hill", None), ("hill", "titin")))
@@ -361,9 +361,9 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     # ... but not for other calibration trials
     other = write_study(trials[:1], [], tmp_path / "study", reuse=True, models=(("hill", None),), max_iter=1)
     assert "reused_from" not in other["models"]["hill"]["fit"]
-    # the contract CLI: stretch fit --effect, then predict with the written params.json
+    # the contract CLI: stretch fit --element, then predict with the written params.json
     out = tmp_path / "cli"
-    assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
+    assert main(["stretch", "fit", "--model", "hill", "--element", "titin", "--quiet", "--stimulation", "0.2", "2.2",
                  "--trials", *map(str, files), "--out", str(out)]) == 0
     assert (out / "params.json").is_file() and (out / "report.md").is_file() and (out / "trials.png").is_file()
     in_browser(out / "report.html", "stretch_fit_report.png")
@@ -374,13 +374,13 @@ def test_stretch_study_and_fit_cli_on_generated_trials(tmp_path, in_browser):
     # --start from the study's Hill calibration: the same optimum as the default start, from the base's
     hill_params = tmp_path / "study" / "hill" / "params.json"
     warm = tmp_path / "cli_warm"
-    assert main(["stretch", "fit", "--model", "hill", "--effect", "titin", "--quiet", "--stimulation", "0.2", "2.2",
+    assert main(["stretch", "fit", "--model", "hill", "--element", "titin", "--quiet", "--stimulation", "0.2", "2.2",
                  "--trials", *map(str, files), "--start", str(hill_params), "--out", str(warm)]) == 0
     cold_fit = json.loads((out / "params.json").read_text())
     warm_fit = json.loads((warm / "params.json").read_text())
     assert warm_fit["fit"]["start_from"] == str(hill_params) and "start_from" not in cold_fit["fit"]
     # noise-free trials of a model with the element: from either start the fit is exact
-    assert warm_fit["fit"]["cost"] < 1e-8 and cold_fit["fit"]["cost"] < 1e-8 and warm_fit["effect"] == "titin"
+    assert warm_fit["fit"]["cost"] < 1e-8 and cold_fit["fit"]["cost"] < 1e-8 and warm_fit["element"] == "titin"
     # a calibration of another model cannot start this one, and nothing is written
     assert main(["stretch", "fit", "--model", "dm", "--quiet", "--trials", *map(str, files), "--start", str(hill_params),
                  "--out", str(tmp_path / "cli_wrong")]) == 2
@@ -408,16 +408,16 @@ def _fake_study(monkeypatch, titin_cost):
     given cost from the Hill optimum (None: it raises) and 0.5 from the default start."""
     from myocal.stretch import study
 
-    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
-        if effect == "titin" and start is not None:
+    def fake_fit(kind, trials, element=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
+        if element == "titin" and start is not None:
             # started from the Hill optimum, the titin parameters at their table starts
             assert start.parameters["max_isometric_force"] == 30.0 and start.parameters["titin_stiffness"] == 0.5
             if titin_cost is None:
                 raise RuntimeError("the titin calibration failed")
             cost = titin_cost
         else:
-            cost = {None: 1.0, "titin": 0.5}[effect] if kind == "hill" else 0.9
-        model = StretchModel(kind, {"max_isometric_force": 30.0}, SHORT, effect)
+            cost = {None: 1.0, "titin": 0.5}[element] if kind == "hill" else 0.9
+        model = StretchModel(kind, {"max_isometric_force": 30.0}, SHORT, element)
         return model, {"success": True, "cost": cost, "status": "Solve_Succeeded", "iterations": 1, "wall_time_s": 0.0}
 
     monkeypatch.setattr(study, "fit", fake_fit)
@@ -426,7 +426,7 @@ def _fake_study(monkeypatch, titin_cost):
                     force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
     announced = []
     run = lambda workers: study.run_study(trials, [], models=(("hill", "titin"), ("hill", None), ("dm", None)),  # noqa: E731
-                                          on_fitted=lambda kind, effect, model, info: announced.append((kind, effect)),
+                                          on_fitted=lambda kind, element, model, info: announced.append((kind, element)),
                                           workers=workers)
     return run, announced
 
@@ -441,8 +441,8 @@ def test_a_study_keeps_each_converged_model_even_when_a_later_one_fails(monkeypa
     assert sorted(announced) == [("dm", None), ("hill", None)]
 
 
-@pytest.mark.parametrize("titin_cost, starts, kept", [(0.8, ["without the effect's optimum"], 0.8),
-                                                      (1.2, ["without the effect's optimum", "default"], 0.5)])
+@pytest.mark.parametrize("titin_cost, starts, kept", [(0.8, ["without the element's optimum"], 0.8),
+                                                      (1.2, ["without the element's optimum", "default"], 0.5)])
 def test_a_study_starts_an_effect_from_its_base_and_tries_the_default_if_that_ends_worse(
         monkeypatch, titin_cost, starts, kept):
     run, announced = _fake_study(monkeypatch, titin_cost)
@@ -493,12 +493,12 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     costs = {0: (0.30, True), 1: (0.20, True), 2: (0.10, False), 3: (0.20 * (1 + 1e-6), True)}
     seen = []
 
-    def fake_fit(kind, trials, effect=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
+    def fake_fit(kind, trials, element=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
         seed = 0 if start is None else next(k for k in (1, 2, 3) if start.parameters == study.seeded_start(
             kind, None, k).parameters)
         seen.append((seed, max_iter, max_wall_time_s))
         cost, ok = costs[seed]
-        model = StretchModel(kind, {"max_isometric_force": 10.0 + seed}, SHORT, effect)
+        model = StretchModel(kind, {"max_isometric_force": 10.0 + seed}, SHORT, element)
         return model, {"success": ok, "cost": cost, "iterations": 10 * seed, "wall_time_s": 1.0,
                        "status": "Solve_Succeeded" if ok else "Maximum_Iterations_Exceeded"}
 
@@ -516,7 +516,7 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     announced = []
     run = lambda workers: study.run_study(  # noqa: E731
         trials, [], models=(("dm", None),), starts={"dm": 4}, max_iter=77, max_wall_time_s=9.0, workers=workers,
-        on_fitted=lambda kind, effect, model, info: announced.append(model))
+        on_fitted=lambda kind, element, model, info: announced.append(model))
     doc, forces = run(1)
     assert sorted(seen) == [(k, 77, 9.0) for k in range(4)]  # every start, each with the stated limits
     parallel = run(2)[0]
@@ -554,7 +554,7 @@ def test_a_fit_reports_the_seeded_start_it_came_from_and_an_older_formulation_is
     trials = [Trial(name="t", path=Path("t.csv"), time_s=np.zeros(2), length_change_m=np.zeros(2),
                     force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
     from myocal import __version__
-    doc = {"myocal_version": __version__, "model": "hill", "effect": None, "short_length_m": SHORT,
+    doc = {"myocal_version": __version__, "model": "hill", "element": None, "short_length_m": SHORT,
            "parameters": HILL.as_dict(), "step_s": 0.005, "trials": {"t": "t.csv"},
            "fit": {"success": True, "formulation": FORMULATION}}
     (tmp_path / "params.json").write_text(json.dumps(doc))

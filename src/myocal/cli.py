@@ -49,7 +49,8 @@ def _cmd_moments(args) -> int:
     from .reports.moments import run_moments
 
     summary = run_moments(args.params, args.subjects, Path(args.out),
-                          (args.force_length, None if args.pee is None else args.pee == "on"), args.posture)
+                          (args.force_length, None if args.pee is None else args.pee == "on"), args.posture,
+                          command=_command_line())
     _print_warnings(summary["warnings"])
     print(f"wrote {args.out}/report.md; open {args.out}/report.html")
     return 0
@@ -142,13 +143,14 @@ def _cmd_fit(args) -> int:
     if not args.quiet:
         print(f"myocal fit {spec.name}: {len(ident.free)} free parameters, {len(ident.subjects)} subjects, "
               f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
-    # the report's plotting stack (0.4 s of matplotlib) loads while the starts are solved
+    # the report's plotting stack (matplotlib's import is a visible part of a small fit) loads while the
+    # starts are solved
     result = solve(ident, None, verbose=args.verbose,
                    meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
     from .reports.fit import write_failure, write_fit
 
     if not result.success:
-        path = write_failure(out, result)
+        path = write_failure(out, result, _command_line())
         print(f"myocal: FIT DID NOT CONVERGE: {result.status} after {result.iterations} iterations; "
               f"no result written (see {path}{_kept(out, path)})", file=sys.stderr)
         return 3
@@ -159,7 +161,7 @@ def _cmd_fit(args) -> int:
         profiles = profile_likelihood(result)
         print(f"profile likelihood: {len(profiles)} parameters, {sum(p.solves for p in profiles)} solves, "
               f"{time.perf_counter() - started:.1f} s", flush=True)
-    doc = write_fit(out, result, figures=args.figures)
+    doc = write_fit(out, result, figures=args.figures, command=_command_line())
     _print_warnings(w for w in doc["warnings"] if w not in printed)
     print(f"converged ({result.status}, {result.iterations} iterations, {result.wall_time_s:.2f} s): "
           f"RMS {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f}); wrote {out}/fit.json; open {out}/report.html")
@@ -179,7 +181,7 @@ def _cmd_cohort(args) -> int:
                         resume=args.resume, quiet=args.quiet, verbose=args.verbose)
     from .reports.cohort import write_report
 
-    write_report(out, result)
+    write_report(out, result, _command_line())
     from .isometric.subjects import DATA_WARNING_CODES
 
     pop = result.population
@@ -200,7 +202,7 @@ def _cmd_compare(args) -> int:
     from .reports.compare import DEFAULT_PROBLEMS, run_compare
 
     problems = args.problems or [str(Path("problems") / f"{n}.toml") for n in DEFAULT_PROBLEMS]
-    doc = run_compare(problems, args.subjects, Path(args.out), verbose=args.verbose)
+    doc = run_compare(problems, args.subjects, Path(args.out), verbose=args.verbose, command=_command_line())
     for name, r in doc["problems"].items():
         rms = f"RMS {r['rms_Nm']:.2f} N m" if r["success"] else "NOT CONVERGED"
         print(f"{name:18s} {r['status']:28s} {rms}")
@@ -291,7 +293,7 @@ def _cmd_loop(args) -> int:
                               spec.input_paths(args.subjects), "loop")
     _check_candidates(args.candidates)
     result = run_loop(spec, args.subjects, args.candidates, log=_quiet_log if args.quiet else print)
-    doc = write_loop(out, result)
+    doc = write_loop(out, result, _command_line())
     print(f"effects added: {', '.join(doc['effects_added']) or 'none'}; RMS {doc['baseline']['rms_Nm']:.2f} -> "
           f"{doc['final']['rms_Nm']:.2f} N m, held-out {doc['baseline']['heldout_rms_Nm']:.2f} -> "
           f"{doc['final']['heldout_rms_Nm']:.2f} N m; wrote {out}/loop.json; open {out}/report.html")
@@ -323,7 +325,7 @@ def _cmd_design(args) -> int:
     ident = resolve(spec, args.subjects)
     d = design(ident, fit, args.points, tasks)
     _print_warnings(d.warnings)
-    write_design(out, d, spec.path, fit.resolve(), [s.id for s in ident.subjects], inputs)
+    write_design(out, d, spec.path, fit.resolve(), [s.id for s in ident.subjects], inputs, _command_line())
     shrunk = [b / a for a, b in zip(d.ci95_halfwidth_today, d.ci95_halfwidth_with_design) if a > 0]
     print(f"design: {len(d.points)} postures of {d.candidates} candidates (D-optimal, greedy); predicted 95 % "
           f"half-widths shrink to {100 * float(np.median(shrunk)) if shrunk else float('nan'):.0f} % of today's "
@@ -423,6 +425,15 @@ def _cmd_stretch_fit(args) -> int:
     from .stretch.calibration import fit
     from .stretch.trials import load_trial
 
+    if args.old_effect is not None:
+        if args.element not in (None, args.old_effect):
+            raise InputError("--effect", f"--element {args.element} and --effect {args.old_effect} (its old name) "
+                                         "disagree; give --element only")
+        print(f"myocal: warning: stretch fit --effect is now --element (the titin-like element is part of the muscle "
+              f"model; --effect is myocal synth's loop effects); --effect goes in 0.4: use --element "
+              f"{args.old_effect}", file=sys.stderr)
+        args.element = args.old_effect
+
     out = check_output_folder(Path(args.out), list(args.trials) + ([args.start] if args.start else []), "stretch-fit")
     if len(set(map(str, args.trials))) != len(args.trials):
         raise InputError("--trials", "a trial is given twice")
@@ -431,16 +442,16 @@ def _cmd_stretch_fit(args) -> int:
     start = _stretch_start(args) if args.start else None
     trials = [load_trial(f, *_stimulation(args)) for f in args.trials]
     _print_warnings(w for t in trials for w in t.warnings)
-    model, info = fit(args.model, trials, effect=args.effect, max_iter=args.max_iter, verbose=args.verbose,
+    model, info = fit(args.model, trials, element=args.element, max_iter=args.max_iter, verbose=args.verbose,
                       step=args.step, free_names=args.free, start=start, max_wall_time_s=args.max_time)
     if start is not None:
         info["start_from"] = str(args.start)
     if not info["success"]:
-        path = write_failure(out, info, trials)
+        path = write_failure(out, info, trials, _command_line())
         print(f"myocal: STRETCH FIT DID NOT CONVERGE: {info['status']} after {info['iterations']} iterations; "
               f"no parameters written (see {path}{_kept(out, path)})", file=sys.stderr)
         return 3
-    doc = write_fit(out, model, info, trials)
+    doc = write_fit(out, model, info, trials, _command_line())
     _print_warnings(info.get("warnings") or [])
     pooled = doc["pooled_errors"]
     print(f"converged ({info['status']}, {info['iterations']} iterations, {info['wall_time_s']:.1f} s): pooled RMS "
@@ -453,17 +464,17 @@ def _cmd_stretch_fit(args) -> int:
 
 
 def _stretch_start(args):
-    """``stretch fit --start``: the start model from an earlier params.json (same model, or without the effect)."""
+    """``stretch fit --start``: the start model from an earlier params.json (same model, or without the element)."""
     from .reports.stretch import read_params
-    from .stretch.calibration import effect_start
+    from .stretch.calibration import element_start
 
     earlier = read_params(args.start)
-    if earlier.kind != args.model or earlier.effect not in (None, args.effect):
-        label = earlier.kind + (f" + {earlier.effect}" if earlier.effect else "")
-        wanted = args.model + (f" + {args.effect}" if args.effect else "")
+    if earlier.kind != args.model or earlier.element not in (None, args.element):
+        label = earlier.kind + (f" + {earlier.element}" if earlier.element else "")
+        wanted = args.model + (f" + {args.element}" if args.element else "")
         raise InputError(args.start, f"a {label} calibration cannot start a {wanted} one; expected the {wanted} "
-                                     f"model{' or the ' + args.model + ' model without ' + args.effect if args.effect else ''}")
-    return effect_start(earlier, args.effect) if earlier.effect != args.effect else earlier
+                                     f"model{' or the ' + args.model + ' model without ' + args.element if args.element else ''}")
+    return element_start(earlier, args.element) if earlier.element != args.element else earlier
 
 
 def _cmd_stretch_study(args) -> int:
@@ -474,9 +485,10 @@ def _cmd_stretch_study(args) -> int:
     calibration = [load_trial(f, *_stimulation(args)) for f in args.calibration]
     prediction = [load_trial(f, *_stimulation(args)) for f in args.prediction or []]
     _print_warnings(w for t in calibration + prediction for w in t.warnings)
-    models = tuple((registered()[label].family, registered()[label].effect) for label in args.models)
+    models = tuple((registered()[label].family, registered()[label].element) for label in args.models)
     doc = write_study(calibration, prediction, Path(args.out), models=models, max_iter=args.max_iter,
-                      verbose=args.verbose, reuse=args.reuse, starts=args.starts, max_wall_time_s=args.max_time)
+                      verbose=args.verbose, reuse=args.reuse, starts=args.starts, max_wall_time_s=args.max_time,
+                      command=_command_line())
     for label, m in doc["models"].items():
         if not m["converged"]:
             print(f"{label}: CALIBRATION DID NOT CONVERGE ({m['fit']['status']}); no predictions")
@@ -805,15 +817,17 @@ def _add_stretch(sub) -> None:
 
     models = registered()
     families = sorted({m.family for m in models.values()})
-    effects = {m.effect: m.description for m in models.values() if m.effect}
+    elements = {m.element: m.description for m in models.values() if m.element}
     p = sub.add_parser("stretch", help="stretch experiments: calibrate Hill or DM models on trials, predict others",
                        description="Constant-velocity stretch experiments (Herzog & Leonard 2002 format: "
                                    "time_s,length_change_mm,force_N).")
     ssub = p.add_subparsers(dest="stretch_command", metavar="ACTION", required=True)
     q = ssub.add_parser("fit", help="calibrate a model through the simulation of trials (Ipopt, direct collocation)")
     q.add_argument("--model", choices=families, required=True)
-    q.add_argument("--effect", choices=sorted(effects), default=None,
-                   help="declared history effect: " + "; ".join(f"{k}: {v}" for k, v in effects.items()))
+    q.add_argument("--element", choices=sorted(elements), default=None,
+                   help="an element added to the model: " + "; ".join(f"{k}: {v}" for k, v in elements.items()))
+    # 0.2's name of --element, which --effect of myocal synth (a loop effect) made ambiguous; goes in 0.4
+    q.add_argument("--effect", choices=sorted(elements), default=None, dest="old_effect", help=argparse.SUPPRESS)
     q.add_argument("--trials", nargs="+", required=True, metavar="FILE")
     q.add_argument("--out", required=True, help="output folder: params.json, report.md, trials.png")
     q.add_argument("--step", type=_step, default=STEP, help=f"integration step, s, 0.0001 to 0.1 (default {STEP})")
@@ -821,8 +835,8 @@ def _add_stretch(sub) -> None:
                    help="free parameters (default all of the model's; SEE slack is always free)")
     q.add_argument("--start", metavar="PARAMS.json",
                    help="start from an earlier calibration's params.json: of the same model, or of the model "
-                        "without --effect (the effect's parameters then at their table starts). From the model "
-                        "without the effect this is how the stretch study starts it: the nested model's optimum "
+                        "without --element (the element's parameters then at their table starts). From the model "
+                        "without the element this is how the stretch study starts it: the nested model's optimum "
                         "is the natural start of the larger one (bench/README.md has the iterations)")
     _add_stretch_fit_options(q)
     q.set_defaults(func=_cmd_stretch_fit)
@@ -831,13 +845,13 @@ def _add_stretch(sub) -> None:
     q.add_argument("--prediction", nargs="*", metavar="FILE", help="trials to predict with the parameters fixed")
     q.add_argument("--out", required=True, help="output folder: study.json, report.md, figures, one folder per model")
     q.add_argument("--models", nargs="+", choices=list(models), default=["hill", "dm", "hill+titin"],
-                   help="models of the study (default hill dm hill+titin; a model with an effect starts from the "
+                   help="models of the study (default hill dm hill+titin; a model with an element starts from the "
                         "optimum of the model without it when that is in the study, and from its default start too "
                         "if that fails or ends worse)")
     q.add_argument("--reuse", action="store_true",
                    help="take converged fits of the same model and calibration files from OUT/<model>/params.json")
     q.add_argument("--starts", type=_positive(int, 1000), default=None, metavar="N",
-                   help="seeded starts of each model without an effect (default: "
+                   help="seeded starts of each model without an element (default: "
                         + ", ".join(f"{k} {v}" for k, v in STUDY_STARTS.items()) + "; start 0 is the table's): "
                         "the best converged one is the model, the report gives the spread of all")
     _add_stretch_fit_options(q, STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, "start")
@@ -1071,8 +1085,7 @@ def run() -> None:
     """The ``myocal`` command: :func:`main`, then exit without tearing the interpreter down.
 
     Everything is written and closed when main returns; what is left is freeing CasADi's expression
-    graphs node by node (0.1 s after the shipped fit, 3 s after a 256-subject one), which no one waits
-    for.  Under a profiler or a tracer (coverage), which write their results at exit, it exits
+    graphs node by node (seconds after a large fit), which no one waits for.  Under a profiler or a tracer (coverage), which write their results at exit, it exits
     normally.  Library callers use :func:`main`, which returns.  The
     command keeps freed memory in its heap (:func:`myocal.numerics.memory.keep_freed_memory`: no page
     faults for MUMPS's work arrays, which it allocates afresh for every factorisation)."""

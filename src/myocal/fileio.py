@@ -8,6 +8,7 @@ import json
 import os
 import re
 import shutil
+import sys
 import tempfile
 import tomllib
 from contextlib import contextmanager
@@ -264,7 +265,6 @@ def acquire_output_lock(out) -> bool:
     holds it.  A lock of a live run (on this host, or any run on another host) is an
     :class:`~myocal.errors.InputError` naming its owner; a stale one is taken over."""
     import socket
-    import sys
     import time
 
     from .errors import InputError
@@ -466,3 +466,11 @@ def commit_item(folder: Path, name: str) -> None:
         doc = {"kind": "unknown", "complete": []}
     complete = [c for c in doc.get("complete", []) if c != name] + [name]
     atomic_write_text(folder / MARKER, _marker(doc.get("kind", "unknown"), complete))
+
+
+def process_command() -> str:
+    """The command line a result records when its writer is given none: this process's own
+    (``python script.py ...`` for a script that calls the writers; the command line passes its own)."""
+    program = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python"
+    return " ".join([program, *sys.argv[1:]])
+

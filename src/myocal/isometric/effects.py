@@ -42,6 +42,9 @@ class Effect:
     """Base class: every hook is the identity."""
 
     name = "effect"
+    #: a typical size in human data, parameter name -> value, for planting the effect in generated data
+    #: (``myocal synth --effect NAME=M`` plants M times it; parameters not listed plant their neutral value)
+    typical: dict = {}
     #: what the effect predicts in the residual (its sensitivity), for reports
     predicts = ""
     #: why some of its directions may be aliased with free muscle parameters, and what would separate them
@@ -77,6 +80,36 @@ class Effect:
         return 0
 
 
+#: The candidate effects of the residual loop, by name, in the order they were registered
+#: (:func:`register_effect`).
+CANDIDATES: dict[str, type[Effect]] = {}
+
+
+def register_effect(cls: type[Effect]) -> type[Effect]:
+    """Make ``cls`` a candidate effect of the loop, of ``myocal synth --effect`` and of every result file
+    (a class decorator, like :func:`myocal.muscle.model.register` for muscle models).
+
+    ``cls`` subclasses :class:`Effect` with a new ``name`` and a ``typical`` size: parameter name ->
+    value for planting it in generated data (parameters not listed plant their neutral value).  An
+    effect declared anywhere (a user's module, a test file) is then a candidate like the shipped ones.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Effect)):
+        raise TypeError(f"{cls!r} is not a subclass of myocal.isometric.effects.Effect")
+    name = cls.__dict__.get("name")
+    if not isinstance(name, str) or not name.isidentifier() or name == Effect.name:
+        raise ValueError(f"{cls.__name__} needs a name of its own (an identifier, as in files and on the command "
+                         f"line), not {name!r}")
+    existing = CANDIDATES.get(name)
+    if existing is not None and existing is not cls:
+        raise ValueError(f"an effect named {name!r} is already registered "
+                         f"({existing.__module__}.{existing.__qualname__})")
+    if not isinstance(cls.typical, dict) or not all(isinstance(k, str) and isinstance(v, (int, float))
+                                                    for k, v in cls.typical.items()):
+        raise ValueError(f"{cls.__name__}.typical must map parameter names to typical values")
+    CANDIDATES[name] = cls
+    return cls
+
+
 @dataclass
 class Context:
     """Where a hook is evaluated: the subject, task, muscle and its role."""
@@ -89,6 +122,7 @@ class Context:
     q: object = None  #: true joint angles of the point (CasADi, rad)
 
 
+@register_effect
 class PassiveJointMoment(Effect):
     """``passive_joint_moment``: passive elastic joint moments that grow at the ends of the range.
 
@@ -102,6 +136,8 @@ class PassiveJointMoment(Effect):
     """
 
     name = "passive_joint_moment"
+    typical = {"hip_low_end_Nm": 25.0, "hip_high_end_Nm": 25.0, "knee_low_end_Nm": 8.0, "knee_high_end_Nm": 15.0,
+               "ankle_low_end_Nm": 10.0, "ankle_high_end_Nm": 15.0, "stiffness_per_rad": 6.0}
     predicts = "residual growing exponentially towards the ends of a joint's range, of opposite sign at the two ends"
 
     def parameters(self, leg):
@@ -121,6 +157,7 @@ class PassiveJointMoment(Effect):
         return ctx.task.direction * flexion
 
 
+@register_effect
 class AngleOffset(Effect):
     """``angle_offset``: a constant offset between measured and true joint angle, per joint.
 
@@ -133,6 +170,7 @@ class AngleOffset(Effect):
     """
 
     name = "angle_offset"
+    typical = {"hip_offset_rad": 6 * DEG, "knee_offset_rad": -6 * DEG, "ankle_offset_rad": 5 * DEG}
     predicts = "residual proportional to the slope of the moment-angle curve: of opposite sign on its two flanks"
     aliasing_hint = ("with constant moment arms an angle offset common to all subjects shifts every muscle-tendon "
                      "length crossing the joint, exactly as a change of those muscles' SEE slack lengths does; fix "
@@ -147,6 +185,7 @@ class AngleOffset(Effect):
         return q + ca.vertcat(*[theta[f"{j}_offset_rad"] for j in JOINTS])
 
 
+@register_effect
 class Coactivation(Effect):
     """``coactivation``: antagonists partly active during a maximal effort.
 
@@ -158,6 +197,8 @@ class Coactivation(Effect):
     """
 
     name = "coactivation"
+    typical = {"hip_antagonist_activation": 0.12, "knee_antagonist_activation": 0.15,
+               "ankle_antagonist_activation": 0.12}
     predicts = "moments below the model where the antagonists are strong, depending also on the other joint"
 
     def parameters(self, leg):
@@ -172,6 +213,7 @@ class Coactivation(Effect):
         return theta[f"{JOINTS[ctx.task.joint_index]}_antagonist_activation"]
 
 
+@register_effect
 class OptimalLengthScale(Effect):
     """``optimal_length_scale``: effective optimal CE length differing from morphology.
 
@@ -182,6 +224,7 @@ class OptimalLengthScale(Effect):
     """
 
     name = "optimal_length_scale"
+    typical = {"soleus_scale": 1.5, "gastrocnemius_scale": 1.4, "vasti_scale": 0.85}
     predicts = "moment-angle curves wider or narrower than the model, shifted for the muscles concerned"
 
     def parameters(self, leg):
@@ -193,6 +236,7 @@ class OptimalLengthScale(Effect):
         return p
 
 
+@register_effect
 class MomentArmVariation(Effect):
     """``moment_arm_variation``: moment arms that change with joint angle.
 
@@ -204,6 +248,8 @@ class MomentArmVariation(Effect):
     """
 
     name = "moment_arm_variation"
+    typical = {"hip_relative_slope_per_rad": -0.3, "knee_relative_slope_per_rad": 0.35,
+               "ankle_relative_slope_per_rad": 0.3}
     predicts = "residual that grows linearly with the distance from mid-range, and curves shifted"
 
     def parameters(self, leg):
@@ -216,6 +262,7 @@ class MomentArmVariation(Effect):
         return length, r0 * (1 + c * (q - mid))
 
 
+@register_effect
 class ActivationDeficit(Effect):
     """``activation_deficit``: incomplete voluntary activation, possibly depending on joint angle.
 
@@ -226,6 +273,7 @@ class ActivationDeficit(Effect):
     """
 
     name = "activation_deficit"
+    typical = {"hip_deficit": 0.08, "knee_deficit": 0.12, "ankle_deficit": 0.06, "knee_deficit_slope_per_rad": -0.1}
     predicts = "moments below the model by a fraction that is constant or changes linearly along the range"
 
     def parameters(self, leg):
@@ -243,6 +291,7 @@ class ActivationDeficit(Effect):
         return a * (1 - theta[f"{j}_deficit"] - theta[f"{j}_deficit_slope_per_rad"] * (ctx.q[ctx.task.joint_index] - mid))
 
 
+@register_effect
 class MuscleStrength(Effect):
     """``muscle_strength``: the distribution of strength over the muscles differs from morphology.
 
@@ -260,6 +309,7 @@ class MuscleStrength(Effect):
     """
 
     name = "muscle_strength"
+    typical = {"fmax_scale[glutei]": 1.4, "fmax_scale[hamstrings]": 0.75}
     predicts = "the tasks a muscle serves too strong or too weak by that muscle's share of their moment"
     aliasing_hint = ("a factor common to every muscle's Fmax is each subject's strength scale; only the ratios "
                      "between muscles (relative to the reference muscle) are identifiable")
@@ -283,35 +333,11 @@ class MuscleStrength(Effect):
         return p
 
 
-#: The candidate effects of the residual loop, by name (add a class above and list it here).
-CANDIDATES: dict[str, type[Effect]] = {cls.name: cls for cls in (
-    PassiveJointMoment, AngleOffset, Coactivation, OptimalLengthScale, MomentArmVariation, ActivationDeficit,
-    MuscleStrength)}
-
-
 def make_effect(name: str) -> Effect:
     try:
         return CANDIDATES[name]()
     except KeyError:
         raise KeyError(f"unknown effect {name!r}; expected one of {', '.join(CANDIDATES)}") from None
-
-
-#: Magnitudes an effect typically has in human data, for planting it in generated data
-#: (``myocal synth --effect NAME --magnitude M`` multiplies these by M).
-TYPICAL = {
-    "passive_joint_moment": {"hip_low_end_Nm": 25.0, "hip_high_end_Nm": 25.0, "knee_low_end_Nm": 8.0,
-                             "knee_high_end_Nm": 15.0, "ankle_low_end_Nm": 10.0, "ankle_high_end_Nm": 15.0,
-                             "stiffness_per_rad": 6.0},
-    "angle_offset": {"hip_offset_rad": 6 * DEG, "knee_offset_rad": -6 * DEG, "ankle_offset_rad": 5 * DEG},
-    "coactivation": {"hip_antagonist_activation": 0.12, "knee_antagonist_activation": 0.15,
-                     "ankle_antagonist_activation": 0.12},
-    "optimal_length_scale": {"soleus_scale": 1.5, "gastrocnemius_scale": 1.4, "vasti_scale": 0.85},
-    "moment_arm_variation": {"hip_relative_slope_per_rad": -0.3, "knee_relative_slope_per_rad": 0.35,
-                             "ankle_relative_slope_per_rad": 0.3},
-    "activation_deficit": {"hip_deficit": 0.08, "knee_deficit": 0.12, "ankle_deficit": 0.06,
-                           "knee_deficit_slope_per_rad": -0.1},
-    "muscle_strength": {"fmax_scale[glutei]": 1.4, "fmax_scale[hamstrings]": 0.75},
-}
 
 
 def planted_values(name: str, magnitude: float, leg, strict: bool = False) -> dict:
@@ -321,7 +347,7 @@ def planted_values(name: str, magnitude: float, leg, strict: bool = False) -> di
     effect = make_effect(name)
     values = {}
     for p in effect.parameters(leg):
-        typical = TYPICAL[name].get(p.name, p.neutral)
+        typical = effect.typical.get(p.name, p.neutral)
         v = typical if not p.score else p.neutral + magnitude * (typical - p.neutral)
         if strict and not p.lower <= v <= p.upper:
             raise ValueError(f"puts {p.name} at {v:g}, outside its range {p.lower:g}..{p.upper:g} {p.unit}")

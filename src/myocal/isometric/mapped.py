@@ -22,7 +22,7 @@ the expanded NLP: their shared and per-subject parameters are among each subject
 their hooks see the whole fit's joint ranges (``Identification.ranges``) and no subject (a hook's
 expressions must be every subject's, through its data).  The build is one template per design plus
 index arithmetic, where one expanded graph of every (point, muscle) pair grew faster than the
-subjects (88.8 s to build 1 000 subjects, 0.21 s for 4).  Mathematically the same NLP as the
+subjects (bench/README.md has the times).  Mathematically the same NLP as the
 expanded one (tested to rounding: ``tests/test_mapped.py``); used from :data:`MAPPED_MIN_SUBJECTS`
 subjects on.
 """

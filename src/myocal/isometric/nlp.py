@@ -60,7 +60,7 @@ def _solver(ident: Identification, asm: Assembly, options: dict):
         # derivatives formed once from its structure; a limited-memory one takes no Hessian
         derivatives = asm.derivatives.for_solver(options)
         # no gradient of the Lagrangian in x and p: it serves only lam_p, which nothing here reads, and its
-        # reverse sweep over the whole graph was most of the solver's creation (1.5 s of 1.7 s at 64 subjects)
+        # reverse sweep over the whole graph was most of the solver's creation (bench/README.md)
         asm.solvers[key] = ca.nlpsol("identification", "ipopt", asm.nlp,
                                      {"ipopt": options, "print_time": False, "no_nlp_grad": True,
                                       "calc_lam_p": False, **derivatives})

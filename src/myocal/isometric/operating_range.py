@@ -29,8 +29,7 @@ branch and one between them on which a perturbation of the fibre grows; the forw
 stable roots the forward solver takes one; where the NLP's optimum holds a pair on the other, the fit
 moves it onto the forward solver's (:func:`myocal.isometric.solve._onto_forward_branch`).  A
 margin (``dg/dLce <= -0.01`` or ``-0.1`` Fmax/Lceopt for active pairs) was tried and left out: the
-shipped fit's optimum has slopes of -0.47 Fmax/Lceopt or steeper anyway, but the margin led its starts
-to worse optima (cost 1.25 instead of 0.817).
+shipped fit's optimum has slopes well below it anyway, but the margin led its starts to worse optima.
 
 Each bound may be ``"none"`` (the extrapolating fit of earlier versions, whose results then carry the
 ``fiber_length_outside_range`` warnings).  Physics-free numerics: the bounds on the NLP's

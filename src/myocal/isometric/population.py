@@ -31,16 +31,8 @@ from pathlib import Path
 from ..body.parameter_sets import BUILTIN_PARAMETER_SETS
 from ..errors import InputError
 from ..fileio import read_user_toml
-from ..muscle import hill
-from .problem import FREE_PARAMETER_NAMES, STRENGTH_SCALE, is_positive, line_of
+from .problem import FREE_PARAMETER_NAMES, STRENGTH_SCALE, is_positive, line_of, physical_limits
 
-#: the strength scales a population may have: beyond 3 x the published Fmax no human muscle
-STRENGTH_LIMITS = (0.05, 3.0)
-
-
-def physical_limits(name: str) -> tuple[float, float] | None:
-    """The range a parameter's values (mean and every draw) must stay in."""
-    return STRENGTH_LIMITS if name == STRENGTH_SCALE else hill.MODEL.parameter(name).limits
 
 #: the population ``myocal synth --n-subjects N`` draws from without ``--population``
 DEFAULT_POPULATION = Path(__file__).parent / "data" / "default_population.toml"

@@ -96,6 +96,17 @@ from ..numerics.ipopt import ipopt_option_error
 from .operating_range import OperatingRange
 
 STRENGTH_SCALE = "strength_scale"
+#: the values a strength scale (one factor on every Fmax of a subject, relative to the parameter set's
+#: morphology) may take, in bounds, priors and populations alike: adults' strength relative to a
+#: morphological model spans about 0.3..2, so beyond these only a slip is refused (a percentage for a
+#: factor: 100; a scale of 0 is no muscle)
+STRENGTH_SCALE_LIMITS = (0.05, 5.0)
+
+
+def physical_limits(name: str) -> tuple[float, float] | None:
+    """The physical range of a free parameter's values (None: any), the strength scale's included."""
+    return STRENGTH_SCALE_LIMITS if name == STRENGTH_SCALE else hill.MODEL.parameter(name).limits
+
 FREE_PARAMETER_NAMES = HILL_PARAMETERS + (STRENGTH_SCALE,)
 WEIGHTINGS = ("task_peak", "none", "noise")  # "noise": implied by a declared noise
 SHARINGS = ("shared", "per_subject", "personal")

@@ -14,8 +14,7 @@ import numpy as np
 from ..body.leg import Leg
 from ..body.parameter_sets import parameter_set
 from ..errors import InputError
-from ..muscle import hill
-from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, validate_against_leg
+from .problem import STRENGTH_SCALE, ProblemSpec, is_positive, line_of, physical_limits, validate_against_leg
 from .subjects import Subject, load_subjects
 
 
@@ -157,7 +156,7 @@ def _bounds(spec: ProblemSpec, text: str, p, muscle, nominal: float) -> tuple[fl
                                     "value makes Ipopt's steps and tolerances meaningless for it (give a scale within "
                                     "1e-3..1e3 x the value, or leave it out: the start value)",
                          line=line_of(text, "scale", f"parameters.{p.name}") or line_of(text, p.name))
-    limits = (0.0, 100.0) if p.name == STRENGTH_SCALE else hill.MODEL.parameter(p.name).limits
+    limits = physical_limits(p.name)
     if limits is not None and (lower < limits[0] or upper > limits[1]):
         raise InputError(spec.path, f"{where}: bounds {lower:g}..{upper:g} reach outside the physical range "
                                     f"{limits[0]:g}..{limits[1]:g} of {p.name}", line=line_of(text, p.name))
@@ -193,7 +192,7 @@ def _prior(spec: ProblemSpec, text: str, p, muscle, start: float, published: Leg
     if not sd > 0:
         raise InputError(spec.path, f"{where}: the prior mean is 0, so a relative prior SD is 0 too; give an absolute "
                                     "sd", line=line)
-    limits = (0.0, 100.0) if p.name == STRENGTH_SCALE else hill.MODEL.parameter(p.name).limits
+    limits = physical_limits(p.name)
     if (is_positive(p.name) and mean <= 0) or (limits is not None and not limits[0] <= mean <= limits[1]):
         raise InputError(spec.path, f"{where}: prior mean {mean:g} lies outside the physical range of {p.name}"
                                     + (f" ({limits[0]:g}..{limits[1]:g})" if limits else " (it must be positive)"),

@@ -20,6 +20,7 @@ from ..body.leg import Leg, Task
 from ..errors import ConvergenceError, InputError
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
+from ..numerics.ipopt import ipopt_defaults
 from ..numerics.parallel import parallel_map
 from ..numerics.progress import progress
 from . import operating_range
@@ -32,11 +33,6 @@ from .nlp import _solver, compiled, equilibrium_start
 from .resolution import FreeParameter, Identification
 
 
-#: Ipopt options unless the problem says otherwise.
-#: MUMPS with the QAMD ordering, which sets dense rows and columns (the shared parameters) aside: the
-#: same iterates on the shipped fit, half the solve time at 256 subjects (11.7 s against 19.6 s)
-DEFAULT_IPOPT = {"tol": 1e-10, "max_iter": 1000, "print_level": 5, "sb": "yes", "print_frequency_iter": 1,
-                 "mumps_pivot_order": 6}
 
 
 @dataclass
@@ -216,7 +212,7 @@ OBJECTIVE_REFERENCE_POINTS = 2000
 
 
 def _ipopt_options(ident: Identification, ipopt_options, verbose: bool, warm: bool) -> dict:
-    options = dict(DEFAULT_IPOPT)
+    options = ipopt_defaults("isometric")
     points = sum(len(s.data) for s in ident.subjects)
     if points > OBJECTIVE_REFERENCE_POINTS:
         options["obj_scaling_factor"] = OBJECTIVE_REFERENCE_POINTS / points

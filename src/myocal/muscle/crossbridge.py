@@ -31,7 +31,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .model import MuscleModel, Parameter, State, parameter_class, register
+from . import elastic
+from .model import MuscleModel, Parameter, State, parameter_class, register, state_function
 
 #: Guard of the closure where (almost) no bridges are attached.  A vanishing population has
 #: no defined mean or spread (``p = Q1/Q0``, ``q^2 = Q2/Q0 - p^2`` become 0/0), and
@@ -210,7 +211,7 @@ def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
     with ``F_m = Fmax Q1 / Q1,iso`` (``Q1,iso`` = Huxley's ``f1 / (2 (f1 + g1))``; the
     Gaussian closure's own isometric Q1 lies ~5 % above it, so the isometric force at
     optimal length is ~1.05 Fmax), the tendon ``F_t = Fmax (0.01 x + x^2 / (kappa lt0)^2)``
-    for ``x = lt - lt0 > 0`` and the PEE ``Fmax kPEE (lm/lm0 - PEEslack)^2``.  The force
+    for ``x = lt - lt0 > 0`` (:func:`myocal.muscle.elastic.series_elastic_force`) and the PEE ``Fmax kPEE (lm/lm0 - PEEslack)^2``.  The force
     balance is algebraic (a DAE of index 1), like the Hill model's.  Returns the residual
     (5 x 1) and the muscle--tendon force (N).
     """
@@ -224,9 +225,9 @@ def dm_state_equation(x, xdot, stimulation, p, muscle_tendon_length):
     phi = guarded_phi_integrals(Q0, Q1, Q2, P["f1"], P["g1"], P["g2"], P["g3"])
     K = P["sarcomere_length"] / (2 * lm0 * P["attachment_range"])
     u = -K * xdot[4]
-    slack = P["tendon_slack_length"]
-    xt = muscle_tendon_length - fiber_length - slack
-    Ft = fmax * (0.01 * xt + ca.fmax(xt, 0) ** 2 / (P["tendon_strain_at_max_force"] * slack) ** 2)
+    # the Hill model's SEE (gait2dc's quadratic spring with its small linear term)
+    Ft = fmax * elastic.series_elastic_force(muscle_tendon_length - fiber_length, P["tendon_slack_length"],
+                                             P["tendon_strain_at_max_force"])
     Fpee = fmax * P["pee_stiffness"] * ca.fmax(fiber_length / lm0 - P["pee_slack_length"], 0) ** 2
     Fm = fmax * Q1 / q1_iso
     # the same small fibre damping as the Hill model's (b = 0.001 Fmax per lm0/s, gait2d):
@@ -246,13 +247,7 @@ def dm_function(name="dm_muscle") -> ca.Function:
     Inputs ``x`` (5: c, Q0, Q1, Q2, lm in m), ``xdot`` (5), ``u`` (stimulation 0..1), ``p``
     (:data:`DM_PARAMETERS`), ``lm`` (muscle--tendon length, m); outputs ``f`` (5) and ``force`` (N).
     """
-    x = ca.SX.sym("x", 5)
-    xdot = ca.SX.sym("xdot", 5)
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", len(DM_PARAMETERS))
-    lm = ca.SX.sym("lm")
-    f, force = dm_state_equation(x, xdot, u, p, lm)
-    return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+    return state_function(name, 5, len(DM_PARAMETERS), dm_state_equation)
 
 
 #: Zahalak's distribution-moment model in series with an elastic tendon, as a registered record.

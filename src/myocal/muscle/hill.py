@@ -22,6 +22,7 @@ import casadi as ca
 from . import activation, elastic, force_length, force_velocity, pennation
 from .force_length import ForceLengthShape
 from .model import MuscleModel, Parameter, State, parameter_class, register
+from .model import state_function as model_function
 
 
 _LCEOPT = "1 (Lceopt)"
@@ -141,14 +142,8 @@ def state_function(shape=ForceLengthShape.GAUSSIAN, parallel_elastic=True,
     (1: excitation), ``p`` (:data:`HILL_PARAMETERS`), ``lm`` (muscle--tendon
     length, m).  Outputs ``f`` (2: residuals, 1/s and Fmax) and ``force`` (N).
     """
-    x = ca.SX.sym("x", 2)
-    xdot = ca.SX.sym("xdot", 2)
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", N_HILL_PARAMETERS)
-    lm = ca.SX.sym("lm")
-    f, force = state_equation(x, xdot, u, p, lm, shape, parallel_elastic, linear_stiffness)
-    return ca.Function(name, [x, xdot, u, p, lm], [f, force],
-                       ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+    return model_function(name, 2, N_HILL_PARAMETERS, lambda x, xdot, u, p, lm: state_equation(
+        x, xdot, u, p, lm, shape, parallel_elastic, linear_stiffness))
 
 
 def isometric_function(shape=ForceLengthShape.GAUSSIAN, parallel_elastic=True,

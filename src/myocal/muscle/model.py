@@ -20,6 +20,7 @@ Physics only: nothing here solves, reads a file or prints.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, make_dataclass
 from typing import Callable
 
@@ -86,7 +87,9 @@ class MuscleModel:
 
     name: str  #: registry key, e.g. ``hill``, ``hill+titin``, ``dm``
     family: str  #: the base model as named in files and on the command line (``hill``, ``dm``)
-    effect: str | None  #: declared history effect on top of the family (``titin``), or None
+    #: an element added to the family's model (``titin``: a titin-like parallel element, whose engagement on
+    #: activation gives the history effect of stretch), or None; named ``effect`` before 0.3
+    element: str | None
     description: str
     parameters: tuple[Parameter, ...]
     states: tuple[State, ...]
@@ -95,6 +98,13 @@ class MuscleModel:
     #: rest (None: no such rows).  An optimiser, whose iterates are not trajectories, is held to them where
     #: the equations lose their meaning outside (the DM closure at a negative variance)
     state_inequalities: Callable | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def effect(self) -> str | None:
+        """The 0.2 name of :attr:`element` (kept for one release; it goes in 0.4)."""
+        warnings.warn("MuscleModel.effect is now MuscleModel.element (0.3); the old name goes in 0.4",
+                      DeprecationWarning, stacklevel=2)
+        return self.element
 
     def __post_init__(self):
         names = self.parameter_names
@@ -181,18 +191,26 @@ class MuscleModel:
 _FUNCTIONS: dict[int, tuple[MuscleModel, ca.Function]] = {}
 
 
+def state_function(name: str, n_states: int, n_parameters: int, equation) -> ca.Function:
+    """``equation(x, xdot, u, p, lm) -> (f, force)`` as the named ``ca.Function`` with the one signature
+    every muscle model shares: inputs ``x``, ``xdot`` (``n_states`` each), ``u`` (1), ``p``
+    (``n_parameters``), ``lm`` (1, m); outputs ``f`` (one row per state) and ``force`` (1, N).  The
+    simulation, the calibrations and the C export all take this form (SX, so it can be expanded and
+    code-generated)."""
+    x, xdot = ca.SX.sym("x", n_states), ca.SX.sym("xdot", n_states)
+    u, p, lm = ca.SX.sym("u"), ca.SX.sym("p", n_parameters), ca.SX.sym("lm")
+    f, force = equation(x, xdot, u, p, lm)
+    if f.shape != (n_states, 1) or force.shape != (1, 1):
+        raise ValueError(f"{name}: the state equation must return f with one row per state ({n_states}) and a "
+                         f"scalar force; got {f.shape} and {force.shape}")
+    return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+
+
 def _function(model: MuscleModel) -> ca.Function:
     cached = _FUNCTIONS.get(id(model))
     if cached is None or cached[0] is not model:
-        n, n_p = model.n_states, len(model.parameters)
-        x, xdot = ca.SX.sym("x", n), ca.SX.sym("xdot", n)
-        u, p, lm = ca.SX.sym("u"), ca.SX.sym("p", n_p), ca.SX.sym("lm")
-        f, force = model.state_equation(x, xdot, u, p, lm)
-        if f.shape != (n, 1) or force.shape != (1, 1):
-            raise ValueError(f"{model.name}: the state equation must return f with one row per state ({n}) and a "
-                             f"scalar force; got {f.shape} and {force.shape}")
-        cached = (model, ca.Function(f"{model.name.replace('+', '_')}_muscle", [x, xdot, u, p, lm], [f, force],
-                                     ["x", "xdot", "u", "p", "lm"], ["f", "force"]))
+        cached = (model, state_function(f"{model.name.replace('+', '_')}_muscle", model.n_states,
+                                        len(model.parameters), model.state_equation))
         _FUNCTIONS[id(model)] = cached
     return cached[1]
 
@@ -206,10 +224,10 @@ def register(model: MuscleModel) -> MuscleModel:
     if existing is not None and existing is not model:
         raise ValueError(f"a muscle model named {model.name!r} is already registered")
     for other in _REGISTRY.values():
-        if other is not model and (other.family, other.effect) == (model.family, model.effect):
+        if other is not model and (other.family, other.element) == (model.family, model.element):
             raise ValueError(f"{other.name!r} is already the {model.family} model"
-                             + (f" with effect {model.effect!r}" if model.effect else "")
-                             + "; files name a model by family and effect, so each pair must be unique")
+                             + (f" with element {model.element!r}" if model.element else "")
+                             + "; files name a model by family and element, so each pair must be unique")
     model.function()  # checks the state equation's shape now, not in a user's first simulation
     _REGISTRY[model.name] = model
     return model
@@ -226,17 +244,17 @@ def registered() -> dict[str, MuscleModel]:
     return dict(_REGISTRY)
 
 
-def model_for(family: str, effect: str | None = None) -> MuscleModel:
-    """The registered model of ``family`` with the declared history ``effect`` (or without)."""
+def model_for(family: str, element: str | None = None) -> MuscleModel:
+    """The registered model of ``family`` with the declared history ``element`` (or without)."""
     for m in _REGISTRY.values():
-        if m.family == family and m.effect == effect:
+        if m.family == family and m.element == element:
             return m
     families = sorted({m.family for m in _REGISTRY.values()})
     if family not in families:
         raise KeyError(f"unknown model {family!r}; expected one of {', '.join(families)}")
-    effects = sorted(m.effect for m in _REGISTRY.values() if m.family == family and m.effect)
-    raise KeyError(f"effect {effect!r} is not defined for the {family} model"
-                   + (f"; it has {', '.join(effects)}" if effects else ""))
+    elements = sorted(m.element for m in _REGISTRY.values() if m.family == family and m.element)
+    raise KeyError(f"element {element!r} is not defined for the {family} model"
+                   + (f"; it has {', '.join(elements)}" if elements else ""))
 
 
 def parameter_class(name: str, parameters: tuple[Parameter, ...], module: str, doc: str = ""):

@@ -30,7 +30,7 @@ from __future__ import annotations
 import casadi as ca
 
 from . import hill, pennation
-from .model import MuscleModel, Parameter, State, register
+from .model import MuscleModel, Parameter, State, register, state_function
 
 #: parameters appended to the Hill model's by this element (no physical default: fitted)
 PARAMETERS = (
@@ -77,13 +77,8 @@ def hill_titin_state_equation(x, xdot, u, p, muscle_tendon_length, shape):
 
 def hill_titin_function(shape=hill.ForceLengthShape.GAUSSIAN, name="hill_titin_muscle") -> ca.Function:
     """:func:`hill_titin_state_equation` as a ``ca.Function`` ``(x, xdot, u, p, lm) -> (f, force)``."""
-    x = ca.SX.sym("x", 3)
-    xdot = ca.SX.sym("xdot", 3)
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", hill.N_HILL_PARAMETERS + len(TITIN_PARAMETERS))
-    lm = ca.SX.sym("lm")
-    f, force = hill_titin_state_equation(x, xdot, u, p, lm, shape)
-    return ca.Function(name, [x, xdot, u, p, lm], [f, force], ["x", "xdot", "u", "p", "lm"], ["f", "force"])
+    return state_function(name, 3, hill.N_HILL_PARAMETERS + len(TITIN_PARAMETERS),
+                          lambda x, xdot, u, p, lm: hill_titin_state_equation(x, xdot, u, p, lm, shape))
 
 
 #: The Hill model with the titin-like element: a declared history effect of the Hill family.

@@ -95,13 +95,55 @@ def ipopt_option_error(options: dict) -> str | None:
         if loosest is not None and isinstance(value, (int, float)) and value > loosest:
             return (f"{key} = {value!r}: a tolerance this loose lets Ipopt stop near its start and call it solved; "
                     f"at most {loosest:g} gives an optimum (Ipopt's default is "
-                    f"{_DEFAULTS.get(key, 'smaller')})")
+                    f"{IPOPT_OWN_DEFAULTS.get(key, 'smaller')})")
     return None
 
 
-_DEFAULTS = {"tol": 1e-8, "acceptable_tol": 1e-6, "constr_viol_tol": 1e-4, "acceptable_constr_viol_tol": 1e-2,
+#: Ipopt's own defaults of the tolerances above (for the refusal's message)
+IPOPT_OWN_DEFAULTS = {"tol": 1e-8, "acceptable_tol": 1e-6, "constr_viol_tol": 1e-4, "acceptable_constr_viol_tol": 1e-2,
              "compl_inf_tol": 1e-4, "acceptable_compl_inf_tol": 1e-2, "dual_inf_tol": 1.0,
              "acceptable_dual_inf_tol": 1e10}
+
+
+#: Ipopt's options for every NLP myocal solves, unless a problem file (``[ipopt]``), the command line
+#: (``--ipopt``) or the caller says otherwise: one table, each row on top of ``"all"``, a row
+#: ``"KIND:FAMILY"`` on top of ``"KIND"`` (:func:`ipopt_defaults`).  Why each setting differs from
+#: Ipopt's own is said here; what it was measured to do is in bench/README.md.
+IPOPT_DEFAULTS = {
+    # MUMPS with the QAMD ordering, which sets dense rows and columns aside: the fitted parameters
+    # couple every data point (isometric) or collocation step (stretch), and the default ordering spends
+    # most of a factorisation on them; no banner
+    "all": {"sb": "yes", "mumps_pivot_order": 6},
+    # the isometric identification: its distinct local optima differ by percent in cost, and the
+    # uncertainty analysis, profiles and score tests differentiate at the optimum, so converge tightly;
+    # Ipopt's table every iteration when verbose (the solver sets print_level 0 otherwise)
+    "isometric": {"tol": 1e-10, "max_iter": 1000, "print_level": 5, "print_frequency_iter": 1},
+    # stretch calibrations: Ipopt's tolerance, or its acceptable level (KKT error 1e-5, the objective
+    # changing by less than 1e-6 relative over 10 iterations), since the objective is a mean squared error
+    # whose last digits the recorded trials cannot tell apart; the adaptive barrier, and starts kept close
+    # to their bounds (a start on the simulator's trajectory is already feasible)
+    "stretch": {"tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10, "acceptable_obj_change_tol": 1e-6,
+                "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6},
+    # the Hill family's stretch calibrations: the watchdog (a tentative full step) after 3 shortened
+    # line-search steps instead of 10: in the flat valley near the optimum the filter rejects the full
+    # Newton step again and again, and the watchdog's step is what gets through.  DM keeps Ipopt's
+    # default (its line search rarely shortens a step, and it took more iterations with the option)
+    "stretch:hill": {"watchdog_shortened_iter_trigger": 3},
+}
+
+
+def ipopt_defaults(kind: str) -> dict:
+    """The options of :data:`IPOPT_DEFAULTS` for ``kind`` (``isometric``, ``stretch``, ``stretch:hill``, ...):
+    a fresh dict of ``"all"``, updated by ``kind``'s parent row and its own (rows that do not exist add
+    nothing, so every model family of a kind has options)."""
+    options = dict(IPOPT_DEFAULTS["all"])
+    parts = kind.split(":")
+    if parts[0] not in IPOPT_DEFAULTS:
+        raise KeyError(f"no Ipopt defaults for {kind!r}; expected one of "
+                       f"{', '.join(k for k in IPOPT_DEFAULTS if k != 'all' and ':' not in k)}")
+    for k in range(1, len(parts) + 1):
+        options.update(IPOPT_DEFAULTS.get(":".join(parts[:k]), {}))
+    return options
 
 
 @functools.cache
@@ -129,4 +171,4 @@ def single_threaded_blas() -> bool:
     return True
 
 
-__all__ = ["ipopt_option_error", "single_threaded_blas"]
+__all__ = ["IPOPT_DEFAULTS", "ipopt_defaults", "ipopt_option_error", "single_threaded_blas"]

@@ -3,19 +3,15 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
-from ..fileio import atomic_path
-from .html import Summary, Table
+from ..fileio import atomic_path, process_command
+from .html import Summary
 from .html import write_report as write_pages
-
-
-def _fmt(v, spec=".4g"):
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+from .tables import Table, fmt
 
 
 def _figure(path, result) -> bool:
@@ -53,7 +49,7 @@ def _figure(path, result) -> bool:
             ax.plot(x, np.exp(-0.5 * ((x - mu) / tau) ** 2) / (tau * math.sqrt(2 * math.pi)), "C0",
                     label="population (normal)")
             ax.axvspan(p["mean_ci95_lower"], p["mean_ci95_upper"], color="C0", alpha=0.15, label="mean, 95 % CI")
-        ax.set_title(f"{p['label']}\nshrinkage {_fmt(p['shrinkage'], '.2f')}", fontsize=9)
+        ax.set_title(f"{p['label']}\nshrinkage {fmt(p['shrinkage'], '.2f')}", fontsize=9)
         ax.tick_params(labelsize=8)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
@@ -72,14 +68,15 @@ def _settling(pop: dict) -> str:
     return "not re-estimated ([cohort] rounds = 0)" if pop.get("rounds_allowed") == 0 else "NOT settled"
 
 
-def write_report(out, result) -> None:
+def write_report(out, result, command: str | None = None) -> None:
+    command = command if command is not None else process_command()
     pop, state = result.population, result.state
     stage = pop["population_stage"]
     records = result.records
     failed = [r for r in records if r["status"] != "converged"]
     drawn = _figure(out / "population.png", result)
     L = [f"# Cohort calibration: {state['problem']}", "",
-         f"myocal {__version__}; command `{' '.join(sys.argv)}`; problem sha256 `{state['problem_sha256'][:16]}...`", "",
+         f"myocal {__version__}; command `{command}`; problem sha256 `{state['problem_sha256'][:16]}...`", "",
          f"- **{len(records)} subjects**, {len(failed)} not converged or failed.",
          f"- Population stage on {len(stage['subjects'])} subjects: {stage['status']}, {stage['iterations']} "
          f"iterations, {stage['wall_time_s']:.1f} s ({stage['n_starts_at_best']} starts at the best cost).",
@@ -115,12 +112,12 @@ def write_report(out, result) -> None:
             continue
         centre, lo, hi = ((p["median"], p["median_ci95_lower"], p["median_ci95_upper"]) if p["scale"] == "log"
                           else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
-        L.append(f"| {p['label']} | {_fmt(p['population_stage_value'])} | {_fmt(centre)} | {_fmt(lo)} .. {_fmt(hi)} | "
-                 f"{_fmt(p['sd'])} | {_fmt(p.get('log_sd'), '.3f')} | {_fmt(p['shrinkage'], '.2f')} | "
+        L.append(f"| {p['label']} | {fmt(p['population_stage_value'], '.4g')} | {fmt(centre, '.4g')} | {fmt(lo, '.4g')} .. {fmt(hi, '.4g')} | "
+                 f"{fmt(p['sd'], '.4g')} | {fmt(p.get('log_sd'), '.3f')} | {fmt(p['shrinkage'], '.2f')} | "
                  f"{p['subjects_data_dominate']} of {p['subjects']} |")
     L += ["", "## Shared parameters (population stage)", "", "| parameter | value | 95 % CI |", "|---|---|---|"]
     for p in pop["shared"]:
-        L.append(f"| {p['label']} | {_fmt(p['value'])} | {_fmt(p.get('ci95_lower'))} .. {_fmt(p.get('ci95_upper'))} |")
+        L.append(f"| {p['label']} | {fmt(p['value'], '.4g')} | {fmt(p.get('ci95_lower'), '.4g')} .. {fmt(p.get('ci95_upper'), '.4g')} |")
     L += ["", "## Rounds", "", "| round | population moved (SD) | next step halved | not converged |",
           "|---|---|---|---|"]
     for h in pop["history"]:
@@ -140,7 +137,7 @@ def write_report(out, result) -> None:
     if misfit:
         html_warnings.append(f"{len(misfit)} subjects misfit (squared errors above 4 noise variances per point)")
     write_pages(out, "\n".join(L) + "\n", cohort_summary(result), html_warnings,
-                 result.inputs or [state["problem"]], command=" ".join(["myocal"] + sys.argv[1:]),
+                 result.inputs or [state["problem"]], command=command,
                  result_files=["cohort.csv", "population.json", "state.json"] + (["population.png"] if drawn else []))
 
 
@@ -157,9 +154,9 @@ def cohort_summary(result) -> Summary:
             continue
         centre, lo, hi = ((p["median"], p["median_ci95_lower"], p["median_ci95_upper"]) if p["scale"] == "log"
                           else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
-        personal.append([p["label"], _fmt(centre), f"{_fmt(lo)} .. {_fmt(hi)}",
-                         _fmt(p.get("log_sd") if p["scale"] == "log" else p["sd"], ".3g"), _fmt(p["shrinkage"], ".2f")])
-    shared = [[p["label"], _fmt(p["value"]), f"{_fmt(p.get('ci95_lower'))} .. {_fmt(p.get('ci95_upper'))}"]
+        personal.append([p["label"], fmt(centre, '.4g'), f"{fmt(lo, '.4g')} .. {fmt(hi, '.4g')}",
+                         fmt(p.get("log_sd") if p["scale"] == "log" else p["sd"], ".3g"), fmt(p["shrinkage"], ".2f")])
+    shared = [[p["label"], fmt(p["value"], '.4g'), f"{fmt(p.get('ci95_lower'), '.4g')} .. {fmt(p.get('ci95_upper'), '.4g')}"]
               for p in pop["shared"]]
     tables = [Table("Population of the personal parameters", ["parameter", "median or mean", "95 % CI",
                                                               "SD (log SD if log-normal)", "shrinkage"], personal)]

@@ -12,13 +12,15 @@ from pathlib import Path
 import numpy as np
 
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, result_folder
+from .. import __version__
+from ..fileio import atomic_write_json, process_command, result_folder
 from ..errors import InputError
 from ..isometric.identification import resolve, solve
 from ..isometric.problem import load_problem
 from . import plots
 from .fit import json_key, write_failure, write_fit
-from .html import Summary, Table, fmt, write_report
+from .html import Summary, write_report
+from .tables import Table, fmt
 
 DEFAULT_PROBLEMS = ("theoretical", "width_slack", "lceopt_slack", "phenomenological")
 TABLE_PARAMETERS = ("fiber_width", "optimal_fiber_length", "tendon_slack_length", "max_isometric_force")
@@ -34,7 +36,7 @@ def _task_rms(result, task):
     return float(np.sqrt(np.mean(e**2))) if e.size else None
 
 
-def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) -> dict:
+def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False, command: str | None = None) -> dict:
     """Every problem's fit in ``out/<problem>/`` and the comparison tables, written as one unit."""
     specs = [load_problem(path) for path in problem_paths]  # every file checked before the first fit
     names = [s.name for s in specs]
@@ -43,10 +45,11 @@ def run_compare(problem_paths, subject_paths, out: Path, verbose: bool = False) 
     idents = [resolve(spec, subject_paths) for spec in specs]
     inputs = [p for spec, ident in zip(specs, idents) for p in spec.input_paths() + [s.path for s in ident.subjects]]
     with result_folder(out, "compare", inputs + list(subject_paths or [])) as tmp:
-        return _write_compare(idents, tmp, verbose, inputs + list(subject_paths or []))
+        return _write_compare(idents, tmp, verbose, inputs + list(subject_paths or []), command)
 
 
-def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
+def _write_compare(idents, out: Path, verbose: bool, inputs=(), command: str | None = None) -> dict:
+    command = command if command is not None else process_command()
     rows, warnings = {}, []
     for ident in idents:
         spec = ident.spec
@@ -59,7 +62,7 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
             write_failure(folder, result)
             rows[spec.name] = entry
             continue
-        fit_doc = write_fit(folder, result)
+        fit_doc = write_fit(folder, result, command=command)
         warnings += [{**w, "message": f"{spec.name}: {w['message']}"} for w in fit_doc["warnings"]]
         entry["rms_Nm"] = result.rms_Nm()
         entry["rms_per_task_Nm"] = {t.value: _task_rms(result, t) for t in TASKS}
@@ -73,7 +76,7 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
                          "the problems are fitted to different subjects ("
                          + "; ".join(f"{n}: {len(v)}" for n, v in subject_sets.items())
                          + "): their errors are not comparable side by side (give --subjects for one set)"})
-    doc = {"problems": rows, "warnings": warnings}
+    doc = {"myocal_version": __version__, "command": command, "problems": rows, "warnings": warnings}
     atomic_write_json(out / "comparison.json", doc)
     figures = []
     if any(r["success"] for r in rows.values()):
@@ -81,7 +84,7 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=()) -> dict:
                           title="RMS error per task of each calibration")
         figures.append("errors.png")
     write_report(out, comparison_markdown(doc, figures), compare_summary(doc), warnings, inputs,
-                 markdown_name="comparison.md", result_files=["comparison.json"] + figures)
+                 markdown_name="comparison.md", command=command, result_files=["comparison.json"] + figures)
     return doc
 
 

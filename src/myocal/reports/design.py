@@ -3,27 +3,22 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 from .. import __version__
 from ..body.leg import ANGLE_COLUMNS
-from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..fileio import atomic_write_json, atomic_write_text, result_folder, process_command
 from ..isometric.design import REACHABLE_DEG, Design
-from .html import Summary, Table, fmt, write_report
+from .html import Summary, write_report
+from .tables import Table, fmt, json_number
 
 DESIGN_HEADER = ("task",) + ANGLE_COLUMNS
 
 
-def _num(v):
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
-def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
+def design_dict(d: Design, problem: Path, fit: Path, subjects: list, command: str | None = None) -> dict:
     return {
         "myocal_version": __version__,
-        "command": " ".join(sys.argv),
+        "command": command if command is not None else process_command(),
         "problem_file": str(problem),
         "fit_file": str(fit),
         "subjects": subjects,
@@ -38,15 +33,16 @@ def design_dict(d: Design, problem: Path, fit: Path, subjects: list) -> dict:
         "points": [{"task": t.value, **{c: float(q[i]) for i, c in enumerate(ANGLE_COLUMNS)}, "log_det_gain": g}
                    for (t, q), g in zip(d.points, d.gains)],
         "parameters": [{"label": label, "at_bound_in_fit": label in d.at_bound,
-                        "ci95_halfwidth_today": _num(a), "ci95_halfwidth_with_design": _num(b),
-                        "ci95_width_today": _num(2 * a), "ci95_width_with_design": _num(2 * b),
-                        "ratio": _num(b / a) if math.isfinite(a) and math.isfinite(b) and a > 0 else None}
+                        "ci95_halfwidth_today": json_number(a), "ci95_halfwidth_with_design": json_number(b),
+                        "ci95_width_today": json_number(2 * a), "ci95_width_with_design": json_number(2 * b),
+                        "ratio": json_number(b / a) if math.isfinite(a) and math.isfinite(b) and a > 0 else None}
                        for label, a, b in zip(d.labels, d.ci95_halfwidth_today, d.ci95_halfwidth_with_design)],
     }
 
 
-def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list, inputs: list) -> dict:
-    doc = design_dict(d, problem, fit, subjects)
+def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list, inputs: list,
+                 command: str | None = None) -> dict:
+    doc = design_dict(d, problem, fit, subjects, command)
     with result_folder(out, "design", inputs) as tmp:
         lines = [",".join(DESIGN_HEADER)] + [f"{t.value}," + ",".join(f"{v:g}" for v in q) for t, q in d.points]
         atomic_write_text(tmp / "design.csv", "\n".join(lines) + "\n")
@@ -76,7 +72,8 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
                                  ("noise", str(d.noise)), ("candidates", str(d.candidates))],
                           tables=[Table("Predicted 95 % half-widths", ["parameter", "today", "with the design",
                                                                        "ratio"], rows)])
-        write_report(tmp, "\n".join(L) + "\n", summary, [], inputs, result_files=["design.csv", "design.json"])
+        write_report(tmp, "\n".join(L) + "\n", summary, [], inputs, command=doc["command"],
+                     result_files=["design.csv", "design.json"])
     return doc
 
 

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..body.leg import ALL_TASKS, ANGLE_COLUMNS, PASSIVE_TASKS, load_leg
-from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder
+from ..fileio import atomic_write_json, atomic_write_text, clear_failure_record, failure_folder, read_user_json, result_folder, process_command
 from ..isometric.solve import FitResult, operating_summary, result_warnings
 from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import subject_digest, sweeps
@@ -19,20 +17,14 @@ from ..isometric.uncertainty import CHI2_95, combination_text
 from ..numerics.parallel import parallel_map
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
-from .html import Summary, Table, fmt, listing, write_report
+from .html import Summary, listing, write_report
 
 from ..body.parameter_sets import JSON_KEYS, leg_from_fit  # noqa: F401  (leg_from_fit: re-exported)
+from .tables import Table, fmt, json_number
 
 
 def json_key(name: str) -> str:
     return JSON_KEYS.get(name, name)
-
-
-def _num(v):
-    if v is None:
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
 
 
 def unit_of(parameter) -> str:
@@ -68,16 +60,16 @@ def _subjects_dict(result: FitResult) -> dict:
     subjects = {}
     for s_index, subject in enumerate(result.ident.subjects):
         tasks = subject.data.task_set
-        per_task = {t.value: _num(result.rms_Nm(s_index, t)) for t in tasks}
-        start_task = {t.value: _num(result.rms_Nm(s_index, t, start=True)) for t in tasks}
+        per_task = {t.value: json_number(result.rms_Nm(s_index, t)) for t in tasks}
+        start_task = {t.value: json_number(result.rms_Nm(s_index, t, start=True)) for t in tasks}
         peak = {t.value: float(np.abs(subject.data.select(t).moment_Nm).max()) for t in tasks}
         passive = passive_sweep_errors(result, s_index)
         entry = {
             "strength_scale": result.value(STRENGTH_SCALE, None, subject.id),
-            "rms_Nm": {**per_task, "all": _num(result.rms_Nm(s_index))},
-            "rms_percent_of_peak": {t: _num(100 * v / peak[t]) if v is not None and peak[t] > 0 else None
+            "rms_Nm": {**per_task, "all": json_number(result.rms_Nm(s_index))},
+            "rms_percent_of_peak": {t: json_number(100 * v / peak[t]) if v is not None and peak[t] > 0 else None
                                     for t, v in per_task.items()},
-            "start_rms_Nm": {**start_task, "all": _num(result.rms_Nm(s_index, start=True))},
+            "start_rms_Nm": {**start_task, "all": json_number(result.rms_Nm(s_index, start=True))},
             "height_m": subject.height_m,
             "body_mass_kg": subject.body_mass_kg,
             "folder": str(subject.path),
@@ -105,7 +97,7 @@ def _prior_dict(e) -> dict | None:
     conflict_z = shift / np.sqrt(max(1 - ratio ** 2, 1e-12)) if ratio is not None and ratio < 1 else shift
     return {"mean": f.prior_mean, "sd": f.prior_sd, "source": f.prior_source,
             "shift_in_prior_sd": shift,
-            "posterior_sd_over_prior_sd": _num(ratio),
+            "posterior_sd_over_prior_sd": json_number(ratio),
             # a posterior SD above half the prior's: the data add little precision, the prior holds it
             "held_by_prior": None if ratio is None else bool(ratio > 0.5),
             "conflict_z": float(conflict_z),
@@ -129,10 +121,10 @@ def _parameters_list(result: FitResult) -> list[dict]:
         entry = {
             "label": e.parameter.label, "name": e.parameter.name, "muscle": e.parameter.muscle,
             "subject": e.parameter.subject, "effect": e.parameter.effect, "unit": unit_of(e.parameter),
-            "value": e.value, "start": e.parameter.start, "lower": _num(e.parameter.lower),
-            "upper": _num(e.parameter.upper), "scale": e.parameter.scale, "standard_error": _num(e.standard_error),
+            "value": e.value, "start": e.parameter.start, "lower": json_number(e.parameter.lower),
+            "upper": json_number(e.parameter.upper), "scale": e.parameter.scale, "standard_error": json_number(e.standard_error),
             "at_bound": e.at_bound, "reason": e.reason}
-        entry.update({k: (_num(v) if k.startswith("ci95") else v) for k, v in e.interval().items()})
+        entry.update({k: (json_number(v) if k.startswith("ci95") else v) for k, v in e.interval().items()})
         entry["prior"] = _prior_dict(e)
         entry["profile"] = _profile_dict(e)
         out.append(entry)
@@ -147,10 +139,10 @@ def noise_dict(result: FitResult) -> dict:
     chi2_per_dof = info.chi2 / info.dof if info.dof > 0 else None
     doc = {"source": "declared" if spec.noise_declared else "residual",
            "noise_sd_Nm": spec.noise_sd_Nm, "noise_sd_relative": spec.noise_sd_relative,
-           "weighting": spec.weighting, "residual_sd_weighted": _num(np.sqrt(info.chi2 / info.dof))
-           if info.dof > 0 else None, "dof": info.dof, "noise_sd_weighted": _num(np.sqrt(info.noise_variance))}
+           "weighting": spec.weighting, "residual_sd_weighted": json_number(np.sqrt(info.chi2 / info.dof))
+           if info.dof > 0 else None, "dof": info.dof, "noise_sd_weighted": json_number(np.sqrt(info.noise_variance))}
     if spec.noise_declared:
-        doc["chi2_per_dof"] = _num(chi2_per_dof)
+        doc["chi2_per_dof"] = json_number(chi2_per_dof)
         c = float("nan") if chi2_per_dof is None else chi2_per_dof
         if c > 2:
             verdict = ("The residual is larger than the declared noise: the model misses something the data show, "
@@ -183,10 +175,10 @@ def _identifiability_dict(result: FitResult) -> dict:
                   "identifiability from the eigenvectors of the scaled Fisher information J_z^T J_z / s^2 "
                   "(z = value / scale): a direction with an eigenvalue below 1e-8 of the largest is not "
                   "identifiable; priors add (scale / sd)^2 to the diagonal",
-        "residual_sd_weighted": _num(result.noise_sd_weighted),
+        "residual_sd_weighted": json_number(result.noise_sd_weighted),
     }
     if info is not None:
-        doc["condition_number"] = _num(info.condition_number)
+        doc["condition_number"] = json_number(info.condition_number)
         doc["insensitive"] = list(info.insensitive)
         doc["directions"] = [{**d, "text": combination_text(d["combination"]),
                               "separating_data": separating_data(result, d["combination"])}
@@ -271,7 +263,7 @@ def calibration_dict(spec) -> dict | None:
             "rms_per_task_Nm": {t: float(np.sqrt(np.mean(np.square(v)))) for t, v in per_task.items()}}
 
 
-def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") -> dict:
+def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml", command: str | None = None) -> dict:
     """The content of ``fit.json``."""
     spec, leg = result.ident.spec, result.ident.leg
     constraints, operating = operating_summary(result)
@@ -280,7 +272,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         muscles.setdefault(name, {}).update(entry)
     return {
         "myocal_version": __version__,
-        "command": " ".join(sys.argv),
+        "command": command if command is not None else process_command(),
         "problem": spec.name,
         "problem_file": str(spec.path),
         "resolved_problem": resolved_name,
@@ -292,14 +284,14 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
         "model": {"parameter_set": spec.parameter_set, "force_length": spec.options.force_length.value,
                   "parallel_elastic": spec.options.parallel_elastic, "reference_height_m": leg.height_m,
                   "source": leg.source, "fixed_from_morphology": list(spec.from_morphology)},
-        "rms_Nm": _num(result.rms_Nm()),
-        "start_rms_Nm": _num(result.rms_Nm(start=True)),
+        "rms_Nm": json_number(result.rms_Nm()),
+        "start_rms_Nm": json_number(result.rms_Nm(start=True)),
         "muscles": muscles,
         "constraints": constraints,
         "subjects": _subjects_dict(result),
         "parameters": _parameters_list(result),
         "correlation": {"labels": result.correlation_labels,
-                        "matrix": [[_num(v) for v in row] for row in np.asarray(result.correlation)]},
+                        "matrix": [[json_number(v) for v in row] for row in np.asarray(result.correlation)]},
         "identifiability": _identifiability_dict(result),
         "noise": noise_dict(result),
         "priors": None if result.prior_stage is None and not any(e.parameter.has_prior for e in result.estimates)
@@ -307,7 +299,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml") ->
               "method": "MAP: Gaussian priors as penalties 0.5 s^2 ((value - mean) / sd)^2 on the cost; with an "
                         "undeclared noise s^2 comes from a first, prior-free fit (prior_free_stage)"},
         "calibration": calibration_dict(spec),
-        "equilibrium_mismatch_Nm": _num(result.equilibrium_mismatch_Nm),
+        "equilibrium_mismatch_Nm": json_number(result.equilibrium_mismatch_Nm),
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         "ipopt_options": result.ipopt_options,
@@ -320,12 +312,13 @@ def _inputs(result: FitResult) -> list:
     return result.ident.spec.input_paths() + [s.path for s in result.ident.subjects]
 
 
-def write_failure(out: Path, result: FitResult) -> Path:
+def write_failure(out: Path, result: FitResult, command: str | None = None) -> Path:
     """A failed fit: a folder that holds only ``failure.json``; ``out`` itself, or beside it where ``out``
     holds earlier results, which a failure does not replace (:func:`~myocal.fileio.failure_folder`)."""
     out = failure_folder(out)
     with result_folder(out, "fit", _inputs(result)) as tmp:
         atomic_write_json(tmp / "failure.json", {
+            "myocal_version": __version__, "command": command if command is not None else process_command(),
             "success": False, "status": result.status, "iterations": result.iterations,
             "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
             "message": "the identification did not converge; no parameters are reported",
@@ -338,14 +331,14 @@ def write_failure(out: Path, result: FitResult) -> Path:
 FIGURE_SETS = ("default", "all", "none")
 
 
-def write_fit(out: Path, result: FitResult, figures: str = "default") -> dict:
+def write_fit(out: Path, result: FitResult, figures: str = "default", command: str | None = None) -> dict:
     """``fit.json``, ``report.md``, figures and ``problem_resolved.toml``, written as one unit."""
     if figures not in FIGURE_SETS:
         raise ValueError(f"figures must be one of {FIGURE_SETS}, not {figures!r}")
     ident = result.ident
     with result_folder(out, "fit", _inputs(result)) as tmp:
         atomic_write_text(tmp / "problem_resolved.toml", resolved_toml(ident.spec, [s.path for s in ident.subjects]))
-        doc = fit_dict(result)
+        doc = fit_dict(result, command=command)
         doc["figures"] = [] if figures == "none" else _figures(tmp, result, doc, everything=figures == "all")
         atomic_write_json(tmp / "fit.json", doc)
         write_report(tmp, report_markdown(doc, result), fit_summary(doc), doc["warnings"], _inputs(result),
@@ -372,7 +365,7 @@ def parameter_rows(parameters: list[dict]) -> list[list[str]]:
         lo, hi, method = p.get("ci95_lower"), p.get("ci95_upper"), p.get("ci_method")
         ci = (f"{'open' if lo is None else fmt(lo, '.4g')} .. {'open' if hi is None else fmt(hi, '.4g')}"
               if method else "-")
-        rows.append([p["label"], fmt(p["value"], ".4g") + (f" {p['unit']}" if p.get("unit") and not p["unit"].startswith("1") else ""),
+        rows.append([p["label"], fmt(p["value"], '.4g') + (f" {p['unit']}" if p.get("unit") and not p["unit"].startswith("1") else ""),
                      ci, _interval_note(p)])
     return rows
 
@@ -674,10 +667,6 @@ def _operating_section(doc: dict) -> list[str]:
     return L
 
 
-def _fmt(v, spec=".4g"):
-    return "-" if v is None else format(v, spec)
-
-
 def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
     noise, ident = doc["noise"], doc["identifiability"]
     profiled = any(p["ci_method"] == "profile_likelihood" for p in doc["parameters"])
@@ -698,8 +687,8 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
     for p in doc["parameters"]:
         lo = "-inf" if p["lower"] is None else f"{p['lower']:.4g}"
         hi = "inf" if p["upper"] is None else f"{p['upper']:.4g}"
-        left = "open" if p["ci95_lower"] is None and p["ci_method"] else _fmt(p["ci95_lower"])
-        right = "open" if p["ci95_upper"] is None and p["ci_method"] else _fmt(p["ci95_upper"])
+        left = "open" if p["ci95_lower"] is None and p["ci_method"] else fmt(p["ci95_lower"], '.4g')
+        right = "open" if p["ci95_upper"] is None and p["ci_method"] else fmt(p["ci95_upper"], '.4g')
         interval = f"{left} .. {right}" if p["ci_method"] else "-"
         note = p["reason"] or ""
         if p["profile"] and p["profile"]["jumps"]:
@@ -707,7 +696,7 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
                      "wall or another basin): that end is where the jump is, not a smooth crossing.")
         if p["profile"] and p["profile"]["lower_cost_found"] is not None:
             note += f" the profile met a lower cost (d chi2 {p['profile']['lower_cost_found']:.2f}): not the global optimum"
-        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {_fmt(p['standard_error'], '.3g')} | {interval} | "
+        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {fmt(p['standard_error'], '.3g')} | {interval} | "
                  f"{p['ci_method'] or '-'} | {p['start']:.4g} | {lo}..{hi} | {note.strip()} |")
     cond = ident.get("condition_number")
     L += ["", f"Identifiable (scaled Fisher information of full rank): **{ident['identifiable']}**"
@@ -742,7 +731,7 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
             else:
                 held = "- (at a bound)" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
             L.append(f"| {p['label']} | {pr['mean']:.4g} | {pr['sd']:.3g} | {pr['source']} | {p['value']:.4g} | "
-                     f"{_fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
+                     f"{fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
     labels = result.correlation_labels
     strong = [(labels[i], labels[j], result.correlation[i, j]) for i in range(len(labels))
               for j in range(i + 1, len(labels)) if abs(result.correlation[i, j]) > 0.9]

@@ -23,22 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import __version__
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, process_command
+from .tables import Table
 
 #: a folder given as provenance input contributes at most this many files (a cohort of 1 000 subjects
 #: would otherwise list 2 000 checksums; the page says how many were left out)
 MAX_FILES_PER_FOLDER = 40
 MAX_PROVENANCE_FILES = 200
-
-
-@dataclass
-class Table:
-    """A small table of the summary: ``header`` and ``rows`` of already formatted cells."""
-
-    caption: str
-    header: list[str]
-    rows: list[list[str]]
-    note: str = ""
 
 
 @dataclass
@@ -230,7 +221,7 @@ def render(folder: Path, summary: Summary, markdown_text: str, warnings=(), inpu
         rows += f"<tr><td colspan=2>{left} more input files not listed</td></tr>"
     versions = ", ".join(f"{k} {v}" for k, v in _versions())
     written = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
-    command = command if command is not None else " ".join(["myocal"] + sys.argv[1:])
+    command = command if command is not None else process_command()
     result_list = ", ".join(f"<code>{html.escape(r)}</code>" for r in result_files)
     prov = (f'<section class="provenance" id="provenance"><h2>Provenance</h2><dl class="facts">'
             f"<dt>command</dt><dd><code>{html.escape(command)}</code></dd>"
@@ -268,11 +259,3 @@ def listing(names, limit: int = 6) -> str:
     return ", ".join(names[:limit]) + (" ..." if len(names) > limit else "")
 
 
-def fmt(v, spec: str = ".3g") -> str:
-    """A number for a summary cell: ``-`` for a missing one."""
-    if v is None:
-        return "-"
-    try:
-        return format(float(v), spec)
-    except (TypeError, ValueError):
-        return str(v)

@@ -2,29 +2,21 @@
 
 from __future__ import annotations
 
-import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from .. import __version__
 from ..body.leg import TASKS
-from ..fileio import atomic_write_json, result_folder
+from ..fileio import atomic_write_json, result_folder, process_command
 from ..isometric import loop
 from ..isometric.solve import result_warnings
 from ..isometric.loop import LoopResult, task_rms
 from ..numerics.parallel import parallel_map
 from . import plots
 from .fit import fit_dict, parameter_rows, residual_panels
-from .html import Summary, Table, fmt, listing, write_report
-
-
-def _num(v):
-    if v is None:
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
+from .html import Summary, listing, write_report
+from .tables import Table, fmt, json_number
 
 
 def _clean(obj):
@@ -33,7 +25,7 @@ def _clean(obj):
     if isinstance(obj, (list, tuple)):
         return [_clean(v) for v in obj]
     if isinstance(obj, (float, np.floating)):
-        return _num(obj)
+        return json_number(obj)
     if isinstance(obj, (np.integer,)):
         return int(obj)
     if isinstance(obj, np.bool_):
@@ -41,12 +33,12 @@ def _clean(obj):
     return obj
 
 
-def loop_dict(result: LoopResult) -> dict:
+def loop_dict(result: LoopResult, command: str | None = None) -> dict:
     base, final = result.baseline, result.final
-    final_fit = fit_dict(final)
+    final_fit = fit_dict(final, command=command)
     return _clean({
         "myocal_version": __version__,
-        "command": " ".join(sys.argv),
+        "command": command if command is not None else process_command(),
         "problem_file": str(base.ident.spec.path),
         "subjects": {s.id: str(s.path) for s in base.ident.subjects},
         "baseline": {"rms_Nm": base.rms_Nm(), "heldout_rms_Nm": result.baseline_cv["rms_Nm"],
@@ -92,9 +84,9 @@ def _residual_curves(fit, errors=None):
     return curves
 
 
-def write_loop(out: Path, result: LoopResult) -> dict:
+def write_loop(out: Path, result: LoopResult, command: str | None = None) -> dict:
     """``loop.json``, ``report.md`` and the residual figures, written as one unit."""
-    doc = loop_dict(result)
+    doc = loop_dict(result, command)
     ident = result.baseline.ident
     inputs = ident.spec.input_paths() + [s.path for s in ident.subjects]
     added = ', '.join(result.effects_added) or 'nothing'

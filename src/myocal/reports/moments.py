@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import sys
 import time
 from pathlib import Path
 
@@ -14,17 +13,19 @@ from .. import __version__
 from ..body.leg import TASKS, options_for
 from ..body.parameter_sets import parameter_set, strength_warnings
 from ..errors import InputError
-from ..fileio import atomic_write_json, atomic_write_text, result_folder
+from ..fileio import atomic_write_json, atomic_write_text, result_folder, process_command
 from ..isometric.moments import hip_extension_map, muscle_moment_at, predict_subject, task_curve
 from ..isometric.subjects import load_subjects
 from . import plots
-from .html import Summary, Table, fmt, write_report
+from .html import Summary, write_report
+from .tables import Table, fmt
 
 #: Posture where the 1998 paper's Fig. 3 claim is checked: neutral hip, straight knee.
 NEUTRAL_DEG = (0.0, 0.0, 0.0)
 
 
-def run_moments(param_sets, subject_paths, out: Path, choices=(None, None), posture_deg=(0.0, 0.0, 0.0)) -> dict:
+def run_moments(param_sets, subject_paths, out: Path, choices=(None, None), posture_deg=(0.0, 0.0, 0.0),
+                command: str | None = None) -> dict:
     """Curves, maps, ``predictions.csv``, ``summary.json`` and ``report.md`` in ``out``, written as one unit.
 
     ``choices``: the force-length shape and PEE setting asked for (None: each set's own where its
@@ -36,20 +37,20 @@ def run_moments(param_sets, subject_paths, out: Path, choices=(None, None), post
                                      "would overwrite each other; give them files of different names")
     options = {name: options_for(leg, *choices) for name, leg in sets}  # a mismatch fails before any work
     with result_folder(out, "moments", list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]) as tmp:
-        return _write_moments(param_sets, sets, subject_paths, tmp, options, posture_deg)
+        return _write_moments(param_sets, sets, subject_paths, tmp, options, posture_deg, command)
 
 
 def _strength_warnings(param_sets, subjects) -> list[dict]:
     return [w for path in param_sets for w in strength_warnings(path)] if subjects else []
 
 
-def _write_moments(param_sets, sets, subject_paths, out: Path, options: dict, posture_deg) -> dict:
+def _write_moments(param_sets, sets, subject_paths, out: Path, options: dict, posture_deg, command=None) -> dict:
     start = time.perf_counter()
     subjects = load_subjects(subject_paths) if subject_paths else []
     first = next(iter(options.values()))
     summary = {
         "myocal_version": __version__,
-        "command": " ".join(sys.argv),
+        "command": command if command is not None else process_command(),
         "options": {"force_length": first.force_length.value, "parallel_elastic": first.parallel_elastic},
         "parameter_sets": {name: leg.source for name, leg in sets},
         "parameter_set_options": {name: {"force_length": o.force_length.value, "parallel_elastic": o.parallel_elastic}
@@ -109,7 +110,7 @@ def _write_moments(param_sets, sets, subject_paths, out: Path, options: dict, po
     atomic_write_json(out / "summary.json", summary)
     inputs = list(subject_paths or []) + [p for p in param_sets if Path(p).exists()]
     write_report(out, _report(summary, subjects), _summary(summary, warnings), warnings, inputs,
-                 result_files=["summary.json"] + (["predictions.csv"] if rows else []) + summary["figures"])
+                 command=summary["command"], result_files=["summary.json"] + (["predictions.csv"] if rows else []) + summary["figures"])
     return summary
 
 

@@ -3,7 +3,7 @@
 ``params.json`` (written by ``myocal stretch fit`` and the study, read by ``stretch predict`` and
 ``study --reuse``)::
 
-    {"model": "hill" | "dm" | ..., "effect": null | "titin", "short_length_m": ..., "step_s": ...,
+    {"model": "hill" | "dm" | ..., "element": null | "titin", "short_length_m": ..., "step_s": ...,
      "parameters": {<record parameter name>: value, ...}, "fit": {...}, "trials": {...},
      "errors": {...}, "pooled_errors": {...}}
 
@@ -14,12 +14,11 @@ parameter keys are that record's names.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from .. import __version__
 from ..errors import InputError
-from ..fileio import (atomic_write_json, clear_failure_record, commit_item, failure_folder, open_growing_folder, read_user_json,
+from ..fileio import (atomic_write_json, process_command, clear_failure_record, commit_item, failure_folder, open_growing_folder, read_user_json,
                       result_folder)
 from ..muscle.model import model_for
 from ..stretch.calibration import FORMULATION, START_SPREAD
@@ -28,16 +27,18 @@ from ..stretch.simulation import STEP, StretchModel
 from ..stretch.study import SAME_OPTIMUM_RTOL, STUDY_MAX_ITER, STUDY_MAX_WALL_TIME_S, STUDY_MODELS, run_study
 from ..stretch.trials import Trial, trial_phases
 from . import plots
-from .html import Summary, Table, fmt, write_report
+from .html import Summary, write_report
+from .tables import Table, cell, fmt
 
 PARAMS_FILE = "params.json"
 #: the top-level keys of a params.json (the model's, then what a fit adds)
-PARAMS_KEYS = {"model", "effect", "short_length_m", "step_s", "parameters", "myocal_version", "fit", "trials",
-               "errors", "pooled_errors", "warnings"}
+PARAMS_KEYS = {"model", "element", "short_length_m", "step_s", "parameters", "myocal_version", "command", "fit",
+               "trials", "errors", "pooled_errors", "warnings",
+               "effect"}  # 0.2's name of "element", still read
 
 
 def params_dict(model: StretchModel) -> dict:
-    return {"model": model.kind, "effect": model.effect, "short_length_m": model.short_length_m,
+    return {"model": model.kind, "element": model.element, "short_length_m": model.short_length_m,
             "step_s": model.step_s, "parameters": model.parameters}
 
 
@@ -51,9 +52,10 @@ def read_params(path) -> StretchModel:
     unknown = sorted(set(doc) - PARAMS_KEYS)
     if unknown:
         raise InputError(path, f"unknown key(s) {', '.join(unknown)}; a params.json has {', '.join(sorted(PARAMS_KEYS))}")
-    effect, step, short = doc.get("effect"), doc.get("step_s", STEP), doc["short_length_m"]
-    if effect is not None and not isinstance(effect, str):
-        raise InputError(path, f"effect must be a name or null, found {effect!r}")
+    # "effect": the key's name in files of myocal 0.2
+    element, step, short = doc.get("element", doc.get("effect")), doc.get("step_s", STEP), doc["short_length_m"]
+    if element is not None and not isinstance(element, str):
+        raise InputError(path, f"element must be a name or null, found {element!r}")
     for key, value, lower, upper in (("step_s", step, 1e-4, 0.1), ("short_length_m", short, 1e-6, 10.0)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not lower <= value <= upper:
             raise InputError(path, f"{key} must be a number from {lower:g} to {upper:g}, found {value!r}")
@@ -61,8 +63,8 @@ def read_params(path) -> StretchModel:
     if isinstance(fit, dict) and fit.get("success") is False:
         raise InputError(path, "the calibration did not converge (fit.success is false); refusing its parameters")
     try:
-        model_for(doc["model"], effect)
-        model = StretchModel(doc["model"], dict(doc["parameters"]), float(short), effect, float(step))
+        model_for(doc["model"], element)
+        model = StretchModel(doc["model"], dict(doc["parameters"]), float(short), element, float(step))
         model.vector()
     except KeyError as exc:
         raise InputError(path, exc.args[0]) from None
@@ -77,31 +79,32 @@ def _start_text(info: dict) -> str:
     """Where a calibration started (``fit.start_from``: a params.json; ``fit.start``: a study's choice)."""
     if info.get("start_from"):
         return f"the calibration in {info['start_from']}"
-    if info.get("start") == "without the effect's optimum":
-        return "the optimum of the model without the effect (calibrated in the same study)"
+    if info.get("start") == "without the element's optimum":
+        return "the optimum of the model without the element (calibrated in the same study)"
     if str(info.get("start", "")).startswith("seed "):
         return (f"{info['start']} of the study's seeded starts (every free parameter drawn within a factor "
                 f"{START_SPREAD:g} of the model's table)")
     return "the default (the starts of the model's table)"
 
 
-def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
+def write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial], command: str | None = None) -> dict:
     """Write ``out/params.json`` (parameters, fit record, errors per trial), ``report.md`` and ``trials.png``
     as one unit."""
     with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
-        doc = _write_fit(tmp, model, info, trials)
+        doc = _write_fit(tmp, model, info, trials, command)
     clear_failure_record(out)
     return doc
 
 
-def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) -> dict:
+def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial], command: str | None = None) -> dict:
     per_trial, curves = {}, []
     for trial in trials:
         force = model.simulate(trial)
         per_trial[trial.name] = trial_errors(trial, force)
         curves.append((trial, force))
     label = model.label
-    doc = {**params_dict(model), "myocal_version": __version__, "fit": info,
+    command = command if command is not None else process_command()
+    doc = {**params_dict(model), "myocal_version": __version__, "command": command, "fit": info,
            "trials": {t.name: str(t.path) for t in trials}, "errors": per_trial,
            "pooled_errors": pooled_errors(curves),
            "warnings": [w for t in trials for w in t.warnings] + list(info.get("warnings") or [])}
@@ -113,10 +116,10 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
     if info.get("at_bound"):
         lines += [f"At a bound (the data push beyond the allowed range): {', '.join(info['at_bound'])}.", ""]
     units = {p.name: p.unit for p in model.model.parameters}
-    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", "", "| parameter | value | unit |",
-                                                "|---|---|---|"]
-    lines += [f"| {k} | {v:.5g} | {units.get(k, '')} |" for k, v in model.parameters.items()]
-    lines += [f"| short_length_m | {model.short_length_m:.5g} | m |"]
+    table = Table("Parameters", ["parameter", "value", "unit"],
+                  [[k, fmt(v, ".5g"), units.get(k, "")] for k, v in model.parameters.items()]
+                  + [["short_length_m", fmt(model.short_length_m, ".5g"), "m"]])
+    lines += error_table({label: per_trial}) + ["", "![trials](trials.png)", ""] + table.markdown()
     lines += ["", f"Trials: {', '.join(str(t.path) for t in trials)}."]
     atomic_write_json(out / PARAMS_FILE, doc)
     pooled = doc["pooled_errors"]
@@ -125,34 +128,27 @@ def _write_fit(out: Path, model: StretchModel, info: dict, trials: list[Trial]) 
              ("RMS error (pooled)", f"{pooled['rms_N']:.2f} N ({pooled['rms_percent_of_peak']:.1f} % of peak)"),
              ("simulation vs fit", f"{info.get('simulation_minus_fit_max_N', float('nan')):.2g} N"),
              ("at a bound", ", ".join(info.get("at_bound", [])) or "none")]
-    table = Table("Parameters", ["parameter", "value", "unit"],
-                  [[k, fmt(v, ".5g"), units.get(k, "")] for k, v in model.parameters.items()]
-                  + [["short_length_m", fmt(model.short_length_m, ".5g"), "m"]])
     errors = Table("RMS error per trial", ["trial", "RMS (N)", "% of peak"],
                    [[n, fmt(e["rms_N"], ".2f"), fmt(e["rms_percent_of_peak"], ".1f")] for n, e in per_trial.items()])
     summary = Summary(title=f"Stretch fit: {label} model", facts=facts, tables=[errors, table],
                       status="warning" if doc["warnings"] or info.get("at_bound") else "ok",
                       status_text=f"converged: {info['status']}, {info['iterations']} iterations, "
                                   f"{info['wall_time_s']:.1f} s")
-    write_report(out, "\n".join(lines) + "\n", summary, doc["warnings"], [t.path for t in trials],
+    write_report(out, "\n".join(lines) + "\n", summary, doc["warnings"], [t.path for t in trials], command=command,
                  result_files=[PARAMS_FILE, "trials.png"])
     return doc
 
 
-def write_failure(out: Path, info: dict, trials=()) -> Path:
+def write_failure(out: Path, info: dict, trials=(), command: str | None = None) -> Path:
     """A calibration that did not converge: a folder that holds only ``failure.json`` (nothing stale):
     ``out``, or beside it where ``out`` holds earlier results (:func:`~myocal.fileio.failure_folder`)."""
     out = failure_folder(out)
     with result_folder(out, "stretch-fit", [t.path for t in trials]) as tmp:
-        atomic_write_json(tmp / "failure.json", {"success": False, **info,
+        atomic_write_json(tmp / "failure.json", {"myocal_version": __version__,
+                                                 "command": command if command is not None else process_command(),
+                                                 "success": False, **info,
                                                  "warnings": [w for t in trials for w in t.warnings]})
     return Path(out) / "failure.json"
-
-
-def _cell(text) -> str:
-    """``text`` as one markdown table cell: a trial is named after its file, whose name may hold a ``|``
-    (which would split the cell) or a line break."""
-    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ").replace("\r", " ")
 
 
 def error_table(per_model: dict) -> list[str]:
@@ -164,7 +160,7 @@ def error_table(per_model: dict) -> list[str]:
             ph, sp = e["phases"], e.get("stretch_peak")
             cells = [f"{ph[k]:.2f}" if k in ph else "-" for k in PHASES]
             peaks = [f"{sp['measured_N']:.2f}", f"{sp['model_N']:.2f}"] if sp else ["-", "-"]
-            lines.append(f"| {_cell(label)} | {_cell(name)} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
+            lines.append(f"| {cell(label)} | {cell(name)} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
                          + " | ".join(cells + peaks) + " |")
     return lines
 
@@ -188,17 +184,16 @@ def starts_rows(seeded: dict) -> list[list[str]]:
             for label, st in seeded.items() for r in st["list"]]
 
 
-def starts_table(seeded: dict) -> list[str]:
-    """Markdown rows of :func:`starts_rows`."""
-    return (["| " + " | ".join(STARTS_COLUMNS) + " |", "|" + "---|" * len(STARTS_COLUMNS)]
-            + ["| " + " | ".join(_cell(c) for c in row) + " |" for row in starts_rows(seeded)])
+def starts_table(seeded: dict) -> Table:
+    """The seeded starts' table (:func:`starts_rows`), for report.md and report.html alike."""
+    return Table("Seeded starts", STARTS_COLUMNS, starts_rows(seeded))
 
 
-def _folder(kind: str, effect) -> str:
-    return model_for(kind, effect).name.replace("+", "_")
+def _folder(kind: str, element) -> str:
+    return model_for(kind, element).name.replace("+", "_")
 
 
-def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
+def reusable(folder: Path, kind: str, element, calibration: list[Trial]):
     """A converged fit in ``folder/params.json`` of the same model on the same calibration files, of the same
     NLP formulation (:data:`~myocal.stretch.calibration.FORMULATION`), written by this myocal version (another version's physics may differ: 0.2 changed the PEE's linear term), or None."""
     path = folder / PARAMS_FILE
@@ -211,7 +206,7 @@ def reusable(folder: Path, kind: str, effect, calibration: list[Trial]):
         return None
     if not isinstance(doc.get("fit"), dict):
         return None
-    same = (doc.get("myocal_version") == __version__ and doc.get("model") == kind and doc.get("effect") == effect
+    same = (doc.get("myocal_version") == __version__ and doc.get("model") == kind and doc.get("element") == element
             and doc.get("fit", {}).get("success") and doc.get("fit", {}).get("formulation") == FORMULATION
             and doc.get("trials") == {t.name: str(t.path) for t in calibration} and model.step_s == STEP)
     return (model, {**doc["fit"], "reused_from": str(path)}) if same else None
@@ -242,7 +237,8 @@ def _study_figures(out: Path, calibration, prediction, forces) -> None:
 
 def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, models=STUDY_MODELS,
                 max_iter: int = STUDY_MAX_ITER, verbose: bool = False, reuse: bool = False, workers: int | None = None,
-                starts: dict | int | None = None, max_wall_time_s: float | None = STUDY_MAX_WALL_TIME_S) -> dict:
+                starts: dict | int | None = None, max_wall_time_s: float | None = STUDY_MAX_WALL_TIME_S,
+                command: str | None = None) -> dict:
     """Run the study (:func:`myocal.stretch.study.run_study`); write ``out/study.json``, report and figures,
     and each converged model's ``out/<model>/params.json`` as soon as it is calibrated.
 
@@ -253,24 +249,25 @@ def write_study(calibration: list[Trial], prediction: list[Trial], out: Path, mo
     """
     out = open_growing_folder(out, "stretch-study", [t.path for t in calibration + prediction])
 
-    def previous(kind, effect):
-        return reusable(out / _folder(kind, effect), kind, effect, calibration) if reuse else None
+    def previous(kind, element):
+        return reusable(out / _folder(kind, element), kind, element, calibration) if reuse else None
 
-    def on_fitted(kind, effect, model, info):
+    def on_fitted(kind, element, model, info):
         # each model's folder is complete or absent: built aside, renamed, then listed in the marker
-        write_fit(out / _folder(kind, effect), model, info, calibration)
-        commit_item(out, _folder(kind, effect))
+        write_fit(out / _folder(kind, element), model, info, calibration, command)
+        commit_item(out, _folder(kind, element))
 
     doc, forces = run_study(calibration, prediction, models, max_iter, verbose, previous, on_fitted, workers,
                             starts, max_wall_time_s)
-    doc = {"myocal_version": __version__, "command": " ".join(sys.argv), **doc}  # as every result file
+    command = command if command is not None else process_command()
+    doc = {"myocal_version": __version__, "command": command, **doc}  # as every result file
     doc["warnings"] = [w for t in calibration + prediction for w in t.warnings]
     for label, entry in doc["models"].items():
         if entry["converged"]:
             entry["params"] = f"{label.replace('+', '_')}/{PARAMS_FILE}"
     _study_figures(out, calibration, prediction, forces)
     write_report(out, study_markdown(doc), study_summary(doc), doc["warnings"],
-                 [t.path for t in calibration + prediction], result_files=["study.json"])
+                 [t.path for t in calibration + prediction], command=command, result_files=["study.json"])
     atomic_write_json(out / "study.json", doc)
     commit_item(out, "study.json")
     return doc
@@ -293,8 +290,8 @@ def study_summary(doc: dict) -> Summary:
                                                  f"{h['with_N']:.2f} N"))
     table = Table("Errors pooled over trials", ["model", "Ipopt status", "calibration RMS (N)", "%",
                                                 "prediction RMS (N)", "%"], rows)
-    start_rows = starts_rows({label: m["starts"] for label, m in doc["models"].items() if m.get("starts")})
-    tables = [table] + ([Table("Seeded starts", STARTS_COLUMNS, start_rows)] if start_rows else [])
+    starts = starts_table({label: m["starts"] for label, m in doc["models"].items() if m.get("starts")})
+    tables = [table] + ([starts] if starts.rows else [])
     n = len(doc["models"])
     return Summary(title="Stretch study", facts=facts, tables=tables,
                    status="failed" if failed else ("warning" if doc["warnings"] else "ok"),
@@ -320,13 +317,13 @@ def study_markdown(doc: dict) -> str:
     if seeded:
         cap = f"at most {limits.get('max_iter_per_start')} Ipopt iterations" + (
             f" and {limits['max_wall_time_s_per_start']:g} s" if limits.get("max_wall_time_s_per_start") else "")
-        lines += ["", "## Starts", "", f"Each model without an effect is calibrated from seeded starts (start 0: the "
+        lines += ["", "## Starts", "", f"Each model without an element is calibrated from seeded starts (start 0: the "
                   f"table's; the others draw every free parameter within a factor {START_SPREAD:g} of it), each {cap}, until "
                   f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "
                   f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The start at the best "
                   "converged cost (the lowest seed among those at it) is the model; the spread over the converged "
                   "starts says how unique it is.", ""]
-        lines += starts_table(seeded)
+        lines += starts_table(seeded).markdown()
         for label, st in seeded.items():
             sp = st.get("spread")
             if not sp:
@@ -339,7 +336,7 @@ def study_markdown(doc: dict) -> str:
                     text += f", {name} {_range(sp[role], '.2f')} N"
             peaks = sp.get("stretch_peak_model_N", {})
             if peaks:
-                text += "; stretch peak per trial (N): " + ", ".join(f"{_cell(t)} {_range(v, '.2f')}"
+                text += "; stretch peak per trial (N): " + ", ".join(f"{cell(t)} {_range(v, '.2f')}"
                                                                       for t, v in peaks.items())
             lines += ["", f"- {text}."]
     lines += ["", "## Errors (pooled over trials; % of the mean peak force)", "",

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import time
 import tomllib
+import warnings
 from importlib import resources
 
 import casadi as ca
@@ -37,6 +38,7 @@ from scipy import sparse
 from ..errors import ConvergenceError, InputError
 from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
+from ..numerics.ipopt import ipopt_defaults
 from ..numerics.structured import ElementGroup, StructuredNLP
 from ..numerics.progress import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
@@ -57,27 +59,27 @@ def free_table(model: MuscleModel) -> dict:
     return {name: tuple(float(v) for v in values) for name, values in table.items()}
 
 
-def free_parameters(kind: str, effect: str | None = None) -> dict:
-    """Default free parameters of a model (with its effect): name -> (start, lower, upper)."""
-    return free_table(_model(kind, effect))
+def free_parameters(kind: str, element: str | None = None) -> dict:
+    """Default free parameters of a model (with its element): name -> (start, lower, upper)."""
+    return free_table(_model(kind, element))
 
 
-def default_parameters(kind: str, effect: str | None = None) -> dict:
+def default_parameters(kind: str, element: str | None = None) -> dict:
     """All parameters of a model at their start values (physical defaults, then the table's starts)."""
-    model = _model(kind, effect)
+    model = _model(kind, element)
     return _start_values(model, free_table(model))
 
 
-def effect_start(base: StretchModel, effect: str) -> StretchModel:
-    """The start of a calibration of ``base``'s model with ``effect`` at the optimum of ``base`` (a
-    calibration without it): ``base``'s parameters and short length, the effect's own parameters
+def element_start(base: StretchModel, element: str) -> StretchModel:
+    """The start of a calibration of ``base``'s model with ``element`` at the optimum of ``base`` (a
+    calibration without it): ``base``'s parameters and short length, the element's own parameters
     at their table starts.  The nested model's optimum is the natural start of the larger one: on the
     shipped trials it takes the Hill + titin calibration to the same optimum in a fraction of the
     iterations of its default start (``bench/bench_stretch.py``)."""
-    if base.effect is not None:
-        raise InputError("start", f"the start must be a calibration without an effect, not one with {base.effect!r}")
-    extra = {n: v[0] for n, v in free_parameters(base.kind, effect).items() if n not in base.parameters}
-    return StretchModel(base.kind, {**base.parameters, **extra}, base.short_length_m, effect)
+    if base.element is not None:
+        raise InputError("start", f"the start must be a calibration without an element, not one with {base.element!r}")
+    extra = {n: v[0] for n, v in free_parameters(base.kind, element).items() if n not in base.parameters}
+    return StretchModel(base.kind, {**base.parameters, **extra}, base.short_length_m, element)
 
 
 def guessed_short_length(model: MuscleModel, values: dict) -> float:
@@ -96,12 +98,28 @@ def guessed_short_length(model: MuscleModel, values: dict) -> float:
 START_SPREAD = 2.0
 
 
-def seeded_start(kind: str, effect: str | None, seed: int, free: dict | None = None) -> StretchModel:
+def _renamed_effect(element: str | None, effect: str | None) -> str | None:
+    if effect is None:
+        return element
+    warnings.warn("fit(..., effect=) is now fit(..., element=) (0.3); the old name goes in 0.4", DeprecationWarning,
+                  stacklevel=3)
+    if element is not None and element != effect:
+        raise ValueError(f"element={element!r} and effect={effect!r} (its old name) disagree")
+    return effect
+
+
+def effect_start(base: StretchModel, effect: str) -> StretchModel:
+    """0.2's name of :func:`element_start` (kept for one release, with a DeprecationWarning)."""
+    warnings.warn("effect_start is now element_start (0.3); the old name goes in 0.4", DeprecationWarning, stacklevel=2)
+    return element_start(base, effect)
+
+
+def seeded_start(kind: str, element: str | None, seed: int, free: dict | None = None) -> StretchModel:
     """Start ``seed`` of a calibration: 0 is the table's start; ``seed`` >= 1 draws every free parameter
     log-uniformly within :data:`START_SPREAD` of its table start and its bounds (numpy's default generator
     seeded with ``seed``: the same starts on every machine), the short length guessed from the drawn
     parameters (:func:`guessed_short_length`)."""
-    model = _model(kind, effect)
+    model = _model(kind, element)
     free = dict(free) if free is not None else free_table(model)
     values = _start_values(model, free)
     if seed:
@@ -110,12 +128,12 @@ def seeded_start(kind: str, effect: str | None, seed: int, free: dict | None = N
             if start > 0:
                 lo, hi = max(lower, start / START_SPREAD), min(upper, start * START_SPREAD)
                 values[name] = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if lo > 0 else start
-    return StretchModel(kind, values, guessed_short_length(model, values), effect)
+    return StretchModel(kind, values, guessed_short_length(model, values), element)
 
 
-def _model(kind: str, effect: str | None) -> MuscleModel:
+def _model(kind: str, element: str | None) -> MuscleModel:
     try:
-        return model_for(kind, effect)
+        return model_for(kind, element)
     except KeyError as exc:
         raise InputError("--model", exc.args[0]) from None
 
@@ -170,12 +188,11 @@ def state_scales(model: MuscleModel, guesses) -> np.ndarray:
 
 
 #: Model families whose states the calibration scales by their magnitude on the start (:func:`state_scales`).
-#: DM: its states differ by an order of magnitude (a fibre length of 0.04 m beside moments Q of 0.3-0.7);
-#: on the shipped trials 2 of 3 seeded starts converge scaled, 0 of 2 with only the fibre length scaled and
-#: 1 of 2 unscaled.  Not Hill: its states are normalised already (activation, fibre length in optimal
-#: lengths); scaled, Hill reaches the same optimum (144 instead of 159 iterations), but Hill + titin from
-#: Hill's optimum (its titin stretch of ~0.2 scaled up five-fold) does not converge in 300 s instead of
-#: 96 iterations.
+#: DM: its states differ by an order of magnitude (a fibre length of 0.04 m beside moments Q of 0.3-0.7),
+#: and on the shipped trials more seeded starts converge scaled than unscaled or with only the fibre
+#: length scaled.  Not Hill: its states are normalised already (activation, fibre length in optimal
+#: lengths); scaled, Hill reaches the same optimum, but Hill + titin from Hill's optimum (its titin
+#: stretch scaled up five-fold) no longer converges.  The measurements are in bench/README.md.
 SCALED_FAMILIES = ("dm",)
 #: smallest state scale, as a fraction of the state's bounds' span (a state that stays at 0 on the start)
 STATE_SCALE_FLOOR = 0.01
@@ -306,24 +323,6 @@ def _row_bounds(model: MuscleModel, groups) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(lower), np.concatenate(upper)
 
 
-#: Ipopt's tolerance 1e-8, or its "acceptable" level (KKT error 1e-5, objective changing by
-#: less than 1e-6 relative over 10 iterations): the objective is a mean squared error of
-#: ~1e-3 whose last digits the data cannot tell apart, and on the recorded trials the final
-#: approach to 1e-8 otherwise takes hundreds of iterations.
-IPOPT = {"tol": 1e-8, "acceptable_tol": 1e-5, "acceptable_iter": 10, "acceptable_obj_change_tol": 1e-6,
-         "sb": "yes", "mu_strategy": "adaptive", "bound_push": 1e-6, "bound_frac": 1e-6}
-#: MUMPS with the QAMD ordering, which sets the shared parameters' dense rows and columns aside:
-#: the default ordering spends 2 s on the analysis and twice as long per factorization.
-IPOPT["mumps_pivot_order"] = 6
-#: Options of one model family on top of :data:`IPOPT`.  Hill (and Hill + titin): the watchdog
-#: (Ipopt's tentative full step after shortened line-search steps) after 3 shortened steps instead
-#: of 10.  In the flat valley near the optimum the filter rejects the full Newton step time after
-#: time (alpha 1/32-1/128), and the watchdog's full step is what gets through: on the shipped trials
-#: Hill takes 158 iterations instead of 224 to the same optimum (cost equal to 1e-12, parameters to
-#: 1e-8 relative), Hill + titin from Hill's optimum 114-167 (with the last digits of that optimum).
-#: DM keeps Ipopt's default: it takes 314 iterations instead of 273 with it (its line search rarely
-#: shortens a step).
-FAMILY_IPOPT = {"hill": {"watchdog_shortened_iter_trigger": 3}}
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: the calibration NLP's formulation, recorded in every fit (``fit.formulation``): 2 added the models'
 #: state inequalities (DM's closure variance) and DM's state scaling; a study reuses (``--reuse``) only
@@ -331,10 +330,13 @@ CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 FORMULATION = 2
 
 
-def fit(kind: str, trials: list[Trial], effect: str | None = None, start: StretchModel | None = None,
+def fit(kind: str, trials: list[Trial], element: str | None = None, start: StretchModel | None = None,
         max_iter: int = 500, verbose: bool = False, step: float = STEP, free_names=None,
-        free: dict | None = None, max_wall_time_s: float | None = None) -> tuple[StretchModel, dict]:
-    """Calibrate the model ``kind`` (a family such as "hill" or "dm", with an optional ``effect``) on ``trials``.
+        free: dict | None = None, max_wall_time_s: float | None = None, effect: str | None = None
+        ) -> tuple[StretchModel, dict]:
+    """Calibrate the model ``kind`` (a family such as "hill" or "dm", with an optional ``element``) on ``trials``.
+
+    ``effect`` is 0.2's name of ``element`` (kept for one release, with a DeprecationWarning).
 
     ``free``: the free parameters, name -> (start, lower, upper) (default: the model's table in
     :data:`CAT_SOLEUS`); ``free_names`` restricts them (the tendon slack length stays free, the
@@ -345,7 +347,8 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     The caller must not use a model whose record says ``success: False``.
     """
     t0 = time.perf_counter()
-    model = _model(kind, effect)
+    element = _renamed_effect(element, effect)
+    model = _model(kind, element)
     free = dict(free) if free is not None else free_table(model)
     # start values of every parameter from the whole table, even those that --free then fixes
     base = _start_values(model, free, start.parameters if start is not None else None)
@@ -357,13 +360,13 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     offset0 = short0 - (base[SLACK] if relative else 0.0)
     scale = np.array([abs(base[n]) if base[n] != 0 else 1.0 for n in names] + [offset0])
     parameters = _Parameters(model, names, base, scale, relative)
-    start_model = StretchModel(model.family, base, short0, model.effect, step)
+    start_model = StretchModel(model.family, base, short0, model.element, step)
     z_bounds = ([free[n][1] / s for n, s in zip(names, scale)] + [0.2],
                 [free[n][2] / s for n, s in zip(names, scale)] + [5.0])
     z_start = [base[n] / s for n, s in zip(names, scale)] + [1.0]
     nlp, lbw, ubw, w0, where, (lbg, ubg) = _collocation(model, trials, parameters, start_model, step, z_bounds,
                                                         z_start)
-    options = {**IPOPT, **FAMILY_IPOPT.get(model.family, {}), "max_iter": max_iter}
+    options = {**ipopt_defaults(f"stretch:{model.family}"), "max_iter": max_iter}
     if max_wall_time_s is not None:
         options["max_wall_time"] = float(max_wall_time_s)
     with progress(0 if verbose else max_iter, f"{model.name} calibration", "iteration") as bar:
@@ -374,7 +377,7 @@ def fit(kind: str, trials: list[Trial], effect: str | None = None, start: Stretc
     zsol = np.asarray(sol["x"]).ravel()[:len(names) + 1] * scale
     params = {**base, **{name: float(zsol[i]) for i, name in enumerate(names)}}
     fitted = StretchModel(model.family, params, float(zsol[-1] + (params[SLACK] if relative else 0.0)),
-                          model.effect, step)
+                          model.element, step)
     info = {"status": stats["return_status"], "success": stats["return_status"] in CONVERGED,
             "iterations": stats["iter_count"], "cost": float(sol["f"]), "wall_time_s": None,
             "free": names + ["short_length_m"],
@@ -415,4 +418,4 @@ def step_warnings(params: dict, step: float) -> list[dict]:
     return out
 
 
-__all__ = ["fit", "free_table", "free_parameters", "default_parameters", "effect_start", "CAT_SOLEUS"]
+__all__ = ["fit", "free_table", "free_parameters", "default_parameters", "element_start", "CAT_SOLEUS"]

@@ -11,6 +11,7 @@ as it was fitted.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,13 +71,20 @@ class StretchModel:
     kind: str  #: the model family as in files: ``hill``, ``dm`` (:attr:`MuscleModel.family`)
     parameters: dict  #: every model parameter (physical, SI), by name
     short_length_m: float  #: absolute muscle--tendon length at the short position
-    effect: str | None = None  #: declared history effect (e.g. "titin")
+    element: str | None = None  #: an element added to the family's model (e.g. "titin"); ``effect`` before 0.3
     step_s: float = STEP  #: integration step the model was calibrated with
+
+    @property
+    def effect(self) -> str | None:
+        """The 0.2 name of :attr:`element` (kept for one release; it goes in 0.4)."""
+        warnings.warn("StretchModel.effect is now StretchModel.element (0.3); the old name goes in 0.4",
+                      DeprecationWarning, stacklevel=2)
+        return self.element
 
     @property
     def model(self) -> MuscleModel:
         try:
-            return model_for(self.kind, self.effect)
+            return model_for(self.kind, self.element)
         except KeyError as exc:
             raise InputError("model", exc.args[0]) from None
 

@@ -18,40 +18,40 @@ import time
 from typing import Callable
 
 from ..muscle.model import model_for
-from .calibration import CONVERGED, effect_start, fit, seeded_start
+from .calibration import CONVERGED, element_start, fit, seeded_start
 from .metrics import pooled_errors, trial_errors
 from .simulation import StretchModel
 from .trials import Trial
 
-#: the models of the study: (family, effect)
+#: the models of the study: (family, element)
 STUDY_MODELS = (("hill", None), ("dm", None), ("hill", "titin"))
 
 
 def _base(key: tuple, models) -> tuple | None:
-    """The model without ``key``'s effect, where it is in the study too."""
+    """The model without ``key``'s element, where it is in the study too."""
     base = (key[0], None)
     return base if key[1] is not None and base in models else None
 
 
 def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose, max_wall_time_s=None) -> tuple:
-    """The best converged calibration of ``key`` = (family, effect) with an effect, with every start's record.
+    """The best converged calibration of ``key`` = (family, element) with an element, with every start's record.
 
-    A model with an effect starts from the optimum of the model without it (``base_fit``, when that
+    A model with an element starts from the optimum of the model without it (``base_fit``, when that
     converged; in the study, the base's start 0): the nested model's optimum is the natural start of the
     larger one, and on the shipped trials it takes the titin calibration to the same optimum in a fraction of
     the default start's iterations.  If
-    that does not converge, or ends worse than the model without the effect, the default start is
+    that does not converge, or ends worse than the model without the element, the default start is
     tried too; without a converged base, the default start is the only one.
     """
-    kind, effect = key
+    kind, element = key
     limits = {"max_iter": max_iter, "verbose": verbose, "max_wall_time_s": max_wall_time_s}
     results = []
     if base_fit is not None and base_fit[1]["success"]:
-        warm = fit(kind, calibration, effect=effect, start=effect_start(base_fit[0], effect), **limits)
-        results.append(("without the effect's optimum", warm))
+        warm = fit(kind, calibration, element=element, start=element_start(base_fit[0], element), **limits)
+        results.append(("without the element's optimum", warm))
         if warm[1]["success"] and warm[1]["cost"] <= base_fit[1]["cost"]:
             return _with_starts(results)
-    results.append(("default", fit(kind, calibration, effect=effect, **limits)))
+    results.append(("default", fit(kind, calibration, element=element, **limits)))
     return _with_starts(results)
 
 
@@ -64,7 +64,7 @@ def _with_starts(results: list) -> tuple:
     return model, info
 
 
-#: the most seeded starts per model without an effect (:func:`myocal.stretch.calibration.seeded_start`;
+#: the most seeded starts per model without an element (:func:`myocal.stretch.calibration.seeded_start`;
 #: start 0 is the table's).  A model takes :data:`AGREEING_STARTS` first, then one more at a time until that
 #: many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
 #: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within 300
@@ -147,7 +147,7 @@ def _history_effect(models: dict) -> dict | None:
     for label, m in models.items():
         record = model_for(*m["model"])
         base = model_for(record.family).name
-        if record.effect and base in models and m["converged"] and models[base]["converged"]:
+        if record.element and base in models and m["converged"] and models[base]["converged"]:
             without, with_ = models[base], m
             return {role: {"without_N": without[f"{role}_pooled"]["rms_N"], "with_N": with_[f"{role}_pooled"]["rms_N"],
                            "without_percent_of_peak": without[f"{role}_pooled"]["rms_percent_of_peak"],
@@ -158,8 +158,8 @@ def _history_effect(models: dict) -> dict | None:
 
 
 def _jobs(todo: list, models, n_starts: dict) -> list[list]:
-    """The study's work as jobs of steps ``(key, seed)``: every seeded start of a model without an effect is
-    a job; the models with an effect follow their base's start 0 in its job (``seed`` None: started from
+    """The study's work as jobs of steps ``(key, seed)``: every seeded start of a model without an element is
+    a job; the models with an element follow their base's start 0 in its job (``seed`` None: started from
     it, :func:`_calibrate`), or make a job of their own where the base is not calibrated here.  The longest
     expected first."""
     jobs = []
@@ -195,16 +195,16 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
               max_wall_time_s: float | None = STUDY_MAX_WALL_TIME_S):
     """Fit every model on ``calibration``, predict ``prediction``.
 
-    Every model without an effect is calibrated from up to ``starts`` seeded starts (per family, default
+    Every model without an element is calibrated from up to ``starts`` seeded starts (per family, default
     :data:`STUDY_STARTS`; start 0 is the table's), until :data:`AGREEING_STARTS` converged ones agree on
     the best cost, each capped at ``max_iter`` Ipopt iterations (and ``max_wall_time_s`` seconds where
     given); the best converged start is the model, and
     ``models.<label>.starts`` records every start and the spread of the converged ones
-    (:func:`starts_summary`).  A model with an effect starts from its base's start-0 optimum
+    (:func:`starts_summary`).  A model with an element starts from its base's start-0 optimum
     (:func:`_calibrate`).  The starts run side by side (``workers``, default one per core; one after
     another when ``verbose`` shows Ipopt's output), the longest expected first, and each converged start
-    is simulated on both trial sets in the worker that fitted it.  ``previous(kind, effect)`` may return
-    an earlier converged ``(model, info)`` to use instead of fitting; ``on_fitted(kind, effect, model,
+    is simulated on both trial sets in the worker that fitted it.  ``previous(kind, element)`` may return
+    an earlier converged ``(model, info)`` to use instead of fitting; ``on_fitted(kind, element, model,
     info)`` is called in this process as soon as a model is decided (its starts done: the report writes
     the model's folder there, so an interrupted study keeps what it fitted).  Returns ``(doc, forces)``:
     the study record (``study.json`` without file names) and the forces of every converged model by
@@ -265,7 +265,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         return None
 
     def decide(key) -> None:
-        """A model without an effect, once its starts are in: the best one, and the record of all."""
+        """A model without an element, once its starts are in: the best one, and the record of all."""
         seed, final[key] = _best_start(seeded[key])
         if seeded[key][seed][1] is not None:
             scored[key] = seeded[key][seed][1]
@@ -288,7 +288,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     failures = []
     with progress(0 if verbose else sum(n_starts.values()) + len(todo) - len(n_starts), "stretch calibrations",
                   "start") as bar:
-        # in waves: each model's first AGREEING_STARTS starts (and the models with an effect), then one more
+        # in waves: each model's first AGREEING_STARTS starts (and the models with an element), then one more
         # start of each model whose converged starts do not yet agree, until they do or its starts are spent
         while jobs:
             failures += parallel_map(run_job, len(jobs), workers=1 if verbose else workers, on_partial=arrived)
