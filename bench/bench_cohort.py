@@ -22,9 +22,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 from myocal.cli import main  # noqa: E402
-from myocal.isometric.cohort import (_Runner, initial_prior, run_cohort, run_population_stage,  # noqa: E402
-                                     template)
+from myocal.isometric.cohort import (failed_job, fit_subjects, initial_prior, run_cohort,  # noqa: E402
+                                     run_population_stage, template)
 from myocal.isometric.problem import load_problem  # noqa: E402
+from myocal.runtime.cluster import DaskRunner  # noqa: E402
 from myocal.isometric.subjects import load_subjects  # noqa: E402
 
 TARGETS = []
@@ -39,7 +40,7 @@ def synth(folder: Path, n: int) -> Path:
 def one_round(runner, tmpl, subjects, prior) -> float:
     records = []
     t0 = time.perf_counter()
-    runner.map(tmpl, [(s, prior, 0) for s in subjects], records.append)
+    runner.map(fit_subjects, tmpl, [(s, prior, 0) for s in subjects], records.append, failed_job)
     elapsed = time.perf_counter() - t0
     failed = sum(r["status"] != "converged" for r in records)
     if failed:
@@ -61,7 +62,7 @@ def main_bench(max_subjects: int) -> None:
         prior = initial_prior(tmpl, spec.cohort.initial_spread)
         rate = {}
         for workers in (1, 2):
-            runner = _Runner(workers)
+            runner = DaskRunner(workers)
             try:
                 one_round(runner, tmpl, subjects[:4], prior)  # the workers started and warm
                 elapsed = one_round(runner, tmpl, subjects, prior)
@@ -80,7 +81,7 @@ def main_bench(max_subjects: int) -> None:
               f"settled {result.population['settled']}")
 
         per_subject = {}
-        runner = _Runner(2)
+        runner = DaskRunner(2)
         try:
             one_round(runner, tmpl, subjects[:4], prior)
             for n in (50, 200, 1000):

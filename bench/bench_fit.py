@@ -9,7 +9,7 @@ same run where there is one:
   finite differences, one start from the declared start);
 - ``myocal fit`` end to end (a new process, report included), the default report figures,
   ``myocal loop`` on the shipped subjects (three runs, alternating with the same command with freed
-  memory returned to the system, ``MYOCAL_KEEP_HEAP=0``: the baseline of ``myocal.numerics.memory``);
+  memory returned to the system, ``MYOCAL_KEEP_HEAP=0``: the baseline of ``myocal.runtime.memory``);
 - time per subject from 4 to 1 000 generated subjects (shared widths and slacks, one
   strength per subject, 90 points each): NLP build and one solve from the declared start.
 
@@ -130,7 +130,7 @@ def _without_times(value):
 def loop_command(out: Path, runs: int = 3) -> None:
     """``myocal loop`` on the shipped subjects, ``runs`` times, alternating with the same command with
     freed memory returned to the system (``MYOCAL_KEEP_HEAP=0``, the baseline of
-    :mod:`myocal.numerics.memory`): medians, and whether loop.json is the same."""
+    :mod:`myocal.runtime.memory`): medians, and whether loop.json is the same."""
     times = {"kept": [], "returned": []}
     documents = {}
     for _ in range(runs):

@@ -10,7 +10,7 @@ same NLP's derivatives itself (``nlpsol`` with ``expand``: its star colouring of
 Lagrangian), which is what the calibration did before, and the Hill calibration with its element
 functions interpreted (``MYOCAL_COMPILE=0``), the baseline of compiling them, and Hill and DM as
 they ran before the Hill family's watchdog option and the kept heap
-(:mod:`myocal.numerics.memory`). Then the DM calibration as the study runs it: its seeded starts side by
+(:mod:`myocal.runtime.memory`). Then the DM calibration as the study runs it: its seeded starts side by
 side (:data:`myocal.stretch.study.STUDY_STARTS`), with the best cost and the spread of the converged ones.
 Targets of issue 30: Hill <= 20 s, Hill + titin (from Hill's optimum) <= 40 s, DM with all its starts
 <= 120 s, `make stretch` from nothing <= 4 min. About twenty minutes on this machine, baselines included.
@@ -93,7 +93,7 @@ def _as_before(max_iter: int) -> list:
 
 
 def main(argv=None) -> None:
-    from myocal.numerics import compiled, memory, structured
+    from myocal.runtime import compiled, memory, structured
     from myocal.stretch import calibration
     from myocal.stretch.trials import load_trial
 
@@ -146,7 +146,7 @@ def main(argv=None) -> None:
                 total = time.perf_counter() - t0
                 rows.append((label, goal, total, built[-1][0], None, info))
                 built.clear()
-        # baseline of the compiled elements (numerics.compiled): the Hill calibration interpreted by CasADi
+        # baseline of the compiled elements (runtime.compiled): the Hill calibration interpreted by CasADi
         print("hill: calibrating with the element functions interpreted (MYOCAL_COMPILE=0)...", flush=True)
         previous = os.environ.get(compiled.SWITCH)
         os.environ[compiled.SWITCH] = "0"

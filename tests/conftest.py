@@ -13,7 +13,7 @@ from myocal.body.leg import load_leg
 
 @pytest.fixture(scope="session", autouse=True)
 def _compile_cache(tmp_path_factory):
-    """Element functions compiled by the tests (myocal.numerics.compiled) go to a folder of this run,
+    """Element functions compiled by the tests (myocal.runtime.compiled) go to a folder of this run,
     not to the user's cache: every run builds them from nothing, as a fresh installation does."""
     previous = os.environ.get("MYOCAL_CACHE")
     os.environ["MYOCAL_CACHE"] = str(tmp_path_factory.mktemp("compile_cache"))

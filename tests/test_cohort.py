@@ -24,7 +24,8 @@ import pytest
 from myocal.body.parameter_sets import parameter_set
 from myocal.cli import main
 from myocal.errors import InputError
-from myocal.isometric.cohort import data_only, fit_subject, template, update_prior
+from myocal.isometric.cohort import fit_subject, template
+from myocal.isometric.hierarchical import data_only, update_prior
 from myocal.isometric.population import load_population
 from myocal.isometric.problem import load_problem
 from myocal.isometric.subjects import load_subjects
@@ -374,7 +375,8 @@ def test_a_failing_subject_is_recorded_and_the_others_go_on(tmp_path):
     reason; the subjects before and after it are fitted."""
     from dataclasses import replace as dc_replace
 
-    from myocal.isometric.cohort import _Runner, initial_prior, population_spec
+    from myocal.isometric.cohort import failed_job, fit_subjects, initial_prior, population_spec
+    from myocal.runtime.cluster import DaskRunner
     from myocal.isometric.identification import resolve
 
     _synth(tmp_path / "s", 2, 4, 2.0, 2)
@@ -386,9 +388,10 @@ def test_a_failing_subject_is_recorded_and_the_others_go_on(tmp_path):
     prior = initial_prior(tmpl, 0.2)
     broken = dc_replace(subjects[0], id="broken", data=None)
     records = []
-    runner = _Runner(1)
+    runner = DaskRunner(1)
     try:
-        runner.map(tmpl, [(subjects[0], prior, 0), (broken, prior, 0), (subjects[1], prior, 0)], records.append)
+        runner.map(fit_subjects, tmpl, [(subjects[0], prior, 0), (broken, prior, 0), (subjects[1], prior, 0)],
+                   records.append, failed_job)
     finally:
         runner.close()
     by_id = {r["subject"]: r for r in records}

@@ -1,4 +1,4 @@
-"""Element functions compiled to C (:mod:`myocal.numerics.compiled`): the values of CasADi's own
+"""Element functions compiled to C (:mod:`myocal.runtime.compiled`): the values of CasADi's own
 virtual machine, one build per function reused from the cache, and a clean fall-back (the function
 itself, nothing half-written) when compiling is off or fails."""
 
@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from myocal.numerics import compiled as cm
+from myocal.runtime import compiled as cm
 
 needs_compiler = pytest.mark.skipif(cm.compiler() is None, reason="no C compiler on this machine")
 

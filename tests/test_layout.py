@@ -16,13 +16,15 @@ ALLOWED = {
     "base": set(),
     "muscle": {"base"},
     "body": {"base", "muscle"},
-    "numerics": {"base", "muscle"},
-    "isometric": {"base", "muscle", "body", "numerics"},
-    "stretch": {"base", "muscle", "numerics"},
-    "export": {"base", "muscle", "body", "numerics"},
-    "osim": {"base", "muscle", "body", "numerics", "isometric"},
-    "reports": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export", "osim"},
-    "cli": {"base", "muscle", "body", "numerics", "isometric", "stretch", "export", "osim", "reports"},
+    # process plumbing: how computations run (workers, clusters, progress, memory, compiled functions), not what
+    "runtime": {"base"},
+    "numerics": {"base", "muscle", "runtime"},
+    "isometric": {"base", "muscle", "body", "numerics", "runtime"},
+    "stretch": {"base", "muscle", "numerics", "runtime"},
+    "export": {"base", "muscle", "body", "numerics", "runtime"},
+    "osim": {"base", "muscle", "body", "numerics", "runtime", "isometric"},
+    "reports": {"base", "muscle", "body", "numerics", "runtime", "isometric", "stretch", "export", "osim"},
+    "cli": {"base", "muscle", "body", "numerics", "runtime", "isometric", "stretch", "export", "osim", "reports"},
 }
 
 

@@ -209,7 +209,7 @@ def test_the_backward_pass_run_ahead_decides_as_one_test_after_the_other(tmp_pat
     # after which the later tests are against the smaller model (their run-ahead refits are redone)
     from myocal.isometric.effects import make_effect
     from myocal.isometric.loop import _backward_pass, _current_values, _refit_subset, cross_validate
-    from myocal.numerics.parallel import set_default_workers
+    from myocal.runtime.parallel import set_default_workers
 
     data = make_data(tmp_path / "subjects", {"coactivation": 1.0}, "coarse", seed=5)
     baseline = solve(resolve(load_problem(write_problem(tmp_path / "p.toml", data))), verbose=False)
@@ -255,7 +255,7 @@ def test_the_loop_decides_alike_with_and_without_worker_processes(tmp_path):
     # the score test run ahead in this process (the lead candidate's) and the backward pass's refits run
     # ahead must not change a decision or a number: serial and parallel runs agree exactly, a repeated
     # candidate is one candidate, and the tests keep the candidates' order
-    from myocal.numerics.parallel import set_default_workers
+    from myocal.runtime.parallel import set_default_workers
 
     data = make_data(tmp_path / "subjects", {"coactivation": 1.0}, "coarse", seed=5)
     spec = load_problem(write_problem(tmp_path / "p.toml", data))

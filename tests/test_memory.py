@@ -1,4 +1,4 @@
-"""glibc's allocator tuned to keep freed memory in the heap (myocal.numerics.memory).
+"""glibc's allocator tuned to keep freed memory in the heap (myocal.runtime.memory).
 
 What it must do is observable in a process's resident memory: a large block written and freed
 stays resident once :func:`keep_freed_memory` has run (the next factorisation reuses it), and is
@@ -13,7 +13,7 @@ import textwrap
 
 import pytest
 
-from myocal.numerics import memory
+from myocal.runtime import memory
 
 pytestmark = pytest.mark.skipif(memory._glibc() is None or not sys.platform.startswith("linux"),
                                 reason="glibc's allocator (mallopt) on Linux only")
@@ -22,7 +22,7 @@ CHILD = """
     import os, sys
     sys.path[:0] = {path!r}
     import numpy as np
-    from myocal.numerics import memory
+    from myocal.runtime import memory
 
     def held_mb():
         # resident memory still held after a 200 MB block is written and freed
@@ -70,7 +70,7 @@ def test_the_myocal_command_tunes_it_before_it_runs():
         import sys
         sys.path[:0] = {sys.path!r}
         from myocal import cli
-        from myocal.numerics import memory
+        from myocal.runtime import memory
         cli.main = lambda: 10 + memory.kept()
         cli.run()
     """)

@@ -16,9 +16,9 @@ from myocal.cli import main
 from myocal.isometric.effects import make_effect
 from myocal.isometric.identification import compiled, resolve, solve, solve_each
 from myocal.isometric.problem import load_problem
-from myocal.numerics import parallel
+from myocal.runtime import parallel
 from myocal.errors import InputError
-from myocal.numerics.parallel import WorkerError, parallel_map, partial, set_default_workers
+from myocal.runtime.parallel import WorkerError, parallel_map, partial, set_default_workers
 
 PUBLISHED = load_leg()
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ from pathlib import Path
 import casadi as ca
 import pytest
 
-from myocal.numerics import progress as terminal
+from myocal.runtime import progress as terminal
 from myocal.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,7 +86,7 @@ def test_ipopt_progress_ticks_once_per_iteration_with_the_cost(drawn_bars):
 def test_a_bar_starts_no_thread_so_solves_under_it_stay_parallel(drawn_bars):
     import threading
 
-    from myocal.numerics import parallel
+    from myocal.runtime import parallel
 
     before = threading.active_count()
     with terminal.progress(4, "starts") as bar:

@@ -1039,9 +1039,9 @@ def main(argv=None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from .numerics.parallel import set_default_workers
+    from .runtime.parallel import set_default_workers
 
-    from .numerics import progress as terminal
+    from .runtime import progress as terminal
 
     previous_workers = set_default_workers(getattr(args, "workers", None))
     terminal.configure(quiet=getattr(args, "quiet", False))
@@ -1087,9 +1087,9 @@ def run() -> None:
     Everything is written and closed when main returns; what is left is freeing CasADi's expression
     graphs node by node (seconds after a large fit), which no one waits for.  Under a profiler or a tracer (coverage), which write their results at exit, it exits
     normally.  Library callers use :func:`main`, which returns.  The
-    command keeps freed memory in its heap (:func:`myocal.numerics.memory.keep_freed_memory`: no page
+    command keeps freed memory in its heap (:func:`myocal.runtime.memory.keep_freed_memory`: no page
     faults for MUMPS's work arrays, which it allocates afresh for every factorisation)."""
-    from .numerics import memory
+    from .runtime import memory
 
     problem = memory.switch_problem()
     if problem is not None:

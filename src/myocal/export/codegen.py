@@ -32,7 +32,7 @@ from ..fileio import atomic_write_text
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETER_UNITS, HILL_PARAMETERS
 from ..numerics import equilibrium
-from ..numerics.compiled import compiler
+from ..runtime.compiled import compiler
 
 MODEL_C = "myocal_model.c"
 LIBRARY = "libmyocal_model.so"

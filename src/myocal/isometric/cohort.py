@@ -46,9 +46,11 @@ import numpy as np
 
 from ..body.leg import ALL_TASKS, Leg
 from ..errors import ConvergenceError, InputError
-from ..fileio import atomic_write_json, atomic_write_text, open_growing_folder
-from ..numerics import progress
-from ..numerics.parallel import available_workers
+from ..fileio import atomic_write_json, open_growing_folder
+from ..runtime import progress
+from ..runtime.cluster import DaskRunner
+from .hierarchical import (initial_prior, parameter_key, parameter_label, population_summary, posterior,
+                           prior_change, prior_key, update_prior)
 from .nlp import compiled_from_template, equilibrium_start
 from .resolution import FreeParameter, Identification, resolve
 from .solve import result_warnings, solve
@@ -58,15 +60,6 @@ from .subjects import Subject, file_digest, load_subjects, subject_digest
 Z95 = 1.959963984540054  #: the personal (Wald) intervals
 COHORT_KIND = "cohort"
 STATE_FILE = "state.json"
-
-
-def _key(f: FreeParameter) -> tuple:
-    return (f.name, f.muscle)
-
-
-def _label(f: FreeParameter) -> str:
-    """A parameter's label without its subject (``tendon_slack_length[soleus]``, ``strength_scale``)."""
-    return replace(f, subject=None).label
 
 
 # ---------------------------------------------------------------------------------------------
@@ -193,7 +186,7 @@ def template(spec: ProblemSpec, stage: dict, subjects: list[Subject] | None = No
     by_key: dict = {}
     for f, v in zip(ident.free, values):
         if f.subject is not None and f.effect is None:
-            by_key.setdefault(_key(f), (f, []))[1].append(v)
+            by_key.setdefault(parameter_key(f), (f, []))[1].append(v)
     personal, own = [], []
     for key, (f, vs) in by_key.items():
         if f.name in personal_names:
@@ -211,118 +204,6 @@ def template(spec: ProblemSpec, stage: dict, subjects: list[Subject] | None = No
 # the population prior
 
 
-def initial_prior(tmpl: Template, spread: float) -> dict:
-    """``label -> {"log", "mean", "sd"}`` from the population stage: mean its value, SD ``spread``."""
-    prior = {}
-    for f in tmpl.personal:
-        log = is_positive(f.name)
-        v = f.start
-        prior[_label(f)] = {"log": log, "mean": math.log(v) if log else v,
-                            "sd": spread if log else spread * max(abs(v), 1e-6)}
-    return prior
-
-
-def prior_key(prior: dict) -> str:
-    return hashlib.sha256(json.dumps(prior, sort_keys=True).encode()).hexdigest()[:16]
-
-
-#: the smallest population SD (log scale: 0.1 %): a spread the data cannot tell from none
-MIN_SPREAD = 1e-3
-
-
-def _reml_spread(y: np.ndarray, s2: np.ndarray, floor: float) -> float:
-    """The REML estimate of ``tau`` in ``y_i ~ N(mu, tau^2 + s_i^2)`` (``mu`` profiled out by GLS)."""
-    from scipy.optimize import minimize_scalar
-
-    def negative(log_tau):
-        w = 1.0 / (math.exp(2 * log_tau) + s2)
-        mu = float((w * y).sum() / w.sum())
-        return 0.5 * float(np.sum(np.log(1.0 / w) + w * (y - mu) ** 2) + math.log(w.sum()))
-
-    spread = max(float(np.std(y)), 10 * floor)
-    best = minimize_scalar(negative, bounds=(math.log(floor), math.log(10 * spread)), method="bounded",
-                           options={"xatol": 1e-6})
-    return float(math.exp(best.x)) if negative(best.x) <= negative(math.log(floor)) else floor
-
-
-def data_only(record: dict, prior: dict) -> dict:
-    """A subject's data-only estimate of each personal parameter, ``label -> (y, s^2)``, from its Laplace
-    posterior under ``prior``: the posterior precision ``F = V^-1`` is the data's ``F_d`` plus the prior's
-    diagonal ``P``, so ``S = F_d^-1`` and ``y = S (F m - P mu_p)`` (exact for a linear model; the posterior
-    correlations between a subject's parameters are kept).  A parameter the subject's data alone leave
-    undetermined (``F_d`` singular in a direction it loads on) has no data-only estimate."""
-    post = record.get("posterior")
-    if not post or not post["labels"]:
-        return {}
-    labels = post["labels"]
-    V, m = np.array(post["covariance"], float), np.array(post["mean"], float)
-    try:
-        F = np.linalg.inv(V)
-    except np.linalg.LinAlgError:
-        return {}
-    P = np.array([1.0 / prior[n]["sd"] ** 2 if n in prior else 0.0 for n in labels])
-    mu_p = np.array([prior[n]["mean"] if n in prior else 0.0 for n in labels])
-    Fd = 0.5 * (F + F.T) - np.diag(P)
-    lam, Q = np.linalg.eigh(Fd)
-    keep = lam > 1e-8 * max(lam.max(), 1e-300)
-    S = (Q[:, keep] / lam[keep]) @ Q[:, keep].T
-    y = S @ (F @ m - P * mu_p)
-    undetermined = (Q[:, ~keep] ** 2).sum(axis=1)
-    return {n: (float(y[i]), float(S[i, i])) for i, n in enumerate(labels)
-            if n in prior and undetermined[i] < 1e-6 and S[i, i] > 0}
-
-
-def update_prior(prior: dict, records: list[dict]) -> tuple[dict, dict]:
-    """The population prior re-estimated from the personal results fitted under ``prior``; and per label
-    the estimate (mean, SD, SE of the mean, shrinkage, subjects).
-
-    Each subject's Laplace posterior is turned back into its data-only estimates ``y_i`` of variance
-    ``s_i^2`` (:func:`data_only`); per parameter, ``tau`` is then the REML estimate of the normal
-    random-effects model ``y_i ~ N(mu, tau^2 + s_i^2)`` and ``mu`` its GLS mean, of variance
-    ``1 / sum 1 / (tau^2 + s_i^2)``.  This is the fixed point the iterative two-stage EM (module
-    docstring) approaches, reached in one step for a linear model instead of the EM's slow approach
-    where the data leave the spread loosely determined.  The population parameters are independent.
-    """
-    from scipy import stats
-
-    ok = [r for r in records if r["status"] == "converged"]
-    estimates = [data_only(r, prior) for r in ok]
-    new, estimate = {}, {}
-    for label, pr in prior.items():
-        floor = MIN_SPREAD if pr["log"] else MIN_SPREAD * max(abs(pr["mean"]), 1e-6)
-        pairs = [e[label] for e in estimates if label in e]
-        modes = np.array([math.log(r["parameters"][label]["value"]) if pr["log"] else r["parameters"][label]["value"]
-                          for r in ok if r["parameters"][label]["value"] > 0 or not pr["log"]])
-        if len(pairs) < 2:
-            new[label], estimate[label] = dict(pr), None
-            continue
-        y, s2 = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
-        tau = _reml_spread(y, s2, floor)
-        w = 1.0 / (tau ** 2 + s2)
-        mu = float((w * y).sum() / w.sum())
-        k = len(y)
-        # modified Hartung-Knapp-Sidik-Jonkman: the weighted residual scale, never below the GLS SE
-        se_gls = float(1.0 / math.sqrt(w.sum()))
-        se_hk = float(math.sqrt(float((w * (y - mu) ** 2).sum()) / ((k - 1) * w.sum())))
-        new[label] = {"log": pr["log"], "mean": mu, "sd": tau}
-        estimate[label] = {"mean": mu, "sd": tau, "se_mean": max(se_gls, se_hk), "se_mean_gls": se_gls,
-                           "ci_quantile": float(stats.t.ppf(0.975, k - 1)),
-                           "shrinkage": float(1.0 - np.std(modes) / pr["sd"]),
-                           "subjects": int(modes.size), "subjects_informative": len(pairs),
-                           "subjects_data_dominate": int(np.sum(s2 < tau ** 2)), "at_floor": tau <= floor * 1.0001}
-    return new, estimate
-
-
-def prior_change(old: dict, new: dict, estimate: dict) -> float:
-    """Largest move of a population mean or SD, in units of its SD (or of the mean's SE, where larger)."""
-    worst = 0.0
-    for label, o in old.items():
-        n, e = new[label], estimate.get(label)
-        unit = max(o["sd"], e["se_mean"] if e else 0.0)
-        worst = max(worst, abs(n["mean"] - o["mean"]) / unit, abs(n["sd"] - o["sd"]) / unit)
-    return worst
-
-
 # ---------------------------------------------------------------------------------------------
 # one subject (runs on a worker)
 
@@ -332,31 +213,12 @@ def personal_free(tmpl: Template, subject_id: str, prior: dict | None) -> list[F
     for f in tmpl.personal:
         f = replace(f, subject=subject_id)
         if prior is not None:
-            pr = prior[_label(f)]
+            pr = prior[parameter_label(f)]
             centre = math.exp(pr["mean"]) if pr["log"] else pr["mean"]
             f = replace(f, start=float(np.clip(centre, f.lower, f.upper)), prior_mean=pr["mean"], prior_sd=pr["sd"],
                         prior_source="population", prior_log=pr["log"])
         free.append(f)
     return free + [replace(f, subject=subject_id) for f in tmpl.own]
-
-
-def _posterior(result, prior: dict) -> dict:
-    """The Laplace posterior of the parameters with a standard error, in ``u`` units (``ln value`` for a
-    log-normal prior): labels, mode and covariance."""
-    by_label = {e.parameter.label: e for e in result.estimates}
-    labels = [label for label in result.correlation_labels if by_label[label].standard_error is not None]
-    names, mean, sd = [], [], []
-    for label in labels:
-        e = by_label[label]
-        name = _label(e.parameter)
-        log = prior.get(name, {}).get("log", False)
-        names.append(name)
-        mean.append(math.log(e.value) if log else e.value)
-        sd.append(e.standard_error / abs(e.value) if log else e.standard_error)
-    index = [result.correlation_labels.index(label) for label in labels]
-    c = np.asarray(result.correlation)[np.ix_(index, index)] if index else np.zeros((0, 0))
-    cov = c * np.outer(sd, sd)
-    return {"labels": names, "mean": [float(x) for x in mean], "covariance": cov.tolist()}
 
 
 #: seeded starts tried when a subject's fit from the population centre does not converge, and their
@@ -380,24 +242,27 @@ def _finite(obj):
     return obj
 
 
-#: the most subjects one Dask task fits
-MAX_CHUNK = 8
-
-
 def _failed(subject_id: str, prior: dict | None, round_: int, exc: BaseException) -> dict:
     return {"subject": subject_id, "round": round_, "prior_key": prior_key(prior) if prior else None, "prior": prior,
             "status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
 
 
-def fit_subjects(tmpl: Template, subjects: list[Subject], prior: dict | None, round_: int) -> list[dict]:
-    """:func:`fit_subject` for each of ``subjects`` (one Dask task); an unexpected error fails only its subject."""
+def failed_job(job: tuple, exc: BaseException) -> dict:
+    """The record of a job ``(subject, prior, round)`` whose task failed (a worker that died)."""
+    subject, prior, round_ = job
+    return _failed(getattr(subject, "id", "?"), prior, round_, exc)
+
+
+def fit_subjects(tmpl: Template, jobs: list[tuple]) -> list[dict]:
+    """:func:`fit_subject` for each job ``(subject, prior, round)`` (one Dask task of
+    :class:`~myocal.runtime.cluster.DaskRunner`); an unexpected error fails only its subject."""
     progress.configure(quiet=True)  # a Dask worker's terminal, if it has one, is not the user's
     records = []
-    for subject in subjects:
+    for job in jobs:
         try:
-            records.append(fit_subject(tmpl, subject, prior, round_))
+            records.append(fit_subject(tmpl, *job))
         except Exception as exc:  # a bug or broken data in one subject must not take the others with it
-            records.append(_failed(getattr(subject, "id", "?"), prior, round_, exc))
+            records.append(failed_job(job, exc))
     return records
 
 
@@ -443,7 +308,7 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
     if not (math.isfinite(result.cost) and all(math.isfinite(e.value) for e in result.estimates)):
         return {**record, "status": "failed", "reason": f"non-finite result ({result.status})",
                 "wall_time_s": time.perf_counter() - start}
-    personal = {_key(f) for f in tmpl.personal}
+    personal = {parameter_key(f) for f in tmpl.personal}
     parameters = {}
     for e in result.estimates:
         f = e.parameter
@@ -453,10 +318,11 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
             half = Z95 * e.standard_error / e.value
             interval = {"ci95_lower": e.value * math.exp(-half), "ci95_upper": e.value * math.exp(half),
                         "ci_method": "wald_log", "open_at": None}
-        parameters[_label(f)] = {"name": f.name, "muscle": f.muscle, "value": e.value,
-                                 "standard_error": e.standard_error, "at_bound": e.at_bound, "reason": e.reason,
-                                 "sharing": "personal" if _key(f) in personal else "per_subject", **interval}
-    posterior = _posterior(result, prior) if prior is not None else None
+        parameters[parameter_label(f)] = {
+            "name": f.name, "muscle": f.muscle, "value": e.value, "standard_error": e.standard_error,
+            "at_bound": e.at_bound, "reason": e.reason,
+            "sharing": "personal" if parameter_key(f) in personal else "per_subject", **interval}
+    laplace = posterior(result, prior) if prior is not None else None
     rms = {}
     for task in ALL_TASKS:
         if task in subject.data.task_set:
@@ -468,7 +334,7 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
             "chi2_per_point": chi2,
             "reason": None if result.success else result.status, "ipopt_status": result.status,
             "iterations": result.iterations, "cost": result.cost, "wall_time_s": time.perf_counter() - start,
-            "parameters": parameters, "posterior": posterior, "rms_Nm": rms,
+            "parameters": parameters, "posterior": laplace, "rms_Nm": rms,
             "identifiable_from_data_alone": bool(info.identifiable) if info is not None else None,
             "not_identifiable_alone": [d["combination"] for d in (info.directions if info else [])
                                        if not d["identifiable"]]}
@@ -476,143 +342,6 @@ def _fit_subject(tmpl: Template, subject: Subject, prior: dict | None, round_: i
 
 # ---------------------------------------------------------------------------------------------
 # distribution
-
-
-def _ignore_sigint():
-    """Ignore SIGINT (in the main thread only; elsewhere nothing changes); the previous handler."""
-    import signal
-
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _restore_sigint(previous) -> None:
-    import signal
-
-    if previous is not None:
-        signal.signal(signal.SIGINT, previous)
-
-
-#: seconds to reach a scheduler, and to wait for its first worker
-CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S = 30.0, 60.0
-
-
-def _connect(address: str):
-    """A client of the Dask scheduler at ``address`` with at least one worker, or a clear InputError."""
-    from dask.distributed import Client
-    from distributed.comm import parse_address
-    from distributed.comm.addressing import parse_host_port
-    from distributed.comm.registry import backends
-
-    expected = "expected an address like tcp://HOST:8786 (printed by `dask scheduler`)"
-    if not address.strip():
-        raise InputError("--scheduler", f"is empty; {expected}")
-    try:
-        scheme, location = parse_address(address, strict=False)
-        if scheme not in backends:
-            raise ValueError(f"unknown scheme {scheme!r}")
-        parse_host_port(location)
-    except (ValueError, TypeError) as exc:
-        raise InputError("--scheduler", f"{address!r} is not a Dask scheduler address ({exc}); {expected}") from None
-    outcome = {}
-
-    def connect():  # in a thread: a server that is not Dask's can hold a handshake forever
-        try:
-            outcome["client"] = Client(address, timeout=f"{CONNECT_TIMEOUT_S / 2:g}s")
-        except BaseException as exc:  # anything a foreign server's answer provokes
-            outcome["error"] = exc
-
-    thread = threading.Thread(target=connect, daemon=True)
-    thread.start()
-    thread.join(CONNECT_TIMEOUT_S)
-    if thread.is_alive() or "error" in outcome:
-        why = f"no answer in {CONNECT_TIMEOUT_S:g} s" if thread.is_alive() else \
-            f"{type(outcome['error']).__name__}: {outcome['error']}"
-        raise InputError("--scheduler", f"no Dask scheduler answers at {address} ({why}); start one with "
-                                        "`dask scheduler` and workers with `dask worker ADDRESS --nthreads 1`")
-    client = outcome["client"]
-    try:
-        client.wait_for_workers(1, timeout=WORKER_TIMEOUT_S)
-    except (TimeoutError, OSError) as exc:
-        client.close()
-        raise InputError("--scheduler", f"the scheduler at {address} has no workers (waited {WORKER_TIMEOUT_S:g} s: "
-                                        f"{exc}); start some with `dask worker {address} --nthreads 1`") from None
-    return client
-
-
-class _Runner:
-    """Runs :func:`fit_subject` for many subjects on a Dask cluster (local unless a scheduler is given)."""
-
-    def __init__(self, workers: int | None = None, scheduler: str | None = None):
-        import logging
-
-        from dask.distributed import Client, LocalCluster
-
-        self.cluster = None
-        self._template = None
-        if scheduler is not None:
-            self.client = _connect(scheduler)
-        else:
-            n = workers or available_workers()
-            # Ctrl-C reaches the whole process group: the worker processes inherit an ignored SIGINT and
-            # leave it to this one, which closes them (instead of each printing its tracebacks)
-            previous = _ignore_sigint()
-            try:
-                # one single-threaded process per core: Ipopt and MUMPS are serial, the GIL would serialise threads
-                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
-                                            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                                                 "MKL_NUM_THREADS": "1"})
-            finally:
-                _restore_sigint(previous)
-            self.client = Client(self.cluster)
-        self.n_workers = max(len(self.client.scheduler_info().get("workers", {})), 1)
-
-    def map(self, tmpl, jobs, on_result):
-        """``jobs``: [(subject, prior, round)]; ``on_result(record)`` as each finishes (any order)."""
-        from dask.distributed import as_completed
-
-        if not jobs:
-            return
-        if self._template is None or self._template[0] is not tmpl:
-            # sent once to every worker and kept for all rounds (a re-scatter of the same data would
-            # share its key with the one being released: "lost dependencies")
-            self._template = (tmpl, self.client.scatter(tmpl, broadcast=True, hash=False))
-        scattered = self._template[1]
-        # a few subjects per task: one fit is ~20 ms, and each task costs the scheduler and this process
-        # (which shares the cores with the workers) a few ms; 4 tasks per worker at least, for balance
-        size = max(1, min(MAX_CHUNK, len(jobs) // (4 * self.n_workers)))
-        chunks = [jobs[k:k + size] for k in range(0, len(jobs), size)]
-        futures = {self.client.submit(fit_subjects, scattered, [s for s, _, _ in chunk], chunk[0][1], chunk[0][2],
-                                      pure=False): chunk for chunk in chunks}
-        for future in as_completed(futures):
-            chunk = futures[future]
-            try:
-                records = future.result()
-            except Exception as exc:  # a worker that died (KilledWorker) or an unexpected error in it
-                records = [_failed(s.id, prior, r, exc) for s, prior, r in chunk]
-            for record in records:
-                on_result(record)
-
-    def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-        # distributed keeps an offload thread alive after the client is gone; a process with other
-        # threads runs myocal's forked solves serially (forking a threaded process is unsafe), so a
-        # later fit in the same Python session would lose its parallel starts: replace the executor
-        # with a fresh one (its thread starts only if Dask is used again)
-        try:
-            from concurrent.futures import ThreadPoolExecutor
-
-            import distributed.utils as dask_utils
-
-            old, dask_utils._offload_executor = dask_utils._offload_executor, ThreadPoolExecutor(
-                max_workers=1, thread_name_prefix="Dask-Offload")
-            old.shutdown(wait=True)
-        except (ImportError, AttributeError):
-            pass
 
 
 class _Progress:
@@ -655,6 +384,8 @@ class CohortResult:
     records: list  #: the last round's subject records, in subject order
     population: dict  #: population.json's content
     inputs: list = field(default_factory=list)  #: the problem (and leg) file and the subject folders
+    template: object = None  #: the personal identification's parts (:class:`Template`)
+    subjects: list = field(default_factory=list)  #: the cohort's subjects, in id order
 
 
 def _subject_file(folder: Path, sid: str) -> Path:
@@ -743,7 +474,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
                                                f"{' ...' if len(changed) > 5 else ''} are new, gone or have other "
                                                "data files than in the run on record; run without --resume")
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    runner = _Runner(workers, scheduler) if scheduler is not None else None  # a bad address fails first
+    runner = DaskRunner(workers, scheduler) if scheduler is not None else None  # a bad address fails first
     try:
         if state is None or "population_stage" not in state:
             say(f"population stage: {spec.name} on {len(chosen)} subjects")
@@ -779,7 +510,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
                     jobs.append((s, prior, r))
             progress = _Progress(len(jobs), f"round {r}", runner.n_workers if runner else (workers or 1), quiet)
             if jobs:
-                runner = runner or _Runner(workers, scheduler)
+                runner = runner or DaskRunner(workers, scheduler)
                 progress.running = runner.n_workers
 
                 def arrived(record):
@@ -788,7 +519,7 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
                     records[record["subject"]] = record
                     progress.update(record)
 
-                runner.map(tmpl, jobs, arrived)
+                runner.map(fit_subjects, tmpl, jobs, arrived, failed_job)
             progress.close()
             return [records[s.id] for s in subjects]
 
@@ -829,87 +560,8 @@ def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None 
               for m in population["subjects"]["misfit"]]
     # a calibration that extrapolates (as its prior), the subjects' data, and the subjects that misfit
     population["warnings"] = list(tmpl.leg.warnings) + data_warnings + misfit
-    atomic_write_json(out / "population.json", population)
-    atomic_write_text(out / "cohort.csv", cohort_csv(tmpl, subjects, ordered))
-    return CohortResult(out, state, ordered, population, [spec.path, *leg_file, *[s.path for s in subjects]])
-
-
-def population_summary(spec: ProblemSpec, state: dict, tmpl: Template) -> dict:
-    """population.json: the population estimate per personal parameter, the shared values, the rounds."""
-    last = state["rounds"][-1]
-    params = []
-    for f in tmpl.personal:
-        label = _label(f)
-        est = last["estimate"][label]
-        log = last["prior"][label]["log"]
-        entry = {"label": label, "name": f.name, "muscle": f.muscle, "scale": "log" if log else "linear"}
-        if est is None:
-            params.append({**entry, "estimate": None,
-                           "reason": "fewer than 2 converged subjects with a data-only estimate (estimates at a "
-                                     "bound or undetermined by their subject's data have none)"})
-            continue
-        mu, tau, se = est["mean"], est["sd"], est["se_mean"]
-        lo, hi = mu - est["ci_quantile"] * se, mu + est["ci_quantile"] * se
-        if log:
-            entry.update({"log_mean": mu, "log_mean_se": se, "log_mean_ci95_lower": lo, "log_mean_ci95_upper": hi, "log_sd": tau,
-                          "median": math.exp(mu), "median_ci95_lower": math.exp(lo), "median_ci95_upper": math.exp(hi),
-                          "mean": math.exp(mu + tau ** 2 / 2), "mean_ci95_lower": math.exp(lo + tau ** 2 / 2),
-                          "mean_ci95_upper": math.exp(hi + tau ** 2 / 2),
-                          "sd": math.exp(mu + tau ** 2 / 2) * math.sqrt(math.expm1(tau ** 2))})
-        else:
-            entry.update({"mean": mu, "mean_se": se, "mean_ci95_lower": lo, "mean_ci95_upper": hi, "sd": tau})
-        entry.update({"shrinkage": est["shrinkage"], "subjects": est["subjects"],
-                      "subjects_informative": est["subjects_informative"],
-                      "subjects_data_dominate": est["subjects_data_dominate"], "sd_at_floor": est["at_floor"],
-                      "ci_method": f"modified Hartung-Knapp (t, {est['subjects_informative'] - 1} dof)",
-                      "population_stage_value": f.start})
-        params.append(entry)
-    stage = state["population_stage"]
-    return {
-        "problem": state["problem"], "problem_sha256": state["problem_sha256"],
-        "method": "population stage, then personal MAP fits with the population prior; the prior re-estimated "
-                  "from the subjects' data-only estimates as a normal random-effects model (REML spread, GLS "
-                  "mean, modified Hartung-Knapp interval) until it settles",
-        "settled": last["settled"], "rounds": len(state["rounds"]), "rounds_allowed": spec.cohort.rounds,
-        "tolerance_sd": spec.cohort.tolerance,
-        "personal": params,
-        "shared": [p for p in stage["parameters"] if p["subject"] is None and p["label"] not in
-                   {_label(f) for f in tmpl.personal}],
-        "population_stage": {k: stage[k] for k in ("status", "iterations", "wall_time_s", "cost", "subjects",
-                                                   "noise_variance", "n_starts_at_best")},
-        "history": [{"round": x["round"], "change_in_sd": x["change_in_sd"], "damped": x.get("damped", False),
-                     "prior": x["prior"], "failed": x["failed"]} for x in state["rounds"]],
-        "subjects": {"total": len(state["subjects"]), "failed": last["failed"]},
-        "warnings": stage.get("warnings", []),
-    }
-
-
-def cohort_csv(tmpl: Template, subjects, records) -> str:
-    """``subject, status``, per parameter ``<label>, <label>_ci95_lower, <label>_ci95_upper``, then
-    ``rms_<task>_Nm``: one row per subject."""
-    import csv
-    import io
-
-    labels = [_label(f) for f in tmpl.personal] + [_label(f) for f in tmpl.own]
-    tasks = [t.value for t in ALL_TASKS if any(t in s.data.task_set for s in subjects)]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["subject", "status"] + [c for label in labels for c in (label, f"{label}_ci95_lower",
-                                                                        f"{label}_ci95_upper")]
-               + [f"rms_{t}_Nm" for t in tasks])
-
-    def cell(v):
-        return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else repr(float(v))
-
-    for rec in records:
-        row = [rec["subject"], rec["status"]]
-        params = rec.get("parameters", {})
-        for label in labels:
-            p = params.get(label, {})
-            row += [cell(p.get("value")), cell(p.get("ci95_lower")), cell(p.get("ci95_upper"))]
-        row += [cell(rec.get("rms_Nm", {}).get(t)) for t in tasks]
-        w.writerow(row)
-    return buf.getvalue()
+    return CohortResult(out, state, ordered, population, [spec.path, *leg_file, *[s.path for s in subjects]],
+                        tmpl, subjects)
 
 
 __all__ = ["run_cohort", "CohortResult", "fit_subject", "template", "update_prior", "initial_prior",

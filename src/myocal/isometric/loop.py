@@ -23,8 +23,8 @@ from scipy.special import chdtrc, stdtr
 
 from ..body.leg import ALL_TASKS
 from ..errors import ConvergenceError, InputError
-from ..numerics.parallel import parallel_map, runs_in_parallel
-from ..numerics.progress import progress
+from ..runtime.parallel import parallel_map, runs_in_parallel
+from ..runtime.progress import progress
 from .effects import CANDIDATES, Effect, make_effect
 from .subjects import sweeps
 from .nlp import _solver, compiled, equilibrium_start

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..numerics.parallel import parallel_map
-from ..numerics.progress import progress
+from ..runtime.parallel import parallel_map
+from ..runtime.progress import progress
 from .uncertainty import CHI2_95, Profile, profile_side
 from .nlp import _solver, equilibrium_start
 from .solve import FitResult, _ipopt_options, nlp_parameters

@@ -21,8 +21,8 @@ from ..errors import ConvergenceError, InputError
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.ipopt import ipopt_defaults
-from ..numerics.parallel import parallel_map
-from ..numerics.progress import progress
+from ..runtime.parallel import parallel_map
+from ..runtime.progress import progress
 from . import operating_range
 from .operating_range import OperatingRange
 from .problem import STRENGTH_SCALE, line_of
@@ -465,7 +465,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     standard errors and the forward-model check (for the many refits of the loop).
     The starts run in up to ``workers`` processes (default: one per core); the result
     does not depend on it.  ``meanwhile()`` is called while they run (see
-    :func:`myocal.numerics.parallel.parallel_map`).  ``noise_variance``: the ``s^2`` of the
+    :func:`myocal.runtime.parallel.parallel_map`).  ``noise_variance``: the ``s^2`` of the
     weighted errors when the noise is not declared but known from elsewhere (a cohort's
     population stage): the priors then enter at once, with no prior-free first fit.
     """
@@ -716,7 +716,7 @@ def solve_each(ident: Identification, runs: list[dict], workers: int | None = No
     Each run is a warm solve (its ``x0`` given; ``mask``, ``analyse``, ``ipopt_options``
     optional).  The NLP and its solvers are built here first, so the workers share them
     instead of each building its own.  ``meanwhile()`` runs in
-    this process while the workers solve (:func:`~myocal.numerics.parallel.parallel_map`).
+    this process while the workers solve (:func:`~myocal.runtime.parallel.parallel_map`).
     """
     asm = compiled(ident)
     for run in runs:

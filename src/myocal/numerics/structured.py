@@ -142,7 +142,7 @@ class StructuredNLP:
     ``A`` (scipy sparse, residuals x outputs), ``b`` and ``weights`` (per residual).  Outputs and
     constraints are numbered group by group, element by element (``c`` of element 0, then of
     element 1, ...).  :meth:`nlpsol` gives an Ipopt solver with these derivatives, evaluating the
-    element functions compiled to C (:mod:`myocal.numerics.compiled`) unless ``compile_elements`` is
+    element functions compiled to C (:mod:`myocal.runtime.compiled`) unless ``compile_elements`` is
     False; :attr:`f` and :attr:`g` stay interpreted, so that CasADi can differentiate and expand them.
     """
 
@@ -164,11 +164,11 @@ class StructuredNLP:
         self._build()
 
     def _element(self, fn: ca.Function) -> ca.Function:
-        """An element function as it is evaluated: compiled to C (:mod:`myocal.numerics.compiled`) unless
+        """An element function as it is evaluated: compiled to C (:mod:`myocal.runtime.compiled`) unless
         ``compile_elements`` is off."""
         if not self.compile_elements:
             return fn
-        from .compiled import compiled
+        from ..runtime.compiled import compiled
 
         return compiled(fn)
 

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..fileio import atomic_path, process_command
+from ..body.leg import ALL_TASKS
+from ..fileio import atomic_path, atomic_write_json, atomic_write_text, process_command
+from ..isometric.hierarchical import parameter_label
 from .html import Summary
 from .html import write_report as write_pages
 from .tables import Table, fmt
@@ -69,7 +71,12 @@ def _settling(pop: dict) -> str:
 
 
 def write_report(out, result, command: str | None = None) -> None:
+    """The cohort's result files beside the run's own (``state.json``, ``subjects/``): population.json,
+    cohort.csv, report.md with its figure, report.html; each written whole."""
     command = command if command is not None else process_command()
+    atomic_write_json(Path(out) / "population.json",
+                      {"myocal_version": __version__, "command": command, **result.population})
+    atomic_write_text(Path(out) / "cohort.csv", cohort_csv(result.template, result.subjects, result.records))
     pop, state = result.population, result.state
     stage = pop["population_stage"]
     records = result.records
@@ -174,3 +181,31 @@ def cohort_summary(result) -> Summary:
                    status="failed" if not settled else ("warning" if failed or pop.get("warnings") else "ok"),
                    status_text=f"population prior {_settling(pop)} after {pop['rounds']} "
                                f"rounds; {len(records) - len(failed)} of {len(records)} subjects converged")
+
+
+def cohort_csv(tmpl, subjects, records) -> str:
+    """``subject, status``, per parameter ``<label>, <label>_ci95_lower, <label>_ci95_upper``, then
+    ``rms_<task>_Nm``: one row per subject."""
+    import csv
+    import io
+
+    labels = [parameter_label(f) for f in tmpl.personal] + [parameter_label(f) for f in tmpl.own]
+    tasks = [t.value for t in ALL_TASKS if any(t in s.data.task_set for s in subjects)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["subject", "status"] + [c for label in labels for c in (label, f"{label}_ci95_lower",
+                                                                        f"{label}_ci95_upper")]
+               + [f"rms_{t}_Nm" for t in tasks])
+
+    def cell(v):
+        return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else repr(float(v))
+
+    for rec in records:
+        row = [rec["subject"], rec["status"]]
+        params = rec.get("parameters", {})
+        for label in labels:
+            p = params.get(label, {})
+            row += [cell(p.get("value")), cell(p.get("ci95_lower")), cell(p.get("ci95_upper"))]
+        row += [cell(rec.get("rms_Nm", {}).get(t)) for t in tasks]
+        w.writerow(row)
+    return buf.getvalue()

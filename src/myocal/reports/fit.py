@@ -14,7 +14,7 @@ from ..isometric.moments import hip_extension_map
 from ..isometric.subjects import subject_digest, sweeps
 from ..isometric.problem import STRENGTH_SCALE, resolved_toml
 from ..isometric.uncertainty import CHI2_95, combination_text
-from ..numerics.parallel import parallel_map
+from ..runtime.parallel import parallel_map
 from ..muscle.hill import HILL_PARAMETER_UNITS
 from . import plots
 from .html import Summary, listing, write_report

@@ -12,7 +12,7 @@ from ..fileio import atomic_write_json, result_folder, process_command
 from ..isometric import loop
 from ..isometric.solve import result_warnings
 from ..isometric.loop import LoopResult, task_rms
-from ..numerics.parallel import parallel_map
+from ..runtime.parallel import parallel_map
 from . import plots
 from .fit import fit_dict, parameter_rows, residual_panels
 from .html import Summary, listing, write_report

@@ -26,7 +26,7 @@ def _figure(figsize, constrained: bool = False) -> Figure:
 
 def deferred(plot, out, name: str, *args, **kwargs):
     """A job drawing ``plot(out / name, ...)`` when called, returning ``name`` (figures drawn in worker
-    processes, one per figure: :func:`myocal.numerics.parallel.parallel_map`)."""
+    processes, one per figure: :func:`myocal.runtime.parallel.parallel_map`)."""
     def draw():
         plot(out / name, *args, **kwargs)
         return name

@@ -40,7 +40,7 @@ from ..muscle.model import MuscleModel, model_for
 from ..numerics.integration import backward_euler_residual, rest_state
 from ..numerics.ipopt import ipopt_defaults
 from ..numerics.structured import ElementGroup, StructuredNLP
-from ..numerics.progress import ipopt_progress, progress
+from ..runtime.progress import ipopt_progress, progress
 from .simulation import STEP, StretchModel, simulation_grid
 from .trials import Trial
 

@@ -210,9 +210,9 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     the study record (``study.json`` without file names) and the forces of every converged model by
     label and trial name.  The record does not depend on ``workers``.
     """
-    from ..numerics import compiled
-    from ..numerics.parallel import parallel_map, partial
-    from ..numerics.progress import progress
+    from ..runtime import compiled
+    from ..runtime.parallel import parallel_map, partial
+    from ..runtime.progress import progress
 
     t0 = time.perf_counter()
     models = tuple(models)
