@@ -122,9 +122,7 @@ def write_report(out, result, command: str | None = None) -> None:
         L.append(f"| {p['label']} | {fmt(p['population_stage_value'], '.4g')} | {fmt(centre, '.4g')} | {fmt(lo, '.4g')} .. {fmt(hi, '.4g')} | "
                  f"{fmt(p['sd'], '.4g')} | {fmt(p.get('log_sd'), '.3f')} | {fmt(p['shrinkage'], '.2f')} | "
                  f"{p['subjects_data_dominate']} of {p['subjects']} |")
-    L += ["", "## Shared parameters (population stage)", "", "| parameter | value | 95 % CI |", "|---|---|---|"]
-    for p in pop["shared"]:
-        L.append(f"| {p['label']} | {fmt(p['value'], '.4g')} | {fmt(p.get('ci95_lower'), '.4g')} .. {fmt(p.get('ci95_upper'), '.4g')} |")
+    L += ["", "## Shared parameters (population stage)", ""] + shared_table(pop).markdown()
     L += ["", "## Rounds", "", "| round | population moved (SD) | next step halved | not converged |",
           "|---|---|---|---|"]
     for h in pop["history"]:
@@ -148,6 +146,14 @@ def write_report(out, result, command: str | None = None) -> None:
                  result_files=["cohort.csv", "population.json", "state.json"] + (["population.png"] if drawn else []))
 
 
+def shared_table(pop: dict) -> Table:
+    """The population stage's shared parameters with their 95 % intervals (report.md; report.html shows
+    the first 30 rows)."""
+    return Table("Shared parameters (population stage)", ["parameter", "value", "95 % CI"],
+                 [[p["label"], fmt(p["value"], ".4g"), f"{fmt(p.get('ci95_lower'), '.4g')} .. "
+                   f"{fmt(p.get('ci95_upper'), '.4g')}"] for p in pop["shared"]])
+
+
 def cohort_summary(result) -> Summary:
     """The top of the cohort's report.html: the population's personal and shared parameters, subjects' status."""
     pop, state = result.population, result.state
@@ -163,8 +169,7 @@ def cohort_summary(result) -> Summary:
                           else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
         personal.append([p["label"], fmt(centre, '.4g'), f"{fmt(lo, '.4g')} .. {fmt(hi, '.4g')}",
                          fmt(p.get("log_sd") if p["scale"] == "log" else p["sd"], ".3g"), fmt(p["shrinkage"], ".2f")])
-    shared = [[p["label"], fmt(p["value"], '.4g'), f"{fmt(p.get('ci95_lower'), '.4g')} .. {fmt(p.get('ci95_upper'), '.4g')}"]
-              for p in pop["shared"]]
+    shared = shared_table(pop).rows
     tables = [Table("Population of the personal parameters", ["parameter", "median or mean", "95 % CI",
                                                               "SD (log SD if log-normal)", "shrinkage"], personal)]
     if shared:

@@ -40,6 +40,16 @@ def design_dict(d: Design, problem: Path, fit: Path, subjects: list, command: st
     }
 
 
+def _width_row(p: dict) -> list[str]:
+    """One parameter's row of the half-width table (report.md and report.html alike)."""
+    if p["at_bound_in_fit"]:
+        return [p["label"], "at a bound in the fit (held there)", "-", "-"]
+    today = "not identifiable" if p["ci95_halfwidth_today"] is None else fmt(p["ci95_halfwidth_today"], ".3g")
+    after = "still not identifiable" if p["ci95_halfwidth_with_design"] is None else \
+        fmt(p["ci95_halfwidth_with_design"], ".3g")
+    return [p["label"], today, after, fmt(p["ratio"], ".2f")]
+
+
 def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list, inputs: list,
                  command: str | None = None) -> dict:
     doc = design_dict(d, problem, fit, subjects, command)
@@ -53,25 +63,14 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
              "|---|---|---|---|---|---|"]
         L += [f"| {k + 1} | {p['task']} | {p['hip_flexion_deg']:g} | {p['knee_flexion_deg']:g} | "
               f"{p['ankle_dorsiflexion_deg']:g} | {p['log_det_gain']:.3g} |" for k, p in enumerate(doc["points"])]
+        widths = Table("Predicted 95 % half-widths", ["parameter", "today", "with design", "ratio"],
+                       [_width_row(p) for p in doc["parameters"]])
         L += ["", "Predicted 95 % half-widths (linearised at the fit) with today's data and with the design added:",
-              "", "| parameter | today | with design | ratio |", "|---|---|---|---|"]
-        for p in doc["parameters"]:
-            if p["at_bound_in_fit"]:
-                L.append(f"| {p['label']} | at a bound in the fit (held there) | - | - |")
-                continue
-            today = "not identifiable" if p["ci95_halfwidth_today"] is None else f"{p['ci95_halfwidth_today']:.3g}"
-            ratio = "-" if p["ratio"] is None else f"{p['ratio']:.2f}"
-            after = ("still not identifiable" if p["ci95_halfwidth_with_design"] is None
-                     else f"{p['ci95_halfwidth_with_design']:.3g}")
-            L.append(f"| {p['label']} | {today} | {after} | {ratio} |")
-        rows = [[p["label"], "at a bound" if p["at_bound_in_fit"] else fmt(p["ci95_halfwidth_today"], ".3g"),
-                 "-" if p["at_bound_in_fit"] else fmt(p["ci95_halfwidth_with_design"], ".3g"), fmt(p["ratio"], ".2f")]
-                for p in doc["parameters"]]
+              ""] + widths.markdown()
         summary = Summary(title="Experiment design", status_text=f"{len(doc['points'])} postures proposed",
                           facts=[("problem", str(problem)), ("fit", str(fit)), ("criterion", doc["criterion"]),
                                  ("noise", str(d.noise)), ("candidates", str(d.candidates))],
-                          tables=[Table("Predicted 95 % half-widths", ["parameter", "today", "with the design",
-                                                                       "ratio"], rows)])
+                          tables=[widths])
         write_report(tmp, "\n".join(L) + "\n", summary, [], inputs, command=doc["command"],
                      result_files=["design.csv", "design.json"])
     return doc
