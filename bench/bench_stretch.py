@@ -93,7 +93,8 @@ def _as_before(max_iter: int) -> list:
 
 
 def main(argv=None) -> None:
-    from myocal.runtime import compiled, memory, structured
+    from myocal.numerics import structured
+    from myocal.runtime import compiled, memory
     from myocal.stretch import calibration
     from myocal.stretch.trials import load_trial
 

@@ -45,9 +45,9 @@ def _parameter_tables(folder: Path) -> None:
         for x in model.states:
             rest = "from the force balance" if x.rest is None else f"{x.rest:g}"
             states.append(f"| `{x.name}` | {x.unit} | {rest} | {'force balance' if x.algebraic else 'ODE'} |")
-        (folder / f"{model.family}{'_' + model.effect if model.effect else ''}_parameters.md").write_text(
+        (folder / f"{model.family}{'_' + model.element if model.element else ''}_parameters.md").write_text(
             "\n".join(rows) + "\n")
-        (folder / f"{model.family}{'_' + model.effect if model.effect else ''}_states.md").write_text(
+        (folder / f"{model.family}{'_' + model.element if model.element else ''}_states.md").write_text(
             "\n".join(states) + "\n")
 
 

@@ -511,6 +511,8 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
 
     monkeypatch.setattr(study, "fit", fake_fit)
     monkeypatch.setattr(study, "_scores", fake_scores)
+    # in this process, so that ``seen`` records every start (the hard limit has a test of its own)
+    monkeypatch.setattr(study, "call_with_deadline", lambda limit, function: function())
     trials = [Trial(name="t", path=Path("t.csv"), time_s=np.zeros(2), length_change_m=np.zeros(2),
                     force_N=np.ones(2), stim_on_s=0.0, stim_off_s=1.0)]
     announced = []
@@ -531,7 +533,8 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     assert [r["seed"] for r in st["list"]] == [0, 1, 2, 3] and "calibration_rms_N" not in st["list"][2]
     assert st["spread"]["cost"] == [0.20, 0.30] and st["spread"]["calibration_rms_N"] == [1.0, 1.3]
     assert st["spread"]["stretch_peak_model_N"] == {"t": [10.0, 13.0]}
-    assert doc["limits"] == {"max_iter_per_start": 77, "max_wall_time_s_per_start": 9.0, "starts": {"dm": 4},
+    assert doc["limits"] == {"max_iter_per_start": 77, "max_wall_time_s_per_start": 9.0,
+                             "hard_limit_s_per_start": 9.0 * study.HARD_LIMIT_FACTOR, "starts": {"dm": 4},
                              "agreeing_starts": 2}
     # two starts that agree end a model's starts: seeds 0 and 1 at one cost, no third
     costs.update({0: (0.20 * (1 + 1e-6), True), 1: (0.20, True)})

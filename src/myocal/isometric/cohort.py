@@ -440,7 +440,10 @@ def _clear(out: Path) -> None:
 def run_cohort(spec: ProblemSpec, subject_paths, out: Path, workers: int | None = None,
                scheduler: str | None = None, resume: bool = False, quiet: bool = False,
                verbose: bool = False) -> CohortResult:
-    """Population stage, personal rounds and the cohort's files in ``out`` (see the module docstring).
+    """Population stage and personal rounds in ``out`` (see the module docstring): the run's own files
+    there, ``state.json`` and ``subjects/<id>.json`` (what ``--resume`` continues from); the result files,
+    ``population.json`` and ``cohort.csv``, are written from the returned result by
+    :func:`myocal.reports.cohort.write_report` (an earlier run's are removed when this one starts over).
 
     Every input is checked, and a scheduler connected, before anything in ``out`` changes; an earlier
     run's results there are replaced only once the population stage has succeeded."""

@@ -59,7 +59,7 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=(), command: str | N
                  "status": result.status, "iterations": result.iterations, "wall_time_s": result.wall_time_s,
                  "n_free": len(ident.free)}
         if not result.success:
-            write_failure(folder, result)
+            write_failure(folder, result, command=command)
             rows[spec.name] = entry
             continue
         fit_doc = write_fit(folder, result, command=command)

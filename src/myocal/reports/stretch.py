@@ -53,6 +53,9 @@ def read_params(path) -> StretchModel:
     if unknown:
         raise InputError(path, f"unknown key(s) {', '.join(unknown)}; a params.json has {', '.join(sorted(PARAMS_KEYS))}")
     # "effect": the key's name in files of myocal 0.2
+    if "element" in doc and "effect" in doc and doc["element"] != doc["effect"]:
+        raise InputError(path, f"element {doc['element']!r} and effect {doc['effect']!r} (its 0.2 name) disagree; "
+                               "keep element only")
     element, step, short = doc.get("element", doc.get("effect")), doc.get("step_s", STEP), doc["short_length_m"]
     if element is not None and not isinstance(element, str):
         raise InputError(path, f"element must be a name or null, found {element!r}")
@@ -79,7 +82,7 @@ def _start_text(info: dict) -> str:
     """Where a calibration started (``fit.start_from``: a params.json; ``fit.start``: a study's choice)."""
     if info.get("start_from"):
         return f"the calibration in {info['start_from']}"
-    if info.get("start") == "without the element's optimum":
+    if info.get("start") in ("without the element's optimum", "without the effect's optimum"):  # 0.3, 0.2
         return "the optimum of the model without the element (calibrated in the same study)"
     if str(info.get("start", "")).startswith("seed "):
         return (f"{info['start']} of the study's seeded starts (every free parameter drawn within a factor "
@@ -179,7 +182,7 @@ def starts_rows(seeded: dict) -> list[list[str]]:
     """Per model and seeded start (``seeded``: label -> ``models.<label>.starts``), the cells of
     :data:`STARTS_COLUMNS`: its Ipopt status, iterations, time, cost and errors."""
     return [[label, str(r["seed"]) + (" (best)" if r["seed"] == st.get("best_seed") else ""), r["status"],
-             str(r["iterations"]), fmt(r["wall_time_s"], ".0f"), fmt(r["cost"], ".6g"),
+             fmt(r["iterations"], ".0f"), fmt(r["wall_time_s"], ".0f"), fmt(r["cost"], ".6g"),
              fmt(r.get("calibration_rms_N"), ".2f"), fmt(r.get("prediction_rms_N"), ".2f")]
             for label, st in seeded.items() for r in st["list"]]
 
@@ -316,7 +319,9 @@ def study_markdown(doc: dict) -> str:
     seeded = {label: m["starts"] for label, m in doc["models"].items() if m.get("starts")}
     if seeded:
         cap = f"at most {limits.get('max_iter_per_start')} Ipopt iterations" + (
-            f" and {limits['max_wall_time_s_per_start']:g} s" if limits.get("max_wall_time_s_per_start") else "")
+            f" and {limits['max_wall_time_s_per_start']:g} s" if limits.get("max_wall_time_s_per_start") else "") + (
+            f" (killed at {limits['hard_limit_s_per_start']:g} s if still inside an iteration)"
+            if limits.get("hard_limit_s_per_start") else "")
         lines += ["", "## Starts", "", f"Each model without an element is calibrated from seeded starts (start 0: the "
                   f"table's; the others draw every free parameter within a factor {START_SPREAD:g} of it), each {cap}, until "
                   f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "

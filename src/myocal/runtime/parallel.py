@@ -154,6 +154,80 @@ def _worker(job, n: int, block: int, tasks: int, results: int, wants_partial: bo
             _write_all(results, frame)
 
 
+class DeadlineExceeded(RuntimeError):
+    """:func:`call_with_deadline`: the call was still running at its deadline and was killed."""
+
+
+def can_enforce_deadline() -> bool:
+    """Whether :func:`call_with_deadline` can kill a call here (a fork is safe: Linux, no other threads)."""
+    return sys.platform.startswith("linux") and threading.active_count() == 1
+
+
+def call_with_deadline(deadline_s: float, function, *args, **kwargs):
+    """``function(*args, **kwargs)`` in a forked child process that is killed if it still runs after
+    ``deadline_s`` seconds of wall time: a hard limit for a computation that cannot stop itself (Ipopt
+    checks its own ``max_wall_time`` only between iterations, and one MUMPS factorisation can take
+    minutes).  Returns the result or raises the function's exception, as a direct call would (the
+    child inherits everything built here, and only the result is sent back, pickled); raises
+    :class:`DeadlineExceeded` at the deadline, :class:`WorkerError` if the child died otherwise.  What
+    the call builds in memory stays in the child.  Where a fork is unsafe (:func:`can_enforce_deadline`)
+    the function runs here, without the limit."""
+    if not can_enforce_deadline():
+        return function(*args, **kwargs)
+    read, write = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: compute, send, leave without running the parent's exit handlers
+        os.close(read)
+        try:
+            try:
+                import ctypes
+
+                ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # die with the caller (PR_SET_PDEATHSIG)
+            except (OSError, AttributeError):
+                pass
+            try:
+                frame = _message(0, True, function(*args, **kwargs))
+            except BaseException as exc:
+                frame = _message(0, False, exc)
+            _write_all(write, frame)
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(0)
+    os.close(write)
+    buffer, end = bytearray(), time.monotonic() + deadline_s
+    killed = complete = False
+    try:
+        while not complete:
+            left = end - time.monotonic()
+            if left <= 0:
+                killed = True
+                break
+            ready, _, _ = select.select([read], [], [], min(left, 1.0))
+            if ready:
+                chunk = os.read(read, 1 << 16)
+                complete = not chunk
+                buffer += chunk
+    finally:  # at the deadline, on Ctrl-C or any error here: the child goes too
+        os.close(read)
+        if not complete:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        _, status = os.waitpid(pid, 0)
+    if killed:
+        raise DeadlineExceeded(f"still running after {deadline_s:g} s; killed")
+    if len(buffer) < _FRAME.size or len(buffer) < _FRAME.size + _FRAME.unpack_from(buffer)[0]:
+        raise WorkerError(f"the call ended without its result ({_describe(status)})")
+    _, ok, value, _ = pickle.loads(bytes(buffer[_FRAME.size:]))
+    if not ok:
+        raise value
+    return value
+
+
 def _describe(status: int) -> str:
     if os.WIFSIGNALED(status):
         signum = os.WTERMSIG(status)

@@ -18,7 +18,8 @@ import time
 from typing import Callable
 
 from ..muscle.model import model_for
-from .calibration import CONVERGED, element_start, fit, seeded_start
+from ..runtime.parallel import DeadlineExceeded, call_with_deadline
+from .calibration import CONVERGED, FORMULATION, element_start, fit, seeded_start
 from .metrics import pooled_errors, trial_errors
 from .simulation import StretchModel
 from .trials import Trial
@@ -31,6 +32,51 @@ def _base(key: tuple, models) -> tuple | None:
     """The model without ``key``'s element, where it is in the study too."""
     base = (key[0], None)
     return base if key[1] is not None and base in models else None
+
+
+#: a start still running at this multiple of its wall-time guard is killed (:func:`_fit`): Ipopt checks the
+#: guard only between iterations, and a grinding start's single iteration (MUMPS factorisations) can take
+#: minutes; a start that ends its iteration by then is left to Ipopt's own guard
+HARD_LIMIT_FACTOR = 1.5
+KILLED = "Killed_At_Hard_Time_Limit"
+
+
+def hard_limit(max_wall_time_s: float | None) -> float | None:
+    """The hard per-start limit, s, for a wall-time guard of ``max_wall_time_s`` (None: none)."""
+    return None if max_wall_time_s is None else HARD_LIMIT_FACTOR * max_wall_time_s
+
+
+def _fit(kind: str, calibration, *, max_iter: int, verbose: bool, max_wall_time_s: float | None, element=None,
+         start=None, then=None) -> tuple:
+    """:func:`~myocal.stretch.calibration.fit`, killed at :func:`hard_limit` of its guard (in a forked
+    child, :func:`~myocal.runtime.parallel.call_with_deadline`); ``then(model, info)`` runs in the same
+    child (the start's scores: what the fit built is not lost).  Returns ``((model, info), then's result)``;
+    a killed start is a failed fit (status :data:`KILLED`, no cost) of its start model."""
+    def run():
+        model, info = fit(kind, calibration, element=element, start=start, max_iter=max_iter, verbose=verbose,
+                          max_wall_time_s=max_wall_time_s)
+        return (model, info), (then(model, info) if then is not None else None)
+
+    limit = hard_limit(max_wall_time_s)
+    if limit is None:
+        return run()
+    t0 = time.perf_counter()
+    try:
+        return call_with_deadline(limit, run)
+    except DeadlineExceeded:
+        model = start if start is not None else seeded_start(kind, element, 0)
+        info = {"status": KILLED, "success": False, "iterations": None, "cost": None,
+                "wall_time_s": time.perf_counter() - t0, "formulation": FORMULATION, "at_bound": [],
+                "limits": {"max_iter": max_iter, "max_wall_time_s": max_wall_time_s, "hard_limit_s": limit},
+                "message": f"still inside an Ipopt iteration {limit:g} s after the start ({HARD_LIMIT_FACTOR:g} x "
+                           f"its {max_wall_time_s:g} s guard): killed"}
+        return (model, info), None
+
+
+def _cost(result) -> float:
+    """A start's cost for ranking (a killed start has none: last)."""
+    cost = result[1]["cost"]
+    return float("inf") if cost is None else cost
 
 
 def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose, max_wall_time_s=None) -> tuple:
@@ -47,18 +93,18 @@ def _calibrate(key: tuple, base_fit, calibration, max_iter, verbose, max_wall_ti
     limits = {"max_iter": max_iter, "verbose": verbose, "max_wall_time_s": max_wall_time_s}
     results = []
     if base_fit is not None and base_fit[1]["success"]:
-        warm = fit(kind, calibration, element=element, start=element_start(base_fit[0], element), **limits)
+        warm = _fit(kind, calibration, element=element, start=element_start(base_fit[0], element), **limits)[0]
         results.append(("without the element's optimum", warm))
         if warm[1]["success"] and warm[1]["cost"] <= base_fit[1]["cost"]:
             return _with_starts(results)
-    results.append(("default", fit(kind, calibration, element=element, **limits)))
+    results.append(("default", _fit(kind, calibration, element=element, **limits)[0]))
     return _with_starts(results)
 
 
 def _with_starts(results: list) -> tuple:
     """The best converged of ``(start, (model, info))`` (or the best failed one), with every start's record."""
     converged = [(start, r) for start, r in results if r[1]["success"]]
-    start, (model, info) = min(converged or results, key=lambda r: r[1][1]["cost"])
+    start, (model, info) = min(converged or results, key=lambda r: _cost(r[1]))
     info = {**info, "start": start, "starts": [{"start": label, "status": r[1]["status"], "cost": r[1]["cost"]}
                                                for label, r in results]}
     return model, info
@@ -182,7 +228,7 @@ def _best_start(results: dict) -> tuple[int, tuple]:
     depend on the last digits of their costs), or the best failed one where none converged."""
     converged = [seed for seed, (r, _) in results.items() if r[1]["success"]]
     if not converged:
-        seed = min(results, key=lambda k: (results[k][0][1]["cost"], k))
+        seed = min(results, key=lambda k: (_cost(results[k][0]), k))
         return seed, results[seed][0]
     best = min(results[k][0][1]["cost"] for k in converged)
     seed = min(k for k in converged if results[k][0][1]["cost"] <= best + SAME_OPTIMUM_RTOL * abs(best))
@@ -253,12 +299,14 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
                 if seed is None:
                     result = _calibrate(key, done.get(_base(key, models), final.get(_base(key, models))),
                                         calibration, **limits)
+                    scores = _scores(result[0], calibration, prediction) if result[1]["success"] else None
                 else:
                     start = seeded_start(key[0], None, seed) if seed else None
-                    model, info = fit(key[0], calibration, start=start, **limits)
+                    (model, info), scores = _fit(
+                        key[0], calibration, start=start, **limits,
+                        then=lambda m, inf: _scores(m, calibration, prediction) if inf["success"] else None)
                     result = (model, {**info, "start": f"seed {seed}" if seed else "default"})
                     done[key] = result
-                scores = _scores(result[0], calibration, prediction) if result[1]["success"] else None
                 partial((key, seed, result, scores))
         except Exception as exc:  # noqa: BLE001 -- re-raised in the caller once every job has ended
             return exc
@@ -329,6 +377,7 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     for entry in doc["models"].values():
         entry.pop("model")
     doc["limits"] = {"max_iter_per_start": max_iter, "max_wall_time_s_per_start": max_wall_time_s,
+                     "hard_limit_s_per_start": hard_limit(max_wall_time_s),
                      "starts": {model_for(*k).name: n for k, n in n_starts.items()}, "agreeing_starts": AGREEING_STARTS}
     doc["wall_time_s"] = time.perf_counter() - t0
     return doc, forces
