@@ -1,6 +1,6 @@
 """Speed of the identification, the fit command, its report, the loop, and growth with subjects.
 
-Every target of issue 12 is measured here, in this run, against a baseline measured in the
+Every target of issues 12 and 30 is measured here, in this run, against a baseline measured in the
 same run where there is one:
 
 - the identification itself (resolve + NLP build + the problem's 8 starts + the post-solve
@@ -103,7 +103,7 @@ def fit_command(out: Path) -> None:
     subprocess.run(args, check=True, capture_output=True)  # warm the file cache
     t, _ = median_time(lambda: subprocess.run(args, check=True, capture_output=True), 5)
     print(f"\n`myocal fit problems/width_slack.toml --quiet` end to end (new process, report): {t:.2f} s (median of 5)")
-    target("myocal fit end to end", "<= 2 s wall", f"{t:.2f} s", t <= 2.0)
+    target("myocal fit end to end", "<= 1.5 s wall", f"{t:.2f} s", t <= 1.5)
 
     from myocal.reports import fit as fit_report
 
@@ -148,7 +148,7 @@ def loop_command(out: Path, runs: int = 3) -> None:
     print(f"  with freed memory returned to the system (MYOCAL_KEEP_HEAP=0): {before:.1f} s (median; "
           f"{', '.join(f'{v:.1f}' for v in times['returned'])} s): {before / t:.2f}x; loop.json "
           f"{'identical' if documents['kept'] == documents['returned'] else 'DIFFERENT'} apart from timings")
-    target("myocal loop, shipped subjects", "<= 20 s wall", f"{t:.1f} s", t <= 20.0)
+    target("myocal loop, shipped subjects", "<= 10 s wall", f"{t:.1f} s", t <= 10.0)
 
 
 def growth(tmp: Path, sizes) -> None:
@@ -199,6 +199,39 @@ def growth(tmp: Path, sizes) -> None:
            "time per subject", worst <= 1.25)
 
 
+def starts_at(folder: Path, n: int) -> None:
+    """The problem's starts (declared, seeded random, range continuation) on ``n`` generated subjects, each
+    timed alone in this process: issue 30 asks that no start take over 10x the declared start's time."""
+    from myocal.isometric.solve import CONTINUATION, _continuation, nlp_parameters, random_start_limit, start_points
+
+    spec = load_problem(PROBLEM)
+    ident = resolve(spec, [folder])
+    asm = compiled(ident)
+    options = _ipopt_options(ident, None, False, False)
+    declared, drawn = _solver(ident, asm, options), _solver(ident, asm, {**options, "max_iter": random_start_limit(options)})
+    p = np.concatenate([nlp_parameters(ident.free, np.ones(asm.measured.size)), asm.data])
+    print(f"\n{spec.starts} starts of problems/width_slack.toml on {n} generated subjects, each alone:")
+    rows = []
+    for k, x0 in enumerate(start_points(ident, asm)):
+        if x0 is None:
+            print(f"  start {k}: no equilibrium at its start point")
+            continue
+        t0 = time.perf_counter()
+        if isinstance(x0, str) and x0 == CONTINUATION:
+            status, _, iterations, _ = _continuation(ident, asm, p, options)
+        else:
+            run = declared if k == 0 else drawn
+            run(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+            status, iterations = run.stats()["return_status"], run.stats()["iter_count"]
+        rows.append((k, time.perf_counter() - t0))
+        print(f"  start {k}: {rows[-1][1]:7.2f} s  {iterations:5d} iterations  {status}", flush=True)
+    base = next((t for k, t in rows if k == 0), None)
+    if base:
+        worst = max(t for _, t in rows) / base
+        target(f"{spec.starts} starts at {n} subjects", "no start > 10x the declared one",
+               f"up to {worst:.1f}x ({base:.2f} s declared)", worst <= 10)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="no baselines; growth curve up to 64 subjects")
@@ -209,12 +242,15 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         identification(quick=args.quick, label="shipped subjects (problems/width_slack.toml)")
-        identification(synthetic(tmp / "generated4", 4, seed=4), quick=args.quick,
-                       label="generated 4-subject set (published model, 2 N m noise)")
+        # issue 30: generated data of 700+ points (the size of a 4-subject study measured on a finer grid)
+        identification(synthetic(tmp / "generated4", 4, seed=4, points=10), quick=args.quick,
+                       label="generated 4-subject set, 720 points (published model, 2 N m noise)")
         fit_command(tmp)
         loop_command(tmp)
         growth(tmp, sizes)
-    print("\ntargets (issue 12):")
+        if 64 in sizes:
+            starts_at(tmp / "n64", 64)
+    print("\ntargets (issues 12 and 30):")
     for what, goal, measured, met in TARGETS:
         print(f"  {'met    ' if met else 'NOT met'}  {what:48s} {goal:28s} measured {measured}")
 

@@ -287,6 +287,14 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_b
     assert re.search(r"angle_offset\.\w+_offset_rad\[\w+\] = -?0\.4363 at its (lower|upper) bound", result.rejected[0]["reason"])
     assert any("rejected: refitted" in line for line in logged)
     assert result.final is result.baseline and result.final.success
+    # the refit's starts are in the record with their limits: the neutral one the problem's max_iter, the
+    # drawn ones loop.REFIT_DRAWN_MAX_ITER, none past its limit
+    from myocal.isometric.loop import EXTRA_STARTS, REFIT_DRAWN_MAX_ITER
+
+    starts = next(s for s in result.steps if s["effect"] == "angle_offset")["evidence"]["refit_starts"]
+    assert [s["from"] for s in starts][:1] == ["neutral"] and len(starts) <= 1 + EXTRA_STARTS
+    assert starts[0]["max_iter"] == 300 and all(s["max_iter"] == REFIT_DRAWN_MAX_ITER for s in starts[1:])
+    assert all(s["iterations"] <= s["max_iter"] for s in starts)
     # the report lists every aliased direction: two of one effect naming the same parameters with other
     # loadings are two directions
     from myocal.reports.loop import loop_dict, report

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 # the two tail probabilities the tests need (chi-square and Student's t survival functions, which
@@ -259,6 +259,13 @@ def aliasing(A: np.ndarray, B: np.ndarray, a_labels: list, b_labels: list, cosin
 
 #: Extra starts of a refit: the effect's parameters drawn inside their bounds (the rest warm).
 EXTRA_STARTS = 4
+#: Ipopt's iteration limit of a refit's drawn starts (the neutral start, warm from the current optimum,
+#: keeps the problem's ``max_iter``).  A drawn start that has not converged by then is far from the optimum
+#: the neutral start leads to, and it could only matter by converging below that one later: on the shipped
+#: loop two thirds of the refits' iterations were drawn starts running to the problem's limit of 300 without
+#: converging, while the converged ones took 26-163 (one, not the best, 299).  Recorded per start
+#: (``evidence.refit_starts`` in loop.json).
+REFIT_DRAWN_MAX_ITER = 150
 
 
 def prepare_refit(result: FitResult, effect) -> None:
@@ -289,12 +296,24 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
             if f.effect == effect.name:
                 z[j] = rng.uniform(f.lower, f.upper) / f.scale
         candidates.append(z)
-    starts = [x0 for x0 in (equilibrium_start(ident, asm, z, projected=True) for z in candidates) if x0 is not None]
+    runs, kinds = [], []
+    limit = int(_ipopt_options(ident, None, False, warm=True)["max_iter"])
+    for k, z in enumerate(candidates):
+        x0 = equilibrium_start(ident, asm, z, projected=True)
+        if x0 is None:
+            continue
+        cap = limit if k == 0 else min(limit, REFIT_DRAWN_MAX_ITER)
+        runs.append({"x0": x0, **({} if k == 0 else {"ipopt_options": {"max_iter": cap}})})
+        kinds.append({"from": "neutral" if k == 0 else f"drawn {k}", "max_iter": cap})
+    results = solve_each(ident, runs, meanwhile=meanwhile)
     best = None
-    for r in solve_each(ident, [{"x0": x0} for x0 in starts], meanwhile=meanwhile):
+    for r in results:
         if best is None or (r.success and (not best.success or r.cost < best.cost)):
             best = r
-    return best
+    # the refit's record: every start with its limit, the chosen one marked by best_start
+    starts = [{**kind, "start": k, "status": r.status, "cost": r.cost, "iterations": r.iterations}
+              for k, (kind, r) in enumerate(zip(kinds, results))]
+    return replace(best, starts=starts, best_start=results.index(best))
 
 
 def _subset(baseline: FitResult, effect_names, values: dict) -> Identification:
@@ -435,7 +454,7 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile
              "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
              "heldout_rms_after_Nm": None,
              "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
-                          "refit_status": cand.status, "predicts": effect.predicts}}
+                          "refit_status": cand.status, "refit_starts": cand.starts, "predicts": effect.predicts}}
     why = indefensible(cand, effect.name, current) if cand.success and cand.cost < current.cost else None
     if why is not None:
         entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]
