@@ -53,6 +53,12 @@ seed = 0
 [ipopt]
 tol = 1e-10
 max_iter = 500
+# the truth is the published (gait2d) set, whose equilibria on synth's postures leave any physiological
+# range: the coverage of the intervals is judged on the extrapolating fit that can recover it
+[constraints]
+active_fiber_length = "none"
+passive_fiber_length = "none"
+max_passive_force = "none"
 """
 
 

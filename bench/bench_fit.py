@@ -40,6 +40,7 @@ import baseline_scipy  # noqa: E402
 from myocal.body.leg import TASKS, ModelOptions  # noqa: E402
 from myocal.body.parameter_sets import parameter_set  # noqa: E402
 from myocal.isometric.nlp import _solver, compiled  # noqa: E402
+from myocal.isometric.operating_range import OperatingRange  # noqa: E402
 from myocal.isometric.resolution import resolve  # noqa: E402
 from myocal.isometric.solve import _ipopt_options, solve  # noqa: E402
 from myocal.isometric.problem import load_problem  # noqa: E402
@@ -74,9 +75,17 @@ def synthetic(folder: Path, n: int, seed: int = 0, points: int = 5) -> Path:
     return folder
 
 
+def generated_problem():
+    """The shipped problem for generated data: its extrapolating fit (``[constraints] none``).  synth's posture
+    grid moves the rectus femoris and the hamstrings over more muscle-tendon length than their fibres can
+    cover inside 0.5..1.8 Lceopt, so the physiological range cannot be reached there (``myocal fit`` says so
+    and stops); the scipy baseline has no range either."""
+    return replace(load_problem(PROBLEM), constraints=OperatingRange(None, None, None))
+
+
 def identification(subjects=None, quick: bool = False, label: str = "") -> None:
     """myocal's identification (fresh each time: the build is included) against the scipy baseline."""
-    spec = load_problem(PROBLEM)
+    spec = generated_problem() if subjects else load_problem(PROBLEM)
     paths = [subjects] if subjects else None
     t_myocal, result = median_time(lambda: solve(resolve(spec, paths), verbose=False))
     one = solve(resolve(replace(spec, starts=1), paths), verbose=False)
@@ -158,7 +167,7 @@ def growth(tmp: Path, sizes) -> None:
     monotone update the declared start of 64 generated subjects already drifts into an
     ill-conditioned region (MUMPS reallocating, hundreds of iterations).
     """
-    spec = replace(load_problem(PROBLEM), starts=1, ipopt={"tol": 1e-10, "max_iter": 300, "mu_strategy": "adaptive"})
+    spec = replace(generated_problem(), starts=1, ipopt={"tol": 1e-10, "max_iter": 300, "mu_strategy": "adaptive"})
     from myocal.isometric import mapped
 
     print("\ngrowth with subjects (generated, 90 points each; build = assemble + Ipopt solver; one start; NLP: "
@@ -204,13 +213,13 @@ def starts_at(folder: Path, n: int) -> None:
     timed alone in this process: issue 30 asks that no start take over 10x the declared start's time."""
     from myocal.isometric.solve import CONTINUATION, _continuation, nlp_parameters, random_start_limit, start_points
 
-    spec = load_problem(PROBLEM)
+    spec = generated_problem()
     ident = resolve(spec, [folder])
     asm = compiled(ident)
     options = _ipopt_options(ident, None, False, False)
     declared, drawn = _solver(ident, asm, options), _solver(ident, asm, {**options, "max_iter": random_start_limit(options)})
     p = np.concatenate([nlp_parameters(ident.free, np.ones(asm.measured.size)), asm.data])
-    print(f"\n{spec.starts} starts of problems/width_slack.toml on {n} generated subjects, each alone:")
+    print(f"\n{spec.starts} starts of problems/width_slack.toml (extrapolating) on {n} generated subjects, each alone:")
     rows = []
     for k, x0 in enumerate(start_points(ident, asm)):
         if x0 is None:

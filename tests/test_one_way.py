@@ -111,3 +111,28 @@ def test_the_titin_element_is_an_element_and_its_old_name_still_works_with_a_war
     err = capsys.readouterr().err
     assert "--effect is now --element" in err and "use --element titin" in err
     assert code == 2 and "none.csv" in err  # then the run goes on as with --element, to the missing trial
+
+
+def test_every_markdown_table_of_a_report_is_a_table():
+    # a hand-built row does not escape a '|' in a subject id or file name (tables.cell) and formats a
+    # missing number by hand (a killed start's cost is None); every report builds its tables as Table
+    from pathlib import Path
+
+    import myocal.reports as reports
+
+    hand_built = [f"{path.name}:{k + 1}" for path in sorted(Path(reports.__file__).parent.glob("*.py"))
+                  if path.name != "tables.py"
+                  for k, line in enumerate(path.read_text().splitlines()) if "|---" in line]
+    assert hand_built == []
+
+
+def test_a_study_whose_every_start_was_killed_is_reported_not_a_crash():
+    from myocal.reports.stretch import study_markdown
+    from myocal.stretch.study import KILLED
+
+    doc = {"calibration_trials": {"trial45": "trial45.csv"}, "prediction_trials": {}, "warnings": [], "limits": {},
+           "models": {"dm": {"converged": False, "fit": {"status": KILLED, "iterations": None, "cost": None,
+                                                          "wall_time_s": 271.0, "at_bound": []}}}}
+    text = study_markdown(doc)
+    assert f"| dm | {KILLED} | - | 271 | - | - |" in text
+    assert "Not converged (no parameters, no predictions): dm." in text and "No model converged" in text

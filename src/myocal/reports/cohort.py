@@ -110,23 +110,25 @@ def write_report(out, result, command: str | None = None) -> None:
     L += ["## Population (personal parameters)", "",
           "Positive parameters are log-normal: median and its 95 % interval, log-scale SD (about a relative SD); "
           "shrinkage 1 - SD(personal deviations) / population SD (near 0: each subject's data determine its value; "
-          "near 1: the prior does).", "",
-          "| parameter | population stage | median or mean | 95 % CI | SD | log SD | shrinkage | subjects whose data dominate |",
-          "|---|---|---|---|---|---|---|---|"]
+          "near 1: the prior does).", ""]
+    rows = []
     for p in pop["personal"]:
         if p.get("mean") is None:
-            L.append(f"| {p['label']} | - | - | - | - | - | - | {p.get('reason', '')} |")
+            rows.append([p["label"], "-", "-", "-", "-", "-", "-", p.get("reason", "")])
             continue
         centre, lo, hi = ((p["median"], p["median_ci95_lower"], p["median_ci95_upper"]) if p["scale"] == "log"
                           else (p["mean"], p["mean_ci95_lower"], p["mean_ci95_upper"]))
-        L.append(f"| {p['label']} | {fmt(p['population_stage_value'], '.4g')} | {fmt(centre, '.4g')} | {fmt(lo, '.4g')} .. {fmt(hi, '.4g')} | "
-                 f"{fmt(p['sd'], '.4g')} | {fmt(p.get('log_sd'), '.3f')} | {fmt(p['shrinkage'], '.2f')} | "
-                 f"{p['subjects_data_dominate']} of {p['subjects']} |")
+        rows.append([p["label"], fmt(p["population_stage_value"], ".4g"), fmt(centre, ".4g"),
+                     f"{fmt(lo, '.4g')} .. {fmt(hi, '.4g')}", fmt(p["sd"], ".4g"), fmt(p.get("log_sd"), ".3f"),
+                     fmt(p["shrinkage"], ".2f"), f"{p['subjects_data_dominate']} of {p['subjects']}"])
+    L += Table("Population (personal parameters)", ["parameter", "population stage", "median or mean", "95 % CI", "SD",
+                                                    "log SD", "shrinkage", "subjects whose data dominate"],
+               rows).markdown()
     L += ["", "## Shared parameters (population stage)", ""] + shared_table(pop).markdown()
-    L += ["", "## Rounds", "", "| round | population moved (SD) | next step halved | not converged |",
-          "|---|---|---|---|"]
-    for h in pop["history"]:
-        L.append(f"| {h['round']} | {h['change_in_sd']:.3g} | {'yes' if h.get('damped') else ''} | {len(h['failed'])} |")
+    L += ["", "## Rounds", ""]
+    L += Table("Rounds", ["round", "population moved (SD)", "next step halved", "not converged"],
+               [[h["round"], fmt(h["change_in_sd"], ".3g"), "yes" if h.get("damped") else "", len(h["failed"])]
+                for h in pop["history"]]).markdown()
     alone = [r["subject"] for r in records if r["status"] == "converged" and r.get("identifiable_from_data_alone")
              is False]
     L += ["", "## Subjects", "",

@@ -88,14 +88,21 @@ def _write_compare(idents, out: Path, verbose: bool, inputs=(), command: str | N
     return doc
 
 
+def _rms_table(doc: dict) -> Table:
+    """RMS error per task of every calibration (``-`` where it did not converge), for both reports."""
+    tasks = [t.value for t in TASKS]
+    return Table("RMS error per task (N m)", ["problem", "free", "status", "all"] + tasks,
+                 [[n, str(r["n_free"]), r["status"] if r["success"] else f"**{r['status']}**",
+                   fmt(r.get("rms_Nm") if r["success"] else None, ".1f")]
+                  + [fmt(r.get("rms_per_task_Nm", {}).get(t) if r["success"] else None, ".1f") for t in tasks]
+                  for n, r in doc["problems"].items()])
+
+
 def compare_summary(doc: dict) -> Summary:
     rows = doc["problems"]
     ok = [n for n, r in rows.items() if r["success"]]
     failed = [n for n in rows if n not in ok]
-    tasks = [t.value for t in TASKS]
-    table = Table("RMS error per task (N m)", ["problem", "free", "all"] + tasks,
-                  [[n, str(r["n_free"]), fmt(r.get("rms_Nm"), ".1f")]
-                   + [fmt(r.get("rms_per_task_Nm", {}).get(t), ".1f") for t in tasks] for n, r in rows.items()])
+    table = _rms_table(doc)
     best = min(ok, key=lambda n: rows[n]["rms_Nm"]) if ok else None
     facts = [("calibrations", ", ".join(rows)),
              ("converged", f"{len(ok)} of {len(rows)}" + (f" (NOT converged: {', '.join(failed)})" if failed else "")),
@@ -109,16 +116,9 @@ def compare_summary(doc: dict) -> Summary:
 
 def comparison_markdown(doc: dict, figures=()) -> str:
     rows = doc["problems"]
-    tasks = [t.value for t in TASKS]
     L = ["# Hybrid calibrations compared", "",
-         "RMS error (N m) over all subjects per task; `-` where the fit did not converge (no result).", "",
-         "| problem | free | status | all | " + " | ".join(tasks) + " |", "|---|---|---|---|" + "---|" * len(tasks)]
-    for name, r in rows.items():
-        if r["success"]:
-            cells = " | ".join(f"{r['rms_per_task_Nm'][t]:.1f}" for t in tasks)
-            L.append(f"| {name} | {r['n_free']} | {r['status']} | {r['rms_Nm']:.1f} | {cells} |")
-        else:
-            L.append(f"| {name} | {r['n_free']} | **{r['status']}** | - | " + " | ".join("-" for _ in tasks) + " |")
+         "RMS error (N m) over all subjects per task; `-` where the fit did not converge (no result).", ""]
+    L += _rms_table(doc).markdown()
     L += ["", "## Parameters per calibration", ""]
     for key, label in (("width", "width (Lceopt)"), ("optimal_fiber_length_m", "Lceopt (m)"),
                        ("tendon_slack_length_m", "SEE slack (m)"), ("max_isometric_force_N", "Fmax (N)")):
@@ -126,9 +126,9 @@ def comparison_markdown(doc: dict, figures=()) -> str:
         if not ok:
             break
         muscles = list(rows[ok[0]]["muscles"])
-        L += [f"### {label}", "", "| muscle | " + " | ".join(ok) + " |", "|---|" + "---|" * len(ok)]
-        for m in muscles:
-            L.append(f"| {m} | " + " | ".join(f"{rows[n]['muscles'][m][key]:.4g}" for n in ok) + " |")
+        L += [f"### {label}", ""]
+        L += Table(label, ["muscle", *ok], [[m, *(fmt(rows[n]["muscles"][m][key], ".4g") for n in ok)]
+                                            for m in muscles]).markdown()
         L.append("")
     L += ["Parameters at a bound (not determined by the data):", ""]
     L += [f"- {n}: {', '.join(r.get('at_bound', [])) or 'none'}" for n, r in rows.items() if r["success"]]

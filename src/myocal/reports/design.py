@@ -58,11 +58,12 @@ def write_design(out: Path, d: Design, problem: Path, fit: Path, subjects: list,
         atomic_write_text(tmp / "design.csv", "\n".join(lines) + "\n")
         atomic_write_json(tmp / "design.json", doc)
         L = ["# Experiment design", "", f"Problem `{problem}`, fit `{fit}`; {doc['criterion']}.",
-             f"Noise: {d.noise}. {d.candidates} candidate postures.", "",
-             "| # | task | hip flexion (deg) | knee flexion (deg) | ankle dorsiflexion (deg) | log det gain |",
-             "|---|---|---|---|---|---|"]
-        L += [f"| {k + 1} | {p['task']} | {p['hip_flexion_deg']:g} | {p['knee_flexion_deg']:g} | "
-              f"{p['ankle_dorsiflexion_deg']:g} | {p['log_det_gain']:.3g} |" for k, p in enumerate(doc["points"])]
+             f"Noise: {d.noise}. {d.candidates} candidate postures.", ""]
+        L += Table("Proposed postures", ["#", "task", "hip flexion (deg)", "knee flexion (deg)",
+                                         "ankle dorsiflexion (deg)", "log det gain"],
+                   [[k + 1, p["task"], fmt(p["hip_flexion_deg"], "g"), fmt(p["knee_flexion_deg"], "g"),
+                     fmt(p["ankle_dorsiflexion_deg"], "g"), fmt(p["log_det_gain"], ".3g")]
+                    for k, p in enumerate(doc["points"])]).markdown()
         widths = Table("Predicted 95 % half-widths", ["parameter", "today", "with design", "ratio"],
                        [_width_row(p) for p in doc["parameters"]])
         L += ["", "Predicted 95 % half-widths (linearised at the fit) with today's data and with the design added:",

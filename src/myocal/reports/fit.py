@@ -576,31 +576,33 @@ def report_markdown(doc: dict, result: FitResult) -> str:
           f"- starts: {len(doc['multistart']['starts'])}; best from start {doc['multistart']['best_start']}; "
           f"{doc['multistart']['starts_at_best_cost']} converged start(s) reached the best cost "
           "(the NLP is not convex: fewer means less certainty that this is the global optimum)", ""]
-    L += ["| start | status | cost | iterations |", "|---|---|---|---|"]
-    L += [f"| {s['start']} | {s['status']} | {'-' if s['cost'] is None else format(s['cost'], '.6g')} | "
-          f"{s['iterations']} |" for s in doc["multistart"]["starts"]]
+    L += Table("", ["start", "status", "cost", "iterations"],
+               [[s["start"], s["status"], fmt(s["cost"], ".6g"), s["iterations"]]
+                for s in doc["multistart"]["starts"]]).markdown()
     L += [""]
     L += ["## Error per subject and task", "",
           "RMS in N m, fitted (start), and as % of the task's peak measured moment.", ""]
     present = {t for s in result.ident.subjects for t in s.data.task_set}
     tasks = [t.value for t in ALL_TASKS if t in present]
-    L.append("| subject | strength | " + " | ".join(tasks) + " | all |")
-    L.append("|---|---|" + "---|" * (len(tasks) + 1))
+    rows = []
     for sid, s in doc["subjects"].items():
         cells = []
         for t in tasks:
             v, v0, pct = s["rms_Nm"].get(t), s["start_rms_Nm"].get(t), s["rms_percent_of_peak"].get(t)
             cells.append("-" if v is None else f"{v:.1f} ({v0:.1f}) {pct:.0f}%")
-        L.append(f"| {sid} | {s['strength_scale']:.3f} | " + " | ".join(cells) + f" | {s['rms_Nm']['all']:.1f} |")
+        rows.append([sid, f"{s['strength_scale']:.3f}", *cells, f"{s['rms_Nm']['all']:.1f}"])
+    L += Table("", ["subject", "strength", *tasks, "all"], rows).markdown()
     sweeps_rows = [(sid, sw) for sid, s in doc["subjects"].items() for sw in s.get("passive_sweeps", [])]
     if sweeps_rows:
         L += ["", "## Passive sweeps", "", "RMS and largest error per sweep (the moving joint swept, the others held).",
-              "", "| subject | moving joint | held at (deg) | points | RMS (N m) | max error (N m) |",
-              "|---|---|---|---|---|---|"]
+              ""]
+        rows = []
         for sid, sw in sweeps_rows:
             held = ", ".join(f"{k.replace('_deg', '')} {v:g}" for k, v in sw.items() if k.endswith("_deg"))
-            L.append(f"| {sid} | {sw['moving_joint']} | {held} | {sw['points']} | {sw['rms_Nm']:.2f} | "
-                     f"{sw['max_abs_error_Nm']:.2f} |")
+            rows.append([sid, sw["moving_joint"], held, sw["points"], f"{sw['rms_Nm']:.2f}",
+                         f"{sw['max_abs_error_Nm']:.2f}"])
+        L += Table("", ["subject", "moving joint", "held at (deg)", "points", "RMS (N m)", "max error (N m)"],
+                   rows).markdown()
     cal = doc.get("calibration")
     if cal:
         same = sorted(set(cal["subjects"]) & set(doc["subjects"]))
@@ -610,15 +612,15 @@ def report_markdown(doc: dict, result: FitResult) -> str:
         L += ["", "## The calibration on new subjects", "",
               f"The muscle parameters come from the fit `{cal['fit_file']}` (problem `{cal['problem']}`, subjects "
               f"{', '.join(cal['subjects'])}); {seen}. RMS per task in N m, the subjects of this fit beside the "
-              "calibration's own subjects:", "",
-              "| task | new subjects | calibration's subjects |", "|---|---|---|"]
+              "calibration's own subjects:", ""]
+        rows = []
         for t in tasks:
             new = [s["rms_Nm"].get(t) for s in doc["subjects"].values() if s["rms_Nm"].get(t) is not None]
             own = cal["rms_per_task_Nm"].get(t)
             if new or own is not None:
-                rms_new = f"{float(np.sqrt(np.mean(np.square(new)))):.2f}" if new else "-"
-                L.append(f"| {t} | {rms_new} | {'-' if own is None else format(own, '.2f')} |")
-        L.append(f"| all | {doc['rms_Nm']:.2f} | {'-' if cal['rms_Nm'] is None else format(cal['rms_Nm'], '.2f')} |")
+                rows.append([t, fmt(float(np.sqrt(np.mean(np.square(new)))) if new else None, ".2f"), fmt(own, ".2f")])
+        rows.append(["all", f"{doc['rms_Nm']:.2f}", fmt(cal["rms_Nm"], ".2f")])
+        L += Table("", ["task", "new subjects", "calibration's subjects"], rows).markdown()
     fitted_keys = sorted({k for m in doc["muscles"].values() for k in m["fitted"]},
                          key=lambda k: list(JSON_KEYS.values()).index(k) if k in JSON_KEYS.values() else -1)
     if fitted_keys:
@@ -627,17 +629,15 @@ def report_markdown(doc: dict, result: FitResult) -> str:
             header.append(k)
             if k in ("width", "tendon_slack_length_m"):
                 header.append(f"published {k}")
-        L += ["", "## Fitted muscle parameters (shared by the subjects)", "", "| " + " | ".join(header) + " |",
-              "|" + "---|" * len(header)]
+        rows = []
         for name, m in doc["muscles"].items():
             cells = [name]
             for k in fitted_keys:
-                v = m.get(k)
-                cells.append("-" if v is None or k not in m["fitted"] else f"{v:.4g}")
+                cells.append(fmt(m.get(k) if k in m["fitted"] else None, ".4g"))
                 if k in ("width", "tendon_slack_length_m"):
-                    pub = m.get("published", {}).get(k)
-                    cells.append("-" if pub is None else f"{pub:.4g}")
-            L.append("| " + " | ".join(cells) + " |")
+                    cells.append(fmt(m.get("published", {}).get(k), ".4g"))
+            rows.append(cells)
+        L += ["", "## Fitted muscle parameters (shared by the subjects)", ""] + Table("", header, rows).markdown()
     L += _operating_section(doc)
     L += _uncertainty_section(doc, result)
     if doc.get("figures"):
@@ -656,15 +656,15 @@ def _operating_section(doc: dict) -> list[str]:
           "fit may extrapolate, and its warnings say where")
          + (f", passive ones at most {c['passive_fiber_length'][1]:g} Lceopt" if c["passive_fiber_length"] else "")
          + (f", PEE force at most {c['max_passive_force']:g} Fmax" if c["max_passive_force"] is not None else "")
-         + ". Pairs at an end of the range are where the data push the muscle out of it.", "",
-         "| muscle | active fibre length at the data (Lceopt) | pairs at the lower / upper end | largest PEE force (Fmax) |",
-         "|---|---|---|---|"]
+         + ". Pairs at an end of the range are where the data push the muscle out of it.", ""]
+    rows = []
     for name, m in doc["muscles"].items():
         at = c.get("at_bound", {}).get(name, {})
         lengths = m.get("fiber_length_at_data")
-        L.append(f"| {name} | {'-' if lengths is None else f'{lengths[0]:.2f} .. {lengths[1]:.2f}'} | "
-                 f"{at.get('lower', 0)} / {at.get('upper', 0)} | {m.get('passive_force_max_fmax', 0.0):.2f} |")
-    return L
+        rows.append([name, "-" if lengths is None else f"{lengths[0]:.2f} .. {lengths[1]:.2f}",
+                     f"{at.get('lower', 0)} / {at.get('upper', 0)}", f"{m.get('passive_force_max_fmax', 0.0):.2f}"])
+    return L + Table("", ["muscle", "active fibre length at the data (Lceopt)", "pairs at the lower / upper end",
+                          "largest PEE force (Fmax)"], rows).markdown()
 
 
 def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
@@ -681,9 +681,8 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
                                 "Wald, value +- 1.96 SE (Gauss-Newton); `myocal fit --profile` computes profile "
                                 "likelihood intervals, which follow a non-quadratic cost and stop at bounds."),
           "An open end (`open`) means the profile reached a bound (or stayed flat) before the cost rose enough: "
-          "the data do not limit the parameter on that side.", "",
-          "| parameter | unit | value | SE | 95 % interval | method | start | bounds | note |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "the data do not limit the parameter on that side.", ""]
+    rows = []
     for p in doc["parameters"]:
         lo = "-inf" if p["lower"] is None else f"{p['lower']:.4g}"
         hi = "inf" if p["upper"] is None else f"{p['upper']:.4g}"
@@ -696,8 +695,10 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
                      "wall or another basin): that end is where the jump is, not a smooth crossing.")
         if p["profile"] and p["profile"]["lower_cost_found"] is not None:
             note += f" the profile met a lower cost (d chi2 {p['profile']['lower_cost_found']:.2f}): not the global optimum"
-        L.append(f"| {p['label']} | {p['unit']} | {p['value']:.5g} | {fmt(p['standard_error'], '.3g')} | {interval} | "
-                 f"{p['ci_method'] or '-'} | {p['start']:.4g} | {lo}..{hi} | {note.strip()} |")
+        rows.append([p["label"], p["unit"], f"{p['value']:.5g}", fmt(p["standard_error"], ".3g"), interval,
+                     p["ci_method"] or "-", f"{p['start']:.4g}", f"{lo}..{hi}", note.strip()])
+    L += Table("", ["parameter", "unit", "value", "SE", "95 % interval", "method", "start", "bounds", "note"],
+               rows).markdown()
     cond = ident.get("condition_number")
     L += ["", f"Identifiable (scaled Fisher information of full rank): **{ident['identifiable']}**"
           + (f"; condition number {cond:.3g}." if cond is not None else ".")]
@@ -719,9 +720,8 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
                   f"{stage['noise_sd_weighted']:.4g}, cost {stage['cost']:.6g}).", ""]
         L += ["A posterior SD above half the prior SD means the data add little precision: the prior holds the "
               "parameter; a shift of more than two prior SDs means the data disagree with the prior (a conflict: "
-              "the data moved it, however wide its posterior).", "",
-              "| parameter | prior mean | prior SD | source | posterior | posterior SD | shift (prior SDs) | held by |",
-              "|---|---|---|---|---|---|---|---|"]
+              "the data moved it, however wide its posterior).", ""]
+        rows = []
         for p in doc["parameters"]:
             pr = p["prior"]
             if pr is None:
@@ -730,8 +730,10 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
                 held = "data, in conflict with the prior"
             else:
                 held = "- (at a bound)" if pr["held_by_prior"] is None else ("prior" if pr["held_by_prior"] else "data")
-            L.append(f"| {p['label']} | {pr['mean']:.4g} | {pr['sd']:.3g} | {pr['source']} | {p['value']:.4g} | "
-                     f"{fmt(p['standard_error'], '.3g')} | {pr['shift_in_prior_sd']:+.2f} | {held} |")
+            rows.append([p["label"], f"{pr['mean']:.4g}", f"{pr['sd']:.3g}", pr["source"], f"{p['value']:.4g}",
+                         fmt(p["standard_error"], ".3g"), f"{pr['shift_in_prior_sd']:+.2f}", held])
+        L += Table("", ["parameter", "prior mean", "prior SD", "source", "posterior", "posterior SD",
+                        "shift (prior SDs)", "held by"], rows).markdown()
     labels = result.correlation_labels
     strong = [(labels[i], labels[j], result.correlation[i, j]) for i in range(len(labels))
               for j in range(i + 1, len(labels)) if abs(result.correlation[i, j]) > 0.9]

@@ -175,20 +175,18 @@ def report(doc: dict) -> str:
                      f"change of {', '.join(f'`{w}`' for w in a['with'])}: {a['hint']}.")
         L.append("")
     if doc["steps"]:
-        L += ["| effect | accepted | RMS before | RMS after | held-out before | held-out after | score p | held-out p |",
-              "|---|---|---|---|---|---|---|---|"]
+        header = ["effect", "accepted", "RMS before", "RMS after", "held-out before", "held-out after", "score p",
+                  "held-out p"]
+        backward = any(s["evidence"].get("backward_pass") for s in doc["steps"])
+        rows = []
         for s in doc["steps"]:
             ev = s["evidence"]
-            hp = ev.get("heldout_p_value")
-            sp = ev.get("score_p_value")
-            def cell(v):
-                return "-" if v is None else f"{v:.2f}"
-
-            backward = ev.get("backward_pass", "")
-            L.append(f"| {s['effect']} | {'**yes**' if s['accepted'] else 'no'} | {cell(s['rms_before_Nm'])} | "
-                     f"{cell(s['rms_after_Nm'])} | {cell(s['heldout_rms_before_Nm'])} | {cell(s['heldout_rms_after_Nm'])} | "
-                     f"{'-' if sp is None else format(sp, '.2g')} | {'-' if hp is None else format(hp, '.2g')} |"
-                     + (f" (backward pass: {_backward_outcome(backward)})" if backward else ""))
+            rows.append([s["effect"], "**yes**" if s["accepted"] else "no",
+                         *(fmt(s[k], ".2f") for k in ("rms_before_Nm", "rms_after_Nm", "heldout_rms_before_Nm",
+                                                      "heldout_rms_after_Nm")),
+                         fmt(ev.get("score_p_value"), ".2g"), fmt(ev.get("heldout_p_value"), ".2g")]
+                        + ([_backward_outcome(ev["backward_pass"]) if ev.get("backward_pass") else "-"] if backward else []))
+        L += Table("", header + (["backward pass"] if backward else []), rows).markdown()
     else:
         L.append("No candidate passed the score test: nothing to add.")
     if doc.get("rejected"):
@@ -204,16 +202,15 @@ def report(doc: dict) -> str:
                          + ", ".join(f"{k} = {v:.4g}" for k, v in ev.get("effect_parameters", {}).items()))
     else:
         L.append("Nothing: the residual is explained by none of the candidates better than noise would.")
-    L += ["", "## Error per task before and after (N m)", "", "| task | RMS before | RMS after | held-out before | held-out after |",
-          "|---|---|---|---|---|"]
     b, f = doc["baseline"], doc["final"]
-    for t in TASKS:
-        n = t.value
-        if n in b["rms_per_task_Nm"]:
-            L.append(f"| {n} | {b['rms_per_task_Nm'][n]:.2f} | {f['rms_per_task_Nm'][n]:.2f} | "
-                     f"{b['heldout_rms_per_task_Nm'][n]:.2f} | {f['heldout_rms_per_task_Nm'][n]:.2f} |")
-    L += [f"| all | {b['rms_Nm']:.2f} | {f['rms_Nm']:.2f} | {b['heldout_rms_Nm']:.2f} | {f['heldout_rms_Nm']:.2f} |",
-          "", "![residual after](residual_after.png)", "",
+    rows = [[t.value, *(fmt(v, ".2f") for v in (b["rms_per_task_Nm"][t.value], f["rms_per_task_Nm"][t.value],
+                                                  b["heldout_rms_per_task_Nm"][t.value],
+                                                  f["heldout_rms_per_task_Nm"][t.value]))]
+            for t in TASKS if t.value in b["rms_per_task_Nm"]]
+    rows.append(["all", *(fmt(v, ".2f") for v in (b["rms_Nm"], f["rms_Nm"], b["heldout_rms_Nm"], f["heldout_rms_Nm"]))])
+    L += ["", "## Error per task before and after (N m)", ""]
+    L += Table("", ["task", "RMS before", "RMS after", "held-out before", "held-out after"], rows).markdown()
+    L += ["", "![residual after](residual_after.png)", "",
           "Over the postures (each point at its task's joint angle and the most varied other one):", "",
           "![residual over the postures, before](residual_postures_before.png)", "",
           "![residual over the postures, after](residual_postures_after.png)", "",

@@ -144,12 +144,9 @@ def _report(summary: dict, subjects) -> str:
         lines += [f"- `{s.id}`: {s.source}" for s in subjects]
         lines += ["", "## RMS error, N m (model vs subject data)", ""]
         tasks = [t.value for t in TASKS]
-        lines.append("| set | subject | all | " + " | ".join(tasks) + " |")
-        lines.append("|---|---|---|" + "---|" * len(tasks))
-        for name, per_subject in summary["rms_Nm"].items():
-            for sid, r in per_subject.items():
-                lines.append(f"| {name} | {sid} | {r['all']:.1f} | " +
-                             " | ".join(f"{r.get(t, float('nan')):.1f}" for t in tasks) + " |")
+        lines += Table("RMS error (N m)", ["set", "subject", "all", *tasks],
+                       [[name, sid, fmt(r["all"], ".1f"), *(fmt(r.get(t), ".1f") for t in tasks)]
+                        for name, per_subject in summary["rms_Nm"].items() for sid, r in per_subject.items()]).markdown()
     lines += ["", "## Hamstrings at the neutral posture", "",
               "Hip extension moment of the hamstrings in a maximal hip extension effort at hip 0, knee 0, "
               "ankle 0 deg (van den Bogert et al. 1998: with morphology-based widths the hamstrings produce "

@@ -156,16 +156,16 @@ def write_failure(out: Path, info: dict, trials=(), command: str | None = None) 
 
 def error_table(per_model: dict) -> list[str]:
     """Markdown rows: per model and trial, RMS (N, % of peak), RMS per phase (N), peaks (N)."""
-    lines = ["| model | trial | RMS (N) | % of peak | before stretch | during | after stretch | after deactivation "
-             "| stretch peak measured | model |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
     for label, per_trial in per_model.items():
         for name, e in per_trial.items():
-            ph, sp = e["phases"], e.get("stretch_peak")
-            cells = [f"{ph[k]:.2f}" if k in ph else "-" for k in PHASES]
-            peaks = [f"{sp['measured_N']:.2f}", f"{sp['model_N']:.2f}"] if sp else ["-", "-"]
-            lines.append(f"| {cell(label)} | {cell(name)} | {e['rms_N']:.2f} | {e['rms_percent_of_peak']:.1f} | "
-                         + " | ".join(cells + peaks) + " |")
-    return lines
+            ph, sp = e["phases"], e.get("stretch_peak") or {}
+            rows.append([label, name, fmt(e["rms_N"], ".2f"), fmt(e["rms_percent_of_peak"], ".1f"),
+                         *(fmt(ph.get(k), ".2f") for k in PHASES),
+                         fmt(sp.get("measured_N"), ".2f"), fmt(sp.get("model_N"), ".2f")])
+    return Table("Errors per trial", ["model", "trial", "RMS (N)", "% of peak", "before stretch", "during",
+                                      "after stretch", "after deactivation", "stretch peak measured", "model"],
+                 rows).markdown()
 
 
 def _range(values, spec: str) -> str:
@@ -306,12 +306,12 @@ def study_markdown(doc: dict) -> str:
     lines = ["# Stretch study: Hill vs distribution-moment model, and a history effect", "",
              "Calibration trials: " + ", ".join(doc["calibration_trials"]) + ".",
              "Prediction trials (parameters fixed): " + (", ".join(doc["prediction_trials"]) or "none") + ".", "",
-             "## Calibration", "", "| model | Ipopt status | iterations | time (s) | cost | parameters at a bound |",
-             "|---|---|---|---|---|---|"]
-    for label, m in doc["models"].items():
-        f = m["fit"]
-        lines.append(f"| {label} | {f['status']} | {f['iterations']} | {f['wall_time_s']:.0f} | {f['cost']:.3g} | "
-                     f"{', '.join(f.get('at_bound', [])) or '-'} |")
+             "## Calibration", ""]
+    # a killed start has no iterations and no cost: fmt shows them as "-"
+    lines += Table("Calibration", ["model", "Ipopt status", "iterations", "time (s)", "cost", "parameters at a bound"],
+                   [[label, m["fit"]["status"], fmt(m["fit"].get("iterations"), ".0f"), fmt(m["fit"].get("wall_time_s"), ".0f"),
+                     fmt(m["fit"].get("cost"), ".3g"), ", ".join(m["fit"].get("at_bound", [])) or "-"]
+                    for label, m in doc["models"].items()]).markdown()
     failed = [label for label, m in doc["models"].items() if not m["converged"]]
     if failed:
         lines += ["", f"Not converged (no parameters, no predictions): {', '.join(failed)}."]
@@ -344,14 +344,13 @@ def study_markdown(doc: dict) -> str:
                 text += "; stretch peak per trial (N): " + ", ".join(f"{cell(t)} {_range(v, '.2f')}"
                                                                       for t, v in peaks.items())
             lines += ["", f"- {text}."]
-    lines += ["", "## Errors (pooled over trials; % of the mean peak force)", "",
-              "| model | calibration RMS (N) | % | prediction RMS (N) | % |", "|---|---|---|---|---|"]
-    for label, m in doc["models"].items():
-        if not m["converged"]:
-            continue
-        c, p = m["calibration_pooled"], m.get("prediction_pooled")
-        lines.append(f"| {label} | {c['rms_N']:.2f} | {c['rms_percent_of_peak']:.1f} | "
-                     + (f"{p['rms_N']:.2f} | {p['rms_percent_of_peak']:.1f} |" if p else "- | - |"))
+    lines += ["", "## Errors (pooled over trials; % of the mean peak force)", ""]
+    pooled = [(label, m["calibration_pooled"], m.get("prediction_pooled") or {})
+              for label, m in doc["models"].items() if m["converged"]]
+    lines += Table("Errors (pooled)", ["model", "calibration RMS (N)", "%", "prediction RMS (N)", "%"],
+                   [[label, fmt(c["rms_N"], ".2f"), fmt(c["rms_percent_of_peak"], ".1f"), fmt(p.get("rms_N"), ".2f"),
+                     fmt(p.get("rms_percent_of_peak"), ".1f")] for label, c, p in pooled]).markdown() if pooled else \
+        ["No model converged: no errors to show."]
     if "history_effect" in doc:
         lines += ["", "## History effect before/after", ""]
         for role, h in doc["history_effect"].items():
