@@ -209,36 +209,53 @@ def growth(tmp: Path, sizes) -> None:
 
 
 def starts_at(folder: Path, n: int) -> None:
-    """The problem's starts (declared, seeded random, range continuation) on ``n`` generated subjects, each
-    timed alone in this process: issue 30 asks that no start take over 10x the declared start's time."""
-    from myocal.isometric.solve import CONTINUATION, _continuation, nlp_parameters, random_start_limit, start_points
+    """The problem's starts (declared, seeded random) on ``n`` generated subjects, each timed alone in this
+    process: issue 30 asks that no start take over 10x the declared start's time.  The extrapolating
+    formulation (:func:`generated_problem`) has no range-continuation start: that one is timed on the
+    shipped subjects by ``identification``."""
+    from myocal.isometric.solve import _pace, nlp_parameters, random_start_limit, random_start_wall_time, start_points
+    from myocal.runtime.parallel import HARD_LIMIT_FACTOR, KILLED, DeadlineExceeded, call_with_deadline
 
     spec = generated_problem()
     ident = resolve(spec, [folder])
     asm = compiled(ident)
     options = _ipopt_options(ident, None, False, False)
-    declared, drawn = _solver(ident, asm, options), _solver(ident, asm, {**options, "max_iter": random_start_limit(options)})
     p = np.concatenate([nlp_parameters(ident.free, np.ones(asm.measured.size)), asm.data])
-    print(f"\n{spec.starts} starts of problems/width_slack.toml (extrapolating) on {n} generated subjects, each alone:")
+    points = list(start_points(ident, asm))
+    limit = random_start_limit(options)
+    # the random starts' limits as the fit sets them (solve._run_starts): the declared start's pace
+    wall = random_start_wall_time(_pace(ident, asm, options, next(x for x in points if x is not None), p), limit,
+                                  options.get("max_wall_time"))
+    declared = _solver(ident, asm, options)
+    drawn = _solver(ident, asm, {**options, "max_iter": limit, "max_wall_time": wall})
+    print(f"\n{spec.starts} starts of problems/width_slack.toml (extrapolating) on {n} generated subjects, each alone "
+          f"(random starts: at most {limit} iterations and {wall:g} s):")
     rows = []
-    for k, x0 in enumerate(start_points(ident, asm)):
+    for k, x0 in enumerate(points):
         if x0 is None:
             print(f"  start {k}: no equilibrium at its start point")
             continue
         t0 = time.perf_counter()
-        if isinstance(x0, str) and x0 == CONTINUATION:
-            status, _, iterations, _ = _continuation(ident, asm, p, options)
-        else:
-            run = declared if k == 0 else drawn
+        run = declared if k == 0 else drawn
+
+        def solved(run=run, x0=x0):
             run(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
-            status, iterations = run.stats()["return_status"], run.stats()["iter_count"]
+            return run.stats()["return_status"], run.stats()["iter_count"]
+
+        try:  # as the fit runs them: a random start is killed at HARD_LIMIT_FACTOR x its wall time
+            status, iterations = solved() if k == 0 else call_with_deadline(HARD_LIMIT_FACTOR * wall, solved)
+        except DeadlineExceeded:
+            status, iterations = KILLED, 0
         rows.append((k, time.perf_counter() - t0))
         print(f"  start {k}: {rows[-1][1]:7.2f} s  {iterations:5d} iterations  {status}", flush=True)
     base = next((t for k, t in rows if k == 0), None)
-    if base:
-        worst = max(t for _, t in rows) / base
+    if base is None:
         target(f"{spec.starts} starts at {n} subjects", "no start > 10x the declared one",
-               f"up to {worst:.1f}x ({base:.2f} s declared)", worst <= 10)
+               "the declared start has no equilibrium", False)
+        return
+    worst = max(t for _, t in rows) / base
+    target(f"{spec.starts} starts at {n} subjects", "no start > 10x the declared one",
+           f"up to {worst:.1f}x ({base:.2f} s declared)", worst <= 10)
 
 
 def main(argv=None) -> None:

@@ -76,3 +76,42 @@ def test_a_start_that_grinds_inside_an_iteration_is_killed_at_its_hard_limit_and
     assert f"| dm | 1 | {study.KILLED} | - |" in text and "killed at 0.6 s if still inside an iteration" in text
 
 
+
+
+def test_the_random_starts_wall_time_is_their_iteration_limit_at_the_declared_pace():
+    from myocal.isometric.solve import RANDOM_START_SLOW_FACTOR, random_start_wall_time
+
+    assert RANDOM_START_SLOW_FACTOR >= 1  # a start at the declared pace reaches its iteration limit first
+    assert random_start_wall_time(0.01, 300) == 4.0  # 3 s, rounded up to a power of two
+    assert random_start_wall_time(0.05, 300) == 16.0 and random_start_wall_time(1e-6, 300) == 1.0
+    assert random_start_wall_time(0.05, 300, limit_s=10.0) == 10.0  # the problem's own limit wins
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_random_isometric_start_that_outlasts_its_limit_is_killed_and_the_fit_goes_on(tmp_path, monkeypatch,
+                                                                                         workers):
+    # the random starts of the shipped fit killed after 1 ms (their wall-time limit 1 s, HARD_LIMIT_FACTOR
+    # 1e-3; each needs some 0.2 s): each is recorded as killed, with no cost and no iterations, and the fit is
+    # the range continuation's, as without them
+    import json
+
+    from myocal.isometric import solve as solve_module
+    from myocal.isometric.problem import load_problem
+    from myocal.isometric.resolution import resolve
+    from myocal.reports.fit import write_fit
+    from myocal.runtime.parallel import KILLED
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.setattr(solve_module, "random_start_wall_time", lambda pace, iterations, limit=None: 1.0)
+    monkeypatch.setattr(solve_module, "HARD_LIMIT_FACTOR", 1e-3)
+    result = solve_module.solve(resolve(load_problem(root / "problems" / "width_slack.toml")), verbose=False,
+                                workers=workers)
+    random = [s for s in result.starts if s.get("max_iter") is not None]
+    assert len(random) == 6 and all(s["status"] == KILLED and s["cost"] is None and s["iterations"] is None
+                                    for s in random)
+    assert result.success and result.best_start == 7 and result.random_start_limits["max_wall_time"] == 1.0
+    assert result.iterations == sum(s["iterations"] for s in result.starts if s["iterations"] is not None)
+    write_fit(tmp_path / "fit", result, figures="none")
+    doc = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert doc["random_start_limits"] == {"max_iter": 300, "max_wall_time": 1.0}
+    assert f"| 1 | {KILLED} | - | - |" in (tmp_path / "fit" / "report.md").read_text()

@@ -291,10 +291,14 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_b
     # drawn ones loop.REFIT_DRAWN_MAX_ITER, none past its limit
     from myocal.isometric.loop import EXTRA_STARTS, REFIT_DRAWN_MAX_ITER
 
-    starts = next(s for s in result.steps if s["effect"] == "angle_offset")["evidence"]["refit_starts"]
-    assert [s["from"] for s in starts][:1] == ["neutral"] and len(starts) <= 1 + EXTRA_STARTS
+    evidence = next(s for s in result.steps if s["effect"] == "angle_offset")["evidence"]
+    starts = evidence["refit_starts"]
+    assert [s["start"] for s in starts] == list(range(1 + EXTRA_STARTS)) and starts[0]["from"] == "neutral"
     assert starts[0]["max_iter"] == 300 and all(s["max_iter"] == REFIT_DRAWN_MAX_ITER for s in starts[1:])
-    assert all(s["iterations"] <= s["max_iter"] for s in starts)
+    assert all(s["iterations"] == s["max_iter"] for s in starts if s["status"] == "Maximum_Iterations_Exceeded")
+    # the refit kept is the lowest converged start
+    converged = [s for s in starts if s["status"] == "Solve_Succeeded"]
+    assert starts[evidence["refit_best_start"]]["cost"] == min(s["cost"] for s in converged)
     # the report lists every aliased direction: two of one effect naming the same parameters with other
     # loadings are two directions
     from myocal.reports.loop import loop_dict, report

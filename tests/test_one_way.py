@@ -122,7 +122,7 @@ def test_every_markdown_table_of_a_report_is_a_table():
 
     hand_built = [f"{path.name}:{k + 1}" for path in sorted(Path(reports.__file__).parent.glob("*.py"))
                   if path.name != "tables.py"
-                  for k, line in enumerate(path.read_text().splitlines()) if "|---" in line]
+                  for k, line in enumerate(path.read_text().splitlines()) if "|---" in line or "---|" in line]
     assert hand_built == []
 
 

@@ -97,10 +97,10 @@ def test_a_best_start_at_the_acceptable_level_is_the_result_with_its_status(tmp_
     real = idf._run_starts
 
     def acceptable_best(*args, **kwargs):
-        starts, best, ranked = real(*args, **kwargs)
+        starts, best, ranked, limits = real(*args, **kwargs)
         worse = {**best[1], "start": 99, "cost": best[1]["cost"] * 2.2}
         best_entry = {**best[1], "status": idf.ACCEPTABLE}
-        return starts, (True, best_entry, best[2]), [(worse, best[2])]
+        return starts, (True, best_entry, best[2]), [(worse, best[2])], limits
 
     monkeypatch.setattr(idf, "_run_starts", acceptable_best)
     monkeypatch.setattr(idf, "_polished", lambda ident, asm, x, p, options, entry: (x, entry))  # cannot tighten

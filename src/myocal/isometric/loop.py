@@ -274,16 +274,26 @@ def prepare_refit(result: FitResult, effect) -> None:
     the workers solve this one's refits."""
     ident = result.ident.with_effect(effect, _current_values(result))
     asm = compiled(ident)
-    _solver(ident, asm, _ipopt_options(ident, None, False, warm=True))
+    options = _ipopt_options(ident, None, False, warm=True)
+    _solver(ident, asm, options)
+    _solver(ident, asm, {**options, **_drawn_limit(options)})
 
 
-def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitResult:
+def _drawn_limit(options: dict) -> dict:
+    """The Ipopt options that cap a refit's drawn start (:data:`REFIT_DRAWN_MAX_ITER`)."""
+    return {"max_iter": min(int(options["max_iter"]), REFIT_DRAWN_MAX_ITER)}
+
+
+def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitResult | None:
     """The current model plus ``effect``, warm-started from the current optimum.
 
     The effect's parameters start at their neutral values and, because an effect
     may trade off against fitted muscle parameters (a non-convex landscape), also
-    at :data:`EXTRA_STARTS` seeded random values inside their bounds; the best
-    converged refit is kept.  ``meanwhile()`` runs in this process while the refits are solved.
+    at :data:`EXTRA_STARTS` seeded random values inside their bounds (at most
+    :data:`REFIT_DRAWN_MAX_ITER` iterations each; the first start with an equilibrium, normally the
+    neutral one, keeps the problem's ``max_iter``); the best converged refit is kept, its ``starts``
+    every start's record and ``best_start`` the index of the kept one among them.  None when no start
+    has an equilibrium.  ``meanwhile()`` runs in this process while the refits are solved.
     """
     ident = result.ident.with_effect(effect, _current_values(result))
     asm = compiled(ident)
@@ -296,24 +306,28 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
             if f.effect == effect.name:
                 z[j] = rng.uniform(f.lower, f.upper) / f.scale
         candidates.append(z)
-    runs, kinds = [], []
-    limit = int(_ipopt_options(ident, None, False, warm=True)["max_iter"])
+    options = _ipopt_options(ident, None, False, warm=True)
+    starts, runs, solved = [], [], []  # every start's record; the runs; their starts' indices
     for k, z in enumerate(candidates):
+        entry = {"start": k, "from": "neutral" if k == 0 else f"drawn {k}"}
         x0 = equilibrium_start(ident, asm, z, projected=True)
         if x0 is None:
+            starts.append({**entry, "status": "no equilibrium at the start point", "cost": None, "iterations": 0,
+                           "max_iter": None})
             continue
-        cap = limit if k == 0 else min(limit, REFIT_DRAWN_MAX_ITER)
-        runs.append({"x0": x0, **({} if k == 0 else {"ipopt_options": {"max_iter": cap}})})
-        kinds.append({"from": "neutral" if k == 0 else f"drawn {k}", "max_iter": cap})
-    results = solve_each(ident, runs, meanwhile=meanwhile)
+        # the first start solved gets the full limit: the neutral one, or the first drawn where it has no equilibrium
+        capped = _drawn_limit(options) if runs else {}
+        runs.append({"x0": x0, **({"ipopt_options": capped} if capped else {})})
+        solved.append(k)
+        starts.append({**entry, "max_iter": int(capped.get("max_iter", options["max_iter"]))})
+    if not runs:
+        return None
     best = None
-    for r in results:
-        if best is None or (r.success and (not best.success or r.cost < best.cost)):
-            best = r
-    # the refit's record: every start with its limit, the chosen one marked by best_start
-    starts = [{**kind, "start": k, "status": r.status, "cost": r.cost, "iterations": r.iterations}
-              for k, (kind, r) in enumerate(zip(kinds, results))]
-    return replace(best, starts=starts, best_start=results.index(best))
+    for k, r in zip(solved, solve_each(ident, runs, meanwhile=meanwhile)):
+        starts[k].update({"status": r.status, "cost": r.cost, "iterations": r.iterations})
+        if best is None or (r.success and (not best[1].success or r.cost < best[1].cost)):
+            best = (k, r)
+    return replace(best[1], starts=starts, best_start=best[0])
 
 
 def _subset(baseline: FitResult, effect_names, values: dict) -> Identification:
@@ -450,11 +464,20 @@ def _try_candidate(current: FitResult, current_cv: dict, r: dict, log, meanwhile
     ``meanwhile()`` runs while its refits are solved."""
     effect = make_effect(r["effect"])
     cand = refit_with(current, effect, meanwhile=meanwhile)
+    if cand is None:
+        entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(), "rms_after_Nm": None,
+                 "heldout_rms_before_Nm": current_cv["rms_Nm"], "heldout_rms_after_Nm": current_cv["rms_Nm"],
+                 "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
+                              "refit_status": "no start of the refit had an equilibrium", "predicts": effect.predicts,
+                              "note": "refit not possible: no start of it had an isometric equilibrium"}}
+        log(f"  {effect.name}: no start of its refit had an equilibrium; not refitted")
+        return False, -np.inf, entry, None, None
     entry = {"effect": effect.name, "accepted": False, "rms_before_Nm": current.rms_Nm(),
              "rms_after_Nm": cand.rms_Nm(), "heldout_rms_before_Nm": current_cv["rms_Nm"],
              "heldout_rms_after_Nm": None,
              "evidence": {"score_statistic": r["statistic"], "score_df": r["df"], "score_p_value": r["p_value"],
-                          "refit_status": cand.status, "refit_starts": cand.starts, "predicts": effect.predicts}}
+                          "refit_status": cand.status, "refit_starts": cand.starts,
+                          "refit_best_start": cand.best_start, "predicts": effect.predicts}}
     why = indefensible(cand, effect.name, current) if cand.success and cand.cost < current.cost else None
     if why is not None:
         entry["heldout_rms_after_Nm"] = current_cv["rms_Nm"]

@@ -10,6 +10,7 @@ of it and flagged: the data do not determine them.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -21,7 +22,7 @@ from ..errors import ConvergenceError, InputError
 from ..muscle import hill
 from ..muscle.hill import HILL_PARAMETERS
 from ..numerics.ipopt import ipopt_defaults
-from ..runtime.parallel import parallel_map
+from ..runtime.parallel import HARD_LIMIT_FACTOR, KILLED, DeadlineExceeded, call_with_deadline, parallel_map
 from ..runtime.progress import progress
 from . import operating_range
 from .operating_range import OperatingRange
@@ -81,6 +82,7 @@ class FitResult:
     prior_stage: dict | None = None  #: priors with an estimated noise: the prior-free first stage
     ipopt_options: dict = field(default_factory=dict)
     starts: list = field(default_factory=list)  #: status, cost, iterations of every start
+    random_start_limits: dict | None = None  #: Ipopt's max_iter and max_wall_time of the seeded random starts
     best_start: int = 0
     x: np.ndarray | None = field(default=None, repr=False)  #: the solution [z; lce]
     assembly: Assembly | None = field(default=None, repr=False)
@@ -307,12 +309,25 @@ def _polished(ident: Identification, asm: Assembly, x, p, warm_options: dict, en
 def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose: bool, workers=None,
                 meanwhile=None, timing=None, options: dict | None = None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
-    interleave); the record of each, and the best ``(converged, entry, x)``.  A start point
+    interleave); the record of each, the best ``(converged, entry, x)``, the converged ones by cost, and the
+    Ipopt limits of the seeded random starts (:data:`RANDOM_START_SLOW_FACTOR`; None without such starts).  A start point
     :data:`CONTINUATION` is the range continuation (:func:`_continuation`)."""
     points = list(points)
     feasible = [k for k, x0 in enumerate(points) if x0 is not None]
     limit = random_start_limit(options or {})
-    random = _solver(ident, asm, {**options, "max_iter": limit}) if options and len(points) > 1 else solver
+    random_limits = None
+    if options and any(k > 0 and not isinstance(points[k], str) for k in feasible):
+        probe = next(points[k] for k in feasible if not isinstance(points[k], str))
+        random_limits = {"max_iter": limit,
+                         "max_wall_time": random_start_wall_time(_pace(ident, asm, options, probe, p), limit,
+                                                                 options.get("max_wall_time"))}
+    random = _solver(ident, asm, {**options, **random_limits}) if random_limits else solver
+
+    def from_point(run, x0):
+        sol = run(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+        stats = run.stats()
+        return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
+                np.asarray(sol["x"]).ravel())
 
     def one(i):
         k = feasible[i]
@@ -320,11 +335,12 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
         if isinstance(points[k], str):
             return _continuation(ident, asm, p, options or {})
-        run = random if k > 0 else solver
-        sol = run(x0=points[k], lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
-        stats = run.stats()
-        return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
-                np.asarray(sol["x"]).ravel())
+        if k == 0 or random is solver:
+            return from_point(solver, points[k])
+        try:  # killed if one of its iterations outlasts the limit by far (Ipopt checks it between iterations)
+            return call_with_deadline(HARD_LIMIT_FACTOR * random_limits["max_wall_time"], from_point, random, points[k])
+        except DeadlineExceeded:
+            return KILLED, None, None, None
 
     best_cost = []
 
@@ -342,7 +358,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             starts.append({"start": k, "status": "no equilibrium at the start point", "cost": None, "iterations": 0})
             continue
         status, cost, iterations, x = solved[k]
-        entry = {"start": k, "status": status, "cost": cost, "iterations": iterations}
+        entry = {"start": k, "status": status, "cost": cost, "iterations": iterations}  # killed: no cost, no iterations
         if isinstance(points[k], str):
             entry["method"] = "range continuation from the extrapolating fit"
         elif k > 0 and options:
@@ -352,14 +368,17 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         # Prefer converged starts (to Ipopt's tol or its acceptable level); among them the lowest cost (the
         # NLP is not convex): an acceptable start better than every fully converged one is the result, with
         # its status, never dropped for a worse one
-        if best is None or (ok and (not best[0] or entry["cost"] < best[1]["cost"])):
+        if best is None or (ok and (not best[0] or entry["cost"] < best[1]["cost"])) or \
+                (best[1]["cost"] is None and cost is not None):  # a killed start has no point to offer
             best = (ok, entry, x)
     if best is None:
         raise ConvergenceError("no start point had an isometric equilibrium")
+    if best[1]["cost"] is None:
+        raise ConvergenceError(f"every start with an isometric equilibrium was killed at its time limit ({KILLED})")
     # the converged starts by cost: where the best one's equilibria are not the forward solver's, the next
     ranked = sorted(((entry, solved[entry["start"]][3]) for entry in starts
                      if entry["status"] in CONVERGED), key=lambda t: t[0]["cost"])
-    return starts, best, ranked
+    return starts, best, ranked, random_limits
 
 
 #: Ipopt's iteration limit of a seeded random start (the declared start and the range continuation keep the
@@ -368,6 +387,38 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
 #: multistart; on the shipped fit the random starts converge in 77-174 iterations.  Recorded per start
 #: (``max_iter`` in fit.json's ``multistart.starts``).
 RANDOM_START_MAX_ITER = 500
+
+
+#: A seeded random start may take this many times the wall time of its iteration limit at the pace of the
+#: declared start (:func:`random_start_wall_time`; the pace probe includes the solver's set-up, so it
+#: overestimates an iteration, about 2x on 64 generated subjects).  A random start far from the data's optimum
+#: can make the KKT system so indefinite that every iteration tries a dozen Hessian perturbations, each a
+#: MUMPS factorisation whose workspace MUMPS keeps enlarging: on 64 generated subjects four of seven random
+#: starts took 1-10 s per iteration from their 20th or so on (dual infeasibility 1e13, six workspace
+#: reallocations), where the declared start converged in 71 iterations of 29 ms and the other random starts
+#: in 80-129.  An iteration limit cannot stop such a start in time; a start that merely needs its ordinary
+#: iterations does not meet this one.  Ipopt checks the limit between iterations, so a grinding start ends
+#: within one of its (long) iterations after it.
+RANDOM_START_SLOW_FACTOR = 1.0
+#: Ipopt iterations of the pace probe (:func:`_pace`)
+PACE_PROBE_ITERATIONS = 3
+
+
+def _pace(ident: Identification, asm: Assembly, options: dict, x0, p) -> float:
+    """Seconds per Ipopt iteration of this NLP from an ordinary start: :data:`PACE_PROBE_ITERATIONS` iterations
+    from ``x0`` (the declared start), its set-up (the first factorisation's analysis) included."""
+    probe = _solver(ident, asm, {**options, "max_iter": PACE_PROBE_ITERATIONS, "print_level": 0})
+    t0 = time.perf_counter()
+    probe(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+    return (time.perf_counter() - t0) / max(int(probe.stats().get("iter_count", 0)), 1)
+
+
+def random_start_wall_time(pace_s: float, iterations: int, limit_s=None) -> float:
+    """The wall-time limit of a seeded random start: :data:`RANDOM_START_SLOW_FACTOR` x ``iterations`` at
+    ``pace_s`` per iteration, rounded up to a power of two seconds (at least 1 s; the same limit, and the
+    same solver, for fits whose pace differs a little) and no more than the problem's own ``limit_s``."""
+    wall = 2.0 ** math.ceil(math.log2(max(RANDOM_START_SLOW_FACTOR * iterations * pace_s, 1.0)))
+    return float(min(wall, limit_s)) if limit_s is not None else wall
 
 
 def random_start_limit(options: dict) -> int:
@@ -491,7 +542,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     known = noise_variance is not None and not declared
     p = np.concatenate([nlp_parameters(free, mask, noise_variance if known else 1.0, priors=declared or known),
                         asm.data])
-    starts, (success, best_entry, x), ranked = _run_starts(ident, asm, solver, points, p, verbose, workers,
+    starts, (success, best_entry, x), ranked, random_limits = _run_starts(ident, asm, solver, points, p, verbose, workers,
                                                            meanwhile, timing, options)
     if best_entry["status"] == ACCEPTABLE:
         x, best_entry = _polished(ident, asm, x, p, _ipopt_options(ident, ipopt_options, verbose, warm=True),
@@ -540,7 +591,7 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         # The NLP found a different equilibrium branch than the forward model: not a result.
         success, status = False, status + " (equilibrium mismatch with the forward model)"
     return FitResult(
-        ident=ident, success=success, status=status, iterations=sum(s["iterations"] for s in starts),
+        ident=ident, success=success, status=status, iterations=sum(s["iterations"] or 0 for s in starts),
         wall_time_s=time.perf_counter() - start_time - waited, cost=float(best_entry["cost"]),
         estimates=[ParameterEstimate(f, float(v), float(se) if info is not None and np.isfinite(se) else None, b,
                                      info.reasons[j] if info is not None else None)
@@ -551,7 +602,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
         point_subject=asm.point_subject, equilibrium_mismatch_Nm=mismatch,
         noise_sd_weighted=float(np.sqrt(info.noise_variance)) if info else float("nan"),
         identifiable=info.identifiable if info else True, information=info, prior_stage=prior_stage,
-        ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask)
+        ipopt_options=options, starts=starts, best_start=best_entry["start"], x=x, assembly=asm, mask=mask,
+        random_start_limits=random_limits)
 
 
 def slack_intervals(ident: Identification, asm: Assembly) -> dict:

@@ -92,7 +92,7 @@ def _rms_table(doc: dict) -> Table:
     """RMS error per task of every calibration (``-`` where it did not converge), for both reports."""
     tasks = [t.value for t in TASKS]
     return Table("RMS error per task (N m)", ["problem", "free", "status", "all"] + tasks,
-                 [[n, str(r["n_free"]), r["status"] if r["success"] else f"**{r['status']}**",
+                 [[n, str(r["n_free"]), r["status"],
                    fmt(r.get("rms_Nm") if r["success"] else None, ".1f")]
                   + [fmt(r.get("rms_per_task_Nm", {}).get(t) if r["success"] else None, ".1f") for t in tasks]
                   for n, r in doc["problems"].items()])

@@ -302,6 +302,8 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml", co
         "equilibrium_mismatch_Nm": json_number(result.equilibrium_mismatch_Nm),
         "multistart": {"starts": result.starts, "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
+        # measured on this machine (the pace of the declared start), so apart from "multistart"
+        "random_start_limits": result.random_start_limits,
         "ipopt_options": result.ipopt_options,
         "warnings": [w for s in result.ident.subjects for w in s.warnings] + list(leg.warnings)
         + result_warnings(result),
@@ -577,7 +579,7 @@ def report_markdown(doc: dict, result: FitResult) -> str:
           f"{doc['multistart']['starts_at_best_cost']} converged start(s) reached the best cost "
           "(the NLP is not convex: fewer means less certainty that this is the global optimum)", ""]
     L += Table("", ["start", "status", "cost", "iterations"],
-               [[s["start"], s["status"], fmt(s["cost"], ".6g"), s["iterations"]]
+               [[s["start"], s["status"], fmt(s["cost"], ".6g"), fmt(s["iterations"], ".0f")]
                 for s in doc["multistart"]["starts"]]).markdown()
     L += [""]
     L += ["## Error per subject and task", "",

@@ -154,6 +154,15 @@ def _worker(job, n: int, block: int, tasks: int, results: int, wants_partial: bo
             _write_all(results, frame)
 
 
+#: An Ipopt start still running at this multiple of its wall-time limit is killed (the stretch study's
+#: starts, the isometric fit's random starts): Ipopt checks ``max_wall_time`` only between iterations, and a
+#: grinding start's single iteration (MUMPS factorisations) can take minutes; a start that ends its
+#: iteration by then is left to Ipopt's own limit
+HARD_LIMIT_FACTOR = 1.5
+#: the status recorded for a start killed at that limit (it has no cost and no iteration count)
+KILLED = "Killed_At_Hard_Time_Limit"
+
+
 class DeadlineExceeded(RuntimeError):
     """:func:`call_with_deadline`: the call was still running at its deadline and was killed."""
 

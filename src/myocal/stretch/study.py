@@ -18,7 +18,7 @@ import time
 from typing import Callable
 
 from ..muscle.model import model_for
-from ..runtime.parallel import DeadlineExceeded, call_with_deadline
+from ..runtime.parallel import HARD_LIMIT_FACTOR, KILLED, DeadlineExceeded, call_with_deadline
 from .calibration import CONVERGED, FORMULATION, element_start, fit, seeded_start
 from .metrics import pooled_errors, trial_errors
 from .simulation import StretchModel
@@ -34,11 +34,7 @@ def _base(key: tuple, models) -> tuple | None:
     return base if key[1] is not None and base in models else None
 
 
-#: a start still running at this multiple of its wall-time guard is killed (:func:`_fit`): Ipopt checks the
-#: guard only between iterations, and a grinding start's single iteration (MUMPS factorisations) can take
-#: minutes; a start that ends its iteration by then is left to Ipopt's own guard
-HARD_LIMIT_FACTOR = 1.5
-KILLED = "Killed_At_Hard_Time_Limit"
+# a start still running at HARD_LIMIT_FACTOR x its wall-time guard is killed (:func:`_fit`); its status is KILLED
 
 
 def hard_limit(max_wall_time_s: float | None) -> float | None:
