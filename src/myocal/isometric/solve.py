@@ -337,6 +337,8 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             return _continuation(ident, asm, p, options or {})
         if k == 0 or random is solver:
             return from_point(solver, points[k])
+        if verbose:  # Ipopt's table goes to this process's sys.stdout, which a forked child's would not reach
+            return from_point(random, points[k])
         try:  # killed if one of its iterations outlasts the limit by far (Ipopt checks it between iterations)
             return call_with_deadline(HARD_LIMIT_FACTOR * random_limits["max_wall_time"], from_point, random, points[k])
         except DeadlineExceeded:
