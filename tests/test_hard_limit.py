@@ -82,8 +82,8 @@ def test_the_random_starts_wall_time_is_their_iteration_limit_at_the_declared_pa
     from myocal.isometric.solve import RANDOM_START_SLOW_FACTOR, random_start_wall_time
 
     assert RANDOM_START_SLOW_FACTOR >= 1  # a start at the declared pace reaches its iteration limit first
-    assert random_start_wall_time(0.01, 300) == 4.0  # 3 s, rounded up to a power of two
-    assert random_start_wall_time(0.05, 300) == 16.0 and random_start_wall_time(1e-6, 300) == 1.0
+    assert random_start_wall_time(0.01, 300) == 8.0  # 2 x 3 s, rounded up to a power of two
+    assert random_start_wall_time(0.05, 300) == 32.0 and random_start_wall_time(1e-6, 300) == 1.0
     assert random_start_wall_time(0.05, 300, limit_s=10.0) == 10.0  # the problem's own limit wins
 
 

@@ -294,7 +294,8 @@ def test_a_one_candidate_loop_on_the_shipped_subjects_rejects_offsets_at_their_b
     evidence = next(s for s in result.steps if s["effect"] == "angle_offset")["evidence"]
     starts = evidence["refit_starts"]
     assert [s["start"] for s in starts] == list(range(1 + EXTRA_STARTS)) and starts[0]["from"] == "neutral"
-    assert starts[0]["max_iter"] == 300 and all(s["max_iter"] == REFIT_DRAWN_MAX_ITER for s in starts[1:])
+    assert starts[0]["max_iter"] == 300 and all(s["max_iter"] == REFIT_DRAWN_MAX_ITER for s in starts[1:]
+                                                if s["cost"] is not None)
     assert all(s["iterations"] == s["max_iter"] for s in starts if s["status"] == "Maximum_Iterations_Exceeded")
     # the refit kept is the lowest converged start
     converged = [s for s in starts if s["status"] == "Solve_Succeeded"]

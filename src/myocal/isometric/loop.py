@@ -321,6 +321,8 @@ def refit_with(result: FitResult, effect, seed: int = 0, meanwhile=None) -> FitR
         solved.append(k)
         starts.append({**entry, "max_iter": int(capped.get("max_iter", options["max_iter"]))})
     if not runs:
+        if meanwhile is not None:
+            meanwhile()
         return None
     best = None
     for k, r in zip(solved, solve_each(ident, runs, meanwhile=meanwhile)):

@@ -317,10 +317,10 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
     limit = random_start_limit(options or {})
     random_limits = None
     if options and any(k > 0 and not isinstance(points[k], str) for k in feasible):
-        probe = next(points[k] for k in feasible if not isinstance(points[k], str))
-        random_limits = {"max_iter": limit,
-                         "max_wall_time": random_start_wall_time(_pace(ident, asm, options, probe, p), limit,
-                                                                 options.get("max_wall_time"))}
+        random_limits = {"max_iter": limit}
+        if points[0] is not None:  # paced by the declared start; without one, Ipopt's own limits only
+            random_limits["max_wall_time"] = random_start_wall_time(_pace(ident, asm, options, points[0], p), limit,
+                                                                    options.get("max_wall_time"))
     random = _solver(ident, asm, {**options, **random_limits}) if random_limits else solver
 
     def from_point(run, x0):
@@ -337,7 +337,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             return _continuation(ident, asm, p, options or {})
         if k == 0 or random is solver:
             return from_point(solver, points[k])
-        if verbose:  # Ipopt's table goes to this process's sys.stdout, which a forked child's would not reach
+        if verbose or "max_wall_time" not in random_limits:  # Ipopt's table goes to this process's sys.stdout, which a forked child's would not reach
             return from_point(random, points[k])
         try:  # killed if one of its iterations outlasts the limit by far (Ipopt checks it between iterations)
             return call_with_deadline(HARD_LIMIT_FACTOR * random_limits["max_wall_time"], from_point, random, points[k])
@@ -393,7 +393,10 @@ RANDOM_START_MAX_ITER = 500
 
 #: A seeded random start may take this many times the wall time of its iteration limit at the pace of the
 #: declared start (:func:`random_start_wall_time`; the pace probe includes the solver's set-up, so it
-#: overestimates an iteration, about 2x on 64 generated subjects).  A random start far from the data's optimum
+#: overestimates an iteration, about 2x on 64 generated subjects).  Twice, because the probe runs alone and
+#: the starts side by side: a loaded machine slows them, and an ordinary start must not meet the limit
+#: (whether it does would depend on the machine's load; on the shipped fit the random starts take 0.3-0.5 s
+#: against a 4 s limit).  A random start far from the data's optimum
 #: can make the KKT system so indefinite that every iteration tries a dozen Hessian perturbations, each a
 #: MUMPS factorisation whose workspace MUMPS keeps enlarging: on 64 generated subjects four of seven random
 #: starts took 1-10 s per iteration from their 20th or so on (dual infeasibility 1e13, six workspace
@@ -401,7 +404,7 @@ RANDOM_START_MAX_ITER = 500
 #: in 80-129.  An iteration limit cannot stop such a start in time; a start that merely needs its ordinary
 #: iterations does not meet this one.  Ipopt checks the limit between iterations, so a grinding start ends
 #: within one of its (long) iterations after it.
-RANDOM_START_SLOW_FACTOR = 1.0
+RANDOM_START_SLOW_FACTOR = 2.0
 #: Ipopt iterations of the pace probe (:func:`_pace`)
 PACE_PROBE_ITERATIONS = 3
 
@@ -517,7 +520,8 @@ def solve(ident: Identification, ipopt_options: dict | None = None, verbose: boo
     point) fits only some points, for cross-validation; ``analyse=False`` skips the
     standard errors and the forward-model check (for the many refits of the loop).
     The starts run in up to ``workers`` processes (default: one per core); the result
-    does not depend on it.  ``meanwhile()`` is called while they run (see
+    does not depend on it (unless a random start meets its wall-time limit, :data:`RANDOM_START_SLOW_FACTOR`,
+    which an ordinary start does not).  ``meanwhile()`` is called while they run (see
     :func:`myocal.runtime.parallel.parallel_map`).  ``noise_variance``: the ``s^2`` of the
     weighted errors when the noise is not declared but known from elsewhere (a cohort's
     population stage): the priors then enter at once, with no prior-free first fit.

@@ -571,7 +571,7 @@ def report_markdown(doc: dict, result: FitResult) -> str:
     L += [f"- problem file: `{doc['problem_file']}` (resolved copy: `{doc['resolved_problem']}`)",
           f"- model: parameter set `{doc['model']['parameter_set']}`, force-length {doc['model']['force_length']}, "
           f"PEE {'on' if doc['model']['parallel_elastic'] else 'off'}",
-          f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations (all starts), {doc['wall_time_s']:.2f} s; "
+          f"- Ipopt: **{doc['status']}** after {doc['iterations']} iterations (the starts that ended; a killed one counts none), {doc['wall_time_s']:.2f} s; "
           f"cost {doc['cost']:.6g}",
           f"- RMS error {doc['rms_Nm']:.2f} N m (start {doc['start_rms_Nm']:.2f} N m)",
           f"- NLP vs forward-solved moments at the optimum: {doc['equilibrium_mismatch_Nm']:.1e} N m",
