@@ -213,8 +213,8 @@ def starts_at(folder: Path, n: int) -> None:
     process: issue 30 asks that no start take over 10x the declared start's time.  The extrapolating
     formulation (:func:`generated_problem`) has no range-continuation start: that one is timed on the
     shipped subjects by ``identification``."""
-    from myocal.isometric.solve import _pace, nlp_parameters, random_start_limit, random_start_wall_time, start_points
-    from myocal.runtime.parallel import HARD_LIMIT_FACTOR, KILLED, DeadlineExceeded, call_with_deadline
+    from myocal.isometric.solve import (_pace, nlp_parameters, random_start, random_start_limit, random_start_wall_time,
+                                        solved_from, start_points)
 
     spec = generated_problem()
     ident = resolve(spec, [folder])
@@ -227,7 +227,8 @@ def starts_at(folder: Path, n: int) -> None:
     wall = random_start_wall_time(_pace(ident, asm, options, next(x for x in points if x is not None), p), limit,
                                   options.get("max_wall_time"))
     declared = _solver(ident, asm, options)
-    drawn = _solver(ident, asm, {**options, "max_iter": limit, "max_wall_time": wall})
+    limits = {"max_iter": limit, "max_wall_time": wall}
+    drawn = _solver(ident, asm, {**options, **limits})
     print(f"\n{spec.starts} starts of problems/width_slack.toml (extrapolating) on {n} generated subjects, each alone "
           f"(random starts: at most {limit} iterations and {wall:g} s):")
     rows = []
@@ -236,18 +237,10 @@ def starts_at(folder: Path, n: int) -> None:
             print(f"  start {k}: no equilibrium at its start point")
             continue
         t0 = time.perf_counter()
-        run = declared if k == 0 else drawn
-
-        def solved(run=run, x0=x0):
-            run(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
-            return run.stats()["return_status"], run.stats()["iter_count"]
-
-        try:  # as the fit runs them: a random start is killed at HARD_LIMIT_FACTOR x its wall time
-            status, iterations = solved() if k == 0 else call_with_deadline(HARD_LIMIT_FACTOR * wall, solved)
-        except DeadlineExceeded:
-            status, iterations = KILLED, 0
+        # as the fit runs them: a random start is killed at HARD_LIMIT_FACTOR x its wall time
+        status, _, iterations, _ = solved_from(asm, declared, x0, p) if k == 0 else random_start(asm, drawn, x0, p, limits)
         rows.append((k, time.perf_counter() - t0))
-        print(f"  start {k}: {rows[-1][1]:7.2f} s  {iterations:5d} iterations  {status}", flush=True)
+        print(f"  start {k}: {rows[-1][1]:7.2f} s  {'-' if iterations is None else iterations:>5} iterations  {status}", flush=True)
     base = next((t for k, t in rows if k == 0), None)
     if base is None:
         target(f"{spec.starts} starts at {n} subjects", "no start > 10x the declared one",

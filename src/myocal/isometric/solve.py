@@ -323,12 +323,6 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
                                                                     options.get("max_wall_time"))
     random = _solver(ident, asm, {**options, **random_limits}) if random_limits else solver
 
-    def from_point(run, x0):
-        sol = run(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
-        stats = run.stats()
-        return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
-                np.asarray(sol["x"]).ravel())
-
     def one(i):
         k = feasible[i]
         if verbose and ident.spec.starts > 1:
@@ -336,13 +330,8 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         if isinstance(points[k], str):
             return _continuation(ident, asm, p, options or {})
         if k == 0 or random is solver:
-            return from_point(solver, points[k])
-        if verbose or "max_wall_time" not in random_limits:  # Ipopt's table goes to this process's sys.stdout, which a forked child's would not reach
-            return from_point(random, points[k])
-        try:  # killed if one of its iterations outlasts the limit by far (Ipopt checks it between iterations)
-            return call_with_deadline(HARD_LIMIT_FACTOR * random_limits["max_wall_time"], from_point, random, points[k])
-        except DeadlineExceeded:
-            return KILLED, None, None, None
+            return solved_from(asm, solver, points[k], p)
+        return random_start(asm, random, points[k], p, random_limits, verbose)
 
     best_cost = []
 
@@ -409,13 +398,34 @@ RANDOM_START_SLOW_FACTOR = 2.0
 PACE_PROBE_ITERATIONS = 3
 
 
+def solved_from(asm: Assembly, solver, x0, p) -> tuple:
+    """``solver`` from ``x0``: ``(status, cost, iterations, x)``."""
+    sol = solver(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
+    stats = solver.stats()
+    return (str(stats.get("return_status", "unknown")), float(sol["f"]), int(stats.get("iter_count", -1)),
+            np.asarray(sol["x"]).ravel())
+
+
+def random_start(asm: Assembly, solver, x0, p, limits: dict, verbose: bool = False) -> tuple:
+    """A seeded random start (:func:`solved_from`), killed at :data:`~myocal.runtime.parallel.HARD_LIMIT_FACTOR`
+    x its ``max_wall_time`` if one of its iterations outlasts that by far (Ipopt checks it only between
+    iterations): then ``(KILLED, None, None, None)``.  Not killed under ``verbose`` (Ipopt's table goes to this
+    process's sys.stdout, which a forked child's would not reach) or without a wall-time limit."""
+    if verbose or "max_wall_time" not in limits:
+        return solved_from(asm, solver, x0, p)
+    try:
+        return call_with_deadline(HARD_LIMIT_FACTOR * limits["max_wall_time"], solved_from, asm, solver, x0, p)
+    except DeadlineExceeded:
+        return KILLED, None, None, None
+
+
 def _pace(ident: Identification, asm: Assembly, options: dict, x0, p) -> float:
     """Seconds per Ipopt iteration of this NLP from an ordinary start: :data:`PACE_PROBE_ITERATIONS` iterations
     from ``x0`` (the declared start), its set-up (the first factorisation's analysis) included."""
     probe = _solver(ident, asm, {**options, "max_iter": PACE_PROBE_ITERATIONS, "print_level": 0})
     t0 = time.perf_counter()
-    probe(x0=x0, lbx=asm.lbx, ubx=asm.ubx, lbg=asm.lbg, ubg=asm.ubg, p=p)
-    return (time.perf_counter() - t0) / max(int(probe.stats().get("iter_count", 0)), 1)
+    iterations = solved_from(asm, probe, x0, p)[2]
+    return (time.perf_counter() - t0) / max(iterations, 1)
 
 
 def random_start_wall_time(pace_s: float, iterations: int, limit_s=None) -> float:
