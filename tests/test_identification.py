@@ -248,6 +248,21 @@ def test_multistart_keeps_the_best_converged_start(noiseless, tmp_path):
     assert "max_iter" not in result.starts[0] and [s["max_iter"] for s in result.starts[1:]] == [300, 300]
 
 
+def test_the_workers_take_the_longest_starts_first_and_the_record_keeps_its_order(noiseless, tmp_path):
+    from myocal.isometric.solve import CONTINUATION, start_order
+
+    x = np.zeros(2)
+    assert start_order([x, x, None, x, CONTINUATION], [0, 1, 3, 4]) == [4, 0, 1, 3]
+    assert start_order([None, x, x], [1, 2]) == [1, 2]  # no declared start, no continuation
+    root, subjects, start = noiseless
+    problem = write_problem(tmp_path / "order.toml", start, subjects, "max_iter = 300")
+    problem.write_text(problem.read_text() + "\n[multistart]\nstarts = 3\nseed = 5\n")
+    ident = resolve(load_problem(problem))
+    serial, parallel = solve(ident, verbose=False, workers=1), solve(ident, verbose=False, workers=2)
+    assert [s["start"] for s in parallel.starts] == [0, 1, 2]
+    assert parallel.starts == serial.starts and parallel.best_start == serial.best_start
+
+
 def test_a_random_start_stops_at_its_own_limit_and_the_declared_start_does_not(noiseless, tmp_path, monkeypatch):
     from myocal.isometric import solve as solving
 

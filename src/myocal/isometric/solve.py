@@ -306,6 +306,15 @@ def _polished(ident: Identification, asm: Assembly, x, p, warm_options: dict, en
     return x, {**entry, "iterations": iterations}
 
 
+def start_order(points: list, feasible: list) -> list:
+    """The order in which the workers take the starts ``feasible`` (indices into ``points``): the longest
+    first -- the range continuation, then the declared start (the problem's ``max_iter``), then the seeded
+    random ones -- so that the last start to finish is a short one.  On the shipped fit the continuation
+    takes as long as four random starts; taken last, it ran alone on one core for most of its time.  Only
+    the order of the work: each start's record is its own, in the order of the record."""
+    return sorted(feasible, key=lambda k: (not isinstance(points[k], str), k != 0, k))
+
+
 def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose: bool, workers=None,
                 meanwhile=None, timing=None, options: dict | None = None):
     """Solve from every start (in parallel processes unless ``verbose``: Ipopt's tables would
@@ -322,9 +331,10 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
             random_limits["max_wall_time"] = random_start_wall_time(_pace(ident, asm, options, points[0], p), limit,
                                                                     options.get("max_wall_time"))
     random = _solver(ident, asm, {**options, **random_limits}) if random_limits else solver
+    order = feasible if verbose else start_order(points, feasible)  # serially (verbose) in the record's order
 
     def one(i):
-        k = feasible[i]
+        k = order[i]
         if verbose and ident.spec.starts > 1:
             print(f"--- start {k + 1} of {ident.spec.starts} ---", flush=True)
         if isinstance(points[k], str):
@@ -341,7 +351,7 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
         bar.update(1, best=f"{min(best_cost):.6g}" if best_cost else "-")
 
     with progress(len(feasible) if len(feasible) > 1 and not verbose else 0, "starts", "start") as bar:
-        solved = dict(zip(feasible, parallel_map(one, len(feasible), 1 if verbose else workers, meanwhile, timing,
+        solved = dict(zip(order, parallel_map(one, len(order), 1 if verbose else workers, meanwhile, timing,
                                                  on_result=tick if bar.shown else None)))
     starts, best = [], None
     for k in range(len(points)):
