@@ -494,7 +494,7 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     seen = []
 
     def fake_fit(kind, trials, element=None, start=None, max_iter=1000, verbose=False, max_wall_time_s=None):
-        seed = 0 if start is None else next(k for k in (1, 2, 3) if start.parameters == study.seeded_start(
+        seed = 0 if start is None else next(k for k in (1, 2, 3, 4, 5) if start.parameters == study.seeded_start(
             kind, None, k).parameters)
         seen.append((seed, max_iter, max_wall_time_s))
         cost, ok = costs[seed]
@@ -535,7 +535,15 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     assert st["spread"]["stretch_peak_model_N"] == {"t": [10.0, 13.0]}
     assert doc["limits"] == {"max_iter_per_start": 77, "max_wall_time_s_per_start": 9.0,
                              "hard_limit_s_per_start": 9.0 * study.HARD_LIMIT_FACTOR, "starts": {"dm": 4},
-                             "agreeing_starts": 2}
+                             "agreeing_starts": 2, "wave_starts": 2}
+    # after the first two, the starts come in waves of two whatever the workers: seeds 2 and 3 together,
+    # although seed 2 alone already agrees with seed 1; no fifth
+    costs.update({2: (0.20, True), 3: (0.25, True), 4: (0.01, True)})
+    seen.clear()
+    waves = study.run_study(trials, [], models=(("dm", None),), starts={"dm": 5}, max_iter=77, max_wall_time_s=9.0,
+                            workers=1)[0]["models"]["dm"]
+    assert sorted(k for k, _, _ in seen) == [0, 1, 2, 3] and waves["starts"]["best_seed"] == 1
+    costs.update({2: (0.10, False), 3: (0.20 * (1 + 1e-6), True)})
     # two starts that agree end a model's starts: seeds 0 and 1 at one cost, no third
     costs.update({0: (0.20 * (1 + 1e-6), True), 1: (0.20, True)})
     seen.clear()

@@ -324,7 +324,8 @@ def study_markdown(doc: dict) -> str:
             if limits.get("hard_limit_s_per_start") else "")
         lines += ["", "## Starts", "", f"Each model without an element is calibrated from seeded starts (start 0: the "
                   f"table's; the others draw every free parameter within a factor {START_SPREAD:g} of it), each {cap}, until "
-                  f"{limits.get('agreeing_starts')} converged starts agree on the best cost or the model's starts "
+                  f"{limits.get('agreeing_starts')} converged starts agree on the best cost (the starts after the first "
+                  f"{limits.get('agreeing_starts')} come {limits.get('wave_starts', 1)} at a time) or the model's starts "
                   f"({', '.join(f'{k} {v}' for k, v in limits.get('starts', {}).items())}) are spent. The start at the best "
                   "converged cost (the lowest seed among those at it) is the model; the spread over the converged "
                   "starts says how unique it is.", ""]

@@ -107,14 +107,18 @@ def _with_starts(results: list) -> tuple:
 
 
 #: the most seeded starts per model without an element (:func:`myocal.stretch.calibration.seeded_start`;
-#: start 0 is the table's).  A model takes :data:`AGREEING_STARTS` first, then one more at a time until that
-#: many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
+#: start 0 is the table's).  A model takes :data:`AGREEING_STARTS` first, then :data:`WAVE_STARTS` more at a
+#: time until that many converged starts agree on the best cost.  DM's calibration has several optima (costs 0.01718 and
 #: 0.01738 seen on the shipped trials) and some starts do not converge (two of five seeds within 300
 #: iterations), so it may take more
 STUDY_STARTS = {"dm": 4, "hill": 2}
 #: converged starts that must reach the same best cost before a model's starts end: two agreeing optima from
 #: different starts are the evidence that the best one is not one start's accident
 AGREEING_STARTS = 2
+#: the starts a model whose converged starts do not yet agree takes in each later wave: a fixed number, not
+#: the workers', so that which starts run (and the record) does not depend on the machine's cores; two, so
+#: that on two cores the second one runs beside the first instead of after it (a DM start takes 30-240 s)
+WAVE_STARTS = 2
 #: Ipopt's iteration limit of each start of the study (a start that reaches it is reported, not converged):
 #: the converged starts of the shipped trials took 49-177 iterations (DM), 159 (Hill), but a misfitting model
 #: (Hill on trials with a history effect) takes more than 300; the wall-time guard bounds the time
@@ -332,8 +336,8 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
     failures = []
     with progress(0 if verbose else sum(n_starts.values()) + len(todo) - len(n_starts), "stretch calibrations",
                   "start") as bar:
-        # in waves: each model's first AGREEING_STARTS starts (and the models with an element), then one more
-        # start of each model whose converged starts do not yet agree, until they do or its starts are spent
+        # in waves: each model's first AGREEING_STARTS starts (and the models with an element), then WAVE_STARTS
+        # more of each model whose converged starts do not yet agree, until they do or its starts are spent
         while jobs:
             failures += parallel_map(run_job, len(jobs), workers=1 if verbose else workers, on_partial=arrived)
             if any(f is not None for f in failures):
@@ -345,7 +349,8 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
                 if _agreed(seeded[key]) or len(seeded[key]) >= n_starts[key]:
                     decide(key)
                 else:
-                    jobs.append([(key, len(seeded[key]))])
+                    jobs += [[(key, seed)] for seed in range(len(seeded[key]),
+                                                             min(len(seeded[key]) + WAVE_STARTS, n_starts[key]))]
     for key in seeded:  # a failed job's other starts: the model is what the starts that ran found
         if key not in final and seeded[key]:
             decide(key)
@@ -374,7 +379,8 @@ def run_study(calibration: list[Trial], prediction: list[Trial], models=STUDY_MO
         entry.pop("model")
     doc["limits"] = {"max_iter_per_start": max_iter, "max_wall_time_s_per_start": max_wall_time_s,
                      "hard_limit_s_per_start": hard_limit(max_wall_time_s),
-                     "starts": {model_for(*k).name: n for k, n in n_starts.items()}, "agreeing_starts": AGREEING_STARTS}
+                     "starts": {model_for(*k).name: n for k, n in n_starts.items()}, "agreeing_starts": AGREEING_STARTS,
+                     "wave_starts": WAVE_STARTS}
     doc["wall_time_s"] = time.perf_counter() - t0
     return doc, forces
 
@@ -385,4 +391,4 @@ def _expected_cost(key: tuple) -> int:
     return record.n_states * len(record.parameters)
 
 
-__all__ = ["run_study", "starts_summary", "AGREEING_STARTS", "STUDY_MODELS", "STUDY_STARTS", "STUDY_MAX_ITER", "STUDY_MAX_WALL_TIME_S"]
+__all__ = ["run_study", "starts_summary", "AGREEING_STARTS", "WAVE_STARTS", "STUDY_MODELS", "STUDY_STARTS", "STUDY_MAX_ITER", "STUDY_MAX_WALL_TIME_S"]
