@@ -84,10 +84,12 @@ browser:
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -m "not slow and not study"
 
-# Speed against baselines measured in the same run, each issue-12 target printed with its
-# measured value (bench/README.md); about an hour, most of it the scipy baselines, the
-# 1000-subject growth point and the stretch calibrations.
+# Speed against baselines measured in the same run, each target printed with its measured value
+# where it is measured and all of them in one table at the end (bench/targets.py; bench/README.md);
+# about an hour, most of it the scipy baselines, the 1000-subject growth point and the stretch
+# calibrations.
 bench: $(BIN)/.installed
+	rm -f build/bench/targets.jsonl
 	MYOCAL_FUZZ_EXAMPLES=3000 $(BIN)/python -m pytest -q tests/test_fuzz.py
 	$(BIN)/python -m pytest -q -m study
 	$(BIN)/python bench/bench_equilibrium.py
@@ -97,6 +99,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python bench/bench_stretch.py
 	$(BIN)/python bench/bench_cohort.py
 	$(BIN)/python bench/bench_precision.py
+	$(BIN)/python bench/targets.py
 
 # A generated cohort of 200 subjects (problems/populations/strength_and_slack.toml) calibrated with problems/cohort.toml on a
 # local Dask cluster: about 30 s on 2 cores.

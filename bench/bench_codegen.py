@@ -20,6 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from myocal.export import codegen  # noqa: E402
+from targets import report  # noqa: E402
 from myocal.body.leg import Task, load_leg, state_function  # noqa: E402
 from myocal.isometric.moments import equilibrium  # noqa: E402
 
@@ -149,10 +150,10 @@ def main():
         print(f"  ratio Python / C: {t_py / t_c:.1f}x;  max |Lce_C - Lce_Python| = "
               f"{np.nanmax(np.abs(lce_c - eq.fiber_length)):.1e}")
         print("\ntargets (issue 12):")
-        print(f"  {'met    ' if 8 * c_calls >= 1e7 else 'NOT met'}  C state equation >= 10 M muscle evaluations/s   "
-              f"measured {8 * c_calls / 1e6:.1f} M/s")
-        print(f"  {'met    ' if t_c / pts <= 0.3e-6 and fails_c == 0 else 'NOT met'}  C equilibrium <= 0.3 us/point, "
-              f"no failures   measured {1e6 * t_c / pts:.3f} us/point, {fails_c} failures")
+        report("12", "C state equation", ">= 10 M muscle evaluations/s", f"{8 * c_calls / 1e6:.1f} M/s",
+               8 * c_calls >= 1e7)
+        report("12", "C equilibrium", "<= 0.3 us/point, no failures",
+               f"{1e6 * t_c / pts:.3f} us/point, {fails_c} failures", t_c / pts <= 0.3e-6 and fails_c == 0)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from myocal.isometric.cohort import (failed_job, fit_subjects, initial_prior, ru
 from myocal.isometric.problem import load_problem  # noqa: E402
 from myocal.runtime.cluster import DaskRunner  # noqa: E402
 from myocal.isometric.subjects import load_subjects  # noqa: E402
+from targets import report  # noqa: E402
 
 TARGETS = []
 
@@ -100,7 +101,7 @@ def main_bench(max_subjects: int) -> None:
                         growth <= 1.3))
     print("\ntargets (issue 15)")
     for what, goal, measured, met in TARGETS:
-        print(f"  {what}: target {goal}; measured {measured}: {'met' if met else 'NOT met'}")
+        report("15", what, goal, measured, met)
 
 
 if __name__ == "__main__":

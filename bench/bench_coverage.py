@@ -24,6 +24,7 @@ from myocal.body.parameter_sets import parameter_set
 from myocal.isometric.identification import profile_likelihood, resolve, solve
 from myocal.isometric.problem import load_problem
 from myocal.isometric.synth import posture_grid, random_subjects, write_with_effects
+from targets import report
 
 PROBLEM = """[problem]
 name = "coverage"
@@ -115,8 +116,10 @@ def main(argv=None) -> int:
         print(f"{method:8s} {kind:22s} {c:8d} {n:5d} {c / n:6.3f}")
     c, n = counts[("profile", "all")]
     met = c / n >= 0.90
-    print(f"\ntarget: profile intervals cover the truth in >= 90 %: {c / n:.3f} -> {'met' if met else 'NOT MET'}")
-    return 0 if met else 1
+    print("\ntarget (issue 13):")
+    # measured and reported, not failed: make bench goes on to its other targets
+    report("13", "profile intervals cover the truth", ">= 90 %", f"{c / n:.3f} of {n}", met)
+    return 0
 
 
 if __name__ == "__main__":

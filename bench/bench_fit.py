@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_scipy  # noqa: E402
+from targets import report  # noqa: E402
 
 from myocal.body.leg import TASKS, ModelOptions  # noqa: E402
 from myocal.body.parameter_sets import parameter_set  # noqa: E402
@@ -48,11 +49,11 @@ from myocal.isometric.synth import posture_grid, random_subjects, write_with_eff
 
 PROBLEM = ROOT / "problems" / "width_slack.toml"
 MYOCAL = str(Path(sys.executable).with_name("myocal"))
-TARGETS = []  #: (what, target text, measured text, met)
+TARGETS = []  #: (issue, what, target text, measured text, met)
 
 
-def target(what: str, goal: str, measured: str, met: bool) -> None:
-    TARGETS.append((what, goal, measured, met))
+def target(what: str, goal: str, measured: str, met: bool, issue: str = "30") -> None:
+    TARGETS.append((issue, what, goal, measured, met))
 
 
 def median_time(action, repeats: int = 3) -> tuple[float, object]:
@@ -123,7 +124,7 @@ def fit_command(out: Path) -> None:
     t_all, names = median_time(lambda: fit_report._figures(out, result, doc, everything=True), 1)
     print(f"report figures (each in a worker process): default {t_default:.2f} s ({len(default)} figures), "
           f"--figures all {t_all:.2f} s ({len(names)} figures)")
-    target("default fit report figures", "<= 0.5 s", f"{t_default:.2f} s", t_default <= 0.5)
+    target("default fit report figures", "<= 0.5 s", f"{t_default:.2f} s", t_default <= 0.5, issue="12")
 
 
 def _without_times(value):
@@ -270,8 +271,8 @@ def main(argv=None) -> None:
         if 64 in sizes:
             starts_at(tmp / "n64", 64)
     print("\ntargets (issues 12 and 30):")
-    for what, goal, measured, met in TARGETS:
-        print(f"  {'met    ' if met else 'NOT met'}  {what:48s} {goal:28s} measured {measured}")
+    for issue, what, goal, measured, met in TARGETS:
+        report(issue, what, goal, measured, met)
 
 
 if __name__ == "__main__":

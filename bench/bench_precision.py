@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from targets import report
 
 ROOT = Path(__file__).resolve().parents[1]
 MYOCAL = [sys.executable, "-m", "myocal.cli"]
@@ -121,7 +122,7 @@ def main() -> int:
             results += stretch_precision(tmp, rng)
     print("\nsame decisions within the stated precision (myocal.isometric.precision):")
     for what, met, measured in results:
-        print(f"  {'met    ' if met else 'NOT met'}  {what:40s} {measured}")
+        report("30", f"same decisions: {what}", "within the stated precision", measured, met)
     return 0
 
 

@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 import casadi as ca
+from targets import report
 
 ROOT = Path(__file__).resolve().parents[1]
 TRIALS = [next((ROOT / "data" / "herzog_leonard2002").glob(f"trial{n}_*.csv")) for n in (43, 44, 45, 47, 50)]
@@ -204,13 +205,13 @@ def main(argv=None) -> None:
         print("\ntargets (issue 30):")
         for label, goal, total, _, _, info in rows:
             if goal is not None and ("+" not in label or "from the" in label):  # titin as the study starts it
-                print(f"  {'met    ' if total <= goal else 'NOT met'}  stretch calibration, {label:36s} <= {goal:4.0f} s   "
-                      f"measured {total:.0f} s ({info['iterations']} Ipopt iterations)")
-        print(f"  {'met    ' if dm_study['wall_time_s'] <= DM_STARTS_TARGET_S else 'NOT met'}  DM calibration, all "
-              f"{starts['n']} starts{'':19s}<= {DM_STARTS_TARGET_S:4.0f} s   measured {dm_study['wall_time_s']:.0f} s")
+                report("30", f"stretch calibration, {label}", f"<= {goal:.0f} s",
+                       f"{total:.0f} s ({info['iterations']} Ipopt iterations)", total <= goal)
+        report("30", f"DM calibration, all {starts['n']} starts", f"<= {DM_STARTS_TARGET_S:.0f} s",
+               f"{dm_study['wall_time_s']:.0f} s", dm_study["wall_time_s"] <= DM_STARTS_TARGET_S)
         if study_s is not None:
-            print(f"  {'met    ' if study_s <= STUDY_TARGET_S else 'NOT met'}  make stretch from nothing"
-                  f"{'':24s}<= {STUDY_TARGET_S:4.0f} s   measured {study_s:.0f} s (the study; the venv exists)")
+            report("30", "make stretch from nothing", f"<= {STUDY_TARGET_S:.0f} s",
+                   f"{study_s:.0f} s (the study; the venv exists)", study_s <= STUDY_TARGET_S)
 
 
 if __name__ == "__main__":
