@@ -413,3 +413,21 @@ def test_a_large_fit_has_its_objective_scaled_for_ipopt_to_the_same_optimum(tmp_
             assert b.standard_error == pytest.approx(a.standard_error, rel=1e-4)
     own = resolve(load_problem(write_problem(tmp_path / "q.toml", start, subjects, "obj_scaling_factor = 0.5")))
     assert _ipopt_options(own, None, False, False)["obj_scaling_factor"] == 0.5
+
+
+def test_a_fit_without_any_start_to_report_writes_its_failure_record(noiseless, tmp_path, monkeypatch):
+    # no start point has an isometric equilibrium: no result, exit 3, and failure.json holds every start's record
+    from myocal.isometric import solve as solving
+
+    root, subjects, start = noiseless
+    problem = write_problem(tmp_path / "none.toml", start, subjects, "max_iter = 300")
+    problem.write_text(problem.read_text() + "\n[multistart]\nstarts = 3\nseed = 5\n")
+    monkeypatch.setattr(solving, "start_points", lambda ident, asm: iter([None, None, None]))
+    out = tmp_path / "out"
+    assert main(["fit", str(problem), "--out", str(out), "--quiet"]) == 3
+    assert not (out / "fit.json").exists()
+    doc = json.loads((out / "failure.json").read_text())
+    assert doc["success"] is False and "no start point had an isometric equilibrium" in doc["status"]
+    assert [(s["start"], s["status"], s["cost"]) for s in doc["starts"]] == [
+        (k, "no equilibrium at the start point", None) for k in range(3)]
+    assert doc["iterations"] == 0 and doc["problem_file"] == str(problem)

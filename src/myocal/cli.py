@@ -145,8 +145,18 @@ def _cmd_fit(args) -> int:
               f"{sum(len(s.data) for s in ident.subjects)} data points, {spec.starts} starts", flush=True)
     # the report's plotting stack (matplotlib's import is a visible part of a small fit) loads while the
     # starts are solved
-    result = solve(ident, None, verbose=args.verbose,
-                   meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
+    started = time.perf_counter()
+    try:
+        result = solve(ident, None, verbose=args.verbose,
+                       meanwhile=lambda: importlib.import_module("myocal.reports.fit"))
+    except ConvergenceError as exc:  # no start gave a result to report: the record of the starts is the failure's
+        from .reports.fit import write_failure_record
+
+        path = write_failure_record(out, ident, str(exc), sum(s["iterations"] or 0 for s in exc.starts or []),
+                                    time.perf_counter() - started, exc.starts, _command_line())
+        print(f"myocal: FIT DID NOT CONVERGE: {exc}; no result written (see {path}{_kept(out, path)})",
+              file=sys.stderr)
+        return 3
     from .reports.fit import write_failure, write_fit
 
     if not result.success:

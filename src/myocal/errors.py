@@ -29,7 +29,12 @@ class InputError(Exception):
 
 
 class ConvergenceError(RuntimeError):
-    """A solver did not converge; its output must not be presented as a result."""
+    """A solver did not converge; its output must not be presented as a result.  ``starts``: the record of
+    every start that was tried, where there were several (a fit's multistart), for the failure record."""
+
+    def __init__(self, message: str, starts: list | None = None):
+        super().__init__(message)
+        self.starts = starts
 
 
 class BuildError(RuntimeError):

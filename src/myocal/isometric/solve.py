@@ -373,9 +373,10 @@ def _run_starts(ident: Identification, asm: Assembly, solver, points, p, verbose
                 (best[1]["cost"] is None and cost is not None):  # a killed start has no point to offer
             best = (ok, entry, x)
     if best is None:
-        raise ConvergenceError("no start point had an isometric equilibrium")
+        raise ConvergenceError("no start point had an isometric equilibrium", starts=starts)
     if best[1]["cost"] is None:
-        raise ConvergenceError(f"every start with an isometric equilibrium was killed at its time limit ({KILLED})")
+        raise ConvergenceError(f"every start with an isometric equilibrium was killed at its time limit ({KILLED})",
+                               starts=starts)
     # the converged starts by cost: where the best one's equilibria are not the forward solver's, the next
     ranked = sorted(((entry, solved[entry["start"]][3]) for entry in starts
                      if entry["status"] in CONVERGED), key=lambda t: t[0]["cost"])

@@ -311,20 +311,33 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml", co
 
 
 def _inputs(result: FitResult) -> list:
-    return result.ident.spec.input_paths() + [s.path for s in result.ident.subjects]
+    return _inputs_of(result.ident)
+
+
+def _inputs_of(ident) -> list:
+    return ident.spec.input_paths() + [s.path for s in ident.subjects]
 
 
 def write_failure(out: Path, result: FitResult, command: str | None = None) -> Path:
     """A failed fit: a folder that holds only ``failure.json``; ``out`` itself, or beside it where ``out``
     holds earlier results, which a failure does not replace (:func:`~myocal.fileio.failure_folder`)."""
+    return write_failure_record(out, result.ident, result.status, result.iterations, result.wall_time_s,
+                                result.starts, command)
+
+
+def write_failure_record(out: Path, ident, status: str, iterations, wall_time_s, starts, command: str | None = None,
+                         message: str = "the identification did not converge; no parameters are reported") -> Path:
+    """:func:`write_failure` from its parts: also for a fit that ended without a result to hold them (every
+    start without an equilibrium, or killed: :class:`~myocal.errors.ConvergenceError` with its ``starts``).
+    ``starts``: every start's record (fit.json's ``multistart.starts``), or None."""
     out = failure_folder(out)
-    with result_folder(out, "fit", _inputs(result)) as tmp:
+    with result_folder(out, "fit", _inputs_of(ident)) as tmp:
         atomic_write_json(tmp / "failure.json", {
             "myocal_version": __version__, "command": command if command is not None else process_command(),
-            "success": False, "status": result.status, "iterations": result.iterations,
-            "wall_time_s": result.wall_time_s, "problem_file": str(result.ident.spec.path),
-            "message": "the identification did not converge; no parameters are reported",
-            "warnings": [w for s in result.ident.subjects for w in s.warnings]})
+            "success": False, "status": status, "iterations": iterations, "wall_time_s": wall_time_s,
+            "problem_file": str(ident.spec.path), "message": message,
+            **({"starts": starts} if starts is not None else {}),
+            "warnings": [w for s in ident.subjects for w in s.warnings]})
     return Path(out) / "failure.json"
 
 
@@ -745,4 +758,4 @@ def _uncertainty_section(doc: dict, result: FitResult) -> list[str]:
     return L
 
 
-__all__ = ["fit_dict", "write_fit", "write_failure", "leg_from_fit", "JSON_KEYS", "json_key"]
+__all__ = ["fit_dict", "write_fit", "write_failure", "write_failure_record", "leg_from_fit", "JSON_KEYS", "json_key"]
