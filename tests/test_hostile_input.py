@@ -51,6 +51,7 @@ def test_bad_ipopt_option_on_the_command_line(tmp_path, subjects, capsys):
 @pytest.mark.parametrize("change, fragment", [
     (('lower = 0.2\nupper = 3.0', 'lower = -1\nupper = 3.0'), "must stay positive"),
     (("[parameters.fiber_width]", "[parameters.unused_table]"), "unknown parameter"),
+    (('lower = 0.2\nupper = 3.0', 'lower = 0.2\nupper = ' + '9' * 400), "must be a finite number"),
 ])
 def test_problem_bounds_that_would_be_silently_replaced(tmp_path, subjects, capsys, change, fragment):
     problem = write_problem(tmp_path / "p.toml", "published", subjects)
@@ -360,6 +361,10 @@ def test_params_json_values_outside_physics(tmp_path, capsys, doc, fragment):
 @pytest.mark.parametrize("old, new, fragment", [
     ("max_isometric_force = 1500", "max_isometric_force = 1.5e30", "outside its physical range"),
     ("moment_arm_hip = 0.05", "moment_arm_hip = 5.0", "beyond 0.3 m"),
+    # integers with more digits than a float holds (found by the fuzz test): refused, not a TypeError
+    ("max_isometric_force = 1500", "max_isometric_force = " + "9" * 40, "outside its physical range"),
+    ("max_isometric_force = 1500", "max_isometric_force = " + "9" * 400, "must be a finite number"),
+    ("moment_arm_hip = 0.05", "moment_arm_hip = " + "9" * 400, "must be a finite number"),
 ])
 def test_leg_files_outside_physics(tmp_path, capsys, old, new, fragment):
     fails_clearly(capsys, ["params", str(leg_file(tmp_path, old, new))], fragment)

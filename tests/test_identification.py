@@ -431,3 +431,14 @@ def test_a_fit_without_any_start_to_report_writes_its_failure_record(noiseless, 
     assert [(s["start"], s["status"], s["cost"]) for s in doc["starts"]] == [
         (k, "no equilibrium at the start point", None) for k in range(3)]
     assert doc["iterations"] == 0 and doc["problem_file"] == str(problem)
+
+
+def test_a_start_whose_cost_is_not_finite_is_recorded_without_one():
+    # JSON has no NaN: fit.json and failure.json must still be written (atomic_write_json refuses NaN)
+    from myocal.reports.fit import starts_json
+
+    starts = [{"start": 0, "status": "Invalid_Number_Detected", "cost": float("nan"), "iterations": 3},
+              {"start": 1, "status": "Solve_Succeeded", "cost": 0.5, "iterations": 9},
+              {"start": 2, "status": "no equilibrium at the start point", "cost": None, "iterations": 0}]
+    assert [s["cost"] for s in starts_json(starts)] == [None, 0.5, None]
+    assert json.loads(json.dumps(starts_json(starts), allow_nan=False))[1] == starts[1]

@@ -540,9 +540,11 @@ def test_a_study_takes_the_best_converged_seeded_start_and_reports_the_spread_of
     # although seed 2 alone already agrees with seed 1; no fifth
     costs.update({2: (0.20, True), 3: (0.25, True), 4: (0.01, True)})
     seen.clear()
-    waves = study.run_study(trials, [], models=(("dm", None),), starts={"dm": 5}, max_iter=77, max_wall_time_s=9.0,
-                            workers=1)[0]["models"]["dm"]
-    assert sorted(k for k, _, _ in seen) == [0, 1, 2, 3] and waves["starts"]["best_seed"] == 1
+    waves = lambda workers: study.run_study(trials, [], models=(("dm", None),), starts={"dm": 5}, max_iter=77,  # noqa: E731
+                                            max_wall_time_s=9.0, workers=workers)[0]["models"]["dm"]
+    serial = waves(1)
+    assert sorted(k for k, _, _ in seen) == [0, 1, 2, 3] and serial["starts"]["best_seed"] == 1
+    assert {**waves(2), "fit": None} == {**serial, "fit": None}  # the same starts and record from 2 workers
     costs.update({2: (0.10, False), 3: (0.20 * (1 + 1e-6), True)})
     # two starts that agree end a model's starts: seeds 0 and 1 at one cost, no third
     costs.update({0: (0.20 * (1 + 1e-6), True), 1: (0.20, True)})

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import atexit
 import json
+import math
 import os
 import re
 import shutil
@@ -104,6 +105,20 @@ def read_user_toml(path, what: str = "file") -> tuple[dict, str]:
 
 
 _NUMBER = re.compile(r"^\s*[+-]?((\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|nan|inf|infinity)\s*$", re.IGNORECASE)
+
+
+def finite_number(value) -> bool:
+    """Whether a value read from a user's file (TOML, JSON) is a finite real number: an int or a float, not a
+    bool, finite as a float.  A TOML integer may have more digits than a float can hold (``math.isfinite``
+    and numpy's ``isfinite`` raise on it instead of answering): such a value is not finite."""
+    import numpy as np  # numpy's scalars are numbers too (a value computed rather than read)
+
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 def parse_number(cell: str) -> float:

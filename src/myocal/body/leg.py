@@ -19,7 +19,6 @@ Bogert 2010), section on the muscle paths.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from functools import lru_cache
@@ -30,7 +29,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import InputError
-from ..fileio import read_user_toml
+from ..fileio import finite_number, read_user_toml
 from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS, N_HILL_PARAMETERS, HillParameters
@@ -299,7 +298,7 @@ def _default_leg_file():
 
 
 def _number(label, where: str, key: str, value, positive: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if not finite_number(value):
         raise InputError(label, f"{where}: {key} must be a finite number, found {value!r}")
     if positive and not value > 0:
         raise InputError(label, f"{where}: {key} must be positive, found {value!r}")
@@ -344,7 +343,7 @@ def _polynomial_path(label, where, terms, knee_sign: float, linear: MusclePath) 
     if not isinstance(terms, list) or not terms or not all(
             isinstance(t, list) and len(t) == 4 and all(isinstance(e, int) and not isinstance(e, bool) and 0 <= e <= 6
                                                         for e in t[:3])
-            and isinstance(t[3], (int, float)) and not isinstance(t[3], bool) and np.isfinite(t[3]) for t in terms):
+            and finite_number(t[3]) for t in terms):
         raise InputError(label, f"{where}: path_polynomial must be a list of [i, j, k, coefficient_m] (exponents of "
                                 "hip, knee, ankle angle in rad, 0..6)")
     # a file in the gait2d convention measures the knee in extension: q_knee(gait2d) = -q_knee(myocal)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from ..body.parameter_sets import BUILTIN_PARAMETER_SETS
 from ..errors import InputError
-from ..fileio import read_user_toml
+from ..fileio import finite_number, read_user_toml
 from .problem import FREE_PARAMETER_NAMES, STRENGTH_SCALE, is_positive, line_of, physical_limits
 
 
@@ -144,7 +144,7 @@ def load_population(path, leg_for=None) -> Population:
             fail(f"[{section}] needs exactly one of sd and relative_sd", name)
         for key in ("mean", "sd", "relative_sd"):
             v = entry.get(key)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+            if v is not None and not finite_number(v):
                 fail(f"[{section}] {key} must be a finite number, not {v!r}", key, section)
         if entry.get("sd", 0) < 0 or entry.get("relative_sd", 0) < 0:
             fail(f"[{section}] an SD cannot be negative", "sd" if "sd" in entry else "relative_sd", section)

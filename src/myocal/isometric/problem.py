@@ -82,13 +82,12 @@ file and the line of the offending key.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..body.leg import Leg, ModelOptions
 from ..errors import InputError
-from ..fileio import read_user_toml
+from ..fileio import finite_number, read_user_toml
 from ..muscle import hill
 from ..muscle.force_length import ForceLengthShape
 from ..muscle.hill import HILL_PARAMETERS
@@ -308,8 +307,7 @@ class _Reader:
         numbers = {}
         for key in ("start", "lower", "upper", "relative_lower", "relative_upper", "scale"):
             value = entry.get(key)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                      or not math.isfinite(value)):
+            if value is not None and not finite_number(value):
                 self.fail(f"[{section}] {key} must be a finite number", key, section)
             numbers[key] = None if value is None else float(value)
         if numbers["lower"] is not None and numbers["relative_lower"] is not None:
@@ -344,8 +342,7 @@ class _Reader:
                              n["relative_upper"], n["scale"], ref, self.prior(entry, section))
 
     def _positive_number(self, value, what, key, section, allow_zero=False) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or \
-                value < 0 or (value == 0 and not allow_zero):
+        if not finite_number(value) or value < 0 or (value == 0 and not allow_zero):
             self.fail(f"[{section}] {what} must be a positive number, not {value!r}", key, section)
         return float(value)
 
@@ -380,7 +377,7 @@ class _Reader:
             self.fail(f"[{section}] unknown key(s) {', '.join(sorted(unknown))} in prior; expected mean and sd "
                       "(or relative_sd)", "prior", section)
         mean = prior.get("mean")
-        if isinstance(mean, bool) or not isinstance(mean, (int, float)) or not math.isfinite(mean):
+        if not finite_number(mean):
             self.fail(f"[{section}] prior needs a finite mean", "prior", section)
         if ("sd" in prior) == ("relative_sd" in prior):
             self.fail(f"[{section}] prior needs exactly one of sd and relative_sd", "prior", section)
@@ -459,7 +456,7 @@ class _Reader:
                 values[key] = None
                 continue
             if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+                    finite_number(v) for v in value)
                     and 0 < value[0] < value[1]):
                 self.fail(f"[constraints] {key} must be [LOW, HIGH] in Lceopt with 0 < LOW < HIGH (e.g. "
                           f"{list(getattr(default, key))}), or \"none\"; got {value!r}", key, "constraints")
@@ -471,8 +468,7 @@ class _Reader:
         if force == "none":
             values["max_passive_force"] = None
         else:
-            if isinstance(force, bool) or not isinstance(force, (int, float)) or not math.isfinite(force) or \
-                    not 0 < force <= 10:
+            if not finite_number(force) or not 0 < force <= 10:
                 self.fail(f"[constraints] max_passive_force must be a number of Fmax in (0, 10], or \"none\"; "
                           f"got {force!r}", "max_passive_force", "constraints")
             values["max_passive_force"] = float(force)

@@ -27,6 +27,8 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from ..fileio import finite_number
+
 
 @dataclass(frozen=True)
 class Parameter:
@@ -43,8 +45,7 @@ class Parameter:
 
     def problem(self, value) -> str | None:
         """Why ``value`` is not a valid value of this parameter, or None."""
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(value):
+        if not finite_number(value):
             return f"{self.name} must be a finite number ({self.unit}), found {value!r}"
         if self.positive and not value > 0:
             return f"{self.name} must be positive ({self.unit}), found {value!r}"

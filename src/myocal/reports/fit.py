@@ -300,7 +300,7 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml", co
                         "undeclared noise s^2 comes from a first, prior-free fit (prior_free_stage)"},
         "calibration": calibration_dict(spec),
         "equilibrium_mismatch_Nm": json_number(result.equilibrium_mismatch_Nm),
-        "multistart": {"starts": result.starts, "best_start": result.best_start,
+        "multistart": {"starts": starts_json(result.starts), "best_start": result.best_start,
                        "starts_at_best_cost": result.n_starts_at_best},
         # measured on this machine (the pace of the declared start), so apart from "multistart"
         "random_start_limits": result.random_start_limits,
@@ -308,6 +308,11 @@ def fit_dict(result: FitResult, resolved_name: str = "problem_resolved.toml", co
         "warnings": [w for s in result.ident.subjects for w in s.warnings] + list(leg.warnings)
         + result_warnings(result),
     }
+
+
+def starts_json(starts: list) -> list:
+    """A multistart's records as JSON holds them: a start whose cost Ipopt left NaN or infinite has none."""
+    return [{**s, "cost": json_number(s.get("cost"))} for s in starts]
 
 
 def _inputs(result: FitResult) -> list:
@@ -336,7 +341,7 @@ def write_failure_record(out: Path, ident, status: str, iterations, wall_time_s,
             "myocal_version": __version__, "command": command if command is not None else process_command(),
             "success": False, "status": status, "iterations": iterations, "wall_time_s": wall_time_s,
             "problem_file": str(ident.spec.path), "message": message,
-            **({"starts": starts} if starts is not None else {}),
+            **({"starts": starts_json(starts)} if starts is not None else {}),
             "warnings": [w for s in ident.subjects for w in s.warnings]})
     return Path(out) / "failure.json"
 
