@@ -66,9 +66,12 @@ def _study_from_nothing() -> float:
 
 
 #: the calibrations as they ran before the Hill family's watchdog option and the kept heap, in a new
-#: process whose allocator is left as glibc sets it (the setting cannot be undone in this one)
+#: process whose allocator is left as glibc sets it (the setting cannot be undone in this one); each guarded
+#: by this wall time, s (the 2026-12-24 run's process was still inside them after 17 min, and make bench hung)
+AS_BEFORE_GUARD_S = 300.0
 AS_BEFORE = """
 import json, sys, time
+AS_BEFORE_GUARD_S = %g
 from myocal.numerics.ipopt import IPOPT_DEFAULTS
 from myocal.stretch import calibration
 from myocal.stretch.trials import load_trial
@@ -78,17 +81,19 @@ fitted = {}
 for kind, element in (("hill", None), ("hill", "titin"), ("dm", None)):
     start = calibration.element_start(fitted["hill"], element) if element else None
     t0 = time.perf_counter()
-    model, info = calibration.fit(kind, trials, element=element, start=start, max_iter=int(sys.argv[1]))
+    model, info = calibration.fit(kind, trials, element=element, start=start, max_iter=int(sys.argv[1]),
+                                  max_wall_time_s=AS_BEFORE_GUARD_S)
     fitted.setdefault(kind, model)
     label = kind + (f" + {element}, from the {kind} optimum" if element else "")
-    print(json.dumps([label, time.perf_counter() - t0, info["iterations"], info["cost"]]), flush=True)
+    print(json.dumps([label, time.perf_counter() - t0, info["iterations"], info["cost"], info["status"]]), flush=True)
 """
 
 
 def _as_before(max_iter: int) -> list:
     """(label, seconds, iterations, cost) of Hill, Hill + titin from its optimum and DM as they ran before."""
     print("hill, hill + titin, dm: calibrating as before (default watchdog, freed memory returned)...", flush=True)
-    run = subprocess.run([sys.executable, "-c", AS_BEFORE, str(max_iter), *map(str, TRIALS)], check=True,
+    run = subprocess.run([sys.executable, "-c", AS_BEFORE % AS_BEFORE_GUARD_S, str(max_iter), *map(str, TRIALS)],
+                         check=True,
                          capture_output=True, text=True, env={**os.environ, "MYOCAL_KEEP_HEAP": "0"})
     return [json.loads(line) for line in run.stdout.splitlines() if line.startswith("[")]
 
@@ -183,10 +188,10 @@ def main(argv=None) -> None:
           f"{(interpreted_s - hill[3]) / max(interpreted['iterations'], 1):.3f} s/iteration incl. build share); "
           f"compiled: {hill[2]:.1f} s, {interpreted_s / hill[2]:.2f}x faster, cost difference "
           f"{abs(interpreted['cost'] - hill[5]['cost']):.1e}")
-    for label, seconds, iterations, cost in previous_rows:
+    for label, seconds, iterations, cost, status in previous_rows:
         now = next(r for r in rows if r[0] == label)
         print(f"  {label} as before (Ipopt's default watchdog, freed memory returned to the system): {seconds:.1f} s, "
-              f"{iterations} iterations; now {now[2]:.1f} s, {now[5]['iterations']} iterations: "
+              f"{iterations} iterations, {status}; now {now[2]:.1f} s, {now[5]['iterations']} iterations: "
               f"{seconds / now[2]:.2f}x; cost difference {abs(cost - now[5]['cost']):.1e}")
     if study_s is not None:
         print(f"  `myocal stretch study` as `make stretch` runs it, from an empty output folder and compile cache: "
