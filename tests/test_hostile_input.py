@@ -422,3 +422,13 @@ def test_a_fit_that_carries_force_at_impossible_fibre_lengths_says_so(tmp_path, 
     assert main(["fit", "problems/width_slack.toml", "--out", str(tmp_path / "default"), "--quiet"]) == 0
     doc = json.loads((tmp_path / "default" / "fit.json").read_text())
     assert not [w for w in doc["warnings"] if w["code"] == "fiber_length_outside_range"]
+
+
+def test_a_finite_number_is_a_real_finite_int_or_float_of_any_size():
+    import numpy as np
+
+    from myocal.fileio import finite_number
+
+    assert finite_number(3) and finite_number(0.5) and finite_number(np.float64(2.0)) and finite_number(10 ** 40)
+    for value in (10 ** 400, -(10 ** 400), float("nan"), float("inf"), True, np.bool_(True), "1", None, [1.0]):
+        assert not finite_number(value), value

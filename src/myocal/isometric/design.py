@@ -22,7 +22,7 @@ import numpy as np
 from ..body.leg import ANGLE_COLUMNS, TASKS, Task
 from ..body.parameter_sets import fit_warnings
 from ..errors import InputError
-from ..fileio import read_user_json
+from ..fileio import finite_number, read_user_json
 from .nlp import compiled, equilibrium_start
 from .resolution import Identification, noise_sd_Nm
 from .solve import total_jacobian
@@ -83,7 +83,7 @@ def fitted_values(fit_path: Path, ident: Identification, doc: dict | None = None
                                        "not a fit of this problem")
     for f in ident.free:
         v = values[f.label]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        if not finite_number(v):
             raise InputError(fit_path, f"parameter {f.label}: expected a finite number, found {v!r}")
         slack = 1e-6 * max(1.0, abs(f.lower), abs(f.upper))  # Ipopt relaxes bounds by 1e-8 relative
         if not f.lower - slack <= v <= f.upper + slack:
@@ -127,8 +127,7 @@ def _subject_rms(fit_path: Path, doc: dict, ident: Identification) -> dict:
     for s in ident.subjects:
         entry = subjects.get(s.id)
         rms = entry.get("rms_Nm") if isinstance(entry, dict) else None
-        if not isinstance(rms, dict) or not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                              and v >= 0) for v in rms.values()):
+        if not isinstance(rms, dict) or not all(v is None or (finite_number(v) and v >= 0) for v in rms.values()):
             raise InputError(fit_path, f"subjects.{s.id}.rms_Nm: expected a table of RMS errors in N m per task")
         out[s.id] = rms
     return out
